@@ -1,0 +1,17 @@
+"""loopwatch: control-loop performance monitoring with a reduced-model change detector.
+
+The detector is that of "Monitoring the control loop on the basis of a reduced process model":
+the residuals of a low-order ARX model are normalised by a variance that adds the stochastic
+embedding's input-dependent undermodelling term to the noise, and a chi-squared test on a
+window of N of them decides whether the process has changed.
+"""
+
+from .detector import Batch, Detector, NotFittedError
+from .estimation import EstimationError, NoiseEstimate
+from .kernel import Update
+from .model import ArxModel
+from .spec import LoopSpec
+
+__all__ = ["ArxModel", "Batch", "Detector", "EstimationError", "LoopSpec", "NoiseEstimate",
+           "NotFittedError", "Update"]
+__version__ = "0.1.0"

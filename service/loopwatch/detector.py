@@ -1,0 +1,243 @@
+"""The reduced-model change detector: fit on normal operation, then test every sample.
+
+>>> from loopwatch import Detector, LoopSpec, plants
+>>> spec = LoopSpec.model_validate({
+...     "model": {"a": [-0.8930], "b": [0.1067], "nk": 1},
+...     "undermodelling": {"lags": 20}, "training": {"samples": 3000},
+...     "test": {"window": 500, "level": 0.05}})
+>>> train = plants.dc_motor(seed=1).run(3000)
+>>> det = Detector(spec).fit(train.u, train.y)
+>>> 0.008 < det.noise.sigma_w2 ** 0.5 < 0.02
+True
+>>> loop = plants.dc_motor(seed=2)
+>>> _ = loop.schedule(plants.Fault("poles", at=2000))
+>>> trace = loop.run(4000)
+>>> out = det.process(trace.u, trace.y)
+>>> bool(out.alarm[:2000].any()), bool(out.alarm[2000:].any())
+(False, True)
+>>> r = det.update(float(trace.u[-1]), float(trace.y[-1]))
+>>> r.alarm, r.statistic > r.upper
+(True, True)
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from . import kernel
+from .estimation import NoiseEstimate, estimate
+from .model import ArxModel, equation_error, identify
+from .spec import LoopSpec
+from .undermodelling import lagged_energy
+from .window import Thresholds, chi2_thresholds, scaled_thresholds, window_sums
+
+STATE_VERSION = 1
+
+
+class NotFittedError(RuntimeError):
+    """The detector has no trained baseline yet."""
+
+
+@dataclass(frozen=True)
+class Batch:
+    """The fields of :class:`~loopwatch.kernel.Update` as arrays, one entry per sample."""
+
+    residual: np.ndarray
+    variance: np.ndarray
+    statistic: np.ndarray
+    lower: np.ndarray
+    upper: np.ndarray
+    alarm: np.ndarray
+    mean_statistic: np.ndarray
+    mean_lower: np.ndarray
+    mean_upper: np.ndarray
+    mean_alarm: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.residual)
+
+
+def _as_arrays(u, y, what: str) -> tuple[np.ndarray, np.ndarray]:
+    try:
+        u = np.asarray(u, dtype=float)
+        y = np.asarray(y, dtype=float)
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"{what}: u and y must be numbers ({exc})") from None
+    if u.ndim != 1 or y.ndim != 1 or len(u) != len(y):
+        raise ValueError(f"{what}: u and y must be 1-D arrays of equal length, got shapes "
+                         f"{u.shape} and {y.shape}")
+    bad = ~(np.isfinite(u) & np.isfinite(y))
+    if bad.any():
+        raise ValueError(f"{what}: sample {int(np.argmax(bad))} is not finite "
+                         f"(u={u[bad][0]!r}, y={y[bad][0]!r})")
+    return u, y
+
+
+def _tail(x: np.ndarray, k: int) -> list[float]:
+    """The last ``k`` values as floats (``x[-0:]`` would be all of them)."""
+    return [float(v) for v in x[len(x) - k:]]
+
+
+class Detector:
+    """The paper's change detector for one loop.
+
+    Parameters
+    ----------
+    spec
+        The loop's :class:`~loopwatch.spec.LoopSpec`. Its settings are public and read-only;
+        the trained baseline (``model``, ``noise``, ``thresholds``) exists after :meth:`fit`.
+
+    Notes
+    -----
+    :meth:`update` and :meth:`process` share one state: any mix of single samples and arrays
+    gives the same numbers as the same samples one by one (to rounding, about 1e-12 relative).
+    """
+
+    def __init__(self, spec: LoopSpec):
+        self.spec = spec
+        self.model: ArxModel | None = None
+        self.noise: NoiseEstimate | None = None
+        self.thresholds: Thresholds | None = None
+        self.training: dict = {}
+        self._export = None
+
+    @property
+    def fitted(self) -> bool:
+        return self._export is not None
+
+    # -- training -----------------------------------------------------------------------------
+
+    def fit(self, u, y) -> Detector:
+        """Identify the model (if it has no coefficients), estimate the variances, calibrate.
+
+        Raises
+        ------
+        ValueError
+            On bad or too few training data.
+        loopwatch.estimation.EstimationError
+            When the maximum-likelihood optimisation fails.
+        """
+        u, y = _as_arrays(u, y, "training data")
+        spec, lags = self.spec, self.spec.undermodelling.lags
+        m = spec.model
+        if m.identified:
+            model = identify(u, y, na=m.na, nb=m.nb, nk=m.nk, u0=m.u0, y0=m.y0)
+        else:
+            model = ArxModel(tuple(m.a), tuple(m.b), m.nk, m.u0 or 0.0, m.y0 or 0.0)
+        start = max(model.lag, lags)
+        if len(y) < start + 10 * (lags + 3):
+            raise ValueError(f"training data: {len(y)} samples are too few for this model and L={lags}")
+        ud, yd = u - model.u0, y - model.y0
+        eps = equation_error(model, ud, yd, start)
+        noise = estimate(eps, ud, lags, estimator=spec.undermodelling.estimator,
+                         noise_variance=spec.noise_variance)
+        var = noise.sigma_w2 + noise.alpha * lagged_energy(ud * ud, noise.lam, lags)[start:]
+        z = eps / np.sqrt(var)
+        window, level = spec.test.window, spec.test.level
+        if spec.test.calibration == "scaled":
+            thresholds = scaled_thresholds(z, window, level)
+        else:
+            thresholds = chi2_thresholds(window, level)
+        self.model, self.noise, self.thresholds = model, noise, thresholds
+        self.training = {
+            "samples": int(len(y)),
+            "residual_std": float(eps.std()),
+            "z_mean": float(z.mean()),
+            "z_var": float(z.var()),
+            "z_lag1_autocorrelation": float(np.corrcoef(z[:-1], z[1:])[0, 1]),
+        }
+        state = kernel.empty_state(model, lags, window)
+        state.update(y_hist=_tail(yd, len(model.a))[::-1], u_hist=_tail(ud, model.u_lags)[::-1],
+                     u2=_tail(ud * ud, lags))
+        self._restore(state)
+        return self
+
+    # -- testing ------------------------------------------------------------------------------
+
+    def update(self, u: float, y: float) -> kernel.Update:
+        """Test one sample; returns a :class:`~loopwatch.kernel.Update`.
+
+        After :meth:`fit` this name is bound to the streaming kernel itself (a closure), because
+        an extra Python call per sample would cost about a third of the per-sample budget.
+        """
+        raise NotFittedError("the detector has no trained baseline: call fit() first")
+
+    def process(self, u, y) -> Batch:
+        """Test an array of samples at once; the same numbers as repeated :meth:`update`."""
+        if not self.fitted:
+            raise NotFittedError("the detector has no trained baseline: call fit() first")
+        u, y = _as_arrays(u, y, "samples")
+        model, noise, th = self.model, self.noise, self.thresholds
+        lags, window = self.spec.undermodelling.lags, self.spec.test.window
+        st = self._export()
+        hist = model.lag
+        na, nu = len(model.a), model.u_lags
+        yd = np.concatenate((np.zeros(hist - na), st["y_hist"][::-1], y - model.y0))
+        ud = np.concatenate((np.zeros(hist - nu), st["u_hist"][::-1], u - model.u0))
+        eps = equation_error(model, ud, yd, hist)
+        u2 = np.concatenate((st["u2"], ud[hist:] ** 2))
+        var = noise.sigma_w2 + noise.alpha * lagged_energy(u2, noise.lam, lags)[lags:]
+        z = eps / np.sqrt(var)
+        z_hist = np.asarray(st["z"])
+        stat = window_sums(z_hist * z_hist, z * z, window)
+        mean = window_sums(z_hist, z, window)
+        filled = st["filled"] + np.arange(1, len(y) + 1)
+        stat[filled < window] = np.nan
+        mean[filled < window] = np.nan
+        n = len(y)
+        self._restore({
+            "y_hist": _tail(yd, na)[::-1], "u_hist": _tail(ud, nu)[::-1], "u2": _tail(u2, lags),
+            "z": _tail(np.concatenate((z_hist, z)), window),
+            "filled": int(min(window, st["filled"] + n)),
+        })
+        with np.errstate(invalid="ignore"):
+            return Batch(eps, var, stat, np.full(n, th.lower), np.full(n, th.upper),
+                         (stat < th.lower) | (stat > th.upper), mean, np.full(n, th.mean_lower),
+                         np.full(n, th.mean_upper), (mean < th.mean_lower) | (mean > th.mean_upper))
+
+    def reset_window(self) -> None:
+        """Empty the test window (after a gap, say); the model's history is kept."""
+        st = self._export()
+        window = self.spec.test.window
+        st.update(z=[0.0] * window, filled=0)
+        del st["sums"]
+        self._restore(st)
+
+    # -- state --------------------------------------------------------------------------------
+
+    def _restore(self, state: dict) -> None:
+        self.update, self._export = kernel.build(
+            self.model, self.noise.sigma_w2, self.noise.alpha, self.noise.lam,
+            self.spec.undermodelling.lags, self.spec.test.window, self.thresholds, state)
+
+    def params(self) -> dict:
+        """The trained baseline, for status displays: model, variances and thresholds."""
+        if not self.fitted:
+            return {}
+        return {"model": self.model.as_dict(), **self.noise.as_dict(),
+                "thresholds": self.thresholds.as_dict(), "training": dict(self.training)}
+
+    def to_state(self) -> dict:
+        """A plain (msgpack- and JSON-able) form of the whole detector, trained or not."""
+        state = {"version": STATE_VERSION, "spec": self.spec.model_dump(mode="json")}
+        if self.fitted:
+            state.update(model=self.model.as_dict(), noise=self.noise.as_dict(),
+                         thresholds=self.thresholds.as_dict(), training=dict(self.training),
+                         kernel=self._export())
+        return state
+
+    @classmethod
+    def from_state(cls, state: dict) -> Detector:
+        """The detector that :meth:`to_state` described, continuing exactly where it stopped."""
+        if state.get("version") != STATE_VERSION:
+            raise ValueError(f"detector state version {state.get('version')!r} is not {STATE_VERSION}")
+        det = cls(LoopSpec.model_validate(state["spec"]))
+        if "kernel" in state:
+            det.model = ArxModel.from_dict(state["model"])
+            det.noise = NoiseEstimate.from_dict(state["noise"])
+            det.thresholds = Thresholds.from_dict(state["thresholds"])
+            det.training = dict(state.get("training", {}))
+            det._restore(state["kernel"])
+        return det

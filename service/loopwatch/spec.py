@@ -1,0 +1,165 @@
+"""The loop specification: one entry of the registry, and what ``loopwatch analyze`` reads.
+
+Every section forbids unknown keys, so that a typo (``lamda:``) is an error naming the field
+rather than a silently ignored setting.
+
+>>> spec = LoopSpec.model_validate({"model": {"a": [-0.893], "b": [0.1067], "nk": 1}})
+>>> spec.model.na, spec.model.nb, spec.undermodelling.lags, spec.test.window
+(1, 1, 20, 500)
+>>> LoopSpec.model_validate({"model": {"na": 1}})
+Traceback (most recent call last):
+...
+pydantic_core._pydantic_core.ValidationError: 1 validation error for LoopSpec
+model
+  Value error, give either the coefficients 'a' and 'b', or the orders 'na' and 'nb' to identify them [type=value_error, input_value={'na': 1}, input_type=dict]
+...
+"""
+
+from __future__ import annotations
+
+import re
+from typing import Literal
+
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+
+#: A loop id: one or more ``/``-separated chunks of ``[A-Za-z0-9_-]``, so that plant hierarchy
+#: (``site1/area2/fic101``) maps onto Zenoh key expressions.
+LOOP_ID_PATTERN = r"^[A-Za-z0-9_-]+(/[A-Za-z0-9_-]+)*$"
+_LOOP_ID = re.compile(LOOP_ID_PATTERN)
+
+
+def is_loop_id(text: str) -> bool:
+    """Whether ``text`` is a valid loop id."""
+    return bool(_LOOP_ID.match(text))
+
+
+class _Section(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+class ModelSpec(_Section):
+    """The nominal reduced-order ARX model ``A(q) y(t) = B(q) u(t)``.
+
+    ``A = 1 + a1 q^-1 + ... + a_na q^-na`` and ``B = q^-nk (b1 + b2 q^-1 + ...)``. Give the
+    coefficients ``a`` and ``b``, or only the orders ``na``, ``nb`` (and ``nk``) to identify them
+    by least squares from the training samples. ``u0``, ``y0`` is the operating point that is
+    subtracted from the signals; when the model is identified and no operating point is given,
+    the training means are used, because an ARX model without an intercept fitted to raw
+    signals far from zero would otherwise be biased.
+    """
+
+    a: list[float] | None = None
+    b: list[float] | None = None
+    na: int | None = Field(None, ge=0, le=20)
+    nb: int | None = Field(None, ge=1, le=20)
+    nk: int = Field(1, ge=0, le=200)
+    u0: float | None = None
+    y0: float | None = None
+
+    @model_validator(mode="after")
+    def _coefficients_or_orders(self) -> ModelSpec:
+        given = self.a is not None, self.b is not None
+        if given == (True, True):
+            if not self.b:
+                raise ValueError("'b' needs at least one coefficient")
+            for name, order, coef in (("na", self.na, self.a), ("nb", self.nb, self.b)):
+                if order is not None and order != len(coef):
+                    raise ValueError(f"'{name}' is {order} but {len(coef)} coefficients were given")
+            object.__setattr__(self, "na", len(self.a))
+            object.__setattr__(self, "nb", len(self.b))
+        elif given == (False, False):
+            if self.na is None or self.nb is None:
+                raise ValueError(
+                    "give either the coefficients 'a' and 'b', or the orders 'na' and 'nb' "
+                    "to identify them"
+                )
+        else:
+            raise ValueError("'a' and 'b' go together: give both coefficient lists or neither")
+        return self
+
+    @property
+    def identified(self) -> bool:
+        """True when the coefficients must be identified from training data."""
+        return self.a is None
+
+
+class UndermodellingSpec(_Section):
+    """The stochastic-embedding description of the unmodelled dynamics.
+
+    ``lags`` is the FIR length L; ``lags: 0`` disregards undermodelling
+    (``sigma2(k) = sigma_w2``). ``estimator`` chooses the likelihood that estimates
+    ``sigma_w2, alpha, lambda``: ``diagonal`` (the default) or ``marginal``; see
+    :mod:`loopwatch.estimation` for what each assumes.
+    """
+
+    lags: int = Field(20, ge=0, le=1000)
+    estimator: Literal["diagonal", "marginal"] = "diagonal"
+
+
+class TrainingSpec(_Section):
+    """How many good samples commission the loop (identification, estimation, calibration)."""
+
+    samples: int = Field(3000, ge=100, le=10_000_000)
+
+
+class TestSpec(_Section):
+    """The window test (8) and the decision (11).
+
+    ``window`` is N, ``level`` the two-sided level of both the variance and the mean test, and
+    ``calibration`` where the thresholds come from: ``chi2`` (the paper's chi2(N) quantiles) or
+    ``scaled`` (a ``g * chi2(h)`` law matched to the window sum's mean and variance estimated on
+    the training data; see :mod:`loopwatch.window`).
+    """
+
+    __test__ = False  # not a pytest class, despite its name
+
+    window: int = Field(500, ge=1, le=100_000)
+    level: float = Field(0.001, gt=0.0, lt=1.0)
+    calibration: Literal["chi2", "scaled"] = "chi2"
+
+
+class LoopSpec(_Section):
+    """One control loop: its model, undermodelling, training and test settings.
+
+    ``id`` and ``samples`` (the key expression that the daemon subscribes to) are optional here,
+    since ``loopwatch analyze`` needs neither; the daemon's registry requires both.
+    ``noise_variance`` fixes ``sigma_w2`` at a known value instead of estimating it, as the
+    paper assumes.
+    """
+
+    id: str | None = None
+    samples: str | None = None
+    model: ModelSpec
+    undermodelling: UndermodellingSpec = UndermodellingSpec()
+    noise_variance: float | None = Field(None, gt=0.0)
+    training: TrainingSpec = TrainingSpec()
+    test: TestSpec = TestSpec()
+
+    @field_validator("id")
+    @classmethod
+    def _check_id(cls, value: str | None) -> str | None:
+        if value is not None and not is_loop_id(value):
+            raise ValueError(
+                f"loop id {value!r} must be '/'-separated chunks of [A-Za-z0-9_-], "
+                "for example 'site1/area2/fic101'"
+            )
+        return value
+
+    @field_validator("samples")
+    @classmethod
+    def _check_samples(cls, value: str | None) -> str | None:
+        if value is not None and (not value or value.startswith("/") or value.endswith("/")
+                                  or "//" in value or " " in value):
+            raise ValueError(f"samples key expression {value!r} is not a valid key expression")
+        return value
+
+    @model_validator(mode="after")
+    def _enough_training(self) -> LoopSpec:
+        m = self.model
+        needed = max(m.na, m.nk + m.nb - 1, self.undermodelling.lags) + 10 * (m.na + m.nb + 3)
+        if self.training.samples < needed:
+            raise ValueError(
+                f"training.samples is {self.training.samples}, but this model and "
+                f"undermodelling need at least {needed}"
+            )
+        return self

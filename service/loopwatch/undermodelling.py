@@ -1,0 +1,50 @@
+"""The undermodelling variance of the stochastic embedding approach, eq. (10) of the paper.
+
+The unmodelled dynamics are an FIR model ``phi(k)^T eta`` on the past inputs with independent
+coefficients ``E[eta_i^2] = alpha * lambda^i``. Under "no change" the residual variance is then
+
+    ``sigma2(k) = sigma_w2 + alpha * sum_{i=1..L} lambda^i u(k-i)^2``
+
+where ``u`` is the input's deviation from the operating point. The sum is called the lagged
+*energy* here. This module has the vectorised path; the streaming O(1) recursion lives in the
+detector's kernel (:mod:`loopwatch.kernel`) and is tested against :func:`lagged_energy`.
+
+>>> import numpy as np
+>>> u = np.array([1.0, 2.0, 0.0, 0.0])
+>>> lagged_energy(u**2, lam=0.5, lags=2).tolist()   # k=1: 0.5*1; k=2: 0.5*4 + 0.25*1; k=3: 0.25*4
+[0.0, 0.5, 2.25, 1.0]
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+def weights(lam: float, lags: int) -> np.ndarray:
+    """``[lambda^1, ..., lambda^L]``: the variance of each FIR coefficient divided by alpha."""
+    return lam ** np.arange(1, lags + 1, dtype=float)
+
+
+def lagged_energy(u2: np.ndarray, lam: float, lags: int) -> np.ndarray:
+    """``s(k) = sum_{i=1..L} lambda^i u2(k-i)`` for every k, with zeros before the first sample.
+
+    Computed as a direct convolution (no recursion, hence no cancellation), which makes it the
+    exact reference that the streaming recursion is held to.
+    """
+    u2 = np.asarray(u2, float)
+    if lags == 0 or len(u2) == 0:
+        return np.zeros(len(u2))
+    kernel = np.concatenate(([0.0], weights(lam, lags)))
+    return np.convolve(u2, kernel)[:len(u2)]
+
+
+def lag_matrix(x: np.ndarray, lags: int, start: int) -> np.ndarray:
+    """Rows ``[x(k-1), ..., x(k-L)]`` for ``k = start, ..., len(x) - 1`` (``start >= lags``)."""
+    x = np.asarray(x, float)
+    n = len(x)
+    return np.column_stack([x[start - i:n - i] for i in range(1, lags + 1)]) if lags else np.zeros((n - start, 0))
+
+
+def variance(energy: np.ndarray | float, sigma_w2: float, alpha: float):
+    """Eq. (10): the residual variance under "no change"."""
+    return sigma_w2 + alpha * energy

@@ -1,0 +1,131 @@
+"""The window test: statistic (8), decision (11), the mean test and their calibration.
+
+With the normalised residuals ``z(k) = eps(k) / sigma(k)``, the variance statistic over the last
+N samples is ``S(t) = sum z(k)^2`` and the mean statistic is ``M(t) = sum z(k)``. H0 (no change)
+is rejected at level ``level`` when ``S`` leaves ``[lower, upper]`` or ``M`` leaves
+``[mean_lower, mean_upper]``.
+
+Calibrations
+------------
+``chi2`` (the paper's)
+    Assumes the ``z(k)`` independent N(0, 1): ``S ~ chi2(N)`` and ``M ~ N(0, N)``. The
+    thresholds are ``chi2.ppf(level/2, N)`` and ``chi2.ppf(1 - level/2, N)``.
+
+``scaled``
+    Real normalised residuals are neither independent nor exactly of unit variance: an ARX model
+    of an output-error process leaves ``w(t) - a w(t-1)`` in its equation error (lag-1
+    autocorrelation about -0.46 on the paper's loop), and the undermodelling law is only an
+    average. ``scaled`` estimates the window sums' mean and variance from the training ``z``,
+
+        ``E S = N m2``,  ``var S = N sum_{|j|<J} (1 - |j|/N) gamma_j(z^2)``
+
+    (autocovariances ``gamma_j`` of ``z^2`` truncated at ``J = min(N, n/10)`` lags), and matches a
+    ``g chi2(h)`` law to them: ``g = var S / (2 E S)``, ``h = 2 (E S)^2 / var S``. The mean test
+    gets ``N(N m1, var M)`` the same way. It assumes that the training record is long compared
+    with the correlation time of ``z^2`` and representative of normal operation (the same input
+    amplitudes and reference pattern). It fails when the training data are short compared with
+    N (the variance estimate then has a relative error of order ``sqrt(N / n)``), and when the
+    correlation extends beyond ``J`` lags, as it does for a slow periodic reference.
+
+>>> lower, upper = chi2_band(500, 0.05)
+>>> round(lower, 1), round(upper, 1)
+(439.0, 562.8)
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.stats import chi2, norm
+
+
+@dataclass(frozen=True)
+class Thresholds:
+    """The band of each test, and where it came from."""
+
+    lower: float
+    upper: float
+    mean_lower: float
+    mean_upper: float
+    calibration: str = "chi2"
+    scale: float = 1.0   # g of g*chi2(h); 1 for chi2
+    dof: float = 0.0     # h of g*chi2(h); N for chi2
+
+    def as_dict(self) -> dict:
+        return {"lower": self.lower, "upper": self.upper, "mean_lower": self.mean_lower,
+                "mean_upper": self.mean_upper, "calibration": self.calibration,
+                "scale": self.scale, "dof": self.dof}
+
+    @classmethod
+    def from_dict(cls, d: dict) -> Thresholds:
+        return cls(**{k: (str(v) if k == "calibration" else float(v)) for k, v in d.items()})
+
+
+def chi2_band(window: int, level: float) -> tuple[float, float]:
+    """``(c_{level/2}, c_{1-level/2})`` of chi2(window), the decision (11)."""
+    return float(chi2.ppf(level / 2.0, window)), float(chi2.ppf(1.0 - level / 2.0, window))
+
+
+def chi2_thresholds(window: int, level: float) -> Thresholds:
+    """The paper's calibration: ``S ~ chi2(N)``, ``M ~ N(0, N)``."""
+    lower, upper = chi2_band(window, level)
+    half = float(norm.ppf(1.0 - level / 2.0) * np.sqrt(window))
+    return Thresholds(lower, upper, -half, half, "chi2", 1.0, float(window))
+
+
+def _window_sum_variance(x: np.ndarray, window: int) -> float:
+    """``var(sum of `window` consecutive x)`` from the autocovariances of ``x``."""
+    n = len(x)
+    xc = x - x.mean()
+    lags = int(min(window, max(n // 10, 1)))
+    # autocovariances by FFT, padded against wrap-around
+    f = np.fft.rfft(xc, 2 * n)
+    acov = np.fft.irfft(f * np.conj(f))[:lags] / n
+    j = np.arange(lags)
+    weight = np.where(j == 0, 1.0, 2.0) * (1.0 - j / window)
+    return float(window * np.sum(weight * acov))
+
+
+def scaled_thresholds(z: np.ndarray, window: int, level: float) -> Thresholds:
+    """Thresholds matched to the training ``z``'s window-sum mean and variance (see module doc).
+
+    Raises
+    ------
+    ValueError
+        When there are fewer training residuals than twice the window, or the estimated
+        window-sum variance is not positive.
+    """
+    z = np.asarray(z, float)
+    if len(z) < 2 * window:
+        raise ValueError(f"'scaled' calibration needs at least 2 windows of training residuals "
+                         f"({2 * window}), got {len(z)}")
+    z2 = z * z
+    mean_s = window * float(z2.mean())
+    var_s = _window_sum_variance(z2, window)
+    var_m = _window_sum_variance(z, window)
+    if not (var_s > 0.0 and var_m > 0.0):
+        raise ValueError("the estimated window-sum variance is not positive; use calibration 'chi2'")
+    g = var_s / (2.0 * mean_s)
+    h = 2.0 * mean_s * mean_s / var_s
+    centre = window * float(z.mean())
+    half = float(norm.ppf(1.0 - level / 2.0) * np.sqrt(var_m))
+    return Thresholds(g * float(chi2.ppf(level / 2.0, h)), g * float(chi2.ppf(1.0 - level / 2.0, h)),
+                      centre - half, centre + half, "scaled", g, h)
+
+
+def window_sums(history: np.ndarray, x: np.ndarray, window: int, block: int = 65536) -> np.ndarray:
+    """Sums of the last ``window`` values of ``concat(history, x)`` ending at each ``x[k]``.
+
+    ``history`` holds the ``window`` values before ``x`` (zeros where none exist). The cumulative
+    sum restarts every ``block`` samples, so that its rounding error stays bounded by the block
+    rather than growing with the record.
+    """
+    ext = np.concatenate((history, x))
+    out = np.empty(len(x))
+    for b in range(0, len(x), block):
+        seg = ext[b:b + block + window]
+        c = np.concatenate(([0.0], np.cumsum(seg)))
+        m = min(block, len(x) - b)
+        out[b:b + m] = c[window + 1:window + 1 + m] - c[1:1 + m]
+    return out

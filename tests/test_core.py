@@ -1,0 +1,263 @@
+"""The detector core against independent computations."""
+
+from __future__ import annotations
+
+import math
+
+import msgpack
+import numpy as np
+import pytest
+from hypothesis import given, settings, strategies as st
+from scipy.signal import lfilter
+from scipy.stats import chi2, multivariate_normal, norm
+
+from loopwatch import Detector, LoopSpec, NotFittedError, kernel
+from loopwatch.estimation import estimate, marginal_nll
+from loopwatch.model import ArxModel, identify
+from loopwatch.undermodelling import lag_matrix, lagged_energy
+from loopwatch.window import chi2_thresholds, scaled_thresholds, window_sums
+
+
+def arx_data(n=4000, seed=0, a=(-0.7, 0.1), b=(0.5, 0.25), nk=2, noise=0.05):
+    rng = np.random.default_rng(seed)
+    u = rng.normal(size=n) + 2.0
+    e = noise * rng.normal(size=n)
+    # y = B/A u + 1/A e, simulated by an independent routine
+    y = lfilter(np.r_[np.zeros(nk), b], np.r_[1.0, a], u - 2.0) + lfilter([1.0], np.r_[1.0, a], e)
+    return u, y + 5.0, e
+
+
+def spec(**kw):
+    base = {"model": {"a": [-0.893], "b": [0.1067], "nk": 1}, "undermodelling": {"lags": 20},
+            "training": {"samples": 3000}, "test": {"window": 500, "level": 0.05}}
+    for key, value in kw.items():
+        base[key] = {**base.get(key, {}), **value} if isinstance(value, dict) else value
+    return LoopSpec.model_validate(base)
+
+
+# -- model -------------------------------------------------------------------------------------
+
+def test_identify_recovers_arx_coefficients_and_operating_point():
+    u, y, e = arx_data()
+    m = identify(u, y, na=2, nb=2, nk=2)
+    assert np.allclose(m.a, (-0.7, 0.1), atol=0.02)
+    assert np.allclose(m.b, (0.5, 0.25), atol=0.02)
+    # the residual of the true model is the innovation itself
+    true = ArxModel((-0.7, 0.1), (0.5, 0.25), 2, 2.0, 5.0)
+    assert np.allclose(true.residuals(u, y), e[true.lag:], atol=1e-9)
+
+
+def test_identify_rejects_an_input_that_excites_nothing():
+    with pytest.raises(ValueError, match="excite"):
+        identify(np.ones(500), np.arange(500.0) % 7, na=1, nb=1, nk=1)
+
+
+def test_residual_uses_current_input_when_nk_is_zero():
+    m = ArxModel((), (2.0,), 0)
+    assert m.residuals(np.array([1.0, 2.0]), np.array([3.0, 3.0])).tolist() == [1.0, -1.0]
+
+
+# -- undermodelling ----------------------------------------------------------------------------
+
+def test_lagged_energy_is_the_direct_sum():
+    rng = np.random.default_rng(3)
+    u2 = rng.exponential(size=300)
+    lam, lags = 0.83, 7
+    direct = [sum(lam ** i * u2[k - i] for i in range(1, lags + 1) if k - i >= 0) for k in range(300)]
+    assert np.allclose(lagged_energy(u2, lam, lags), direct, rtol=1e-13, atol=0)
+
+
+@pytest.mark.parametrize("lam", [0.3, 0.95, 0.999999])
+def test_streaming_variance_recursion_matches_direct_sum_over_a_wide_dynamic_range(lam):
+    # Inputs switching between amplitudes 1e2 and 1e-1 (1e6 in energy) stress a recursion that
+    # subtracts; the periodic re-summation keeps it within 1e-9 of the direct sum.
+    rng = np.random.default_rng(4)
+    u_hist = rng.normal(size=30)
+    u = np.where((np.arange(6000) // 700) % 2 == 0, 1e2, 1e-1) * rng.normal(size=6000)
+    y = rng.normal(size=6000)
+    model = ArxModel((-0.9,), (0.1,), 1)
+    state = {**kernel.empty_state(model, 30, 50), "u2": (u_hist ** 2).tolist()}
+    update, _ = kernel.build(model, 1e-4, 1e-3, lam, 30, 50, chi2_thresholds(50, 0.05), state)
+    got = np.array([update(float(a), float(b)).variance for a, b in zip(u, y)])
+    energy = lagged_energy(np.concatenate((u_hist ** 2, u ** 2)), lam, 30)[30:]
+    want = 1e-4 + 1e-3 * energy
+    assert np.max(np.abs(got - want) / want) < 1e-9
+
+
+# -- estimation --------------------------------------------------------------------------------
+
+def test_woodbury_marginal_likelihood_equals_the_dense_formula():
+    rng = np.random.default_rng(5)
+    n, lags = 60, 6
+    u = rng.normal(size=n + lags)
+    eps = rng.normal(size=n)
+    phi = lag_matrix(u, lags, lags)
+    for sw, al, lam in [(0.5, 0.2, 0.7), (1e-3, 10.0, 0.3), (2.0, 1e-6, 0.99)]:
+        cov = sw * np.eye(n) + phi @ np.diag(al * lam ** np.arange(1, lags + 1)) @ phi.T
+        dense = -multivariate_normal(np.zeros(n), cov).logpdf(eps) - 0.5 * n * math.log(2 * math.pi)
+        fast = marginal_nll(sw, al, lam, phi.T @ phi, phi.T @ eps, float(eps @ eps), n)
+        assert fast == pytest.approx(dense, rel=1e-10)
+
+
+def test_diagonal_estimate_reports_alpha_at_zero_when_there_is_no_undermodelling():
+    rng = np.random.default_rng(6)
+    u = rng.normal(size=5000)
+    eps = 0.1 * rng.normal(size=4990)
+    est = estimate(eps, u, 10)
+    assert est.sigma_w2 == pytest.approx(0.01, rel=0.05)
+    assert est.alpha < 1e-4 * 0.01
+    assert any("alpha" in b for b in est.on_bound)
+
+
+def test_known_noise_variance_is_fixed_and_lags_zero_disregards_undermodelling():
+    rng = np.random.default_rng(7)
+    u = rng.normal(size=3000)
+    eps = rng.normal(size=2980) * 0.2
+    fixed = estimate(eps, u, 20, noise_variance=0.03)
+    assert fixed.sigma_w2 == 0.03
+    none = estimate(eps[-2000:], u[-2000:], 0)
+    assert none.alpha == 0.0 and none.sigma_w2 == pytest.approx(float(np.mean(eps[-2000:] ** 2)))
+
+
+def test_estimation_rejects_bad_training_data():
+    with pytest.raises(ValueError, match="not finite"):
+        estimate(np.full(200, np.nan), np.ones(210), 10)
+    with pytest.raises(ValueError, match="all zero"):
+        estimate(np.zeros(200), np.ones(210), 10)
+    with pytest.raises(ValueError, match="unknown estimator"):
+        estimate(np.ones(200), np.ones(210), 10, estimator="bayes")
+
+
+# -- the test ------------------------------------------------------------------------------------
+
+@pytest.mark.parametrize("window,level", [(1, 0.05), (500, 0.05), (50, 0.001)])
+def test_chi2_thresholds_are_scipys_quantiles(window, level):
+    th = chi2_thresholds(window, level)
+    assert th.lower == chi2.ppf(level / 2, window) and th.upper == chi2.ppf(1 - level / 2, window)
+    assert th.mean_upper == pytest.approx(norm.ppf(1 - level / 2) * math.sqrt(window))
+
+
+def test_window_sums_equal_a_sliding_sum():
+    rng = np.random.default_rng(8)
+    hist, x = rng.normal(size=7), rng.normal(size=100)
+    ext = np.concatenate((hist, x))
+    want = [ext[k + 1:k + 8].sum() for k in range(100)]
+    assert np.allclose(window_sums(hist, x, 7, block=13), want, rtol=1e-12)
+
+
+def test_iid_normal_residuals_reject_at_the_nominal_level():
+    # an independent check of decision (11): on white unit-variance z, windows reject at `level`
+    rng = np.random.default_rng(9)
+    th = chi2_thresholds(20, 0.05)
+    z = rng.normal(size=(20000, 20))
+    s = (z * z).sum(axis=1)
+    assert 0.04 < np.mean((s < th.lower) | (s > th.upper)) < 0.06
+
+
+def test_scaled_calibration_matches_correlated_residuals():
+    # Gaussian MA(1) residuals with lag-1 correlation -0.44, as the paper's loop leaves them. Their
+    # squares correlate at rho^2 = 0.19, so var S is about 1.39 * 2N and chi2(N) rejects near 9%
+    # at a nominal 5%; the scaled thresholds bring the rate back near the level.
+    rng = np.random.default_rng(10)
+    n, window, level = 400_000, 100, 0.05
+    w = rng.normal(size=n + 1)
+    z = (w[1:] - 0.6 * w[:-1]) / math.sqrt(1.36)
+    train, test = z[:20000], z[20000:]
+    sums = window_sums(np.zeros(window), test * test, window)[window::window]
+    for calibration, band in (("chi2", (0.06, 0.13)), ("scaled", (0.025, 0.08))):
+        th = chi2_thresholds(window, level) if calibration == "chi2" else scaled_thresholds(train, window, level)
+        rate = np.mean((sums < th.lower) | (sums > th.upper))
+        assert band[0] <= rate <= band[1], (calibration, rate)
+
+
+# -- the detector ------------------------------------------------------------------------------
+
+def fitted(seed=0, **kw):
+    u, y, _ = arx_data(seed=seed)
+    s = spec(model={"a": None, "b": None, "na": 2, "nb": 2, "nk": 2}, **kw)
+    return Detector(s).fit(u[:3000], y[:3000]), u[3000:], y[3000:]
+
+
+def test_update_before_fit_is_a_clear_error():
+    det = Detector(spec())
+    with pytest.raises(NotFittedError):
+        det.update(1.0, 2.0)
+    with pytest.raises(NotFittedError):
+        det.process([1.0], [2.0])
+
+
+def test_non_finite_samples_are_rejected_without_touching_the_state():
+    det, u, y = fitted()
+    before = det.to_state()
+    for bad in ((math.nan, 1.0), (1.0, math.inf), (-math.inf, math.inf)):
+        with pytest.raises(ValueError, match="non-finite"):
+            det.update(*bad)
+    assert det.to_state() == before
+    with pytest.raises(ValueError, match="sample 1 is not finite"):
+        det.process([1.0, math.nan], [1.0, 1.0])
+
+
+@settings(max_examples=25, deadline=None)
+@given(cuts=st.lists(st.integers(0, 900), min_size=1, max_size=6), window=st.sampled_from([1, 7, 200]),
+       lags=st.sampled_from([0, 3, 20]))
+def test_streaming_equals_batch(cuts, window, lags):
+    """Any interleaving of update() and process() gives the numbers of one process()."""
+    u, y, _ = arx_data(n=4000, seed=11)
+    s = spec(model={"a": [-0.7, 0.1], "b": [0.5, 0.25], "nk": 2, "u0": 2.0, "y0": 5.0},
+             undermodelling={"lags": lags}, test={"window": window})
+    ref = Detector(s).fit(u[:3000], y[:3000])
+    mixed = Detector.from_state(ref.to_state())
+    want = ref.process(u[3000:], y[3000:])
+    got = {k: [] for k in ("residual", "variance", "statistic", "mean_statistic", "alarm")}
+    k, streaming = 3000, True
+    for cut in sorted(cuts) + [1000]:
+        end = 3000 + cut
+        if end <= k:
+            continue
+        if streaming:
+            for a, b in zip(u[k:end], y[k:end]):
+                r = mixed.update(float(a), float(b))
+                for f in got:
+                    got[f].append(getattr(r, f))
+        else:
+            out = mixed.process(u[k:end], y[k:end])
+            for f in got:
+                got[f].extend(getattr(out, f).tolist())
+        k, streaming = end, not streaming
+    for f in ("residual", "variance", "statistic", "mean_statistic"):
+        np.testing.assert_allclose(got[f], getattr(want, f), rtol=1e-9, atol=1e-9, equal_nan=True)
+    assert np.array_equal(got["alarm"], want.alarm)
+
+
+def test_state_round_trips_through_msgpack_and_continues_exactly():
+    det, u, y = fitted(seed=12, test={"window": 50})
+    for a, b in zip(u[:123], y[:123]):
+        det.update(float(a), float(b))
+    clone = Detector.from_state(msgpack.unpackb(msgpack.packb(det.to_state())))
+    assert clone.params() == det.params()
+    for a, b in zip(u[123:400], y[123:400]):
+        r1, r2 = det.update(float(a), float(b)), clone.update(float(a), float(b))
+        assert (r1.residual, r1.variance, r1.statistic) == (r2.residual, r2.variance, r2.statistic)
+
+
+def test_unfitted_state_round_trips_and_wrong_versions_are_refused():
+    det = Detector(spec())
+    clone = Detector.from_state(msgpack.unpackb(msgpack.packb(det.to_state())))
+    assert not clone.fitted and clone.spec == det.spec
+    with pytest.raises(ValueError, match="version"):
+        Detector.from_state({**det.to_state(), "version": 99})
+
+
+def test_statistic_is_nan_until_the_window_is_full_then_reset_empties_it():
+    det, u, y = fitted(test={"window": 10})
+    stats = [det.update(float(a), float(b)).statistic for a, b in zip(u[:12], y[:12])]
+    assert all(math.isnan(s) for s in stats[:9]) and not any(math.isnan(s) for s in stats[9:])
+    det.reset_window()
+    assert math.isnan(det.update(float(u[12]), float(y[12])).statistic)
+
+
+def test_window_of_one_is_the_squared_normalised_residual():
+    det, u, y = fitted(test={"window": 1})
+    r = det.update(float(u[0]), float(y[0]))
+    assert r.statistic == pytest.approx(r.residual ** 2 / r.variance, rel=1e-12)
+    assert (r.lower, r.upper) == pytest.approx(tuple(chi2.ppf([0.025, 0.975], 1)))
