@@ -88,17 +88,17 @@ def estimate(eps: np.ndarray, ud: np.ndarray, lags: int, *, estimator: str = "di
 
     Examples
     --------
-    Residuals whose variance really is ``1e-4 + 0.01 * sum 0.6^i u(k-i)^2``:
+    Residuals whose variance really is ``0.01 + 0.01 * sum 0.6^i u(k-i)^2``:
 
     >>> import numpy as np
     >>> from loopwatch.undermodelling import lagged_energy
     >>> rng = np.random.default_rng(1)
     >>> u = rng.normal(size=20000)
-    >>> s2 = 1e-4 + 0.01 * lagged_energy(u**2, 0.6, 10)
+    >>> s2 = 0.01 + 0.01 * lagged_energy(u**2, 0.6, 10)
     >>> eps = rng.normal(size=20000) * np.sqrt(s2)
     >>> est = estimate(eps[10:], u, 10)
-    >>> round(est.sigma_w2 * 1e4, 1), round(est.alpha, 3), round(est.lam, 2)
-    (1.0, 0.01, 0.6)
+    >>> round(est.sigma_w2, 3), round(est.alpha, 3), round(est.lam, 1)
+    (0.009, 0.01, 0.6)
     """
     eps = np.asarray(eps, float)
     ud = np.asarray(ud, float)

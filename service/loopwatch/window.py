@@ -19,7 +19,7 @@ Calibrations
 
         ``E S = N m2``,  ``var S = N sum_{|j|<J} (1 - |j|/N) gamma_j(z^2)``
 
-    (autocovariances ``gamma_j`` of ``z^2`` truncated at ``J = min(N, n/10)`` lags), and matches a
+    (biased autocovariances ``gamma_j`` of ``z^2``, all lags ``|j| < N``), and matches a
     ``g chi2(h)`` law to them: ``g = var S / (2 E S)``, ``h = 2 (E S)^2 / var S``. The mean test
     gets ``N(N m1, var M)`` the same way. It assumes that the training record is long compared
     with the correlation time of ``z^2`` and representative of normal operation (the same input
@@ -29,7 +29,7 @@ Calibrations
 
 >>> lower, upper = chi2_band(500, 0.05)
 >>> round(lower, 1), round(upper, 1)
-(439.0, 562.8)
+(439.9, 563.9)
 """
 
 from __future__ import annotations
@@ -78,7 +78,10 @@ def _window_sum_variance(x: np.ndarray, window: int) -> float:
     """``var(sum of `window` consecutive x)`` from the autocovariances of ``x``."""
     n = len(x)
     xc = x - x.mean()
-    lags = int(min(window, max(n // 10, 1)))
+    # All lags below the window, with the biased (divide-by-n) autocovariances: this is a Bartlett
+    # lag-window estimate of the spectrum at zero, hence never negative. Truncating it earlier
+    # would cut its variance but can make it negative on periodic data.
+    lags = min(window, n)
     # autocovariances by FFT, padded against wrap-around
     f = np.fft.rfft(xc, 2 * n)
     acov = np.fft.irfft(f * np.conj(f))[:lags] / n

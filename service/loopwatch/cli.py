@@ -1,0 +1,40 @@
+"""The ``loopwatch`` command: one sub-command per module, each with ``add_arguments`` and ``run``.
+
+Every option that a deployment would set also reads an environment variable (shown in
+``--help``), so that a systemd unit or a container can configure it without a command line.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+
+#: sub-command -> (module, one-line help)
+COMMANDS = {
+    "paper": ("loopwatch.paper", "reproduce Section 5 of the paper on its simulated DC motor-generator"),
+    "analyze": ("loopwatch.analyze", "replay a recorded CSV (t,u,y) through a loop's detector"),
+    "serve": ("loopwatch.daemon", "run the monitoring daemon over Zenoh"),
+    "demo": ("loopwatch.demo", "run daemon, simulated plant and alarm watcher on an embedded router"),
+}
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="loopwatch", description=__doc__.splitlines()[0])
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    modules = {}
+    for name, (module, help_text) in COMMANDS.items():
+        # modules are imported lazily so that `loopwatch paper` does not load zenoh, and a broken
+        # optional dependency of one command does not break the others
+        p = sub.add_parser(name, help=help_text, description=help_text,
+                           formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+        modules[name] = module
+        p.set_defaults(_module=module)
+        if name in sys.argv[1:2] or argv is not None and name in argv[:1]:
+            importlib.import_module(module).add_arguments(p)
+    args = parser.parse_args(argv)
+    return int(importlib.import_module(args._module).run(args) or 0)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
