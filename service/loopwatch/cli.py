@@ -20,17 +20,16 @@ COMMANDS = {
 
 
 def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else list(argv)
     parser = argparse.ArgumentParser(prog="loopwatch", description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
-    modules = {}
     for name, (module, help_text) in COMMANDS.items():
-        # modules are imported lazily so that `loopwatch paper` does not load zenoh, and a broken
-        # optional dependency of one command does not break the others
         p = sub.add_parser(name, help=help_text, description=help_text,
                            formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-        modules[name] = module
         p.set_defaults(_module=module)
-        if name in sys.argv[1:2] or argv is not None and name in argv[:1]:
+        # only the chosen command's module is imported, so that `loopwatch paper` does not load
+        # zenoh and a broken optional dependency of one command cannot break the others
+        if argv[:1] == [name]:
             importlib.import_module(module).add_arguments(p)
     args = parser.parse_args(argv)
     return int(importlib.import_module(args._module).run(args) or 0)

@@ -118,6 +118,21 @@ class TestSpec(_Section):
     calibration: Literal["chi2", "scaled"] = "chi2"
 
 
+class AlarmSpec(_Section):
+    """How test decisions become alarm events (see :mod:`loopwatch.alarms`).
+
+    ``on_delay`` consecutive rejecting samples raise an alarm and ``off_delay`` consecutive
+    accepting ones clear it. ``mean`` makes the mean test raise alarms too; it is off by default
+    because with ``chi2`` calibration a reduced model whose gain differs from the process's
+    leaves a residual mean that the mean test rejects in every window (the paper's own model
+    (13) does: see docs/paper.md). Its statistic is always reported.
+    """
+
+    on_delay: int = Field(1, ge=1, le=1_000_000)
+    off_delay: int = Field(1, ge=1, le=1_000_000)
+    mean: bool = False
+
+
 class LoopSpec(_Section):
     """One control loop: its model, undermodelling, training and test settings.
 
@@ -134,6 +149,7 @@ class LoopSpec(_Section):
     noise_variance: float | None = Field(None, gt=0.0)
     training: TrainingSpec = TrainingSpec()
     test: TestSpec = TestSpec()
+    alarm: AlarmSpec = AlarmSpec()
 
     @field_validator("id")
     @classmethod

@@ -1,0 +1,82 @@
+"""Durable state: atomic files in the state directory.
+
+Each loop's state is one msgpack file, ``loops/<loop id with '/' as '.'>.msgpack`` ('.' is not
+allowed in loop ids, so the mapping is one to one). A write goes to a temporary file in the same
+directory, is fsynced, then renamed over the old one, so that a crash leaves either the old or
+the new state, never a torn one.
+"""
+
+from __future__ import annotations
+
+import os
+import tempfile
+from pathlib import Path
+
+import msgpack
+
+
+def write_atomic(path: Path, data: bytes) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        try:
+            os.unlink(tmp)
+        except FileNotFoundError:
+            pass
+        raise
+    dir_fd = os.open(path.parent, os.O_RDONLY)
+    try:
+        os.fsync(dir_fd)
+    finally:
+        os.close(dir_fd)
+
+
+class StateStore:
+    """Loop states and the Zenoh-registered entries under one directory."""
+
+    def __init__(self, root: Path | str):
+        self.root = Path(root)
+        self.loops_dir = self.root / "loops"
+        self.loops_dir.mkdir(parents=True, exist_ok=True)
+        self.registry_path = self.root / "registry.msgpack"
+
+    def _loop_path(self, loop: str) -> Path:
+        return self.loops_dir / (loop.replace("/", ".") + ".msgpack")
+
+    def save_loop(self, loop: str, state: dict) -> None:
+        write_atomic(self._loop_path(loop), msgpack.packb(state, use_bin_type=True))
+
+    def load_loop(self, loop: str) -> dict | None:
+        """The saved state, or None; an unreadable file is moved aside and reported by raising."""
+        path = self._loop_path(loop)
+        try:
+            data = path.read_bytes()
+        except FileNotFoundError:
+            return None
+        try:
+            return msgpack.unpackb(data, raw=False, strict_map_key=False)
+        except Exception as exc:
+            aside = path.with_suffix(".corrupt")
+            os.replace(path, aside)
+            raise ValueError(f"state file {path} is unreadable ({exc}); moved to {aside}") from None
+
+    def delete_loop(self, loop: str) -> None:
+        try:
+            self._loop_path(loop).unlink()
+        except FileNotFoundError:
+            pass
+
+    def save_registry(self, entries: dict[str, dict]) -> None:
+        write_atomic(self.registry_path, msgpack.packb(entries, use_bin_type=True))
+
+    def load_registry(self) -> dict[str, dict]:
+        try:
+            return msgpack.unpackb(self.registry_path.read_bytes(), raw=False)
+        except FileNotFoundError:
+            return {}

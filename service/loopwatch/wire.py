@@ -1,0 +1,277 @@
+"""The wire: key expressions and msgpack message schemas, shared by the daemon and the clients.
+
+Every message is a msgpack map. The pydantic models below are the schemas (``docs/protocol.md``
+describes the same); the sample decoder on the daemon's hot path is hand-written for speed and
+is tested to accept exactly what :class:`Sample` and :class:`SampleBatch` accept.
+
+>>> payload = encode({"t": 1.0, "u": 0.5, "y": 0.49})
+>>> decode_samples(payload)
+SampleBlock(t=[1.0], u=[0.5], y=[0.49], seq=None, mode=None, batch=False)
+>>> decode_samples(encode({"t": [1.0, 2.0], "u": [0.5], "y": [0.4, 0.5]}))
+Traceback (most recent call last):
+...
+loopwatch.wire.WireError: unequal_length: batch arrays differ in length (t 2, u 1, y 2)
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Literal
+
+import msgpack
+from pydantic import BaseModel, ConfigDict, Field
+
+PREFIX = "loopwatch"
+
+
+# -- key expressions ---------------------------------------------------------------------------
+
+def stats_key(loop: str) -> str:
+    return f"{PREFIX}/loops/{loop}/stats"
+
+
+def alarms_key(loop: str) -> str:
+    return f"{PREFIX}/loops/{loop}/alarms"
+
+
+def events_key(loop: str) -> str:
+    """Registry outcomes (accepted, rejected, removed) and state changes of one loop."""
+    return f"{PREFIX}/loops/{loop}/events"
+
+
+def health_key(loop: str) -> str:
+    """Rejected input and data-quality reports of one loop (rate-limited)."""
+    return f"{PREFIX}/loops/{loop}/health"
+
+
+def registry_key(loop: str) -> str:
+    return f"{PREFIX}/registry/{loop}"
+
+
+def status_key(loop: str) -> str:
+    return f"{PREFIX}/status/{loop}"
+
+
+def command_key(loop: str, command: str) -> str:
+    return f"{PREFIX}/command/{loop}/{command}"
+
+
+def daemon_key(daemon: str) -> str:
+    """The liveliness token of a daemon."""
+    return f"{PREFIX}/daemons/{daemon}"
+
+
+ALL_ALARMS = f"{PREFIX}/loops/**/alarms"
+ALL_EVENTS = f"{PREFIX}/loops/**/events"
+ALL_REGISTRY = f"{PREFIX}/registry/**"
+ALL_STATUS = f"{PREFIX}/status/**"
+ALL_COMMANDS = f"{PREFIX}/command/**"
+ALL_DAEMONS = f"{PREFIX}/daemons/*"
+
+
+def loop_of(key: str, prefix: str, suffix: str = "") -> str:
+    """The loop id inside ``prefix/<loop id>/suffix``."""
+    head = f"{PREFIX}/{prefix}/"
+    tail = f"/{suffix}" if suffix else ""
+    if not key.startswith(head) or not key.endswith(tail) or len(key) <= len(head) + len(tail):
+        raise ValueError(f"key {key!r} is not of the form {head}<loop id>{tail}")
+    return key[len(head):len(key) - len(tail)]
+
+
+# -- schemas -------------------------------------------------------------------------------------
+
+class _Message(BaseModel):
+    model_config = ConfigDict(extra="allow")
+
+
+class Sample(_Message):
+    """One sample of one loop, on the loop's ``samples:`` key."""
+
+    model_config = ConfigDict(extra="allow", strict=True)
+    t: float = Field(allow_inf_nan=False, description="sample time, seconds")
+    u: float = Field(allow_inf_nan=False, description="controller output (valve demand)")
+    y: float = Field(allow_inf_nan=False, description="measured process value")
+    seq: int | None = Field(None, description="publisher's sequence number")
+    r: float | None = Field(None, description="setpoint")
+    mode: Literal["auto", "manual"] | None = None
+
+
+class SampleBatch(_Message):
+    """Several samples of one loop: the map of :class:`Sample` with equal-length arrays."""
+
+    model_config = ConfigDict(extra="allow", strict=True)
+    t: list[float]
+    u: list[float]
+    y: list[float]
+    seq: list[int] | None = None
+    r: list[float] | None = None
+    mode: list[Literal["auto", "manual"]] | Literal["auto", "manual"] | None = None
+
+
+class Stats(_Message):
+    """``loopwatch/loops/<loop>/stats``: one per input message.
+
+    For a batch input, ``t``, ``residual``, ``variance``, ``statistic``, ``mean_statistic``,
+    ``alarm`` and ``mean_alarm`` are arrays with one entry per sample; the bands are the loop's
+    and stay scalars. Numbers that do not exist yet (no model while training, a window not yet
+    full) are nil.
+    """
+
+    loop: str
+    daemon: str
+    state: str
+    t: float | list[float]
+    residual: float | None | list[float | None]
+    variance: float | None | list[float | None]
+    statistic: float | None | list[float | None]
+    lower: float | None
+    upper: float | None
+    alarm: bool | list[bool]
+    mean_statistic: float | None | list[float | None]
+    mean_lower: float | None
+    mean_upper: float | None
+    mean_alarm: bool | list[bool]
+
+
+class Alarm(_Message):
+    """``loopwatch/loops/<loop>/alarms``: sent only on transitions."""
+
+    loop: str
+    event_id: str = Field(description="stable and unique: '<loop>#<n>' with n counting per loop")
+    kind: Literal["raised", "cleared"]
+    test: Literal["variance", "mean"]
+    t: float
+    statistic: float | None
+    lower: float | None
+    upper: float | None
+    daemon: str
+
+
+class LoopEvent(_Message):
+    """``loopwatch/loops/<loop>/events``: registry outcomes and state changes."""
+
+    loop: str
+    daemon: str
+    event: str  # registered, replaced, rejected, unregistered, trained, training_failed, retraining
+    reason: str | None = None
+
+
+class LoopStatus(_Message):
+    """The reply of ``loopwatch/status/<loop>``."""
+
+    loop: str
+    daemon: str
+    state: str
+    rank: int = 0
+    severity: float | None = None
+    statistic: float | None = None
+    t: float | None = None
+    params: dict = {}
+    counters: dict = {}
+    reason: str | None = None
+
+
+# -- codec -----------------------------------------------------------------------------------------
+
+class WireError(ValueError):
+    """A message that does not fit its schema; ``reason`` is a short code for counting."""
+
+    def __init__(self, reason: str, detail: str):
+        super().__init__(f"{reason}: {detail}")
+        self.reason = reason
+        self.detail = detail
+
+
+@dataclass
+class SampleBlock:
+    """Decoded samples of one message, as parallel lists of floats."""
+
+    t: list
+    u: list
+    y: list
+    seq: list | None
+    mode: list | None
+    batch: bool
+
+
+_packb = msgpack.Packer(use_bin_type=True).pack
+
+
+def encode(message: dict | BaseModel) -> bytes:
+    """msgpack bytes of a message (models are dumped first)."""
+    if isinstance(message, BaseModel):
+        message = message.model_dump()
+    return _packb(message)
+
+
+def decode(payload: bytes) -> dict:
+    """A msgpack map, or :class:`WireError`."""
+    try:
+        obj = msgpack.unpackb(payload, raw=False, strict_map_key=False)
+    except Exception as exc:  # msgpack raises several unrelated types for bad bytes
+        raise WireError("undecodable", f"not msgpack ({type(exc).__name__}: {exc})") from None
+    if not isinstance(obj, dict):
+        raise WireError("wrong_type", f"expected a map, got {type(obj).__name__}")
+    return obj
+
+
+_NUMBER = (float, int)
+
+
+def _number(v, name: str) -> float:
+    # bool is an int in Python, but a boolean on the wire is not a number
+    if type(v) is float:
+        if v - v != 0.0:
+            raise WireError("non_finite", f"{name} is {v}")
+        return v
+    if isinstance(v, _NUMBER) and not isinstance(v, bool):
+        return float(v)
+    raise WireError("wrong_type", f"{name} must be a number, got {type(v).__name__}")
+
+
+def decode_samples(payload: bytes) -> SampleBlock:
+    """Decode one sample or a batch; any defect raises :class:`WireError` naming the field."""
+    d = decode(payload)
+    try:
+        t, u, y = d["t"], d["u"], d["y"]
+    except KeyError as exc:
+        raise WireError("missing_field", f"field {exc.args[0]!r} is missing") from None
+    seq, mode = d.get("seq"), d.get("mode")
+    if type(t) is list:
+        if not (type(u) is list and type(y) is list):
+            raise WireError("wrong_type", "batch: t, u and y must all be arrays")
+        n = len(t)
+        if len(u) != n or len(y) != n or (seq is not None and (type(seq) is not list or len(seq) != n)):
+            lengths = f"t {n}, u {len(u)}, y {len(y)}" + (
+                f", seq {len(seq) if type(seq) is list else type(seq).__name__}" if seq is not None else "")
+            raise WireError("unequal_length", f"batch arrays differ in length ({lengths})")
+        if n == 0:
+            raise WireError("empty_batch", "batch has no samples")
+        t = [_number(v, f"t[{i}]") for i, v in enumerate(t)]
+        u = [_number(v, f"u[{i}]") for i, v in enumerate(u)]
+        y = [_number(v, f"y[{i}]") for i, v in enumerate(y)]
+        if seq is not None:
+            for i, v in enumerate(seq):
+                if type(v) is not int:
+                    raise WireError("wrong_type", f"seq[{i}] must be an integer")
+        if mode is not None:
+            if type(mode) is str:
+                mode = [mode] * n
+            elif type(mode) is not list or len(mode) != n:
+                raise WireError("unequal_length", "batch: mode must be a string or an array of length n")
+            for i, v in enumerate(mode):
+                if v not in ("auto", "manual"):
+                    raise WireError("wrong_type", f"mode[{i}] must be 'auto' or 'manual', got {v!r}")
+        return SampleBlock(t, u, y, seq, mode, True)
+    t, u, y = _number(t, "t"), _number(u, "u"), _number(y, "y")
+    if seq is not None and type(seq) is not int:
+        raise WireError("wrong_type", f"seq must be an integer, got {type(seq).__name__}")
+    if mode is not None and mode not in ("auto", "manual"):
+        raise WireError("wrong_type", f"mode must be 'auto' or 'manual', got {mode!r}")
+    return SampleBlock([t], [u], [y], None if seq is None else [seq], None if mode is None else [mode], False)
+
+
+def finite_or_none(v: float) -> float | None:
+    """NaN (a window not yet full) goes on the wire as nil."""
+    return None if v != v or math.isinf(v) else v
