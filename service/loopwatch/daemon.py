@@ -273,6 +273,8 @@ class Daemon:
         loop = h.runner.loop
         if stats and out.stats is not None:
             h.stats_pub.put(wire.encode(out.stats))
+        for backlog in out.backlog:
+            h.stats_pub.put(wire.encode(backlog))
         for alarm in out.alarms:
             h.alarms_pub.put(wire.encode(alarm))
             self.log.info(f"alarm_{alarm['kind']}", loop=loop, test=alarm["test"], event_id=alarm["event_id"],
@@ -287,8 +289,11 @@ class Daemon:
     def _fit(self, h: _Loop) -> None:
         try:
             started = time.perf_counter()
-            out = h.runner.fit()
-            self._publish(h, out)
+            trained = h.runner.train()
+            # published under the runner's lock, so that the backlog's stats precede those of
+            # samples that arrive meanwhile
+            with h.runner.lock:
+                self._publish(h, h.runner.commission(trained))
             self.log.info("loop_fitted", loop=h.runner.loop, state=h.runner.state, reason=h.runner.reason,
                           seconds=round(time.perf_counter() - started, 3))
         except Exception as exc:

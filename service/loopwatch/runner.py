@@ -36,6 +36,7 @@ class Output:
     """What one call asks the daemon to publish or do."""
 
     stats: dict | None = None
+    backlog: list = field(default_factory=list)  # stats of samples held back while fitting
     alarms: list = field(default_factory=list)
     events: list = field(default_factory=list)
     fit: bool = False       # training data are complete: run fit() off the sample path
@@ -71,7 +72,8 @@ class LoopRunner:
             if saved.get("spec") == spec.model_dump(mode="json") and saved.get("version") == STATE_VERSION:
                 self._restore(saved)
                 alarm_state = saved.get("alarm")
-        self.alarms = AlarmTracker(self.loop, on_delay=spec.alarm.on_delay, off_delay=spec.alarm.off_delay,
+        self.alarms = AlarmTracker(self.loop, on_delay=spec.alarm.on_delay,
+                                   off_delay=spec.alarm.off_delay or spec.test.window,
                                    state=alarm_state or {"events": events})
         self._template = {"loop": self.loop, "daemon": daemon}
 
@@ -85,9 +87,10 @@ class LoopRunner:
         elif saved.get("state") == "failed":
             self.state, self.reason = "failed", saved.get("reason")
         else:
-            t, u, y = (saved.get("training") or {}).get("t", []), (saved.get("training") or {}).get("u", []), \
-                (saved.get("training") or {}).get("y", [])
-            self._train = (list(t), list(u), list(y))
+            training = saved.get("training") or {}
+            self._train = (list(training.get("t", [])), list(training.get("u", [])), list(training.get("y", [])))
+            if len(self._train[0]) >= self.spec.training.samples:
+                self.state = "fitting"   # stopped before the fit was in: the daemon fits at once
         self.counters.update({k: v for k, v in saved.get("counters", {}).items() if k in self.counters})
         self.last.update(saved.get("last", {}))
 
@@ -122,7 +125,9 @@ class LoopRunner:
             if self.state == "training":
                 return self._collect(block)
             if self.state == "fitting":
+                # held back and tested once the fit is in: its stats come then
                 self._pending.append(block)
+                return Output()
             return Output(stats=self._untested(block))
 
     def _untested(self, block: SampleBlock) -> dict:
@@ -161,7 +166,7 @@ class LoopRunner:
             if rest < len(block.t):
                 # what overflows the training set is tested once the fit is done
                 self._pending.append(SampleBlock(block.t[rest:], block.u[rest:], block.y[rest:], None,
-                                                 None if block.mode is None else block.mode[rest:], True))
+                                                 None if block.mode is None else block.mode[rest:], block.batch))
             out.fit = True
         return out
 
@@ -271,39 +276,39 @@ class LoopRunner:
 
     # -- training -----------------------------------------------------------------------------
 
-    def training_data(self) -> tuple[np.ndarray, np.ndarray]:
+    def train(self) -> Detector | str:
+        """Fit a detector on the collected data, without the lock (slow: call it off the sample
+        path). Returns the detector, or the reason it could not be fitted."""
         with self.lock:
-            return np.array(self._train[1]), np.array(self._train[2])
-
-    def fit(self) -> Output:
-        """Fit on the collected data (slow: call it off the sample path), then test the backlog."""
-        u, y = self.training_data()
+            u, y = np.array(self._train[1]), np.array(self._train[2])
         det = Detector(self.spec)
-        error = None
         try:
-            det.fit(u, y)
+            return det.fit(u, y)
         except Exception as exc:  # any failure becomes the loop's reason, never a dead thread
-            error = f"{type(exc).__name__}: {exc}"
+            return f"{type(exc).__name__}: {exc}"
+
+    def commission(self, trained: Detector | str) -> Output:
+        """Install what :meth:`train` returned and test the samples that arrived meanwhile.
+
+        The backlog gives one stats message per message received, as live samples do.
+        """
         with self.lock:
             if self.state != "fitting":  # retrained or replaced meanwhile
                 return Output()
             out = Output(persist=True)
             self._train = ([], [], [])
-            if error is not None:
-                self.state, self.reason = "failed", error
+            if isinstance(trained, str):
+                self.state, self.reason = "failed", trained
                 self._pending.clear()
-                out.events.append({**self._template, "event": "training_failed", "reason": error})
+                out.events.append({**self._template, "event": "training_failed", "reason": trained})
                 return out
-            self.detector, self.state, self.reason = det, "monitoring", None
+            self.detector, self.state, self.reason = trained, "monitoring", None
             out.events.append({**self._template, "event": "trained", "reason": None})
             backlog, self._pending = self._pending, []
-            if backlog:
-                merged = SampleBlock([v for b in backlog for v in b.t], [v for b in backlog for v in b.u],
-                                     [v for b in backlog for v in b.y], None,
-                                     None if all(b.mode is None for b in backlog) else
-                                     [m for b in backlog for m in (b.mode or ["auto"] * len(b.t))], True)
-                tested = self._test(merged)
-                out.stats, out.alarms = tested.stats, tested.alarms
+            for block in backlog:
+                tested = self._test(block)
+                out.backlog.append(tested.stats)
+                out.alarms.extend(tested.alarms)
             return out
 
     def retrain(self) -> Output:

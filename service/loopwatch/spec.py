@@ -122,14 +122,16 @@ class AlarmSpec(_Section):
     """How test decisions become alarm events (see :mod:`loopwatch.alarms`).
 
     ``on_delay`` consecutive rejecting samples raise an alarm and ``off_delay`` consecutive
-    accepting ones clear it. ``mean`` makes the mean test raise alarms too; it is off by default
+    accepting ones clear it. ``off_delay`` defaults to the test window N: consecutive window
+    statistics share all but one sample, so a statistic that has just re-entered its band
+    would otherwise clear and raise again as it hovers at the threshold. ``mean`` makes the mean test raise alarms too; it is off by default
     because with ``chi2`` calibration a reduced model whose gain differs from the process's
     leaves a residual mean that the mean test rejects in every window (the paper's own model
     (13) does: see docs/paper.md). Its statistic is always reported.
     """
 
     on_delay: int = Field(1, ge=1, le=1_000_000)
-    off_delay: int = Field(1, ge=1, le=1_000_000)
+    off_delay: int | None = Field(None, ge=1, le=1_000_000)
     mean: bool = False
 
 

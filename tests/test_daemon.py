@@ -1,0 +1,332 @@
+"""The daemon end to end, over real Zenoh sessions on loopback."""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+
+import msgpack
+import pytest
+import zenoh
+
+from conftest import Collector, free_port, wait_for, zconf
+from loopwatch import plants, wire
+from loopwatch.daemon import Daemon
+
+TRAIN, WINDOW = 3000, 500
+
+ENTRY = """
+  - id: {id}
+    samples: plant/{id}/samples
+    model: {{a: [-0.8930], b: [0.1067], nk: 1}}
+    undermodelling: {{lags: 20}}
+    training: {{samples: {train}}}
+    test: {{window: {window}, level: 0.001}}
+"""
+
+
+def registry_text(*ids: str) -> str:
+    return "loops:\n" + "".join(ENTRY.format(id=i, train=TRAIN, window=WINDOW) for i in ids)
+
+
+@contextlib.contextmanager
+def daemon(tmp_path, port, text: str | None, daemon_id="t1", **kw):
+    path = tmp_path / "registry.yaml"
+    if text is not None:
+        path.write_text(text)
+    d = Daemon(zconf("router", listen=port), registry=path if text is not None else None,
+               state_dir=tmp_path / "state", daemon_id=daemon_id, watch_interval=0.1, **kw)
+    d.start()
+    try:
+        yield d
+    finally:
+        d.stop()
+
+
+def publish(session, loop: str, trace, start=0, stop=None, batch=100):
+    pub = session.declare_publisher(f"plant/{loop}/samples")
+    try:
+        stop = len(trace) if stop is None else stop
+        for k in range(start, stop, batch):
+            e = min(k + batch, stop)
+            pub.put(wire.encode({"t": trace.t[k:e].tolist(), "u": trace.u[k:e].tolist(),
+                                 "y": trace.y[k:e].tolist()}))
+    finally:
+        pub.undeclare()
+
+
+def status(session, selector="loopwatch/status/**") -> list[dict]:
+    out = []
+    for reply in session.get(selector, timeout=5.0):
+        assert reply.ok is not None, reply.err.payload.to_string()
+        out.append(msgpack.unpackb(reply.ok.payload.to_bytes()))
+    return out
+
+
+def state_of(session, loop):
+    found = status(session, wire.status_key(loop))
+    return found[0]["state"] if found else None
+
+
+def fault_trace(seed, at=None, n=TRAIN + 4000, kind="poles"):
+    loop = plants.dc_motor(seed=seed)
+    if at is not None:
+        loop.schedule(plants.Fault(kind, at=at))
+    return loop.run(n)
+
+
+def test_samples_in_stats_and_alarms_out_only_the_faulty_loop_raises(tmp_path, port, client_session):
+    with daemon(tmp_path, port, registry_text("area1/good", "area1/bad")):
+        c = client_session(port)
+        alarms = Collector(c, wire.ALL_ALARMS)
+        stats = Collector(c, "loopwatch/loops/**/stats")
+        try:
+            time.sleep(0.3)  # let the subscriptions propagate to the router
+            publish(c, "area1/good", fault_trace(1))
+            publish(c, "area1/bad", fault_trace(2, at=TRAIN + 2000))
+            wait_for(lambda: alarms.messages(loop="area1/bad", kind="raised"), what="a raised alarm")
+            wait_for(lambda: sum(len(m["t"]) for m in stats.messages(loop="area1/good")) == TRAIN + 4000,
+                     what="every stats of the good loop")
+            raised = alarms.messages(kind="raised")
+            assert [a["loop"] for a in raised] == ["area1/bad"]
+            a = raised[0]
+            assert a["test"] == "variance" and a["event_id"] == "area1/bad#1" and a["daemon"] == "t1"
+            assert TRAIN + 2000 <= a["t"] < TRAIN + 2300, "the alarm follows the fault promptly"
+            assert a["statistic"] > a["upper"]
+            # one stats message per input message, batch in gives arrays out
+            good = stats.messages(loop="area1/good")
+            assert len(good) == (TRAIN + 4000) // 100
+            last = good[-1]
+            assert last["state"] == "monitoring" and len(last["statistic"]) == 100
+            assert last["lower"] < last["statistic"][-1] < last["upper"]
+            assert all(isinstance(v, float) for v in last["residual"])
+        finally:
+            alarms.close()
+            stats.close()
+
+
+def test_single_sample_messages_get_scalar_stats(tmp_path, port, client_session):
+    with daemon(tmp_path, port, registry_text("u1")):
+        c = client_session(port)
+        stats = Collector(c, wire.stats_key("u1"))
+        try:
+            time.sleep(0.3)
+            trace = fault_trace(3)
+            publish(c, "u1", trace, stop=TRAIN)
+            wait_for(lambda: state_of(c, "u1") == "monitoring", what="monitoring")
+            pub = c.declare_publisher("plant/u1/samples")
+            for k in range(TRAIN, TRAIN + 150):
+                pub.put(wire.encode({"t": float(trace.t[k]), "u": float(trace.u[k]), "y": float(trace.y[k])}))
+            pub.undeclare()
+            wait_for(lambda: len(stats.messages()) >= TRAIN // 100 + 150, what="150 single stats")
+            singles = [m for m in stats.messages() if not isinstance(m["t"], list)]
+            assert len(singles) == 150
+            assert all(m["statistic"] is None for m in singles[:WINDOW - 1])
+            assert all(isinstance(m["statistic"], float) for m in singles[WINDOW - 1:])
+            assert [m["t"] for m in singles] == [float(v) for v in trace.t[TRAIN:TRAIN + 150]]
+        finally:
+            stats.close()
+
+
+def test_hot_registration_through_the_file_and_through_zenoh(tmp_path, port, client_session):
+    with daemon(tmp_path, port, registry_text("f1")) as d:
+        c = client_session(port)
+        events = Collector(c, wire.ALL_EVENTS)
+        try:
+            time.sleep(0.3)
+            # through the file: add f2, the running f1 is not disturbed
+            before = d.loops["f1"].runner
+            (tmp_path / "registry.yaml").write_text(registry_text("f1", "f2"))
+            wait_for(lambda: events.messages(loop="f2", event="registered"), what="f2 registered")
+            assert d.loops["f1"].runner is before
+            # through zenoh: YAML text, id taken from the key
+            entry = ENTRY.format(id="z1", train=TRAIN, window=WINDOW).replace("  - id: z1\n", "")
+            c.put(wire.registry_key("area9/z1"), textwrap.dedent(entry).replace("plant/z1", "plant/area9/z1"))
+            wait_for(lambda: events.messages(loop="area9/z1", event="registered"), what="z1 registered")
+            # it works: training data in, monitoring out
+            publish(c, "area9/z1", fault_trace(4, n=TRAIN))
+            wait_for(lambda: state_of(c, "area9/z1") == "monitoring", what="z1 monitoring")
+            # listed by a registry query, with its source
+            listed = {r.ok.key_expr.__str__(): json.loads(r.ok.payload.to_string())
+                      for r in c.get("loopwatch/registry/**", timeout=5.0)}
+            assert set(listed) == {wire.registry_key(i) for i in ("f1", "f2", "area9/z1")}
+            assert listed[wire.registry_key("area9/z1")]["source"] == "zenoh"
+            assert listed[wire.registry_key("f1")]["source"] == "file"
+            # a bad entry is rejected with a reason naming the field, and nothing changes
+            c.put(wire.registry_key("area9/z1"), json.dumps({"samples": "plant/x", "model": {"a": [-0.9], "b": [0.1]},
+                                                           "test": {"window": 0}}))
+            rejected = wait_for(lambda: events.messages(loop="area9/z1", event="rejected"), what="rejection")
+            assert "test.window" in rejected[0]["reason"]
+            assert state_of(c, "area9/z1") == "monitoring"
+            # a file-defined loop cannot be replaced over zenoh
+            c.delete(wire.registry_key("f1"))
+            rejected = wait_for(lambda: events.messages(loop="f1", event="rejected"), what="f1 rejection")
+            assert "registry file" in rejected[0]["reason"]
+            # delete unregisters
+            c.delete(wire.registry_key("area9/z1"))
+            wait_for(lambda: events.messages(loop="area9/z1", event="unregistered"), what="unregistered")
+            assert state_of(c, "area9/z1") is None
+        finally:
+            events.close()
+
+
+def test_zenoh_registration_persists_across_a_restart(tmp_path, port, client_session):
+    entry = {"samples": "plant/p1/samples", "model": {"a": [-0.893], "b": [0.1067], "nk": 1},
+             "training": {"samples": TRAIN}, "test": {"window": WINDOW}}
+    with daemon(tmp_path, port, None):
+        c = client_session(port)
+        events = Collector(c, wire.events_key("p1"))
+        time.sleep(0.3)
+        c.put(wire.registry_key("p1"), json.dumps(entry))
+        wait_for(lambda: events.messages(event="registered"), what="registered")
+        events.close()
+    port2 = free_port()
+    with daemon(tmp_path, port2, None) as d:
+        assert set(d.loops) == {"p1"}
+
+
+def test_restart_keeps_the_trained_baseline_and_does_not_retrain(tmp_path, port, client_session):
+    trace = fault_trace(5, n=TRAIN + 800)
+    with daemon(tmp_path, port, registry_text("r1")):
+        c = client_session(port)
+        time.sleep(0.3)
+        publish(c, "r1", trace, stop=TRAIN + 600)
+        wait_for(lambda: status(c)[0]["counters"]["tested"] == 600, what="all samples tested")
+        before = status(c)[0]
+    port2 = free_port()
+    with daemon(tmp_path, port2, registry_text("r1")):
+        c2 = client_session(port2)
+        after = status(c2)[0]
+        assert after["state"] == "monitoring"
+        assert after["params"] == before["params"]
+        assert after["counters"]["samples"] == TRAIN + 600
+        time.sleep(0.3)
+        stats = Collector(c2, wire.stats_key("r1"))
+        try:
+            publish(c2, "r1", trace, start=TRAIN + 600, stop=TRAIN + 700)
+            got = wait_for(lambda: stats.messages(), what="stats after restart")
+            # the window kept its contents: the statistic exists at once
+            assert got[0]["state"] == "monitoring" and got[0]["statistic"][0] is not None
+        finally:
+            stats.close()
+
+
+def test_status_ranks_the_loop_furthest_outside_its_band_first(tmp_path, port, client_session):
+    with daemon(tmp_path, port, registry_text("s/a", "s/b", "s/c")):
+        c = client_session(port)
+        time.sleep(0.3)
+        publish(c, "s/a", fault_trace(6))
+        publish(c, "s/b", fault_trace(7, at=TRAIN + 1000, kind="noise"))
+        publish(c, "s/c", fault_trace(8))
+        wait_for(lambda: [s["counters"]["tested"] for s in status(c)] == [4000] * 3, what="all samples tested")
+        ranked = sorted(status(c), key=lambda s: s["rank"])
+        assert [s["rank"] for s in ranked] == [1, 2, 3]
+        assert ranked[0]["loop"] == "s/b" and ranked[0]["severity"] > 0 and ranked[0]["state"] == "alarm"
+        assert all(s["severity"] < 0 for s in ranked[1:])
+        p = ranked[0]["params"]
+        assert {"model", "sigma_w2", "alpha", "lambda", "thresholds"} <= set(p)
+        one = status(c, wire.status_key("s/a"))
+        assert [s["loop"] for s in one] == ["s/a"]
+
+
+def test_retrain_command_recommissions_and_clears_the_alarm(tmp_path, port, client_session):
+    with daemon(tmp_path, port, registry_text("c1")):
+        c = client_session(port)
+        alarms = Collector(c, wire.alarms_key("c1"))
+        try:
+            time.sleep(0.3)
+            publish(c, "c1", fault_trace(9, at=TRAIN + 500, n=TRAIN + 1500))
+            wait_for(lambda: state_of(c, "c1") == "alarm", what="alarm")
+            replies = list(c.get(wire.command_key("c1", "retrain"), timeout=5.0))
+            assert msgpack.unpackb(replies[0].ok.payload.to_bytes())["result"] == "ok"
+            assert state_of(c, "c1") == "training"
+            cleared = wait_for(lambda: alarms.messages(kind="cleared"), what="forced clear")
+            assert cleared[0]["event_id"] == "c1#2"
+            bad = list(c.get(wire.command_key("nope", "retrain"), timeout=5.0))
+            assert bad[0].err is not None and "nope" in bad[0].err.payload.to_string()
+            bad = list(c.get(wire.command_key("c1", "explode"), timeout=5.0))
+            assert "unknown command" in bad[0].err.payload.to_string()
+        finally:
+            alarms.close()
+
+
+def test_a_bad_registry_file_at_hot_reload_keeps_the_running_loops(tmp_path, port, client_session):
+    with daemon(tmp_path, port, registry_text("h1")) as d:
+        c = client_session(port)
+        runner = d.loops["h1"].runner
+        (tmp_path / "registry.yaml").write_text(registry_text("h1", "h2").replace("window: 500", "window: -5", 1))
+        reply = wait_for(lambda: [msgpack.unpackb(r.ok.payload.to_bytes())
+                                  for r in c.get("loopwatch/daemons/t1/status", timeout=5.0)
+                                  if msgpack.unpackb(r.ok.payload.to_bytes())["registry_error"]],
+                         what="registry error reported")
+        assert "loops[0] (h1): test.window" in reply[0]["registry_error"]
+        assert set(d.loops) == {"h1"} and d.loops["h1"].runner is runner
+
+
+def test_a_bad_message_is_rejected_alone_and_counted(tmp_path, port, client_session):
+    with daemon(tmp_path, port, registry_text("b1")):
+        c = client_session(port)
+        health = Collector(c, "loopwatch/loops/b1/health")
+        try:
+            time.sleep(0.3)
+            c.put("plant/b1/samples", b"\xc1not msgpack")
+            c.put("plant/b1/samples", wire.encode({"t": 1.0, "u": "x", "y": 1.0}))
+            c.put("plant/b1/samples", wire.encode({"t": [1.0, 2.0], "u": [1.0], "y": [1.0, 2.0]}))
+            c.put("plant/b1/samples", wire.encode({"t": 1.0, "u": 1.0}))
+            c.put("plant/b1/samples", wire.encode({"t": 1.0, "u": float("nan"), "y": 1.0}))
+            publish(c, "b1", fault_trace(10, n=300))
+            got = wait_for(lambda: status(c)[0]["counters"]["samples"] == 300 and status(c)[0], what="counts")
+            assert got["counters"]["rejected"] == {"undecodable": 1, "wrong_type": 1, "unequal_length": 1,
+                                                    "missing_field": 1, "non_finite": 1}
+            reasons = wait_for(lambda: {m["reason"] for m in health.messages()} if len(health.messages()) == 5 else None,
+                               what="health reports")
+            assert reasons == {"undecodable", "wrong_type", "unequal_length", "missing_field", "non_finite"}
+        finally:
+            health.close()
+
+
+def run_serve(tmp_path, registry, port, *extra):
+    return subprocess.Popen(
+        [sys.executable, "-m", "loopwatch.cli", "serve", "--registry", str(registry), "--state-dir",
+         str(tmp_path / "state"), "--listen", f"tcp/127.0.0.1:{port}", "--daemon-id", "proc", *extra],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+
+def test_serve_exits_2_on_an_invalid_registry_naming_entry_and_field(tmp_path, port):
+    reg = tmp_path / "bad.yaml"
+    reg.write_text(registry_text("ok1", "area1/broken").replace("level: 0.001", "level: 7", 2))
+    proc = run_serve(tmp_path, reg, port)
+    out, err = proc.communicate(timeout=30)
+    assert proc.returncode == 2
+    assert "loops[0] (ok1): test.level" in err and "less than 1" in err
+
+
+def test_serve_stops_cleanly_on_sigterm_within_5_s(tmp_path, port):
+    reg = tmp_path / "r.yaml"
+    reg.write_text(registry_text("sig1"))
+    proc = run_serve(tmp_path, reg, port)
+    try:
+        wait_for(lambda: "daemon_started" in (proc.stderr.readline() or "exited"), timeout=20, what="daemon start")
+        s = zenoh.open(zconf("client", connect=port))
+        try:
+            wait_for(lambda: list(s.liveliness().get("loopwatch/daemons/*", timeout=1.0)), what="daemon token")
+        finally:
+            s.close()
+        started = time.monotonic()
+        proc.send_signal(signal.SIGTERM)
+        out, err = proc.communicate(timeout=10)
+        assert time.monotonic() - started < 5.0
+        assert proc.returncode == 0
+        lines = [json.loads(line) for line in err.splitlines() if line.startswith("{")]
+        assert lines[-1]["event"] == "daemon_stopped"
+        assert os.path.exists(tmp_path / "state" / "loops" / "sig1.msgpack")
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait(timeout=10)
