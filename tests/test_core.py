@@ -261,3 +261,26 @@ def test_window_of_one_is_the_squared_normalised_residual():
     r = det.update(float(u[0]), float(y[0]))
     assert r.statistic == pytest.approx(r.residual ** 2 / r.variance, rel=1e-12)
     assert (r.lower, r.upper) == pytest.approx(tuple(chi2.ppf([0.025, 0.975], 1)))
+
+
+def test_marginal_likelihood_inflates_alpha_under_feedback_on_the_papers_loop():
+    # The paper's closed loop: u(t-1) carries w(t-1) through the controller, so the marginal
+    # (open-loop) likelihood explains noise with undermodelling. Measured: alpha about 6-40
+    # against about 1e-5 for the diagonal likelihood.
+    from loopwatch import plants
+
+    train = plants.dc_motor(seed=0).run(3000)
+    fits = {}
+    for est in ("diagonal", "marginal"):
+        s = spec(undermodelling={"lags": 20, "estimator": est}, training={"samples": 3000})
+        fits[est] = Detector(s).fit(train.u, train.y)
+    d, m = fits["diagonal"].noise, fits["marginal"].noise
+    assert 1e-6 < d.alpha < 1e-4 and m.alpha > 1.0
+    assert m.alpha / d.alpha > 1e5
+    assert any("lambda at its upper bound" in b for b in d.on_bound)
+    # the thresholds that follow: marginal variances far above the residuals' real ones
+    test = plants.dc_motor(seed=1).run(5000)
+    for est, det in fits.items():
+        out = det.process(test.u, test.y)
+        ratio = float(np.mean(out.residual ** 2 / out.variance))
+        assert (0.3 < ratio < 3.0) if est == "diagonal" else ratio < 0.05, (est, ratio)

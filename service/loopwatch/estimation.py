@@ -19,13 +19,18 @@ training residuals ``eps`` and past inputs:
 
 Under feedback that assumption fails: ``u(t-1)`` carries ``w(t-1)`` through the controller, so
 an FIR on the lagged inputs can rebuild part of the noise itself, and the marginal likelihood
-buys that with a huge ``alpha``. On the paper's closed loop ``marginal`` gives ``alpha`` near 10^2
-against about 10^-5 for ``diagonal`` (seven orders of magnitude), and thresholds that are
-useless; ``tests/test_estimation.py`` reproduces this.
+buys that with a huge ``alpha``. On the paper's closed loop ``marginal`` gives ``alpha`` between
+about 6 and 40 against about 10^-5 for ``diagonal`` (six orders of magnitude; the note we started
+from measured 10^2), and thresholds that are useless: the undermodelling variance it implies
+is hundreds of times the residuals' real variance. ``tests/test_core.py`` reproduces this.
 
-Both enforce ``sigma_w2 > 0``, ``alpha >= 0`` and ``0 < lambda < 1``; a failed optimisation
-raises :class:`EstimationError` with the optimiser's message, and a parameter that ends on its
-bound is reported in :attr:`NoiseEstimate.on_bound` rather than hidden.
+Both enforce ``sigma_w2 > 0``, ``alpha >= 0`` and ``0 < lambda < 1``, and start the optimiser
+from several points, because the likelihood in ``lambda`` is often flat or has several optima.
+The best finite optimum wins even when the optimiser flagged it (L-BFGS-B's line search often
+stops "abnormally" right at a good optimum): it is then polished by Nelder-Mead and returned
+with ``converged=False`` and the optimiser's message, never silently. Only when no start gives
+a finite likelihood does :class:`EstimationError` carry the messages. A parameter that ends on
+its bound is reported in :attr:`NoiseEstimate.on_bound`.
 """
 
 from __future__ import annotations
@@ -56,16 +61,19 @@ class NoiseEstimate:
     nll: float
     iterations: int = 0
     on_bound: tuple[str, ...] = field(default=())
+    converged: bool = True
+    message: str = ""
 
     def as_dict(self) -> dict:
         return {"sigma_w2": self.sigma_w2, "alpha": self.alpha, "lambda": self.lam,
                 "estimator": self.estimator, "nll": self.nll, "iterations": self.iterations,
-                "on_bound": list(self.on_bound)}
+                "on_bound": list(self.on_bound), "converged": self.converged, "message": self.message}
 
     @classmethod
     def from_dict(cls, d: dict) -> NoiseEstimate:
         return cls(float(d["sigma_w2"]), float(d["alpha"]), float(d["lambda"]), str(d["estimator"]),
-                   float(d["nll"]), int(d.get("iterations", 0)), tuple(d.get("on_bound", ())))
+                   float(d["nll"]), int(d.get("iterations", 0)), tuple(d.get("on_bound", ())),
+                   bool(d.get("converged", True)), str(d.get("message", "")))
 
 
 def estimate(eps: np.ndarray, ud: np.ndarray, lags: int, *, estimator: str = "diagonal",
@@ -124,6 +132,29 @@ def estimate(eps: np.ndarray, ud: np.ndarray, lags: int, *, estimator: str = "di
     raise ValueError(f"unknown estimator {estimator!r}: use 'diagonal' or 'marginal'")
 
 
+def _best_of(objective, starts, *, jac: bool, bounds, what: str):
+    """Minimise from each start; the best finite result, polished when it did not converge."""
+    results, messages = [], []
+    for x0 in starts:
+        res = minimize(objective, np.asarray(x0, float), jac=jac, method="L-BFGS-B", bounds=bounds,
+                       options={"maxiter": 500})
+        if np.isfinite(res.fun):
+            results.append(res)
+        else:
+            messages.append(str(res.message))
+    if not results:
+        raise EstimationError(f"{what} likelihood is not finite from any start: " + "; ".join(messages))
+    best = min(results, key=lambda r: r.fun)
+    if best.success:
+        return best, True, str(best.message)
+    f = (lambda x: objective(x)[0]) if jac else objective
+    polished = minimize(f, best.x, method="Nelder-Mead", bounds=bounds,
+                        options={"xatol": 1e-10, "fatol": 1e-12, "maxiter": 4000})
+    if np.isfinite(polished.fun) and polished.fun <= best.fun:
+        best.x, best.fun = polished.x, polished.fun
+    return best, False, f"L-BFGS-B: {best.message}; polished by Nelder-Mead: {polished.message}"
+
+
 def _bounds_report(alpha: float, lam: float, alpha_floor: float) -> tuple[str, ...]:
     hit = []
     if alpha <= alpha_floor:
@@ -163,26 +194,15 @@ def _diagonal(e2: np.ndarray, p2: np.ndarray, v: float, noise_variance: float | 
         grad = [d_al, d_lam] if fixed else [float(g.sum()) * v, d_al, d_lam]
         return nll / n, np.array(grad) / n
 
-    bounds = ([] if fixed else [(1e-8, None)]) + [(0.0, None), (LAMBDA_MIN, LAMBDA_MAX)]
-    best = None
-    messages = []
-    # Several starts, because the likelihood in lambda is often flat or bimodal (a short and a long
-    # undermodelling memory can explain the same data).
-    for lam0 in (0.3, 0.7, 0.95):
-        for frac in (0.2, 0.8):
-            x0 = ([] if fixed else [1.0 - frac]) + [frac / max(float((lam0 ** i).sum()), 1e-12), lam0]
-            res = minimize(nll_and_grad, np.array(x0), jac=True, method="L-BFGS-B", bounds=bounds,
-                           options={"maxiter": 500})
-            if res.success and np.isfinite(res.fun):
-                if best is None or res.fun < best.fun:
-                    best = res
-            else:
-                messages.append(str(res.message))
-    if best is None:
-        raise EstimationError("diagonal likelihood did not converge from any start: " + "; ".join(messages))
+    # Nelder-Mead needs finite bounds; 1e6 in scaled units is far beyond any sensible variance
+    bounds = ([] if fixed else [(1e-8, 1e6)]) + [(0.0, 1e6), (LAMBDA_MIN, LAMBDA_MAX)]
+    # a short and a long undermodelling memory can explain the same data: start from both
+    starts = [([] if fixed else [1.0 - frac]) + [frac / float((lam0 ** i).sum()), lam0]
+              for lam0 in (0.3, 0.7, 0.95) for frac in (0.2, 0.8)]
+    best, converged, message = _best_of(nll_and_grad, starts, jac=True, bounds=bounds, what="diagonal")
     sw, al, lam = unpack(best.x)
     return NoiseEstimate(float(sw), float(al), float(lam), "diagonal", float(best.fun * n), int(best.nit),
-                         _bounds_report(al, lam, 1e-12 * scale_a))
+                         _bounds_report(al, lam, 1e-12 * scale_a), converged, message)
 
 
 def marginal_nll(sw: float, al: float, lam: float, gram: np.ndarray, phi_e: np.ndarray,
@@ -227,20 +247,9 @@ def _marginal(eps: np.ndarray, phi: np.ndarray, v: float, noise_variance: float 
         except np.linalg.LinAlgError:
             return np.inf
 
-    best = None
-    messages = []
-    for la0 in (-6.0, 0.0, 6.0):
-        for ll0 in (-1.0, 2.0):
-            x0 = np.array(([] if fixed else [0.0]) + [la0, ll0])
-            res = minimize(objective, x0, method="L-BFGS-B",
-                           bounds=([] if fixed else [(-30, 5)]) + [(-40.0, 40.0), (-14.0, 14.0)])
-            if res.success and np.isfinite(res.fun):
-                if best is None or res.fun < best.fun:
-                    best = res
-            else:
-                messages.append(str(res.message))
-    if best is None:
-        raise EstimationError("marginal likelihood did not converge from any start: " + "; ".join(messages))
+    starts = [([] if fixed else [0.0]) + [la0, ll0] for la0 in (-6.0, 0.0, 6.0) for ll0 in (-1.0, 2.0)]
+    bounds = ([] if fixed else [(-30.0, 5.0)]) + [(-40.0, 40.0), (-14.0, 14.0)]
+    best, converged, message = _best_of(objective, starts, jac=False, bounds=bounds, what="marginal")
     sw, al, lam = unpack(best.x)
     return NoiseEstimate(float(sw), float(al), float(lam), "marginal", float(best.fun * n), int(best.nit),
-                         _bounds_report(al, lam, scale_a * np.exp(-39.9)))
+                         _bounds_report(al, lam, scale_a * np.exp(-39.9)), converged, message)

@@ -109,9 +109,12 @@ def bode(b, a, w) -> tuple[np.ndarray, np.ndarray]:
 
     ``b`` and ``a`` are coefficient lists in powers of ``q^-1``, starting with ``q^0``.
 
+    ``0.5 q^-1 / (1 - 0.5 q^-1)`` has unit gain at DC, and a gain of 1/3 and a phase of -180
+    degrees at the Nyquist frequency:
+
     >>> mag, ph = bode([0.0, 0.5], [1.0, -0.5], [1e-6, np.pi])
-    >>> [round(float(v), 3) for v in mag], [round(float(v), 1) for v in ph]
-    ([0.0, -9.542], [-0.0, -180.0])
+    >>> bool(abs(mag[0]) < 1e-9), round(float(mag[1]), 3), round(float(ph[1]), 1)
+    (True, -9.542, -180.0)
     """
     from scipy.signal import freqz
 
@@ -177,17 +180,17 @@ def fit_and_replay(spec: LoopSpec, train: plants.Trace, *records: plants.Trace
 class Reproduction:
     """The records, the detectors and the batches of one run, and their :attr:`summary`.
 
-    ``batches`` is keyed by ``(test, record)``: test ``"n1"`` (undermodelling-aware, N = 1),
-    ``"n1_noise_only"``, ``"n500"``, ``"marginal_n1"``, ``"marginal_n500"``; record
-    ``"clean"`` or ``"faulty"`` (the marginal tests only on ``"clean"``).
+    ``detectors`` is keyed by test: ``"n1"`` (undermodelling-aware, N = 1), ``"n1_noise_only"``
+    (the known ``sigma_w2``, L = 0), ``"n500"``, ``"marginal_n1"``, ``"marginal_n500"`` (the
+    marginal estimator), ``"constant_n1"``, ``"constant_n500"`` (L = 0, the variance estimated);
+    ``batches`` by ``(test, record)``, record ``"clean"`` or ``"faulty"``.
     """
 
     setup: dict
     train: plants.Trace
     clean: plants.Trace
     faulty: plants.Trace
-    detector: Detector
-    marginal: Detector
+    detectors: dict = field(default_factory=dict)
     batches: dict = field(default_factory=dict)
     summary: dict = field(default_factory=dict)
 
@@ -224,28 +227,31 @@ def reproduce(*, seed: int = DEFAULTS["seed"], train: int = DEFAULTS["train"],
     if not 1 <= fault_at < samples:
         raise ValueError(f"--fault-at must be in [1, {samples - 1}] for --samples {samples}, "
                          f"got {fault_at}")
-    specs = {
-        "n1": loop_spec(train=train, lags=lags, level=level, window=1),
-        "n1_noise_only": loop_spec(train=train, lags=0, level=level, window=1,
-                                   noise_variance=NOISE_STD ** 2),
-        "n500": loop_spec(train=train, lags=lags, level=level, window=WINDOW),
-        "marginal_n1": loop_spec(train=train, lags=lags, level=level, window=1,
-                                 estimator="marginal"),
-        "marginal_n500": loop_spec(train=train, lags=lags, level=level, window=WINDOW,
-                                   estimator="marginal"),
-    }
     training = make_loop(seed).run(train)
     clean = make_loop(seed + 1).run(samples)
     loop = make_loop(seed + 1)
     loop.schedule(plants.Fault(FAULT_KIND, at=fault_at))
     faulty = loop.run(samples)
 
+    def spec(**kw):
+        return loop_spec(train=train, level=level, **{"lags": lags, **kw})
+
+    both, clean_only = ("clean", "faulty"), ("clean",)
+    tests = {  # name: (spec, records it is run on)
+        "n1": (spec(window=1), both),
+        "n1_noise_only": (spec(lags=0, window=1, noise_variance=NOISE_STD ** 2), both),
+        "n500": (spec(window=WINDOW), both),
+        "marginal_n1": (spec(window=1, estimator="marginal"), clean_only),
+        "marginal_n500": (spec(window=WINDOW, estimator="marginal"), clean_only),
+        "constant_n1": (spec(lags=0, window=1), clean_only),
+        "constant_n500": (spec(lags=0, window=WINDOW), both),
+    }
+    records = {"clean": clean, "faulty": faulty}
     batches, detectors = {}, {}
-    for name, spec in specs.items():
-        records = (clean,) if name.startswith("marginal") else (clean, faulty)
-        det, out = fit_and_replay(spec, training, *records)
+    for name, (test_spec, labels) in tests.items():
+        det, out = fit_and_replay(test_spec, training, *(records[r] for r in labels))
         detectors[name] = det
-        for label, batch in zip(("clean", "faulty"), out):
+        for label, batch in zip(labels, out):
             batches[name, label] = batch
 
     setup = {
@@ -254,7 +260,7 @@ def reproduce(*, seed: int = DEFAULTS["seed"], train: int = DEFAULTS["train"],
                     "note": "b lists the coefficients of u(t-1), u(t-2), ..."},
         "controller": list(loop.controller),
         "noise_std": NOISE_STD,
-        # the two differ by 13 %, which is what gives the residual its mean (see docs/paper.md)
+        # the model's is 14 % higher, which gives the residual its mean (see docs/paper.md)
         "dc_gain": {"process": loop.dc_gain,
                     "model": dc_gain([0.0] * MODEL["nk"] + MODEL["b"], [1.0, *MODEL["a"]])},
         "reference": {"kind": "square_wave", **REFERENCE},
@@ -268,9 +274,8 @@ def reproduce(*, seed: int = DEFAULTS["seed"], train: int = DEFAULTS["train"],
         "fault": {"kind": FAULT_KIND, "at": fault_at,
                   "denominator": loop.faulty_denominator().tolist()},
     }
-    rep = Reproduction(setup, training, clean, faulty, detectors["n500"],
-                       detectors["marginal_n500"], batches)
-    rep.summary = summarise(rep, detectors)
+    rep = Reproduction(setup, training, clean, faulty, detectors, batches)
+    rep.summary = summarise(rep)
     return rep
 
 
@@ -281,9 +286,10 @@ def _estimates(det: Detector) -> dict:
             "on_bound": list(noise.on_bound)}
 
 
-def summarise(rep: Reproduction, detectors: dict) -> dict:
+def summarise(rep: Reproduction) -> dict:
     """The numbers of the report (see the module doc); no NaN, missing values are None."""
-    b = rep.batches
+    b, detectors = rep.batches, rep.detectors
+    training = detectors["n500"].training
     fault_at = rep.setup["fault"]["at"]
     n500, n500_f = b["n500", "clean"], b["n500", "faulty"]
     full = full_windows(n500)
@@ -297,7 +303,7 @@ def summarise(rep: Reproduction, detectors: dict) -> dict:
         "note": "the false-alarm rates count only eps^2(k) > c_{1-a/2} sigma2(k), the upper "
                 "threshold of Figures 6 and 7, on the fault-free record; two_sided_rejection_rate "
                 "is the whole of (11) with N = 1",
-        "samples": len(noise_only),
+        "fault_free_samples": len(noise_only),
     }
     n500_summary = {
         "h0_rejection_rate": rate(n500.alarm[full]),
@@ -307,9 +313,11 @@ def summarise(rep: Reproduction, detectors: dict) -> dict:
         "in_rejection_before_fault": bool(n500_f.alarm[fault_at - 1]),
         "mean_test_rejection_rate": rate(n500.mean_alarm[full]),
         "mean_band": [float(n500.mean_lower[0]), float(n500.mean_upper[0])],
-        "training_z_mean": rep.detector.training["z_mean"],
-        "training_z_var": rep.detector.training["z_var"],
-        "training_z_lag1_autocorrelation": rep.detector.training["z_lag1_autocorrelation"],
+        # the normalised training residuals: their mean is what the mean test sees, and their
+        # variance and correlation are why chi2(N) is only an approximation here
+        "training_z_mean": training["z_mean"],
+        "training_z_var": training["z_var"],
+        "training_z_lag1_autocorrelation": training["z_lag1_autocorrelation"],
         "note": "h0_rejection_rate and the detection delay use the variance test (11) only; the "
                 "mean test is reported separately",
     }
@@ -322,8 +330,20 @@ def summarise(rep: Reproduction, detectors: dict) -> dict:
         "n1_two_sided_rejection_rate": rate(b["marginal_n1", "clean"].alarm),
         "n500_h0_rejection_rate": rate(m500.alarm[full_windows(m500)]),
     })
+    c500 = b["constant_n500", "clean"]
+    constant = {
+        "sigma2": detectors["constant_n500"].noise.sigma_w2,
+        "n1_false_alarm_rate": rate(upper_exceedance(b["constant_n1", "clean"])),
+        "n1_two_sided_rejection_rate": rate(b["constant_n1", "clean"].alarm),
+        "n500_h0_rejection_rate": rate(c500.alarm[full_windows(c500)]),
+        "detection_delay_samples": delay_from(b["constant_n500", "faulty"].alarm, fault_at),
+        "in_rejection_before_fault": bool(b["constant_n500", "faulty"].alarm[fault_at - 1]),
+        "note": "L = 0 with sigma2 estimated from the training residuals: the threshold that "
+                "neither models undermodelling nor assumes the noise variance known",
+    }
     return _finite_or_none({"setup": rep.setup, "n1": n1, "n500": n500_summary,
-                            "estimates": _estimates(detectors["n500"]), "marginal": marginal})
+                            "estimates": _estimates(detectors["n500"]), "marginal": marginal,
+                            "constant_variance": constant})
 
 
 # -- output ------------------------------------------------------------------------------------
@@ -380,6 +400,14 @@ def format_table(summary: dict) -> str:
         f"N = {s['window']} H0 rejection rate {_num(marg['n500_h0_rejection_rate'])}",
     ]
     rows += [f"  on bound: {b}" for b in marg["on_bound"]]
+    const = summary["constant_variance"]
+    cdelay = const["detection_delay_samples"]
+    rows += [
+        "Baseline: L = 0, constant variance estimated from the training residuals",
+        f"  sigma2 {const['sigma2']:.4g}; N = 1 false-alarm rate {_num(const['n1_false_alarm_rate'])}; "
+        f"N = {s['window']} H0 rejection rate {_num(const['n500_h0_rejection_rate'])}, detection "
+        f"delay {'never' if cdelay is None else f'{cdelay} samples'}",
+    ]
     return "\n".join(rows)
 
 
@@ -424,9 +452,9 @@ def write_figures(rep: Reproduction, directory: str | Path) -> list[Path]:
         ax.axvline(fault_at, color="grey", lw=0.8, ls=":", label="fault")
 
     # Figure 2: the frequency responses of process (12) and model (13)
-    loop = make_loop(0)
+    proc = rep.setup["process"]  # its b lists u(t-1), u(t-2), ...: prepend the q^0 term
     w = np.logspace(-3, np.log10(np.pi), 400)
-    process = bode([0.0, *loop.process_b], loop.process_a, w)
+    process = bode([0.0, *proc["b"]], proc["a"], w)
     model_b = [0.0] * MODEL["nk"] + MODEL["b"]
     model = bode(model_b, [1.0, *MODEL["a"]], w)
     fig, (ax1, ax2) = plt.subplots(2, 1, figsize=(7, 6), sharex=True)
@@ -497,6 +525,15 @@ def write_figures(rep: Reproduction, directory: str | Path) -> list[Path]:
 
 # -- command line ------------------------------------------------------------------------------
 
+class HelpFormatter(argparse.ArgumentDefaultsHelpFormatter, argparse.RawDescriptionHelpFormatter):
+    """Defaults in the option help, except the empty ones, and the epilog laid out as written."""
+
+    def _get_help_string(self, action):
+        if action.default is None or action.default is False:
+            return action.help  # "(default: None)" on an optional path says nothing
+        return super()._get_help_string(action)
+
+
 def _int_at_least(low: int):
     def parse(text: str) -> int:
         value = int(text)
@@ -516,10 +553,14 @@ def _level(text: str) -> float:
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """The options of ``loopwatch paper``."""
-    parser.epilog = ("The paper gives neither the reference nor the faulty poles: the reference "
-                     "is a square wave 0.5/1.0 of period 400 and the fault moves the denominator "
-                     "to 1 - 1.70 q^-1 + 0.75 q^-2. The N = 1 false-alarm rates count only the "
-                     "upper threshold, as Figures 6 and 7 do.")
+    parser.formatter_class = HelpFormatter
+    parser.epilog = """\
+The paper gives neither the reference nor the faulty poles: the reference is a square wave
+0.5/1.0 of period 400, and the fault moves the denominator of (12) to 1 - 1.70 q^-1 + 0.75 q^-2.
+Training uses SEED, the fault-free and the faulty test record SEED+1 (so they are equal before
+the fault). The N = 1 false-alarm rates count only the upper threshold, as Figures 6 and 7 do;
+the two-sided rate is reported too. Exit status 2 on inconsistent settings.
+"""
     parser.add_argument("--json", action="store_true",
                         help="print one JSON object instead of the table")
     parser.add_argument("--plots", metavar="DIR",

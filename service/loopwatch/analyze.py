@@ -1,0 +1,467 @@
+"""``loopwatch analyze``: replay a recorded CSV through one loop's detector, offline.
+
+The loop is one registry entry (a YAML mapping validated by :class:`~loopwatch.spec.LoopSpec`).
+The first ``training.samples`` automatic rows train the detector (:meth:`Detector.fit`), and
+every row after them is tested, in one :meth:`Detector.process` call when no row is in manual
+mode. The output has one row per tested row.
+
+Input
+-----
+A header with the columns ``t``, ``u``, ``y`` (names are matched without surrounding blanks and
+case), optionally ``r`` (accepted and not used: the detector needs only ``u`` and ``y``) and
+``mode``; any other column is ignored. ``t``, ``u`` and ``y`` must be finite numbers and ``t``
+must increase strictly. Blank lines are skipped and not counted: row N is the N-th data row.
+
+Manual mode
+-----------
+``mode`` is ``auto``, ``manual`` (in any case) or empty (automatic). Manual rows are excluded
+from training and from the test, but not from the model's history: the ARX model describes the
+process, whoever sets ``u``, so the samples of a manual stretch are passed through the detector
+to keep the model's past inputs and outputs right, and their results are dropped. The window
+is then emptied (:meth:`Detector.reset_window`), because a window that spans a manual stretch
+would mix two operating regimes; so the statistic is empty again for the ``N - 1`` automatic
+rows that follow. Manual rows are written to the output with ``mode`` ``manual`` and all
+other fields but ``t`` empty. Leading manual rows are skipped; the training rows must then be
+consecutive automatic rows, because training across a manual stretch would splice two records.
+
+Output
+------
+``t,residual,variance,statistic,lower,upper,alarm,mean_statistic,mean_lower,mean_upper,
+mean_alarm,mode`` with floats at full precision (``repr``). ``alarm`` is 1 when the variance
+test (11) rejects H0 and ``mean_alarm`` when the mean test does; both are 0 while the window is
+filling, when ``statistic`` and ``mean_statistic`` are empty.
+
+Errors
+------
+A bad spec, CSV or training set exits with status 2 and one line on stderr that names the
+file, and for the CSV the row and the column, e.g.
+``IN.csv: row 17, column 'u': 'abc' is not a number`` or ``LOOP.yaml: model.a: ...``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import math
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import yaml
+from pydantic import ValidationError
+
+from .detector import Batch, Detector
+from .estimation import EstimationError
+from .paper import HelpFormatter, pyplot
+from .spec import LoopSpec
+
+REQUIRED = ("t", "u", "y")
+OPTIONAL = ("r", "mode")
+FIELDS = ("residual", "variance", "statistic", "lower", "upper", "alarm", "mean_statistic",
+          "mean_lower", "mean_upper", "mean_alarm")
+OUTPUT_COLUMNS = ("t", *FIELDS, "mode")
+MODES = {"": False, "auto": False, "manual": True}  # value -> is manual
+
+EPILOG = """\
+IN.csv: a header with t,u,y (required), r and mode (optional); other columns are ignored.
+  t, u, y must be finite numbers, t strictly increasing. Blank lines are skipped; row N in
+  messages is the N-th data row.
+mode: 'auto', 'manual' (any case) or empty (= auto). Manual rows are excluded from training
+  and from the test: they only advance the model's history, the window restarts after them
+  (statistic empty for N-1 rows), and they appear in OUT.csv with mode 'manual' and empty
+  fields. Leading manual rows are skipped; the training.samples rows after them must all be
+  automatic.
+OUT.csv: one row per tested row: t,residual,variance,statistic,lower,upper,alarm,
+  mean_statistic,mean_lower,mean_upper,mean_alarm,mode. alarm is 1 when (11) rejects H0,
+  mean_alarm when the mean test does; statistic and mean_statistic are empty until the window
+  is full. Floats are written at full precision.
+Exit status: 0 on success, 2 on a bad spec, CSV or training set (one message on stderr naming
+  the file, row and column).
+"""
+
+
+class InputError(Exception):
+    """A problem with the user's files, as the one message that ``run`` prints."""
+
+
+# -- the spec ----------------------------------------------------------------------------------
+
+def format_validation_error(name: str, exc: ValidationError) -> str:
+    """``name: loc.of.field: message`` for each pydantic error, joined with ``"; "``.
+
+    >>> try:
+    ...     LoopSpec.model_validate({"model": {"a": [0.5], "b": [1.0]}, "test": {"levle": 1}})
+    ... except ValidationError as exc:
+    ...     print(format_validation_error("LOOP.yaml", exc))
+    LOOP.yaml: test.levle: Extra inputs are not permitted
+    """
+    parts = []
+    for err in exc.errors():
+        loc = ".".join(str(p) for p in err["loc"])
+        msg = err["msg"].removeprefix("Value error, ")  # pydantic's prefix says nothing here
+        parts.append(f"{loc}: {msg}" if loc else msg)
+    return f"{name}: " + "; ".join(parts)
+
+
+def load_spec(path: str | Path) -> LoopSpec:
+    """Read and validate one loop entry from a YAML file.
+
+    Raises
+    ------
+    InputError
+        Naming the file, and the line or the field, on any problem.
+    """
+    name = str(path)
+    try:
+        text = Path(path).read_text(encoding="utf-8")
+    except (OSError, UnicodeDecodeError) as exc:
+        raise InputError(f"{name}: cannot read the file: {_reason(exc)}") from None
+    try:
+        entry = yaml.safe_load(text)
+    except yaml.MarkedYAMLError as exc:
+        mark = exc.problem_mark or exc.context_mark
+        where = f"line {mark.line + 1}, column {mark.column + 1}: " if mark else ""
+        raise InputError(f"{name}: {where}{exc.problem or exc.context} (YAML syntax)") from None
+    except yaml.YAMLError as exc:
+        raise InputError(f"{name}: not valid YAML: {exc}") from None
+    if not isinstance(entry, dict):
+        got = "nothing" if entry is None else f"a {type(entry).__name__}"
+        raise InputError(f"{name}: expected one loop entry (a YAML mapping with 'model', ...), "
+                         f"got {got}")
+    try:
+        return LoopSpec.model_validate(entry)
+    except ValidationError as exc:
+        raise InputError(format_validation_error(name, exc)) from None
+
+
+def _reason(exc: Exception) -> str:
+    return exc.strerror if isinstance(exc, OSError) and exc.strerror else str(exc)
+
+
+# -- the CSV -----------------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class Samples:
+    """The rows of a CSV: time, input, output, and whether each row is in manual mode."""
+
+    t: np.ndarray
+    u: np.ndarray
+    y: np.ndarray
+    manual: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.t)
+
+
+def parse_number(text: str, name: str, row: int, column: str) -> float:
+    """A finite float from one CSV field, or an :class:`InputError` naming where it was.
+
+    >>> parse_number(" 1.5e-3 ", "IN.csv", 1, "u")
+    0.0015
+    >>> parse_number("abc", "IN.csv", 17, "u")
+    Traceback (most recent call last):
+    ...
+    loopwatch.analyze.InputError: IN.csv: row 17, column 'u': 'abc' is not a number
+    """
+    stripped = text.strip()
+    if not stripped:
+        raise InputError(f"{name}: row {row}, column '{column}': the value is empty")
+    try:
+        value = float(stripped)
+    except ValueError:
+        raise InputError(f"{name}: row {row}, column '{column}': {stripped!r} is not a number") from None
+    if not math.isfinite(value):
+        raise InputError(f"{name}: row {row}, column '{column}': {stripped!r} is not a finite number")
+    return value
+
+
+def parse_mode(text: str, name: str, row: int) -> bool:
+    """True for a manual row; ``auto`` and empty are automatic, anything else is an error.
+
+    An unknown mode is an error rather than "automatic", so that a typo cannot put manual
+    samples into the training.
+
+    >>> parse_mode(" MANUAL ", "IN.csv", 3), parse_mode("", "IN.csv", 4)
+    (True, False)
+    """
+    key = text.strip().lower()
+    if key not in MODES:
+        raise InputError(f"{name}: row {row}, column 'mode': {text.strip()!r} is neither "
+                         "'auto' nor 'manual' (nor empty, which means auto)")
+    return MODES[key]
+
+
+def read_samples(path: str | Path) -> Samples:
+    """Read ``t, u, y`` and ``mode`` from a CSV file (see the module doc for the format).
+
+    Raises
+    ------
+    InputError
+        Naming the file, the row and the column, on the first problem found.
+    """
+    name = str(path)
+    try:
+        # utf-8-sig: spreadsheets often start the file with a byte-order mark, which would
+        # otherwise become part of the first column's name
+        with open(path, newline="", encoding="utf-8-sig") as fh:
+            return _parse(csv.reader(fh), name)
+    except OSError as exc:
+        raise InputError(f"{name}: cannot read the file: {_reason(exc)}") from None
+    except UnicodeDecodeError as exc:
+        raise InputError(f"{name}: not a UTF-8 text file ({exc.reason})") from None
+    except csv.Error as exc:
+        raise InputError(f"{name}: not a valid CSV file: {exc}") from None
+
+
+def _parse(reader, name: str) -> Samples:
+    header = next(reader, None)
+    while header is not None and not header:
+        header = next(reader, None)
+    if header is None:
+        raise InputError(f"{name}: the file is empty; expected a header with columns t,u,y")
+    names = [h.strip().lower() for h in header]
+    index = {}
+    for column in REQUIRED + OPTIONAL:
+        where = [i for i, n in enumerate(names) if n == column]
+        if len(where) > 1:
+            raise InputError(f"{name}: header: column '{column}' appears {len(where)} times")
+        if where:
+            index[column] = where[0]
+        elif column in REQUIRED:
+            raise InputError(f"{name}: header: required column '{column}' is missing "
+                             f"(found: {', '.join(h.strip() for h in header) or 'nothing'})")
+    it, iu, iy, im = index["t"], index["u"], index["y"], index.get("mode")
+    width = len(header)
+    t, u, y, manual = [], [], [], []
+    row = 0
+    for fields in reader:
+        if not fields:
+            continue  # a blank line
+        row += 1
+        if len(fields) != width:
+            raise InputError(f"{name}: row {row}: {len(fields)} fields, but the header has {width}")
+        tk = parse_number(fields[it], name, row, "t")
+        if t and not tk > t[-1]:
+            raise InputError(f"{name}: row {row}, column 't': {tk!r} does not come after the "
+                             f"previous row's {t[-1]!r} (t must increase)")
+        t.append(tk)
+        u.append(parse_number(fields[iu], name, row, "u"))
+        y.append(parse_number(fields[iy], name, row, "y"))
+        manual.append(parse_mode(fields[im], name, row) if im is not None else False)
+    if not t:
+        raise InputError(f"{name}: no data rows after the header")
+    return Samples(np.array(t), np.array(u), np.array(y), np.array(manual, bool))
+
+
+def training_rows(manual: np.ndarray, samples: int, name: str, spec_name: str) -> tuple[int, int]:
+    """``(start, stop)``: the training rows, ``samples`` automatic rows after any manual ones.
+
+    Raises
+    ------
+    InputError
+        When too few rows are left, or a manual row falls among the training rows.
+
+    >>> training_rows(np.array([True, False, False, False, False]), 3, "IN.csv", "LOOP.yaml")
+    (1, 4)
+    """
+    auto = np.flatnonzero(~manual)
+    start = int(auto[0]) if auto.size else len(manual)
+    stop = start + samples
+    if stop >= len(manual):
+        skipped = f" after {start} leading manual rows" if start else ""
+        raise InputError(f"{name}: {len(manual)} data rows{skipped}, but training.samples is "
+                         f"{samples} (in {spec_name}) and at least one row more is needed to test")
+    inside = np.flatnonzero(manual[start:stop])
+    if inside.size:
+        row = start + int(inside[0]) + 1
+        raise InputError(f"{name}: row {row}, column 'mode': a manual row among the training rows "
+                         f"{start + 1}-{stop}; training needs training.samples = {samples} "
+                         f"consecutive automatic rows (in {spec_name})")
+    return start, stop
+
+
+def runs(mask: np.ndarray):
+    """``(start, stop, value)`` of each run of equal values in a boolean array.
+
+    >>> list(runs(np.array([False, False, True, False])))
+    [(0, 2, False), (2, 3, True), (3, 4, False)]
+    """
+    mask = np.asarray(mask, bool)
+    if not mask.size:
+        return
+    edges = np.flatnonzero(mask[1:] != mask[:-1]) + 1
+    bounds = np.concatenate(([0], edges, [mask.size]))
+    for a, b in zip(bounds[:-1], bounds[1:]):
+        yield int(a), int(b), bool(mask[a])
+
+
+# -- the replay --------------------------------------------------------------------------------
+
+def replay(det: Detector, u: np.ndarray, y: np.ndarray, manual: np.ndarray) -> dict[str, np.ndarray]:
+    """Test the samples; one float array per field of :data:`FIELDS`, NaN on manual rows.
+
+    The alarms are 0.0 or 1.0 (NaN on manual rows), so that every field has the same type.
+    """
+    out = {f: np.full(len(u), np.nan) for f in FIELDS}
+    for start, stop, is_manual in runs(manual):
+        batch: Batch = det.process(u[start:stop], y[start:stop])
+        if is_manual:
+            # the samples kept the model's history right; the window must not span the stretch
+            det.reset_window()
+            continue
+        for f in FIELDS:
+            out[f][start:stop] = getattr(batch, f)
+    return out
+
+
+def episodes(alarm: np.ndarray) -> int:
+    """How many runs of alarms there are (what an operator would see as separate alarms).
+
+    >>> episodes(np.array([0, 1, 1, 0, 1, np.nan, 1]))
+    3
+    """
+    on = np.nan_to_num(np.asarray(alarm, float)) > 0.5
+    return int(on[0] + np.sum(on[1:] & ~on[:-1])) if on.size else 0
+
+
+def _cell(value: float) -> str:
+    # repr is the shortest string that reads back as the same float
+    return "" if math.isnan(value) else repr(float(value))
+
+
+def write_output(path: str | Path, t: np.ndarray, fields: dict[str, np.ndarray],
+                 manual: np.ndarray) -> None:
+    """Write OUT.csv (columns :data:`OUTPUT_COLUMNS`)."""
+    with open(path, "w", newline="", encoding="utf-8") as fh:
+        w = csv.writer(fh)
+        w.writerow(OUTPUT_COLUMNS)
+        columns = [fields[f].tolist() for f in FIELDS]
+        flags = {"alarm", "mean_alarm"}
+        for i, tk in enumerate(t.tolist()):
+            if manual[i]:
+                w.writerow([repr(tk), *[""] * len(FIELDS), "manual"])
+                continue
+            cells = [str(int(col[i])) if f in flags else _cell(col[i])
+                     for f, col in zip(FIELDS, columns)]
+            w.writerow([repr(tk), *cells, "auto"])
+
+
+def summary(det: Detector, samples: Samples, train: tuple[int, int], fields: dict,
+            names: tuple[str, str]) -> str:
+    """The short report printed on stderr."""
+    p = det.params()
+    m, th = p["model"], p["thresholds"]
+    start, stop = train
+    tested = samples.manual[stop:]
+    full = ~np.isnan(fields["statistic"])
+    alarm = fields["alarm"]
+    first = np.flatnonzero(alarm > 0.5)
+    spec = det.spec
+    lines = [
+        f"loopwatch analyze: {names[0]} -> {names[1]}",
+        f"  trained on rows {start + 1}-{stop}: model a={m['a']} b={m['b']} nk={m['nk']} "
+        f"u0={m['u0']:.6g} y0={m['y0']:.6g} ({'identified' if spec.model.identified else 'given'})",
+        f"  {p['estimator']} estimate: sigma_w2={p['sigma_w2']:.6g} alpha={p['alpha']:.6g} "
+        f"lambda={p['lambda']:.6g}" + "".join(f"; {b}" for b in p["on_bound"]),
+        f"  thresholds ({th['calibration']}, N={spec.test.window}, level {spec.test.level:g}): "
+        f"S in [{th['lower']:.6g}, {th['upper']:.6g}], M in [{th['mean_lower']:.6g}, "
+        f"{th['mean_upper']:.6g}]",
+        f"  tested {len(tested)} rows ({int(tested.sum())} manual, skipped), "
+        f"{int(full.sum())} with a full window",
+    ]
+    if full.any():
+        lines.append(f"  (11) rejects H0 in {np.mean(alarm[full] > 0.5):.2%} of the full windows "
+                     f"({episodes(alarm)} alarm episodes); the mean test in "
+                     f"{np.mean(fields['mean_alarm'][full] > 0.5):.2%}")
+    if first.size:
+        i = stop + int(first[0])
+        lines.append(f"  first alarm at t={float(samples.t[i])!r} (row {i + 1})")
+    else:
+        lines.append("  no alarm")
+    return "\n".join(lines)
+
+
+def plot(path: str | Path, t: np.ndarray, fields: dict[str, np.ndarray], window: int) -> None:
+    """Draw the statistic against its band and the residual over ``t`` into a PNG."""
+    plt = pyplot()
+    fig, (ax1, ax2) = plt.subplots(2, 1, figsize=(9, 6), sharex=True)
+    ax1.plot(t, fields["statistic"], lw=0.8, label=f"S(N), N = {window}")
+    ax1.plot(t, fields["upper"], "k-", lw=1.0, label="upper")
+    ax1.plot(t, fields["lower"], "k--", lw=1.0, label="lower")
+    alarm = np.nan_to_num(fields["alarm"]) > 0.5
+    if alarm.any():
+        ax1.fill_between(t, 0, 1, where=alarm, transform=ax1.get_xaxis_transform(),
+                         color="tab:red", alpha=0.15, lw=0, label="H0 rejected")
+    stat = fields["statistic"]
+    if np.isfinite(stat).any() and np.nanmax(stat) > 10 * np.nanmax(fields["upper"]):
+        ax1.set_yscale("log")  # a fault can lift S by orders of magnitude
+    ax1.set_ylabel("statistic")
+    ax1.legend(loc="upper left", fontsize="small")
+    ax2.plot(t, fields["residual"], lw=0.6)
+    ax2.set_ylabel("residual")
+    ax2.set_xlabel("t")
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
+# -- command line ------------------------------------------------------------------------------
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """The options of ``loopwatch analyze``."""
+    parser.formatter_class = HelpFormatter
+    parser.epilog = EPILOG
+    parser.add_argument("--spec", required=True, metavar="LOOP.yaml",
+                        help="one loop entry (model, undermodelling, training, test)")
+    parser.add_argument("--csv", required=True, metavar="IN.csv", help="the recorded samples")
+    parser.add_argument("--out", required=True, metavar="OUT.csv", help="the per-sample results")
+    parser.add_argument("--plot", metavar="OUT.png",
+                        help="draw the statistic with its band, and the residual (needs matplotlib)")
+
+
+def analyze(spec_path, csv_path, out_path, plot_path=None) -> str:
+    """Do the whole of ``loopwatch analyze``; returns the summary.
+
+    Raises
+    ------
+    InputError
+        On a bad spec, CSV or training set, and when an output cannot be written.
+    """
+    spec_name, csv_name = str(spec_path), str(csv_path)
+    if plot_path is not None:
+        try:
+            pyplot()  # fail before the work, not after it
+        except RuntimeError as exc:
+            raise InputError(f"--plot: {exc}") from None
+    spec = load_spec(spec_path)
+    samples = read_samples(csv_path)
+    start, stop = training_rows(samples.manual, spec.training.samples, csv_name, spec_name)
+    det = Detector(spec)
+    try:
+        det.fit(samples.u[start:stop], samples.y[start:stop])
+    except (EstimationError, ValueError) as exc:
+        raise InputError(f"{csv_name}: training rows {start + 1}-{stop}: {exc}") from None
+    test = slice(stop, None)
+    fields = replay(det, samples.u[test], samples.y[test], samples.manual[test])
+    try:
+        write_output(out_path, samples.t[test], fields, samples.manual[test])
+    except OSError as exc:
+        raise InputError(f"{out_path}: cannot write: {_reason(exc)}") from None
+    if plot_path is not None:
+        try:
+            plot(plot_path, samples.t[test], fields, spec.test.window)
+        except OSError as exc:
+            raise InputError(f"{plot_path}: cannot write: {_reason(exc)}") from None
+    return summary(det, samples, (start, stop), fields, (csv_name, str(out_path)))
+
+
+def run(args: argparse.Namespace) -> int:
+    """Run ``loopwatch analyze``; 0 on success, 2 on bad input (one message on stderr)."""
+    try:
+        report = analyze(args.spec, args.csv, args.out, args.plot)
+    except InputError as exc:
+        print(exc, file=sys.stderr)
+        return 2
+    print(report, file=sys.stderr)
+    return 0
