@@ -50,7 +50,7 @@ def daemon(tmp_path, port, text: str | None, daemon_id="t1", **kw):
 
 
 def publish(session, loop: str, trace, start=0, stop=None, batch=100):
-    pub = session.declare_publisher(f"plant/{loop}/samples")
+    pub = session.declare_publisher(f"plant/{loop}/samples", congestion_control=zenoh.CongestionControl.BLOCK)
     try:
         stop = len(trace) if stop is None else stop
         for k in range(start, stop, batch):
@@ -120,7 +120,7 @@ def test_single_sample_messages_get_scalar_stats(tmp_path, port, client_session)
             trace = fault_trace(3)
             publish(c, "u1", trace, stop=TRAIN)
             wait_for(lambda: state_of(c, "u1") == "monitoring", what="monitoring")
-            pub = c.declare_publisher("plant/u1/samples")
+            pub = c.declare_publisher("plant/u1/samples", congestion_control=zenoh.CongestionControl.BLOCK)
             for k in range(TRAIN, TRAIN + 150):
                 pub.put(wire.encode({"t": float(trace.t[k]), "u": float(trace.u[k]), "y": float(trace.y[k])}))
             pub.undeclare()

@@ -197,6 +197,8 @@ class Daemon:
                 return "unregistered"
             if old is not None and old.runner.spec == spec:
                 old.source = source
+                if source == "zenoh":
+                    self._event(loop, "unchanged")   # a registrar waits for an outcome
                 return "unchanged"
             if old is not None:
                 self._retire(old)
@@ -210,9 +212,12 @@ class Daemon:
             runner = LoopRunner(spec, self.daemon_id, saved)
             h = _Loop(runner, source)
             s = self.session
-            h.stats_pub = s.declare_publisher(wire.stats_key(loop))
-            h.alarms_pub = s.declare_publisher(wire.alarms_key(loop))
-            h.health_pub = s.declare_publisher(wire.health_key(loop))
+            # BLOCK, not zenoh's default DROP: nothing the daemon computed is silently lost. A
+            # subscriber that cannot keep up slows the loops it subscribes to instead.
+            block = zenoh.CongestionControl.BLOCK
+            h.stats_pub = s.declare_publisher(wire.stats_key(loop), congestion_control=block)
+            h.alarms_pub = s.declare_publisher(wire.alarms_key(loop), congestion_control=block)
+            h.health_pub = s.declare_publisher(wire.health_key(loop), congestion_control=block)
             h.subscriber = s.declare_subscriber(spec.samples, self._sample_callback(h))
             self.loops[loop] = h
             what = "replaced" if old is not None else "registered"
@@ -264,13 +269,16 @@ class Daemon:
         # rate-limited per reason, so that a broken publisher cannot flood the health key
         if now - h.health_last.get(reason, -1e9) >= self.health_interval:
             h.health_last[reason] = now
-            h.health_pub.put(wire.encode({"loop": h.runner.loop, "daemon": self.daemon_id, "event": "rejected",
-                                          "reason": reason, "detail": detail,
-                                          "count": h.runner.counters["rejected"][reason]}))
+            h.health_pub.put(wire.encode(wire.Health(loop=h.runner.loop, daemon=self.daemon_id, event="rejected",
+                                                     reason=reason, detail=detail,
+                                                     count=h.runner.counters["rejected"][reason])))
             self.log.warning("sample_rejected", loop=h.runner.loop, reason=reason, detail=detail)
 
     def _publish(self, h: _Loop, out: Output, *, stats: bool = True) -> None:
         loop = h.runner.loop
+        # events first: a consumer hears "trained" before the alarms of the backlog it enables
+        for event in out.events:
+            self._event(loop, event["event"], event.get("reason"))
         if stats and out.stats is not None:
             h.stats_pub.put(wire.encode(out.stats))
         for backlog in out.backlog:
@@ -279,8 +287,6 @@ class Daemon:
             h.alarms_pub.put(wire.encode(alarm))
             self.log.info(f"alarm_{alarm['kind']}", loop=loop, test=alarm["test"], event_id=alarm["event_id"],
                           t=alarm["t"], statistic=alarm["statistic"])
-        for event in out.events:
-            self._event(loop, event["event"], event.get("reason"))
         if out.persist:
             self._save(h)
         if out.fit and not self._stop.is_set():
@@ -310,7 +316,8 @@ class Daemon:
 
     def _event(self, loop: str, event: str, reason: str | None = None) -> None:
         self.session.put(wire.events_key(loop), wire.encode(
-            {"loop": loop, "daemon": self.daemon_id, "event": event, "reason": reason}))
+            {"loop": loop, "daemon": self.daemon_id, "event": event, "reason": reason}),
+            congestion_control=zenoh.CongestionControl.BLOCK)
 
     # -- registry over Zenoh ------------------------------------------------------------------------
 

@@ -64,6 +64,7 @@ def daemon_key(daemon: str) -> str:
 
 ALL_ALARMS = f"{PREFIX}/loops/**/alarms"
 ALL_EVENTS = f"{PREFIX}/loops/**/events"
+ALL_HEALTH = f"{PREFIX}/loops/**/health"
 ALL_REGISTRY = f"{PREFIX}/registry/**"
 ALL_STATUS = f"{PREFIX}/status/**"
 ALL_COMMANDS = f"{PREFIX}/command/**"
@@ -153,8 +154,19 @@ class LoopEvent(_Message):
 
     loop: str
     daemon: str
-    event: str  # registered, replaced, rejected, unregistered, trained, training_failed, retraining
+    event: str  # registered, replaced, unchanged, rejected, unregistered, trained, training_failed, retraining
     reason: str | None = None
+
+
+class Health(_Message):
+    """``loopwatch/loops/<loop>/health``: input the daemon refused, at most once a second per reason."""
+
+    loop: str
+    daemon: str
+    event: str  # rejected
+    reason: str
+    detail: str
+    count: int = Field(description="messages refused for this reason so far")
 
 
 class LoopStatus(_Message):
@@ -168,6 +180,7 @@ class LoopStatus(_Message):
     statistic: float | None = None
     t: float | None = None
     params: dict = {}
+    alarms: dict = {}
     counters: dict = {}
     reason: str | None = None
 

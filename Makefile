@@ -1,0 +1,25 @@
+# The two commands of the README: `make demo` and `make test`. Both create the virtual
+# environment and install everything on first use, so a fresh machine needs only Python 3.10+.
+VENV ?= .venv
+PY := $(VENV)/bin/python
+STAMP := $(VENV)/.installed-stamp
+
+$(STAMP): pyproject.toml
+	python3 -m venv $(VENV)
+	$(PY) -m pip install --quiet --upgrade pip
+	$(PY) -m pip install --quiet -e '.[test,plots]'
+	touch $(STAMP)
+
+.PHONY: demo test bench install
+install: $(STAMP)
+
+demo: $(STAMP)
+	$(VENV)/bin/loopwatch demo --out demo-out
+
+test: $(STAMP)
+	$(PY) -m pytest
+
+bench: $(STAMP)
+	$(PY) -m pip install --quiet -e '.[bench]'
+	$(PY) benchmarks/bench_detector.py
+	$(PY) benchmarks/bench_daemon.py
