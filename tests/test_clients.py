@@ -233,14 +233,14 @@ def test_plant_fault_raises_alarm_that_the_watcher_prints_and_status_ranks_first
             # every sample has been processed: the faulty loop is the worst of the plant
             # counted on arrival is not yet tested: wait until every sample past training was
             # tested or accounted as manual (the fits run in the background)
-            wait_for(lambda: [s["counters"]["tested"] + s["counters"]["manual"] for s in statuses(port)]
+            wait_for(lambda: [s["counters"]["tested"] + s["counters"]["untested"].get("manual", 0) for s in statuses(port)]
                      == [2000] * 3, 15, "the daemon to process every sample")
             ranked = statuses(port)
             assert [s["rank"] for s in ranked] == [1, 2, 3]
             assert ranked[0]["loop"] == "area1/dcmotor1" and ranked[0]["state"] == "alarm"
             assert ranked[0]["alarms"]["variance"] and ranked[0]["severity"] > 0
             fic = next(s for s in ranked if s["loop"] == "area2/fic101")
-            assert fic["counters"]["manual"] == 100    # 200-210 s at 10 Hz were published as manual
+            assert fic["counters"]["untested"]["manual"] == 100    # 200-210 s at 10 Hz were published as manual
 
             table = run_client("status", "--connect", ep)
             assert table.returncode == 0, table.stderr

@@ -73,6 +73,13 @@ class AlarmTracker:
                 events.append(event)
         return events
 
+    def restate(self, test: str, *, t, statistic, lower, upper) -> dict:
+        """A fresh event stating the current state (after a shelving hid the transitions)."""
+        self._events += 1
+        return {"loop": self.loop, "event_id": f"{self.loop}#{self._events}",
+                "kind": "raised" if self._active[test] else "cleared", "test": test, "t": t,
+                "statistic": statistic, "lower": lower, "upper": upper}
+
     def clear(self, test: str, *, t) -> dict | None:
         """Clear an active alarm whatever the statistic (the loop is retrained or removed)."""
         if not self._active[test]:

@@ -38,7 +38,7 @@ from .spec import LoopSpec
 from .store import StateStore
 from .zconfig import DEFAULT_ENDPOINT, add_zenoh_arguments, make_config
 
-COMMANDS = ("retrain",)
+COMMANDS = ("retrain", "ack", "shelve", "unshelve")
 
 
 def default_daemon_id() -> str:
@@ -48,14 +48,14 @@ def default_daemon_id() -> str:
 class _Loop:
     """A runner and its Zenoh entities."""
 
-    __slots__ = ("runner", "source", "subscriber", "stats_pub", "alarms_pub", "health_pub",
+    __slots__ = ("runner", "source", "subscriber", "stats_pub", "alarms_pub", "health_pub", "liveliness",
                  "health_last", "flushed")
 
     def __init__(self, runner: LoopRunner, source: str):
         self.runner = runner
         self.source = source
-        self.subscriber = self.stats_pub = self.alarms_pub = self.health_pub = None
-        self.health_last: dict[str, float] = {}
+        self.subscriber = self.stats_pub = self.alarms_pub = self.health_pub = self.liveliness = None
+        self.health_last: dict[str, tuple[float, int]] = {}
         self.flushed = -1
 
 
@@ -148,7 +148,8 @@ class Daemon:
             loops = list(self.loops.values())
         for h in loops:
             self._undeclare(h.subscriber)
-            h.subscriber = None
+            self._undeclare(h.liveliness)
+            h.subscriber = h.liveliness = None
         self._fits.shutdown(wait=True, cancel_futures=True)
         for h in loops:
             self._save(h)
@@ -219,7 +220,13 @@ class Daemon:
             h.alarms_pub = s.declare_publisher(wire.alarms_key(loop), congestion_control=block)
             h.health_pub = s.declare_publisher(wire.health_key(loop), congestion_control=block)
             h.subscriber = s.declare_subscriber(spec.samples, self._sample_callback(h))
+            if spec.quality.liveliness:
+                h.liveliness = s.liveliness().declare_subscriber(
+                    spec.quality.liveliness, self._guard(self._liveliness_callback(h)), history=True)
             self.loops[loop] = h
+            if runner.outbox:
+                # alarm events persisted but perhaps not published before a crash: again, same ids
+                self._send_alarms(h, list(runner.outbox))
             what = "replaced" if old is not None else "registered"
             self._event(loop, what)
             self.log.info(f"loop_{what}", loop=loop, source=source, samples=spec.samples, state=runner.state)
@@ -227,9 +234,17 @@ class Daemon:
                 self._fits.submit(self._fit, h)
             return what
 
+    def _liveliness_callback(self, h: _Loop):
+        def on_token(sample: zenoh.Sample) -> None:
+            if sample.kind == zenoh.SampleKind.DELETE:
+                self._publish(h, h.runner.publisher_gone())
+        on_token.__name__ = "liveliness"
+        return on_token
+
     def _retire(self, h: _Loop) -> None:
         self._undeclare(h.subscriber)
-        h.subscriber = None
+        self._undeclare(h.liveliness)
+        h.subscriber = h.liveliness = None
         self._publish(h, h.runner.close())
         for ent in (h.stats_pub, h.alarms_pub, h.health_pub):
             self._undeclare(ent)
@@ -254,10 +269,10 @@ class Daemon:
                     self._bad_input(h, exc.reason, exc.detail)
                     return
                 out = feed(block)
-                if out.stats is not None:
+                if out.alarms or out.events or out.health or out.fit or out.persist:
+                    self._publish(h, out)
+                elif out.stats is not None:
                     stats_put(encode(out.stats))
-                if out.alarms or out.events or out.fit or out.persist:
-                    self._publish(h, out, stats=False)
             except Exception as exc:
                 self.counters["callback_errors"] += 1
                 self.log.error("sample_callback_failed", loop=runner.loop, reason=f"{type(exc).__name__}: {exc}")
@@ -265,17 +280,15 @@ class Daemon:
 
     def _bad_input(self, h: _Loop, reason: str, detail: str) -> None:
         h.runner.reject(reason)
-        now = time.monotonic()
-        # rate-limited per reason, so that a broken publisher cannot flood the health key
-        if now - h.health_last.get(reason, -1e9) >= self.health_interval:
-            h.health_last[reason] = now
-            h.health_pub.put(wire.encode(wire.Health(loop=h.runner.loop, daemon=self.daemon_id, event="rejected",
-                                                     reason=reason, detail=detail,
-                                                     count=h.runner.counters["rejected"][reason])))
-            self.log.warning("sample_rejected", loop=h.runner.loop, reason=reason, detail=detail)
+        self._health(h, {"loop": h.runner.loop, "daemon": self.daemon_id, "event": "rejected", "reason": reason,
+                         "t": None, "detail": detail})
 
     def _publish(self, h: _Loop, out: Output, *, stats: bool = True) -> None:
         loop = h.runner.loop
+        if out.persist or out.alarms:
+            # alarm events are in the runner's outbox: persisted before they go out, so that a
+            # crash in between re-publishes them (same event_id) instead of losing them
+            self._save(h)
         # events first: a consumer hears "trained" before the alarms of the backlog it enables
         for event in out.events:
             self._event(loop, event["event"], event.get("reason"))
@@ -283,14 +296,34 @@ class Daemon:
             h.stats_pub.put(wire.encode(out.stats))
         for backlog in out.backlog:
             h.stats_pub.put(wire.encode(backlog))
-        for alarm in out.alarms:
-            h.alarms_pub.put(wire.encode(alarm))
-            self.log.info(f"alarm_{alarm['kind']}", loop=loop, test=alarm["test"], event_id=alarm["event_id"],
-                          t=alarm["t"], statistic=alarm["statistic"])
-        if out.persist:
-            self._save(h)
+        for health in out.health:
+            self._health(h, health)
+        self._send_alarms(h, out.alarms)
         if out.fit and not self._stop.is_set():
             self._fits.submit(self._fit, h)
+
+    def _send_alarms(self, h: _Loop, alarms: list[dict]) -> None:
+        for alarm in alarms:
+            h.alarms_pub.put(wire.encode(alarm))
+            self.log.info(f"alarm_{alarm['kind']}", loop=h.runner.loop, test=alarm["test"],
+                          event_id=alarm["event_id"], t=alarm["t"], statistic=alarm["statistic"])
+        if alarms:
+            h.runner.published([a["event_id"] for a in alarms])
+
+    def _health(self, h: _Loop, message: dict) -> None:
+        """Publish a health message, at most once a second per kind for each loop, so that a
+        broken publisher cannot flood the key; the counts are in the status all the same."""
+        now = time.monotonic()
+        kind = (message["event"], message.get("reason"))
+        last, suppressed = h.health_last.get(kind, (-1e9, 0))
+        if now - last < self.health_interval:
+            h.health_last[kind] = (last, suppressed + 1)
+            return
+        h.health_last[kind] = (now, 0)
+        h.health_pub.put(wire.encode({**message, "suppressed": suppressed}))
+        level = "warning" if kind[0] in ("rejected", "stale", "frozen", "sample_loss", "gap") else "info"
+        getattr(self.log, level)(f"quality_{kind[0]}", loop=h.runner.loop, reason=kind[1], t=message.get("t"),
+                                 detail=message.get("detail"), suppressed=suppressed)
 
     def _fit(self, h: _Loop) -> None:
         try:
@@ -390,10 +423,16 @@ class Daemon:
         if h is None:
             query.reply_err(f"loop {loop!r} is not registered on daemon {self.daemon_id!r}")
             return
-        self._publish(h, h.runner.retrain())
-        self.log.info("loop_retrain_requested", loop=loop)
-        query.reply(key, wire.encode({"loop": loop, "command": command, "result": "ok",
-                                      "daemon": self.daemon_id}))
+        params = dict(query.parameters) if query.parameters else {}
+        try:
+            with h.runner.lock:
+                out, reply = h.runner.command(command, params)
+                self._publish(h, out)
+        except ValueError as exc:
+            query.reply_err(f"{command} on {loop!r}: {exc}")
+            return
+        self.log.info(f"loop_{command}", loop=loop, params=params)
+        query.reply(key, wire.encode({"loop": loop, "command": command, "daemon": self.daemon_id, **reply}))
 
     def _on_daemon_query(self, query: zenoh.Query) -> None:
         with self._lock:
@@ -468,12 +507,24 @@ class Daemon:
         self.log.info("registry_reloaded", loops=len(entries), changes=len(changed))
 
     def _flusher(self) -> None:
-        while not self._stop.wait(self.flush_interval):
+        """Once a second: the loops' timers (stale, end of shelving); every flush interval: the
+        state of every loop that saw samples since its last save."""
+        last_flush = time.monotonic()
+        while not self._stop.wait(min(1.0, self.flush_interval)):
             with self._lock:
                 loops = list(self.loops.values())
             for h in loops:
-                if h.runner.counters["samples"] != h.flushed:
-                    self._save(h)
+                try:
+                    with h.runner.lock:
+                        self._publish(h, h.runner.tick())
+                except Exception as exc:
+                    self.counters["callback_errors"] += 1
+                    self.log.error("tick_failed", loop=h.runner.loop, reason=f"{type(exc).__name__}: {exc}")
+            if time.monotonic() - last_flush >= self.flush_interval:
+                last_flush = time.monotonic()
+                for h in loops:
+                    if h.runner.counters["samples"] != h.flushed:
+                        self._save(h)
 
 
 # -- command line ---------------------------------------------------------------------------------------

@@ -1,34 +1,44 @@
-"""One monitored loop: commissioning, testing and alarms, with no I/O.
+"""One monitored loop: commissioning, data quality, testing and alarms, with no I/O.
 
 A :class:`LoopRunner` takes decoded sample blocks and returns what is to be published. The
 daemon owns the I/O (Zenoh, files, threads); the runner owns the rules:
 
 * ``training``: good samples are collected until ``training.samples`` have arrived, then the
-  runner asks for a fit (``Output.fit``), which the daemon runs off the sample path.
+  runner asks for a fit (``Output.fit``), which the daemon runs off the sample path. Training
+  needs contiguous data (the model's lags span samples), so a sample that may not be tested
+  (manual, saturated, frozen, after a gap) restarts the collection.
 * ``fitting``: samples that arrive meanwhile are kept and tested as soon as the fit is done,
   so commissioning loses none.
-* ``monitoring`` and ``alarm``: every automatic sample is tested.
+* ``monitoring`` and ``alarm``: every sample that the :class:`~loopwatch.quality.QualityGate`
+  passes as testable is tested; the others keep the model's history going but take no part in
+  a decision, and the window restarts after them.
 * ``failed``: the fit failed; the reason is in the status until a retrain is requested.
 
-Training needs contiguous data (the model's lags span samples), so a ``manual`` sample during
-training restarts the collection. In monitoring, manual samples keep the model's history
-going but are not tested, and the window restarts when the loop returns to automatic, so that
-no manual-mode residual is ever part of a decision.
+Alarms follow the ISA-18.2 life cycle: raised after ``alarm.on_delay`` rejections, cleared after
+``alarm.off_delay`` acceptances, acknowledged by an operator, shelved for a limited time (while
+shelved, transitions are not annunciated; at the end of the shelving the current state is).
+Missing data (a stale loop, untested samples) never clears an active alarm. Alarm events pass
+through an outbox that is persisted before they are published, so that a crash in between
+re-publishes them (with the same ``event_id``) rather than losing them.
 """
 
 from __future__ import annotations
 
+import math
 import threading
+import time
 from dataclasses import dataclass, field
 
 import numpy as np
 
-from .alarms import AlarmTracker
+from .alarms import TESTS, AlarmTracker
 from .detector import Detector
+from .quality import Admitted, QualityGate
 from .spec import LoopSpec
 from .wire import SampleBlock, finite_or_none
 
-STATE_VERSION = 1
+STATE_VERSION = 2
+MAX_SHELVE_S = 24 * 3600.0
 
 
 @dataclass
@@ -37,45 +47,55 @@ class Output:
 
     stats: dict | None = None
     backlog: list = field(default_factory=list)  # stats of samples held back while fitting
-    alarms: list = field(default_factory=list)
-    events: list = field(default_factory=list)
-    fit: bool = False       # training data are complete: run fit() off the sample path
+    alarms: list = field(default_factory=list)   # alarm events, already in the outbox
+    events: list = field(default_factory=list)   # loop events (registry, commissioning, ack, shelve)
+    health: list = field(default_factory=list)   # data-quality events
+    fit: bool = False       # training data are complete: run train() off the sample path
     persist: bool = False   # something durable changed (baseline, alarm state): save now
 
 
-def _nones(n: int) -> list:
-    return [None] * n
-
-
 class LoopRunner:
-    """The detector, alarm state and counters of one loop. Thread-safe: every public method
-    takes the runner's lock, so the sample path, queries and fits may come from any thread."""
+    """The detector, quality gate, alarm state and counters of one loop.
 
-    def __init__(self, spec: LoopSpec, daemon: str, saved: dict | None = None):
+    Thread-safe: every public method takes the runner's lock, so the sample path, queries,
+    timers and fits may come from any thread.
+    """
+
+    def __init__(self, spec: LoopSpec, daemon: str, saved: dict | None = None, *,
+                 wall=time.time, mono=time.monotonic):
         self.spec = spec
         self.loop = spec.id
         self.daemon = daemon
+        self.wall, self.mono = wall, mono
         self.lock = threading.RLock()
         self.detector = Detector(spec)
         self.state = "training"
         self.reason: str | None = None
-        self.counters = {"samples": 0, "tested": 0, "manual": 0, "training_restarts": 0,
-                         "alarms_raised": 0, "rejected": {}}
+        self.counters = {"samples": 0, "tested": 0, "lost": 0, "training_restarts": 0, "alarms_raised": 0,
+                         "rejected": {}, "untested": {}}
         self.last = {"t": None, "statistic": None, "severity": None}
+        self.lifecycle = {t: {"acknowledged": True, "shelved_until": None, "annunciated": False} for t in TESTS}
+        self.outbox: list[dict] = []
+        self.stale = False
+        self._arrival = mono()
         self._train: tuple[list, list, list] = ([], [], [])
         self._pending: list[SampleBlock] = []
-        self._manual = False
-        events = 0
-        alarm_state = None
+        alarm_state, gate_state, events = None, None, 0
         if saved is not None:
             events = int(saved.get("alarm", {}).get("events", 0))
             if saved.get("spec") == spec.model_dump(mode="json") and saved.get("version") == STATE_VERSION:
                 self._restore(saved)
-                alarm_state = saved.get("alarm")
+                alarm_state, gate_state = saved.get("alarm"), saved.get("quality")
         self.alarms = AlarmTracker(self.loop, on_delay=spec.alarm.on_delay,
                                    off_delay=spec.alarm.off_delay or spec.test.window,
                                    state=alarm_state or {"events": events})
+        self.gate = QualityGate(spec.quality, warmup=self._warmup(), state=gate_state)
         self._template = {"loop": self.loop, "daemon": daemon}
+
+    def _warmup(self) -> int:
+        model = self.detector.model
+        lag = model.lag if model is not None else max(self.spec.model.na, self.spec.model.nk + self.spec.model.nb - 1)
+        return max(lag, self.spec.undermodelling.lags) + 1
 
     # -- persistence --------------------------------------------------------------------------
 
@@ -91,14 +111,22 @@ class LoopRunner:
             self._train = (list(training.get("t", [])), list(training.get("u", [])), list(training.get("y", [])))
             if len(self._train[0]) >= self.spec.training.samples:
                 self.state = "fitting"   # stopped before the fit was in: the daemon fits at once
-        self.counters.update({k: v for k, v in saved.get("counters", {}).items() if k in self.counters})
+        for key in self.counters:
+            if key in saved.get("counters", {}):
+                self.counters[key] = saved["counters"][key]
         self.last.update(saved.get("last", {}))
+        for test, life in saved.get("lifecycle", {}).items():
+            if test in self.lifecycle:
+                self.lifecycle[test].update(life)
+        self.outbox = list(saved.get("outbox", []))
 
     def to_state(self) -> dict:
         with self.lock:
             state = {"version": STATE_VERSION, "spec": self.spec.model_dump(mode="json"),
                      "state": self.state, "reason": self.reason, "alarm": self.alarms.to_state(),
-                     "counters": {**self.counters, "rejected": dict(self.counters["rejected"])},
+                     "lifecycle": {k: dict(v) for k, v in self.lifecycle.items()},
+                     "outbox": list(self.outbox), "quality": self.gate.to_state(),
+                     "counters": {k: (dict(v) if isinstance(v, dict) else v) for k, v in self.counters.items()},
                      "last": dict(self.last),
                      "detector": self.detector.to_state() if self.detector.fitted else None}
             if self.state in ("training", "fitting"):
@@ -106,163 +134,187 @@ class LoopRunner:
                                      "y": list(self._train[2])}
             return state
 
+    def published(self, event_ids) -> None:
+        """The daemon has published these outbox events."""
+        with self.lock:
+            done = set(event_ids)
+            self.outbox = [e for e in self.outbox if e["event_id"] not in done]
+
     # -- samples ------------------------------------------------------------------------------
 
-    def reject(self, reason: str) -> None:
-        """Count a message that was refused before it reached the runner."""
+    def reject(self, reason: str, n: int = 1) -> None:
+        """Count input refused for ``reason``."""
         with self.lock:
             rejected = self.counters["rejected"]
-            rejected[reason] = rejected.get(reason, 0) + 1
+            rejected[reason] = rejected.get(reason, 0) + n
 
     def feed(self, block: SampleBlock) -> Output:
-        """Account one decoded message; returns the stats and any alarm events to publish."""
+        """Account one decoded message; returns the stats and any events to publish."""
         with self.lock:
-            n = len(block.t)
-            self.counters["samples"] += n
-            self.last["t"] = block.t[-1]
-            if self.state in ("monitoring", "alarm"):
-                return self._test(block)
-            if self.state == "training":
-                return self._collect(block)
+            self._arrival = self.mono()
+            out = Output()
+            if self.stale:
+                self.stale = False
+                out.health.append(self._health("stale_end", block.t[0], "samples arrive again"))
+            self.counters["samples"] += len(block.t)
             if self.state == "fitting":
                 # held back and tested once the fit is in: its stats come then
                 self._pending.append(block)
-                return Output()
-            return Output(stats=self._untested(block))
+                return out
+            admitted = self.gate.admit(block.t, block.u, block.y, block.seq, block.mode)
+            self._account(out, admitted)
+            if not admitted.t:
+                return out
+            self.last["t"] = admitted.t[-1]
+            if self.state in ("monitoring", "alarm"):
+                self._test(out, admitted, block.batch)
+            elif self.state == "training":
+                self._collect(out, admitted, block.batch)
+            else:
+                out.stats = self._untested_stats(admitted.t, block.batch)
+            return out
 
-    def _untested(self, block: SampleBlock) -> dict:
-        n = len(block.t)
-        if block.batch:
-            none, false = _nones(n), [False] * n
-            numbers = {"residual": none, "variance": none, "statistic": none, "mean_statistic": none,
-                       "alarm": false, "mean_alarm": false, "t": block.t}
+    def _account(self, out: Output, a: Admitted) -> None:
+        c = self.counters
+        for reason, n in a.rejected.items():
+            c["rejected"][reason] = c["rejected"].get(reason, 0) + n
+        for cond, n in a.untested.items():
+            c["untested"][cond] = c["untested"].get(cond, 0) + n
+        c["lost"] += a.lost
+        for e in a.events:
+            out.health.append(self._health(e["event"], e["t"], e["detail"]))
+        for reason, n in a.rejected.items():
+            out.health.append(self._health("rejected", a.t[-1] if a.t else None,
+                                           f"{n} sample(s) of one message refused", reason=reason))
+
+    def _health(self, event: str, t, detail: str, *, reason: str | None = None) -> dict:
+        return {**self._template, "event": event, "reason": reason, "t": t, "detail": detail}
+
+    def _untested_stats(self, t: list, batch: bool) -> dict:
+        n = len(t)
+        if batch:
+            none, false = [None] * n, [False] * n
+            numbers = {"t": t, "residual": none, "variance": none, "statistic": none, "mean_statistic": none,
+                       "alarm": false, "mean_alarm": false}
         else:
-            numbers = {"residual": None, "variance": None, "statistic": None, "mean_statistic": None,
-                       "alarm": False, "mean_alarm": False, "t": block.t[0]}
-        return {**self._template, "state": self.state, **numbers, "lower": None, "upper": None,
-                "mean_lower": None, "mean_upper": None}
+            numbers = {"t": t[0], "residual": None, "variance": None, "statistic": None, "mean_statistic": None,
+                       "alarm": False, "mean_alarm": False}
+        th = self.detector.thresholds
+        band = ({"lower": th.lower, "upper": th.upper, "mean_lower": th.mean_lower, "mean_upper": th.mean_upper}
+                if th is not None else {"lower": None, "upper": None, "mean_lower": None, "mean_upper": None})
+        return {**self._template, "state": self.state, **numbers, **band}
 
-    def _collect(self, block: SampleBlock) -> Output:
+    def _collect(self, out: Output, a: Admitted, batch: bool) -> None:
         t, u, y = self._train
         need = self.spec.training.samples
-        modes = block.mode or ()
-        if "manual" in modes:
-            # keep only what follows the last manual sample: training needs contiguous data
-            last = len(modes) - 1 - modes[::-1].index("manual")
+        start = 0
+        if a.tested is not None and not all(a.tested):
+            # keep only what follows the last untestable sample: training needs contiguous data
+            start = len(a.tested) - a.tested[::-1].index(False)
             t.clear(), u.clear(), y.clear()
             self.counters["training_restarts"] += 1
-            self.counters["manual"] += sum(1 for m in modes if m == "manual")
-            start = last + 1
-        else:
-            start = 0
-        take = min(len(block.t) - start, need - len(t))
-        t.extend(block.t[start:start + take])
-        u.extend(block.u[start:start + take])
-        y.extend(block.y[start:start + take])
-        out = Output(stats=self._untested(block))
+        take = min(len(a.t) - start, need - len(t))
+        t.extend(a.t[start:start + take])
+        u.extend(a.u[start:start + take])
+        y.extend(a.y[start:start + take])
+        out.stats = self._untested_stats(a.t, batch)
         if len(t) >= need:
             self.state = "fitting"
             rest = start + take
-            if rest < len(block.t):
+            if rest < len(a.t):
                 # what overflows the training set is tested once the fit is done
-                self._pending.append(SampleBlock(block.t[rest:], block.u[rest:], block.y[rest:], None,
-                                                 None if block.mode is None else block.mode[rest:], block.batch))
+                self._pending.append(SampleBlock(a.t[rest:], a.u[rest:], a.y[rest:], None, None, batch))
             out.fit = True
-        return out
 
-    def _test(self, block: SampleBlock) -> Output:
-        if block.batch:
-            return self._test_batch(block)
-        det, th, out = self.detector, self.detector.thresholds, Output()
-        t = block.t[0]
-        if block.mode is not None and block.mode[0] == "manual":
-            det.update(block.u[0], block.y[0])   # the model's history goes on; nothing is tested
-            self._manual = True
-            self.counters["manual"] += 1
-            return Output(stats={**self._untested(block), "lower": th.lower, "upper": th.upper,
-                                 "mean_lower": th.mean_lower, "mean_upper": th.mean_upper})
-        if self._manual:
-            det.reset_window()
-            self._manual = False
-        # the hot path: one automatic sample
-        r = det.update(block.u[0], block.y[0])
-        stat, mean = finite_or_none(r.statistic), finite_or_none(r.mean_statistic)
-        alarm, mean_alarm = r.alarm, r.mean_alarm
-        self.counters["tested"] += 1
-        self._decide(out, "variance", alarm, t, stat, th.lower, th.upper)
-        if self.spec.alarm.mean:
-            self._decide(out, "mean", mean_alarm, t, mean, th.mean_lower, th.mean_upper)
-        self._note(t, r.statistic)
-        out.stats = {**self._template, "state": self.state, "t": t, "residual": r.residual,
-                     "variance": r.variance, "statistic": stat, "lower": th.lower, "upper": th.upper,
-                     "alarm": alarm, "mean_statistic": mean, "mean_lower": th.mean_lower,
-                     "mean_upper": th.mean_upper, "mean_alarm": mean_alarm}
-        return out
-
-    def _test_batch(self, block: SampleBlock) -> Output:
-        det, th, out = self.detector, self.detector.thresholds, Output()
-        n = len(block.t)
-        u, y = np.asarray(block.u), np.asarray(block.y)
-        manual = np.zeros(n, bool) if block.mode is None else np.array([m == "manual" for m in block.mode])
+    def _test(self, out: Output, a: Admitted, batch: bool) -> None:
+        det, th = self.detector, self.detector.thresholds
+        if not batch and a.tested is None:
+            # the hot path: one testable sample
+            r = det.update(a.u[0], a.y[0])
+            t = a.t[0]
+            stat, mean = finite_or_none(r.statistic), finite_or_none(r.mean_statistic)
+            alarm, mean_alarm = r.alarm, r.mean_alarm
+            self.counters["tested"] += 1
+            self._decide(out, "variance", alarm, t, stat, th.lower, th.upper)
+            if self.spec.alarm.mean:
+                self._decide(out, "mean", mean_alarm, t, mean, th.mean_lower, th.mean_upper)
+            self._note(t, r.statistic)
+            out.stats = {**self._template, "state": self.state, "t": t, "residual": r.residual,
+                         "variance": r.variance, "statistic": stat, "lower": th.lower, "upper": th.upper,
+                         "alarm": alarm, "mean_statistic": mean, "mean_lower": th.mean_lower,
+                         "mean_upper": th.mean_upper, "mean_alarm": mean_alarm}
+            return
+        n = len(a.t)
+        tested = np.ones(n, bool) if a.tested is None else np.array(a.tested)
+        u, y = np.asarray(a.u), np.asarray(a.y)
         fields = ("residual", "variance", "statistic", "mean_statistic", "alarm", "mean_alarm")
         parts: dict[str, list] = {f: [] for f in fields}
-        # one process() per run of equal mode: manual runs only advance the model's history, and
-        # the window restarts after each, so no manual residual is ever part of a decision
-        edges = np.flatnonzero(np.diff(manual)) + 1
-        for a, b in zip(np.r_[0, edges], np.r_[edges, n]):
-            if manual[a]:
-                det.process(u[a:b], y[a:b])
-                self._manual = True
-                nan, false = np.full(b - a, np.nan), np.zeros(b - a, bool)
-                for f in fields:
-                    parts[f].append(false if "alarm" in f else nan)
-                continue
-            if self._manual:
+        # one process() per run of equal testability; the untested runs only advance the model's
+        # history, and the window restarts before each tested run that follows one
+        resets = set(a.resets)
+        edges = sorted(set((np.flatnonzero(np.diff(tested)) + 1).tolist()) | resets - {0})
+        for lo, hi in zip([0] + edges, edges + [n]):
+            if tested[lo] and lo in resets:
                 det.reset_window()
-                self._manual = False
-            res = det.process(u[a:b], y[a:b])
-            for f in fields:
-                parts[f].append(getattr(res, f))
+            res = det.process(u[lo:hi], y[lo:hi])
+            if tested[lo]:
+                for f in fields:
+                    parts[f].append(getattr(res, f))
+            else:
+                for f in fields:
+                    parts[f].append(np.zeros(hi - lo, bool) if "alarm" in f else np.full(hi - lo, np.nan))
         cat = {f: np.concatenate(parts[f]) for f in fields}
         stat, mean = cat["statistic"], cat["mean_statistic"]
-        tested = ~manual & ~np.isnan(stat)
-        self.counters["tested"] += int(n - manual.sum())
-        self.counters["manual"] += int(manual.sum())
-        t = block.t
-        self._decide_array(out, "variance", cat["alarm"], tested, t, stat, th.lower, th.upper)
+        decided = tested & ~np.isnan(stat)
+        self.counters["tested"] += int(tested.sum())
+        t = a.t
+        self._decide_array(out, "variance", cat["alarm"], decided, t, stat, th.lower, th.upper)
         if self.spec.alarm.mean:
-            self._decide_array(out, "mean", cat["mean_alarm"], tested, t, mean, th.mean_lower, th.mean_upper)
-        self._note(t[-1], float(stat[-1]))
-        stat_l, mean_l = stat.tolist(), mean.tolist()
-        resid, var = cat["residual"].tolist(), cat["variance"].tolist()
-        if np.isnan(stat).any():
-            stat_l = [None if v != v else v for v in stat_l]
-            mean_l = [None if v != v else v for v in mean_l]
-            resid = [None if v != v else v for v in resid]
-            var = [None if v != v else v for v in var]
-        out.stats = {**self._template, "state": self.state, "t": t, "residual": resid, "variance": var,
-                     "statistic": stat_l, "lower": th.lower, "upper": th.upper,
-                     "alarm": cat["alarm"].tolist(), "mean_statistic": mean_l,
-                     "mean_lower": th.mean_lower, "mean_upper": th.mean_upper,
-                     "mean_alarm": cat["mean_alarm"].tolist()}
-        return out
+            self._decide_array(out, "mean", cat["mean_alarm"], decided, t, mean, th.mean_lower, th.mean_upper)
+        if decided.any():
+            last = int(np.flatnonzero(decided)[-1])
+            self._note(t[last], float(stat[last]))
+        lists = {f: cat[f].tolist() for f in fields}
+        if not decided.all():
+            for f in ("residual", "variance", "statistic", "mean_statistic"):
+                lists[f] = [None if v != v else v for v in lists[f]]
+        out.stats = {**self._template, "state": self.state, "t": t, **lists, "lower": th.lower,
+                     "upper": th.upper, "mean_lower": th.mean_lower, "mean_upper": th.mean_upper}
+
+    # -- alarms -------------------------------------------------------------------------------
 
     def _decide(self, out: Output, test: str, rejected: bool, t, stat, lower, upper) -> None:
         event = self.alarms.observe(test, rejected, t=t, statistic=stat, lower=lower, upper=upper)
         if event is not None:
-            self._emit(out, event)
+            self._transition(out, event)
 
     def _decide_array(self, out, test, decisions, tested, t, stat, lower, upper) -> None:
         for event in self.alarms.observe_many(test, decisions, tested, t, stat, lower=lower, upper=upper):
-            self._emit(out, event)
+            self._transition(out, event)
 
-    def _emit(self, out: Output, event: dict) -> None:
-        event["daemon"] = self.daemon
-        out.alarms.append(event)
+    def _transition(self, out: Output, event: dict) -> None:
+        """An alarm changed state: annunciate it unless shelved."""
+        test = event["test"]
+        life = self.lifecycle[test]
         out.persist = True
         if event["kind"] == "raised":
             self.counters["alarms_raised"] += 1
+            life["acknowledged"] = False
         self.state = "alarm" if any(self.alarms.active.values()) else "monitoring"
+        if self._shelved(test):
+            return   # the tracker moved on; annunciation waits for the end of the shelving
+        self._annunciate(out, event)
+
+    def _annunciate(self, out: Output, event: dict) -> None:
+        event["daemon"] = self.daemon
+        self.lifecycle[event["test"]]["annunciated"] = event["kind"] == "raised"
+        self.outbox.append(event)
+        out.alarms.append(event)
+        out.persist = True
+
+    def _shelved(self, test: str) -> bool:
+        until = self.lifecycle[test]["shelved_until"]
+        return until is not None and self.wall() < until
 
     def _note(self, t, stat: float) -> None:
         th = self.detector.thresholds
@@ -274,18 +326,102 @@ class LoopRunner:
                                      (th.lower - stat) if stat < th.lower else
                                      -min(stat - th.lower, th.upper - stat)) / width
 
+    def command(self, name: str, params: dict) -> tuple[Output, dict]:
+        """``ack``, ``shelve`` (``minutes``, at most 24 h; ``test``), ``unshelve`` or ``retrain``.
+
+        Returns what to publish and the reply; raises ValueError with a reason for the caller.
+        """
+        with self.lock:
+            if name == "retrain":
+                return self.retrain(), {"result": "ok", "state": self.state}
+            tests = [params["test"]] if params.get("test") else list(TESTS)
+            for test in tests:
+                if test not in TESTS:
+                    raise ValueError(f"unknown test {test!r}: use one of {', '.join(TESTS)}")
+            out = Output(persist=True)
+            if name == "ack":
+                acked = [t for t in tests if self.alarms.active[t] and not self.lifecycle[t]["acknowledged"]]
+                for t in acked:
+                    self.lifecycle[t]["acknowledged"] = True
+                out.events.append({**self._template, "event": "acknowledged", "reason": ",".join(acked) or None})
+                return out, {"result": "ok", "acknowledged": acked}
+            if name == "shelve":
+                try:
+                    minutes = float(params.get("minutes", "60"))
+                except ValueError:
+                    raise ValueError(f"minutes={params.get('minutes')!r} is not a number") from None
+                if not 0 < minutes * 60 <= MAX_SHELVE_S:
+                    raise ValueError(f"minutes={minutes:g} is outside (0, {MAX_SHELVE_S / 60:g}]")
+                until = self.wall() + minutes * 60.0
+                for t in tests:
+                    self.lifecycle[t]["shelved_until"] = until
+                out.events.append({**self._template, "event": "shelved",
+                                   "reason": f"{','.join(tests)} until {until:.0f}"})
+                return out, {"result": "ok", "shelved": tests, "until": until}
+            if name == "unshelve":
+                for t in tests:
+                    self.lifecycle[t]["shelved_until"] = None
+                    self._reconcile(out, t)
+                out.events.append({**self._template, "event": "unshelved", "reason": ",".join(tests)})
+                return out, {"result": "ok", "unshelved": tests}
+            raise ValueError(f"unknown command {name!r}")
+
+    def _reconcile(self, out: Output, test: str) -> None:
+        """After shelving: annunciate the alarm's current state if operators have not seen it."""
+        if self.alarms.active[test] != self.lifecycle[test]["annunciated"]:
+            event = self.alarms.restate(test, t=self.last["t"], statistic=self.last["statistic"],
+                                        lower=self.detector.thresholds.lower if self.detector.fitted else None,
+                                        upper=self.detector.thresholds.upper if self.detector.fitted else None)
+            self._annunciate(out, event)
+
+    def tick(self) -> Output:
+        """Timers: the loop goes stale when no sample came within ``quality.stale`` seconds, and
+        shelving ends when its time is up."""
+        with self.lock:
+            out = Output()
+            if not self.stale and self.mono() - self._arrival > self.spec.quality.stale:
+                self._go_stale(out, f"no sample for {self.spec.quality.stale:g} s")
+            for test, life in self.lifecycle.items():
+                if life["shelved_until"] is not None and self.wall() >= life["shelved_until"]:
+                    life["shelved_until"] = None
+                    out.events.append({**self._template, "event": "unshelved", "reason": f"{test}: time is up"})
+                    self._reconcile(out, test)
+                    out.persist = True
+            return out
+
+    def publisher_gone(self) -> Output:
+        """The publisher's liveliness token went away: stale now, not after the timer."""
+        with self.lock:
+            out = Output()
+            if not self.stale:
+                self._go_stale(out, "the publisher's liveliness token is gone")
+            return out
+
+    def _go_stale(self, out: Output, detail: str) -> None:
+        # an active alarm stays active: missing data is no evidence that the process recovered
+        self.stale = True
+        out.health.append(self._health("stale", self.last["t"], detail))
+        if self.gate.heap:
+            flushed = self.gate.flush()
+            self._account(out, flushed)
+            if flushed.t and self.state in ("monitoring", "alarm"):
+                self._test(out, flushed, True)
+        self.gate.warm = self.gate.warmup   # whatever comes next follows a hole in the data
+
     # -- training -----------------------------------------------------------------------------
 
     def train(self) -> Detector | str:
         """Fit a detector on the collected data, without the lock (slow: call it off the sample
         path). Returns the detector, or the reason it could not be fitted."""
         with self.lock:
-            u, y = np.array(self._train[1]), np.array(self._train[2])
+            t, u, y = np.array(self._train[0]), np.array(self._train[1]), np.array(self._train[2])
         det = Detector(self.spec)
         try:
-            return det.fit(u, y)
+            det.fit(u, y)
         except Exception as exc:  # any failure becomes the loop's reason, never a dead thread
             return f"{type(exc).__name__}: {exc}"
+        det.training["period"] = float(np.median(np.diff(t))) if len(t) > 1 else math.nan
+        return det
 
     def commission(self, trained: Detector | str) -> Output:
         """Install what :meth:`train` returned and test the samples that arrived meanwhile.
@@ -303,12 +439,20 @@ class LoopRunner:
                 out.events.append({**self._template, "event": "training_failed", "reason": trained})
                 return out
             self.detector, self.state, self.reason = trained, "monitoring", None
+            if self.spec.quality.gap is None and trained.training.get("period", 0) > 0:
+                self.gate.gap = 5.0 * trained.training["period"]
+            self.gate.warmup = self._warmup()
             out.events.append({**self._template, "event": "trained", "reason": None})
             backlog, self._pending = self._pending, []
             for block in backlog:
-                tested = self._test(block)
-                out.backlog.append(tested.stats)
-                out.alarms.extend(tested.alarms)
+                step = Output()
+                admitted = self.gate.admit(block.t, block.u, block.y, block.seq, block.mode)
+                self._account(step, admitted)
+                if admitted.t:
+                    self._test(step, admitted, block.batch)
+                    out.backlog.append(step.stats)
+                out.alarms.extend(step.alarms)
+                out.health.extend(step.health)
             return out
 
     def retrain(self) -> Output:
@@ -318,17 +462,19 @@ class LoopRunner:
             self._clear_all(out)
             self.detector = Detector(self.spec)
             self.state, self.reason = "training", None
-            self._train, self._pending, self._manual = ([], [], []), [], False
+            self._train, self._pending = ([], [], []), []
             out.events.append({**self._template, "event": "retraining", "reason": None})
             return out
 
     def _clear_all(self, out: Output) -> None:
         # a loop that is recommissioned or removed is no longer monitored: say so rather than
         # leave an alarm standing that nothing will ever clear
-        for test in self.alarms.active:
+        for test in TESTS:
             event = self.alarms.clear(test, t=self.last["t"])
             if event is not None:
-                self._emit(out, event)
+                self._transition(out, event)
+                if self._shelved(test) and self.lifecycle[test]["annunciated"]:
+                    self._annunciate(out, event)   # a removal ends the shelving too
 
     def close(self) -> Output:
         """The loop is being unregistered: clear what is active."""
@@ -341,12 +487,18 @@ class LoopRunner:
 
     def status(self) -> dict:
         with self.lock:
-            params = self.detector.params()
+            now = self.wall()
+            alarm_detail = {
+                t: {"active": self.alarms.active[t], "acknowledged": life["acknowledged"],
+                    "shelved_until": life["shelved_until"] if life["shelved_until"] and life["shelved_until"] > now
+                    else None}
+                for t, life in self.lifecycle.items()}
+            quality = {**self.gate.flags, "stale": self.stale, "gap_tolerance": self.gate.gap}
             return {**self._template, "state": self.state, "reason": self.reason,
                     "t": self.last["t"], "statistic": self.last["statistic"],
-                    "severity": self.last["severity"], "params": params,
-                    "alarms": self.alarms.active,
-                    "counters": {**self.counters, "rejected": dict(self.counters["rejected"]),
+                    "severity": self.last["severity"], "params": self.detector.params(),
+                    "alarms": self.alarms.active, "alarm_detail": alarm_detail, "quality": quality,
+                    "counters": {**{k: (dict(v) if isinstance(v, dict) else v) for k, v in self.counters.items()},
                                  "training_collected": len(self._train[0]),
                                  "training_needed": self.spec.training.samples,
                                  "alarm_events": self.alarms.events}}

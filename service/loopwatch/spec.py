@@ -135,6 +135,34 @@ class AlarmSpec(_Section):
     mean: bool = False
 
 
+class QualitySpec(_Section):
+    """Data-quality rules (see :mod:`loopwatch.quality`); the defaults suit a steady sampler.
+
+    ``gap``: seconds between samples beyond which the window restarts; by default five times
+    the training records' median sample period. ``frozen``: consecutive samples with exactly the
+    same ``y`` that mark the sensor frozen (0: never). ``stale``: wall-clock seconds without a
+    sample before the loop is reported stale. ``liveliness``: the key expression of the
+    publisher's Zenoh liveliness token, whose loss marks the loop stale at once. ``u_min`` and
+    ``u_max``: the actuator's limits; a sample with ``u`` at or beyond one is saturated and not
+    tested. ``reorder``: how many samples out of order are put back in order (by ``t``); 0
+    means samples must arrive in order, and one that does not is refused.
+    """
+
+    gap: float | None = Field(None, gt=0.0)
+    frozen: int = Field(50, ge=0, le=1_000_000)
+    stale: float = Field(30.0, gt=0.0)
+    liveliness: str | None = None
+    u_min: float | None = None
+    u_max: float | None = None
+    reorder: int = Field(0, ge=0, le=10_000)
+
+    @model_validator(mode="after")
+    def _limits(self) -> QualitySpec:
+        if self.u_min is not None and self.u_max is not None and not self.u_min < self.u_max:
+            raise ValueError(f"u_min ({self.u_min}) must be below u_max ({self.u_max})")
+        return self
+
+
 class LoopSpec(_Section):
     """One control loop: its model, undermodelling, training and test settings.
 
@@ -152,6 +180,7 @@ class LoopSpec(_Section):
     training: TrainingSpec = TrainingSpec()
     test: TestSpec = TestSpec()
     alarm: AlarmSpec = AlarmSpec()
+    quality: QualitySpec = QualitySpec()
 
     @field_validator("id")
     @classmethod

@@ -159,14 +159,20 @@ class LoopEvent(_Message):
 
 
 class Health(_Message):
-    """``loopwatch/loops/<loop>/health``: input the daemon refused, at most once a second per reason."""
+    """``loopwatch/loops/<loop>/health``: refused input and data-quality changes.
+
+    At most one message a second for each (event, reason) of a loop; ``suppressed`` counts the
+    messages of that kind left out since the last one sent.
+    """
 
     loop: str
     daemon: str
-    event: str  # rejected
-    reason: str
+    event: str  # rejected, gap, frozen, frozen_end, manual, manual_end, saturated, saturated_end,
+    #             stale, stale_end, sample_loss, seq_reset
+    reason: str | None = Field(None, description="for 'rejected': why, as counted in the status")
+    t: float | None = Field(None, description="sample time concerned, when there is one")
     detail: str
-    count: int = Field(description="messages refused for this reason so far")
+    suppressed: int = 0
 
 
 class LoopStatus(_Message):
@@ -181,6 +187,8 @@ class LoopStatus(_Message):
     t: float | None = None
     params: dict = {}
     alarms: dict = {}
+    alarm_detail: dict = {}
+    quality: dict = {}
     counters: dict = {}
     reason: str | None = None
 

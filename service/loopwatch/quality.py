@@ -1,0 +1,230 @@
+"""Data quality: which samples may be tested, and what to tell the operator about the rest.
+
+A :class:`QualityGate` sits between the decoder and the detector of one loop. It puts samples
+in order, refuses duplicates and samples that go back in time, counts samples lost (``seq``
+gaps), and marks samples that must not be tested:
+
+* ``manual``: the loop is in manual mode;
+* ``saturated``: ``u`` sits at an actuator limit, so the loop is open;
+* ``frozen``: ``y`` has not changed for ``frozen`` samples, a sensor fault that is evidence
+  neither for nor against a process change;
+* ``warmup``: the first samples after a gap in time or a frozen stretch, while the model's lags
+  refill with real data.
+
+The window restarts whenever testing resumes after untested samples, so that no untested
+residual is ever part of a decision. Every change of condition becomes an event.
+
+>>> from loopwatch.spec import QualitySpec
+>>> gate = QualityGate(QualitySpec(gap=5.0, frozen=3), warmup=2)
+>>> a = gate.admit([0.0, 1.0, 2.0, 10.0, 11.0, 12.0, 13.0], [1.0] * 7, [0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7])
+>>> a.tested, a.resets, [e["event"] for e in a.events]
+([True, True, True, False, False, True, True], [5], ['gap'])
+>>> gate.admit([12.5], [1.0], [0.7]).rejected
+{'t_backwards': 1}
+"""
+
+from __future__ import annotations
+
+import heapq
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .spec import QualitySpec
+
+CONDITIONS = ("manual", "saturated", "frozen", "warmup")
+
+
+@dataclass
+class Admitted:
+    """The samples of one message that passed, in order, with what may be tested."""
+
+    t: list = field(default_factory=list)
+    u: list = field(default_factory=list)
+    y: list = field(default_factory=list)
+    tested: list | None = field(default_factory=list)  # None: every sample may be tested
+    resets: list = field(default_factory=list)    # indices before which the window restarts
+    untested: dict = field(default_factory=dict)  # condition -> samples not tested for it
+    events: list = field(default_factory=list)    # {"event", "t", "detail"}
+    rejected: dict = field(default_factory=dict)  # reason -> samples refused
+    lost: int = 0                                  # samples missing by seq
+
+
+class QualityGate:
+    """Per-loop quality state. Not thread-safe: the runner's lock covers it."""
+
+    def __init__(self, spec: QualitySpec, *, warmup: int, gap: float | None = None, state: dict | None = None):
+        self.spec = spec
+        self.warmup = warmup
+        self.gap = spec.gap if spec.gap is not None else gap
+        s = state or {}
+        self.last_t = s.get("last_t")
+        self.last_seq = s.get("last_seq")
+        self.last_y = s.get("last_y")
+        self.same = int(s.get("same", 0))        # consecutive samples equal to last_y
+        self.warm = int(s.get("warm", 0))        # warm-up samples still to go
+        self.flags = {c: bool(s.get("flags", {}).get(c, False)) for c in CONDITIONS}
+        self.was_tested = bool(s.get("was_tested", True))
+        self.heap: list = [tuple(x) for x in s.get("heap", [])]
+        if self.gap is None and s.get("gap") is not None:
+            self.gap = float(s["gap"])
+
+    def to_state(self) -> dict:
+        return {"last_t": self.last_t, "last_seq": self.last_seq, "last_y": self.last_y, "same": self.same,
+                "warm": self.warm, "flags": dict(self.flags), "was_tested": self.was_tested,
+                "heap": [list(x) for x in self.heap], "gap": self.gap}
+
+    def admit(self, t: list, u: list, y: list, seq: list | None = None, mode: list | None = None) -> Admitted:
+        """Account one message's samples (lists of equal length)."""
+        if not self.spec.reorder and self._clean(t, u, y, seq, mode):
+            return Admitted(t, u, y, None)
+        out = Admitted()
+        n = len(t)
+        seqs = seq if seq is not None else [None] * n
+        modes = mode if mode is not None else [None] * n
+        if self.spec.reorder:
+            for i in range(n):
+                self._push(out, t[i], u[i], y[i], seqs[i], modes[i])
+            while len(self.heap) > self.spec.reorder:
+                self._one(out, *heapq.heappop(self.heap))
+        else:
+            for i in range(n):
+                self._one(out, t[i], u[i], y[i], seqs[i], modes[i])
+        return out
+
+    def _clean(self, t, u, y, seq, mode) -> bool:
+        """The common case, checked without a Python loop per sample: in order, no gap, no
+        loss, automatic, within limits, not frozen, nothing pending. Updates the state if so."""
+        if self.warm or not self.was_tested or any(self.flags.values()):
+            return False
+        if mode is not None and any(m != "auto" for m in mode):
+            return False
+        spec, n, last_t = self.spec, len(t), self.last_t
+        if n == 1:
+            t0, y0 = t[0], y[0]
+            if last_t is not None and (t0 <= last_t or (self.gap is not None and t0 - last_t > self.gap)):
+                return False
+            if seq is not None and self.last_seq is not None and seq[0] != self.last_seq + 1:
+                return False
+            u0 = u[0]
+            if (spec.u_min is not None and u0 <= spec.u_min) or (spec.u_max is not None and u0 >= spec.u_max):
+                return False
+            same = self.same + 1 if y0 == self.last_y else 1
+            if spec.frozen and same >= spec.frozen:
+                return False
+            self.last_t, self.last_y, self.same = t0, y0, same
+            if seq is not None:
+                self.last_seq = seq[0]
+            return True
+        ta = np.asarray(t)
+        dt = np.diff(ta, prepend=ta[0] if last_t is None else last_t)
+        if last_t is None:
+            dt[0] = 1.0
+        if not (dt > 0).all() or (self.gap is not None and (dt > self.gap).any()):
+            return False
+        if seq is not None:
+            sa = np.asarray(seq)
+            first = sa[0] if self.last_seq is None else self.last_seq + 1
+            if sa[0] != first or (n > 1 and not (np.diff(sa) == 1).all()):
+                return False
+        if spec.u_min is not None or spec.u_max is not None:
+            ua = np.asarray(u)
+            if (spec.u_min is not None and (ua <= spec.u_min).any()) or \
+                    (spec.u_max is not None and (ua >= spec.u_max).any()):
+                return False
+        ya = np.asarray(y)
+        if spec.frozen:
+            # run lengths of equal consecutive values, the first run continuing the last one
+            change = np.empty(n, bool)
+            change[0] = ya[0] != self.last_y
+            change[1:] = ya[1:] != ya[:-1]
+            starts = np.flatnonzero(change)
+            runs = np.diff(np.r_[starts, n])
+            lead = (starts[0] if len(starts) else n) + (self.same if not change[0] else 0)
+            longest = max(int(runs.max()) if len(runs) else 0, int(lead))
+            if longest >= spec.frozen:
+                return False
+            self.same = int(runs[-1]) if len(starts) else int(lead)
+        self.last_t, self.last_y = t[-1], y[-1]
+        if seq is not None:
+            self.last_seq = seq[-1]
+        return True
+
+    def flush(self) -> Admitted:
+        """Release what the reorder buffer holds (the stream has stopped)."""
+        out = Admitted()
+        while self.heap:
+            self._one(out, *heapq.heappop(self.heap))
+        return out
+
+    def _push(self, out: Admitted, t, u, y, seq, mode) -> None:
+        if self.last_t is not None and t <= self.last_t:
+            self._refuse(out, "late" if t < self.last_t else "duplicate_t")
+        elif any(h[0] == t for h in self.heap):
+            self._refuse(out, "duplicate_t")
+        else:
+            heapq.heappush(self.heap, (t, u, y, seq, mode))
+
+    @staticmethod
+    def _refuse(out: Admitted, reason: str) -> None:
+        out.rejected[reason] = out.rejected.get(reason, 0) + 1
+
+    def _event(self, out: Admitted, event: str, t, detail: str) -> None:
+        out.events.append({"event": event, "t": t, "detail": detail})
+
+    def _set(self, out: Admitted, condition: str, on: bool, t, detail: str) -> None:
+        if self.flags[condition] != on:
+            self.flags[condition] = on
+            if condition != "warmup":   # implied by the gap or frozen event that started it
+                self._event(out, condition if on else f"{condition}_end", t, detail)
+
+    def _one(self, out: Admitted, t, u, y, seq, mode) -> None:
+        last_t = self.last_t
+        if last_t is not None and t <= last_t:
+            self._refuse(out, "duplicate_t" if t == last_t else "t_backwards")
+            return
+        if seq is not None:
+            last = self.last_seq
+            if last is not None:
+                if seq == last:
+                    self._refuse(out, "duplicate_seq")
+                    return
+                if seq > last + 1:
+                    out.lost += seq - last - 1
+                    self._event(out, "sample_loss", t, f"{seq - last - 1} samples missing before seq {seq}")
+                elif seq < last:
+                    # time went on but seq went back: the publisher restarted its count
+                    self._event(out, "seq_reset", t, f"seq went from {last} to {seq}")
+            self.last_seq = seq
+        self.last_t = t
+        if last_t is not None and self.gap is not None and t - last_t > self.gap:
+            self._event(out, "gap", t, f"{t - last_t:g} s since the last sample (tolerance {self.gap:g} s)")
+            self.warm = self.warmup
+        frozen_limit = self.spec.frozen
+        if frozen_limit:
+            self.same = self.same + 1 if y == self.last_y else 1
+            self.last_y = y
+            frozen = self.same >= frozen_limit
+            if frozen != self.flags["frozen"]:
+                self._set(out, "frozen", frozen, t, f"y = {y!r} for {self.same} samples" if frozen else "y moves again")
+                if not frozen:
+                    self.warm = self.warmup   # the model's lags hold the frozen values
+        self._set(out, "manual", mode == "manual", t, "mode is manual" if mode == "manual" else "mode is auto")
+        lo, hi = self.spec.u_min, self.spec.u_max
+        saturated = (lo is not None and u <= lo) or (hi is not None and u >= hi)
+        self._set(out, "saturated", saturated, t, f"u = {u!r} at its limit" if saturated else "u off its limits")
+        self._set(out, "warmup", self.warm > 0, t, f"{self.warm} samples refill the model's lags" if self.warm else
+                  "model history valid again")
+        reasons = [c for c in CONDITIONS if self.flags[c]]
+        if self.warm:
+            self.warm -= 1
+        tested = not reasons
+        if tested and not self.was_tested:
+            out.resets.append(len(out.t))
+        for c in reasons:
+            out.untested[c] = out.untested.get(c, 0) + 1
+        self.was_tested = tested
+        out.t.append(t)
+        out.u.append(u)
+        out.y.append(y)
+        out.tested.append(tested)
