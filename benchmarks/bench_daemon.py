@@ -78,6 +78,7 @@ class SyntheticPlant:
     trajectory (a jump between repeats could raise an alarm, and an alarm writes state)."""
 
     A = [1.0, -1.7558, 0.7923]
+    DT = 0.01
     B = [0.0, 0.0, 0.0, 0.059, -0.0272]
 
     def __init__(self, seed: int):
@@ -98,7 +99,7 @@ class SyntheticPlant:
         x, self.zi = lfilter(self.B, self.A, u, zi=self.zi)
         y = x + self.rng.normal(0.0, 0.01, n)
         self.k += n
-        return (k * 0.01).tolist(), u.tolist(), y.tolist()
+        return (k * self.DT).tolist(), u.tolist(), y.tolist()
 
 
 def worker_main() -> int:
@@ -124,13 +125,14 @@ def worker_main() -> int:
 
     def publish(cmd: dict) -> dict:
         port, keys, n, batch = cmd["port"], cmd["keys"], int(cmd["messages"]), int(cmd.get("batch", 1))
-        rate, seq_time = cmd.get("rate"), bool(cmd.get("seq_time"))
+        rate = cmd.get("rate")
         pubs = [publisher(port, k) for k in keys]
         if not wait_until(lambda: all(p.matching_status.matching for p in pubs), timeout=10.0, interval=0.02):
             return {"ok": False, "error": f"no subscriber matched {keys} within 10 s"}
         prep = time.perf_counter()
-        # message i of the run goes to keys[i % len(keys)]; with seq_time its t is i, so that the
-        # stats can be matched to the send times
+        # message i of the run goes to keys[i % len(keys)]; t is the plant's own sample time, which
+        # goes on across runs (a daemon may check that sample times advance evenly), so message i
+        # of a one-key run has t = t_first + i * DT: that matches stats to send times
         data = {}
         for j, key in enumerate(keys):
             m = len(range(j, n, len(keys)))
@@ -143,7 +145,7 @@ def worker_main() -> int:
             t, u, y = data[key]
             a = (i // len(keys)) * batch
             if batch == 1:
-                msg = {"t": float(i) if seq_time else t[a], "u": u[a], "y": y[a]}
+                msg = {"t": t[a], "u": u[a], "y": y[a]}
             else:
                 msg = {"t": t[a:a + batch], "u": u[a:a + batch], "y": y[a:a + batch]}
             puts.append(pubs[i % len(keys)].put)
@@ -169,6 +171,7 @@ def worker_main() -> int:
                 put(p)
             t_last = time.perf_counter_ns()
         return {"ok": True, "t_first_ns": t_first, "t_last_ns": t_last, "messages": n, "samples": n * batch,
+                "sample_t_first": data[keys[0]][0][0],
                 "payload_bytes": len(payloads[0]), "prepare_s": prep, "send_ns": send_ns}
 
     try:
@@ -445,23 +448,31 @@ class Bench:
         before = self.tested(loops)
         res = self.worker.call({"op": "publish", "port": self.dport, "keys": [samples_key(i) for i in loops],
                                 "messages": messages, "batch": batch})
-        # the stats are published with congestion control DROP (the daemon's default), so some may
-        # never come: wait for them, and when they stall, ask the daemon's own count of the
-        # samples it tested whether it is done
+        # done when every stats message is in and the daemon's own counter has every sample, or
+        # when neither has moved for a second: a stats publisher with congestion control DROP
+        # (zenoh's default, which the daemon once used) can lose some, and a daemon may send one
+        # stats message for several samples or leave some samples untested
         deadline = time.monotonic() + 120.0
+        moved, seen, tested, next_query = time.monotonic(), None, before, 0.0
         while True:
-            got = wait_count(lambda: sum(t.n for t in taps), messages, timeout=120, idle=0.3)
-            tested = self.tested(loops)
-            if got >= messages or tested - before >= res["samples"] or time.monotonic() > deadline:
+            now = time.monotonic()
+            got = sum(t.n for t in taps)
+            if now >= next_query or got >= messages:
+                tested, next_query = self.tested(loops), now + 0.1
+            if (got >= messages and tested - before >= res["samples"]) or now > deadline:
                 break
-        got = wait_count(lambda: sum(t.n for t in taps), messages, timeout=1.0, idle=0.2)
+            if (got, tested) != seen:
+                seen, moved = (got, tested), now
+            elif now - moved > 1.0:
+                break
+            time.sleep(0.005)
         last = max(t.last for t in taps)
         seconds = (last - res["t_first_ns"]) * 1e-9
         return {"messages": messages, "samples": res["samples"], "seconds": seconds,
                 "messages_per_s": messages / seconds, "samples_per_s": res["samples"] / seconds,
                 "publisher_messages_per_s": messages / max((res["t_last_ns"] - res["t_first_ns"]) * 1e-9, 1e-9),
                 "stats_received": got, "tested": tested - before,
-                "complete": got == messages and tested - before == res["samples"],
+                "complete": tested - before == res["samples"],
                 "payload_bytes": res["payload_bytes"]}
 
     def run_raw(self, messages: int) -> dict:
@@ -494,15 +505,18 @@ class Bench:
         tap.reset(record=True)
         alarms_before = self.alarms.n
         res = self.worker.call({"op": "publish", "port": port, "keys": [key], "messages": n, "rate": rate,
-                                "seq_time": True}, timeout=seconds * 3 + 60)
+                                }, timeout=seconds * 3 + 60)
         wait_count(lambda: tap.n, n, timeout=30, idle=1.0)
         items, tap.items, tap.record = tap.items, [], False
-        send = res["send_ns"]
+        send, t0 = res["send_ns"], res["sample_t_first"]
         lat = []
         for payload, at in items:
-            seq = int(msgpack.unpackb(payload, raw=False)["t"])
-            if 0 <= seq < n:
-                lat.append((at - send[seq]) * 1e-3)
+            t = msgpack.unpackb(payload, raw=False)["t"]
+            # one stats message per sample, or one for several (t is then an array)
+            for tk in (t if isinstance(t, list) else [t]):
+                seq = round((tk - t0) / SyntheticPlant.DT)
+                if 0 <= seq < n:
+                    lat.append((at - send[seq]) * 1e-3)
         achieved = n / max((res["t_last_ns"] - res["t_first_ns"]) * 1e-9, 1e-9)
         return {"messages": n, "received": len(lat), "rate_achieved": achieved,
                 "p50_us": percentile(lat, 50), "p90_us": percentile(lat, 90), "p99_us": percentile(lat, 99),
