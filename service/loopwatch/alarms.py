@@ -58,6 +58,11 @@ class AlarmTracker:
             self._run[test] = 0
         return None
 
+    def settled(self, test: str, rejected: bool) -> bool:
+        """True when this decision can change nothing: it agrees with the alarm state and no
+        run towards a transition is under way (then :meth:`observe` need not be called)."""
+        return rejected == self._active[test] and not self._run[test]
+
     def observe_many(self, test: str, rejected, tested, t, statistic, *, lower, upper) -> list[dict]:
         """:meth:`observe` for arrays of decisions; ``tested`` masks the samples that count."""
         import numpy as np

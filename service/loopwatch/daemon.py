@@ -28,6 +28,7 @@ import time
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
+import msgpack
 import zenoh
 
 from . import wire
@@ -94,6 +95,11 @@ class Daemon:
         self._fits = ThreadPoolExecutor(max_workers=1, thread_name_prefix="loopwatch-fit")
         self._threads: list[threading.Thread] = []
         self._registry_digest: str | None = None
+        # group commit of Zenoh registrations: the writer thread saves, then announces
+        self._commit = threading.Condition()
+        self._commit_dirty = False
+        self._commit_events: list[tuple[str, str]] = []
+        self._dumps: dict[str, tuple[LoopSpec, dict]] = {}
         self._registry_stat = None
         self.session: zenoh.Session | None = None
         self._entities: list = []
@@ -132,7 +138,8 @@ class Daemon:
                                      reason="the registry file defines this loop; its entry wins")
                     continue
                 self._apply(loop, spec, "zenoh")
-        for target, name in ((self._watch, "loopwatch-watch"), (self._flusher, "loopwatch-flush")):
+        for target, name in ((self._watch, "loopwatch-watch"), (self._flusher, "loopwatch-flush"),
+                             (self._registry_writer, "loopwatch-registry")):
             th = threading.Thread(target=target, name=name, daemon=True)
             th.start()
             self._threads.append(th)
@@ -158,6 +165,8 @@ class Daemon:
                 self._undeclare(ent)
         for ent in reversed(self._entities):
             self._undeclare(ent)
+        with self._commit:
+            self._commit.notify_all()
         for th in self._threads:
             th.join(timeout=2.0)
         if self.session is not None:
@@ -184,8 +193,9 @@ class Daemon:
 
     # -- loops ----------------------------------------------------------------------------------
 
-    def _apply(self, loop: str, spec: LoopSpec | None, source: str) -> str:
-        """Register, replace or (spec None) remove a loop; returns what happened."""
+    def _apply(self, loop: str, spec: LoopSpec | None, source: str, *, announce: bool = True) -> str:
+        """Register, replace or (spec None) remove a loop; returns what happened, and publishes
+        it on the loop's events unless ``announce`` is False (the caller announces it later)."""
         with self._lock:
             old = self.loops.get(loop)
             if spec is None:
@@ -194,12 +204,11 @@ class Daemon:
                 self._retire(old)
                 del self.loops[loop]
                 self.store.delete_loop(loop)
-                self._event(loop, "unregistered")
+                if announce:
+                    self._event(loop, "unregistered")
                 return "unregistered"
             if old is not None and old.runner.spec == spec:
                 old.source = source
-                if source == "zenoh":
-                    self._event(loop, "unchanged")   # a registrar waits for an outcome
                 return "unchanged"
             if old is not None:
                 self._retire(old)
@@ -213,13 +222,12 @@ class Daemon:
             runner = LoopRunner(spec, self.daemon_id, saved)
             h = _Loop(runner, source)
             s = self.session
-            # BLOCK, not zenoh's default DROP: nothing the daemon computed is silently lost. A
-            # subscriber that cannot keep up slows the loops it subscribes to instead.
-            block = zenoh.CongestionControl.BLOCK
-            h.stats_pub = s.declare_publisher(wire.stats_key(loop), congestion_control=block)
-            h.alarms_pub = s.declare_publisher(wire.alarms_key(loop), congestion_control=block)
-            h.health_pub = s.declare_publisher(wire.health_key(loop), congestion_control=block)
-            h.subscriber = s.declare_subscriber(spec.samples, self._sample_callback(h))
+            h.stats_pub = self._publisher(wire.stats_key(loop))
+            # The callback runs on zenoh's receive thread (indirect=False) rather than on a Python
+            # thread of its own: a thread per loop costs 1 ms to declare and does not scale to
+            # thousands of loops, and the callback's work is bounded (the fit runs elsewhere).
+            h.subscriber = s.declare_subscriber(
+                spec.samples, zenoh.handlers.Callback(self._sample_callback(h), indirect=False))
             if spec.quality.liveliness:
                 h.liveliness = s.liveliness().declare_subscriber(
                     spec.quality.liveliness, self._guard(self._liveliness_callback(h)), history=True)
@@ -228,11 +236,17 @@ class Daemon:
                 # alarm events persisted but perhaps not published before a crash: again, same ids
                 self._send_alarms(h, list(runner.outbox))
             what = "replaced" if old is not None else "registered"
-            self._event(loop, what)
+            if announce:
+                self._event(loop, what)
             self.log.info(f"loop_{what}", loop=loop, source=source, samples=spec.samples, state=runner.state)
             if runner.state == "fitting":   # restored mid-commissioning with complete training data
                 self._fits.submit(self._fit, h)
             return what
+
+    def _publisher(self, key: str):
+        # BLOCK, not zenoh's default DROP: nothing the daemon computed is silently lost. A
+        # subscriber that cannot keep up slows the loops it subscribes to instead.
+        return self.session.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK)
 
     def _liveliness_callback(self, h: _Loop):
         def on_token(sample: zenoh.Sample) -> None:
@@ -251,11 +265,13 @@ class Daemon:
 
     def _sample_callback(self, h: _Loop):
         runner = h.runner
-        feed = runner.feed
+        feed, fast = runner.feed, runner.fast_single
         decode = wire.decode_samples
+        unpack = msgpack.unpackb
         limit = self.max_message_bytes
         stats_put = h.stats_pub.put
         encode = wire.encode
+        publish = self._publish
 
         def on_sample(sample: zenoh.Sample) -> None:
             try:
@@ -263,6 +279,22 @@ class Daemon:
                 if len(payload) > limit:
                     self._bad_input(h, "too_large", f"{len(payload)} bytes, limit {limit}")
                     return
+                # The hot path: a map of exactly three finite floats t, u, y. Anything else, or
+                # anything the runner does not take as it is, goes the general way.
+                try:
+                    d = unpack(payload)
+                except Exception:
+                    d = None
+                if type(d) is dict and len(d) == 3:
+                    t, u, y = d.get("t"), d.get("u"), d.get("y")
+                    if type(t) is float and type(u) is float and type(y) is float and (t + u + y) * 0.0 == 0.0:
+                        out = fast(t, u, y)
+                        if out.__class__ is bytes:
+                            stats_put(out)
+                            return
+                        if out is not None:
+                            publish(h, out)
+                            return
                 try:
                     block = decode(payload)
                 except wire.WireError as exc:
@@ -270,7 +302,7 @@ class Daemon:
                     return
                 out = feed(block)
                 if out.alarms or out.events or out.health or out.fit or out.persist:
-                    self._publish(h, out)
+                    publish(h, out)
                 elif out.stats is not None:
                     stats_put(encode(out.stats))
             except Exception as exc:
@@ -303,6 +335,8 @@ class Daemon:
             self._fits.submit(self._fit, h)
 
     def _send_alarms(self, h: _Loop, alarms: list[dict]) -> None:
+        if alarms and h.alarms_pub is None:
+            h.alarms_pub = self._publisher(wire.alarms_key(h.runner.loop))   # rare: declared on first use
         for alarm in alarms:
             h.alarms_pub.put(wire.encode(alarm))
             self.log.info(f"alarm_{alarm['kind']}", loop=h.runner.loop, test=alarm["test"],
@@ -320,6 +354,8 @@ class Daemon:
             h.health_last[kind] = (last, suppressed + 1)
             return
         h.health_last[kind] = (now, 0)
+        if h.health_pub is None:
+            h.health_pub = self._publisher(wire.health_key(h.runner.loop))   # rare: declared on first use
         h.health_pub.put(wire.encode({**message, "suppressed": suppressed}))
         level = "warning" if kind[0] in ("rejected", "stale", "frozen", "sample_loss", "gap") else "info"
         getattr(self.log, level)(f"quality_{kind[0]}", loop=h.runner.loop, reason=kind[1], t=message.get("t"),
@@ -370,24 +406,59 @@ class Daemon:
                 if loop not in self.zenoh_entries:
                     return self._reject(loop, f"loop {loop!r} is not registered")
                 del self.zenoh_entries[loop]
-                self._persist_registrations()
-                self._apply(loop, None, "zenoh")
-                return
-            try:
-                spec = parse_text(sample.payload.to_string(), f"registration on {key}", loop_id=loop)
-            except (RegistryError, UnicodeDecodeError) as exc:
-                return self._reject(loop, str(exc))
-            self.zenoh_entries[loop] = spec
-            self._persist_registrations()
-            self._apply(loop, spec, "zenoh")
+                what = self._apply(loop, None, "zenoh", announce=False)
+            else:
+                try:
+                    spec = parse_text(sample.payload.to_string(), f"registration on {key}", loop_id=loop)
+                except (RegistryError, UnicodeDecodeError) as exc:
+                    return self._reject(loop, str(exc))
+                self.zenoh_entries[loop] = spec
+                what = self._apply(loop, spec, "zenoh", announce=False)
+            self._persist_registrations(loop, what)
 
     def _reject(self, loop: str, reason: str) -> None:
         self.counters["registrations_rejected"] += 1
         self.log.warning("registration_rejected", loop=loop, reason=reason)
         self._event(loop, "rejected", reason)
 
-    def _persist_registrations(self) -> None:
-        self.store.save_registry({k: v.model_dump(mode="json") for k, v in self.zenoh_entries.items()})
+    def _persist_registrations(self, loop: str | None = None, outcome: str | None = None) -> None:
+        """Ask the registry writer to save the Zenoh registrations; ``outcome`` is announced on the
+        loop's events once they are on disk (group commit: one write for a burst of them)."""
+        with self._commit:
+            self._commit_dirty = True
+            if loop is not None:
+                self._commit_events.append((loop, outcome))
+            self._commit.notify()
+
+    def _registry_writer(self) -> None:
+        while True:
+            with self._commit:
+                while not self._commit_dirty and not self._stop.is_set():
+                    self._commit.wait(0.5)
+                if not self._commit_dirty:
+                    return
+            # registrations come in bursts: gather what arrives in the next moment into one write
+            self._stop.wait(0.05)
+            with self._commit:
+                self._commit_dirty = False
+                events, self._commit_events = self._commit_events, []
+            # the daemon's lock is taken after the commit lock is released: registrations take
+            # them in the other order
+            with self._lock:
+                # dumps are cached per entry object: a burst of registrations dumps each entry once
+                cached = self._dumps
+                self._dumps = {k: cached[k] if k in cached and cached[k][0] is v else (v, v.model_dump(mode="json"))
+                               for k, v in self.zenoh_entries.items()}
+                snapshot = {k: dump for k, (_, dump) in self._dumps.items()}
+            try:
+                self.store.save_registry(snapshot)
+            except Exception as exc:
+                self.log.error("registry_write_failed", reason=f"{type(exc).__name__}: {exc}")
+                for loop, _ in events:
+                    self._event(loop, "rejected", f"the daemon could not persist the registration: {exc}")
+                continue
+            for loop, outcome in events:
+                self._event(loop, outcome)
 
     def _on_registry_query(self, query: zenoh.Query) -> None:
         selector = query.key_expr

@@ -42,7 +42,8 @@ class NotFittedError(RuntimeError):
 
 @dataclass(frozen=True)
 class Batch:
-    """The fields of :class:`~loopwatch.kernel.Update` as arrays, one entry per sample."""
+    """The fields of :class:`~loopwatch.kernel.Update` as arrays, one entry per sample (the bands
+    are read-only broadcasts of the detector's constants)."""
 
     residual: np.ndarray
     variance: np.ndarray
@@ -77,7 +78,17 @@ def _as_arrays(u, y, what: str) -> tuple[np.ndarray, np.ndarray]:
 
 def _tail(x: np.ndarray, k: int) -> list[float]:
     """The last ``k`` values as floats (``x[-0:]`` would be all of them)."""
-    return [float(v) for v in x[len(x) - k:]]
+    return x[len(x) - k:].tolist()
+
+
+def _floats(state: dict) -> dict:
+    """A kernel state from outside (a file, the wire) with every number a Python float."""
+    out = dict(state)
+    for key in ("y_hist", "u_hist", "u2", "z"):
+        out[key] = [float(v) for v in state[key]]
+    if state.get("sums") is not None:
+        out["sums"] = [float(v) for v in state["sums"]]
+    return out
 
 
 class Detector:
@@ -102,6 +113,7 @@ class Detector:
         self.thresholds: Thresholds | None = None
         self.training: dict = {}
         self._export = None
+        self._result: type | None = None
 
     @property
     def fitted(self) -> bool:
@@ -141,6 +153,7 @@ class Detector:
         else:
             thresholds = chi2_thresholds(window, level)
         self.model, self.noise, self.thresholds = model, noise, thresholds
+        self._result = kernel.result_type(thresholds)
         self.training = {
             "samples": int(len(y)),
             "residual_std": float(eps.std()),
@@ -178,24 +191,28 @@ class Detector:
         ud = np.concatenate((np.zeros(hist - nu), st["u_hist"][::-1], u - model.u0))
         eps = equation_error(model, ud, yd, hist)
         u2 = np.concatenate((st["u2"], ud[hist:] ** 2))
-        var = noise.sigma_w2 + noise.alpha * lagged_energy(u2, noise.lam, lags)[lags:]
+        energy = lagged_energy(np.concatenate((u2, [0.0])), noise.lam, lags)[lags:]
+        var = noise.sigma_w2 + noise.alpha * energy[:-1]
         z = eps / np.sqrt(var)
         z_hist = np.asarray(st["z"])
         stat = window_sums(z_hist * z_hist, z * z, window)
         mean = window_sums(z_hist, z, window)
-        filled = st["filled"] + np.arange(1, len(y) + 1)
+        n = len(y)
+        # the kernel continues from the running sums as they stand (the energy of the sample to
+        # come, the window sums), so that the next update() needs no re-summation
+        sums = [float(energy[-1]), float(stat[-1]), float(mean[-1])]
+        filled = st["filled"] + np.arange(1, n + 1)
         stat[filled < window] = np.nan
         mean[filled < window] = np.nan
-        n = len(y)
         self._restore({
             "y_hist": _tail(yd, na)[::-1], "u_hist": _tail(ud, nu)[::-1], "u2": _tail(u2, lags),
             "z": _tail(np.concatenate((z_hist, z)), window),
-            "filled": int(min(window, st["filled"] + n)),
+            "filled": int(min(window, st["filled"] + n)), "sums": sums,
         })
         with np.errstate(invalid="ignore"):
-            return Batch(eps, var, stat, np.full(n, th.lower), np.full(n, th.upper),
-                         (stat < th.lower) | (stat > th.upper), mean, np.full(n, th.mean_lower),
-                         np.full(n, th.mean_upper), (mean < th.mean_lower) | (mean > th.mean_upper))
+            return Batch(eps, var, stat, np.broadcast_to(th.lower, n), np.broadcast_to(th.upper, n),
+                         (stat < th.lower) | (stat > th.upper), mean, np.broadcast_to(th.mean_lower, n),
+                         np.broadcast_to(th.mean_upper, n), (mean < th.mean_lower) | (mean > th.mean_upper))
 
     def reset_window(self) -> None:
         """Empty the test window (after a gap, say); the model's history is kept."""
@@ -210,7 +227,7 @@ class Detector:
     def _restore(self, state: dict) -> None:
         self.update, self._export = kernel.build(
             self.model, self.noise.sigma_w2, self.noise.alpha, self.noise.lam,
-            self.spec.undermodelling.lags, self.spec.test.window, self.thresholds, state)
+            self.spec.undermodelling.lags, self.spec.test.window, self._result, state)
 
     def params(self) -> dict:
         """The trained baseline, for status displays: model, variances and thresholds."""
@@ -238,6 +255,7 @@ class Detector:
             det.model = ArxModel.from_dict(state["model"])
             det.noise = NoiseEstimate.from_dict(state["noise"])
             det.thresholds = Thresholds.from_dict(state["thresholds"])
+            det._result = kernel.result_type(det.thresholds)
             det.training = dict(state.get("training", {}))
-            det._restore(state["kernel"])
+            det._restore(_floats(state["kernel"]))
         return det

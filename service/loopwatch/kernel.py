@@ -26,13 +26,14 @@ persists and what its vectorised ``process()`` continues from.
 
 from __future__ import annotations
 
+import functools
 import math
 from operator import mul
 from typing import Callable
 
 from .model import ArxModel
 
-__all__ = ["Update", "build", "empty_state"]
+__all__ = ["Update", "build", "empty_state", "result_type"]
 
 
 class Update:
@@ -158,29 +159,34 @@ def factory(sw, al, lam, lam_tail, w_rev, Result, y_hist, u_hist, u2, zs, filled
 """
 
 
-_FACTORIES: dict[str, Callable] = {}
+@functools.lru_cache(maxsize=512)
+def _factory(model: ArxModel, lags: int, window: int) -> Callable:
+    """The compiled kernel factory for a model's orders and coefficients (cached: compiling
+    costs far more than building a kernel from it)."""
+    namespace = {"mul": mul}
+    exec(compile(_source(model, lags, window),
+                 f"<loopwatch kernel na={len(model.a)} nb={len(model.b)} nk={model.nk}>", "exec"), namespace)
+    return namespace["factory"]
+
+
+def result_type(thresholds) -> type:
+    """The :class:`Update` subclass whose instances share ``thresholds``."""
+    return type("Update", (Update,), {"__slots__": (), "thresholds": thresholds})
 
 
 def build(model: ArxModel, sigma_w2: float, alpha: float, lam: float, lags: int, window: int,
-          thresholds, state: dict) -> tuple[Callable[[float, float], Update], Callable[[], dict]]:
+          result: type, state: dict) -> tuple[Callable[[float, float], Update], Callable[[], dict]]:
     """Make ``(update, export)`` for a trained detector, continuing from ``state``.
 
-    ``state`` has ``y_hist`` and ``u_hist`` (most recent first), ``u2`` (the last L squared input
-    deviations, oldest first), ``z`` (the last N normalised residuals, oldest first) and
-    ``filled`` (how many of those are real). ``phase`` (the ring positions) and ``sums`` (the
+    ``result`` is the :func:`result_type` of the detector's thresholds. ``state`` has ``y_hist``
+    and ``u_hist`` (most recent first), ``u2`` (the last L squared input deviations, oldest
+    first), ``z`` (the last N normalised residuals, oldest first) and ``filled`` (how many of
+    those are real), all lists of floats. ``phase`` (the ring positions) and ``sums`` (the
     running sums) are optional: with them a restored kernel continues bit for bit, without them
     the sums are recomputed exactly from the rings.
     """
-    src = _source(model, lags, window)
-    factory = _FACTORIES.get(src)
-    if factory is None:
-        namespace = {"fsum": math.fsum, "mul": mul}
-        exec(compile(src, f"<loopwatch kernel na={len(model.a)} nb={len(model.b)} nk={model.nk}>",
-                     "exec"), namespace)
-        factory = _FACTORIES[src] = namespace["factory"]
     w_rev = [lam ** (lags - j) for j in range(lags)]
-    return factory(float(sigma_w2), float(alpha), float(lam), float(lam) ** (lags + 1), w_rev,
-                   type("Update", (Update,), {"__slots__": (), "thresholds": thresholds}),
-                   [float(v) for v in state["y_hist"]], [float(v) for v in state["u_hist"]],
-                   [float(v) for v in state["u2"]], [float(v) for v in state["z"]],
-                   int(state["filled"]), math.nan, *state.get("phase", (0, 0)), state.get("sums"))
+    return _factory(model, lags, window)(
+        float(sigma_w2), float(alpha), float(lam), float(lam) ** (lags + 1), w_rev, result,
+        list(state["y_hist"]), list(state["u_hist"]), list(state["u2"]), list(state["z"]),
+        int(state["filled"]), math.nan, *state.get("phase", (0, 0)), state.get("sums"))

@@ -26,6 +26,7 @@ residual is ever part of a decision. Every change of condition becomes an event.
 from __future__ import annotations
 
 import heapq
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -55,6 +56,9 @@ class QualityGate:
 
     def __init__(self, spec: QualitySpec, *, warmup: int, gap: float | None = None, state: dict | None = None):
         self.spec = spec
+        self._u_min = -math.inf if spec.u_min is None else spec.u_min
+        self._u_max = math.inf if spec.u_max is None else spec.u_max
+        self._frozen = spec.frozen or math.inf
         self.warmup = warmup
         self.gap = spec.gap if spec.gap is not None else gap
         s = state or {}
@@ -101,18 +105,10 @@ class QualityGate:
             return False
         spec, n, last_t = self.spec, len(t), self.last_t
         if n == 1:
-            t0, y0 = t[0], y[0]
-            if last_t is not None and (t0 <= last_t or (self.gap is not None and t0 - last_t > self.gap)):
-                return False
             if seq is not None and self.last_seq is not None and seq[0] != self.last_seq + 1:
                 return False
-            u0 = u[0]
-            if (spec.u_min is not None and u0 <= spec.u_min) or (spec.u_max is not None and u0 >= spec.u_max):
+            if not self.clean_one(t[0], u[0], y[0]):
                 return False
-            same = self.same + 1 if y0 == self.last_y else 1
-            if spec.frozen and same >= spec.frozen:
-                return False
-            self.last_t, self.last_y, self.same = t0, y0, same
             if seq is not None:
                 self.last_seq = seq[0]
             return True
@@ -149,6 +145,44 @@ class QualityGate:
         if seq is not None:
             self.last_seq = seq[-1]
         return True
+
+    @property
+    def quiet(self) -> bool:
+        """Nothing pending: no condition on, no warm-up, nothing held for reordering."""
+        return not (self.warm or not self.was_tested or self.heap or any(self.flags.values()))
+
+    def clean_one(self, t: float, u: float, y: float) -> bool:
+        """:meth:`_clean` for one sample without ``seq`` or ``mode``: the daemon's hot path.
+
+        True (and the state advanced) when the sample may be tested as it is; False, with
+        nothing changed, when it needs :meth:`admit`. The limits are plain attributes here
+        (infinite when absent), because every attribute look-up counts on this path."""
+        last_t = self.last_t
+        if last_t is None:
+            return self._first(t, u, y)
+        if not (t > last_t and t - last_t <= self._gap and self._u_min < u < self._u_max) or not self.quiet:
+            return False
+        same = self.same + 1 if y == self.last_y else 1
+        if same >= self._frozen:
+            return False
+        self.last_t, self.last_y, self.same = t, y, same
+        return True
+
+    def _first(self, t, u, y) -> bool:
+        """The very first sample: nothing to compare its time with."""
+        if not self.quiet or not self._u_min < u < self._u_max:
+            return False
+        self.last_t, self.last_y, self.same = t, y, 1
+        return True
+
+    @property
+    def gap(self) -> float | None:
+        return self._gap_value
+
+    @gap.setter
+    def gap(self, value: float | None) -> None:
+        self._gap_value = value
+        self._gap = math.inf if value is None else value
 
     def flush(self) -> Admitted:
         """Release what the reorder buffer holds (the stream has stopped)."""

@@ -35,7 +35,7 @@ from .alarms import TESTS, AlarmTracker
 from .detector import Detector
 from .quality import Admitted, QualityGate
 from .spec import LoopSpec
-from .wire import SampleBlock, finite_or_none
+from .wire import SampleBlock, StatsEncoder, finite_or_none
 
 STATE_VERSION = 2
 MAX_SHELVE_S = 24 * 3600.0
@@ -73,11 +73,11 @@ class LoopRunner:
         self.reason: str | None = None
         self.counters = {"samples": 0, "tested": 0, "lost": 0, "training_restarts": 0, "alarms_raised": 0,
                          "rejected": {}, "untested": {}}
-        self.last = {"t": None, "statistic": None, "severity": None}
+        self.last = {"t": None, "statistic": None}
         self.lifecycle = {t: {"acknowledged": True, "shelved_until": None, "annunciated": False} for t in TESTS}
         self.outbox: list[dict] = []
         self.stale = False
-        self._arrival = mono()
+        self._arrival, self._seen = mono(), 0
         self._train: tuple[list, list, list] = ([], [], [])
         self._pending: list[SampleBlock] = []
         alarm_state, gate_state, events = None, None, 0
@@ -91,6 +91,19 @@ class LoopRunner:
                                    state=alarm_state or {"events": events})
         self.gate = QualityGate(spec.quality, warmup=self._warmup(), state=gate_state)
         self._template = {"loop": self.loop, "daemon": daemon}
+        self._encoder: StatsEncoder | None = None
+        self._baseline_changed()
+
+    def _baseline_changed(self) -> None:
+        """The hot path's constants (the encoder packs the bands): remade whenever the baseline
+        changes."""
+        th = self.detector.thresholds
+        testing = th is not None and self.state in ("monitoring", "alarm")
+        self._encoder = StatsEncoder(self.loop, self.daemon, th.lower, th.upper, th.mean_lower,
+                                     th.mean_upper) if testing else None
+        self._band = (th.lower, th.upper, th.mean_lower, th.mean_upper) if testing else None
+        self._update = self.detector.update if testing else None
+        self._mean_alarms = self.spec.alarm.mean
 
     def _warmup(self) -> int:
         model = self.detector.model
@@ -114,7 +127,7 @@ class LoopRunner:
         for key in self.counters:
             if key in saved.get("counters", {}):
                 self.counters[key] = saved["counters"][key]
-        self.last.update(saved.get("last", {}))
+        self.last.update({k: v for k, v in saved.get("last", {}).items() if k in self.last})
         for test, life in saved.get("lifecycle", {}).items():
             if test in self.lifecycle:
                 self.lifecycle[test].update(life)
@@ -151,7 +164,6 @@ class LoopRunner:
     def feed(self, block: SampleBlock) -> Output:
         """Account one decoded message; returns the stats and any events to publish."""
         with self.lock:
-            self._arrival = self.mono()
             out = Output()
             if self.stale:
                 self.stale = False
@@ -173,6 +185,47 @@ class LoopRunner:
             else:
                 out.stats = self._untested_stats(admitted.t, block.batch)
             return out
+
+    def fast_single(self, t: float, u: float, y: float):
+        """The daemon's hot path: one automatic sample of finite floats, no ``seq``, no ``mode``.
+
+        Returns the encoded stats when nothing else happened, an :class:`Output` when something
+        did (an alarm transition, a window not yet full), or None, having changed nothing, when
+        the sample needs :meth:`feed`.
+        """
+        with self.lock:
+            encoder = self._encoder
+            if encoder is None or self.stale or not self.gate.clean_one(t, u, y):
+                return None
+            counters = self.counters
+            counters["samples"] += 1
+            counters["tested"] += 1
+            r = self._update(u, y)
+            stat, mean = r.statistic, r.mean_statistic
+            lower, upper, mean_lower, mean_upper = self._band
+            alarm = stat < lower or stat > upper
+            mean_alarm = mean < mean_lower or mean > mean_upper
+            settled = self.alarms.settled
+            if stat == stat and settled("variance", alarm) and (not self._mean_alarms or settled("mean", mean_alarm)):
+                self.last["t"] = t
+                self.last["statistic"] = stat
+                return encoder.single(self.state, t, r.residual, r.variance, stat, alarm, mean, mean_alarm)
+            out = Output()
+            self._decided(out, t, r, alarm, mean_alarm)
+            return out
+
+    def _decided(self, out: Output, t, r, alarm: bool, mean_alarm: bool) -> None:
+        """Decisions and stats of one tested sample (its Update ``r``)."""
+        th = self.detector.thresholds
+        stat, mean = finite_or_none(r.statistic), finite_or_none(r.mean_statistic)
+        self._decide(out, "variance", alarm, t, stat, th.lower, th.upper)
+        if self.spec.alarm.mean:
+            self._decide(out, "mean", mean_alarm, t, mean, th.mean_lower, th.mean_upper)
+        self._note(t, r.statistic)
+        out.stats = {**self._template, "state": self.state, "t": t, "residual": r.residual,
+                     "variance": r.variance, "statistic": stat, "lower": th.lower, "upper": th.upper,
+                     "alarm": alarm, "mean_statistic": mean, "mean_lower": th.mean_lower,
+                     "mean_upper": th.mean_upper, "mean_alarm": mean_alarm}
 
     def _account(self, out: Output, a: Admitted) -> None:
         c = self.counters
@@ -229,20 +282,9 @@ class LoopRunner:
     def _test(self, out: Output, a: Admitted, batch: bool) -> None:
         det, th = self.detector, self.detector.thresholds
         if not batch and a.tested is None:
-            # the hot path: one testable sample
             r = det.update(a.u[0], a.y[0])
-            t = a.t[0]
-            stat, mean = finite_or_none(r.statistic), finite_or_none(r.mean_statistic)
-            alarm, mean_alarm = r.alarm, r.mean_alarm
             self.counters["tested"] += 1
-            self._decide(out, "variance", alarm, t, stat, th.lower, th.upper)
-            if self.spec.alarm.mean:
-                self._decide(out, "mean", mean_alarm, t, mean, th.mean_lower, th.mean_upper)
-            self._note(t, r.statistic)
-            out.stats = {**self._template, "state": self.state, "t": t, "residual": r.residual,
-                         "variance": r.variance, "statistic": stat, "lower": th.lower, "upper": th.upper,
-                         "alarm": alarm, "mean_statistic": mean, "mean_lower": th.mean_lower,
-                         "mean_upper": th.mean_upper, "mean_alarm": mean_alarm}
+            self._decided(out, a.t[0], r, r.alarm, r.mean_alarm)
             return
         n = len(a.t)
         tested = np.ones(n, bool) if a.tested is None else np.array(a.tested)
@@ -317,14 +359,18 @@ class LoopRunner:
         return until is not None and self.wall() < until
 
     def _note(self, t, stat: float) -> None:
-        th = self.detector.thresholds
         self.last["t"] = t
         if stat == stat:
-            width = th.upper - th.lower
             self.last["statistic"] = stat
-            self.last["severity"] = ((stat - th.upper) if stat > th.upper else
-                                     (th.lower - stat) if stat < th.lower else
-                                     -min(stat - th.lower, th.upper - stat)) / width
+
+    def severity(self) -> float | None:
+        """How far the last statistic is outside its band, in band widths (negative inside)."""
+        stat, th = self.last["statistic"], self.detector.thresholds
+        if stat is None or th is None:
+            return None
+        width = th.upper - th.lower
+        return ((stat - th.upper) if stat > th.upper else (th.lower - stat) if stat < th.lower else
+                -min(stat - th.lower, th.upper - stat)) / width
 
     def command(self, name: str, params: dict) -> tuple[Output, dict]:
         """``ack``, ``shelve`` (``minutes``, at most 24 h; ``test``), ``unshelve`` or ``retrain``.
@@ -379,7 +425,11 @@ class LoopRunner:
         shelving ends when its time is up."""
         with self.lock:
             out = Output()
-            if not self.stale and self.mono() - self._arrival > self.spec.quality.stale:
+            # the sample path keeps no clock: the timer notes when the sample count last moved
+            now, seen = self.mono(), self.counters["samples"] + sum(self.counters["rejected"].values())
+            if seen != self._seen:
+                self._seen, self._arrival = seen, now
+            elif not self.stale and now - self._arrival > self.spec.quality.stale:
                 self._go_stale(out, f"no sample for {self.spec.quality.stale:g} s")
             for test, life in self.lifecycle.items():
                 if life["shelved_until"] is not None and self.wall() >= life["shelved_until"]:
@@ -439,6 +489,7 @@ class LoopRunner:
                 out.events.append({**self._template, "event": "training_failed", "reason": trained})
                 return out
             self.detector, self.state, self.reason = trained, "monitoring", None
+            self._baseline_changed()
             if self.spec.quality.gap is None and trained.training.get("period", 0) > 0:
                 self.gate.gap = 5.0 * trained.training["period"]
             self.gate.warmup = self._warmup()
@@ -462,6 +513,7 @@ class LoopRunner:
             self._clear_all(out)
             self.detector = Detector(self.spec)
             self.state, self.reason = "training", None
+            self._baseline_changed()
             self._train, self._pending = ([], [], []), []
             out.events.append({**self._template, "event": "retraining", "reason": None})
             return out
@@ -496,7 +548,7 @@ class LoopRunner:
             quality = {**self.gate.flags, "stale": self.stale, "gap_tolerance": self.gate.gap}
             return {**self._template, "state": self.state, "reason": self.reason,
                     "t": self.last["t"], "statistic": self.last["statistic"],
-                    "severity": self.last["severity"], "params": self.detector.params(),
+                    "severity": self.severity(), "params": self.detector.params(),
                     "alarms": self.alarms.active, "alarm_detail": alarm_detail, "quality": quality,
                     "counters": {**{k: (dict(v) if isinstance(v, dict) else v) for k, v in self.counters.items()},
                                  "training_collected": len(self._train[0]),

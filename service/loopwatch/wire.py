@@ -16,6 +16,7 @@ loopwatch.wire.WireError: unequal_length: batch arrays differ in length (t 2, u 
 from __future__ import annotations
 
 import math
+import struct
 from dataclasses import dataclass
 from typing import Literal
 
@@ -251,6 +252,26 @@ def _number(v, name: str) -> float:
     raise WireError("wrong_type", f"{name} must be a number, got {type(v).__name__}")
 
 
+_FLOAT_TYPES = {float}
+_NUMBER_TYPES = {float, int}
+
+
+def _numbers(values: list, name: str) -> list:
+    """A batch array as a list of finite floats, checked as a whole (a Python call per element
+    would cost more than the whole detector step)."""
+    kinds = set(map(type, values))
+    if not kinds <= _FLOAT_TYPES:
+        if not kinds <= _NUMBER_TYPES:
+            for i, v in enumerate(values):   # the slow way, only to name the culprit
+                _number(v, f"{name}[{i}]")
+        values = [float(v) for v in values]
+    if not math.isfinite(sum(values)):
+        # NaN or an infinity somewhere (or a sum that overflows, which only huge values do)
+        for i, v in enumerate(values):
+            _number(v, f"{name}[{i}]")
+    return values
+
+
 def decode_samples(payload: bytes) -> SampleBlock:
     """Decode one sample or a batch; any defect raises :class:`WireError` naming the field."""
     d = decode(payload)
@@ -269,9 +290,7 @@ def decode_samples(payload: bytes) -> SampleBlock:
             raise WireError("unequal_length", f"batch arrays differ in length ({lengths})")
         if n == 0:
             raise WireError("empty_batch", "batch has no samples")
-        t = [_number(v, f"t[{i}]") for i, v in enumerate(t)]
-        u = [_number(v, f"u[{i}]") for i, v in enumerate(u)]
-        y = [_number(v, f"y[{i}]") for i, v in enumerate(y)]
+        t, u, y = _numbers(t, "t"), _numbers(u, "u"), _numbers(y, "y")
         if seq is not None:
             for i, v in enumerate(seq):
                 if type(v) is not int:
@@ -291,6 +310,40 @@ def decode_samples(payload: bytes) -> SampleBlock:
     if mode is not None and mode not in ("auto", "manual"):
         raise WireError("wrong_type", f"mode must be 'auto' or 'manual', got {mode!r}")
     return SampleBlock([t], [u], [y], None if seq is None else [seq], None if mode is None else [mode], False)
+
+
+class StatsEncoder:
+    """The bytes of single-sample :class:`Stats` messages, fast.
+
+    Encoding a 14-key map with msgpack costs about 2 us; most of it is constant for a loop (its
+    id, the daemon, the bands) or of fixed layout (floats, booleans). This packs the constant
+    parts once and the changing numbers with one :mod:`struct` call, giving bytes that decode to
+    exactly what ``encode(stats_dict)`` gives (``tests/test_wire.py`` checks it).
+    """
+
+    def __init__(self, loop: str, daemon: str, lower: float, upper: float, mean_lower: float, mean_upper: float):
+        key = _packb
+        self._heads = {}
+        for state in ("monitoring", "alarm"):
+            self._heads[state] = (b"\x8e" + key("loop") + key(loop) + key("daemon") + key(daemon) + key("state")
+                                  + key(state) + key("t") + b"\xcb")
+        parts = [key("residual") + b"\xcb", key("variance") + b"\xcb", key("statistic") + b"\xcb",
+                 key("lower") + key(float(lower)) + key("upper") + key(float(upper)) + key("alarm"),
+                 key("mean_statistic") + b"\xcb",
+                 key("mean_lower") + key(float(mean_lower)) + key("mean_upper") + key(float(mean_upper))
+                 + key("mean_alarm")]
+        self._parts = parts
+        head = len(self._heads["monitoring"]), len(self._heads["alarm"])
+        self._pack = {state: struct.Struct(f">{n}sd{len(parts[0])}sd{len(parts[1])}sd{len(parts[2])}sd"
+                                           f"{len(parts[3])}sB{len(parts[4])}sd{len(parts[5])}sB").pack
+                      for state, n in zip(("monitoring", "alarm"), head)}
+
+    def single(self, state: str, t: float, residual: float, variance: float, statistic: float, alarm: bool,
+               mean_statistic: float, mean_alarm: bool) -> bytes:
+        """Finite numbers only (the caller encodes a not-yet-full window the slow way)."""
+        p = self._parts
+        return self._pack[state](self._heads[state], t, p[0], residual, p[1], variance, p[2], statistic, p[3],
+                                 0xC3 if alarm else 0xC2, p[4], mean_statistic, p[5], 0xC3 if mean_alarm else 0xC2)
 
 
 def finite_or_none(v: float) -> float | None:
