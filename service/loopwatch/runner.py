@@ -79,7 +79,7 @@ class LoopRunner:
         self.stale = False
         self._arrival, self._seen = mono(), 0
         self._train: tuple[list, list, list] = ([], [], [])
-        self._pending: list[SampleBlock] = []
+        self._pending: list[SampleBlock | Admitted] = []   # received while fitting, in order
         alarm_state, gate_state, events = None, None, 0
         if saved is not None:
             events = int(saved.get("alarm", {}).get("events", 0))
@@ -275,8 +275,10 @@ class LoopRunner:
             self.state = "fitting"
             rest = start + take
             if rest < len(a.t):
-                # what overflows the training set is tested once the fit is done
-                self._pending.append(SampleBlock(a.t[rest:], a.u[rest:], a.y[rest:], None, None, batch))
+                # what overflows the training set is tested once the fit is done; the gate has
+                # passed it already
+                self._pending.append(Admitted(a.t[rest:], a.u[rest:], a.y[rest:], None if a.tested is None
+                                              else a.tested[rest:], [i - rest for i in a.resets if i >= rest]))
             out.fit = True
 
     def _test(self, out: Output, a: Admitted, batch: bool) -> None:
@@ -320,6 +322,9 @@ class LoopRunner:
         if not decided.all():
             for f in ("residual", "variance", "statistic", "mean_statistic"):
                 lists[f] = [None if v != v else v for v in lists[f]]
+        if not batch and n == 1:
+            # one sample in (released by the reorder buffer, say): the scalar form, as always
+            t, lists = t[0], {f: v[0] for f, v in lists.items()}
         out.stats = {**self._template, "state": self.state, "t": t, **lists, "lower": th.lower,
                      "upper": th.upper, "mean_lower": th.mean_lower, "mean_upper": th.mean_upper}
 
@@ -495,12 +500,15 @@ class LoopRunner:
             self.gate.warmup = self._warmup()
             out.events.append({**self._template, "event": "trained", "reason": None})
             backlog, self._pending = self._pending, []
-            for block in backlog:
+            for item in backlog:
                 step = Output()
-                admitted = self.gate.admit(block.t, block.u, block.y, block.seq, block.mode)
-                self._account(step, admitted)
+                if isinstance(item, Admitted):
+                    admitted, batch = item, True
+                else:
+                    admitted, batch = self.gate.admit(item.t, item.u, item.y, item.seq, item.mode), item.batch
+                    self._account(step, admitted)
                 if admitted.t:
-                    self._test(step, admitted, block.batch)
+                    self._test(step, admitted, batch)
                     out.backlog.append(step.stats)
                 out.alarms.extend(step.alarms)
                 out.health.extend(step.health)

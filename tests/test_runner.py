@@ -1,0 +1,283 @@
+"""The per-loop rules without Zenoh: exact in-memory tests of the runner, the quality gate,
+the alarm life cycle and the fast stats encoder."""
+
+from __future__ import annotations
+
+import math
+
+import msgpack
+import numpy as np
+import pytest
+
+from loopwatch import plants, wire
+from loopwatch.alarms import AlarmTracker
+from loopwatch.quality import QualityGate
+from loopwatch.registry import parse_entry
+from loopwatch.runner import LoopRunner
+from loopwatch.spec import QualitySpec
+from loopwatch.wire import SampleBlock
+
+TRAIN, WINDOW = 3000, 500
+
+
+class Clock:
+    """A clock the test moves by hand."""
+
+    def __init__(self, now: float = 1_000_000.0):
+        self.now = now
+
+    def __call__(self) -> float:
+        return self.now
+
+
+def entry(**extra) -> dict:
+    return {"id": "a/l1", "samples": "plant/a/l1", "model": {"a": [-0.893], "b": [0.1067], "nk": 1},
+            "training": {"samples": TRAIN}, "test": {"window": WINDOW, "level": 0.001}, **extra}
+
+
+def trained(trace, clock=None, **extra) -> LoopRunner:
+    """A runner trained on the first TRAIN samples (and as many more as its reorder buffer holds)."""
+    clock = clock or Clock()
+    r = LoopRunner(parse_entry(entry(**extra), "test"), "t", wall=clock, mono=clock)
+    out = r.feed(block(trace, 0, TRAIN + r.spec.quality.reorder))
+    assert out.fit
+    r.commission(r.train())
+    assert r.state == "monitoring"
+    return r
+
+
+def block(trace, a, b, **kw) -> SampleBlock:
+    return SampleBlock(trace.t[a:b].tolist(), trace.u[a:b].tolist(), trace.y[a:b].tolist(),
+                       kw.get("seq"), kw.get("mode"), True)
+
+
+def motor(seed=1, n=TRAIN + 6000, fault=None, at=None):
+    loop = plants.dc_motor(seed=seed)
+    if fault:
+        loop.schedule(plants.Fault(fault, at=at))
+    return loop.run(n)
+
+
+# -- fast path -------------------------------------------------------------------------------
+
+def test_stats_encoder_bytes_decode_to_the_same_map_as_msgpack():
+    enc = wire.StatsEncoder("site/a/fic-1", "d_1", 402.5, 610.25, -73.5, 73.5)
+    for state, alarm in (("monitoring", False), ("alarm", True)):
+        got = msgpack.unpackb(enc.single(state, 12.5, -0.01, 2.5e-4, 650.0, alarm, -12.0, not alarm))
+        want = {"loop": "site/a/fic-1", "daemon": "d_1", "state": state, "t": 12.5, "residual": -0.01,
+                "variance": 2.5e-4, "statistic": 650.0, "lower": 402.5, "upper": 610.25, "alarm": alarm,
+                "mean_statistic": -12.0, "mean_lower": -73.5, "mean_upper": 73.5, "mean_alarm": not alarm}
+        assert got == want and list(got) == list(want)
+        assert wire.Stats.model_validate(got)
+
+
+def test_fast_path_gives_the_numbers_of_the_general_path():
+    tr = motor()
+    fast, slow = trained(tr), trained(tr)
+    for k in range(TRAIN, TRAIN + 1500):
+        args = float(tr.t[k]), float(tr.u[k]), float(tr.y[k])
+        a = fast.fast_single(*args)
+        b = slow.feed(SampleBlock([args[0]], [args[1]], [args[2]], None, None, False))
+        a_stats = msgpack.unpackb(a) if isinstance(a, bytes) else a.stats
+        assert a_stats == b.stats
+    assert fast.counters == slow.counters
+
+
+def test_fast_path_declines_samples_it_cannot_take_without_changing_anything():
+    tr = motor()
+    r = trained(tr)
+    before = r.to_state()
+    assert r.fast_single(float(tr.t[TRAIN - 1]), 0.5, 0.5) is None   # time goes back
+    assert r.to_state() == before
+
+
+# -- data quality ------------------------------------------------------------------------------
+
+def test_manual_saturated_and_gap_samples_are_not_tested_and_the_window_restarts():
+    tr = motor()
+    r = trained(tr, quality={"u_max": 1.6})
+    n = 2500
+    mode = ["auto"] * n
+    mode[100:200] = ["manual"] * 100
+    t = tr.t[TRAIN:TRAIN + n].copy()
+    t[1500:] += 50.0          # a gap of 50 s: 10 times the tolerance
+    u = tr.u[TRAIN:TRAIN + n].copy()
+    u[800:820] = 1.7          # saturated
+    b = SampleBlock(t.tolist(), u.tolist(), tr.y[TRAIN:TRAIN + n].tolist(), None, mode, True)
+    out = r.feed(b)
+    stat = out.stats["statistic"]
+    events = [h["event"] for h in out.health]
+    assert events == ["manual", "manual_end", "saturated", "saturated_end", "gap"]
+    untested = r.counters["untested"]
+    warm = r.gate.warmup
+    assert untested == {"manual": 100, "saturated": 20, "warmup": warm}
+    # nothing is decided on an untested sample, and the window refills after each stretch
+    assert all(s is None for s in stat[100:200 + WINDOW - 1]) and stat[200 + WINDOW - 1] is not None
+    assert all(s is None for s in stat[800:820 + WINDOW - 1]) and stat[820 + WINDOW - 1] is not None
+    assert all(s is None for s in stat[1500:1500 + warm + WINDOW - 1]) and stat[1500 + warm + WINDOW - 1] is not None
+    assert r.counters["tested"] == n - 100 - 20 - warm
+    assert out.stats["residual"][150] is None and out.stats["residual"][250] is not None
+
+
+def test_frozen_sensor_is_neither_tested_nor_evidence():
+    tr = motor()
+    r = trained(tr, quality={"frozen": 20})
+    y = tr.y[TRAIN:TRAIN + 1000].copy()
+    y[300:400] = y[300]
+    b = SampleBlock(tr.t[TRAIN:TRAIN + 1000].tolist(), tr.u[TRAIN:TRAIN + 1000].tolist(), y.tolist(), None, None, True)
+    out = r.feed(b)
+    assert [h["event"] for h in out.health] == ["frozen", "frozen_end"]
+    assert r.counters["untested"]["frozen"] == 100 - 19
+    assert r.alarms.active == {"variance": False, "mean": False}
+
+
+def test_duplicates_backwards_times_and_seq_losses_are_counted_and_refused():
+    tr = motor()
+    r = trained(tr)
+    k = TRAIN
+    seq = list(range(10))
+    b = SampleBlock(tr.t[k:k + 10].tolist(), tr.u[k:k + 10].tolist(), tr.y[k:k + 10].tolist(), seq, None, True)
+    r.feed(b)
+    # a repeat of sample 9, a sample from the past, then a jump in seq (3 missing)
+    r.feed(SampleBlock([float(tr.t[k + 9])], [0.5], [0.5], [9], None, False))
+    r.feed(SampleBlock([float(tr.t[k + 5]) + 0.5], [0.5], [0.5], [10], None, False))
+    out = r.feed(SampleBlock([float(tr.t[k + 10])], [float(tr.u[k + 10])], [float(tr.y[k + 10])], [14], None, False))
+    assert r.counters["rejected"] == {"duplicate_t": 1, "t_backwards": 1}
+    # seq 10 came with a refused sample, so 10 to 13 are missing
+    assert r.counters["lost"] == 4 and out.health[0]["event"] == "sample_loss"
+    assert r.counters["tested"] == 11
+
+
+def test_stale_keeps_an_active_alarm_and_resumes():
+    clock = Clock()
+    tr = motor(fault="poles", at=TRAIN + 1000)
+    r = trained(tr, clock, quality={"stale": 10.0})
+    r.feed(block(tr, TRAIN, TRAIN + 2000))
+    assert r.alarms.active["variance"]
+    r.tick()
+    clock.now += 11.0
+    out = r.tick()
+    assert [h["event"] for h in out.health] == ["stale"] and r.stale
+    assert r.alarms.active["variance"] and not out.alarms          # missing data clears nothing
+    out = r.feed(block(tr, TRAIN + 2000, TRAIN + 2100))
+    assert out.health[0]["event"] == "stale_end" and not r.stale
+    gone = r.publisher_gone()
+    assert gone.health[0]["event"] == "stale" and r.alarms.active["variance"]
+
+
+@pytest.mark.parametrize("reorder", [3, 8])
+def test_reorder_puts_samples_back_in_order(reorder):
+    tr = motor()
+    clean, shuffled = trained(tr, quality={"reorder": reorder}), trained(tr, quality={"reorder": reorder})
+    rng = np.random.default_rng(reorder)
+    idx = np.arange(TRAIN, TRAIN + 800)
+    # swap neighbours within the tolerance
+    perm = idx.copy()
+    for i in range(0, 800 - reorder, reorder + 1):
+        j = i + int(rng.integers(1, reorder + 1))
+        perm[i], perm[j] = perm[j], perm[i]
+    a = clean.feed(block(tr, TRAIN + reorder, TRAIN + 800))
+    b_stats = []
+    for k in perm[perm >= TRAIN + reorder]:
+        out = shuffled.feed(SampleBlock([float(tr.t[k])], [float(tr.u[k])], [float(tr.y[k])], None, None, False))
+        if out.stats is not None:
+            released = out.stats["residual"]
+            b_stats.extend(released if isinstance(released, list) else [released])
+    assert b_stats == a.stats["residual"][:len(b_stats)]
+    assert shuffled.counters["rejected"] == {}
+
+
+# -- alarm life cycle -------------------------------------------------------------------------
+
+def test_a_statistic_hovering_at_the_threshold_raises_fewer_than_3_times_a_minute():
+    # 10 samples/s, the statistic crossing the upper threshold every 2 s for 10 minutes
+    t = np.arange(6000) / 10.0
+    rejected = np.sin(2 * np.pi * t / 4.0) > 0
+    with_hysteresis = AlarmTracker("x", on_delay=1, off_delay=WINDOW)
+    without = AlarmTracker("x", on_delay=1, off_delay=1)
+    raises = {}
+    for name, tracker in (("with", with_hysteresis), ("without", without)):
+        events = [tracker.observe("variance", bool(r), t=float(tt), statistic=0.0, lower=0.0, upper=1.0)
+                  for tt, r in zip(t, rejected)]
+        raises[name] = sum(1 for e in events if e and e["kind"] == "raised") / 10.0   # per minute
+    assert raises["with"] < 3
+    assert raises["without"] > 3     # the test would fail without the off-delay
+
+
+def test_on_delay_needs_consecutive_rejections():
+    a = AlarmTracker("x", on_delay=3, off_delay=2)
+    seq = [True, True, False, True, True, True, False, True, False, False]
+    kinds = [(e or {}).get("kind") for e in
+             (a.observe("variance", s, t=float(i), statistic=1.0, lower=0.0, upper=1.0) for i, s in enumerate(seq))]
+    assert kinds == [None, None, None, None, None, "raised", None, None, None, "cleared"]
+
+
+def test_acknowledge_and_shelve_with_its_time_limit():
+    clock = Clock()
+    tr = motor(fault="poles", at=TRAIN + 1000, n=TRAIN + 8000)
+    r = trained(tr, clock)
+    out = r.feed(block(tr, TRAIN, TRAIN + 1500))
+    assert [a["kind"] for a in out.alarms] == ["raised"]
+    out, reply = r.command("ack", {})
+    assert reply["acknowledged"] == ["variance"] and r.status()["alarm_detail"]["variance"]["acknowledged"]
+    out, reply = r.command("shelve", {"minutes": "10", "test": "variance"})
+    assert reply["until"] == clock.now + 600
+    with pytest.raises(ValueError, match="outside"):
+        r.command("shelve", {"minutes": "100000"})
+    with pytest.raises(ValueError, match="unknown test"):
+        r.command("ack", {"test": "vibration"})
+    # a retrain while shelved: the clear is not annunciated... but the raise was, so it is
+    r2 = trained(tr, Clock())
+    r2.feed(block(tr, TRAIN, TRAIN + 1500))
+    r2.command("shelve", {"minutes": "1"})
+    # the fault goes on: nothing new to annunciate while shelved
+    assert r.feed(block(tr, TRAIN + 1500, TRAIN + 3000)).alarms == []
+    clock.now += 601
+    out = r.tick()
+    assert [e["event"] for e in out.events] == ["unshelved"] and out.alarms == []   # still raised, as annunciated
+
+
+def test_a_clear_hidden_by_shelving_is_annunciated_when_the_shelving_ends():
+    clock = Clock()
+    tr = motor(fault="poles", at=TRAIN + 1000, n=TRAIN + 3000)
+    r = trained(tr, clock)
+    r.feed(block(tr, TRAIN, TRAIN + 1500))
+    assert r.alarms.active["variance"]
+    r.command("shelve", {"minutes": "5"})
+    # the fault goes away (a retrained baseline would do; here: the fault-free record)
+    healthy = motor(seed=7, n=TRAIN + 3000)
+    hidden = r.feed(SampleBlock((healthy.t[TRAIN:TRAIN + 2000] + 10_000).tolist(), healthy.u[TRAIN:TRAIN + 2000].tolist(),
+                                healthy.y[TRAIN:TRAIN + 2000].tolist(), None, None, True))
+    assert not r.alarms.active["variance"] and hidden.alarms == []
+    clock.now += 301
+    out = r.tick()
+    assert [a["kind"] for a in out.alarms] == ["cleared"]
+    ids = [a["event_id"] for a in out.alarms]
+    assert ids[0].startswith("a/l1#") and int(ids[0].split("#")[1]) > 1
+
+
+def test_alarm_state_outbox_and_event_ids_survive_a_restart():
+    tr = motor(fault="poles", at=TRAIN + 1000)
+    r = trained(tr)
+    out = r.feed(block(tr, TRAIN, TRAIN + 1500))
+    (raised,) = out.alarms
+    saved = msgpack.unpackb(msgpack.packb(r.to_state()))
+    # the daemon crashed before publishing: the event is in the outbox
+    again = LoopRunner(r.spec, "t", saved)
+    assert again.outbox == [raised] and again.alarms.active["variance"] and again.state == "alarm"
+    again.published([raised["event_id"]])
+    # the standing alarm is not raised again, and the next event id follows on
+    out = again.feed(block(tr, TRAIN + 1500, TRAIN + 3000))
+    assert out.alarms == []
+    assert again.alarms.events == 1
+    assert again.close().alarms[0]["event_id"] == "a/l1#2"
+
+
+def test_quality_gate_state_round_trips():
+    g = QualityGate(QualitySpec(reorder=2, frozen=5), warmup=3)
+    g.admit([1.0, 3.0, 2.0, 4.0], [0.1] * 4, [0.2] * 4)
+    g2 = QualityGate(QualitySpec(reorder=2, frozen=5), warmup=3, state=msgpack.unpackb(msgpack.packb(g.to_state())))
+    assert g2.to_state() == g.to_state()
+    a, b = g.admit([5.0, 6.0], [0.1] * 2, [0.3] * 2), g2.admit([5.0, 6.0], [0.1] * 2, [0.3] * 2)
+    assert (a.t, a.tested) == (b.t, b.tested)
+    assert math.isinf(QualityGate(QualitySpec(), warmup=1)._gap)
