@@ -617,7 +617,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def daemon_config(args: argparse.Namespace) -> zenoh.Config:
     """The daemon embeds a router on :data:`DEFAULT_ENDPOINT` unless told to join others."""
-    if args.mode is None:
+    if args.mode is None and not args.zenoh_config:   # a config file's own mode stands
         args.mode = "client" if args.connect or os.environ.get("LOOPWATCH_ZENOH_CONNECT") else "router"
     if args.mode != "client" and not args.listen and not os.environ.get("LOOPWATCH_ZENOH_LISTEN") \
             and not args.zenoh_config:

@@ -23,9 +23,10 @@ def _env_list(name: str) -> list[str]:
 
 def add_zenoh_arguments(parser: argparse.ArgumentParser, *, default_mode: str = "client") -> None:
     g = parser.add_argument_group("zenoh")
-    g.add_argument("--mode", choices=("router", "peer", "client"),
-                   default=os.environ.get("LOOPWATCH_ZENOH_MODE", default_mode),
-                   help="zenoh session mode [env LOOPWATCH_ZENOH_MODE]")
+    g.add_argument("--mode", choices=("router", "peer", "client"), default=os.environ.get("LOOPWATCH_ZENOH_MODE"),
+                   help=f"zenoh session mode; default: the --zenoh-config file's mode, else {default_mode} "
+                        "[env LOOPWATCH_ZENOH_MODE]")
+    parser.set_defaults(zenoh_default_mode=default_mode)
     g.add_argument("--connect", "-e", action="append", default=None, metavar="ENDPOINT",
                    help="endpoint to connect to, repeatable [env LOOPWATCH_ZENOH_CONNECT]")
     g.add_argument("--listen", "-l", action="append", default=None, metavar="ENDPOINT",
@@ -41,7 +42,10 @@ def make_config(args: argparse.Namespace, *, default_connect: bool = True) -> ze
     listens by default.
     """
     conf = zenoh.Config.from_file(args.zenoh_config) if args.zenoh_config else zenoh.Config()
-    conf.insert_json5("mode", json.dumps(args.mode))
+    if args.mode is None and not args.zenoh_config:
+        args.mode = getattr(args, "zenoh_default_mode", None) or "client"
+    if args.mode is not None:   # else the file's own mode stands
+        conf.insert_json5("mode", json.dumps(args.mode))
     connect = args.connect if args.connect is not None else _env_list("LOOPWATCH_ZENOH_CONNECT")
     listen = args.listen if args.listen is not None else _env_list("LOOPWATCH_ZENOH_LISTEN")
     if not connect and args.mode == "client" and default_connect and not args.zenoh_config:
