@@ -17,7 +17,7 @@ demo: $(STAMP)
 	$(VENV)/bin/loopwatch demo --out demo-out
 
 test: $(STAMP)
-	$(PY) -m pytest
+	$(PY) -m pytest -q
 
 bench: $(STAMP)
 	$(PY) -m pip install --quiet -e '.[bench]'

@@ -114,7 +114,7 @@ class TestSpec(_Section):
     __test__ = False  # not a pytest class, despite its name
 
     window: int = Field(500, ge=1, le=100_000)
-    level: float = Field(0.001, gt=0.0, lt=1.0)
+    level: float = Field(1e-4, gt=0.0, lt=1.0)
     calibration: Literal["chi2", "scaled"] = "chi2"
 
 
@@ -122,7 +122,9 @@ class AlarmSpec(_Section):
     """How test decisions become alarm events (see :mod:`loopwatch.alarms`).
 
     ``on_delay`` consecutive rejecting samples raise an alarm and ``off_delay`` consecutive
-    accepting ones clear it. ``off_delay`` defaults to the test window N: consecutive window
+    accepting ones clear it. The default on-delay of 100 samples, with the default level 1e-4,
+    brings fault-free alarm episodes to about one per loop per 10^5 samples on identified
+    first-order models, for about 100 samples more detection delay (docs/method.md). ``off_delay`` defaults to the test window N: consecutive window
     statistics share all but one sample, so a statistic that has just re-entered its band
     would otherwise clear and raise again as it hovers at the threshold. ``mean`` makes the mean test raise alarms too; it is off by default
     because with ``chi2`` calibration a reduced model whose gain differs from the process's
@@ -130,7 +132,7 @@ class AlarmSpec(_Section):
     (13) does: see docs/paper.md). Its statistic is always reported.
     """
 
-    on_delay: int = Field(1, ge=1, le=1_000_000)
+    on_delay: int = Field(100, ge=1, le=1_000_000)
     off_delay: int | None = Field(None, ge=1, le=1_000_000)
     mean: bool = False
 
