@@ -87,13 +87,14 @@ def main(argv=None) -> int:
     seeds = range(1 if args.quick else args.seeds)
     n = 20_000 if args.quick else args.samples
     grid = [(k, w, lv, c, d) for k in MODELS for c in ("chi2", "scaled") for (w, lv, d) in
-            ((500, 0.05, 1), (500, 0.001, 1), (500, 0.001, 50))]
+            ((500, 0.05, 1), (500, 0.001, 1), (500, 0.001, 100), (500, 1e-4, 100))]
     if args.quick:
         grid = grid[:2]
     results = []
     for k, w, lv, c, d in grid:
         print(f"{k} {c} N={w} level={lv} on_delay={d}", file=sys.stderr, flush=True)
-        results.append(experiment(k, w, lv, c, seeds, n, args.train, d, FAULTS if lv == 0.001 and d == 1 else ()))
+        with_faults = (lv, d) in ((0.001, 1), (1e-4, 100))   # the paper-like setting and the defaults
+        results.append(experiment(k, w, lv, c, seeds, n, args.train, d, FAULTS if with_faults else ()))
     print(json.dumps({"seeds": len(seeds), "samples_per_seed": n, "train": args.train, "lags": 20,
                       "results": results}, indent=1))
     return 0
