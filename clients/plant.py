@@ -233,6 +233,12 @@ def model_for(loop: LoopDef) -> dict:
     return {"na": 1, "nb": 1, "nk": _delay_nk(plant)}
 
 
+def liveliness_key(key: str) -> str:
+    """The liveliness token of the publisher of ``key``: ``<key>/alive``, the daemon's cue that
+    a publisher died (``quality.liveliness``)."""
+    return f"{key}/alive"
+
+
 def registry_entries(loops, *, key_pattern: str = DEFAULT_KEY_PATTERN, training_samples: int = 3000,
                      window: int = 500, level: float = 0.001, lags: int = 20) -> list[dict]:
     """Registry entries matching what :func:`main` publishes for ``loops`` (specs or strings)."""
@@ -245,6 +251,7 @@ def registry_entries(loops, *, key_pattern: str = DEFAULT_KEY_PATTERN, training_
             "undermodelling": {"lags": lags},
             "training": {"samples": training_samples},
             "test": {"window": window, "level": level},
+            "quality": {"liveliness": liveliness_key(key_pattern.format(loop=loop.id))},
         })
     return entries
 
@@ -330,10 +337,13 @@ def main(conf: zenoh.Config, sims: list[Simulation], *, rate: float = 10.0, spee
     out = sys.stdout if out is None else out
     stop = stop or threading.Event()
     session = zenoh.open(conf)
+    tokens = []
     try:
         for sim in sims:
             # BLOCK: a slow daemon pushes back on the plant rather than losing its samples
             sim.publisher = session.declare_publisher(sim.key, congestion_control=zenoh.CongestionControl.BLOCK)
+            # the token dies with this process, however it dies: the daemon hears it at once
+            tokens.append(session.liveliness().declare_token(liveliness_key(sim.key)))
         started = time.monotonic()
         k = 0
         while (samples is None or k < samples) and not stop.is_set():
@@ -348,6 +358,11 @@ def main(conf: zenoh.Config, sims: list[Simulation], *, rate: float = 10.0, spee
                 sim.messages += 1
             k += n
     finally:
+        for token in tokens:
+            try:
+                token.undeclare()
+            except Exception:   # closing anyway
+                pass
         for sim in sims:
             if sim.publisher is not None:
                 try:

@@ -223,11 +223,11 @@ class Daemon:
             h = _Loop(runner, source)
             s = self.session
             h.stats_pub = self._publisher(wire.stats_key(loop))
-            # The callback runs on zenoh's receive thread (indirect=False) rather than on a Python
-            # thread of its own: a thread per loop costs 1 ms to declare and does not scale to
-            # thousands of loops, and the callback's work is bounded (the fit runs elsewhere).
-            h.subscriber = s.declare_subscriber(
-                spec.samples, zenoh.handlers.Callback(self._sample_callback(h), indirect=False))
+            # zenoh-python runs each subscriber's callback on a Python thread of its own. That
+            # costs about 1 ms to declare and a thread per loop, but the alternative (the callback
+            # on zenoh's receive thread, indirect=False) caps a session at about 100k messages/s
+            # here, against about 500k: measured in benchmarks/README.md.
+            h.subscriber = s.declare_subscriber(spec.samples, self._sample_callback(h))
             if spec.quality.liveliness:
                 h.liveliness = s.liveliness().declare_subscriber(
                     spec.quality.liveliness, self._guard(self._liveliness_callback(h)), history=True)
@@ -343,6 +343,7 @@ class Daemon:
                           event_id=alarm["event_id"], t=alarm["t"], statistic=alarm["statistic"])
         if alarms:
             h.runner.published([a["event_id"] for a in alarms])
+            h.flushed = -1   # the emptied outbox goes to disk with the next flush
 
     def _health(self, h: _Loop, message: dict) -> None:
         """Publish a health message, at most once a second per kind for each loop, so that a
@@ -622,7 +623,13 @@ def daemon_config(args: argparse.Namespace) -> zenoh.Config:
     if args.mode != "client" and not args.listen and not os.environ.get("LOOPWATCH_ZENOH_LISTEN") \
             and not args.zenoh_config:
         args.listen = [DEFAULT_ENDPOINT]
-    return make_config(args)
+    conf = make_config(args)
+    if args.mode == "client" and not args.zenoh_config:
+        # zenoh's client defaults give up at once when the router is not up yet; a daemon
+        # started with its router waits for it (and reconnects forever once connected)
+        conf.insert_json5("connect/timeout_ms", "30000")
+        conf.insert_json5("connect/exit_on_failure", "false")
+    return conf
 
 
 def run(args: argparse.Namespace) -> int:

@@ -49,6 +49,7 @@ class Admitted:
     events: list = field(default_factory=list)    # {"event", "t", "detail"}
     rejected: dict = field(default_factory=dict)  # reason -> samples refused
     lost: int = 0                                  # samples missing by seq
+    arrays: tuple | None = None                    # (u, y) as numpy arrays, when the gate made them
 
 
 class QualityGate:
@@ -81,7 +82,7 @@ class QualityGate:
     def admit(self, t: list, u: list, y: list, seq: list | None = None, mode: list | None = None) -> Admitted:
         """Account one message's samples (lists of equal length)."""
         if not self.spec.reorder and self._clean(t, u, y, seq, mode):
-            return Admitted(t, u, y, None)
+            return Admitted(t, u, y, None, arrays=self._arrays)
         out = Admitted()
         n = len(t)
         seqs = seq if seq is not None else [None] * n
@@ -111,6 +112,7 @@ class QualityGate:
                 return False
             if seq is not None:
                 self.last_seq = seq[0]
+            self._arrays = None
             return True
         ta = np.asarray(t)
         dt = np.diff(ta, prepend=ta[0] if last_t is None else last_t)
@@ -123,8 +125,8 @@ class QualityGate:
             first = sa[0] if self.last_seq is None else self.last_seq + 1
             if sa[0] != first or (n > 1 and not (np.diff(sa) == 1).all()):
                 return False
+        ua = np.asarray(u)
         if spec.u_min is not None or spec.u_max is not None:
-            ua = np.asarray(u)
             if (spec.u_min is not None and (ua <= spec.u_min).any()) or \
                     (spec.u_max is not None and (ua >= spec.u_max).any()):
                 return False
@@ -144,6 +146,7 @@ class QualityGate:
         self.last_t, self.last_y = t[-1], y[-1]
         if seq is not None:
             self.last_seq = seq[-1]
+        self._arrays = (ua, ya)   # handed on, so that nothing converts the lists again
         return True
 
     @property

@@ -126,7 +126,8 @@ class LoopRunner:
                 self.state = "fitting"   # stopped before the fit was in: the daemon fits at once
         for key in self.counters:
             if key in saved.get("counters", {}):
-                self.counters[key] = saved["counters"][key]
+                value = saved["counters"][key]
+                self.counters[key] = dict(value) if isinstance(value, dict) else value
         self.last.update({k: v for k, v in saved.get("last", {}).items() if k in self.last})
         for test, life in saved.get("lifecycle", {}).items():
             if test in self.lifecycle:
@@ -290,7 +291,7 @@ class LoopRunner:
             return
         n = len(a.t)
         tested = np.ones(n, bool) if a.tested is None else np.array(a.tested)
-        u, y = np.asarray(a.u), np.asarray(a.y)
+        u, y = a.arrays if a.arrays is not None else (np.asarray(a.u), np.asarray(a.y))
         fields = ("residual", "variance", "statistic", "mean_statistic", "alarm", "mean_alarm")
         parts: dict[str, list] = {f: [] for f in fields}
         # one process() per run of equal testability; the untested runs only advance the model's

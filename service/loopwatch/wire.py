@@ -95,7 +95,7 @@ class Sample(_Message):
     u: float = Field(allow_inf_nan=False, description="controller output (valve demand)")
     y: float = Field(allow_inf_nan=False, description="measured process value")
     seq: int | None = Field(None, description="publisher's sequence number")
-    r: float | None = Field(None, description="setpoint")
+    r: float | None = Field(None, allow_inf_nan=False, description="setpoint")
     mode: Literal["auto", "manual"] | None = None
 
 
@@ -295,6 +295,12 @@ def decode_samples(payload: bytes) -> SampleBlock:
             for i, v in enumerate(seq):
                 if type(v) is not int:
                     raise WireError("wrong_type", f"seq[{i}] must be an integer")
+        r = d.get("r")
+        if r is not None:
+            if type(r) is not list or len(r) != n:
+                raise WireError("unequal_length" if type(r) is list else "wrong_type",
+                                f"batch: r must be an array of length {n}")
+            _numbers(r, "r")
         if mode is not None:
             if type(mode) is str:
                 mode = [mode] * n
@@ -305,6 +311,8 @@ def decode_samples(payload: bytes) -> SampleBlock:
                     raise WireError("wrong_type", f"mode[{i}] must be 'auto' or 'manual', got {v!r}")
         return SampleBlock(t, u, y, seq, mode, True)
     t, u, y = _number(t, "t"), _number(u, "u"), _number(y, "y")
+    if d.get("r") is not None:
+        _number(d["r"], "r")   # the setpoint is not used, but is no less checked
     if seq is not None and type(seq) is not int:
         raise WireError("wrong_type", f"seq must be an integer, got {type(seq).__name__}")
     if mode is not None and mode not in ("auto", "manual"):
