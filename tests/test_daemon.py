@@ -330,3 +330,39 @@ def test_serve_stops_cleanly_on_sigterm_within_5_s(tmp_path, port):
         if proc.poll() is None:
             proc.kill()
             proc.wait(timeout=10)
+
+
+def test_acknowledge_and_shelve_over_zenoh(tmp_path, port, client_session):
+    with daemon(tmp_path, port, registry_text("k1")):
+        c = client_session(port)
+        events = Collector(c, wire.events_key("k1"))
+        try:
+            time.sleep(0.3)
+            publish(c, "k1", fault_trace(11, at=TRAIN + 500, n=TRAIN + 1500))
+            wait_for(lambda: state_of(c, "k1") == "alarm", what="alarm")
+
+            def command(name, params=""):
+                (reply,) = list(c.get(wire.command_key("k1", name) + params, timeout=5.0))
+                return reply
+
+            detail = status(c)[0]["alarm_detail"]["variance"]
+            assert detail == {"active": True, "acknowledged": False, "shelved_until": None}
+            ok = msgpack.unpackb(command("ack").ok.payload.to_bytes())
+            assert ok["acknowledged"] == ["variance"]
+            ok = msgpack.unpackb(command("shelve", "?minutes=15;test=variance").ok.payload.to_bytes())
+            assert ok["shelved"] == ["variance"] and ok["until"] > time.time() + 14 * 60
+            detail = status(c)[0]["alarm_detail"]["variance"]
+            assert detail["acknowledged"] and detail["shelved_until"] == ok["until"]
+            bad = command("shelve", "?minutes=forever")
+            assert bad.err is not None and "not a number" in bad.err.payload.to_string()
+            assert msgpack.unpackb(command("unshelve").ok.payload.to_bytes())["unshelved"] == ["variance", "mean"]
+            assert status(c)[0]["alarm_detail"]["variance"]["shelved_until"] is None
+            kinds = wait_for(lambda: [e["event"] for e in events.messages()
+                                      if e["event"] in ("acknowledged", "shelved", "unshelved")] or None,
+                             what="command events")
+            wait_for(lambda: len([e for e in events.messages() if e["event"] in ("acknowledged", "shelved",
+                                                                                 "unshelved")]) == 3,
+                     what="three command events")
+            assert kinds[0] == "acknowledged"
+        finally:
+            events.close()

@@ -226,10 +226,6 @@ def test_acknowledge_and_shelve_with_its_time_limit():
         r.command("shelve", {"minutes": "100000"})
     with pytest.raises(ValueError, match="unknown test"):
         r.command("ack", {"test": "vibration"})
-    # a retrain while shelved: the clear is not annunciated... but the raise was, so it is
-    r2 = trained(tr, Clock())
-    r2.feed(block(tr, TRAIN, TRAIN + 1500))
-    r2.command("shelve", {"minutes": "1"})
     # the fault goes on: nothing new to annunciate while shelved
     assert r.feed(block(tr, TRAIN + 1500, TRAIN + 3000)).alarms == []
     clock.now += 601
