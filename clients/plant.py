@@ -34,6 +34,7 @@ import numpy as np
 import yaml
 import zenoh
 
+from clients.common import level, non_negative_int, positive
 from loopwatch import plants, wire
 from loopwatch.spec import is_loop_id
 from loopwatch.zconfig import add_zenoh_arguments, make_config
@@ -378,39 +379,6 @@ def main(conf: zenoh.Config, sims: list[Simulation], *, rate: float = 10.0, spee
 
 # -- command line ------------------------------------------------------------------------------------
 
-def _positive(kind):
-    def convert(text: str):
-        try:
-            value = kind(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"{text!r} is not a{'n integer' if kind is int else ' number'}") from None
-        if not (value > 0 and math.isfinite(value)):
-            raise argparse.ArgumentTypeError(f"must be > 0, got {text!r}")
-        return value
-    convert.__name__ = f"positive {kind.__name__}"
-    return convert
-
-
-def _non_negative_int(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
-    if value < 0:
-        raise argparse.ArgumentTypeError(f"must be >= 0, got {text!r}")
-    return value
-
-
-def _level(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
-    if not 0 < value < 1:
-        raise argparse.ArgumentTypeError(f"must be in (0, 1), got {text!r}")
-    return value
-
-
 def make_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog=PROG, description=__doc__.splitlines()[0].partition(": ")[2],
                                 formatter_class=argparse.RawDescriptionHelpFormatter,
@@ -420,21 +388,21 @@ def make_parser() -> argparse.ArgumentParser:
                         "keys the plant's numeric parameters and seed (default: the set below)")
     p.add_argument("--key-pattern", default=DEFAULT_KEY_PATTERN, metavar="PATTERN",
                    help="samples key of each loop, {loop} is its id (default %(default)s)")
-    p.add_argument("--seed", type=_non_negative_int, default=0,
+    p.add_argument("--seed", type=non_negative_int, default=0,
                    help="base seed; each loop's seed is derived from it and the loop id unless its spec "
                         "gives one (default %(default)s)")
-    p.add_argument("--rate", type=_positive(float), default=10.0, metavar="HZ",
+    p.add_argument("--rate", type=positive(float), default=10.0, metavar="HZ",
                    help="samples per simulated second per loop (default %(default)s)")
     pace = p.add_mutually_exclusive_group()
-    pace.add_argument("--speed", type=_positive(float), default=1.0, metavar="X",
+    pace.add_argument("--speed", type=positive(float), default=1.0, metavar="X",
                       help="simulated time runs X times faster than the wall clock (default %(default)s)")
     pace.add_argument("--as-fast-as-possible", action="store_true", help="do not wait between messages")
-    p.add_argument("--batch", type=_positive(int), default=1, metavar="N",
+    p.add_argument("--batch", type=positive(int), default=1, metavar="N",
                    help="samples per message; N > 1 uses the batch form (default %(default)s)")
     end = p.add_mutually_exclusive_group()
-    end.add_argument("--duration", type=_positive(float), metavar="SECONDS",
+    end.add_argument("--duration", type=positive(float), metavar="SECONDS",
                      help="simulated seconds to publish, then exit (default: until interrupted)")
-    end.add_argument("--samples", type=_positive(int), metavar="N", help="samples per loop to publish, then exit")
+    end.add_argument("--samples", type=positive(int), metavar="N", help="samples per loop to publish, then exit")
     p.add_argument("--t0", type=float, default=0.0, metavar="SECONDS",
                    help="time of sample 0 (default %(default)s)")
     p.add_argument("--fault", action="append", default=[], metavar="LOOP@WHEN:KIND[:MAGNITUDE]",
@@ -445,12 +413,12 @@ def make_parser() -> argparse.ArgumentParser:
     reg = p.add_argument_group("registry (with --print-registry)")
     reg.add_argument("--print-registry", action="store_true",
                      help="print a YAML registry matching these loops and exit, without publishing")
-    reg.add_argument("--training-samples", type=_positive(int), default=3000, metavar="N",
+    reg.add_argument("--training-samples", type=positive(int), default=3000, metavar="N",
                      help="training.samples of each entry (default %(default)s)")
-    reg.add_argument("--window", type=_positive(int), default=500, metavar="N",
+    reg.add_argument("--window", type=positive(int), default=500, metavar="N",
                      help="test.window of each entry (default %(default)s)")
-    reg.add_argument("--level", type=_level, default=0.001, help="test.level of each entry (default %(default)s)")
-    reg.add_argument("--lags", type=_non_negative_int, default=20,
+    reg.add_argument("--level", type=level, default=0.001, help="test.level of each entry (default %(default)s)")
+    reg.add_argument("--lags", type=non_negative_int, default=20,
                      help="undermodelling.lags of each entry (default %(default)s)")
     add_zenoh_arguments(p)
     return p

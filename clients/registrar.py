@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import sys
 import threading
 import time
@@ -24,6 +23,7 @@ import time
 import yaml
 import zenoh
 
+from clients.common import positive
 from loopwatch import wire
 from loopwatch.registry import RegistryError, parse_text
 from loopwatch.spec import LoopSpec, is_loop_id
@@ -270,19 +270,9 @@ def register_items(loop: str | None, entry: str | None, from_registry: str | Non
     return items
 
 
-def _timeout(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
-    if not (value > 0 and math.isfinite(value)):
-        raise argparse.ArgumentTypeError(f"must be > 0, got {text!r}")
-    return value
-
-
 def make_parser() -> argparse.ArgumentParser:
     common = argparse.ArgumentParser(add_help=False)
-    common.add_argument("--timeout", type=_timeout, default=5.0, metavar="SECONDS",
+    common.add_argument("--timeout", type=positive(float), default=5.0, metavar="SECONDS",
                         help="how long to wait for the daemons (default %(default)s)")
     add_zenoh_arguments(common)
     p = argparse.ArgumentParser(prog=PROG, description=__doc__.splitlines()[0].partition(": ")[2])

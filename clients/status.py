@@ -22,6 +22,7 @@ from datetime import datetime, timezone
 
 import zenoh
 
+from clients.common import positive
 from loopwatch import wire
 from loopwatch.spec import is_loop_id
 from loopwatch.zconfig import add_zenoh_arguments, make_config
@@ -171,16 +172,6 @@ def main_daemons(conf: zenoh.Config, *, timeout: float = 5.0, as_json: bool = Fa
     return 1 if errors else 0
 
 
-def _timeout(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
-    if not (value > 0 and math.isfinite(value)):
-        raise argparse.ArgumentTypeError(f"must be > 0, got {text!r}")
-    return value
-
-
 def make_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog=PROG, description=__doc__.splitlines()[0].partition(": ")[2])
     p.add_argument("selector", nargs="?", metavar="SELECTOR", help="loops to show, e.g. 'area1/**' (default all)")
@@ -188,7 +179,7 @@ def make_parser() -> argparse.ArgumentParser:
     what.add_argument("--retrain", metavar="LOOP", help="drop LOOP's baseline and commission it again")
     what.add_argument("--daemons", action="store_true", help="list the live daemons and their status")
     p.add_argument("--json", action="store_true", help="raw maps, one JSON object per line")
-    p.add_argument("--timeout", type=_timeout, default=5.0, metavar="SECONDS",
+    p.add_argument("--timeout", type=positive(float), default=5.0, metavar="SECONDS",
                    help="how long to wait for replies (default %(default)s)")
     add_zenoh_arguments(p)
     return p

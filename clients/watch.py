@@ -25,6 +25,7 @@ from datetime import datetime, timezone
 
 import zenoh
 
+from clients.common import positive
 from loopwatch import wire
 from loopwatch.zconfig import add_zenoh_arguments, make_config
 
@@ -129,26 +130,6 @@ def main(conf: zenoh.Config, keys: list[str], *, count: int | None = None, timeo
     return printed
 
 
-def _positive_int(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"must be >= 1, got {text!r}")
-    return value
-
-
-def _positive_float(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
-    if not (value > 0 and math.isfinite(value)):
-        raise argparse.ArgumentTypeError(f"must be > 0, got {text!r}")
-    return value
-
-
 def make_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog=PROG, description=__doc__.splitlines()[0].partition(": ")[2])
     p.add_argument("--key", action="append", metavar="KEYEXPR",
@@ -156,8 +137,8 @@ def make_parser() -> argparse.ArgumentParser:
     p.add_argument("--events", action="store_true",
                    help=f"also watch {wire.ALL_EVENTS} and {ALL_HEALTH}")
     p.add_argument("--json", action="store_true", help="one JSON object per line")
-    p.add_argument("--count", type=_positive_int, metavar="N", help="exit after N printed lines")
-    p.add_argument("--timeout", type=_positive_float, metavar="SECONDS", help="exit after SECONDS")
+    p.add_argument("--count", type=positive(int), metavar="N", help="exit after N printed lines")
+    p.add_argument("--timeout", type=positive(float), metavar="SECONDS", help="exit after SECONDS")
     add_zenoh_arguments(p)
     return p
 

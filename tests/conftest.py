@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import socket
+import subprocess
 import threading
 import time
 
@@ -29,7 +30,7 @@ def zconf(mode: str, *, listen: int | None = None, connect: int | None = None) -
     return conf
 
 
-def wait_for(condition, timeout: float = 10.0, interval: float = 0.02, what: str = "condition"):
+def wait_for(condition, timeout: float = 10.0, what: str = "condition", interval: float = 0.02):
     """Poll ``condition`` until it returns something truthy; fail after ``timeout`` seconds."""
     deadline = time.monotonic() + timeout
     while True:
@@ -39,6 +40,22 @@ def wait_for(condition, timeout: float = 10.0, interval: float = 0.02, what: str
         if time.monotonic() > deadline:
             raise AssertionError(f"timed out after {timeout} s waiting for {what}")
         time.sleep(interval)
+
+
+def stop(proc: subprocess.Popen | None, timeout: float = 5.0) -> None:
+    """Terminate, then kill if it lingers; always reap and close its pipes."""
+    if proc is None:
+        return
+    if proc.poll() is None:
+        proc.terminate()
+        try:
+            proc.wait(timeout=timeout)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait(timeout=timeout)
+    for stream in (proc.stdout, proc.stderr):
+        if stream is not None:
+            stream.close()
 
 
 class Collector:

@@ -54,24 +54,11 @@ def spawn(port: int, *, timeout: float = 20.0) -> subprocess.Popen:
     reader.start()
     reader.join(timeout)
     if not got or not got[0].startswith("ready"):
+        from conftest import stop   # here, not at the top: this file also runs as the router script
         stop(proc)
         raise AssertionError(f"router on port {port} did not start within {timeout} s "
                              f"(exit code {proc.poll()})")
     return proc
-
-
-def stop(proc: subprocess.Popen, *, timeout: float = 5.0) -> None:
-    """Terminate, then kill if it lingers; always reap."""
-    if proc.poll() is None:
-        proc.terminate()
-        try:
-            proc.wait(timeout=timeout)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait(timeout=timeout)
-    for stream in (proc.stdout, proc.stderr):
-        if stream is not None:
-            stream.close()
 
 
 if __name__ == "__main__":

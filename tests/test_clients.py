@@ -9,7 +9,6 @@ registrar and status clients both ways. Every session is closed and every proces
 from __future__ import annotations
 
 import json
-import socket
 import subprocess
 import sys
 import threading
@@ -22,6 +21,7 @@ import pytest
 import yaml
 import zenoh
 
+from conftest import free_port, wait_for
 from loopwatch import wire
 from loopwatch.daemon import Daemon
 from loopwatch.registry import load_text
@@ -36,12 +36,6 @@ from clients import plant, registrar, status, watch  # noqa: E402
 
 # -- helpers ------------------------------------------------------------------------------------------
 
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 def endpoint(port: int) -> str:
     return f"tcp/127.0.0.1:{port}"
 
@@ -52,17 +46,6 @@ def zconf(mode: str, port: int) -> zenoh.Config:
     conf.insert_json5("listen/endpoints" if mode == "router" else "connect/endpoints", json.dumps([endpoint(port)]))
     conf.insert_json5("scouting/multicast/enabled", "false")
     return conf
-
-
-def wait_for(condition, timeout: float = 10.0, what: str = "condition", interval: float = 0.02):
-    deadline = time.monotonic() + timeout
-    while True:
-        value = condition()
-        if value:
-            return value
-        if time.monotonic() > deadline:
-            raise AssertionError(f"timed out after {timeout} s waiting for {what}")
-        time.sleep(interval)
 
 
 @contextmanager

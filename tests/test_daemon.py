@@ -12,7 +12,6 @@ import textwrap
 import time
 
 import msgpack
-import pytest
 import zenoh
 
 from conftest import Collector, free_port, wait_for, zconf

@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import io
 import json
-import os
 import signal
 import subprocess
 import sys
@@ -20,12 +19,11 @@ import time
 from pathlib import Path
 
 import msgpack
-import pytest
 import yaml
 import zenoh
 
 import helpers_router
-from conftest import Collector, free_port, wait_for, zconf
+from conftest import Collector, free_port, stop, wait_for, zconf
 from loopwatch import plants, wire
 from loopwatch.daemon import Daemon
 from loopwatch.logs import EventLog
@@ -109,22 +107,6 @@ def wait_log(log: Path, event: str, proc: subprocess.Popen, timeout: float = 20.
             raise AssertionError(f"the process exited ({proc.returncode}) before {event!r}:\n{log.read_text()}")
         return next((e for e in log_events(log) if e["event"] == event), None)
     return wait_for(found, timeout=timeout, what=f"{event!r} in {log.name}")
-
-
-def stop(proc: subprocess.Popen | None, timeout: float = 5.0) -> None:
-    """Terminate, then kill if it lingers; always reap."""
-    if proc is None:
-        return
-    if proc.poll() is None:
-        proc.terminate()
-        try:
-            proc.wait(timeout=timeout)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait(timeout=timeout)
-    for stream in (proc.stdout, proc.stderr):
-        if stream is not None:
-            stream.close()
 
 
 def close_all(*things) -> None:
@@ -387,7 +369,7 @@ def test_daemon_as_client_reconnects_after_a_router_restart(tmp_path):
 
         router.send_signal(signal.SIGKILL)
         assert router.wait(timeout=5) == -signal.SIGKILL
-        helpers_router.stop(router)
+        stop(router)
         killed = time.monotonic()
         wait_for(lambda: tokens[-1][0] == "DELETE", what="the token gone with the router")
         router = helpers_router.spawn(port)
@@ -415,7 +397,7 @@ def test_daemon_as_client_reconnects_after_a_router_restart(tmp_path):
         close_all(*entities, c, c2)
         stop(daemon)
         if router is not None:
-            helpers_router.stop(router)
+            stop(router)
 
 
 # -- 3. a publisher killed without a clean close ------------------------------------------------------
