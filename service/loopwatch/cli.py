@@ -16,6 +16,7 @@ COMMANDS = {
     "analyze": ("loopwatch.analyze", "replay a recorded CSV (t,u,y) through a loop's detector"),
     "serve": ("loopwatch.daemon", "run the monitoring daemon over Zenoh"),
     "demo": ("loopwatch.demo", "run daemon, simulated plant and alarm watcher on an embedded router"),
+    "router": ("loopwatch.router", "run an embedded Zenoh router (for sites without zenohd)"),
 }
 
 

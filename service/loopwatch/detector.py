@@ -81,6 +81,17 @@ def _tail(x: np.ndarray, k: int) -> list[float]:
     return x[len(x) - k:].tolist()
 
 
+def _with_history(x: np.ndarray, offset: float, recent_first: list, hist: int) -> np.ndarray:
+    """``[0 ..., history oldest first, x - offset]``, ``hist`` values before ``x``, in one pass."""
+    out = np.zeros(hist + len(x))
+    out[hist - len(recent_first):hist] = recent_first[::-1]
+    if offset:
+        np.subtract(x, offset, out=out[hist:])
+    else:
+        out[hist:] = x
+    return out
+
+
 def _floats(state: dict) -> dict:
     """A kernel state from outside (a file, the wire) with every number a Python float."""
     out = dict(state)
@@ -187,27 +198,31 @@ class Detector:
         st = self._export()
         hist = model.lag
         na, nu = len(model.a), model.u_lags
-        yd = np.concatenate((np.zeros(hist - na), st["y_hist"][::-1], y - model.y0))
-        ud = np.concatenate((np.zeros(hist - nu), st["u_hist"][::-1], u - model.u0))
+        n = len(y)
+        yd, ud = _with_history(y, model.y0, st["y_hist"], hist), _with_history(u, model.u0, st["u_hist"], hist)
         eps = equation_error(model, ud, yd, hist)
-        u2 = np.concatenate((st["u2"], ud[hist:] ** 2))
-        energy = lagged_energy(np.concatenate((u2, [0.0])), noise.lam, lags)[lags:]
-        var = noise.sigma_w2 + noise.alpha * energy[:-1]
+        u2 = np.empty(lags + n)
+        u2[:lags] = st["u2"]
+        np.square(ud[hist:], out=u2[lags:])
+        energy = lagged_energy(u2, noise.lam, lags, ahead=1)[lags:]
+        var = energy[:-1]
+        var *= noise.alpha
+        var += noise.sigma_w2
         z = eps / np.sqrt(var)
         z_hist = np.asarray(st["z"])
         stat = window_sums(z_hist * z_hist, z * z, window)
         mean = window_sums(z_hist, z, window)
-        n = len(y)
         # the kernel continues from the running sums as they stand (the energy of the sample to
         # come, the window sums), so that the next update() needs no re-summation
         sums = [float(energy[-1]), float(stat[-1]), float(mean[-1])]
-        filled = st["filled"] + np.arange(1, n + 1)
-        stat[filled < window] = np.nan
-        mean[filled < window] = np.nan
+        # sample k's window is full once filled + k + 1 >= N
+        empty = max(0, window - 1 - st["filled"])
+        stat[:empty] = np.nan
+        mean[:empty] = np.nan
+        z_tail = z[n - window:] if n >= window else np.concatenate((z_hist[n:], z))
         self._restore({
             "y_hist": _tail(yd, na)[::-1], "u_hist": _tail(ud, nu)[::-1], "u2": _tail(u2, lags),
-            "z": _tail(np.concatenate((z_hist, z)), window),
-            "filled": int(min(window, st["filled"] + n)), "sums": sums,
+            "z": z_tail.tolist(), "filled": int(min(window, st["filled"] + n)), "sums": sums,
         })
         with np.errstate(invalid="ignore"):
             return Batch(eps, var, stat, np.broadcast_to(th.lower, n), np.broadcast_to(th.upper, n),

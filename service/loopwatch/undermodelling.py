@@ -25,17 +25,19 @@ def weights(lam: float, lags: int) -> np.ndarray:
     return lam ** np.arange(1, lags + 1, dtype=float)
 
 
-def lagged_energy(u2: np.ndarray, lam: float, lags: int) -> np.ndarray:
-    """``s(k) = sum_{i=1..L} lambda^i u2(k-i)`` for every k, with zeros before the first sample.
+def lagged_energy(u2: np.ndarray, lam: float, lags: int, ahead: int = 0) -> np.ndarray:
+    """``s(k) = sum_{i=1..L} lambda^i u2(k-i)`` for every k, with zeros before the first sample,
+    and for ``ahead`` more k after the last (the energy the next samples will start from).
 
     Computed as a direct convolution (no recursion, hence no cancellation), which makes it the
     exact reference that the streaming recursion is held to.
     """
     u2 = np.asarray(u2, float)
+    n = len(u2) + ahead
     if lags == 0 or len(u2) == 0:
-        return np.zeros(len(u2))
+        return np.zeros(n)
     kernel = np.concatenate(([0.0], weights(lam, lags)))
-    return np.convolve(u2, kernel)[:len(u2)]
+    return np.convolve(u2, kernel)[:n]
 
 
 def lag_matrix(x: np.ndarray, lags: int, start: int) -> np.ndarray:

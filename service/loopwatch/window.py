@@ -127,8 +127,8 @@ def window_sums(history: np.ndarray, x: np.ndarray, window: int, block: int = 65
     ext = np.concatenate((history, x))
     out = np.empty(len(x))
     for b in range(0, len(x), block):
-        seg = ext[b:b + block + window]
-        c = np.concatenate(([0.0], np.cumsum(seg)))
+        # c[i] = ext[b] + ... + ext[b + i], so the window ending at x[b + k] is c[k + N] - c[k]
+        c = np.cumsum(ext[b:b + block + window])
         m = min(block, len(x) - b)
-        out[b:b + m] = c[window + 1:window + 1 + m] - c[1:1 + m]
+        np.subtract(c[window:window + m], c[:m], out=out[b:b + m])
     return out
