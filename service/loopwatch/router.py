@@ -39,7 +39,7 @@ EPILOG = (
     "available: it reads the same JSON5 files (deploy/zenoh/) and loads plugins, which this command "
     "cannot. This command is for sites without zenohd, e.g. a pip-only install: a zenoh session in "
     "mode router, which routes, authenticates and enforces access control like zenohd. "
-    f"Without --listen, LOOPWATCH_ZENOH_LISTEN or listen/endpoints in the file it listens on "
+    "Without --listen, LOOPWATCH_ZENOH_LISTEN or listen/endpoints in the file it listens on "
     f"{DEFAULT_ENDPOINT} only (this host)."
 )
 
