@@ -69,6 +69,7 @@ class QualityGate:
         self.same = int(s.get("same", 0))        # consecutive samples equal to last_y
         self.warm = int(s.get("warm", 0))        # warm-up samples still to go
         self.flags = {c: bool(s.get("flags", {}).get(c, False)) for c in CONDITIONS}
+        self._flagged = any(self.flags.values())   # kept in step by _set: read on every sample
         self.was_tested = bool(s.get("was_tested", True))
         self.heap: list = [tuple(x) for x in s.get("heap", [])]
         if self.gap is None and s.get("gap") is not None:
@@ -100,7 +101,7 @@ class QualityGate:
     def _clean(self, t, u, y, seq, mode) -> bool:
         """The common case, checked without a Python loop per sample: in order, no gap, no
         loss, automatic, within limits, not frozen, nothing pending. Updates the state if so."""
-        if self.warm or not self.was_tested or any(self.flags.values()):
+        if not self.quiet:
             return False
         if mode is not None and any(m != "auto" for m in mode):
             return False
@@ -152,7 +153,7 @@ class QualityGate:
     @property
     def quiet(self) -> bool:
         """Nothing pending: no condition on, no warm-up, nothing held for reordering."""
-        return not (self.warm or not self.was_tested or self.heap or any(self.flags.values()))
+        return not (self.warm or not self.was_tested or self.heap or self._flagged)
 
     def clean_one(self, t: float, u: float, y: float) -> bool:
         """:meth:`_clean` for one sample without ``seq`` or ``mode``: the daemon's hot path.
@@ -212,6 +213,7 @@ class QualityGate:
     def _set(self, out: Admitted, condition: str, on: bool, t, detail: str) -> None:
         if self.flags[condition] != on:
             self.flags[condition] = on
+            self._flagged = any(self.flags.values())
             if condition != "warmup":   # implied by the gap or frozen event that started it
                 self._event(out, condition if on else f"{condition}_end", t, detail)
 
