@@ -262,6 +262,10 @@ def registry_yaml(entries: list[dict]) -> str:
     return head + yaml.safe_dump({"loops": entries}, sort_keys=False, default_flow_style=None)
 
 
+#: how long the publisher waits for a subscriber before it starts publishing anyway
+MATCH_TIMEOUT_S = 5.0
+
+
 # -- simulation ------------------------------------------------------------------------------------
 
 class Simulation:
@@ -345,6 +349,12 @@ def main(conf: zenoh.Config, sims: list[Simulation], *, rate: float = 10.0, spee
             sim.publisher = session.declare_publisher(sim.key, congestion_control=zenoh.CongestionControl.BLOCK)
             # the token dies with this process, however it dies: the daemon hears it at once
             tokens.append(session.liveliness().declare_token(liveliness_key(sim.key)))
+        # Samples put before the route to a subscriber exists are not delivered: give the
+        # daemon's subscriptions a moment to arrive (bounded: a plant may run with no daemon).
+        deadline = time.monotonic() + MATCH_TIMEOUT_S
+        while not all(sim.publisher.matching_status.matching for sim in sims) and time.monotonic() < deadline:
+            if stop.wait(0.02):
+                break
         started = time.monotonic()
         k = 0
         while (samples is None or k < samples) and not stop.is_set():

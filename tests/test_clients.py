@@ -216,8 +216,8 @@ def test_plant_fault_raises_alarm_that_the_watcher_prints_and_status_ranks_first
             # every sample has been processed: the faulty loop is the worst of the plant
             # counted on arrival is not yet tested: wait until every sample past training was
             # tested or accounted as manual (the fits run in the background)
-            wait_for(lambda: [s["counters"]["tested"] + s["counters"]["untested"].get("manual", 0) for s in statuses(port)]
-                     == [2000] * 3, 15, "the daemon to process every sample")
+            wait_for(lambda: [s["counters"]["tested"] + s["counters"]["untested"].get("manual", 0)
+                              for s in statuses(port)] == [2000] * 3, 15, "the daemon to process every sample")
             ranked = statuses(port)
             assert [s["rank"] for s in ranked] == [1, 2, 3]
             assert ranked[0]["loop"] == "area1/dcmotor1" and ranked[0]["state"] == "alarm"
@@ -252,7 +252,8 @@ def test_status_retrain_command(tmp_path, capsys):
         sims = plant.build(["area1/dcmotor1=dc_motor"], rate=10.0)
         plant.main(zconf("client", port), sims, rate=10.0, speed=None, batch=100, samples=1200)
         assert "area1/dcmotor1 (dc_motor, seed" in capsys.readouterr().out
-        wait_for(lambda: [s["state"] for s in statuses(port)] == ["monitoring"], 15, "commissioning")
+        # commissioned: monitoring, or already in alarm (small training, small window)
+        wait_for(lambda: [s["state"] for s in statuses(port)] in (["monitoring"], ["alarm"]), 15, "commissioning")
 
         assert status.cli(["--connect", ep, "--retrain", "area1/dcmotor1"]) == 0
         assert capsys.readouterr().out == "area1/dcmotor1: retrain ok (daemon t1)\n"

@@ -462,7 +462,9 @@ class LoopRunner:
             self._account(out, flushed)
             if flushed.t and self.state in ("monitoring", "alarm"):
                 self._test(out, flushed, True)
-        self.gate.warm = self.gate.warmup   # whatever comes next follows a hole in the data
+        # No warm-up is forced here: if samples resume after a hole in time, the gate's gap rule
+        # sees it; samples merely late (a publisher's token can vanish while its last messages
+        # are still queued here) are whole and are tested as they are.
 
     # -- training -----------------------------------------------------------------------------
 
