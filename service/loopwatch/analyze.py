@@ -54,6 +54,7 @@ from pydantic import ValidationError
 from .detector import Batch, Detector
 from .estimation import EstimationError
 from .paper import HelpFormatter, pyplot
+from .registry import format_validation
 from .spec import LoopSpec
 
 REQUIRED = ("t", "u", "y")
@@ -96,12 +97,7 @@ def format_validation_error(name: str, exc: ValidationError) -> str:
     ...     print(format_validation_error("LOOP.yaml", exc))
     LOOP.yaml: test.levle: Extra inputs are not permitted
     """
-    parts = []
-    for err in exc.errors():
-        loc = ".".join(str(p) for p in err["loc"])
-        msg = err["msg"].removeprefix("Value error, ")  # pydantic's prefix says nothing here
-        parts.append(f"{loc}: {msg}" if loc else msg)
-    return f"{name}: " + "; ".join(parts)
+    return f"{name}: {format_validation(exc)}"
 
 
 def load_spec(path: str | Path) -> LoopSpec:

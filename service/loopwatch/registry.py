@@ -32,11 +32,12 @@ class RegistryError(ValueError):
 
 
 def format_validation(exc: ValidationError) -> str:
-    """``field.path: message`` for each error of a pydantic validation."""
+    """``field.path: message`` for each error of a pydantic validation, joined with ``"; "``."""
     parts = []
     for err in exc.errors():
-        loc = ".".join(str(p) for p in err["loc"]) or "entry"
-        parts.append(f"{loc}: {err['msg']}")
+        loc = ".".join(str(p) for p in err["loc"])
+        msg = err["msg"].removeprefix("Value error, ")  # pydantic's prefix says nothing here
+        parts.append(f"{loc}: {msg}" if loc else msg)
     return "; ".join(parts)
 
 
