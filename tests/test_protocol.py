@@ -1,0 +1,65 @@
+"""docs/protocol.md and loopwatch.wire stay in step: the fields each section of the page lists
+are the fields of the schema it documents, and what the daemon sends validates against them."""
+
+from __future__ import annotations
+
+import re
+from pathlib import Path
+
+import msgpack
+import pytest
+
+from loopwatch import wire
+
+DOC = (Path(__file__).resolve().parents[1] / "docs" / "protocol.md").read_text()
+
+
+def section(title: str) -> str:
+    start = DOC.index(title)
+    end = DOC.find("\n#", start + len(title))
+    return DOC[start:end if end != -1 else None]
+
+
+def documented_fields(title: str) -> set[str]:
+    """The backticked names in the first column of the section's first table."""
+    names, in_table = set(), False
+    for line in section(title).splitlines():
+        if line.startswith("|"):
+            in_table = True
+            if line.startswith("| `"):
+                names.update(re.findall(r"`([a-z_]+)`", line.split("|")[1]))
+        elif in_table:
+            break
+    return names
+
+
+@pytest.mark.parametrize("title, model", [
+    ("## Samples in", wire.Sample),
+    ("## Statistics out", wire.Stats),
+    ("## Alarms out", wire.Alarm),
+    ("### Health", wire.Health),
+    ("## Status", wire.LoopStatus),
+])
+def test_each_documented_message_lists_the_fields_of_its_schema(title, model):
+    doc = documented_fields(title)
+    fields = set(model.model_fields)
+    assert doc == fields, f"{title}: only in the doc {sorted(doc - fields)}, only in wire.py {sorted(fields - doc)}"
+
+
+def test_the_key_expressions_of_the_page_are_those_of_wire():
+    keys = {"loopwatch/loops/<loop>/stats": wire.stats_key, "loopwatch/loops/<loop>/alarms": wire.alarms_key,
+            "loopwatch/loops/<loop>/events": wire.events_key, "loopwatch/loops/<loop>/health": wire.health_key,
+            "loopwatch/registry/<loop>": wire.registry_key, "loopwatch/status/<loop>": wire.status_key,
+            "loopwatch/daemons/<daemon>": wire.daemon_key}
+    for documented, make in keys.items():
+        assert f"`{documented}`" in DOC
+        assert make("<loop>" if "<loop>" in documented else "<daemon>") == documented
+    assert wire.command_key("<loop>", "<command>") == "loopwatch/command/<loop>/<command>"
+    assert "`loopwatch/command/<loop>/<command>`" in DOC
+
+
+def test_the_fast_stats_encoder_sends_what_the_page_documents():
+    enc = wire.StatsEncoder("a/b", "d", 1.0, 2.0, -3.0, 3.0)
+    stats = msgpack.unpackb(enc.single("monitoring", 1.0, 0.1, 0.2, 1.5, False, 0.5, False))
+    assert set(stats) == documented_fields("## Statistics out")
+    wire.Stats.model_validate(stats)
