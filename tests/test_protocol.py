@@ -38,6 +38,7 @@ def documented_fields(title: str) -> set[str]:
     ("## Statistics out", wire.Stats),
     ("## Alarms out", wire.Alarm),
     ("### Health", wire.Health),
+    ("## Registry", wire.LoopEvent),
     ("## Status", wire.LoopStatus),
 ])
 def test_each_documented_message_lists_the_fields_of_its_schema(title, model):

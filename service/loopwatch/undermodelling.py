@@ -45,8 +45,3 @@ def lag_matrix(x: np.ndarray, lags: int, start: int) -> np.ndarray:
     x = np.asarray(x, float)
     n = len(x)
     return np.column_stack([x[start - i:n - i] for i in range(1, lags + 1)]) if lags else np.zeros((n - start, 0))
-
-
-def variance(energy: np.ndarray | float, sigma_w2: float, alpha: float):
-    """Eq. (10): the residual variance under "no change"."""
-    return sigma_w2 + alpha * energy

@@ -57,7 +57,3 @@ def make_config(args: argparse.Namespace, *, default_connect: bool = True) -> ze
     if not args.zenoh_config:
         conf.insert_json5("scouting/multicast/enabled", "false")
     return conf
-
-
-def open_session(args: argparse.Namespace, **kw) -> zenoh.Session:
-    return zenoh.open(make_config(args, **kw))
