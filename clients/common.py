@@ -1,9 +1,14 @@
-"""Argument types shared by the client scripts: each names what was wrong with the value."""
+"""What the client scripts share: argument types that name what was wrong with a value, and the
+command-line plumbing (argument errors, signals) that each ``cli()`` needs."""
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import math
+import signal
+import sys
+import threading
 
 
 def _parse(kind, text: str):
@@ -37,3 +42,36 @@ def level(text: str) -> float:
     if not 0 < value < 1:
         raise argparse.ArgumentTypeError(f"must be in (0, 1), got {text!r}")
     return value
+
+
+def parse_args(parser: argparse.ArgumentParser, argv: list[str] | None):
+    """The parsed arguments, or the exit code when argparse has already printed help or an error."""
+    try:
+        return parser.parse_args(argv)
+    except SystemExit as exc:
+        return int(exc.code or 0)
+
+
+def usage_error(parser: argparse.ArgumentParser, message: str) -> int:
+    """Print the usage and ``prog: error: message``, as argparse does; the exit code is 2."""
+    parser.print_usage(sys.stderr)
+    print(f"{parser.prog}: error: {message}", file=sys.stderr)
+    return 2
+
+
+@contextlib.contextmanager
+def stop_on_signals():
+    """An event that SIGINT and SIGTERM set, for the block's duration; the previous handlers
+    come back after it. Off the main thread, signals stay the caller's business."""
+    stop = threading.Event()
+    previous = {}
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        try:
+            previous[sig] = signal.signal(sig, lambda *_: stop.set())
+        except ValueError:   # not the main thread
+            pass
+    try:
+        yield stop
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)

@@ -23,7 +23,6 @@ import argparse
 import inspect
 import math
 import re
-import signal
 import sys
 import threading
 import time
@@ -34,7 +33,7 @@ import numpy as np
 import yaml
 import zenoh
 
-from clients.common import level, non_negative_int, positive
+from clients.common import level, non_negative_int, parse_args, positive, stop_on_signals, usage_error
 from loopwatch import plants, wire
 from loopwatch.spec import is_loop_id
 from loopwatch.zconfig import add_zenoh_arguments, make_config
@@ -434,20 +433,13 @@ def make_parser() -> argparse.ArgumentParser:
     return p
 
 
-def _usage_error(parser: argparse.ArgumentParser, message: str) -> int:
-    parser.print_usage(sys.stderr)
-    print(f"{parser.prog}: error: {message}", file=sys.stderr)
-    return 2
-
-
 def cli(argv: list[str] | None = None) -> int:
     parser = make_parser()
-    try:
-        args = parser.parse_args(argv)
-    except SystemExit as exc:   # argparse has printed the usage and the message
-        return int(exc.code or 0)
+    args = parse_args(parser, argv)
+    if isinstance(args, int):
+        return args
     if "{loop}" not in args.key_pattern:
-        return _usage_error(parser, f"--key-pattern {args.key_pattern!r} must contain {{loop}}")
+        return usage_error(parser, f"--key-pattern {args.key_pattern!r} must contain {{loop}}")
     try:
         loops = parse_loops(args.loops or DEFAULT_LOOPS)
         if args.print_registry:
@@ -461,30 +453,21 @@ def cli(argv: list[str] | None = None) -> int:
         sims = build(loops, seed=args.seed, rate=args.rate, t0=args.t0, key_pattern=args.key_pattern,
                      faults=faults, manual=manual)
     except UsageError as exc:
-        return _usage_error(parser, str(exc))
+        return usage_error(parser, str(exc))
     samples = args.samples if args.samples is not None else (
         max(1, int(round(args.duration * args.rate))) if args.duration is not None else None)
     try:
         conf = make_config(args)
     except Exception as exc:
-        return _usage_error(parser, f"bad zenoh configuration: {exc}")
+        return usage_error(parser, f"bad zenoh configuration: {exc}")
     zenoh.init_log_from_env_or("error")
-    stop = threading.Event()
-    previous = {}
-    for sig in (signal.SIGINT, signal.SIGTERM):
+    with stop_on_signals() as stop:
         try:
-            previous[sig] = signal.signal(sig, lambda *_: stop.set())
-        except ValueError:   # not the main thread: the caller handles signals
-            pass
-    try:
-        main(conf, sims, rate=args.rate, speed=None if args.as_fast_as_possible else args.speed,
-             batch=args.batch, samples=samples, stop=stop)
-    except zenoh.ZError as exc:
-        print(f"{PROG}: zenoh: {exc}", file=sys.stderr)
-        return 1
-    finally:
-        for sig, handler in previous.items():
-            signal.signal(sig, handler)
+            main(conf, sims, rate=args.rate, speed=None if args.as_fast_as_possible else args.speed,
+                 batch=args.batch, samples=samples, stop=stop)
+        except zenoh.ZError as exc:
+            print(f"{PROG}: zenoh: {exc}", file=sys.stderr)
+            return 1
     return 0
 
 

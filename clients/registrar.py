@@ -23,7 +23,7 @@ import time
 import yaml
 import zenoh
 
-from clients.common import positive
+from clients.common import parse_args, positive, usage_error
 from loopwatch import wire
 from loopwatch.registry import RegistryError, parse_text
 from loopwatch.spec import LoopSpec, is_loop_id
@@ -293,10 +293,9 @@ def make_parser() -> argparse.ArgumentParser:
 
 def cli(argv: list[str] | None = None) -> int:
     parser = make_parser()
-    try:
-        args = parser.parse_args(argv)
-    except SystemExit as exc:
-        return int(exc.code or 0)
+    args = parse_args(parser, argv)
+    if isinstance(args, int):
+        return args
     try:
         if args.command == "register":
             items = register_items(args.loop, args.entry, args.from_registry)
@@ -310,9 +309,7 @@ def cli(argv: list[str] | None = None) -> int:
                 raise UsageError(f"SELECTOR {args.selector!r} is not a valid key expression: {exc}") from None
         conf = make_config(args)
     except UsageError as exc:
-        parser.print_usage(sys.stderr)
-        print(f"{PROG}: error: {exc}", file=sys.stderr)
-        return 2
+        return usage_error(parser, str(exc))
     except Exception as exc:
         print(f"{PROG}: error: bad zenoh configuration: {exc}", file=sys.stderr)
         return 2

@@ -22,7 +22,7 @@ from datetime import datetime, timezone
 
 import zenoh
 
-from clients.common import positive
+from clients.common import parse_args, positive, usage_error
 from loopwatch import wire
 from loopwatch.spec import is_loop_id
 from loopwatch.zconfig import add_zenoh_arguments, make_config
@@ -185,31 +185,24 @@ def make_parser() -> argparse.ArgumentParser:
     return p
 
 
-def _usage_error(parser: argparse.ArgumentParser, message: str) -> int:
-    parser.print_usage(sys.stderr)
-    print(f"{PROG}: error: {message}", file=sys.stderr)
-    return 2
-
-
 def cli(argv: list[str] | None = None) -> int:
     parser = make_parser()
-    try:
-        args = parser.parse_args(argv)
-    except SystemExit as exc:
-        return int(exc.code or 0)
+    args = parse_args(parser, argv)
+    if isinstance(args, int):
+        return args
     if args.selector and (args.retrain or args.daemons):
-        return _usage_error(parser, "SELECTOR goes with neither --retrain nor --daemons")
+        return usage_error(parser, "SELECTOR goes with neither --retrain nor --daemons")
     if args.retrain is not None and not is_loop_id(args.retrain):
-        return _usage_error(parser, f"--retrain {args.retrain!r} is not a loop id")
+        return usage_error(parser, f"--retrain {args.retrain!r} is not a loop id")
     if args.selector:
         try:
             zenoh.Selector(status_selector(args.selector))
         except Exception as exc:
-            return _usage_error(parser, f"SELECTOR {args.selector!r} is not a valid key expression: {exc}")
+            return usage_error(parser, f"SELECTOR {args.selector!r} is not a valid key expression: {exc}")
     try:
         conf = make_config(args)
     except Exception as exc:
-        return _usage_error(parser, f"bad zenoh configuration: {exc}")
+        return usage_error(parser, f"bad zenoh configuration: {exc}")
     zenoh.init_log_from_env_or("error")
     try:
         if args.retrain is not None:

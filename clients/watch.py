@@ -16,7 +16,6 @@ import argparse
 import json
 import math
 import queue
-import signal
 import sys
 import threading
 import time
@@ -25,7 +24,7 @@ from datetime import datetime, timezone
 
 import zenoh
 
-from clients.common import positive
+from clients.common import parse_args, positive, stop_on_signals, usage_error
 from loopwatch import wire
 from loopwatch.zconfig import add_zenoh_arguments, make_config
 
@@ -145,10 +144,9 @@ def make_parser() -> argparse.ArgumentParser:
 
 def cli(argv: list[str] | None = None) -> int:
     parser = make_parser()
-    try:
-        args = parser.parse_args(argv)
-    except SystemExit as exc:
-        return int(exc.code or 0)
+    args = parse_args(parser, argv)
+    if isinstance(args, int):
+        return args
     keys = list(args.key or [wire.ALL_ALARMS])
     if args.events:
         keys += [k for k in (wire.ALL_EVENTS, ALL_HEALTH) if k not in keys]
@@ -156,31 +154,18 @@ def cli(argv: list[str] | None = None) -> int:
         try:
             zenoh.KeyExpr(key)
         except Exception as exc:
-            parser.print_usage(sys.stderr)
-            print(f"{PROG}: error: --key {key!r} is not a valid key expression: {exc}", file=sys.stderr)
-            return 2
+            return usage_error(parser, f"--key {key!r} is not a valid key expression: {exc}")
     try:
         conf = make_config(args)
     except Exception as exc:
-        parser.print_usage(sys.stderr)
-        print(f"{PROG}: error: bad zenoh configuration: {exc}", file=sys.stderr)
-        return 2
+        return usage_error(parser, f"bad zenoh configuration: {exc}")
     zenoh.init_log_from_env_or("error")
-    stop = threading.Event()
-    previous = {}
-    for sig in (signal.SIGINT, signal.SIGTERM):
+    with stop_on_signals() as stop:
         try:
-            previous[sig] = signal.signal(sig, lambda *_: stop.set())
-        except ValueError:   # not the main thread
-            pass
-    try:
-        printed = main(conf, keys, count=args.count, timeout=args.timeout, as_json=args.json, stop=stop)
-    except zenoh.ZError as exc:
-        print(f"{PROG}: zenoh: {exc}", file=sys.stderr)
-        return 1
-    finally:
-        for sig, handler in previous.items():
-            signal.signal(sig, handler)
+            printed = main(conf, keys, count=args.count, timeout=args.timeout, as_json=args.json, stop=stop)
+        except zenoh.ZError as exc:
+            print(f"{PROG}: zenoh: {exc}", file=sys.stderr)
+            return 1
     return 0 if args.count is None or printed >= args.count else 1
 
 
