@@ -243,8 +243,8 @@ def test_daemon_sigkill_mid_stream_then_restart_keeps_baseline_and_alarm(tmp_pat
         # -- life 2: same state directory, a new port
         port2 = free_port()
         d2 = serve_router(logs[1], reg, state_dir, port2, "k1")
-        registered = wait_log(logs[1], "loop_registered", d2)
-        assert registered["state"] == "alarm", "restored as it was, not training"
+        started = wait_log(logs[1], "loop_started", d2)
+        assert started["state"] == "alarm", "restored as it was, not training"
         wait_log(logs[1], "daemon_started", d2)
         c2 = zenoh.open(zconf("client", connect=port2))
         after = wait_for(lambda: loop_status(c2, loop), what="the status after the restart")

@@ -535,7 +535,8 @@ def test_loopwatch_serve_runs_from_the_daemon_file(site, tmp_path):
         wait_for(lambda: proc.poll() is not None or ok_replies(eng, wire.daemon_key("cli1") + "/status", timeout=1.0),
                  timeout=30, interval=0.2, what="loopwatch serve's daemon status")
         assert proc.poll() is None, proc.stderr.read()
-        assert loop_status(eng)["daemon"] == "cli1"
+        # the daemon answers its own status before it has settled and taken its loops
+        assert wait_for(lambda: loop_status(eng), timeout=10, what="the loop's status")["daemon"] == "cli1"
     finally:
         if proc.poll() is None:
             proc.terminate()

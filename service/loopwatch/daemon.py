@@ -2,15 +2,22 @@
 
 Threads and guarantees:
 
-* Each loop has its own subscriber, and zenoh-python runs each subscriber's callback on a
-  thread of its own, so a loop whose callback is slow delays only that loop. The callback does
-  bounded work (decode, one detector step, publish); the one slow step, the fit at the end of
-  training, runs on the fit executor while the loop keeps collecting what arrives.
+* Each loop has its own subscriber. By default zenoh-python runs each subscriber's callback on
+  a thread of its own, so a loop whose callback is slow delays only that loop; that costs an OS
+  thread and about 20 KB a loop. With ``ingest_workers`` W > 0, the callbacks only queue the
+  payload, on zenoh's own thread, and W worker threads process the loops (each loop always on
+  the same worker, in order): the choice for thousands of loops.
 * Every callback catches and counts its own exceptions (zenoh would only log them), and the
   loop goes on with its next message.
 * Durable state (trained baseline, alarm state, event counter) is written atomically when it
-  changes, and every loop's history is flushed periodically and at shutdown.
-* SIGINT and SIGTERM stop the input first, then flush, undeclare and close, well within 5 s.
+  changes, and every loop's history is flushed periodically and at shutdown. Each write is
+  also published on ``loopwatch/state/<loop>`` for the other daemons.
+* Several daemons share the loops: each loop is run by the live daemon that rendezvous hashing
+  (:mod:`loopwatch.ownership`) names. A daemon takes a loop only when no live daemon holds it,
+  from the newest copy of its state, so no loop runs on two daemons at once (see
+  ``docs/guarantees.md`` for the bounds, and for the partition case where it can).
+* SIGINT and SIGTERM stop the input first, then hand the loops over, flush, undeclare and close,
+  well within 5 s.
 """
 
 from __future__ import annotations
@@ -19,6 +26,7 @@ import argparse
 import hashlib
 import json
 import os
+import queue
 import re
 import signal
 import socket
@@ -33,6 +41,7 @@ import zenoh
 
 from . import wire
 from .logs import EventLog
+from .ownership import Membership, check_shard
 from .registry import RegistryError, dump_entry, load_file, load_text, parse_text
 from .runner import LoopRunner, Output
 from .spec import LoopSpec
@@ -40,24 +49,81 @@ from .store import StateStore
 from .zconfig import DEFAULT_ENDPOINT, add_zenoh_arguments, make_config
 
 COMMANDS = ("retrain", "ack", "shelve", "unshelve")
+BUFFER_LIMIT = 100_000   # messages a loop keeps while it waits to be handed over
 
 
 def default_daemon_id() -> str:
     return re.sub(r"[^A-Za-z0-9_-]", "-", socket.gethostname()) or "loopwatch"
 
 
+def _drop(payload: bytes) -> None:
+    """The handler of a loop handed over: its next owner has these messages."""
+
+
+class _Inlet:
+    """A loop's input. It forwards each payload to the loop's handler once one is attached, and
+    keeps the payloads until then: a daemon that waits for a loop to be handed over subscribes
+    first, so that it has every message the old owner did not process."""
+
+    __slots__ = ("handle", "buffer", "lock", "subscriber", "overflow")
+
+    def __init__(self):
+        self.handle = None
+        self.buffer: list[bytes] = []
+        self.lock = threading.Lock()
+        self.subscriber = None
+        self.overflow = 0
+
+    def deliver(self, payload: bytes) -> None:
+        handle = self.handle
+        if handle is None:
+            with self.lock:
+                handle = self.handle
+                if handle is None:
+                    if len(self.buffer) < BUFFER_LIMIT:
+                        self.buffer.append(payload)
+                    else:
+                        self.overflow += 1
+                    return
+        handle(payload)
+
+    def attach(self, handle, replay) -> list[bytes]:
+        """Replay what was kept (``replay`` per payload), then forward to ``handle``; under the
+        lock, so that a message arriving meanwhile waits and comes after the kept ones."""
+        with self.lock:
+            for payload in self.buffer:
+                replay(payload)
+            self.buffer = []
+            self.handle = handle
+
+    def detach(self) -> None:
+        self.handle = _drop
+
+
 class _Loop:
     """A runner and its Zenoh entities."""
 
-    __slots__ = ("runner", "source", "subscriber", "stats_pub", "alarms_pub", "health_pub", "liveliness",
-                 "health_last", "flushed")
+    __slots__ = ("runner", "source", "inlet", "stats_pub", "alarms_pub", "health_pub", "liveliness",
+                 "health_last", "flushed", "generation", "seq")
 
-    def __init__(self, runner: LoopRunner, source: str):
+    def __init__(self, runner: LoopRunner, source: str, inlet: _Inlet, generation: int):
         self.runner = runner
         self.source = source
-        self.subscriber = self.stats_pub = self.alarms_pub = self.health_pub = self.liveliness = None
+        self.inlet = inlet
+        self.stats_pub = self.alarms_pub = self.health_pub = self.liveliness = None
         self.health_last: dict[str, tuple[float, int]] = {}
         self.flushed = -1
+        self.generation = generation
+        self.seq = 0
+
+
+def _version(state: dict | None) -> tuple[int, int]:
+    """The (generation, seq) of a saved or replicated state; (-1, -1) for none, (0, 0) for one
+    saved before states were replicated."""
+    if state is None:
+        return (-1, -1)
+    meta = state.get("ownership") or {}
+    return (int(meta.get("generation", 0)), int(meta.get("seq", 0)))
 
 
 class Daemon:
@@ -71,11 +137,20 @@ class Daemon:
         The registry file (watched), or None for Zenoh registrations only.
     state_dir
         Where trained baselines and Zenoh registrations persist.
+    shard
+        A key expression over loop ids (``area1/**``): this daemon runs only loops that match
+        it, and the loops that match it run only on daemons of that shard while one is live.
+    settle
+        Seconds a starting daemon waits, with its token declared, before it takes loops that
+        nobody holds: the time for the other daemons to see it (and it them).
+    ingest_workers
+        0: a callback thread per loop; W > 0: W worker threads for all loops.
     """
 
     def __init__(self, conf: zenoh.Config, *, registry: Path | None, state_dir: Path, daemon_id: str,
                  log: EventLog | None = None, watch_interval: float = 1.0, flush_interval: float = 5.0,
-                 max_message_bytes: int = 4 << 20, health_interval: float = 1.0):
+                 max_message_bytes: int = 4 << 20, health_interval: float = 1.0, shard: str | None = None,
+                 settle: float = 0.5, ingest_workers: int = 0):
         self.conf = conf
         self.registry_path = Path(registry) if registry else None
         self.store = StateStore(state_dir)
@@ -85,15 +160,26 @@ class Daemon:
         self.flush_interval = flush_interval
         self.max_message_bytes = max_message_bytes
         self.health_interval = health_interval
-        self.loops: dict[str, _Loop] = {}
+        self.shard = check_shard(shard) if shard else None
+        self.settle = settle
+        self.ingest_workers = ingest_workers
+        self.loops: dict[str, _Loop] = {}              # the loops this daemon runs
+        self.applied: dict[str, tuple[LoopSpec, str]] = {}   # every registered loop: spec, source
+        self.waiting: dict[str, _Inlet] = {}           # ours, still held by another daemon
+        self.replicas: dict[str, tuple[dict, bytes]] = {}   # other daemons' latest copies: meta, state
+        self.members = Membership(daemon_id, self.shard)
         self.file_entries: dict[str, LoopSpec] = {}
         self.zenoh_entries: dict[str, LoopSpec] = {}
         self.registry_error: str | None = None
-        self.counters = {"callback_errors": 0, "registrations": 0, "registrations_rejected": 0}
-        self._lock = threading.RLock()   # the loops dict and the registries
+        self.counters = {"callback_errors": 0, "registrations": 0, "registrations_rejected": 0,
+                         "taken_over": 0, "handed_over": 0, "conflicts": 0}
+        self._lock = threading.RLock()   # loops, waiting, replicas, members and the registries
         self._stop = threading.Event()
+        self._claims_open = False
+        self._due: float | None = None   # when every loop's ownership is to be looked at again
         self._fits = ThreadPoolExecutor(max_workers=1, thread_name_prefix="loopwatch-fit")
         self._threads: list[threading.Thread] = []
+        self._queues = [queue.SimpleQueue() for _ in range(ingest_workers)]
         self._registry_digest: str | None = None
         # group commit of Zenoh registrations: the writer thread saves, then announces
         self._commit = threading.Condition()
@@ -103,13 +189,15 @@ class Daemon:
         self._registry_stat = None
         self.session: zenoh.Session | None = None
         self._entities: list = []
+        self._token = None
         self.started = time.time()
 
     # -- lifecycle ------------------------------------------------------------------------------
 
     def start(self) -> None:
-        """Open the session and apply the registry. A bad registry file raises RegistryError
-        before anything is declared."""
+        """Open the session, learn the other daemons and the replicated states, apply the registry,
+        declare the token, settle, then take this daemon's loops. A bad registry file raises
+        RegistryError before anything is declared."""
         if self.registry_path is not None:
             self.file_entries = load_file(self.registry_path)
             self._registry_digest = self._digest(self.registry_path.read_bytes())
@@ -121,15 +209,26 @@ class Daemon:
                 self.log.error("persisted_registration_invalid", loop=loop, reason=str(exc))
         self.session = zenoh.open(self.conf)
         s = self.session
+        for i, q in enumerate(self._queues):
+            self._thread(self._ingest_worker, f"loopwatch-ingest-{i}", q)
         self._entities = [
-            s.liveliness().declare_token(wire.daemon_key(self.daemon_id)),
+            s.declare_queryable(f"{wire.daemon_key(self.daemon_id)}/status", self._guard(self._on_daemon_query)),
+            s.declare_queryable(wire.ALL_STATE, self._guard(self._on_state_query)),
+            s.declare_subscriber(wire.ALL_STATE, self._guard(self._on_state)),
+            s.liveliness().declare_subscriber(wire.ALL_DAEMONS, self._guard(self._on_daemon_token), history=True),
             s.declare_subscriber(wire.ALL_REGISTRY, self._guard(self._on_registration)),
             s.declare_queryable(wire.ALL_REGISTRY, self._guard(self._on_registry_query)),
             s.declare_queryable(wire.ALL_STATUS, self._guard(self._on_status_query)),
             s.declare_queryable(wire.ALL_COMMANDS, self._guard(self._on_command)),
-            s.declare_queryable(f"{wire.daemon_key(self.daemon_id)}/status", self._guard(self._on_daemon_query)),
         ]
+        self._thread(self._membership, "loopwatch-members")
+        self._learn_states()
+        deadline = time.monotonic() + max(1.0, self.settle)
+        while self.members.pending and time.monotonic() < deadline:   # the others' shards
+            time.sleep(0.01)
         with self._lock:
+            # claims are closed: this only subscribes, for the loops that are ours but held by
+            # another daemon, before that daemon can see us and hand them over
             for loop, spec in self.file_entries.items():
                 self._apply(loop, spec, "file")
             for loop, spec in self.zenoh_entries.items():
@@ -138,31 +237,53 @@ class Daemon:
                                      reason="the registry file defines this loop; its entry wins")
                     continue
                 self._apply(loop, spec, "zenoh")
+        self._token = s.liveliness().declare_token(wire.daemon_key(self.daemon_id))
+        self._stop.wait(self.settle)
+        with self._lock:
+            self._claims_open = True
+            self._reconcile_all()
         for target, name in ((self._watch, "loopwatch-watch"), (self._flusher, "loopwatch-flush"),
                              (self._registry_writer, "loopwatch-registry")):
-            th = threading.Thread(target=target, name=name, daemon=True)
-            th.start()
-            self._threads.append(th)
-        self.log.info("daemon_started", loops=len(self.loops), registry=str(self.registry_path),
+            self._thread(target, name)
+        self.log.info("daemon_started", loops=len(self.loops), registered=len(self.applied),
+                      daemons=sorted(self.members.shards), shard=self.shard, registry=str(self.registry_path),
                       state_dir=str(self.store.root))
 
+    def _thread(self, target, name: str, *args) -> None:
+        th = threading.Thread(target=target, name=name, args=args, daemon=True)
+        th.start()
+        self._threads.append(th)
+
     def stop(self) -> None:
-        """Stop input, finish fits, flush state, undeclare everything and close the session."""
+        """Stop input, finish fits, hand the loops over (their final states published), flush,
+        undeclare everything and close the session."""
         if self._stop.is_set():
             return
         self._stop.set()
         with self._lock:
             loops = list(self.loops.values())
+            waiting = list(self.waiting.values())
+            self.waiting.clear()
+        for inlet in waiting:
+            self._undeclare(inlet.subscriber)
         for h in loops:
-            self._undeclare(h.subscriber)
+            self._undeclare(h.inlet.subscriber)
             self._undeclare(h.liveliness)
-            h.subscriber = h.liveliness = None
+            h.liveliness = None
+        for q in self._queues:
+            q.put(None)   # the workers finish what is queued, then stop
+        for th in self._threads:
+            if th.name.startswith("loopwatch-ingest"):
+                th.join(timeout=2.0)
         self._fits.shutdown(wait=True, cancel_futures=True)
-        for h in loops:
-            self._save(h)
+        with self._lock:
+            for h in loops:
+                # released, not cleared: the alarm state goes on with the loop's next owner
+                self._save(h, h.runner.release(), held=False)
         for h in loops:
             for ent in (h.stats_pub, h.alarms_pub, h.health_pub):
                 self._undeclare(ent)
+        self._undeclare(self._token)   # after the final states, which the next owners start from
         for ent in reversed(self._entities):
             self._undeclare(ent)
         with self._commit:
@@ -195,53 +316,164 @@ class Daemon:
 
     def _apply(self, loop: str, spec: LoopSpec | None, source: str, *, announce: bool = True) -> str:
         """Register, replace or (spec None) remove a loop; returns what happened, and publishes
-        it on the loop's events unless ``announce`` is False (the caller announces it later)."""
+        it on the loop's events unless ``announce`` is False (the caller announces it later).
+        Only the loop's owner announces, so that n daemons do not say it n times."""
         with self._lock:
-            old = self.loops.get(loop)
+            old = self.applied.get(loop)
+            h = self.loops.get(loop)
             if spec is None:
                 if old is None:
                     return "absent"
-                self._retire(old)
-                del self.loops[loop]
+                del self.applied[loop]
+                if h is not None:
+                    self._retire(h)
+                    del self.loops[loop]
+                inlet = self.waiting.pop(loop, None)
+                if inlet is not None:
+                    self._undeclare(inlet.subscriber)
+                self.replicas.pop(loop, None)
                 self.store.delete_loop(loop)
-                if announce:
+                if announce and self.members.mine(loop):
                     self._event(loop, "unregistered")
                 return "unregistered"
-            if old is not None and old.runner.spec == spec:
-                old.source = source
+            if old is not None and old[0] == spec:
+                self.applied[loop] = (spec, source)
+                if h is not None:
+                    h.source = source
                 return "unchanged"
-            if old is not None:
-                self._retire(old)
-                saved = old.runner.to_state()
-            else:
-                try:
-                    saved = self.store.load_loop(loop)
-                except ValueError as exc:
-                    self.log.error("state_unreadable", loop=loop, reason=str(exc))
-                    saved = None
-            runner = LoopRunner(spec, self.daemon_id, saved)
-            h = _Loop(runner, source)
-            s = self.session
-            h.stats_pub = self._publisher(wire.stats_key(loop))
-            # zenoh-python runs each subscriber's callback on a Python thread of its own. That
-            # costs about 1 ms to declare and a thread per loop, but the alternative (the callback
-            # on zenoh's receive thread, indirect=False) caps a session at about 100k messages/s
-            # here, against about 500k: measured in benchmarks/README.md.
-            h.subscriber = s.declare_subscriber(spec.samples, self._sample_callback(h))
-            if spec.quality.liveliness:
-                h.liveliness = s.liveliness().declare_subscriber(
-                    spec.quality.liveliness, self._guard(self._liveliness_callback(h)), history=True)
-            self.loops[loop] = h
-            if runner.outbox:
-                # alarm events persisted but perhaps not published before a crash: again, same ids
-                self._send_alarms(h, list(runner.outbox))
+            self.applied[loop] = (spec, source)
             what = "replaced" if old is not None else "registered"
-            if announce:
+            if h is not None:
+                self._retire(h)
+                del self.loops[loop]
+                self._save(self._start(loop, h.runner.to_state(), h.generation, _Inlet()))
+            else:
+                self._reconcile(loop)
+            if announce and self.members.mine(loop):
                 self._event(loop, what)
-            self.log.info(f"loop_{what}", loop=loop, source=source, samples=spec.samples, state=runner.state)
-            if runner.state == "fitting":   # restored mid-commissioning with complete training data
-                self._fits.submit(self._fit, h)
+            self.log.info(f"loop_{what}", loop=loop, source=source, samples=spec.samples)
             return what
+
+    def _holder(self, loop: str) -> str | None:
+        """Another live daemon that holds the loop, as its latest copy says."""
+        rep = self.replicas.get(loop)
+        if rep is None:
+            return None
+        meta = rep[0]
+        d = meta.get("daemon")
+        return d if meta.get("held") and d != self.daemon_id and d in self.members.present else None
+
+    def _reconcile(self, loop: str) -> None:
+        """Run, hand over, wait for or take the loop, as ownership says now."""
+        mine = loop in self.applied and self.members.mine(loop) and not self._stop.is_set()
+        h = self.loops.get(loop)
+        if h is not None:
+            if not mine:
+                self._release(h)
+            return
+        if not mine:
+            inlet = self.waiting.pop(loop, None)
+            if inlet is not None:
+                self._undeclare(inlet.subscriber)
+            return
+        if self._holder(loop) is not None:
+            if loop not in self.waiting:
+                inlet = _Inlet()
+                self._subscribe(loop, self.applied[loop][0], inlet)
+                self.waiting[loop] = inlet
+            return
+        if self._claims_open:
+            self._claim(loop)
+
+    def _reconcile_all(self) -> None:
+        for loop in list(self.applied):
+            try:
+                self._reconcile(loop)
+            except Exception as exc:   # one loop's trouble (a bad state file, say) is its own
+                self.counters["callback_errors"] += 1
+                self.log.error("reconcile_failed", loop=loop, reason=f"{type(exc).__name__}: {exc}")
+
+    def _claim(self, loop: str) -> None:
+        """Take the loop, from the newest of the state on disk and the replicated copy."""
+        try:
+            disk = self.store.load_loop(loop)
+        except ValueError as exc:
+            self.log.error("state_unreadable", loop=loop, reason=str(exc))
+            disk = None
+        rep = self.replicas.pop(loop, None)
+        copy = msgpack.unpackb(rep[1], raw=False, strict_map_key=False) if rep is not None else None
+        replicated = copy is not None and _version(copy) > _version(disk)
+        saved = copy if replicated else disk
+        inlet = self.waiting.pop(loop, None) or _Inlet()
+        h = self._start(loop, saved, _version(saved)[0] + 1, inlet,
+                        resumed=replicated and rep[0]["held"])   # its holder died: no final state
+        if replicated:
+            self.counters["taken_over"] += 1
+            self.log.info("loop_taken_over", loop=loop, previous=rep[0].get("daemon"),
+                          released=not rep[0].get("held"), generation=h.generation)
+        self._save(h)   # announces the claim: held by this daemon, from this generation on
+
+    def _start(self, loop: str, saved: dict | None, generation: int, inlet: _Inlet, *,
+               resumed: bool = False) -> _Loop:
+        spec, source = self.applied[loop]
+        runner = LoopRunner(spec, self.daemon_id, saved)
+        if resumed:
+            runner.resumed()
+        h = _Loop(runner, source, inlet, generation)
+        h.stats_pub = self._publisher(wire.stats_key(loop))
+        if inlet.subscriber is None:
+            self._subscribe(loop, spec, inlet)
+        if spec.quality.liveliness:
+            h.liveliness = self.session.liveliness().declare_subscriber(
+                spec.quality.liveliness, self._guard(self._liveliness_callback(h)), history=True)
+        self.loops[loop] = h
+        self.log.info("loop_started", loop=loop, state=runner.state, generation=generation)
+        if runner.outbox:
+            # alarm events persisted but perhaps not published before a crash: again, same ids
+            self._send_alarms(h, list(runner.outbox))
+        inlet.attach(self._sample_handler(h), self._replay_handler(h))
+        if runner.state == "fitting":   # restored mid-commissioning with complete training data
+            self._fits.submit(self._fit, h)
+        return h
+
+    def _subscribe(self, loop: str, spec: LoopSpec, inlet: _Inlet) -> None:
+        deliver = inlet.deliver
+        if self._queues:
+            # each loop always on the same worker, so that its messages stay in order
+            put = self._queues[int(hashlib.blake2b(loop.encode(), digest_size=4).hexdigest(), 16)
+                               % len(self._queues)].put
+            callback = zenoh.handlers.Callback(lambda sample: put((deliver, sample.payload.to_bytes())),
+                                               indirect=False)
+        else:
+            # zenoh-python runs this on a Python thread of the subscriber's own. That costs about
+            # 1 ms to declare and a thread per loop, but the alternative (the callback on
+            # zenoh's receive thread, indirect=False) caps a session at about 100k messages/s
+            # here, against about 500k: measured in benchmarks/README.md.
+            def callback(sample: zenoh.Sample) -> None:
+                deliver(sample.payload.to_bytes())
+        inlet.subscriber = self.session.declare_subscriber(spec.samples, callback)
+
+    def _ingest_worker(self, q: queue.SimpleQueue) -> None:
+        get = q.get
+        while True:
+            item = get()
+            if item is None:
+                return
+            item[0](item[1])   # the handler catches and counts its own exceptions
+
+    def _release(self, h: _Loop) -> None:
+        """Hand the loop over: stop its input, publish its final state, and let it go."""
+        loop = h.runner.loop
+        h.inlet.detach()
+        self._undeclare(h.inlet.subscriber)
+        self._undeclare(h.liveliness)
+        h.liveliness = None
+        del self.loops[loop]
+        self._save(h, h.runner.release(), held=False)
+        for ent in (h.stats_pub, h.alarms_pub, h.health_pub):
+            self._undeclare(ent)
+        self.counters["handed_over"] += 1
+        self.log.info("loop_handed_over", loop=loop, to=self.members.owner(loop), generation=h.generation)
 
     def _publisher(self, key: str):
         # BLOCK, not zenoh's default DROP: nothing the daemon computed is silently lost. A
@@ -256,14 +488,17 @@ class Daemon:
         return on_token
 
     def _retire(self, h: _Loop) -> None:
-        self._undeclare(h.subscriber)
+        """The loop is unregistered or replaced here: stop it and clear what is active."""
+        h.inlet.detach()
+        self._undeclare(h.inlet.subscriber)
         self._undeclare(h.liveliness)
-        h.subscriber = h.liveliness = None
+        h.liveliness = None
         self._publish(h, h.runner.close())
         for ent in (h.stats_pub, h.alarms_pub, h.health_pub):
             self._undeclare(ent)
 
-    def _sample_callback(self, h: _Loop):
+    def _sample_handler(self, h: _Loop):
+        """The loop's handler of one message's payload: the daemon's hot path."""
         runner = h.runner
         feed, fast = runner.feed, runner.fast_single
         decode = wire.decode_samples
@@ -273,9 +508,8 @@ class Daemon:
         encode = wire.encode
         publish = self._publish
 
-        def on_sample(sample: zenoh.Sample) -> None:
+        def on_payload(payload: bytes) -> None:
             try:
-                payload = sample.payload.to_bytes()
                 if len(payload) > limit:
                     self._bad_input(h, "too_large", f"{len(payload)} bytes, limit {limit}")
                     return
@@ -308,7 +542,25 @@ class Daemon:
             except Exception as exc:
                 self.counters["callback_errors"] += 1
                 self.log.error("sample_callback_failed", loop=runner.loop, reason=f"{type(exc).__name__}: {exc}")
-        return on_sample
+        return on_payload
+
+    def _replay_handler(self, h: _Loop):
+        """The handler of the messages kept while the loop was held elsewhere: the samples the
+        previous owner already processed (up to the last time in its final state) are skipped."""
+        runner = h.runner
+
+        def replay(payload: bytes) -> None:
+            try:
+                block = wire.decode_samples(payload)
+            except wire.WireError as exc:
+                self._bad_input(h, exc.reason, exc.detail)
+                return
+            gate = runner.gate
+            done = max([gate.last_t] + [x[0] for x in gate.heap]) if gate.heap else gate.last_t
+            block = block.after(done)
+            if block is not None:
+                self._publish(h, runner.feed(block))
+        return replay
 
     def _bad_input(self, h: _Loop, reason: str, detail: str) -> None:
         h.runner.reject(reason)
@@ -343,7 +595,9 @@ class Daemon:
                           event_id=alarm["event_id"], t=alarm["t"], statistic=alarm["statistic"])
         if alarms:
             h.runner.published([a["event_id"] for a in alarms])
-            h.flushed = -1   # the emptied outbox goes to disk with the next flush
+            # the emptied outbox goes to disk and to the other daemons at once: a daemon that
+            # takes the loop over must not publish these again
+            self._save(h)
 
     def _health(self, h: _Loop, message: dict) -> None:
         """Publish a health message, at most once a second per kind for each loop, so that a
@@ -376,11 +630,19 @@ class Daemon:
             self.counters["callback_errors"] += 1
             self.log.error("fit_failed", loop=h.runner.loop, reason=f"{type(exc).__name__}: {exc}")
 
-    def _save(self, h: _Loop) -> None:
+    def _save(self, h: _Loop, state: dict | None = None, *, held: bool = True) -> None:
+        """Write the loop's state to disk and publish it for the other daemons."""
         try:
-            state = h.runner.to_state()
-            self.store.save_loop(h.runner.loop, state)
+            state = state if state is not None else h.runner.to_state()
+            h.seq += 1
+            meta = {"loop": h.runner.loop, "daemon": self.daemon_id, "generation": h.generation,
+                    "seq": h.seq, "held": held}
+            state["ownership"] = meta
+            data = msgpack.packb(state, use_bin_type=True)
+            self.store.save_loop(h.runner.loop, data)
             h.flushed = state["counters"]["samples"]
+            self.session.put(wire.state_key(h.runner.loop), data, attachment=msgpack.packb(meta),
+                             congestion_control=zenoh.CongestionControl.BLOCK)
         except Exception as exc:
             self.log.error("state_write_failed", loop=h.runner.loop, reason=f"{type(exc).__name__}: {exc}")
 
@@ -420,7 +682,8 @@ class Daemon:
     def _reject(self, loop: str, reason: str) -> None:
         self.counters["registrations_rejected"] += 1
         self.log.warning("registration_rejected", loop=loop, reason=reason)
-        self._event(loop, "rejected", reason)
+        if self.members.mine(loop):   # every daemon hears the registration; the owner answers
+            self._event(loop, "rejected", reason)
 
     def _persist_registrations(self, loop: str | None = None, outcome: str | None = None) -> None:
         """Ask the registry writer to save the Zenoh registrations; ``outcome`` is announced on the
@@ -456,15 +719,16 @@ class Daemon:
             except Exception as exc:
                 self.log.error("registry_write_failed", reason=f"{type(exc).__name__}: {exc}")
                 for loop, _ in events:
-                    self._event(loop, "rejected", f"the daemon could not persist the registration: {exc}")
+                    self._event(loop, "rejected", f"daemon {self.daemon_id} could not persist the registration: {exc}")
                 continue
             for loop, outcome in events:
-                self._event(loop, outcome)
+                if self.members.mine(loop):
+                    self._event(loop, outcome)
 
     def _on_registry_query(self, query: zenoh.Query) -> None:
         selector = query.key_expr
-        with self._lock:
-            items = [(loop, h.source, h.runner.spec) for loop, h in self.loops.items()]
+        with self._lock:   # each loop from its owner only
+            items = [(loop, source, spec) for loop, (spec, source) in self.applied.items() if self.members.mine(loop)]
         for loop, source, spec in items:
             key = wire.registry_key(loop)
             if selector.intersects(zenoh.KeyExpr(key)):
@@ -492,6 +756,9 @@ class Daemon:
             return
         with self._lock:
             h = self.loops.get(loop)
+            elsewhere = h is None and loop in self.applied
+        if elsewhere:
+            return   # the daemon that runs it answers
         if h is None:
             query.reply_err(f"loop {loop!r} is not registered on daemon {self.daemon_id!r}")
             return
@@ -512,9 +779,127 @@ class Daemon:
             for h in self.loops.values():
                 states[h.runner.state] = states.get(h.runner.state, 0) + 1
             reply = {"daemon": self.daemon_id, "loops": len(self.loops), "states": states,
-                     "registry": str(self.registry_path), "registry_error": self.registry_error,
+                     "registered": len(self.applied), "waiting": len(self.waiting), "shard": self.shard,
+                     "daemons": sorted(self.members.shards), "registry": str(self.registry_path),
+                     "registry_digest": self._registry_digest, "registry_error": self.registry_error,
                      "counters": dict(self.counters), "started": self.started}
         query.reply(query.key_expr, wire.encode(reply))
+
+    # -- the other daemons --------------------------------------------------------------------------
+
+    def _on_daemon_token(self, sample: zenoh.Sample) -> None:
+        daemon = str(sample.key_expr).rpartition("/")[2]
+        if daemon == self.daemon_id:
+            return
+        with self._lock:
+            if sample.kind == zenoh.SampleKind.DELETE:
+                self.members.left(daemon)
+                self.log.info("daemon_left", peer=daemon)
+                # a moment's grace for the final states it published just before it left
+                self._schedule(0.1)
+            elif self.members.seen(daemon):
+                self.log.info("daemon_seen", peer=daemon)   # the membership thread asks its shard
+
+    def _schedule(self, delay: float) -> None:
+        due = time.monotonic() + delay
+        self._due = due if self._due is None else min(self._due, due)
+
+    def _membership(self) -> None:
+        """Learns the shards of daemons newly seen (asking them), and re-assigns the loops when
+        the membership changed."""
+        while not self._stop.wait(0.02):
+            with self._lock:
+                pending = sorted(self.members.pending)
+            for daemon in pending:
+                info = self._ask(f"{wire.daemon_key(daemon)}/status")
+                with self._lock:
+                    if daemon in self.members.pending and info is not None:
+                        self.members.joined(daemon, info.get("shard"))
+                        self.log.info("daemon_joined", peer=daemon, shard=info.get("shard"))
+                        self._schedule(0.0)   # its token means it is ready for the loops it owns
+            with self._lock:
+                if self._due is not None and time.monotonic() >= self._due and self._claims_open:
+                    self._due = None
+                    self._reconcile_all()
+
+    def _ask(self, selector: str, timeout: float = 1.0) -> dict | None:
+        try:
+            for reply in self.session.get(selector, timeout=timeout):
+                if reply.ok is not None:
+                    return wire.decode(reply.ok.payload.to_bytes())
+        except Exception as exc:   # the daemon went away meanwhile, or the session is closing
+            self.log.warning("daemon_query_failed", selector=selector, reason=f"{type(exc).__name__}: {exc}")
+        return None
+
+    def _keep(self, meta: dict, payload: bytes) -> bool:
+        """Keep another daemon's copy of a loop's state if it is newer than the one we have."""
+        loop = meta["loop"]
+        old = self.replicas.get(loop)
+        if old is not None and (old[0]["generation"], old[0]["seq"]) >= (meta["generation"], meta["seq"]):
+            return False
+        self.replicas[loop] = (meta, payload)
+        return True
+
+    @staticmethod
+    def _meta(attachment) -> dict:
+        meta = wire.StateMeta.model_validate(msgpack.unpackb(attachment.to_bytes(), raw=False))
+        return meta.model_dump()
+
+    def _on_state(self, sample: zenoh.Sample) -> None:
+        if sample.attachment is None:
+            raise ValueError(f"state on {sample.key_expr} without its attachment")
+        meta = self._meta(sample.attachment)
+        if meta["daemon"] == self.daemon_id:
+            return   # our own, delivered back to us
+        loop = meta["loop"]
+        with self._lock:
+            if not self._keep(meta, sample.payload.to_bytes()):
+                return
+            if meta["held"] and loop in self.loops:
+                # two holders: views of the membership differed (a partition healing, say).
+                # The one that is not the owner by its own view lets go.
+                self.counters["conflicts"] += 1
+                self.log.warning("loop_held_twice", loop=loop, other=meta["daemon"], owner=self.members.owner(loop))
+            self._reconcile(loop)
+
+    def _on_state_query(self, query: zenoh.Query) -> None:
+        """A late joiner asks for the states: the loops we run (fresh), and the copies of loops
+        that no live daemon holds."""
+        selector = query.key_expr
+        with self._lock:
+            running = [h for loop, h in self.loops.items() if selector.intersects(zenoh.KeyExpr(wire.state_key(loop)))]
+            orphans = [(meta, data) for loop, (meta, data) in self.replicas.items()
+                       if self._holder(loop) is None and selector.intersects(zenoh.KeyExpr(wire.state_key(loop)))]
+        for h in running:
+            with h.runner.lock:
+                if h.runner.closed:
+                    continue
+                state = h.runner.to_state()
+                h.seq += 1
+                meta = {"loop": h.runner.loop, "daemon": self.daemon_id, "generation": h.generation,
+                        "seq": h.seq, "held": True}
+            state["ownership"] = meta
+            query.reply(wire.state_key(meta["loop"]), msgpack.packb(state, use_bin_type=True),
+                        attachment=msgpack.packb(meta))
+        for meta, data in orphans:
+            query.reply(wire.state_key(meta["loop"]), data, attachment=msgpack.packb(meta))
+
+    def _learn_states(self, timeout: float = 5.0) -> None:
+        """At start: the current states, from the daemons already up."""
+        n = 0
+        try:
+            replies = self.session.get(wire.ALL_STATE, timeout=timeout,
+                                       consolidation=zenoh.ConsolidationMode.NONE)
+            for reply in replies:
+                if reply.ok is None or reply.ok.attachment is None:
+                    continue
+                meta = self._meta(reply.ok.attachment)
+                if meta["daemon"] != self.daemon_id:
+                    with self._lock:
+                        n += self._keep(meta, reply.ok.payload.to_bytes())
+        except Exception as exc:
+            self.log.warning("state_query_failed", reason=f"{type(exc).__name__}: {exc}")
+        self.log.info("states_learned", copies=n)
 
     # -- background threads ---------------------------------------------------------------------------
 
@@ -564,7 +949,7 @@ class Daemon:
         with self._lock:
             changed = []
             for loop in set(self.file_entries) - set(entries):
-                if self.loops.get(loop) and self.loops[loop].source == "file":
+                if self.applied.get(loop, (None, None))[1] == "file":
                     changed.append((loop, self._apply(loop, None, "file")))
             for loop, spec in entries.items():
                 if loop in self.zenoh_entries:
@@ -613,6 +998,15 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="seconds between checks of the registry file [env LOOPWATCH_WATCH_INTERVAL]")
     p.add_argument("--flush-interval", type=float, default=float(env("LOOPWATCH_FLUSH_INTERVAL", "5.0")),
                    help="seconds between flushes of every loop's state [env LOOPWATCH_FLUSH_INTERVAL]")
+    p.add_argument("--shard", default=env("LOOPWATCH_SHARD"), metavar="KEYEXPR",
+                   help="run only loops whose ids match this key expression (area1/**); they then run only "
+                        "on daemons of this shard while one is live [env LOOPWATCH_SHARD]")
+    p.add_argument("--settle", type=float, default=float(env("LOOPWATCH_SETTLE", "0.5")), metavar="SECONDS",
+                   help="how long a starting daemon lets the others see it before it takes unheld loops "
+                        "[env LOOPWATCH_SETTLE]")
+    p.add_argument("--ingest-workers", type=int, default=int(env("LOOPWATCH_INGEST_WORKERS", "0")), metavar="N",
+                   help="0: a callback thread per loop (fastest for a few hundred loops); N > 0: N worker "
+                        "threads for all loops (thousands of loops) [env LOOPWATCH_INGEST_WORKERS]")
     add_zenoh_arguments(p, default_mode=None)
 
 
@@ -636,6 +1030,14 @@ def run(args: argparse.Namespace) -> int:
     if not re.fullmatch(r"[A-Za-z0-9_-]+", args.daemon_id or ""):
         print(f"loopwatch serve: --daemon-id {args.daemon_id!r} must be [A-Za-z0-9_-]+", file=sys.stderr)
         return 2
+    try:
+        if args.shard:
+            check_shard(args.shard)
+        if args.ingest_workers < 0 or args.settle < 0:
+            raise ValueError("--ingest-workers and --settle must not be negative")
+    except ValueError as exc:
+        print(f"loopwatch serve: {exc}", file=sys.stderr)
+        return 2
     log = EventLog(args.daemon_id)
     try:
         conf = daemon_config(args)
@@ -644,7 +1046,8 @@ def run(args: argparse.Namespace) -> int:
         return 2
     daemon = Daemon(conf, registry=Path(args.registry) if args.registry else None, state_dir=Path(args.state_dir),
                     daemon_id=args.daemon_id, log=log, watch_interval=args.watch_interval,
-                    flush_interval=args.flush_interval)
+                    flush_interval=args.flush_interval, shard=args.shard, settle=args.settle,
+                    ingest_workers=args.ingest_workers)
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())

@@ -72,13 +72,15 @@ class QualityGate:
         self._flagged = any(self.flags.values())   # kept in step by _set: read on every sample
         self.was_tested = bool(s.get("was_tested", True))
         self.heap: list = [tuple(x) for x in s.get("heap", [])]
+        self.bridge = bool(s.get("bridge", False))   # keep the window across the next untested stretch
         if self.gap is None and s.get("gap") is not None:
             self.gap = float(s["gap"])
 
     def to_state(self) -> dict:
         return {"last_t": self.last_t, "last_seq": self.last_seq, "last_y": self.last_y, "same": self.same,
                 "warm": self.warm, "flags": dict(self.flags), "was_tested": self.was_tested,
-                "heap": [list(x) for x in self.heap], "gap": self.gap}
+                "heap": [list(x) for x in self.heap], "gap": self.gap,
+                "bridge": self.bridge}
 
     def admit(self, t: list, u: list, y: list, seq: list | None = None, mode: list | None = None) -> Admitted:
         """Account one message's samples (lists of equal length)."""
@@ -259,7 +261,10 @@ class QualityGate:
             self.warm -= 1
         tested = not reasons
         if tested and not self.was_tested:
-            out.resets.append(len(out.t))
+            if self.bridge:
+                self.bridge = False
+            else:
+                out.resets.append(len(out.t))
         for c in reasons:
             out.untested[c] = out.untested.get(c, 0) + 1
         self.was_tested = tested

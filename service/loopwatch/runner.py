@@ -77,13 +77,15 @@ class LoopRunner:
         self.lifecycle = {t: {"acknowledged": True, "shelved_until": None, "annunciated": False} for t in TESTS}
         self.outbox: list[dict] = []
         self.stale = False
+        self.closed = False   # handed over to another daemon: input is no longer taken
+        self._spec_dump = spec.model_dump(mode="json")
         self._arrival, self._seen = mono(), 0
         self._train: tuple[list, list, list] = ([], [], [])
         self._pending: list[SampleBlock | Admitted] = []   # received while fitting, in order
         alarm_state, gate_state, events = None, None, 0
         if saved is not None:
             events = int(saved.get("alarm", {}).get("events", 0))
-            if saved.get("spec") == spec.model_dump(mode="json") and saved.get("version") == STATE_VERSION:
+            if saved.get("spec") == self._spec_dump and saved.get("version") == STATE_VERSION:
                 self._restore(saved)
                 alarm_state, gate_state = saved.get("alarm"), saved.get("quality")
         self.alarms = AlarmTracker(self.loop, on_delay=spec.alarm.on_delay,
@@ -136,7 +138,7 @@ class LoopRunner:
 
     def to_state(self) -> dict:
         with self.lock:
-            state = {"version": STATE_VERSION, "spec": self.spec.model_dump(mode="json"),
+            state = {"version": STATE_VERSION, "spec": self._spec_dump,
                      "state": self.state, "reason": self.reason, "alarm": self.alarms.to_state(),
                      "lifecycle": {k: dict(v) for k, v in self.lifecycle.items()},
                      "outbox": list(self.outbox), "quality": self.gate.to_state(),
@@ -154,6 +156,23 @@ class LoopRunner:
             done = set(event_ids)
             self.outbox = [e for e in self.outbox if e["event_id"] not in done]
 
+    def release(self) -> dict:
+        """Stop taking input (another daemon takes the loop over) and return the final state.
+
+        Nothing is cleared: the alarm state goes with the loop to its next owner."""
+        with self.lock:
+            self.closed = True
+            self._encoder = None   # the fast path now declines, and feed() drops
+            return self.to_state()
+
+    def resumed(self) -> None:
+        """The state came from a daemon that died: the hole in time since its last copy is a gap
+        (the model's lags are refilled), but the test window is kept, so that the test decides
+        again as soon as the lags are full instead of after a whole new window."""
+        with self.lock:
+            # the next sample goes the gate's slow way, which sees the gap (or its absence)
+            self.gate.bridge, self.gate.was_tested = True, False
+
     # -- samples ------------------------------------------------------------------------------
 
     def reject(self, reason: str, n: int = 1) -> None:
@@ -166,6 +185,8 @@ class LoopRunner:
         """Account one decoded message; returns the stats and any events to publish."""
         with self.lock:
             out = Output()
+            if self.closed:
+                return out
             if self.stale:
                 self.stale = False
                 out.health.append(self._health("stale_end", block.t[0], "samples arrive again"))

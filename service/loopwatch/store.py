@@ -49,8 +49,10 @@ class StateStore:
     def _loop_path(self, loop: str) -> Path:
         return self.loops_dir / (loop.replace("/", ".") + ".msgpack")
 
-    def save_loop(self, loop: str, state: dict) -> None:
-        write_atomic(self._loop_path(loop), msgpack.packb(state, use_bin_type=True))
+    def save_loop(self, loop: str, state: dict | bytes) -> None:
+        """Save a state, given as a dict or as its msgpack bytes."""
+        data = state if isinstance(state, bytes) else msgpack.packb(state, use_bin_type=True)
+        write_atomic(self._loop_path(loop), data)
 
     def load_loop(self, loop: str) -> dict | None:
         """The saved state, or None; an unreadable file is moved aside and reported by raising."""

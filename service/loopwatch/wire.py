@@ -63,6 +63,11 @@ def daemon_key(daemon: str) -> str:
     return f"{PREFIX}/daemons/{daemon}"
 
 
+def state_key(loop: str) -> str:
+    """The replicated state of a loop (its owner publishes; every daemon keeps the latest)."""
+    return f"{PREFIX}/state/{loop}"
+
+
 ALL_ALARMS = f"{PREFIX}/loops/**/alarms"
 ALL_EVENTS = f"{PREFIX}/loops/**/events"
 ALL_HEALTH = f"{PREFIX}/loops/**/health"
@@ -70,6 +75,7 @@ ALL_REGISTRY = f"{PREFIX}/registry/**"
 ALL_STATUS = f"{PREFIX}/status/**"
 ALL_COMMANDS = f"{PREFIX}/command/**"
 ALL_DAEMONS = f"{PREFIX}/daemons/*"
+ALL_STATE = f"{PREFIX}/state/**"
 
 
 def loop_of(key: str, prefix: str, suffix: str = "") -> str:
@@ -194,6 +200,18 @@ class LoopStatus(_Message):
     reason: str | None = None
 
 
+class StateMeta(_Message):
+    """The attachment of a ``loopwatch/state/<loop>`` message, whose payload is the loop's whole
+    state (msgpack; the daemon's own format, versioned). Readers order copies by
+    ``(generation, seq)`` and need not decode the payload to do so."""
+
+    loop: str
+    daemon: str = Field(description="the daemon that published this copy")
+    generation: int = Field(description="one more than the copy its holder started from")
+    seq: int = Field(description="counts this holder's copies within the generation")
+    held: bool = Field(description="true while the daemon processes the loop; false once it released it")
+
+
 # -- codec -----------------------------------------------------------------------------------------
 
 class WireError(ValueError):
@@ -215,6 +233,16 @@ class SampleBlock:
     seq: list | None
     mode: list | None
     batch: bool
+
+    def after(self, t0: float | None) -> SampleBlock | None:
+        """The samples later than ``t0`` (all when it is None), or None when there are none."""
+        if t0 is None or self.t[0] > t0:
+            return self
+        keep = [i for i, t in enumerate(self.t) if t > t0]
+        if not keep:
+            return None
+        pick = lambda xs: None if xs is None else [xs[i] for i in keep]  # noqa: E731
+        return SampleBlock(pick(self.t), pick(self.u), pick(self.y), pick(self.seq), pick(self.mode), self.batch)
 
 
 _packb = msgpack.Packer(use_bin_type=True).pack

@@ -1,0 +1,177 @@
+"""Scale-out with real processes on loopback: a router, three daemons and the plant publisher with
+60 loops. Every loop runs on exactly one daemon; a SIGKILLed daemon's loops move to the survivors
+within the lease plus 1 s; restarted, it takes about a third back; no sample is ever processed by
+two daemons and no alarm is raised twice.
+"""
+
+from __future__ import annotations
+
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import msgpack
+import zenoh
+
+import helpers_router
+from conftest import free_port, stop, wait_for, zconf
+from loopwatch import wire
+from loopwatch.ownership import assign
+from test_faults import alarm_sequence_is_consistent, distinct_events, log_events, serve
+
+ROOT = Path(__file__).resolve().parents[1]
+LEASE_S = 10.0       # zenoh's default transport/link/tx/lease
+DAEMONS = ("d1", "d2", "d3")
+LOOPS = [f"area{a}/m{i}" for a in range(1, 4) for i in range(20)]
+FAULTY = ["area1/m0", "area2/m0", "area3/m0", "area1/m1", "area2/m1", "area3/m1"]
+RATE, BATCH = 50, 5  # samples/s per loop, samples per message
+
+
+class Stats:
+    """Every stats message: arrival time, loop, daemon, sample times, state."""
+
+    def __init__(self, session: zenoh.Session):
+        self.rows: list[tuple[float, str, str, list, str]] = []
+        self.lock = threading.Lock()
+        self.sub = session.declare_subscriber(wire.stats_key("**"), self._on)
+
+    def _on(self, sample: zenoh.Sample) -> None:
+        m = msgpack.unpackb(sample.payload.to_bytes())
+        t = m["t"] if isinstance(m["t"], list) else [m["t"]]
+        with self.lock:
+            self.rows.append((time.monotonic(), m["loop"], m["daemon"], t, m["state"]))
+
+    def since(self, t0: float) -> list[tuple]:
+        with self.lock:
+            return [r for r in self.rows if r[0] >= t0]
+
+    def owners(self, t0: float) -> dict[str, set[str]]:
+        out: dict[str, set[str]] = {}
+        for _, loop, daemon, _, _ in self.since(t0):
+            out.setdefault(loop, set()).add(daemon)
+        return out
+
+    def monitoring(self, t0: float) -> set[str]:
+        return {r[1] for r in self.since(t0) if r[4] in ("monitoring", "alarm")}
+
+    def no_sample_twice(self) -> None:
+        """Each sample time of each loop is in the stats once: no sample processed by two daemons
+        (nor twice by one)."""
+        seen: dict[str, dict[float, str]] = {}
+        with self.lock:
+            rows = list(self.rows)
+        for _, loop, daemon, ts, _ in rows:
+            mine = seen.setdefault(loop, {})
+            for t in ts:
+                assert t not in mine, f"{loop}: sample t={t} processed by {mine[t]} and by {daemon}"
+                mine[t] = daemon
+
+
+def daemon(tmp_path: Path, name: str, port: int, registry: Path, mode: str = "w") -> subprocess.Popen:
+    log = tmp_path / f"{name}.log"
+    if mode == "a":   # a restart: keep the first life's log
+        (tmp_path / f"{name}.1.log").write_bytes(log.read_bytes())
+    return serve(log, "--registry", registry, "--state-dir", tmp_path / f"state-{name}", "--mode", "client",
+                 "--connect", f"tcp/127.0.0.1:{port}", "--daemon-id", name, "--flush-interval", "1")
+
+
+def test_three_daemons_share_the_loops_survive_a_sigkill_and_rebalance(tmp_path):
+    port = free_port()
+    plant_args = [sys.executable, str(ROOT / "clients" / "plant.py"), "--rate", str(RATE), "--batch", str(BATCH),
+                  "--mode", "client", "--connect", f"tcp/127.0.0.1:{port}", "--seed", "7"]
+    for loop in LOOPS:
+        plant_args += ["--loops", f"{loop}=dc_motor"]
+    registry = tmp_path / "registry.yaml"
+    registry.write_text(subprocess.run(plant_args + ["--print-registry", "--training-samples", "300",
+                                                     "--window", "50"],
+                                       capture_output=True, text=True, check=True).stdout)
+    for loop in FAULTY:
+        plant_args += ["--fault", f"{loop}@12s:poles"]
+    router = helpers_router.spawn(port)
+    procs: dict[str, subprocess.Popen] = {}
+    plant = session = stats = alarms_sub = None
+    alarms: list[dict] = []
+    try:
+        session = zenoh.open(zconf("client", connect=port))
+        stats = Stats(session)
+        alarms_sub = session.declare_subscriber(wire.ALL_ALARMS, lambda s: alarms.append(
+            msgpack.unpackb(s.payload.to_bytes())))
+        for name in DAEMONS:
+            procs[name] = daemon(tmp_path, name, port, registry)
+        for name in DAEMONS:
+            wait_for(lambda: any(e["event"] == "daemon_started" for e in log_events(tmp_path / f"{name}.log")),
+                     timeout=30, what=f"{name} started")
+        plant = subprocess.Popen(plant_args, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
+                                 stderr=open(tmp_path / "plant.log", "w"))
+
+        # 1. every loop monitored, each by exactly one daemon: the one rendezvous hashing names
+        wait_for(lambda: stats.monitoring(0) >= set(LOOPS), timeout=40, what="every loop monitoring")
+        steady = time.monotonic()
+        time.sleep(2.0)
+        owners = stats.owners(steady)
+        assert set(owners) == set(LOOPS)
+        assert all(len(d) == 1 for d in owners.values()), {k: v for k, v in owners.items() if len(v) > 1}
+        expected = assign(LOOPS, DAEMONS)
+        assert {loop: d.pop() for loop, d in owners.items()} == expected
+        wait_for(lambda: {a["loop"] for a in alarms if a["kind"] == "raised"} >= set(FAULTY), timeout=30,
+                 what="the faulty loops' alarms")
+
+        # 2. SIGKILL the daemon with the faulty loop area1/m0: its loops go to the survivors
+        victim = expected["area1/m0"]
+        survivors = [d for d in DAEMONS if d != victim]
+        moved = [loop for loop in LOOPS if expected[loop] == victim]
+        procs[victim].send_signal(signal.SIGKILL)
+        procs[victim].wait(timeout=5)
+        killed = time.monotonic()
+
+        def all_back():
+            return set(LOOPS) <= {r[1] for r in stats.since(killed) if r[2] in survivors and r[4] != "training"}
+        wait_for(all_back, timeout=LEASE_S + 1, interval=0.01, what="every loop's stats from the survivors")
+        takeover = max(min(r[0] for r in stats.since(killed) if r[1] == loop) for loop in moved) - killed
+        assert takeover <= LEASE_S + 1
+        after = assign(LOOPS, survivors)
+        time.sleep(1.0)
+        owners = stats.owners(killed + takeover + 0.2)
+        assert {loop: d for loop, d in owners.items()} == {loop: {after[loop]} for loop in LOOPS}
+        states = {r[1]: r[4] for r in stats.since(killed + takeover) if r[1] in FAULTY}
+        assert all(states[loop] == "alarm" for loop in FAULTY), f"an alarm was lost in the handover: {states}"
+
+        # 3. restart it: the loops that hash to it come back, about a third, with no double processing
+        procs[victim] = daemon(tmp_path, victim, port, registry, mode="a")
+        wait_for(lambda: any(e["event"] == "daemon_started" for e in log_events(tmp_path / f"{victim}.log")),
+                 timeout=30, what=f"{victim} restarted")
+        restarted = time.monotonic()
+        wait_for(lambda: {r[1] for r in stats.since(restarted) if r[2] == victim} >= set(moved), timeout=10,
+                 what=f"{victim}'s loops back on it")
+        time.sleep(1.0)
+        back = {r[1] for r in stats.since(time.monotonic() - 0.8) if r[2] == victim}
+        assert back == set(moved) and 0.2 < len(moved) / len(LOOPS) < 0.5, (len(moved), sorted(back))
+        final = stats.owners(time.monotonic() - 0.8)
+        assert all(len(d) == 1 for d in final.values())
+        time.sleep(0.5)
+    finally:
+        for thing in (alarms_sub, stats.sub if stats else None):
+            if thing is not None:
+                thing.undeclare()
+        stop(plant)
+        for proc in procs.values():
+            stop(proc)
+        if session is not None:
+            session.close()
+        stop(router)
+
+    # over the whole run: no sample processed twice, no alarm event raised twice
+    stats.no_sample_twice()
+    for loop in FAULTY:
+        events = distinct_events([a for a in alarms if a["loop"] == loop])
+        alarm_sequence_is_consistent(events)
+        assert sum(e["kind"] == "raised" for e in events) == 1, (loop, events)
+    report = {"takeover_s": round(takeover, 3), "moved": len(moved)}
+    print(report)
+    for name in DAEMONS:
+        for e in log_events(tmp_path / f"{name}.log"):
+            assert e["event"] not in ("loop_held_twice", "callback_failed", "sample_callback_failed"), e
+
