@@ -78,6 +78,58 @@ class Collector:
         self._sub.undeclare()
 
 
+class StatsLog:
+    """Every message on ``loopwatch/loops/**/stats``: (arrival time, loop, daemon, sample times,
+    state), for the tests where loops move between daemons."""
+
+    def __init__(self, session: zenoh.Session):
+        self.rows: list[tuple[float, str, str, list, str]] = []
+        self.lock = threading.Lock()
+        self.sub = session.declare_subscriber("loopwatch/loops/**/stats", self._on)
+
+    def _on(self, sample: zenoh.Sample) -> None:
+        m = msgpack.unpackb(sample.payload.to_bytes())
+        t = m["t"] if isinstance(m["t"], list) else [m["t"]]
+        with self.lock:
+            self.rows.append((time.monotonic(), m["loop"], m["daemon"], t, m["state"]))
+
+    def of(self, loop: str | None = None, daemon: str | None = None) -> list[tuple]:
+        with self.lock:
+            return [r for r in self.rows if (loop is None or r[1] == loop) and (daemon is None or r[2] == daemon)]
+
+    def since(self, t0: float) -> list[tuple]:
+        with self.lock:
+            return [r for r in self.rows if r[0] >= t0]
+
+    def times(self, loop: str) -> list[float]:
+        return [t for r in self.of(loop) for t in r[3]]
+
+    def owners(self, t0: float) -> dict[str, set[str]]:
+        """The daemons whose stats each loop had since ``t0``."""
+        out: dict[str, set[str]] = {}
+        for _, loop, daemon, _, _ in self.since(t0):
+            out.setdefault(loop, set()).add(daemon)
+        return out
+
+    def monitoring(self, t0: float) -> set[str]:
+        return {r[1] for r in self.since(t0) if r[4] in ("monitoring", "alarm")}
+
+    def no_sample_twice(self) -> None:
+        """Each sample time of each loop is in the stats once: no sample processed by two
+        daemons (nor twice by one)."""
+        seen: dict[str, dict[float, str]] = {}
+        with self.lock:
+            rows = list(self.rows)
+        for _, loop, daemon, ts, _ in rows:
+            mine = seen.setdefault(loop, {})
+            for t in ts:
+                assert t not in mine, f"{loop}: sample t={t} processed by {mine[t]} and by {daemon}"
+                mine[t] = daemon
+
+    def close(self) -> None:
+        self.sub.undeclare()
+
+
 @pytest.fixture
 def port() -> int:
     return free_port()

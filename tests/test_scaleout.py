@@ -9,7 +9,6 @@ from __future__ import annotations
 import signal
 import subprocess
 import sys
-import threading
 import time
 from pathlib import Path
 
@@ -17,7 +16,7 @@ import msgpack
 import zenoh
 
 import helpers_router
-from conftest import free_port, stop, wait_for, zconf
+from conftest import StatsLog as Stats, free_port, stop, wait_for, zconf
 from loopwatch import wire
 from loopwatch.ownership import assign
 from test_faults import alarm_sequence_is_consistent, distinct_events, log_events, serve
@@ -30,46 +29,6 @@ FAULTY = ["area1/m0", "area2/m0", "area3/m0", "area1/m1", "area2/m1", "area3/m1"
 RATE, BATCH = 50, 5  # samples/s per loop, samples per message
 
 
-class Stats:
-    """Every stats message: arrival time, loop, daemon, sample times, state."""
-
-    def __init__(self, session: zenoh.Session):
-        self.rows: list[tuple[float, str, str, list, str]] = []
-        self.lock = threading.Lock()
-        self.sub = session.declare_subscriber(wire.stats_key("**"), self._on)
-
-    def _on(self, sample: zenoh.Sample) -> None:
-        m = msgpack.unpackb(sample.payload.to_bytes())
-        t = m["t"] if isinstance(m["t"], list) else [m["t"]]
-        with self.lock:
-            self.rows.append((time.monotonic(), m["loop"], m["daemon"], t, m["state"]))
-
-    def since(self, t0: float) -> list[tuple]:
-        with self.lock:
-            return [r for r in self.rows if r[0] >= t0]
-
-    def owners(self, t0: float) -> dict[str, set[str]]:
-        out: dict[str, set[str]] = {}
-        for _, loop, daemon, _, _ in self.since(t0):
-            out.setdefault(loop, set()).add(daemon)
-        return out
-
-    def monitoring(self, t0: float) -> set[str]:
-        return {r[1] for r in self.since(t0) if r[4] in ("monitoring", "alarm")}
-
-    def no_sample_twice(self) -> None:
-        """Each sample time of each loop is in the stats once: no sample processed by two daemons
-        (nor twice by one)."""
-        seen: dict[str, dict[float, str]] = {}
-        with self.lock:
-            rows = list(self.rows)
-        for _, loop, daemon, ts, _ in rows:
-            mine = seen.setdefault(loop, {})
-            for t in ts:
-                assert t not in mine, f"{loop}: sample t={t} processed by {mine[t]} and by {daemon}"
-                mine[t] = daemon
-
-
 def daemon(tmp_path: Path, name: str, port: int, registry: Path, mode: str = "w") -> subprocess.Popen:
     log = tmp_path / f"{name}.log"
     if mode == "a":   # a restart: keep the first life's log
@@ -78,7 +37,9 @@ def daemon(tmp_path: Path, name: str, port: int, registry: Path, mode: str = "w"
                  "--connect", f"tcp/127.0.0.1:{port}", "--daemon-id", name, "--flush-interval", "1")
 
 
-def test_three_daemons_share_the_loops_survive_a_sigkill_and_rebalance(tmp_path):
+def test_three_daemons_share_the_loops_survive_a_sigkill_and_rebalance(tmp_path, monkeypatch):
+    # five processes on two cores: a BLAS pool per daemon would make the 60 fits crawl
+    monkeypatch.setenv("OPENBLAS_NUM_THREADS", "1")
     port = free_port()
     plant_args = [sys.executable, str(ROOT / "clients" / "plant.py"), "--rate", str(RATE), "--batch", str(BATCH),
                   "--mode", "client", "--connect", f"tcp/127.0.0.1:{port}", "--seed", "7"]
@@ -108,7 +69,7 @@ def test_three_daemons_share_the_loops_survive_a_sigkill_and_rebalance(tmp_path)
                                  stderr=open(tmp_path / "plant.log", "w"))
 
         # 1. every loop monitored, each by exactly one daemon: the one rendezvous hashing names
-        wait_for(lambda: stats.monitoring(0) >= set(LOOPS), timeout=40, what="every loop monitoring")
+        wait_for(lambda: stats.monitoring(0) >= set(LOOPS), timeout=90, what="every loop monitoring")
         steady = time.monotonic()
         time.sleep(2.0)
         owners = stats.owners(steady)
@@ -153,9 +114,10 @@ def test_three_daemons_share_the_loops_survive_a_sigkill_and_rebalance(tmp_path)
         assert all(len(d) == 1 for d in final.values())
         time.sleep(0.5)
     finally:
-        for thing in (alarms_sub, stats.sub if stats else None):
-            if thing is not None:
-                thing.undeclare()
+        if alarms_sub is not None:
+            alarms_sub.undeclare()
+        if stats is not None:
+            stats.close()
         stop(plant)
         for proc in procs.values():
             stop(proc)

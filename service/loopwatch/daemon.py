@@ -23,6 +23,7 @@ Threads and guarantees:
 from __future__ import annotations
 
 import argparse
+import functools
 import hashlib
 import json
 import os
@@ -42,7 +43,7 @@ import zenoh
 from . import wire
 from .logs import EventLog
 from .ownership import Membership, check_shard
-from .registry import RegistryError, dump_entry, load_file, load_text, parse_text
+from .registry import RegistryError, dump_entry, load_file, load_text, parse_entry, parse_text
 from .runner import LoopRunner, Output
 from .spec import LoopSpec
 from .store import StateStore
@@ -115,6 +116,23 @@ class _Loop:
         self.flushed = -1
         self.generation = generation
         self.seq = 0
+
+
+class _KeyPut:
+    """A publisher that is not declared: ``session.put`` on its key. Declared publishers cost
+    zenoh about 2.4 KB each (measured), which thousands of loops feel; a put costs a little more."""
+
+    __slots__ = ("put",)
+
+    def __init__(self, session: zenoh.Session, key: str):
+        # REMOTE: nothing in the daemon's own session subscribes to its outputs, and a session.put
+        # that may also deliver locally matches the key against every local subscriber (one per
+        # loop): measured at about 0.2 ms a put with 2,000 loops, against 0.01 ms
+        self.put = functools.partial(session.put, key, congestion_control=zenoh.CongestionControl.BLOCK,
+                                     allowed_destination=zenoh.Locality.REMOTE)
+
+    def undeclare(self) -> None:
+        pass
 
 
 def _version(state: dict | None) -> tuple[int, int]:
@@ -214,7 +232,8 @@ class Daemon:
         self._entities = [
             s.declare_queryable(f"{wire.daemon_key(self.daemon_id)}/status", self._guard(self._on_daemon_query)),
             s.declare_queryable(wire.ALL_STATE, self._guard(self._on_state_query)),
-            s.declare_subscriber(wire.ALL_STATE, self._guard(self._on_state)),
+            # the other daemons' states only: our own would cost a thread hand-off each
+            s.declare_subscriber(wire.ALL_STATE, self._guard(self._on_state), allowed_origin=zenoh.Locality.REMOTE),
             s.liveliness().declare_subscriber(wire.ALL_DAEMONS, self._guard(self._on_daemon_token), history=True),
             s.declare_subscriber(wire.ALL_REGISTRY, self._guard(self._on_registration)),
             s.declare_queryable(wire.ALL_REGISTRY, self._guard(self._on_registry_query)),
@@ -223,6 +242,7 @@ class Daemon:
         ]
         self._thread(self._membership, "loopwatch-members")
         self._learn_states()
+        self._learn_registrations()
         deadline = time.monotonic() + max(1.0, self.settle)
         while self.members.pending and time.monotonic() < deadline:   # the others' shards
             time.sleep(0.01)
@@ -346,7 +366,7 @@ class Daemon:
             if h is not None:
                 self._retire(h)
                 del self.loops[loop]
-                self._save(self._start(loop, h.runner.to_state(), h.generation, _Inlet()))
+                self._announce_claim(self._start(loop, h.runner.to_state(), h.generation, _Inlet()))
             else:
                 self._reconcile(loop)
             if announce and self.members.mine(loop):
@@ -401,7 +421,7 @@ class Daemon:
             self.log.error("state_unreadable", loop=loop, reason=str(exc))
             disk = None
         rep = self.replicas.pop(loop, None)
-        copy = msgpack.unpackb(rep[1], raw=False, strict_map_key=False) if rep is not None else None
+        copy = msgpack.unpackb(rep[1], raw=False, strict_map_key=False) if rep is not None and rep[1] else None
         replicated = copy is not None and _version(copy) > _version(disk)
         saved = copy if replicated else disk
         inlet = self.waiting.pop(loop, None) or _Inlet()
@@ -411,7 +431,7 @@ class Daemon:
             self.counters["taken_over"] += 1
             self.log.info("loop_taken_over", loop=loop, previous=rep[0].get("daemon"),
                           released=not rep[0].get("held"), generation=h.generation)
-        self._save(h)   # announces the claim: held by this daemon, from this generation on
+        self._announce_claim(h)   # held by this daemon, from this generation on
 
     def _start(self, loop: str, saved: dict | None, generation: int, inlet: _Inlet, *,
                resumed: bool = False) -> _Loop:
@@ -478,6 +498,8 @@ class Daemon:
     def _publisher(self, key: str):
         # BLOCK, not zenoh's default DROP: nothing the daemon computed is silently lost. A
         # subscriber that cannot keep up slows the loops it subscribes to instead.
+        if self._queues:   # thousands of loops: spare zenoh's state of a declared publisher each
+            return _KeyPut(self.session, key)
         return self.session.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK)
 
     def _liveliness_callback(self, h: _Loop):
@@ -631,25 +653,39 @@ class Daemon:
             self.log.error("fit_failed", loop=h.runner.loop, reason=f"{type(exc).__name__}: {exc}")
 
     def _save(self, h: _Loop, state: dict | None = None, *, held: bool = True) -> None:
-        """Write the loop's state to disk and publish it for the other daemons."""
+        """Write the loop's state to disk (fsynced) and publish it for the other daemons."""
         try:
-            state = state if state is not None else h.runner.to_state()
-            h.seq += 1
-            meta = {"loop": h.runner.loop, "daemon": self.daemon_id, "generation": h.generation,
-                    "seq": h.seq, "held": held}
-            state["ownership"] = meta
-            data = msgpack.packb(state, use_bin_type=True)
+            data = self._replicate(h, state, held=held)
             self.store.save_loop(h.runner.loop, data)
-            h.flushed = state["counters"]["samples"]
-            self.session.put(wire.state_key(h.runner.loop), data, attachment=msgpack.packb(meta),
-                             congestion_control=zenoh.CongestionControl.BLOCK)
         except Exception as exc:
             self.log.error("state_write_failed", loop=h.runner.loop, reason=f"{type(exc).__name__}: {exc}")
+
+    def _replicate(self, h: _Loop, state: dict | None = None, *, held: bool = True) -> bytes:
+        """Publish the loop's state on ``loopwatch/state/<loop>``; returns its bytes."""
+        state = state if state is not None else h.runner.to_state()
+        meta = self._next_meta(h, held)
+        state["ownership"] = meta
+        data = msgpack.packb(state, use_bin_type=True)
+        h.flushed = state["counters"]["samples"]
+        self.session.put(wire.state_key(h.runner.loop), data, attachment=msgpack.packb(meta),
+                         congestion_control=zenoh.CongestionControl.BLOCK, allowed_destination=zenoh.Locality.REMOTE)
+        return data
+
+    def _next_meta(self, h: _Loop, held: bool) -> dict:
+        h.seq += 1
+        return {"loop": h.runner.loop, "daemon": self.daemon_id, "generation": h.generation, "seq": h.seq,
+                "held": held}
+
+    def _announce_claim(self, h: _Loop) -> None:
+        """Tell the others that this daemon holds the loop now: the metadata alone (their copy of
+        the state is the one we started from, or older; the next flush brings it up to date)."""
+        self.session.put(wire.state_key(h.runner.loop), b"", attachment=msgpack.packb(self._next_meta(h, True)),
+                         congestion_control=zenoh.CongestionControl.BLOCK, allowed_destination=zenoh.Locality.REMOTE)
 
     def _event(self, loop: str, event: str, reason: str | None = None) -> None:
         self.session.put(wire.events_key(loop), wire.encode(
             {"loop": loop, "daemon": self.daemon_id, "event": event, "reason": reason}),
-            congestion_control=zenoh.CongestionControl.BLOCK)
+            congestion_control=zenoh.CongestionControl.BLOCK, allowed_destination=zenoh.Locality.REMOTE)
 
     # -- registry over Zenoh ------------------------------------------------------------------------
 
@@ -726,9 +762,16 @@ class Daemon:
                     self._event(loop, outcome)
 
     def _on_registry_query(self, query: zenoh.Query) -> None:
+        """Each loop's entry from its owner; with ``?zenoh``, every Zenoh registration this daemon
+        has (a starting daemon asks the others so)."""
         selector = query.key_expr
-        with self._lock:   # each loop from its owner only
-            items = [(loop, source, spec) for loop, (spec, source) in self.applied.items() if self.members.mine(loop)]
+        every = query.parameters is not None and "zenoh" in dict(query.parameters)
+        with self._lock:
+            if every:
+                items = [(loop, "zenoh", spec) for loop, spec in self.zenoh_entries.items()]
+            else:
+                items = [(loop, source, spec) for loop, (spec, source) in self.applied.items()
+                         if self.members.mine(loop)]
         for loop, source, spec in items:
             key = wire.registry_key(loop)
             if selector.intersects(zenoh.KeyExpr(key)):
@@ -776,10 +819,14 @@ class Daemon:
     def _on_daemon_query(self, query: zenoh.Query) -> None:
         with self._lock:
             states: dict[str, int] = {}
+            samples = tested = 0
             for h in self.loops.values():
                 states[h.runner.state] = states.get(h.runner.state, 0) + 1
+                samples += h.runner.counters["samples"]
+                tested += h.runner.counters["tested"]
             reply = {"daemon": self.daemon_id, "loops": len(self.loops), "states": states,
                      "registered": len(self.applied), "waiting": len(self.waiting), "shard": self.shard,
+                     "samples": samples, "tested": tested,
                      "daemons": sorted(self.members.shards), "registry": str(self.registry_path),
                      "registry_digest": self._registry_digest, "registry_error": self.registry_error,
                      "counters": dict(self.counters), "started": self.started}
@@ -837,6 +884,12 @@ class Daemon:
         old = self.replicas.get(loop)
         if old is not None and (old[0]["generation"], old[0]["seq"]) >= (meta["generation"], meta["seq"]):
             return False
+        if not payload:   # a claim: who holds it now; the state is still the one we have
+            if old is None:
+                self.replicas[loop] = (meta, b"")
+            else:
+                self.replicas[loop] = (meta, old[1])
+            return True
         self.replicas[loop] = (meta, payload)
         return True
 
@@ -869,7 +922,7 @@ class Daemon:
         with self._lock:
             running = [h for loop, h in self.loops.items() if selector.intersects(zenoh.KeyExpr(wire.state_key(loop)))]
             orphans = [(meta, data) for loop, (meta, data) in self.replicas.items()
-                       if self._holder(loop) is None and selector.intersects(zenoh.KeyExpr(wire.state_key(loop)))]
+                       if data and self._holder(loop) is None and selector.intersects(zenoh.KeyExpr(wire.state_key(loop)))]
         for h in running:
             with h.runner.lock:
                 if h.runner.closed:
@@ -884,12 +937,43 @@ class Daemon:
         for meta, data in orphans:
             query.reply(wire.state_key(meta["loop"]), data, attachment=msgpack.packb(meta))
 
+    def _learn_registrations(self, timeout: float = 5.0) -> None:
+        """At start: the Zenoh registrations that the daemons already up have, and this one
+        missed while it was down (or never had: a new daemon). Its own persisted ones stay; a
+        loop unregistered while it was down comes back with them (docs/guarantees.md)."""
+        learned = 0
+        try:
+            replies = self.session.get(f"{wire.ALL_REGISTRY}?zenoh", timeout=timeout,
+                                       consolidation=zenoh.ConsolidationMode.NONE,
+                                       allowed_destination=zenoh.Locality.REMOTE)
+            for reply in replies:
+                if reply.ok is None:
+                    continue
+                key = str(reply.ok.key_expr)
+                try:
+                    loop = wire.loop_of(key, "registry")
+                    entry = json.loads(reply.ok.payload.to_string())
+                    entry.pop("source", None)
+                    spec = parse_entry(entry, f"registration from a daemon on {key}", loop_id=loop)
+                except (ValueError, RegistryError) as exc:
+                    self.log.warning("registration_not_learned", key=key, reason=str(exc))
+                    continue
+                with self._lock:
+                    if loop not in self.zenoh_entries and loop not in self.file_entries:
+                        self.zenoh_entries[loop] = spec
+                        learned += 1
+        except Exception as exc:
+            self.log.warning("registry_query_failed", reason=f"{type(exc).__name__}: {exc}")
+        if learned:
+            self._persist_registrations()
+        self.log.info("registrations_learned", entries=learned)
+
     def _learn_states(self, timeout: float = 5.0) -> None:
         """At start: the current states, from the daemons already up."""
         n = 0
         try:
-            replies = self.session.get(wire.ALL_STATE, timeout=timeout,
-                                       consolidation=zenoh.ConsolidationMode.NONE)
+            replies = self.session.get(wire.ALL_STATE, timeout=timeout, consolidation=zenoh.ConsolidationMode.NONE,
+                                       allowed_destination=zenoh.Locality.REMOTE)
             for reply in replies:
                 if reply.ok is None or reply.ok.attachment is None:
                     continue
@@ -979,9 +1063,19 @@ class Daemon:
                     self.log.error("tick_failed", loop=h.runner.loop, reason=f"{type(exc).__name__}: {exc}")
             if time.monotonic() - last_flush >= self.flush_interval:
                 last_flush = time.monotonic()
+                # one fsync for the lot: thousands of loops cannot afford one each
+                batch = []
                 for h in loops:
                     if h.runner.counters["samples"] != h.flushed:
-                        self._save(h)
+                        try:
+                            batch.append((h.runner.loop, self._replicate(h)))
+                        except Exception as exc:
+                            self.log.error("state_write_failed", loop=h.runner.loop,
+                                           reason=f"{type(exc).__name__}: {exc}")
+                try:
+                    self.store.save_loops(batch)
+                except Exception as exc:
+                    self.log.error("state_write_failed", loops=len(batch), reason=f"{type(exc).__name__}: {exc}")
 
 
 # -- command line ---------------------------------------------------------------------------------------

@@ -22,6 +22,7 @@ True
 
 from __future__ import annotations
 
+import sys
 from dataclasses import dataclass
 
 import numpy as np
@@ -95,8 +96,10 @@ def _with_history(x: np.ndarray, offset: float, recent_first: list, hist: int) -
 def _floats(state: dict) -> dict:
     """A kernel state from outside (a file, the wire) with every number a Python float."""
     out = dict(state)
-    for key in ("y_hist", "u_hist", "u2", "z"):
+    for key in ("y_hist", "u_hist", "u2"):
         out[key] = [float(v) for v in state[key]]
+    out["z"] = kernel.doubles(state["z"] if isinstance(state["z"], (bytes, bytearray))
+                              else [float(v) for v in state["z"]])
     if state.get("sums") is not None:
         out["sums"] = [float(v) for v in state["sums"]]
     return out
@@ -222,7 +225,7 @@ class Detector:
         z_tail = z[n - window:] if n >= window else np.concatenate((z_hist[n:], z))
         self._restore({
             "y_hist": _tail(yd, na)[::-1], "u_hist": _tail(ud, nu)[::-1], "u2": _tail(u2, lags),
-            "z": z_tail.tolist(), "filled": int(min(window, st["filled"] + n)), "sums": sums,
+            "z": z_tail, "filled": int(min(window, st["filled"] + n)), "sums": sums,
         })
         with np.errstate(invalid="ignore"):
             return Batch(eps, var, stat, np.broadcast_to(th.lower, n), np.broadcast_to(th.upper, n),
@@ -252,20 +255,33 @@ class Detector:
                 "thresholds": self.thresholds.as_dict(), "training": dict(self.training)}
 
     def to_state(self) -> dict:
-        """A plain (msgpack- and JSON-able) form of the whole detector, trained or not."""
-        state = {"version": STATE_VERSION, "spec": self.spec.model_dump(mode="json")}
+        """A plain (msgpack-able) form of the whole detector, trained or not: dicts, lists,
+        numbers, and the test window as bytes (``kernel.z``, little-endian float64)."""
+        state = {"version": STATE_VERSION, "spec": self.spec.dump()}
         if self.fitted:
+            kernel_state = self._export()
+            # the window as little-endian float64 bytes: 4 KB at N=500 instead of 500 floats,
+            # which cost memory and time on every save, copy and load
+            z = kernel_state["z"]
+            if sys.byteorder != "little":
+                z.byteswap()
+            kernel_state["z"] = z.tobytes()
             state.update(model=self.model.as_dict(), noise=self.noise.as_dict(),
                          thresholds=self.thresholds.as_dict(), training=dict(self.training),
-                         kernel=self._export())
+                         kernel=kernel_state)
         return state
 
     @classmethod
-    def from_state(cls, state: dict) -> Detector:
-        """The detector that :meth:`to_state` described, continuing exactly where it stopped."""
+    def from_state(cls, state: dict, spec: LoopSpec | None = None) -> Detector:
+        """The detector that :meth:`to_state` described, continuing exactly where it stopped.
+
+        ``spec``, when given, is the spec object to share (it must be the state's own): a
+        daemon holds thousands of detectors and need not hold each spec twice."""
         if state.get("version") != STATE_VERSION:
             raise ValueError(f"detector state version {state.get('version')!r} is not {STATE_VERSION}")
-        det = cls(LoopSpec.model_validate(state["spec"]))
+        if spec is not None and spec.dump() != state["spec"]:
+            raise ValueError("the spec given is not the one the detector state was made with")
+        det = cls(spec if spec is not None else LoopSpec.model_validate(state["spec"]))
         if "kernel" in state:
             det.model = ArxModel.from_dict(state["model"])
             det.noise = NoiseEstimate.from_dict(state["noise"])

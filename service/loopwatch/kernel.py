@@ -28,6 +28,8 @@ from __future__ import annotations
 
 import functools
 import math
+import sys
+from array import array
 from operator import mul
 from typing import Callable
 
@@ -115,7 +117,9 @@ def factory(sw, al, lam, lam_tail, w_rev, Result, y_hist, u_hist, u2, zs, filled
         M = sum(zs)
     else:
         s, S, M = sums
-    # the rings are handed over oldest first; rotate them back to where they were written
+    # the rings are handed over oldest first; rotate them back to where they were written. The
+    # window is an array of doubles, not a list: 8 bytes a slot instead of a pointer and a float
+    # object (32 bytes), which is most of a loop's memory at N=500
     u2 = u2[len(u2) - pu:] + u2[:len(u2) - pu]
     zs = zs[len(zs) - pz:] + zs[:len(zs) - pz]
 
@@ -169,9 +173,39 @@ def _factory(model: ArxModel, lags: int, window: int) -> Callable:
     return namespace["factory"]
 
 
+def doubles(values) -> array:
+    """An ``array('d')`` of a list, an array, a numpy array, or little-endian float64 bytes."""
+    if isinstance(values, (bytes, bytearray)):
+        out = array("d", values)
+        if sys.byteorder != "little":
+            out.byteswap()
+        return out
+    if hasattr(values, "dtype"):   # numpy: through its buffer, not element by element
+        return array("d", values.astype("<f8", copy=False).tobytes())
+    return array("d", values)
+
+
+@functools.lru_cache(maxsize=4096)
+def _weights(lam: float, lags: int) -> tuple[float, ...]:
+    """``lambda^L, ..., lambda^1``: read-only, so loops with equal parameters share one tuple."""
+    return tuple(lam ** (lags - j) for j in range(lags))
+
+
 def result_type(thresholds) -> type:
-    """The :class:`Update` subclass whose instances share ``thresholds``."""
-    return type("Update", (Update,), {"__slots__": (), "thresholds": thresholds})
+    """The :class:`Update` subclass whose instances share ``thresholds``.
+
+    A class costs about 1.5 KB: detectors with equal thresholds (every loop with the same
+    window, level and ``chi2`` calibration) share one."""
+    key = repr(sorted(thresholds.as_dict().items()))
+    cls = _RESULT_TYPES.get(key)
+    if cls is None:
+        if len(_RESULT_TYPES) >= 4096:
+            _RESULT_TYPES.pop(next(iter(_RESULT_TYPES)))
+        cls = _RESULT_TYPES[key] = type("Update", (Update,), {"__slots__": (), "thresholds": thresholds})
+    return cls
+
+
+_RESULT_TYPES: dict[str, type] = {}
 
 
 def build(model: ArxModel, sigma_w2: float, alpha: float, lam: float, lags: int, window: int,
@@ -185,8 +219,7 @@ def build(model: ArxModel, sigma_w2: float, alpha: float, lam: float, lags: int,
     running sums) are optional: with them a restored kernel continues bit for bit, without them
     the sums are recomputed exactly from the rings.
     """
-    w_rev = [lam ** (lags - j) for j in range(lags)]
     return _factory(model, lags, window)(
-        float(sigma_w2), float(alpha), float(lam), float(lam) ** (lags + 1), w_rev, result,
-        list(state["y_hist"]), list(state["u_hist"]), list(state["u2"]), list(state["z"]),
+        float(sigma_w2), float(alpha), float(lam), float(lam) ** (lags + 1), _weights(float(lam), lags), result,
+        list(state["y_hist"]), list(state["u_hist"]), list(state["u2"]), doubles(state["z"]),
         int(state["filled"]), math.nan, *state.get("phase", (0, 0)), state.get("sums"))

@@ -24,6 +24,10 @@ from pathlib import Path
 import yaml
 from pydantic import ValidationError
 
+# libyaml's loader where PyYAML was built with it: a plant registry of 10,000 entries loads in
+# seconds instead of minutes. Both are safe loaders (plain data only).
+SAFE_LOADER = getattr(yaml, "CSafeLoader", yaml.SafeLoader)
+
 from .spec import LoopSpec
 
 
@@ -69,7 +73,7 @@ def parse_text(text: str, where: str, *, loop_id: str | None = None) -> LoopSpec
         obj = json.loads(text)
     except ValueError:
         try:
-            obj = yaml.safe_load(text)
+            obj = yaml.load(text, Loader=SAFE_LOADER)
         except yaml.YAMLError as exc:
             raise RegistryError(f"{where}: neither JSON nor YAML ({exc})") from None
     return parse_entry(obj, where, loop_id=loop_id)
@@ -78,7 +82,7 @@ def parse_text(text: str, where: str, *, loop_id: str | None = None) -> LoopSpec
 def load_text(text: str, where: str) -> dict[str, LoopSpec]:
     """All entries of a registry document, by id, in file order."""
     try:
-        doc = yaml.safe_load(text)
+        doc = yaml.load(text, Loader=SAFE_LOADER)
     except yaml.YAMLError as exc:
         raise RegistryError(f"{where}: not valid YAML ({exc})") from None
     if doc is None:

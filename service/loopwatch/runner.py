@@ -78,7 +78,7 @@ class LoopRunner:
         self.outbox: list[dict] = []
         self.stale = False
         self.closed = False   # handed over to another daemon: input is no longer taken
-        self._spec_dump = spec.model_dump(mode="json")
+        self._spec_dump = spec.dump()
         self._arrival, self._seen = mono(), 0
         self._train: tuple[list, list, list] = ([], [], [])
         self._pending: list[SampleBlock | Admitted] = []   # received while fitting, in order
@@ -117,7 +117,7 @@ class LoopRunner:
     def _restore(self, saved: dict) -> None:
         det = saved.get("detector")
         if det and "kernel" in det:
-            self.detector = Detector.from_state(det)
+            self.detector = Detector.from_state(det, self.spec if det.get("spec") == self._spec_dump else None)
             self.state = saved.get("state") if saved.get("state") in ("monitoring", "alarm") else "monitoring"
         elif saved.get("state") == "failed":
             self.state, self.reason = "failed", saved.get("reason")

@@ -212,3 +212,34 @@ class LoopSpec(_Section):
                 f"undermodelling need at least {needed}"
             )
         return self
+
+    @model_validator(mode="after")
+    def _share_sections(self) -> LoopSpec:
+        # A plant's loops mostly share their settings, and a daemon holds thousands of specs:
+        # equal sections become one (frozen, so sharing is safe) object, and so do their dumps.
+        for name in SECTIONS:
+            self.__dict__[name] = _shared(getattr(self, name))[0]
+        return self
+
+    def dump(self) -> dict:
+        """``model_dump(mode="json")``, with the sections' dicts shared between specs: read-only."""
+        out = {"id": self.id, "samples": self.samples, "noise_variance": self.noise_variance}
+        for name in SECTIONS:
+            section = getattr(self, name)
+            known = _DUMPS.get(id(section))
+            out[name] = known[1] if known is not None and known[0] is section else section.model_dump(mode="json")
+        return out
+
+
+SECTIONS = ("model", "undermodelling", "training", "test", "alarm", "quality")
+_SHARED: dict[tuple[str, str], tuple[_Section, dict]] = {}
+_DUMPS: dict[int, tuple[_Section, dict]] = {}   # by id of a shared section, which _SHARED keeps alive
+
+
+def _shared(section: _Section) -> tuple[_Section, dict]:
+    key = (type(section).__name__, section.model_dump_json())
+    found = _SHARED.get(key)
+    if found is None:
+        found = _SHARED[key] = (section, section.model_dump(mode="json"))
+        _DUMPS[id(section)] = found
+    return found

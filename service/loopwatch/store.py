@@ -30,7 +30,12 @@ def write_atomic(path: Path, data: bytes) -> None:
         except FileNotFoundError:
             pass
         raise
-    dir_fd = os.open(path.parent, os.O_RDONLY)
+    fsync_dir(path.parent)
+
+
+def fsync_dir(path: Path) -> None:
+    """Make the renames in a directory durable."""
+    dir_fd = os.open(path, os.O_RDONLY)
     try:
         os.fsync(dir_fd)
     finally:
@@ -53,6 +58,32 @@ class StateStore:
         """Save a state, given as a dict or as its msgpack bytes."""
         data = state if isinstance(state, bytes) else msgpack.packb(state, use_bin_type=True)
         write_atomic(self._loop_path(loop), data)
+
+    def save_loops(self, states: list[tuple[str, bytes]]) -> None:
+        """Save many states with one sync: each file is written to a temporary, all are synced
+        at once (``sync()``, instead of an fsync each: a flush of thousands of loops), then each
+        is renamed over its old one. A crash leaves every file old or new, never torn."""
+        if not states:
+            return
+        temps = []
+        try:
+            for loop, data in states:
+                path = self._loop_path(loop)
+                fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+                temps.append((tmp, path))
+                with os.fdopen(fd, "wb") as f:
+                    f.write(data)
+            os.sync()
+            while temps:
+                tmp, path = temps.pop()
+                os.replace(tmp, path)
+        finally:
+            for tmp, _ in temps:
+                try:
+                    os.unlink(tmp)
+                except FileNotFoundError:
+                    pass
+        fsync_dir(self.loops_dir)
 
     def load_loop(self, loop: str) -> dict | None:
         """The saved state, or None; an unreadable file is moved aside and reported by raising."""

@@ -15,6 +15,7 @@ loopwatch.wire.WireError: unequal_length: batch arrays differ in length (t 2, u 
 
 from __future__ import annotations
 
+import functools
 import math
 import struct
 from dataclasses import dataclass
@@ -348,6 +349,16 @@ def decode_samples(payload: bytes) -> SampleBlock:
     return SampleBlock([t], [u], [y], None if seq is None else [seq], None if mode is None else [mode], False)
 
 
+@functools.lru_cache(maxsize=1024)
+def _struct(fmt: str) -> struct.Struct:
+    """Shared by the encoders of loops whose ids are as long (a Struct costs about 0.5 KB)."""
+    return struct.Struct(fmt)
+
+
+_RESIDUAL, _VARIANCE, _STATISTIC, _MEAN_STATISTIC = (_packb(k) + b"\xcb" for k in (
+    "residual", "variance", "statistic", "mean_statistic"))
+
+
 class StatsEncoder:
     """The bytes of single-sample :class:`Stats` messages, fast.
 
@@ -363,15 +374,15 @@ class StatsEncoder:
         for state in ("monitoring", "alarm"):
             self._heads[state] = (b"\x8e" + key("loop") + key(loop) + key("daemon") + key(daemon) + key("state")
                                   + key(state) + key("t") + b"\xcb")
-        parts = [key("residual") + b"\xcb", key("variance") + b"\xcb", key("statistic") + b"\xcb",
+        parts = [_RESIDUAL, _VARIANCE, _STATISTIC,
                  key("lower") + key(float(lower)) + key("upper") + key(float(upper)) + key("alarm"),
-                 key("mean_statistic") + b"\xcb",
+                 _MEAN_STATISTIC,
                  key("mean_lower") + key(float(mean_lower)) + key("mean_upper") + key(float(mean_upper))
                  + key("mean_alarm")]
         self._parts = parts
         head = len(self._heads["monitoring"]), len(self._heads["alarm"])
-        self._pack = {state: struct.Struct(f">{n}sd{len(parts[0])}sd{len(parts[1])}sd{len(parts[2])}sd"
-                                           f"{len(parts[3])}sB{len(parts[4])}sd{len(parts[5])}sB").pack
+        self._pack = {state: _struct(f">{n}sd{len(parts[0])}sd{len(parts[1])}sd{len(parts[2])}sd"
+                                     f"{len(parts[3])}sB{len(parts[4])}sd{len(parts[5])}sB").pack
                       for state, n in zip(("monitoring", "alarm"), head)}
 
     def single(self, state: str, t: float, residual: float, variance: float, statistic: float, alarm: bool,
