@@ -152,6 +152,40 @@ def generate_main(args) -> int:
     return 0
 
 
+# == the baseline (--raw-subscribers) ====================================================================
+
+def raw_main(args) -> int:
+    """A plain zenoh router with one no-op subscriber per loop (callback on zenoh's thread, as the
+    daemon's ingest workers have them): what the same load costs with no loopwatch in it."""
+    import signal
+    import threading
+
+    import zenoh
+
+    from _common import router_config
+
+    stop = threading.Event()
+    signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    session = zenoh.open(router_config(args.port))
+    count = [0]
+
+    def on_sample(sample) -> None:
+        sample.payload.to_bytes()
+        count[0] += 1
+    subs = [session.declare_subscriber(samples_key(i), zenoh.handlers.Callback(on_sample, indirect=False))
+            for i in range(args.loops)]
+    print("ready", flush=True)
+    try:
+        while not stop.wait(0.2):
+            pass
+    finally:
+        for sub in subs:
+            sub.undeclare()
+        session.close()
+        print(json.dumps({"received": count[0]}), flush=True)
+    return 0
+
+
 # == the measurements ==================================================================================
 
 class Proc:
@@ -227,6 +261,37 @@ def generator(port: int, loops: int, *, seconds: float = 0, rate: float = 1.0, b
                             stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, text=True, preexec_fn=die_with_parent)
 
 
+def cpu_under_load(p: Proc, gen: subprocess.Popen, warmup: float) -> tuple[list[float], list[dict]]:
+    """CPU share of ``p`` in 1-second slices while ``gen`` runs, after ``warmup`` seconds."""
+    slices, last = [], None
+    try:
+        time.sleep(warmup)
+        while gen.poll() is None:
+            now, cpu = time.monotonic(), p.cpu_s()
+            if last is not None:
+                slices.append((cpu - last[1]) / (now - last[0]))
+            last = (now, cpu)
+            time.sleep(1.0)
+        out = [json.loads(line) for line in gen.stdout.read().splitlines() if line.startswith("{")]
+    finally:
+        stop_process(gen)
+    return slices, out
+
+
+def raw_baseline(tmp: Path, loops: int, seconds: float) -> dict:
+    port = free_port()
+    raw = Proc([sys.executable, __file__, "--raw-subscribers", "--port", str(port), "--loops", str(loops)],
+               tmp / "raw.log", stdout=subprocess.PIPE)
+    try:
+        if raw.proc.stdout.readline().strip() != b"ready":
+            raise RuntimeError("the raw baseline router did not start:\n" + raw.log_path.read_text()[-2000:])
+        slices, _ = cpu_under_load(raw, generator(port, loops, seconds=seconds, rate=1.0, t0=T0),
+                                   min(5.0, seconds / 4))
+        return {"cpu_share": rounded(median(slices)), "rss_mb": rounded(raw.rss_kb() / 1024)}
+    finally:
+        raw.stop()
+
+
 def one_daemon(tmp: Path, loops: int, seconds: float, window: int, workers: int) -> dict:
     log(f"one daemon: writing {loops} baselines")
     registry = write_baselines(tmp / "one", loops, window)
@@ -249,19 +314,8 @@ def one_daemon(tmp: Path, loops: int, seconds: float, window: int, workers: int)
             raise RuntimeError(f"{info['loops']} loops running, not {loops}")
         rss_idle = d.rss_kb()
         log(f"one daemon: up in {startup:.1f} s; {loops} loops at 1 sample/s for {seconds:.0f} s")
-        gen = generator(port, loops, seconds=seconds, rate=1.0, t0=T0)
-        slices, last = [], None
-        try:
-            time.sleep(min(5.0, seconds / 4))   # warm-up
-            while gen.poll() is None:
-                now, cpu = time.monotonic(), d.cpu_s()
-                if last is not None:
-                    slices.append((cpu - last[1]) / (now - last[0]))
-                last = (now, cpu)
-                time.sleep(1.0)
-            out = [json.loads(line) for line in gen.stdout.read().splitlines() if line.startswith("{")]
-        finally:
-            stop_process(gen)
+        slices, out = cpu_under_load(d, generator(port, loops, seconds=seconds, rate=1.0, t0=T0),
+                                     min(5.0, seconds / 4))
         sent = next(o["sent"] for o in out if "sent" in o)
         rss_load = d.rss_kb()
 
@@ -270,15 +324,19 @@ def one_daemon(tmp: Path, loops: int, seconds: float, window: int, workers: int)
             return st[0]["tested"] if st else -1
         wait_until(lambda: tested() >= sent, timeout=30, interval=0.5)
         done = tested()
-        return {"loops": loops, "window": window, "ingest_workers": workers, "seconds": seconds,
-                "startup_s": rounded(startup), "sent": sent, "tested": done, "complete": done >= sent,
-                "cpu_share": rounded(median(slices)), "cpu_share_slices": [rounded(x) for x in slices],
-                "rss_empty_mb": rounded(rss_empty / 1024), "rss_idle_mb": rounded(rss_idle / 1024),
-                "rss_load_mb": rounded(rss_load / 1024),
-                "rss_per_loop_kb": rounded((rss_load - rss_empty) / loops),
-                "rss_per_loop_target_kb": 20, "meets_target": (rss_load - rss_empty) / loops <= 20}
     finally:
         d.stop()
+    log("one daemon: the raw zenoh baseline under the same load")
+    raw = raw_baseline(tmp, loops, seconds)
+    return {"loops": loops, "window": window, "ingest_workers": workers, "seconds": seconds,
+            "startup_s": rounded(startup), "sent": sent, "tested": done, "complete": done >= sent,
+            "cpu_share": rounded(median(slices)), "cpu_share_slices": [rounded(x) for x in slices],
+            "rss_empty_mb": rounded(rss_empty / 1024), "rss_idle_mb": rounded(rss_idle / 1024),
+            "rss_load_mb": rounded(rss_load / 1024),
+            "rss_per_loop_kb": rounded((rss_load - rss_empty) / loops),
+            "rss_per_loop_target_kb": 20, "meets_target": (rss_load - rss_empty) / loops <= 20,
+            "raw_zenoh_baseline": raw,
+            "cpu_ratio_to_raw_zenoh": rounded(ratio(median(slices), raw["cpu_share"]))}
 
 
 def two_daemons(tmp: Path, loops: int, batch: int, messages: int, repeats: int, workers: int) -> dict:
@@ -351,12 +409,15 @@ def main(argv=None) -> int:
     p.add_argument("--repeats", type=int, help="repeats of each configuration (default 3, quick 1)")
     p.add_argument("--skip", choices=("one", "two"), action="append", default=[], help=argparse.SUPPRESS)
     p.add_argument("--generate", action="store_true", help=argparse.SUPPRESS)
+    p.add_argument("--raw-subscribers", action="store_true", help=argparse.SUPPRESS)
     p.add_argument("--port", type=int, help=argparse.SUPPRESS)
     p.add_argument("--rate", type=float, default=1.0, help=argparse.SUPPRESS)
     p.add_argument("--t0", type=float, default=T0, help=argparse.SUPPRESS)
     args = p.parse_args(argv)
     if args.generate:
         return generate_main(args)
+    if args.raw_subscribers:
+        return raw_main(args)
     q = args.quick
     loops = args.loops or (500 if q else 10_000)
     seconds = args.seconds or (10.0 if q else 40.0)

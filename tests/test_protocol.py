@@ -40,6 +40,7 @@ def documented_fields(title: str) -> set[str]:
     ("### Health", wire.Health),
     ("## Registry", wire.LoopEvent),
     ("## Status", wire.LoopStatus),
+    ("### Replicated state", wire.StateMeta),
 ])
 def test_each_documented_message_lists_the_fields_of_its_schema(title, model):
     doc = documented_fields(title)
@@ -51,7 +52,7 @@ def test_the_key_expressions_of_the_page_are_those_of_wire():
     keys = {"loopwatch/loops/<loop>/stats": wire.stats_key, "loopwatch/loops/<loop>/alarms": wire.alarms_key,
             "loopwatch/loops/<loop>/events": wire.events_key, "loopwatch/loops/<loop>/health": wire.health_key,
             "loopwatch/registry/<loop>": wire.registry_key, "loopwatch/status/<loop>": wire.status_key,
-            "loopwatch/daemons/<daemon>": wire.daemon_key}
+            "loopwatch/daemons/<daemon>": wire.daemon_key, "loopwatch/state/<loop>": wire.state_key}
     for documented, make in keys.items():
         assert f"`{documented}`" in DOC
         assert make("<loop>" if "<loop>" in documented else "<daemon>") == documented
