@@ -147,6 +147,7 @@ def generate_main(args) -> int:
             sent = len(payloads) * b
             print(json.dumps({"first": first, "last": time.time()}), flush=True)
         print(json.dumps({"sent": sent}), flush=True)
+        time.sleep(2.0)   # closing at once can drop what is still queued for the router
     finally:
         session.close()
     return 0

@@ -1063,19 +1063,21 @@ class Daemon:
                     self.log.error("tick_failed", loop=h.runner.loop, reason=f"{type(exc).__name__}: {exc}")
             if time.monotonic() - last_flush >= self.flush_interval:
                 last_flush = time.monotonic()
-                # one fsync for the lot: thousands of loops cannot afford one each
-                batch = []
-                for h in loops:
-                    if h.runner.counters["samples"] != h.flushed:
-                        try:
-                            batch.append((h.runner.loop, self._replicate(h)))
-                        except Exception as exc:
-                            self.log.error("state_write_failed", loop=h.runner.loop,
-                                           reason=f"{type(exc).__name__}: {exc}")
+                # one sync for the lot: thousands of loops cannot afford an fsync each
                 try:
-                    self.store.save_loops(batch)
+                    self.store.save_loops(self._dirty_states(loops))
                 except Exception as exc:
-                    self.log.error("state_write_failed", loops=len(batch), reason=f"{type(exc).__name__}: {exc}")
+                    self.log.error("state_write_failed", reason=f"{type(exc).__name__}: {exc}")
+
+    def _dirty_states(self, loops: list[_Loop]):
+        """``(loop, state bytes)`` of every loop with samples since its last save, each published
+        as it is made."""
+        for h in loops:
+            if h.runner.counters["samples"] != h.flushed:
+                try:
+                    yield h.runner.loop, self._replicate(h)
+                except Exception as exc:
+                    self.log.error("state_write_failed", loop=h.runner.loop, reason=f"{type(exc).__name__}: {exc}")
 
 
 # -- command line ---------------------------------------------------------------------------------------

@@ -59,12 +59,11 @@ class StateStore:
         data = state if isinstance(state, bytes) else msgpack.packb(state, use_bin_type=True)
         write_atomic(self._loop_path(loop), data)
 
-    def save_loops(self, states: list[tuple[str, bytes]]) -> None:
-        """Save many states with one sync: each file is written to a temporary, all are synced
+    def save_loops(self, states) -> None:
+        """Save many states, an iterable of ``(loop, bytes)``, with one sync: each is written to
+        a temporary file as it comes (so that only one is in memory at a time), all are synced
         at once (``sync()``, instead of an fsync each: a flush of thousands of loops), then each
         is renamed over its old one. A crash leaves every file old or new, never torn."""
-        if not states:
-            return
         temps = []
         try:
             for loop, data in states:
@@ -73,6 +72,8 @@ class StateStore:
                 temps.append((tmp, path))
                 with os.fdopen(fd, "wb") as f:
                     f.write(data)
+            if not temps:
+                return
             os.sync()
             while temps:
                 tmp, path = temps.pop()
