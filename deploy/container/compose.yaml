@@ -48,6 +48,7 @@ services:
       - tcp/router:7447
     environment:
       LOOPWATCH_DAEMON_ID: area1-daemon
+      LOOPWATCH_INGEST_WORKERS: "2"
     volumes:
       - state:/var/lib/loopwatch
       - ../registry.example.yaml:/etc/loopwatch/registry.yaml:ro
