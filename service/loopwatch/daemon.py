@@ -23,6 +23,7 @@ Threads and guarantees:
 from __future__ import annotations
 
 import argparse
+import collections
 import functools
 import hashlib
 import json
@@ -194,6 +195,8 @@ class Daemon:
         self._lock = threading.RLock()   # loops, waiting, replicas, members and the registries
         self._stop = threading.Event()
         self._claims_open = False
+        self._states_in: collections.deque = collections.deque()   # other daemons' copies, to apply
+        self._wake = threading.Event()
         self._due: float | None = None   # when every loop's ownership is to be looked at again
         self._fits = ThreadPoolExecutor(max_workers=1, thread_name_prefix="loopwatch-fit")
         self._threads: list[threading.Thread] = []
@@ -854,7 +857,14 @@ class Daemon:
     def _membership(self) -> None:
         """Learns the shards of daemons newly seen (asking them), and re-assigns the loops when
         the membership changed."""
-        while not self._stop.wait(0.02):
+        while not self._stop.is_set():
+            self._wake.wait(0.02)
+            self._wake.clear()
+            try:
+                self._apply_states()
+            except Exception as exc:
+                self.counters["callback_errors"] += 1
+                self.log.error("state_apply_failed", reason=f"{type(exc).__name__}: {exc}")
             with self._lock:
                 pending = sorted(self.members.pending)
             for daemon in pending:
@@ -899,21 +909,30 @@ class Daemon:
         return meta.model_dump()
 
     def _on_state(self, sample: zenoh.Sample) -> None:
+        """Another daemon's copy of a loop's state: queued for the membership thread. A zenoh
+        callback must not wait for the daemon's lock: the lock's holder may be blocked in a put
+        to a daemon whose callback waits for its own lock (BLOCK both ways, a deadlock)."""
         if sample.attachment is None:
             raise ValueError(f"state on {sample.key_expr} without its attachment")
         meta = self._meta(sample.attachment)
-        if meta["daemon"] == self.daemon_id:
-            return   # our own, delivered back to us
-        loop = meta["loop"]
-        with self._lock:
-            if not self._keep(meta, sample.payload.to_bytes()):
-                return
-            if meta["held"] and loop in self.loops:
-                # two holders: views of the membership differed (a partition healing, say).
-                # The one that is not the owner by its own view lets go.
-                self.counters["conflicts"] += 1
-                self.log.warning("loop_held_twice", loop=loop, other=meta["daemon"], owner=self.members.owner(loop))
-            self._reconcile(loop)
+        if meta["daemon"] != self.daemon_id:   # (REMOTE only, but a copy could come round)
+            self._states_in.append((meta, sample.payload.to_bytes()))
+            self._wake.set()
+
+    def _apply_states(self) -> None:
+        while self._states_in:
+            meta, payload = self._states_in.popleft()
+            loop = meta["loop"]
+            with self._lock:
+                if not self._keep(meta, payload):
+                    continue
+                if meta["held"] and loop in self.loops:
+                    # two holders: views of the membership differed (a partition healing, say).
+                    # The one that is not the owner by its own view lets go.
+                    self.counters["conflicts"] += 1
+                    self.log.warning("loop_held_twice", loop=loop, other=meta["daemon"],
+                                     owner=self.members.owner(loop))
+                self._reconcile(loop)
 
     def _on_state_query(self, query: zenoh.Query) -> None:
         """A late joiner asks for the states: the loops we run (fresh), and the copies of loops
