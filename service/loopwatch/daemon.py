@@ -300,9 +300,12 @@ class Daemon:
                 th.join(timeout=2.0)
         self._fits.shutdown(wait=True, cancel_futures=True)
         with self._lock:
-            for h in loops:
-                # released, not cleared: the alarm state goes on with the loop's next owner
-                self._save(h, h.runner.release(), held=False)
+            # released, not cleared: the alarm state goes on with the loop's next owner; one
+            # sync for all, so that thousands of loops stop well within 5 s
+            try:
+                self.store.save_loops(self._states(loops, final=True))
+            except Exception as exc:
+                self.log.error("state_write_failed", reason=f"{type(exc).__name__}: {exc}")
         for h in loops:
             for ent in (h.stats_pub, h.alarms_pub, h.health_pub):
                 self._undeclare(ent)
@@ -1084,17 +1087,20 @@ class Daemon:
                 last_flush = time.monotonic()
                 # one sync for the lot: thousands of loops cannot afford an fsync each
                 try:
-                    self.store.save_loops(self._dirty_states(loops))
+                    self.store.save_loops(self._states(loops))
                 except Exception as exc:
                     self.log.error("state_write_failed", reason=f"{type(exc).__name__}: {exc}")
 
-    def _dirty_states(self, loops: list[_Loop]):
-        """``(loop, state bytes)`` of every loop with samples since its last save, each published
-        as it is made."""
+    def _states(self, loops: list[_Loop], *, final: bool = False):
+        """``(loop, state bytes)``, each published as it is made: of every loop with samples since
+        its last save, or (``final``) of every loop, released for its next owner."""
         for h in loops:
-            if h.runner.counters["samples"] != h.flushed:
+            if final or h.runner.counters["samples"] != h.flushed:
                 try:
-                    yield h.runner.loop, self._replicate(h)
+                    if final:
+                        yield h.runner.loop, self._replicate(h, h.runner.release(), held=False)
+                    else:
+                        yield h.runner.loop, self._replicate(h)
                 except Exception as exc:
                     self.log.error("state_write_failed", loop=h.runner.loop, reason=f"{type(exc).__name__}: {exc}")
 
