@@ -12,6 +12,7 @@ import textwrap
 import time
 
 import msgpack
+import pytest
 import zenoh
 
 from conftest import Collector, free_port, wait_for, zconf
@@ -80,8 +81,12 @@ def fault_trace(seed, at=None, n=TRAIN + 4000, kind="poles"):
     return loop.run(n)
 
 
-def test_samples_in_stats_and_alarms_out_only_the_faulty_loop_raises(tmp_path, port, client_session):
-    with daemon(tmp_path, port, registry_text("area1/good", "area1/bad")):
+INGEST = pytest.mark.parametrize("ingest_workers", [0, 2], ids=["thread-per-loop", "two-workers"])
+
+
+@INGEST
+def test_samples_in_stats_and_alarms_out_only_the_faulty_loop_raises(tmp_path, port, client_session, ingest_workers):
+    with daemon(tmp_path, port, registry_text("area1/good", "area1/bad"), ingest_workers=ingest_workers):
         c = client_session(port)
         alarms = Collector(c, wire.ALL_ALARMS)
         stats = Collector(c, "loopwatch/loops/**/stats")
@@ -110,8 +115,9 @@ def test_samples_in_stats_and_alarms_out_only_the_faulty_loop_raises(tmp_path, p
             stats.close()
 
 
-def test_single_sample_messages_get_scalar_stats(tmp_path, port, client_session):
-    with daemon(tmp_path, port, registry_text("u1")):
+@INGEST
+def test_single_sample_messages_get_scalar_stats(tmp_path, port, client_session, ingest_workers):
+    with daemon(tmp_path, port, registry_text("u1"), ingest_workers=ingest_workers):
         c = client_session(port)
         stats = Collector(c, wire.stats_key("u1"))
         try:

@@ -52,6 +52,7 @@ from .zconfig import DEFAULT_ENDPOINT, add_zenoh_arguments, make_config
 
 COMMANDS = ("retrain", "ack", "shelve", "unshelve")
 BUFFER_LIMIT = 100_000   # messages a loop keeps while it waits to be handed over
+QUEUE_LIMIT = 10_000     # messages queued for one ingest worker
 
 
 def default_daemon_id() -> str:
@@ -195,12 +196,15 @@ class Daemon:
         self._lock = threading.RLock()   # loops, waiting, replicas, members and the registries
         self._stop = threading.Event()
         self._claims_open = False
+        self._input = [True]   # False once stopping: the subscribers' callbacks drop what comes
         self._states_in: collections.deque = collections.deque()   # other daemons' copies, to apply
         self._wake = threading.Event()
         self._due: float | None = None   # when every loop's ownership is to be looked at again
         self._fits = ThreadPoolExecutor(max_workers=1, thread_name_prefix="loopwatch-fit")
         self._threads: list[threading.Thread] = []
-        self._queues = [queue.SimpleQueue() for _ in range(ingest_workers)]
+        # bounded: when the workers fall behind, zenoh's thread waits, and with BLOCK the
+        # publishers do, instead of the queue growing without limit
+        self._queues = [queue.Queue(maxsize=QUEUE_LIMIT) for _ in range(ingest_workers)]
         self._registry_digest: str | None = None
         # group commit of Zenoh registrations: the writer thread saves, then announces
         self._commit = threading.Condition()
@@ -285,14 +289,10 @@ class Daemon:
         self._stop.set()
         with self._lock:
             loops = list(self.loops.values())
-            waiting = list(self.waiting.values())
             self.waiting.clear()
-        for inlet in waiting:
-            self._undeclare(inlet.subscriber)
-        for h in loops:
-            self._undeclare(h.inlet.subscriber)
-            self._undeclare(h.liveliness)
-            h.liveliness = None
+        # input stops here; the loops' subscribers go with the session at the end (closing it
+        # takes 0.04 s with 10,000 of them, undeclaring them one by one 2.6 s)
+        self._input[0] = False
         for q in self._queues:
             q.put(None)   # the workers finish what is queued, then stop
         for th in self._threads:
@@ -433,6 +433,8 @@ class Daemon:
         inlet = self.waiting.pop(loop, None) or _Inlet()
         h = self._start(loop, saved, _version(saved)[0] + 1, inlet,
                         resumed=replicated and rep[0]["held"])   # its holder died: no final state
+        if saved is not None and not replicated:
+            h.flushed = h.runner.counters["samples"]   # the file says it already
         if replicated:
             self.counters["taken_over"] += 1
             self.log.info("loop_taken_over", loop=loop, previous=rep[0].get("daemon"),
@@ -464,22 +466,26 @@ class Daemon:
 
     def _subscribe(self, loop: str, spec: LoopSpec, inlet: _Inlet) -> None:
         deliver = inlet.deliver
+        taking = self._input
         if self._queues:
             # each loop always on the same worker, so that its messages stay in order
             put = self._queues[int(hashlib.blake2b(loop.encode(), digest_size=4).hexdigest(), 16)
                                % len(self._queues)].put
-            callback = zenoh.handlers.Callback(lambda sample: put((deliver, sample.payload.to_bytes())),
-                                               indirect=False)
+            def on_sample(sample: zenoh.Sample) -> None:
+                if taking[0]:
+                    put((deliver, sample.payload.to_bytes()))
+            callback = zenoh.handlers.Callback(on_sample, indirect=False)
         else:
             # zenoh-python runs this on a Python thread of the subscriber's own. That costs about
             # 1 ms to declare and a thread per loop, but the alternative (the callback on
             # zenoh's receive thread, indirect=False) caps a session at about 100k messages/s
             # here, against about 500k: measured in benchmarks/README.md.
             def callback(sample: zenoh.Sample) -> None:
-                deliver(sample.payload.to_bytes())
+                if taking[0]:
+                    deliver(sample.payload.to_bytes())
         inlet.subscriber = self.session.declare_subscriber(spec.samples, callback)
 
-    def _ingest_worker(self, q: queue.SimpleQueue) -> None:
+    def _ingest_worker(self, q: queue.Queue) -> None:
         get = q.get
         while True:
             item = get()
@@ -1095,10 +1101,13 @@ class Daemon:
         """``(loop, state bytes)``, each published as it is made: of every loop with samples since
         its last save, or (``final``) of every loop, released for its next owner."""
         for h in loops:
-            if final or h.runner.counters["samples"] != h.flushed:
+            changed = h.runner.counters["samples"] != h.flushed
+            if final or changed:
                 try:
-                    if final:
-                        yield h.runner.loop, self._replicate(h, h.runner.release(), held=False)
+                    if final:   # published for every loop; on disk, the file already says it if unchanged
+                        data = self._replicate(h, h.runner.release(), held=False)
+                        if changed:
+                            yield h.runner.loop, data
                     else:
                         yield h.runner.loop, self._replicate(h)
                 except Exception as exc:
