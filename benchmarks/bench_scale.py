@@ -368,8 +368,14 @@ def two_daemons(tmp: Path, loops: int, batch: int, messages: int, repeats: int, 
                     before = sum(s["tested"] for s in daemon_status(port, names))
                     # fresh daemons from the same baselines: the same samples each time
                     gen = generator(port, loops, batch=batch, messages=messages, t0=T0)
-                    out = [json.loads(line) for line in gen.communicate(timeout=600)[0].splitlines()
-                           if line.startswith("{")]
+                    # read as it comes: the generator lingers before it closes its session
+                    out = []
+                    while not any("sent" in o for o in out):
+                        line = gen.stdout.readline()
+                        if not line:
+                            raise RuntimeError("the load generator ended without reporting")
+                        if line.startswith("{"):
+                            out.append(json.loads(line))
                     first = next(o["first"] for o in out if "first" in o)
                     total = next(o["sent"] for o in out if "sent" in o)
 
@@ -378,6 +384,7 @@ def two_daemons(tmp: Path, loops: int, batch: int, messages: int, repeats: int, 
                     wait_until(lambda: tested() >= total, timeout=300, interval=0.05)
                     end = time.time()
                     done = tested()
+                    gen.wait(timeout=30)
                     rate = done / (end - first)
                     runs[n].append({"samples": done, "complete": done >= total, "seconds": rounded(end - first),
                                     "samples_per_s": round(rate)})
