@@ -43,7 +43,7 @@ import zenoh
 
 from . import wire
 from .logs import EventLog
-from .ownership import Membership, check_shard
+from .ownership import Membership, check_shard, weight
 from .registry import RegistryError, dump_entry, load_file, load_text, parse_entry, parse_text
 from .runner import LoopRunner, Output
 from .spec import LoopSpec
@@ -90,7 +90,7 @@ class _Inlet:
                     return
         handle(payload)
 
-    def attach(self, handle, replay) -> list[bytes]:
+    def attach(self, handle, replay) -> None:
         """Replay what was kept (``replay`` per payload), then forward to ``handle``; under the
         lock, so that a message arriving meanwhile waits and comes after the kept ones."""
         with self.lock:
@@ -182,7 +182,6 @@ class Daemon:
         self.health_interval = health_interval
         self.shard = check_shard(shard) if shard else None
         self.settle = settle
-        self.ingest_workers = ingest_workers
         self.loops: dict[str, _Loop] = {}              # the loops this daemon runs
         self.applied: dict[str, tuple[LoopSpec, str]] = {}   # every registered loop: spec, source
         self.waiting: dict[str, _Inlet] = {}           # ours, still held by another daemon
@@ -469,8 +468,7 @@ class Daemon:
         taking = self._input
         if self._queues:
             # each loop always on the same worker, so that its messages stay in order
-            put = self._queues[int(hashlib.blake2b(loop.encode(), digest_size=4).hexdigest(), 16)
-                               % len(self._queues)].put
+            put = self._queues[weight(loop, "ingest") % len(self._queues)].put
             def on_sample(sample: zenoh.Sample) -> None:
                 if taking[0]:
                     put((deliver, sample.payload.to_bytes()))
@@ -590,7 +588,7 @@ class Daemon:
                 self._bad_input(h, exc.reason, exc.detail)
                 return
             gate = runner.gate
-            done = max([gate.last_t] + [x[0] for x in gate.heap]) if gate.heap else gate.last_t
+            done = max((t for t in [gate.last_t, *(x[0] for x in gate.heap)] if t is not None), default=None)
             block = block.after(done)
             if block is not None:
                 self._publish(h, runner.feed(block))
@@ -679,9 +677,12 @@ class Daemon:
         state["ownership"] = meta
         data = msgpack.packb(state, use_bin_type=True)
         h.flushed = state["counters"]["samples"]
-        self.session.put(wire.state_key(h.runner.loop), data, attachment=msgpack.packb(meta),
-                         congestion_control=zenoh.CongestionControl.BLOCK, allowed_destination=zenoh.Locality.REMOTE)
+        self._put_state(meta, data)
         return data
+
+    def _put_state(self, meta: dict, data: bytes) -> None:
+        self.session.put(wire.state_key(meta["loop"]), data, attachment=msgpack.packb(meta),
+                         congestion_control=zenoh.CongestionControl.BLOCK, allowed_destination=zenoh.Locality.REMOTE)
 
     def _next_meta(self, h: _Loop, held: bool) -> dict:
         h.seq += 1
@@ -691,8 +692,7 @@ class Daemon:
     def _announce_claim(self, h: _Loop) -> None:
         """Tell the others that this daemon holds the loop now: the metadata alone (their copy of
         the state is the one we started from, or older; the next flush brings it up to date)."""
-        self.session.put(wire.state_key(h.runner.loop), b"", attachment=msgpack.packb(self._next_meta(h, True)),
-                         congestion_control=zenoh.CongestionControl.BLOCK, allowed_destination=zenoh.Locality.REMOTE)
+        self._put_state(self._next_meta(h, True), b"")
 
     def _event(self, loop: str, event: str, reason: str | None = None) -> None:
         self.session.put(wire.events_key(loop), wire.encode(
@@ -889,13 +889,20 @@ class Daemon:
                     self._reconcile_all()
 
     def _ask(self, selector: str, timeout: float = 1.0) -> dict | None:
-        try:
-            for reply in self.session.get(selector, timeout=timeout):
-                if reply.ok is not None:
-                    return wire.decode(reply.ok.payload.to_bytes())
-        except Exception as exc:   # the daemon went away meanwhile, or the session is closing
-            self.log.warning("daemon_query_failed", selector=selector, reason=f"{type(exc).__name__}: {exc}")
+        for reply in self._replies(selector, timeout):
+            return wire.decode(reply.payload.to_bytes())
         return None
+
+    def _replies(self, selector: str, timeout: float):
+        """The good replies of the other daemons, every one (no consolidation); a failed query
+        is logged and ends the replies (the daemon went away meanwhile, or the session closes)."""
+        try:
+            for reply in self.session.get(selector, timeout=timeout, consolidation=zenoh.ConsolidationMode.NONE,
+                                          allowed_destination=zenoh.Locality.REMOTE):
+                if reply.ok is not None:
+                    yield reply.ok
+        except Exception as exc:
+            self.log.warning("daemon_query_failed", selector=selector, reason=f"{type(exc).__name__}: {exc}")
 
     def _keep(self, meta: dict, payload: bytes) -> bool:
         """Keep another daemon's copy of a loop's state if it is newer than the one we have."""
@@ -903,13 +910,8 @@ class Daemon:
         old = self.replicas.get(loop)
         if old is not None and (old[0]["generation"], old[0]["seq"]) >= (meta["generation"], meta["seq"]):
             return False
-        if not payload:   # a claim: who holds it now; the state is still the one we have
-            if old is None:
-                self.replicas[loop] = (meta, b"")
-            else:
-                self.replicas[loop] = (meta, old[1])
-            return True
-        self.replicas[loop] = (meta, payload)
+        # an empty payload is a claim: who holds it now; the state is still the one we have
+        self.replicas[loop] = (meta, payload or (old[1] if old is not None else b""))
         return True
 
     @staticmethod
@@ -956,9 +958,7 @@ class Daemon:
                 if h.runner.closed:
                     continue
                 state = h.runner.to_state()
-                h.seq += 1
-                meta = {"loop": h.runner.loop, "daemon": self.daemon_id, "generation": h.generation,
-                        "seq": h.seq, "held": True}
+                meta = self._next_meta(h, True)
             state["ownership"] = meta
             query.reply(wire.state_key(meta["loop"]), msgpack.packb(state, use_bin_type=True),
                         attachment=msgpack.packb(meta))
@@ -970,28 +970,20 @@ class Daemon:
         missed while it was down (or never had: a new daemon). Its own persisted ones stay; a
         loop unregistered while it was down comes back with them (docs/guarantees.md)."""
         learned = 0
-        try:
-            replies = self.session.get(f"{wire.ALL_REGISTRY}?zenoh", timeout=timeout,
-                                       consolidation=zenoh.ConsolidationMode.NONE,
-                                       allowed_destination=zenoh.Locality.REMOTE)
-            for reply in replies:
-                if reply.ok is None:
-                    continue
-                key = str(reply.ok.key_expr)
-                try:
-                    loop = wire.loop_of(key, "registry")
-                    entry = json.loads(reply.ok.payload.to_string())
-                    entry.pop("source", None)
-                    spec = parse_entry(entry, f"registration from a daemon on {key}", loop_id=loop)
-                except (ValueError, RegistryError) as exc:
-                    self.log.warning("registration_not_learned", key=key, reason=str(exc))
-                    continue
-                with self._lock:
-                    if loop not in self.zenoh_entries and loop not in self.file_entries:
-                        self.zenoh_entries[loop] = spec
-                        learned += 1
-        except Exception as exc:
-            self.log.warning("registry_query_failed", reason=f"{type(exc).__name__}: {exc}")
+        for reply in self._replies(f"{wire.ALL_REGISTRY}?zenoh", timeout):
+            key = str(reply.key_expr)
+            try:
+                loop = wire.loop_of(key, "registry")
+                entry = json.loads(reply.payload.to_string())
+                entry.pop("source", None)
+                spec = parse_entry(entry, f"registration from a daemon on {key}", loop_id=loop)
+            except (ValueError, RegistryError) as exc:
+                self.log.warning("registration_not_learned", key=key, reason=str(exc))
+                continue
+            with self._lock:
+                if loop not in self.zenoh_entries and loop not in self.file_entries:
+                    self.zenoh_entries[loop] = spec
+                    learned += 1
         if learned:
             self._persist_registrations()
         self.log.info("registrations_learned", entries=learned)
@@ -999,18 +991,17 @@ class Daemon:
     def _learn_states(self, timeout: float = 5.0) -> None:
         """At start: the current states, from the daemons already up."""
         n = 0
-        try:
-            replies = self.session.get(wire.ALL_STATE, timeout=timeout, consolidation=zenoh.ConsolidationMode.NONE,
-                                       allowed_destination=zenoh.Locality.REMOTE)
-            for reply in replies:
-                if reply.ok is None or reply.ok.attachment is None:
-                    continue
-                meta = self._meta(reply.ok.attachment)
-                if meta["daemon"] != self.daemon_id:
-                    with self._lock:
-                        n += self._keep(meta, reply.ok.payload.to_bytes())
-        except Exception as exc:
-            self.log.warning("state_query_failed", reason=f"{type(exc).__name__}: {exc}")
+        for reply in self._replies(wire.ALL_STATE, timeout):
+            if reply.attachment is None:
+                continue
+            try:
+                meta = self._meta(reply.attachment)
+            except ValueError as exc:   # pydantic's error is a ValueError too
+                self.log.warning("state_not_learned", key=str(reply.key_expr), reason=str(exc))
+                continue
+            if meta["daemon"] != self.daemon_id:
+                with self._lock:
+                    n += self._keep(meta, reply.payload.to_bytes())
         self.log.info("states_learned", copies=n)
 
     # -- background threads ---------------------------------------------------------------------------
