@@ -459,6 +459,9 @@ class Daemon:
             # alarm events persisted but perhaps not published before a crash: again, same ids
             self._send_alarms(h, list(runner.outbox))
         inlet.attach(self._sample_handler(h), self._replay_handler(h))
+        if inlet.overflow:   # counted, not silent: the wait outlasted the buffer
+            runner.reject("handover_buffer_full", inlet.overflow)
+            self.log.warning("handover_buffer_full", loop=loop, dropped=inlet.overflow, kept=BUFFER_LIMIT)
         if runner.state == "fitting":   # restored mid-commissioning with complete training data
             self._fits.submit(self._fit, h)
         return h
