@@ -22,7 +22,6 @@ True
 
 from __future__ import annotations
 
-import sys
 from dataclasses import dataclass
 
 import numpy as np
@@ -98,8 +97,7 @@ def _floats(state: dict) -> dict:
     out = dict(state)
     for key in ("y_hist", "u_hist", "u2"):
         out[key] = [float(v) for v in state[key]]
-    out["z"] = kernel.doubles(state["z"] if isinstance(state["z"], (bytes, bytearray))
-                              else [float(v) for v in state["z"]])
+    out["z"] = kernel.doubles(state["z"])
     if state.get("sums") is not None:
         out["sums"] = [float(v) for v in state["sums"]]
     return out
@@ -260,12 +258,9 @@ class Detector:
         state = {"version": STATE_VERSION, "spec": self.spec.dump()}
         if self.fitted:
             kernel_state = self._export()
-            # the window as little-endian float64 bytes: 4 KB at N=500 instead of 500 floats,
-            # which cost memory and time on every save, copy and load
-            z = kernel_state["z"]
-            if sys.byteorder != "little":
-                z.byteswap()
-            kernel_state["z"] = z.tobytes()
+            # the window as float64 bytes: 4 KB at N=500 instead of 500 floats, which cost
+            # memory and time on every save, copy and load
+            kernel_state["z"] = kernel.double_bytes(kernel_state["z"])
             state.update(model=self.model.as_dict(), noise=self.noise.as_dict(),
                          thresholds=self.thresholds.as_dict(), training=dict(self.training),
                          kernel=kernel_state)

@@ -173,6 +173,14 @@ def _factory(model: ArxModel, lags: int, window: int) -> Callable:
     return namespace["factory"]
 
 
+def double_bytes(values: array) -> bytes:
+    """The little-endian float64 bytes of an ``array('d')``: how a window is saved."""
+    if sys.byteorder != "little":
+        values = array("d", values)
+        values.byteswap()
+    return values.tobytes()
+
+
 def doubles(values) -> array:
     """An ``array('d')`` of a list, an array, a numpy array, or little-endian float64 bytes."""
     if isinstance(values, (bytes, bytearray)):
@@ -215,7 +223,8 @@ def build(model: ArxModel, sigma_w2: float, alpha: float, lam: float, lags: int,
     ``result`` is the :func:`result_type` of the detector's thresholds. ``state`` has ``y_hist``
     and ``u_hist`` (most recent first), ``u2`` (the last L squared input deviations, oldest
     first), ``z`` (the last N normalised residuals, oldest first) and ``filled`` (how many of
-    those are real), all lists of floats. ``phase`` (the ring positions) and ``sums`` (the
+    those are real), lists of floats (``z`` may also be an array or the bytes of
+    :func:`double_bytes`). ``phase`` (the ring positions) and ``sums`` (the
     running sums) are optional: with them a restored kernel continues bit for bit, without them
     the sums are recomputed exactly from the rings.
     """
