@@ -77,8 +77,8 @@ def test_streaming_variance_recursion_matches_direct_sum_over_a_wide_dynamic_ran
     y = rng.normal(size=6000)
     model = ArxModel((-0.9,), (0.1,), 1)
     state = {**kernel.empty_state(model, 30, 50), "u2": (u_hist ** 2).tolist()}
-    update, _ = kernel.build(model, 1e-4, 1e-3, lam, 30, 50, kernel.result_type(chi2_thresholds(50, 0.05)), state)
-    got = np.array([update(float(a), float(b)).variance for a, b in zip(u, y)])
+    update, _ = kernel.build(model, 1e-4, 1e-3, lam, 30, 50, state)
+    got = np.array([update(float(a), float(b))[1] for a, b in zip(u, y)])
     energy = lagged_energy(np.concatenate((u_hist ** 2, u ** 2)), lam, 30)[30:]
     want = 1e-4 + 1e-3 * energy
     assert np.max(np.abs(got - want) / want) < 1e-9
@@ -216,9 +216,10 @@ def test_streaming_equals_batch(cuts, window, lags):
             continue
         if streaming:
             for a, b in zip(u[k:end], y[k:end]):
-                r = mixed.update(float(a), float(b))
+                r = dict(zip(kernel.FIELDS, mixed.update(float(a), float(b))))
+                r["alarm"] = mixed.thresholds.rejects(r["statistic"], r["mean_statistic"])[0]
                 for f in got:
-                    got[f].append(getattr(r, f))
+                    got[f].append(r[f])
         else:
             out = mixed.process(u[k:end], y[k:end])
             for f in got:
@@ -237,7 +238,7 @@ def test_state_round_trips_through_msgpack_and_continues_exactly():
     assert clone.params() == det.params()
     for a, b in zip(u[123:400], y[123:400]):
         r1, r2 = det.update(float(a), float(b)), clone.update(float(a), float(b))
-        assert (r1.residual, r1.variance, r1.statistic) == (r2.residual, r2.variance, r2.statistic)
+        assert r1 == r2 or (r1[:2] == r2[:2] and math.isnan(r1[2]) and math.isnan(r2[2]))
 
 
 def test_unfitted_state_round_trips_and_wrong_versions_are_refused():
@@ -250,17 +251,17 @@ def test_unfitted_state_round_trips_and_wrong_versions_are_refused():
 
 def test_statistic_is_nan_until_the_window_is_full_then_reset_empties_it():
     det, u, y = fitted(test={"window": 10})
-    stats = [det.update(float(a), float(b)).statistic for a, b in zip(u[:12], y[:12])]
+    stats = [det.update(float(a), float(b))[2] for a, b in zip(u[:12], y[:12])]
     assert all(math.isnan(s) for s in stats[:9]) and not any(math.isnan(s) for s in stats[9:])
     det.reset_window()
-    assert math.isnan(det.update(float(u[12]), float(y[12])).statistic)
+    assert math.isnan(det.update(float(u[12]), float(y[12]))[2])
 
 
 def test_window_of_one_is_the_squared_normalised_residual():
     det, u, y = fitted(test={"window": 1})
-    r = det.update(float(u[0]), float(y[0]))
-    assert r.statistic == pytest.approx(r.residual ** 2 / r.variance, rel=1e-12)
-    assert (r.lower, r.upper) == pytest.approx(tuple(chi2.ppf([0.025, 0.975], 1)))
+    residual, variance, statistic, _ = det.update(float(u[0]), float(y[0]))
+    assert statistic == pytest.approx(residual ** 2 / variance, rel=1e-12)
+    assert (det.thresholds.lower, det.thresholds.upper) == pytest.approx(tuple(chi2.ppf([0.025, 0.975], 1)))
 
 
 def test_marginal_likelihood_inflates_alpha_under_feedback_on_the_papers_loop():

@@ -3,10 +3,12 @@ are the fields of the schema it documents, and what the daemon sends validates a
 
 from __future__ import annotations
 
+import math
 import re
 from pathlib import Path
 
 import msgpack
+import numpy as np
 import pytest
 
 from loopwatch import wire
@@ -65,3 +67,43 @@ def test_the_fast_stats_encoder_sends_what_the_page_documents():
     stats = msgpack.unpackb(enc.single("monitoring", 1.0, 0.1, 0.2, 1.5, False, 0.5, False))
     assert set(stats) == documented_fields("## Statistics out")
     wire.Stats.model_validate(stats)
+
+
+@pytest.mark.parametrize("n", [1, 15, 16, 1000, 70_000])
+def test_numpy_batches_go_on_the_wire_as_their_lists_would(n):
+    # the batch codec packs and reads float arrays with numpy: the bytes must be msgpack's own
+    rng = np.random.default_rng(n)
+    stat = rng.normal(size=n)
+    stat[::7] = np.nan   # not decided: nil
+    message = {"loop": "a/b", "t": np.arange(n) * 0.01, "statistic": stat, "alarm": stat > 0.5,
+               "residual": rng.normal(size=n), "lower": 1.0}
+    as_lists = {k: ([None if x != x else x for x in v.tolist()] if type(v) is np.ndarray else v)
+                for k, v in message.items()}
+    assert wire.encode(message) == msgpack.packb(as_lists)
+    payload = msgpack.packb({"t": message["t"].tolist(), "u": message["residual"].tolist(),
+                             "y": (message["residual"] * 2).tolist()})
+    block = wire.decode_samples(payload)
+    assert type(block.t) is np.ndarray and block.batch
+    assert block.t.tolist() == message["t"].tolist() and block.y.tolist() == (message["residual"] * 2).tolist()
+
+
+@pytest.mark.parametrize("payload, reason", [
+    ({"t": [1, 2], "u": [0.5, 0.5], "y": [1.0, 2.0]}, None),            # integers: the general way
+    ({"t": [1.0, 2.0], "u": [0.5], "y": [1.0, 2.0]}, "unequal_length"),
+    ({"t": [1.0, 2.0], "u": [0.5, math.nan], "y": [1.0, 2.0]}, "non_finite"),
+    ({"t": [1.0, 2.0], "u": [0.5, 0.5], "y": [1.0, "x"]}, "wrong_type"),
+    ({"t": [1.0, 2.0], "u": [0.5, 0.5]}, "missing_field"),
+    ({"t": [1.0, 2.0], "u": [0.5, 0.5], "y": [1.0, 2.0], "seq": [1, 2]}, None),
+])
+def test_batches_off_the_fast_path_are_decoded_or_refused_as_before(payload, reason):
+    data = msgpack.packb(payload)
+    if reason is None:
+        block = wire.decode_samples(data)
+        assert block.t.tolist() == [1.0, 2.0] and block.t.dtype == float
+    else:
+        with pytest.raises(wire.WireError) as err:
+            wire.decode_samples(data)
+        assert err.value.reason == reason
+    for cut in (1, len(data) // 2, len(data) - 1):   # truncated: never a crash, always a WireError
+        with pytest.raises(wire.WireError):
+            wire.decode_samples(data[:cut])

@@ -105,7 +105,8 @@ def test_manual_saturated_and_gap_samples_are_not_tested_and_the_window_restarts
     u[800:820] = 1.7          # saturated
     b = SampleBlock(t.tolist(), u.tolist(), tr.y[TRAIN:TRAIN + n].tolist(), None, mode, True)
     out = r.feed(b)
-    stat = out.stats["statistic"]
+    stats = msgpack.unpackb(wire.encode(out.stats))   # as it goes out: nil where nothing was decided
+    stat = stats["statistic"]
     events = [h["event"] for h in out.health]
     assert events == ["manual", "manual_end", "saturated", "saturated_end", "gap"]
     untested = r.counters["untested"]
@@ -116,7 +117,7 @@ def test_manual_saturated_and_gap_samples_are_not_tested_and_the_window_restarts
     assert all(s is None for s in stat[800:820 + WINDOW - 1]) and stat[820 + WINDOW - 1] is not None
     assert all(s is None for s in stat[1500:1500 + warm + WINDOW - 1]) and stat[1500 + warm + WINDOW - 1] is not None
     assert r.counters["tested"] == n - 100 - 20 - warm
-    assert out.stats["residual"][150] is None and out.stats["residual"][250] is not None
+    assert stats["residual"][150] is None and stats["residual"][250] is not None
 
 
 def test_frozen_sensor_is_neither_tested_nor_evidence():
@@ -183,7 +184,7 @@ def test_reorder_puts_samples_back_in_order(reorder):
         if out.stats is not None:
             released = out.stats["residual"]
             b_stats.extend(released if isinstance(released, list) else [released])
-    assert b_stats == a.stats["residual"][:len(b_stats)]
+    assert b_stats == a.stats["residual"][:len(b_stats)].tolist()
     assert shuffled.counters["rejected"] == {}
 
 

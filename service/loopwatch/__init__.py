@@ -8,10 +8,9 @@ window of N of them decides whether the process has changed.
 
 from .detector import Batch, Detector, NotFittedError
 from .estimation import EstimationError, NoiseEstimate
-from .kernel import Update
 from .model import ArxModel
 from .spec import LoopSpec
 
 __all__ = ["ArxModel", "Batch", "Detector", "EstimationError", "LoopSpec", "NoiseEstimate",
-           "NotFittedError", "Update"]
+           "NotFittedError"]
 __version__ = "0.1.0"

@@ -21,58 +21,71 @@ class AlarmTracker:
     ``event_id`` is ``<loop>#<n>`` with ``n`` counting the loop's events from 1. The counter is
     part of :meth:`to_state`, so that ids stay unique and stable across restarts when the state
     is persisted with each event.
+
+    ``calm`` is ``(variance active, mean active)`` while no run towards a transition is under
+    way, else None: a decision that agrees with it changes nothing, so the sample path compares
+    with it instead of calling :meth:`observe`.
     """
+
+    # a daemon holds one tracker per loop: slots and two-item lists, not dicts (about 0.4 KB less)
+    __slots__ = ("loop", "on_delay", "off_delay", "_active", "_run", "_events", "calm")
 
     def __init__(self, loop: str, *, on_delay: int = 1, off_delay: int = 1, state: dict | None = None):
         self.loop = loop
         self.on_delay = on_delay
         self.off_delay = off_delay
         state = state or {}
-        self._active = {t: bool(state.get("active", {}).get(t, False)) for t in TESTS}
+        active, run = state.get("active", {}), state.get("run", {})
+        self._active = [bool(active.get("variance", False)), bool(active.get("mean", False))]   # as TESTS
         # consecutive decisions against the current alarm state
-        self._run = {t: int(state.get("run", {}).get(t, 0)) for t in TESTS}
+        self._run = [int(run.get("variance", 0)), int(run.get("mean", 0))]
         self._events = int(state.get("events", 0))
+        self._changed()
+
+    def _changed(self) -> None:
+        self.calm = None if any(self._run) else _CALM[tuple(self._active)]
 
     @property
     def active(self) -> dict[str, bool]:
-        return dict(self._active)
+        return dict(zip(TESTS, self._active))
 
     @property
     def events(self) -> int:
         return self._events
 
+    def _event(self, kind: str, test: str, t, statistic, lower, upper) -> dict:
+        self._events += 1
+        return {"loop": self.loop, "event_id": f"{self.loop}#{self._events}", "kind": kind, "test": test,
+                "t": t, "statistic": statistic, "lower": lower, "upper": upper}
+
     def observe(self, test: str, rejected: bool, *, t: float, statistic, lower, upper) -> dict | None:
         """Account one decision; returns the alarm event if this one makes a transition."""
-        active = self._active[test]
-        if rejected != active:
-            run = self._run[test] + 1
+        i = _INDEX[test]
+        if rejected != self._active[i]:
+            run = self._run[i] + 1
             if run >= (self.on_delay if rejected else self.off_delay):
-                self._active[test] = rejected
-                self._run[test] = 0
-                self._events += 1
-                return {"loop": self.loop, "event_id": f"{self.loop}#{self._events}",
-                        "kind": "raised" if rejected else "cleared", "test": test, "t": t,
-                        "statistic": statistic, "lower": lower, "upper": upper}
-            self._run[test] = run
-        elif self._run[test]:
-            self._run[test] = 0
+                self._active[i] = rejected
+                self._run[i] = 0
+                self._changed()
+                return self._event("raised" if rejected else "cleared", test, t, statistic, lower, upper)
+            self._run[i] = run
+            self._changed()
+        elif self._run[i]:
+            self._run[i] = 0
+            self._changed()
         return None
-
-    def settled(self, test: str, rejected: bool) -> bool:
-        """True when this decision can change nothing: it agrees with the alarm state and no
-        run towards a transition is under way (then :meth:`observe` need not be called)."""
-        return rejected == self._active[test] and not self._run[test]
 
     def observe_many(self, test: str, rejected, tested, t, statistic, *, lower, upper) -> list[dict]:
         """:meth:`observe` for arrays of decisions; ``tested`` masks the samples that count."""
         import numpy as np
 
+        i = _INDEX[test]
         decisions = np.asarray(rejected)[tested]
-        if not self._run[test] and (decisions == self._active[test]).all():
+        if not self._run[i] and (decisions == self._active[i]).all():
             return []   # the common case: every decision agrees with the alarm state
         events = []
         for i in np.flatnonzero(tested):
-            event = self.observe(test, bool(rejected[i]), t=t[i], statistic=float(statistic[i]),
+            event = self.observe(test, bool(rejected[i]), t=float(t[i]), statistic=float(statistic[i]),
                                  lower=lower, upper=upper)
             if event is not None:
                 events.append(event)
@@ -80,20 +93,21 @@ class AlarmTracker:
 
     def restate(self, test: str, *, t, statistic, lower, upper) -> dict:
         """A fresh event stating the current state (after a shelving hid the transitions)."""
-        self._events += 1
-        return {"loop": self.loop, "event_id": f"{self.loop}#{self._events}",
-                "kind": "raised" if self._active[test] else "cleared", "test": test, "t": t,
-                "statistic": statistic, "lower": lower, "upper": upper}
+        return self._event("raised" if self._active[_INDEX[test]] else "cleared", test, t, statistic, lower, upper)
 
     def clear(self, test: str, *, t) -> dict | None:
         """Clear an active alarm whatever the statistic (the loop is retrained or removed)."""
-        if not self._active[test]:
+        i = _INDEX[test]
+        if not self._active[i]:
             return None
-        self._active[test] = False
-        self._run[test] = 0
-        self._events += 1
-        return {"loop": self.loop, "event_id": f"{self.loop}#{self._events}", "kind": "cleared",
-                "test": test, "t": t, "statistic": None, "lower": None, "upper": None}
+        self._active[i] = False
+        self._run[i] = 0
+        self._changed()
+        return self._event("cleared", test, t, None, None, None)
 
     def to_state(self) -> dict:
-        return {"active": dict(self._active), "run": dict(self._run), "events": self._events}
+        return {"active": self.active, "run": dict(zip(TESTS, self._run)), "events": self._events}
+
+
+_INDEX = {t: i for i, t in enumerate(TESTS)}
+_CALM = {(a, m): (a, m) for a in (False, True) for m in (False, True)}   # shared, not one per loop

@@ -24,7 +24,6 @@ from __future__ import annotations
 
 import argparse
 import collections
-import functools
 import hashlib
 import json
 import os
@@ -57,6 +56,10 @@ QUEUE_LIMIT = 10_000     # messages queued for one ingest worker
 
 def default_daemon_id() -> str:
     return re.sub(r"[^A-Za-z0-9_-]", "-", socket.gethostname()) or "loopwatch"
+
+
+_unpack = msgpack.unpackb
+SINGLE_BYTES = 64   # at most this long, a payload may be one sample {t, u, y}
 
 
 def _drop(payload: bytes) -> None:
@@ -114,7 +117,7 @@ class _Loop:
         self.source = source
         self.inlet = inlet
         self.stats_pub = self.alarms_pub = self.health_pub = self.liveliness = None
-        self.health_last: dict[str, tuple[float, int]] = {}
+        self.health_last: dict[tuple, tuple[float, int]] | None = None   # made when first needed
         self.flushed = -1
         self.generation = generation
         self.seq = 0
@@ -124,17 +127,22 @@ class _KeyPut:
     """A publisher that is not declared: ``session.put`` on its key. Declared publishers cost
     zenoh about 2.4 KB each (measured), which thousands of loops feel; a put costs a little more."""
 
-    __slots__ = ("put",)
+    __slots__ = ("session", "key")
 
     def __init__(self, session: zenoh.Session, key: str):
+        self.session, self.key = session, key
+
+    def put(self, payload: bytes) -> None:
         # REMOTE: nothing in the daemon's own session subscribes to its outputs, and a session.put
         # that may also deliver locally matches the key against every local subscriber (one per
         # loop): measured at about 0.2 ms a put with 2,000 loops, against 0.01 ms
-        self.put = functools.partial(session.put, key, congestion_control=zenoh.CongestionControl.BLOCK,
-                                     allowed_destination=zenoh.Locality.REMOTE)
+        self.session.put(self.key, payload, congestion_control=_BLOCK, allowed_destination=_REMOTE)
 
     def undeclare(self) -> None:
         pass
+
+
+_BLOCK, _REMOTE = zenoh.CongestionControl.BLOCK, zenoh.Locality.REMOTE
 
 
 def _version(state: dict | None) -> tuple[int, int]:
@@ -534,13 +542,11 @@ class Daemon:
 
     def _sample_handler(self, h: _Loop):
         """The loop's handler of one message's payload: the daemon's hot path."""
-        runner = h.runner
-        feed, fast = runner.feed, runner.fast_single
-        decode = wire.decode_samples
-        unpack = msgpack.unpackb
+        # the closure's cells are few (a daemon holds one per loop): the module's functions are
+        # globals, and the runner's methods are taken where they are needed
+        fast = h.runner.fast_single
         limit = self.max_message_bytes
         stats_put = h.stats_pub.put
-        encode = wire.encode
         publish = self._publish
 
         def on_payload(payload: bytes) -> None:
@@ -548,10 +554,11 @@ class Daemon:
                 if len(payload) > limit:
                     self._bad_input(h, "too_large", f"{len(payload)} bytes, limit {limit}")
                     return
-                # The hot path: a map of exactly three finite floats t, u, y. Anything else, or
-                # anything the runner does not take as it is, goes the general way.
+                # The hot path: a map of exactly three finite floats t, u, y (three float64 and
+                # their keys make 34 bytes; a batch is longer, and is not decoded twice). Anything
+                # else, or anything the runner does not take as it is, goes the general way.
                 try:
-                    d = unpack(payload)
+                    d = _unpack(payload) if len(payload) <= SINGLE_BYTES else None
                 except Exception:
                     d = None
                 if type(d) is dict and len(d) == 3:
@@ -565,18 +572,18 @@ class Daemon:
                             publish(h, out)
                             return
                 try:
-                    block = decode(payload)
+                    block = wire.decode_samples(payload)
                 except wire.WireError as exc:
                     self._bad_input(h, exc.reason, exc.detail)
                     return
-                out = feed(block)
+                out = h.runner.feed(block)
                 if out.alarms or out.events or out.health or out.fit or out.persist:
                     publish(h, out)
                 elif out.stats is not None:
-                    stats_put(encode(out.stats))
+                    stats_put(wire.encode(out.stats))
             except Exception as exc:
                 self.counters["callback_errors"] += 1
-                self.log.error("sample_callback_failed", loop=runner.loop, reason=f"{type(exc).__name__}: {exc}")
+                self.log.error("sample_callback_failed", loop=h.runner.loop, reason=f"{type(exc).__name__}: {exc}")
         return on_payload
 
     def _replay_handler(self, h: _Loop):
@@ -639,6 +646,8 @@ class Daemon:
         broken publisher cannot flood the key; the counts are in the status all the same."""
         now = time.monotonic()
         kind = (message["event"], message.get("reason"))
+        if h.health_last is None:
+            h.health_last = {}
         last, suppressed = h.health_last.get(kind, (-1e9, 0))
         if now - last < self.health_interval:
             h.health_last[kind] = (last, suppressed + 1)

@@ -15,8 +15,8 @@ True
 >>> out = det.process(trace.u, trace.y)
 >>> bool(out.alarm[:2000].any()), bool(out.alarm[2000:].any())
 (False, True)
->>> r = det.update(float(trace.u[-1]), float(trace.y[-1]))
->>> r.alarm, r.statistic > r.upper
+>>> residual, variance, statistic, mean_statistic = det.update(float(trace.u[-1]), float(trace.y[-1]))
+>>> det.thresholds.rejects(statistic, mean_statistic)[0], statistic > det.thresholds.upper
 (True, True)
 """
 
@@ -42,22 +42,25 @@ class NotFittedError(RuntimeError):
 
 @dataclass(frozen=True)
 class Batch:
-    """The fields of :class:`~loopwatch.kernel.Update` as arrays, one entry per sample (the bands
-    are read-only broadcasts of the detector's constants)."""
+    """What :meth:`Detector.update` gives, and the decisions, as arrays with one entry per
+    sample; the bands (``lower``, ``upper``, ``mean_lower``, ``mean_upper``) are read-only
+    broadcasts of the detector's constants, made when asked for."""
 
     residual: np.ndarray
     variance: np.ndarray
     statistic: np.ndarray
-    lower: np.ndarray
-    upper: np.ndarray
     alarm: np.ndarray
     mean_statistic: np.ndarray
-    mean_lower: np.ndarray
-    mean_upper: np.ndarray
     mean_alarm: np.ndarray
+    thresholds: Thresholds
 
     def __len__(self) -> int:
         return len(self.residual)
+
+    lower = property(lambda self: np.broadcast_to(self.thresholds.lower, len(self)))
+    upper = property(lambda self: np.broadcast_to(self.thresholds.upper, len(self)))
+    mean_lower = property(lambda self: np.broadcast_to(self.thresholds.mean_lower, len(self)))
+    mean_upper = property(lambda self: np.broadcast_to(self.thresholds.mean_upper, len(self)))
 
 
 def _as_arrays(u, y, what: str) -> tuple[np.ndarray, np.ndarray]:
@@ -69,6 +72,8 @@ def _as_arrays(u, y, what: str) -> tuple[np.ndarray, np.ndarray]:
     if u.ndim != 1 or y.ndim != 1 or len(u) != len(y):
         raise ValueError(f"{what}: u and y must be 1-D arrays of equal length, got shapes "
                          f"{u.shape} and {y.shape}")
+    if np.isfinite(u.sum() + y.sum()):   # one check for the lot (a huge sum may overflow: then each)
+        return u, y
     bad = ~(np.isfinite(u) & np.isfinite(y))
     if bad.any():
         raise ValueError(f"{what}: sample {int(np.argmax(bad))} is not finite "
@@ -125,7 +130,6 @@ class Detector:
         self.thresholds: Thresholds | None = None
         self.training: dict = {}
         self._export = None
-        self._result: type | None = None
 
     @property
     def fitted(self) -> bool:
@@ -165,7 +169,6 @@ class Detector:
         else:
             thresholds = chi2_thresholds(window, level)
         self.model, self.noise, self.thresholds = model, noise, thresholds
-        self._result = kernel.result_type(thresholds)
         self.training = {
             "samples": int(len(y)),
             "residual_std": float(eps.std()),
@@ -181,8 +184,10 @@ class Detector:
 
     # -- testing ------------------------------------------------------------------------------
 
-    def update(self, u: float, y: float) -> kernel.Update:
-        """Test one sample; returns a :class:`~loopwatch.kernel.Update`.
+    def update(self, u: float, y: float) -> tuple[float, float, float, float]:
+        """Test one sample; returns ``(residual, variance, statistic, mean_statistic)``
+        (:data:`loopwatch.kernel.FIELDS`), the statistics NaN until the window is full. The
+        decisions are ``self.thresholds.rejects(statistic, mean_statistic)``.
 
         After :meth:`fit` this name is bound to the streaming kernel itself (a closure), because
         an extra Python call per sample would cost about a third of the per-sample budget.
@@ -226,9 +231,8 @@ class Detector:
             "z": z_tail, "filled": int(min(window, st["filled"] + n)), "sums": sums,
         })
         with np.errstate(invalid="ignore"):
-            return Batch(eps, var, stat, np.broadcast_to(th.lower, n), np.broadcast_to(th.upper, n),
-                         (stat < th.lower) | (stat > th.upper), mean, np.broadcast_to(th.mean_lower, n),
-                         np.broadcast_to(th.mean_upper, n), (mean < th.mean_lower) | (mean > th.mean_upper))
+            return Batch(eps, var, stat, (stat < th.lower) | (stat > th.upper), mean,
+                         (mean < th.mean_lower) | (mean > th.mean_upper), th)
 
     def reset_window(self) -> None:
         """Empty the test window (after a gap, say); the model's history is kept."""
@@ -243,7 +247,7 @@ class Detector:
     def _restore(self, state: dict) -> None:
         self.update, self._export = kernel.build(
             self.model, self.noise.sigma_w2, self.noise.alpha, self.noise.lam,
-            self.spec.undermodelling.lags, self.spec.test.window, self._result, state)
+            self.spec.undermodelling.lags, self.spec.test.window, state)
 
     def params(self) -> dict:
         """The trained baseline, for status displays: model, variances and thresholds."""
@@ -281,7 +285,6 @@ class Detector:
             det.model = ArxModel.from_dict(state["model"])
             det.noise = NoiseEstimate.from_dict(state["noise"])
             det.thresholds = Thresholds.from_dict(state["thresholds"])
-            det._result = kernel.result_type(det.thresholds)
             det.training = dict(state.get("training", {}))
             det._restore(_floats(state["kernel"]))
         return det

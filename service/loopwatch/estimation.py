@@ -35,6 +35,7 @@ its bound is reported in :attr:`NoiseEstimate.on_bound`.
 
 from __future__ import annotations
 
+import sys
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -72,8 +73,10 @@ class NoiseEstimate:
     @classmethod
     def from_dict(cls, d: dict) -> NoiseEstimate:
         return cls(float(d["sigma_w2"]), float(d["alpha"]), float(d["lambda"]), str(d["estimator"]),
-                   float(d["nll"]), int(d.get("iterations", 0)), tuple(d.get("on_bound", ())),
-                   bool(d.get("converged", True)), str(d.get("message", "")))
+                   float(d["nll"]), int(d.get("iterations", 0)),
+                   # interned: thousands of loops restored from disk share a handful of messages
+                   tuple(sys.intern(str(b)) for b in d.get("on_bound", ())), bool(d.get("converged", True)),
+                   sys.intern(str(d.get("message", ""))))
 
 
 def estimate(eps: np.ndarray, ud: np.ndarray, lags: int, *, estimator: str = "diagonal",

@@ -1,4 +1,4 @@
-"""The streaming kernel: one sample in, one :class:`Update` out, in O(1).
+"""The streaming kernel: one sample in, the paper's four numbers out, in O(1).
 
 A daemon calls ``update()`` once per sample for thousands of loops, so this is the hot path, with
 a budget of about a microsecond. The kernel is therefore a closure whose state lives in cell
@@ -14,11 +14,18 @@ Per sample it
    ``s <- lambda (s + u(k)^2) - lambda^(L+1) u(k-L)^2`` (the tail term removed);
 3. adds ``z = eps / sigma`` to the running sums of ``z^2`` and ``z`` over a ring buffer of the
    last N values of ``z`` (the square that leaves the window is recomputed, bit for bit the
-   one that entered it).
+   one that entered it);
+4. returns the tuple ``(residual, variance, statistic, mean_statistic)`` (:data:`FIELDS`), the
+   two statistics NaN until the window is full. A tuple, not a named object: building one costs
+   about a third of what an object with four attributes costs, which is a tenth of the budget.
 
-The recursion subtracts, so rounding could build up: ``s`` is re-summed exactly every L
-samples and the window sums every N samples (amortised O(1)), which bounds the drift by what
-one ring's worth of updates can accumulate.
+The recursion subtracts, so rounding could build up where the input's energy falls by orders
+of magnitude within L samples and lambda is near 1 (the error of the large terms stays while
+the sum becomes small). So ``s`` is replaced every L samples by an exact sum: one that is
+accumulated over the ring's pass without subtraction, ``h <- lambda (h + u(k)^2)`` from 0 (two
+operations a sample instead of an L-term sum at each wrap). The window sums are re-summed
+every N samples. Both bound the drift by what one ring's worth of updates can accumulate
+(amortised O(1)).
 
 The state is exported as plain lists (:func:`build` takes it back), which is what the detector
 persists and what its vectorised ``process()`` continues from.
@@ -33,48 +40,14 @@ from array import array
 from operator import mul
 from typing import Callable
 
+import numpy as np
+
 from .model import ArxModel
 
-__all__ = ["Update", "build", "empty_state", "result_type"]
+__all__ = ["FIELDS", "build", "empty_state"]
 
-
-class Update:
-    """The result of one ``update()``: the paper's quantities for one sample.
-
-    Attributes are ``residual``, ``variance``, ``statistic`` (S of eq. (8), NaN until the window
-    is full), ``lower``, ``upper`` (the band of (11)), ``alarm`` (True when (11) rejects),
-    ``mean_statistic``, ``mean_lower``, ``mean_upper`` and ``mean_alarm`` (the mean test).
-    """
-
-    # Only the four per-sample numbers are stored. The thresholds are a class attribute of a
-    # subclass made for each kernel, and the decisions are computed on demand: building the
-    # object is then an allocation and four slot stores, the cheapest named
-    # result in CPython (a tuple subclass costs twice as much to build).
-    __slots__ = ("residual", "variance", "statistic", "mean_statistic")
-    thresholds = None
-
-    lower = property(lambda self: self.thresholds.lower)
-    upper = property(lambda self: self.thresholds.upper)
-    mean_lower = property(lambda self: self.thresholds.mean_lower)
-    mean_upper = property(lambda self: self.thresholds.mean_upper)
-
-    @property
-    def alarm(self) -> bool:
-        s, th = self.statistic, self.thresholds
-        return s < th.lower or s > th.upper
-
-    @property
-    def mean_alarm(self) -> bool:
-        m, th = self.mean_statistic, self.thresholds
-        return m < th.mean_lower or m > th.mean_upper
-
-    def as_dict(self) -> dict:
-        return {k: getattr(self, k) for k in ("residual", "variance", "statistic", "lower", "upper",
-                                              "alarm", "mean_statistic", "mean_lower", "mean_upper",
-                                              "mean_alarm")}
-
-    def __repr__(self) -> str:
-        return "Update(" + ", ".join(f"{k}={v!r}" for k, v in self.as_dict().items()) + ")"
+#: What ``update()`` returns, in order.
+FIELDS = ("residual", "variance", "statistic", "mean_statistic")
 
 
 def empty_state(model: ArxModel, lags: int, window: int) -> dict:
@@ -93,22 +66,33 @@ def _source(model: ArxModel, lags: int, window: int) -> str:
                      for j, b in enumerate(model.b))
     shift_y = [f"{ys[i]} = {ys[i - 1]}" for i in range(na - 1, 0, -1)] + (["y_1 = y"] if na else [])
     shift_u = [f"{us[i]} = {us[i - 1]}" for i in range(nu - 1, 0, -1)] + (["u_1 = u"] if nu else [])
-    cells = ys + us + ["pz", "S", "M", "filled"] + (["pu", "s"] if lags else [])
+    cells = ys + us + ["pz", "S", "M", "filled"] + (["pu", "s", "h"] if lags else [])
     i8 = "\n        "
     # the operating point is subtracted only where there is one, to spare two subtractions
     offsets = "".join(f"        {v} -= {c!r}\n" for v, c in (("y", model.y0), ("u", model.u0)) if c)
+    # the squared input that leaves the lagged energy is read back from its ring, bit for bit
+    # the one that entered; h is the exact sum of this pass over the ring, which s becomes when
+    # the pass is complete
     undermodelling = f"""
         var = sw + al * s
         uu = u * u
-        s = lam * (s + uu) - lam_tail * u2[pu]
-        u2[pu] = uu
+        s = lam * (s + uu) - lam_tail * rv[pu]
+        h = lam * (h + uu)
+        rv[pu] = uu
         pu += 1
         if pu == {lags}:
             pu = 0
-            s = sum(map(mul, w_rev, u2))""" if lags else """
+            s = h
+            h = 0.0""" if lags else """
         var = sw"""
+    end = lags + window
+    # the window's exact sums: numpy's for a long window (a Python sum of 500 products costs
+    # about 36 us, 70 ns a sample; numpy's about 5 us), a Python sum for a short one
+    resum = (f"v = frombuffer(ring, float, {window}, {8 * lags})\n            S = float(v @ v)\n"
+             f"            M = float(v.sum())" if window >= 64 else
+             f"S = sum(map(mul, rv[{lags}:], rv[{lags}:]))\n            M = sum(rv[{lags}:])")
     return f"""
-def factory(sw, al, lam, lam_tail, w_rev, Result, y_hist, u_hist, u2, zs, filled, nan, pu, pz, sums):
+def factory(sw, al, lam, lam_tail, w_rev, y_hist, u_hist, u2, zs, filled, nan, pu, pz, sums):
     {', '.join(ys + ['_'])} = y_hist + [None]
     {', '.join(us + ['_'])} = u_hist + [None]
     if sums is None:
@@ -117,11 +101,17 @@ def factory(sw, al, lam, lam_tail, w_rev, Result, y_hist, u_hist, u2, zs, filled
         M = sum(zs)
     else:
         s, S, M = sums
-    # the rings are handed over oldest first; rotate them back to where they were written. The
-    # window is an array of doubles, not a list: 8 bytes a slot instead of a pointer and a float
-    # object (32 bytes), which is most of a loop's memory at N=500
-    u2 = u2[len(u2) - pu:] + u2[:len(u2) - pu]
-    zs = zs[len(zs) - pz:] + zs[:len(zs) - pz]
+    # Both rings in one array of doubles, the L squared inputs then the N normalised residuals,
+    # rotated back to where they were written (they are handed over oldest first). An array
+    # takes 8 bytes a slot where a list takes a pointer and a float object (32 bytes): at N=500
+    # that is most of a loop's memory. It is read and written through a memoryview, which is
+    # as fast as a list (an array's own item access costs about 90 ns more per sample).
+    ring = array("d", u2[len(u2) - pu:] + u2[:len(u2) - pu]) + zs[len(zs) - pz:] + zs[:len(zs) - pz]
+    rv = memoryview(ring)
+    pz += {lags}
+    h = 0.0   # this pass's sum so far, by the very recursion that update() runs
+    for uu in ring[:pu]:
+        h = lam * (h + uu)
 
     def update(u, y):
         nonlocal {', '.join(cells)}
@@ -129,35 +119,28 @@ def factory(sw, al, lam, lam_tail, w_rev, Result, y_hist, u_hist, u2, zs, filled
             raise ValueError(f"non-finite sample u={{u!r}}, y={{y!r}}")
 {offsets}        e = y{terms}
         {i8.join(shift_y + shift_u) or 'pass'}{undermodelling}
-        z = e * var ** -0.5
-        old = zs[pz]
-        S += z * z - old * old
-        M += z - old
-        zs[pz] = z
+        z = e / sqrt(var)   # correctly rounded, as process()'s: a power of -0.5 is neither
+        old = rv[pz]
+        d = z - old
+        S += d * (z + old)   # z^2 - old^2 in one operation less, and more accurately
+        M += d
+        rv[pz] = z
         pz += 1
-        if pz == {window}:
-            pz = 0
-            S = sum(map(mul, zs, zs))
-            M = sum(zs)
-        r = Result()
-        r.residual = e
-        r.variance = var
+        if pz == {end}:
+            pz = {lags}
+            {resum}
         if filled == {window}:
-            r.statistic = S
-            r.mean_statistic = M
-        else:
-            filled += 1
-            if filled == {window}:
-                r.statistic = S
-                r.mean_statistic = M
-            else:
-                r.statistic = r.mean_statistic = nan
-        return r
+            return e, var, S, M
+        filled += 1
+        if filled == {window}:
+            return e, var, S, M
+        return e, var, nan, nan
 
     def export():
         return {{"y_hist": [{', '.join(ys)}], "u_hist": [{', '.join(us)}],
-                "u2": u2[pu:] + u2[:pu],
-                "z": zs[pz:] + zs[:pz], "filled": filled, "phase": [pu, pz], "sums": [s, S, M]}}
+                "u2": {"ring[pu:" + str(lags) + "].tolist() + ring[:pu].tolist()" if lags else "[]"},
+                "z": ring[pz:] + ring[{lags}:pz], "filled": filled,
+                "phase": [{"pu" if lags else 0}, pz - {lags}], "sums": [s, S, M]}}
 
     return update, export
 """
@@ -167,7 +150,7 @@ def factory(sw, al, lam, lam_tail, w_rev, Result, y_hist, u_hist, u2, zs, filled
 def _factory(model: ArxModel, lags: int, window: int) -> Callable:
     """The compiled kernel factory for a model's orders and coefficients (cached: compiling
     costs far more than building a kernel from it)."""
-    namespace = {"mul": mul}
+    namespace = {"mul": mul, "array": array, "frombuffer": np.frombuffer, "sqrt": math.sqrt}
     exec(compile(_source(model, lags, window),
                  f"<loopwatch kernel na={len(model.a)} nb={len(model.b)} nk={model.nk}>", "exec"), namespace)
     return namespace["factory"]
@@ -199,28 +182,11 @@ def _weights(lam: float, lags: int) -> tuple[float, ...]:
     return tuple(lam ** (lags - j) for j in range(lags))
 
 
-def result_type(thresholds) -> type:
-    """The :class:`Update` subclass whose instances share ``thresholds``.
-
-    A class costs about 1.5 KB: detectors with equal thresholds (every loop with the same
-    window, level and ``chi2`` calibration) share one."""
-    key = repr(sorted(thresholds.as_dict().items()))
-    cls = _RESULT_TYPES.get(key)
-    if cls is None:
-        if len(_RESULT_TYPES) >= 4096:
-            _RESULT_TYPES.pop(next(iter(_RESULT_TYPES)))
-        cls = _RESULT_TYPES[key] = type("Update", (Update,), {"__slots__": (), "thresholds": thresholds})
-    return cls
-
-
-_RESULT_TYPES: dict[str, type] = {}
-
-
 def build(model: ArxModel, sigma_w2: float, alpha: float, lam: float, lags: int, window: int,
-          result: type, state: dict) -> tuple[Callable[[float, float], Update], Callable[[], dict]]:
+          state: dict) -> tuple[Callable[[float, float], tuple], Callable[[], dict]]:
     """Make ``(update, export)`` for a trained detector, continuing from ``state``.
 
-    ``result`` is the :func:`result_type` of the detector's thresholds. ``state`` has ``y_hist``
+    ``update(u, y)`` returns the tuple of :data:`FIELDS`. ``state`` has ``y_hist``
     and ``u_hist`` (most recent first), ``u2`` (the last L squared input deviations, oldest
     first), ``z`` (the last N normalised residuals, oldest first) and ``filled`` (how many of
     those are real), lists of floats (``z`` may also be an array or the bytes of
@@ -229,6 +195,6 @@ def build(model: ArxModel, sigma_w2: float, alpha: float, lam: float, lags: int,
     the sums are recomputed exactly from the rings.
     """
     return _factory(model, lags, window)(
-        float(sigma_w2), float(alpha), float(lam), float(lam) ** (lags + 1), _weights(float(lam), lags), result,
+        float(sigma_w2), float(alpha), float(lam), float(lam) ** (lags + 1), _weights(float(lam), lags),
         list(state["y_hist"]), list(state["u_hist"]), list(state["u2"]), doubles(state["z"]),
         int(state["filled"]), math.nan, *state.get("phase", (0, 0)), state.get("sums"))

@@ -86,6 +86,8 @@ class QualityGate:
         """Account one message's samples (lists of equal length)."""
         if not self.spec.reorder and self._clean(t, u, y, seq, mode):
             return Admitted(t, u, y, None, arrays=self._arrays)
+        if type(t) is np.ndarray:   # sample by sample from here: Python floats, not numpy's
+            t, u, y = t.tolist(), u.tolist(), y.tolist()
         out = Admitted()
         n = len(t)
         seqs = seq if seq is not None else [None] * n
@@ -117,39 +119,49 @@ class QualityGate:
                 self.last_seq = seq[0]
             self._arrays = None
             return True
-        ta = np.asarray(t)
-        dt = np.diff(ta, prepend=ta[0] if last_t is None else last_t)
-        if last_t is None:
-            dt[0] = 1.0
-        if not (dt > 0).all() or (self.gap is not None and (dt > self.gap).any()):
+        ta = np.asarray(t, float)
+        if last_t is not None and not 0.0 < ta[0] - last_t <= self._gap:
+            return False
+        dt = ta[1:] - ta[:-1]
+        if not dt.min() > 0.0 or dt.max() > self._gap:
             return False
         if seq is not None:
             sa = np.asarray(seq)
             first = sa[0] if self.last_seq is None else self.last_seq + 1
             if sa[0] != first or (n > 1 and not (np.diff(sa) == 1).all()):
                 return False
-        ua = np.asarray(u)
+        ua = np.asarray(u, float)
         if spec.u_min is not None or spec.u_max is not None:
             if (spec.u_min is not None and (ua <= spec.u_min).any()) or \
                     (spec.u_max is not None and (ua >= spec.u_max).any()):
                 return False
-        ya = np.asarray(y)
+        ya = np.asarray(y, float)
         if spec.frozen:
-            # run lengths of equal consecutive values, the first run continuing the last one
-            change = np.empty(n, bool)
-            change[0] = ya[0] != self.last_y
-            change[1:] = ya[1:] != ya[:-1]
-            starts = np.flatnonzero(change)
-            runs = np.diff(np.r_[starts, n])
-            lead = (starts[0] if len(starts) else n) + (self.same if not change[0] else 0)
-            longest = max(int(runs.max()) if len(runs) else 0, int(lead))
-            if longest >= spec.frozen:
+            repeats = ya[1:] == ya[:-1]
+            if not repeats.any():   # the common case: runs of one, the first perhaps continuing
+                if ya[0] == self.last_y and self.same + 1 >= spec.frozen:
+                    return False
+                self.same = 1
+            elif not self._runs_short(ya, n):
                 return False
-            self.same = int(runs[-1]) if len(starts) else int(lead)
-        self.last_t, self.last_y = t[-1], y[-1]
+        self.last_t, self.last_y = float(t[-1]), float(y[-1])
         if seq is not None:
             self.last_seq = seq[-1]
         self._arrays = (ua, ya)   # handed on, so that nothing converts the lists again
+        return True
+
+    def _runs_short(self, ya: np.ndarray, n: int) -> bool:
+        """Whether no run of equal values reaches ``frozen``; if so, the last run is noted."""
+        # run lengths of equal consecutive values, the first run continuing the last one
+        change = np.empty(n, bool)
+        change[0] = ya[0] != self.last_y
+        change[1:] = ya[1:] != ya[:-1]
+        starts = np.flatnonzero(change)
+        runs = np.diff(np.r_[starts, n])
+        lead = (starts[0] if len(starts) else n) + (self.same if not change[0] else 0)
+        if max(int(runs.max()) if len(runs) else 0, int(lead)) >= self.spec.frozen:
+            return False
+        self.same = int(runs[-1]) if len(starts) else int(lead)
         return True
 
     @property

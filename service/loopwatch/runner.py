@@ -39,6 +39,23 @@ from .wire import SampleBlock, StatsEncoder, finite_or_none
 
 STATE_VERSION = 2
 MAX_SHELVE_S = 24 * 3600.0
+_NO_TRAINING = ((), (), ())   # shared by every loop that is not collecting training data
+
+
+class Lifecycle:
+    """The ISA-18.2 state of one test's alarm beyond active or not (a daemon holds thousands:
+    slots, not a dict)."""
+
+    __slots__ = ("acknowledged", "shelved_until", "annunciated")
+
+    def __init__(self, acknowledged: bool = True, shelved_until: float | None = None, annunciated: bool = False):
+        self.acknowledged = acknowledged
+        self.shelved_until = shelved_until   # wall-clock seconds, or None
+        self.annunciated = annunciated       # whether operators last heard "raised"
+
+    def as_dict(self) -> dict:
+        return {"acknowledged": self.acknowledged, "shelved_until": self.shelved_until,
+                "annunciated": self.annunciated}
 
 
 @dataclass
@@ -73,26 +90,25 @@ class LoopRunner:
         self.reason: str | None = None
         self.counters = {"samples": 0, "tested": 0, "lost": 0, "training_restarts": 0, "alarms_raised": 0,
                          "rejected": {}, "untested": {}}
-        self.last = {"t": None, "statistic": None}
-        self.lifecycle = {t: {"acknowledged": True, "shelved_until": None, "annunciated": False} for t in TESTS}
+        self.last_t = self.last_statistic = None   # of the last sample, and of the last decision
+        self.lifecycle = {t: Lifecycle() for t in TESTS}
         self.outbox: list[dict] = []
         self.stale = False
         self.closed = False   # handed over to another daemon: input is no longer taken
-        self._spec_dump = spec.dump()
         self._arrival, self._seen = mono(), 0
-        self._train: tuple[list, list, list] = ([], [], [])
+        self._train: tuple = _NO_TRAINING   # t, u, y collected for the fit
         self._pending: list[SampleBlock | Admitted] = []   # received while fitting, in order
         alarm_state, gate_state, events = None, None, 0
         if saved is not None:
             events = int(saved.get("alarm", {}).get("events", 0))
-            if saved.get("spec") == self._spec_dump and saved.get("version") == STATE_VERSION:
-                self._restore(saved)
+            dump = spec.dump()   # made when needed, not kept: thousands of loops
+            if saved.get("spec") == dump and saved.get("version") == STATE_VERSION:
+                self._restore(saved, dump)
                 alarm_state, gate_state = saved.get("alarm"), saved.get("quality")
         self.alarms = AlarmTracker(self.loop, on_delay=spec.alarm.on_delay,
                                    off_delay=spec.alarm.off_delay or spec.test.window,
                                    state=alarm_state or {"events": events})
         self.gate = QualityGate(spec.quality, warmup=self._warmup(), state=gate_state)
-        self._template = {"loop": self.loop, "daemon": daemon}
         self._encoder: StatsEncoder | None = None
         self._baseline_changed()
 
@@ -114,36 +130,38 @@ class LoopRunner:
 
     # -- persistence --------------------------------------------------------------------------
 
-    def _restore(self, saved: dict) -> None:
+    def _restore(self, saved: dict, dump: dict) -> None:
         det = saved.get("detector")
         if det and "kernel" in det:
-            self.detector = Detector.from_state(det, self.spec if det.get("spec") == self._spec_dump else None)
+            self.detector = Detector.from_state(det, self.spec if det.get("spec") == dump else None)
             self.state = saved.get("state") if saved.get("state") in ("monitoring", "alarm") else "monitoring"
         elif saved.get("state") == "failed":
             self.state, self.reason = "failed", saved.get("reason")
         else:
             training = saved.get("training") or {}
-            self._train = (list(training.get("t", [])), list(training.get("u", [])), list(training.get("y", [])))
+            if training.get("t"):
+                self._train = (list(training["t"]), list(training.get("u", [])), list(training.get("y", [])))
             if len(self._train[0]) >= self.spec.training.samples:
                 self.state = "fitting"   # stopped before the fit was in: the daemon fits at once
         for key in self.counters:
             if key in saved.get("counters", {}):
                 value = saved["counters"][key]
                 self.counters[key] = dict(value) if isinstance(value, dict) else value
-        self.last.update({k: v for k, v in saved.get("last", {}).items() if k in self.last})
+        last = saved.get("last", {})
+        self.last_t, self.last_statistic = last.get("t"), last.get("statistic")
         for test, life in saved.get("lifecycle", {}).items():
             if test in self.lifecycle:
-                self.lifecycle[test].update(life)
+                self.lifecycle[test] = Lifecycle(**{k: life[k] for k in Lifecycle.__slots__ if k in life})
         self.outbox = list(saved.get("outbox", []))
 
     def to_state(self) -> dict:
         with self.lock:
-            state = {"version": STATE_VERSION, "spec": self._spec_dump,
+            state = {"version": STATE_VERSION, "spec": self.spec.dump(),
                      "state": self.state, "reason": self.reason, "alarm": self.alarms.to_state(),
-                     "lifecycle": {k: dict(v) for k, v in self.lifecycle.items()},
+                     "lifecycle": {k: v.as_dict() for k, v in self.lifecycle.items()},
                      "outbox": list(self.outbox), "quality": self.gate.to_state(),
                      "counters": {k: (dict(v) if isinstance(v, dict) else v) for k, v in self.counters.items()},
-                     "last": dict(self.last),
+                     "last": {"t": self.last_t, "statistic": self.last_statistic},
                      "detector": self.detector.to_state() if self.detector.fitted else None}
             if self.state in ("training", "fitting"):
                 state["training"] = {"t": list(self._train[0]), "u": list(self._train[1]),
@@ -189,7 +207,7 @@ class LoopRunner:
                 return out
             if self.stale:
                 self.stale = False
-                out.health.append(self._health("stale_end", block.t[0], "samples arrive again"))
+                out.health.append(self._health("stale_end", float(block.t[0]), "samples arrive again"))
             self.counters["samples"] += len(block.t)
             if self.state == "fitting":
                 # held back and tested once the fit is in: its stats come then
@@ -197,9 +215,9 @@ class LoopRunner:
                 return out
             admitted = self.gate.admit(block.t, block.u, block.y, block.seq, block.mode)
             self._account(out, admitted)
-            if not admitted.t:
+            if not len(admitted.t):
                 return out
-            self.last["t"] = admitted.t[-1]
+            self.last_t = float(admitted.t[-1])
             if self.state in ("monitoring", "alarm"):
                 self._test(out, admitted, block.batch)
             elif self.state == "training":
@@ -222,30 +240,31 @@ class LoopRunner:
             counters = self.counters
             counters["samples"] += 1
             counters["tested"] += 1
-            r = self._update(u, y)
-            stat, mean = r.statistic, r.mean_statistic
+            residual, variance, stat, mean = self._update(u, y)
             lower, upper, mean_lower, mean_upper = self._band
             alarm = stat < lower or stat > upper
             mean_alarm = mean < mean_lower or mean > mean_upper
-            settled = self.alarms.settled
-            if stat == stat and settled("variance", alarm) and (not self._mean_alarms or settled("mean", mean_alarm)):
-                self.last["t"] = t
-                self.last["statistic"] = stat
-                return encoder.single(self.state, t, r.residual, r.variance, stat, alarm, mean, mean_alarm)
+            calm = self.alarms.calm
+            if stat == stat and calm is not None and alarm == calm[0] and (
+                    not self._mean_alarms or mean_alarm == calm[1]):
+                self.last_t = t
+                self.last_statistic = stat
+                return encoder.single(self.state, t, residual, variance, stat, alarm, mean, mean_alarm)
             out = Output()
-            self._decided(out, t, r, alarm, mean_alarm)
+            self._decided(out, t, (residual, variance, stat, mean), alarm, mean_alarm)
             return out
 
-    def _decided(self, out: Output, t, r, alarm: bool, mean_alarm: bool) -> None:
-        """Decisions and stats of one tested sample (its Update ``r``)."""
+    def _decided(self, out: Output, t, r: tuple, alarm: bool, mean_alarm: bool) -> None:
+        """Decisions and stats of one tested sample (``r`` is what the detector's update gave)."""
         th = self.detector.thresholds
-        stat, mean = finite_or_none(r.statistic), finite_or_none(r.mean_statistic)
+        residual, variance, raw_stat, raw_mean = r
+        stat, mean = finite_or_none(raw_stat), finite_or_none(raw_mean)
         self._decide(out, "variance", alarm, t, stat, th.lower, th.upper)
         if self.spec.alarm.mean:
             self._decide(out, "mean", mean_alarm, t, mean, th.mean_lower, th.mean_upper)
-        self._note(t, r.statistic)
-        out.stats = {**self._template, "state": self.state, "t": t, "residual": r.residual,
-                     "variance": r.variance, "statistic": stat, "lower": th.lower, "upper": th.upper,
+        self._note(t, raw_stat)
+        out.stats = {**self._head(), "state": self.state, "t": t, "residual": residual,
+                     "variance": variance, "statistic": stat, "lower": th.lower, "upper": th.upper,
                      "alarm": alarm, "mean_statistic": mean, "mean_lower": th.mean_lower,
                      "mean_upper": th.mean_upper, "mean_alarm": mean_alarm}
 
@@ -259,27 +278,32 @@ class LoopRunner:
         for e in a.events:
             out.health.append(self._health(e["event"], e["t"], e["detail"]))
         for reason, n in a.rejected.items():
-            out.health.append(self._health("rejected", a.t[-1] if a.t else None,
+            out.health.append(self._health("rejected", float(a.t[-1]) if len(a.t) else None,
                                            f"{n} sample(s) of one message refused", reason=reason))
 
-    def _health(self, event: str, t, detail: str, *, reason: str | None = None) -> dict:
-        return {**self._template, "event": event, "reason": reason, "t": t, "detail": detail}
+    def _head(self) -> dict:
+        return {"loop": self.loop, "daemon": self.daemon}
 
-    def _untested_stats(self, t: list, batch: bool) -> dict:
+    def _health(self, event: str, t, detail: str, *, reason: str | None = None) -> dict:
+        return {**self._head(), "event": event, "reason": reason, "t": t, "detail": detail}
+
+    def _untested_stats(self, t, batch: bool) -> dict:
         n = len(t)
         if batch:
-            none, false = [None] * n, [False] * n
-            numbers = {"t": t, "residual": none, "variance": none, "statistic": none, "mean_statistic": none,
-                       "alarm": false, "mean_alarm": false}
+            none, false = np.full(n, np.nan), np.zeros(n, bool)
+            numbers = {"t": np.asarray(t, float), "residual": none, "variance": none, "statistic": none,
+                       "mean_statistic": none, "alarm": false, "mean_alarm": false}
         else:
-            numbers = {"t": t[0], "residual": None, "variance": None, "statistic": None, "mean_statistic": None,
+            numbers = {"t": float(t[0]), "residual": None, "variance": None, "statistic": None, "mean_statistic": None,
                        "alarm": False, "mean_alarm": False}
         th = self.detector.thresholds
         band = ({"lower": th.lower, "upper": th.upper, "mean_lower": th.mean_lower, "mean_upper": th.mean_upper}
                 if th is not None else {"lower": None, "upper": None, "mean_lower": None, "mean_upper": None})
-        return {**self._template, "state": self.state, **numbers, **band}
+        return {**self._head(), "state": self.state, **numbers, **band}
 
     def _collect(self, out: Output, a: Admitted, batch: bool) -> None:
+        if self._train is _NO_TRAINING:
+            self._train = ([], [], [])
         t, u, y = self._train
         need = self.spec.training.samples
         start = 0
@@ -289,9 +313,9 @@ class LoopRunner:
             t.clear(), u.clear(), y.clear()
             self.counters["training_restarts"] += 1
         take = min(len(a.t) - start, need - len(t))
-        t.extend(a.t[start:start + take])
-        u.extend(a.u[start:start + take])
-        y.extend(a.y[start:start + take])
+        for into, values in ((t, a.t), (u, a.u), (y, a.y)):
+            part = values[start:start + take]
+            into.extend(part.tolist() if type(part) is np.ndarray else part)
         out.stats = self._untested_stats(a.t, batch)
         if len(t) >= need:
             self.state = "fitting"
@@ -308,46 +332,46 @@ class LoopRunner:
         if not batch and a.tested is None:
             r = det.update(a.u[0], a.y[0])
             self.counters["tested"] += 1
-            self._decided(out, a.t[0], r, r.alarm, r.mean_alarm)
+            self._decided(out, a.t[0], r, *th.rejects(r[2], r[3]))
             return
         n = len(a.t)
-        tested = np.ones(n, bool) if a.tested is None else np.array(a.tested)
-        u, y = a.arrays if a.arrays is not None else (np.asarray(a.u), np.asarray(a.y))
+        u, y = a.arrays if a.arrays is not None else (np.asarray(a.u, float), np.asarray(a.y, float))
         fields = ("residual", "variance", "statistic", "mean_statistic", "alarm", "mean_alarm")
-        parts: dict[str, list] = {f: [] for f in fields}
-        # one process() per run of equal testability; the untested runs only advance the model's
-        # history, and the window restarts before each tested run that follows one
-        resets = set(a.resets)
-        edges = sorted(set((np.flatnonzero(np.diff(tested)) + 1).tolist()) | resets - {0})
-        for lo, hi in zip([0] + edges, edges + [n]):
-            if tested[lo] and lo in resets:
-                det.reset_window()
-            res = det.process(u[lo:hi], y[lo:hi])
-            if tested[lo]:
+        if a.tested is None and not a.resets:   # the common case: one process() for the lot
+            tested = np.ones(n, bool)
+            res = det.process(u, y)
+            cat = {f: getattr(res, f) for f in fields}
+        else:
+            tested = np.ones(n, bool) if a.tested is None else np.array(a.tested)
+            parts: dict[str, list] = {f: [] for f in fields}
+            # one process() per run of equal testability; the untested runs only advance the
+            # model's history, and the window restarts before each tested run that follows one
+            resets = set(a.resets)
+            edges = sorted(set((np.flatnonzero(np.diff(tested)) + 1).tolist()) | resets - {0})
+            for lo, hi in zip([0] + edges, edges + [n]):
+                if tested[lo] and lo in resets:
+                    det.reset_window()
+                res = det.process(u[lo:hi], y[lo:hi])
                 for f in fields:
-                    parts[f].append(getattr(res, f))
-            else:
-                for f in fields:
-                    parts[f].append(np.zeros(hi - lo, bool) if "alarm" in f else np.full(hi - lo, np.nan))
-        cat = {f: np.concatenate(parts[f]) for f in fields}
+                    parts[f].append(getattr(res, f) if tested[lo] else
+                                    np.zeros(hi - lo, bool) if "alarm" in f else np.full(hi - lo, np.nan))
+            cat = {f: np.concatenate(parts[f]) for f in fields}
         stat, mean = cat["statistic"], cat["mean_statistic"]
         decided = tested & ~np.isnan(stat)
         self.counters["tested"] += int(tested.sum())
-        t = a.t
+        t = np.asarray(a.t, float)
         self._decide_array(out, "variance", cat["alarm"], decided, t, stat, th.lower, th.upper)
         if self.spec.alarm.mean:
             self._decide_array(out, "mean", cat["mean_alarm"], decided, t, mean, th.mean_lower, th.mean_upper)
         if decided.any():
             last = int(np.flatnonzero(decided)[-1])
-            self._note(t[last], float(stat[last]))
-        lists = {f: cat[f].tolist() for f in fields}
-        if not decided.all():
-            for f in ("residual", "variance", "statistic", "mean_statistic"):
-                lists[f] = [None if v != v else v for v in lists[f]]
+            self._note(float(t[last]), float(stat[last]))
         if not batch and n == 1:
             # one sample in (released by the reorder buffer, say): the scalar form, as always
-            t, lists = t[0], {f: v[0] for f, v in lists.items()}
-        out.stats = {**self._template, "state": self.state, "t": t, **lists, "lower": th.lower,
+            t, cat = float(t[0]), {f: (bool(v[0]) if v.dtype == bool else finite_or_none(float(v[0])))
+                                   for f, v in cat.items()}
+        # a batch's numbers stay arrays (NaN where nothing was decided): wire.encode packs them
+        out.stats = {**self._head(), "state": self.state, "t": t, **cat, "lower": th.lower,
                      "upper": th.upper, "mean_lower": th.mean_lower, "mean_upper": th.mean_upper}
 
     # -- alarms -------------------------------------------------------------------------------
@@ -368,7 +392,7 @@ class LoopRunner:
         out.persist = True
         if event["kind"] == "raised":
             self.counters["alarms_raised"] += 1
-            life["acknowledged"] = False
+            life.acknowledged = False
         self.state = "alarm" if any(self.alarms.active.values()) else "monitoring"
         if self._shelved(test):
             return   # the tracker moved on; annunciation waits for the end of the shelving
@@ -376,23 +400,23 @@ class LoopRunner:
 
     def _annunciate(self, out: Output, event: dict) -> None:
         event["daemon"] = self.daemon
-        self.lifecycle[event["test"]]["annunciated"] = event["kind"] == "raised"
+        self.lifecycle[event["test"]].annunciated = event["kind"] == "raised"
         self.outbox.append(event)
         out.alarms.append(event)
         out.persist = True
 
     def _shelved(self, test: str) -> bool:
-        until = self.lifecycle[test]["shelved_until"]
+        until = self.lifecycle[test].shelved_until
         return until is not None and self.wall() < until
 
     def _note(self, t, stat: float) -> None:
-        self.last["t"] = t
+        self.last_t = t
         if stat == stat:
-            self.last["statistic"] = stat
+            self.last_statistic = stat
 
     def severity(self) -> float | None:
         """How far the last statistic is outside its band, in band widths (negative inside)."""
-        stat, th = self.last["statistic"], self.detector.thresholds
+        stat, th = self.last_statistic, self.detector.thresholds
         if stat is None or th is None:
             return None
         width = th.upper - th.lower
@@ -413,10 +437,10 @@ class LoopRunner:
                     raise ValueError(f"unknown test {test!r}: use one of {', '.join(TESTS)}")
             out = Output(persist=True)
             if name == "ack":
-                acked = [t for t in tests if self.alarms.active[t] and not self.lifecycle[t]["acknowledged"]]
+                acked = [t for t in tests if self.alarms.active[t] and not self.lifecycle[t].acknowledged]
                 for t in acked:
-                    self.lifecycle[t]["acknowledged"] = True
-                out.events.append({**self._template, "event": "acknowledged", "reason": ",".join(acked) or None})
+                    self.lifecycle[t].acknowledged = True
+                out.events.append({**self._head(), "event": "acknowledged", "reason": ",".join(acked) or None})
                 return out, {"result": "ok", "acknowledged": acked}
             if name == "shelve":
                 try:
@@ -427,22 +451,22 @@ class LoopRunner:
                     raise ValueError(f"minutes={minutes:g} is outside (0, {MAX_SHELVE_S / 60:g}]")
                 until = self.wall() + minutes * 60.0
                 for t in tests:
-                    self.lifecycle[t]["shelved_until"] = until
-                out.events.append({**self._template, "event": "shelved",
+                    self.lifecycle[t].shelved_until = until
+                out.events.append({**self._head(), "event": "shelved",
                                    "reason": f"{','.join(tests)} until {until:.0f}"})
                 return out, {"result": "ok", "shelved": tests, "until": until}
             if name == "unshelve":
                 for t in tests:
-                    self.lifecycle[t]["shelved_until"] = None
+                    self.lifecycle[t].shelved_until = None
                     self._reconcile(out, t)
-                out.events.append({**self._template, "event": "unshelved", "reason": ",".join(tests)})
+                out.events.append({**self._head(), "event": "unshelved", "reason": ",".join(tests)})
                 return out, {"result": "ok", "unshelved": tests}
             raise ValueError(f"unknown command {name!r}")
 
     def _reconcile(self, out: Output, test: str) -> None:
         """After shelving: annunciate the alarm's current state if operators have not seen it."""
-        if self.alarms.active[test] != self.lifecycle[test]["annunciated"]:
-            event = self.alarms.restate(test, t=self.last["t"], statistic=self.last["statistic"],
+        if self.alarms.active[test] != self.lifecycle[test].annunciated:
+            event = self.alarms.restate(test, t=self.last_t, statistic=self.last_statistic,
                                         lower=self.detector.thresholds.lower if self.detector.fitted else None,
                                         upper=self.detector.thresholds.upper if self.detector.fitted else None)
             self._annunciate(out, event)
@@ -459,9 +483,9 @@ class LoopRunner:
             elif not self.stale and now - self._arrival > self.spec.quality.stale:
                 self._go_stale(out, f"no sample for {self.spec.quality.stale:g} s")
             for test, life in self.lifecycle.items():
-                if life["shelved_until"] is not None and self.wall() >= life["shelved_until"]:
-                    life["shelved_until"] = None
-                    out.events.append({**self._template, "event": "unshelved", "reason": f"{test}: time is up"})
+                if life.shelved_until is not None and self.wall() >= life.shelved_until:
+                    life.shelved_until = None
+                    out.events.append({**self._head(), "event": "unshelved", "reason": f"{test}: time is up"})
                     self._reconcile(out, test)
                     out.persist = True
             return out
@@ -477,7 +501,7 @@ class LoopRunner:
     def _go_stale(self, out: Output, detail: str) -> None:
         # an active alarm stays active: missing data is no evidence that the process recovered
         self.stale = True
-        out.health.append(self._health("stale", self.last["t"], detail))
+        out.health.append(self._health("stale", self.last_t, detail))
         if self.gate.heap:
             flushed = self.gate.flush()
             self._account(out, flushed)
@@ -511,18 +535,18 @@ class LoopRunner:
             if self.state != "fitting":  # retrained or replaced meanwhile
                 return Output()
             out = Output(persist=True)
-            self._train = ([], [], [])
+            self._train = _NO_TRAINING
             if isinstance(trained, str):
                 self.state, self.reason = "failed", trained
                 self._pending.clear()
-                out.events.append({**self._template, "event": "training_failed", "reason": trained})
+                out.events.append({**self._head(), "event": "training_failed", "reason": trained})
                 return out
             self.detector, self.state, self.reason = trained, "monitoring", None
             self._baseline_changed()
             if self.spec.quality.gap is None and trained.training.get("period", 0) > 0:
                 self.gate.gap = 5.0 * trained.training["period"]
             self.gate.warmup = self._warmup()
-            out.events.append({**self._template, "event": "trained", "reason": None})
+            out.events.append({**self._head(), "event": "trained", "reason": None})
             backlog, self._pending = self._pending, []
             for item in backlog:
                 step = Output()
@@ -531,7 +555,7 @@ class LoopRunner:
                 else:
                     admitted, batch = self.gate.admit(item.t, item.u, item.y, item.seq, item.mode), item.batch
                     self._account(step, admitted)
-                if admitted.t:
+                if len(admitted.t):
                     self._test(step, admitted, batch)
                     out.backlog.append(step.stats)
                 out.alarms.extend(step.alarms)
@@ -546,18 +570,18 @@ class LoopRunner:
             self.detector = Detector(self.spec)
             self.state, self.reason = "training", None
             self._baseline_changed()
-            self._train, self._pending = ([], [], []), []
-            out.events.append({**self._template, "event": "retraining", "reason": None})
+            self._train, self._pending = _NO_TRAINING, []
+            out.events.append({**self._head(), "event": "retraining", "reason": None})
             return out
 
     def _clear_all(self, out: Output) -> None:
         # a loop that is recommissioned or removed is no longer monitored: say so rather than
         # leave an alarm standing that nothing will ever clear
         for test in TESTS:
-            event = self.alarms.clear(test, t=self.last["t"])
+            event = self.alarms.clear(test, t=self.last_t)
             if event is not None:
                 self._transition(out, event)
-                if self._shelved(test) and self.lifecycle[test]["annunciated"]:
+                if self._shelved(test) and self.lifecycle[test].annunciated:
                     self._annunciate(out, event)   # a removal ends the shelving too
 
     def close(self) -> Output:
@@ -573,13 +597,13 @@ class LoopRunner:
         with self.lock:
             now = self.wall()
             alarm_detail = {
-                t: {"active": self.alarms.active[t], "acknowledged": life["acknowledged"],
-                    "shelved_until": life["shelved_until"] if life["shelved_until"] and life["shelved_until"] > now
+                t: {"active": self.alarms.active[t], "acknowledged": life.acknowledged,
+                    "shelved_until": life.shelved_until if life.shelved_until and life.shelved_until > now
                     else None}
                 for t, life in self.lifecycle.items()}
             quality = {**self.gate.flags, "stale": self.stale, "gap_tolerance": self.gate.gap}
-            return {**self._template, "state": self.state, "reason": self.reason,
-                    "t": self.last["t"], "statistic": self.last["statistic"],
+            return {**self._head(), "state": self.state, "reason": self.reason,
+                    "t": self.last_t, "statistic": self.last_statistic,
                     "severity": self.severity(), "params": self.detector.params(),
                     "alarms": self.alarms.active, "alarm_detail": alarm_detail, "quality": quality,
                     "counters": {**{k: (dict(v) if isinstance(v, dict) else v) for k, v in self.counters.items()},

@@ -219,6 +219,10 @@ class LoopSpec(_Section):
         # equal sections become one (frozen, so sharing is safe) object, and so do their dumps.
         for name in SECTIONS:
             self.__dict__[name] = _shared(getattr(self, name))[0]
+        # so does the set of the fields given (about 0.7 KB with six of them): the model is
+        # frozen, and pydantic copies the set before it changes it (model_copy)
+        given = self.__pydantic_fields_set__
+        object.__setattr__(self, "__pydantic_fields_set__", _FIELDS_SETS.setdefault(frozenset(given), given))
         return self
 
     def dump(self) -> dict:
@@ -234,6 +238,7 @@ class LoopSpec(_Section):
 SECTIONS = ("model", "undermodelling", "training", "test", "alarm", "quality")
 _SHARED: dict[tuple[str, str], tuple[_Section, dict]] = {}
 _DUMPS: dict[int, tuple[_Section, dict]] = {}   # by id of a shared section, which _SHARED keeps alive
+_FIELDS_SETS: dict[frozenset, set] = {}
 
 
 def _shared(section: _Section) -> tuple[_Section, dict]:

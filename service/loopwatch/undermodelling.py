@@ -17,6 +17,8 @@ detector's kernel (:mod:`loopwatch.kernel`) and is tested against :func:`lagged_
 
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 
 
@@ -36,8 +38,15 @@ def lagged_energy(u2: np.ndarray, lam: float, lags: int, ahead: int = 0) -> np.n
     n = len(u2) + ahead
     if lags == 0 or len(u2) == 0:
         return np.zeros(n)
-    kernel = np.concatenate(([0.0], weights(lam, lags)))
-    return np.convolve(u2, kernel)[:n]
+    return np.convolve(u2, _taps(float(lam), lags))[:n]
+
+
+@functools.lru_cache(maxsize=1024)
+def _taps(lam: float, lags: int) -> np.ndarray:
+    """``[0, lambda^1, ..., lambda^L]`` (read-only; a detector's batches all use the same)."""
+    taps = np.concatenate(([0.0], weights(lam, lags)))
+    taps.flags.writeable = False
+    return taps
 
 
 def lag_matrix(x: np.ndarray, lags: int, start: int) -> np.ndarray:

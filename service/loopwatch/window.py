@@ -61,6 +61,12 @@ class Thresholds:
     def from_dict(cls, d: dict) -> Thresholds:
         return cls(**{k: (str(v) if k == "calibration" else float(v)) for k, v in d.items()})
 
+    def rejects(self, statistic: float, mean_statistic: float) -> tuple[bool, bool]:
+        """The decisions (11) of the variance test and of the mean test (False while the window
+        is not full: the statistics are NaN then)."""
+        return (statistic < self.lower or statistic > self.upper,
+                mean_statistic < self.mean_lower or mean_statistic > self.mean_upper)
+
 
 def chi2_band(window: int, level: float) -> tuple[float, float]:
     """``(c_{level/2}, c_{1-level/2})`` of chi2(window), the decision (11)."""

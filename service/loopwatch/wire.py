@@ -22,6 +22,7 @@ from dataclasses import dataclass
 from typing import Literal
 
 import msgpack
+import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
 PREFIX = "loopwatch"
@@ -226,11 +227,12 @@ class WireError(ValueError):
 
 @dataclass
 class SampleBlock:
-    """Decoded samples of one message, as parallel lists of floats."""
+    """Decoded samples of one message: ``t``, ``u`` and ``y`` are float64 numpy arrays for a
+    batch and lists of one float for a single sample; ``seq`` and ``mode`` are lists or None."""
 
-    t: list
-    u: list
-    y: list
+    t: list | np.ndarray
+    u: list | np.ndarray
+    y: list | np.ndarray
     seq: list | None
     mode: list | None
     batch: bool
@@ -239,10 +241,12 @@ class SampleBlock:
         """The samples later than ``t0`` (all when it is None), or None when there are none."""
         if t0 is None or self.t[0] > t0:
             return self
-        keep = [i for i, t in enumerate(self.t) if t > t0]
-        if not keep:
+        keep = np.flatnonzero(np.asarray(self.t) > t0)
+        if not len(keep):
             return None
-        pick = lambda xs: None if xs is None else [xs[i] for i in keep]  # noqa: E731
+
+        def pick(xs):
+            return None if xs is None else xs[keep] if type(xs) is np.ndarray else [xs[i] for i in keep]
         return SampleBlock(pick(self.t), pick(self.u), pick(self.y), pick(self.seq), pick(self.mode), self.batch)
 
 
@@ -250,10 +254,79 @@ _packb = msgpack.Packer(use_bin_type=True).pack
 
 
 def encode(message: dict | BaseModel) -> bytes:
-    """msgpack bytes of a message (models are dumped first)."""
+    """msgpack bytes of a message (models are dumped first). Numpy arrays (the stats of a
+    batch) go as msgpack arrays, with NaN as nil: the bytes that their lists would give."""
     if isinstance(message, BaseModel):
         message = message.model_dump()
+    if any(type(v) is np.ndarray for v in message.values()):
+        return _pack_map(message)
     return _packb(message)
+
+
+def _pack_map(message: dict) -> bytes:
+    n = len(message)
+    parts = [bytes([0x80 | n]) if n < 16 else b"\xde" + n.to_bytes(2, "big")]
+    for key, value in message.items():
+        parts.append(_packb(key))
+        parts.append(_pack_array(value) if type(value) is np.ndarray else _packb(value))
+    return b"".join(parts)
+
+
+# a float64 in msgpack: the tag 0xcb, then the big-endian double
+_F64 = np.dtype([("tag", "u1"), ("v", ">f8")])
+
+
+def _array_head(n: int) -> bytes:
+    return bytes([0x90 | n]) if n < 16 else b"\xdc" + n.to_bytes(2, "big") if n < 65536 else \
+        b"\xdd" + n.to_bytes(4, "big")
+
+
+def _pack_array(a: np.ndarray) -> bytes:
+    """The msgpack bytes of a 1-D array of booleans or floats, packed by numpy (msgpack costs
+    about 30 ns a value, and a batch's stats have seven arrays)."""
+    if a.dtype == bool:
+        return _array_head(len(a)) + np.where(a, 0xC3, 0xC2).astype(np.uint8).tobytes()
+    if not np.isfinite(a).all():   # NaN (not decided) goes as nil: elements of two sizes
+        return _packb([v if v == v and v - v == 0.0 else None for v in a.tolist()])
+    out = np.empty(len(a), _F64)
+    out["tag"] = 0xCB
+    out["v"] = a
+    return _array_head(len(a)) + out.tobytes()
+
+
+def _float_arrays(payload: bytes) -> dict | None:
+    """The common batch read by numpy: a map of at most 15 short keys whose values are all
+    arrays of float64 (which is what msgpack makes of Python floats). None for anything else,
+    which then takes the general way (and gets its precise error there)."""
+    if not payload or payload[0] & 0xF0 != 0x80:
+        return None
+    pos, end, out = 1, len(payload), {}
+    try:
+        for _ in range(payload[0] & 0x0F):
+            k = payload[pos]
+            if k & 0xE0 != 0xA0:   # a fixstr key
+                return None
+            key = payload[pos + 1:pos + 1 + (k & 0x1F)].decode()
+            pos += 1 + (k & 0x1F)
+            h = payload[pos]
+            if h & 0xF0 == 0x90:
+                n, pos = h & 0x0F, pos + 1
+            elif h == 0xDC:
+                n, pos = int.from_bytes(payload[pos + 1:pos + 3], "big"), pos + 3
+            elif h == 0xDD:
+                n, pos = int.from_bytes(payload[pos + 1:pos + 5], "big"), pos + 5
+            else:
+                return None
+            if n == 0 or pos + 9 * n > end:
+                return None
+            rec = np.frombuffer(payload, _F64, n, pos)
+            if not (rec["tag"] == 0xCB).all():
+                return None
+            out[key] = rec["v"].astype(float)
+            pos += 9 * n
+    except (IndexError, UnicodeDecodeError):
+        return None
+    return out if pos == end else None
 
 
 def decode(payload: bytes) -> dict:
@@ -303,6 +376,12 @@ def _numbers(values: list, name: str) -> list:
 
 def decode_samples(payload: bytes) -> SampleBlock:
     """Decode one sample or a batch; any defect raises :class:`WireError` naming the field."""
+    arrays = _float_arrays(payload)
+    if arrays is not None and len(arrays) == 3:
+        t, u, y = arrays.get("t"), arrays.get("u"), arrays.get("y")
+        if t is not None and u is not None and y is not None and len(t) == len(u) == len(y) and \
+                np.isfinite(t.sum() + u.sum() + y.sum()):
+            return SampleBlock(t, u, y, None, None, True)
     d = decode(payload)
     try:
         t, u, y = d["t"], d["u"], d["y"]
@@ -338,7 +417,7 @@ def decode_samples(payload: bytes) -> SampleBlock:
             for i, v in enumerate(mode):
                 if v not in ("auto", "manual"):
                     raise WireError("wrong_type", f"mode[{i}] must be 'auto' or 'manual', got {v!r}")
-        return SampleBlock(t, u, y, seq, mode, True)
+        return SampleBlock(np.array(t, float), np.array(u, float), np.array(y, float), seq, mode, True)
     t, u, y = _number(t, "t"), _number(u, "u"), _number(y, "y")
     if d.get("r") is not None:
         _number(d["r"], "r")   # the setpoint is not used, but is no less checked
@@ -347,12 +426,6 @@ def decode_samples(payload: bytes) -> SampleBlock:
     if mode is not None and mode not in ("auto", "manual"):
         raise WireError("wrong_type", f"mode must be 'auto' or 'manual', got {mode!r}")
     return SampleBlock([t], [u], [y], None if seq is None else [seq], None if mode is None else [mode], False)
-
-
-@functools.lru_cache(maxsize=1024)
-def _struct(fmt: str) -> struct.Struct:
-    """Shared by the encoders of loops whose ids are as long (a Struct costs about 0.5 KB)."""
-    return struct.Struct(fmt)
 
 
 _RESIDUAL, _VARIANCE, _STATISTIC, _MEAN_STATISTIC = (_packb(k) + b"\xcb" for k in (
@@ -365,32 +438,45 @@ class StatsEncoder:
     Encoding a 14-key map with msgpack costs about 2 us; most of it is constant for a loop (its
     id, the daemon, the bands) or of fixed layout (floats, booleans). This packs the constant
     parts once and the changing numbers with one :mod:`struct` call, giving bytes that decode to
-    exactly what ``encode(stats_dict)`` gives (``tests/test_wire.py`` checks it).
+    exactly what ``encode(stats_dict)`` gives (``tests/test_protocol.py`` checks it).
     """
 
+    # one per loop: only the heads (they hold the loop id) are the loop's own; the band's parts
+    # and the packers are shared by the loops with equal bands and ids as long
+    __slots__ = ("_monitoring", "_alarm", "_parts")
+
     def __init__(self, loop: str, daemon: str, lower: float, upper: float, mean_lower: float, mean_upper: float):
-        key = _packb
-        self._heads = {}
+        self._parts = parts = _band_parts(float(lower), float(upper), float(mean_lower), float(mean_upper))
         for state in ("monitoring", "alarm"):
-            self._heads[state] = (b"\x8e" + key("loop") + key(loop) + key("daemon") + key(daemon) + key("state")
-                                  + key(state) + key("t") + b"\xcb")
-        parts = [_RESIDUAL, _VARIANCE, _STATISTIC,
-                 key("lower") + key(float(lower)) + key("upper") + key(float(upper)) + key("alarm"),
-                 _MEAN_STATISTIC,
-                 key("mean_lower") + key(float(mean_lower)) + key("mean_upper") + key(float(mean_upper))
-                 + key("mean_alarm")]
-        self._parts = parts
-        head = len(self._heads["monitoring"]), len(self._heads["alarm"])
-        self._pack = {state: _struct(f">{n}sd{len(parts[0])}sd{len(parts[1])}sd{len(parts[2])}sd"
-                                     f"{len(parts[3])}sB{len(parts[4])}sd{len(parts[5])}sB").pack
-                      for state, n in zip(("monitoring", "alarm"), head)}
+            head = (b"\x8e" + _packb("loop") + _packb(loop) + _packb("daemon") + _packb(daemon) + _packb("state")
+                    + _packb(state) + _packb("t") + b"\xcb")
+            pack = _packer(f">{len(head)}sd{len(parts[0])}sd{len(parts[1])}sd{len(parts[2])}sd"
+                           f"{len(parts[3])}sB{len(parts[4])}sd{len(parts[5])}sB")
+            setattr(self, "_" + state, (pack, head))
 
     def single(self, state: str, t: float, residual: float, variance: float, statistic: float, alarm: bool,
                mean_statistic: float, mean_alarm: bool) -> bytes:
         """Finite numbers only (the caller encodes a not-yet-full window the slow way)."""
+        pack, head = self._alarm if state == "alarm" else self._monitoring
         p = self._parts
-        return self._pack[state](self._heads[state], t, p[0], residual, p[1], variance, p[2], statistic, p[3],
-                                 0xC3 if alarm else 0xC2, p[4], mean_statistic, p[5], 0xC3 if mean_alarm else 0xC2)
+        return pack(head, t, p[0], residual, p[1], variance, p[2], statistic, p[3],
+                    0xC3 if alarm else 0xC2, p[4], mean_statistic, p[5], 0xC3 if mean_alarm else 0xC2)
+
+
+@functools.lru_cache(maxsize=1024)
+def _packer(fmt: str):
+    """Shared by the encoders of loops whose ids are as long (a Struct costs about 0.5 KB)."""
+    return struct.Struct(fmt).pack
+
+
+@functools.lru_cache(maxsize=4096)
+def _band_parts(lower: float, upper: float, mean_lower: float, mean_upper: float) -> tuple[bytes, ...]:
+    """The constant stretches between a stats message's numbers, for one band."""
+    return (_RESIDUAL, _VARIANCE, _STATISTIC,
+            _packb("lower") + _packb(lower) + _packb("upper") + _packb(upper) + _packb("alarm"),
+            _MEAN_STATISTIC,
+            _packb("mean_lower") + _packb(mean_lower) + _packb("mean_upper") + _packb(mean_upper)
+            + _packb("mean_alarm"))
 
 
 def finite_or_none(v: float) -> float | None:
