@@ -261,7 +261,7 @@ def test_alarm_state_outbox_and_event_ids_survive_a_restart():
     saved = msgpack.unpackb(msgpack.packb(r.to_state()))
     # the daemon crashed before publishing: the event is in the outbox
     again = LoopRunner(r.spec, "t", saved)
-    assert again.outbox == [raised] and again.alarms.active["variance"] and again.state == "alarm"
+    assert list(again.outbox) == [raised] and again.alarms.active["variance"] and again.state == "alarm"
     again.published([raised["event_id"]])
     # the standing alarm is not raised again, and the next event id follows on
     out = again.feed(block(tr, TRAIN + 1500, TRAIN + 3000))

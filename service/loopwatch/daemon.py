@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import argparse
 import collections
+import functools
 import hashlib
 import json
 import os
@@ -75,7 +76,7 @@ class _Inlet:
 
     def __init__(self):
         self.handle = None
-        self.buffer: list[bytes] = []
+        self.buffer: list[bytes] | None = []
         self.lock = threading.Lock()
         self.subscriber = None
         self.overflow = 0
@@ -99,11 +100,25 @@ class _Inlet:
         with self.lock:
             for payload in self.buffer:
                 replay(payload)
-            self.buffer = []
+            self.buffer = None   # never used again: the handle is set from now on
             self.handle = handle
 
     def detach(self) -> None:
         self.handle = _drop
+
+
+class _Forward:
+    """A subscriber's callback in worker mode: the payload goes to the loop's worker queue (a
+    slotted object, not a closure: a daemon holds one per loop)."""
+
+    __slots__ = ("taking", "put", "deliver")
+
+    def __init__(self, taking: list, put, deliver):
+        self.taking, self.put, self.deliver = taking, put, deliver
+
+    def __call__(self, sample: zenoh.Sample) -> None:
+        if self.taking[0]:
+            self.put((self.deliver, sample.payload.to_bytes()))
 
 
 class _Loop:
@@ -466,7 +481,7 @@ class Daemon:
         if runner.outbox:
             # alarm events persisted but perhaps not published before a crash: again, same ids
             self._send_alarms(h, list(runner.outbox))
-        inlet.attach(self._sample_handler(h), self._replay_handler(h))
+        inlet.attach(functools.partial(self._on_payload, h), self._replay_handler(h))
         if inlet.overflow:   # counted, not silent: the wait outlasted the buffer
             runner.reject("handover_buffer_full", inlet.overflow)
             self.log.warning("handover_buffer_full", loop=loop, dropped=inlet.overflow, kept=BUFFER_LIMIT)
@@ -480,10 +495,7 @@ class Daemon:
         if self._queues:
             # each loop always on the same worker, so that its messages stay in order
             put = self._queues[weight(loop, "ingest") % len(self._queues)].put
-            def on_sample(sample: zenoh.Sample) -> None:
-                if taking[0]:
-                    put((deliver, sample.payload.to_bytes()))
-            callback = zenoh.handlers.Callback(on_sample, indirect=False)
+            callback = zenoh.handlers.Callback(_Forward(taking, put, deliver), indirect=False)
         else:
             # zenoh-python runs this on a Python thread of the subscriber's own. That costs about
             # 1 ms to declare and a thread per loop, but the alternative (the callback on
@@ -521,7 +533,7 @@ class Daemon:
         # subscriber that cannot keep up slows the loops it subscribes to instead.
         if self._queues:   # thousands of loops: spare zenoh's state of a declared publisher each
             return _KeyPut(self.session, key)
-        return self.session.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK)
+        return self.session.declare_publisher(key, congestion_control=_BLOCK, allowed_destination=_REMOTE)
 
     def _liveliness_callback(self, h: _Loop):
         def on_token(sample: zenoh.Sample) -> None:
@@ -540,51 +552,43 @@ class Daemon:
         for ent in (h.stats_pub, h.alarms_pub, h.health_pub):
             self._undeclare(ent)
 
-    def _sample_handler(self, h: _Loop):
-        """The loop's handler of one message's payload: the daemon's hot path."""
-        # the closure's cells are few (a daemon holds one per loop): the module's functions are
-        # globals, and the runner's methods are taken where they are needed
-        fast = h.runner.fast_single
-        limit = self.max_message_bytes
-        stats_put = h.stats_pub.put
-        publish = self._publish
-
-        def on_payload(payload: bytes) -> None:
+    def _on_payload(self, h: _Loop, payload: bytes) -> None:
+        """One message's payload for loop ``h``: the daemon's hot path. Bound per loop with a
+        partial (a closure with its cells costs a daemon of 10,000 loops about 5 MB more)."""
+        try:
+            if len(payload) > self.max_message_bytes:
+                self._bad_input(h, "too_large", f"{len(payload)} bytes, limit {self.max_message_bytes}")
+                return
+            # The hot path: a map of exactly three finite floats t, u, y (three float64 and their
+            # keys make 34 bytes; a batch is longer, and is not decoded twice). Anything else, or
+            # anything the runner does not take as it is, goes the general way.
             try:
-                if len(payload) > limit:
-                    self._bad_input(h, "too_large", f"{len(payload)} bytes, limit {limit}")
-                    return
-                # The hot path: a map of exactly three finite floats t, u, y (three float64 and
-                # their keys make 34 bytes; a batch is longer, and is not decoded twice). Anything
-                # else, or anything the runner does not take as it is, goes the general way.
-                try:
-                    d = _unpack(payload) if len(payload) <= SINGLE_BYTES else None
-                except Exception:
-                    d = None
-                if type(d) is dict and len(d) == 3:
-                    t, u, y = d.get("t"), d.get("u"), d.get("y")
-                    if type(t) is float and type(u) is float and type(y) is float and (t + u + y) * 0.0 == 0.0:
-                        out = fast(t, u, y)
-                        if out.__class__ is bytes:
-                            stats_put(out)
-                            return
-                        if out is not None:
-                            publish(h, out)
-                            return
-                try:
-                    block = wire.decode_samples(payload)
-                except wire.WireError as exc:
-                    self._bad_input(h, exc.reason, exc.detail)
-                    return
-                out = h.runner.feed(block)
-                if out.alarms or out.events or out.health or out.fit or out.persist:
-                    publish(h, out)
-                elif out.stats is not None:
-                    stats_put(wire.encode(out.stats))
-            except Exception as exc:
-                self.counters["callback_errors"] += 1
-                self.log.error("sample_callback_failed", loop=h.runner.loop, reason=f"{type(exc).__name__}: {exc}")
-        return on_payload
+                d = _unpack(payload) if len(payload) <= SINGLE_BYTES else None
+            except Exception:
+                d = None
+            if type(d) is dict and len(d) == 3:
+                t, u, y = d.get("t"), d.get("u"), d.get("y")
+                if type(t) is float and type(u) is float and type(y) is float and (t + u + y) * 0.0 == 0.0:
+                    out = h.runner.fast_single(t, u, y)
+                    if out.__class__ is bytes:
+                        h.stats_pub.put(out)
+                        return
+                    if out is not None:
+                        self._publish(h, out)
+                        return
+            try:
+                block = wire.decode_samples(payload)
+            except wire.WireError as exc:
+                self._bad_input(h, exc.reason, exc.detail)
+                return
+            out = h.runner.feed(block)
+            if out.alarms or out.events or out.health or out.fit or out.persist:
+                self._publish(h, out)
+            elif out.stats is not None:
+                h.stats_pub.put(wire.encode(out.stats))
+        except Exception as exc:
+            self.counters["callback_errors"] += 1
+            self.log.error("sample_callback_failed", loop=h.runner.loop, reason=f"{type(exc).__name__}: {exc}")
 
     def _replay_handler(self, h: _Loop):
         """The handler of the messages kept while the loop was held elsewhere: the samples the

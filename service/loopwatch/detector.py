@@ -216,8 +216,8 @@ class Detector:
         var += noise.sigma_w2
         z = eps / np.sqrt(var)
         z_hist = np.asarray(st["z"])
-        stat = window_sums(z_hist * z_hist, z * z, window)
-        mean = window_sums(z_hist, z, window)
+        # the squares' and the values' sums in one pass
+        stat, mean = window_sums(np.stack((z_hist * z_hist, z_hist)), np.stack((z * z, z)), window)
         # the kernel continues from the running sums as they stand (the energy of the sample to
         # come, the window sums), so that the next update() needs no re-summation
         sums = [float(energy[-1]), float(stat[-1]), float(mean[-1])]

@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import heapq
 import math
+import types
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -34,6 +35,8 @@ import numpy as np
 from .spec import QualitySpec
 
 CONDITIONS = ("manual", "saturated", "frozen", "warmup")
+# shared by every gate with no condition on (most of them): a dict of its own is made when one goes on
+_ALL_OFF = types.MappingProxyType(dict.fromkeys(CONDITIONS, False))
 
 
 @dataclass
@@ -68,8 +71,9 @@ class QualityGate:
         self.last_y = s.get("last_y")
         self.same = int(s.get("same", 0))        # consecutive samples equal to last_y
         self.warm = int(s.get("warm", 0))        # warm-up samples still to go
-        self.flags = {c: bool(s.get("flags", {}).get(c, False)) for c in CONDITIONS}
-        self._flagged = any(self.flags.values())   # kept in step by _set: read on every sample
+        flags = {c: bool(s.get("flags", {}).get(c, False)) for c in CONDITIONS}
+        self._flagged = any(flags.values())   # kept in step by _set: read on every sample
+        self.flags = flags if self._flagged else _ALL_OFF
         self.was_tested = bool(s.get("was_tested", True))
         self.heap: list = [tuple(x) for x in s.get("heap", [])]
         self.bridge = bool(s.get("bridge", False))   # keep the window across the next untested stretch
@@ -226,8 +230,9 @@ class QualityGate:
 
     def _set(self, out: Admitted, condition: str, on: bool, t, detail: str) -> None:
         if self.flags[condition] != on:
-            self.flags[condition] = on
-            self._flagged = any(self.flags.values())
+            flags = {**self.flags, condition: on}
+            self._flagged = any(flags.values())
+            self.flags = flags if self._flagged else _ALL_OFF
             if condition != "warmup":   # implied by the gap or frozen event that started it
                 self._event(out, condition if on else f"{condition}_end", t, detail)
 

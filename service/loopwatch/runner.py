@@ -27,6 +27,8 @@ from __future__ import annotations
 import math
 import threading
 import time
+import types
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -40,6 +42,7 @@ from .wire import SampleBlock, StatsEncoder, finite_or_none
 STATE_VERSION = 2
 MAX_SHELVE_S = 24 * 3600.0
 _NO_TRAINING = ((), (), ())   # shared by every loop that is not collecting training data
+_NONE_YET = types.MappingProxyType({})   # shared read-only empty counts (an empty dict is 64 bytes)
 
 
 class Lifecycle:
@@ -56,6 +59,29 @@ class Lifecycle:
     def as_dict(self) -> dict:
         return {"acknowledged": self.acknowledged, "shelved_until": self.shelved_until,
                 "annunciated": self.annunciated}
+
+
+class Lifecycles:
+    """A :class:`Lifecycle` for each test, looked up by the test's name like a dict (slots: a
+    dict of two entries costs three times as much)."""
+
+    __slots__ = TESTS
+
+    def __init__(self):
+        for test in TESTS:
+            setattr(self, test, Lifecycle())
+
+    def __getitem__(self, test: str) -> Lifecycle:
+        return getattr(self, test)
+
+    def __setitem__(self, test: str, life: Lifecycle) -> None:
+        setattr(self, test, life)
+
+    def __contains__(self, test: str) -> bool:
+        return test in TESTS
+
+    def items(self):
+        return ((test, getattr(self, test)) for test in TESTS)
 
 
 @dataclass
@@ -89,15 +115,15 @@ class LoopRunner:
         self.state = "training"
         self.reason: str | None = None
         self.counters = {"samples": 0, "tested": 0, "lost": 0, "training_restarts": 0, "alarms_raised": 0,
-                         "rejected": {}, "untested": {}}
+                         "rejected": _NONE_YET, "untested": _NONE_YET}   # made on the first count
         self.last_t = self.last_statistic = None   # of the last sample, and of the last decision
-        self.lifecycle = {t: Lifecycle() for t in TESTS}
-        self.outbox: list[dict] = []
+        self.lifecycle = Lifecycles()
+        self.outbox: tuple[dict, ...] = ()   # a tuple: a loop's is mostly empty, and () is shared
         self.stale = False
         self.closed = False   # handed over to another daemon: input is no longer taken
         self._arrival, self._seen = mono(), 0
         self._train: tuple = _NO_TRAINING   # t, u, y collected for the fit
-        self._pending: list[SampleBlock | Admitted] = []   # received while fitting, in order
+        self._pending: list[SampleBlock | Admitted] | tuple = ()   # received while fitting, in order
         alarm_state, gate_state, events = None, None, 0
         if saved is not None:
             events = int(saved.get("alarm", {}).get("events", 0))
@@ -146,13 +172,13 @@ class LoopRunner:
         for key in self.counters:
             if key in saved.get("counters", {}):
                 value = saved["counters"][key]
-                self.counters[key] = dict(value) if isinstance(value, dict) else value
+                self.counters[key] = (dict(value) if value else _NONE_YET) if isinstance(value, dict) else value
         last = saved.get("last", {})
         self.last_t, self.last_statistic = last.get("t"), last.get("statistic")
         for test, life in saved.get("lifecycle", {}).items():
             if test in self.lifecycle:
                 self.lifecycle[test] = Lifecycle(**{k: life[k] for k in Lifecycle.__slots__ if k in life})
-        self.outbox = list(saved.get("outbox", []))
+        self.outbox = tuple(saved.get("outbox", ()))
 
     def to_state(self) -> dict:
         with self.lock:
@@ -160,7 +186,7 @@ class LoopRunner:
                      "state": self.state, "reason": self.reason, "alarm": self.alarms.to_state(),
                      "lifecycle": {k: v.as_dict() for k, v in self.lifecycle.items()},
                      "outbox": list(self.outbox), "quality": self.gate.to_state(),
-                     "counters": {k: (dict(v) if isinstance(v, dict) else v) for k, v in self.counters.items()},
+                     "counters": {k: (dict(v) if isinstance(v, Mapping) else v) for k, v in self.counters.items()},
                      "last": {"t": self.last_t, "statistic": self.last_statistic},
                      "detector": self.detector.to_state() if self.detector.fitted else None}
             if self.state in ("training", "fitting"):
@@ -172,7 +198,7 @@ class LoopRunner:
         """The daemon has published these outbox events."""
         with self.lock:
             done = set(event_ids)
-            self.outbox = [e for e in self.outbox if e["event_id"] not in done]
+            self.outbox = tuple(e for e in self.outbox if e["event_id"] not in done)
 
     def release(self) -> dict:
         """Stop taking input (another daemon takes the loop over) and return the final state.
@@ -196,8 +222,13 @@ class LoopRunner:
     def reject(self, reason: str, n: int = 1) -> None:
         """Count input refused for ``reason``."""
         with self.lock:
-            rejected = self.counters["rejected"]
-            rejected[reason] = rejected.get(reason, 0) + n
+            self._count("rejected", reason, n)
+
+    def _count(self, kind: str, key: str, n: int) -> None:
+        counts = self.counters[kind]
+        if counts is _NONE_YET:
+            counts = self.counters[kind] = {}
+        counts[key] = counts.get(key, 0) + n
 
     def feed(self, block: SampleBlock) -> Output:
         """Account one decoded message; returns the stats and any events to publish."""
@@ -211,7 +242,7 @@ class LoopRunner:
             self.counters["samples"] += len(block.t)
             if self.state == "fitting":
                 # held back and tested once the fit is in: its stats come then
-                self._pending.append(block)
+                self._hold(block)
                 return out
             admitted = self.gate.admit(block.t, block.u, block.y, block.seq, block.mode)
             self._account(out, admitted)
@@ -271,9 +302,9 @@ class LoopRunner:
     def _account(self, out: Output, a: Admitted) -> None:
         c = self.counters
         for reason, n in a.rejected.items():
-            c["rejected"][reason] = c["rejected"].get(reason, 0) + n
+            self._count("rejected", reason, n)
         for cond, n in a.untested.items():
-            c["untested"][cond] = c["untested"].get(cond, 0) + n
+            self._count("untested", cond, n)
         c["lost"] += a.lost
         for e in a.events:
             out.health.append(self._health(e["event"], e["t"], e["detail"]))
@@ -301,6 +332,12 @@ class LoopRunner:
                 if th is not None else {"lower": None, "upper": None, "mean_lower": None, "mean_upper": None})
         return {**self._head(), "state": self.state, **numbers, **band}
 
+    def _hold(self, item: SampleBlock | Admitted) -> None:
+        """Keep what arrives while the fit runs, to test it once the fit is in."""
+        if not self._pending:
+            self._pending = []
+        self._pending.append(item)
+
     def _collect(self, out: Output, a: Admitted, batch: bool) -> None:
         if self._train is _NO_TRAINING:
             self._train = ([], [], [])
@@ -323,7 +360,7 @@ class LoopRunner:
             if rest < len(a.t):
                 # what overflows the training set is tested once the fit is done; the gate has
                 # passed it already
-                self._pending.append(Admitted(a.t[rest:], a.u[rest:], a.y[rest:], None if a.tested is None
+                self._hold(Admitted(a.t[rest:], a.u[rest:], a.y[rest:], None if a.tested is None
                                               else a.tested[rest:], [i - rest for i in a.resets if i >= rest]))
             out.fit = True
 
@@ -401,7 +438,7 @@ class LoopRunner:
     def _annunciate(self, out: Output, event: dict) -> None:
         event["daemon"] = self.daemon
         self.lifecycle[event["test"]].annunciated = event["kind"] == "raised"
-        self.outbox.append(event)
+        self.outbox = (*self.outbox, event)
         out.alarms.append(event)
         out.persist = True
 
@@ -538,7 +575,7 @@ class LoopRunner:
             self._train = _NO_TRAINING
             if isinstance(trained, str):
                 self.state, self.reason = "failed", trained
-                self._pending.clear()
+                self._pending = ()
                 out.events.append({**self._head(), "event": "training_failed", "reason": trained})
                 return out
             self.detector, self.state, self.reason = trained, "monitoring", None
@@ -547,7 +584,7 @@ class LoopRunner:
                 self.gate.gap = 5.0 * trained.training["period"]
             self.gate.warmup = self._warmup()
             out.events.append({**self._head(), "event": "trained", "reason": None})
-            backlog, self._pending = self._pending, []
+            backlog, self._pending = self._pending, ()
             for item in backlog:
                 step = Output()
                 if isinstance(item, Admitted):
@@ -570,7 +607,7 @@ class LoopRunner:
             self.detector = Detector(self.spec)
             self.state, self.reason = "training", None
             self._baseline_changed()
-            self._train, self._pending = _NO_TRAINING, []
+            self._train, self._pending = _NO_TRAINING, ()
             out.events.append({**self._head(), "event": "retraining", "reason": None})
             return out
 
@@ -606,7 +643,7 @@ class LoopRunner:
                     "t": self.last_t, "statistic": self.last_statistic,
                     "severity": self.severity(), "params": self.detector.params(),
                     "alarms": self.alarms.active, "alarm_detail": alarm_detail, "quality": quality,
-                    "counters": {**{k: (dict(v) if isinstance(v, dict) else v) for k, v in self.counters.items()},
+                    "counters": {**{k: (dict(v) if isinstance(v, Mapping) else v) for k, v in self.counters.items()},
                                  "training_collected": len(self._train[0]),
                                  "training_needed": self.spec.training.samples,
                                  "alarm_events": self.alarms.events}}

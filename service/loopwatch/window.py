@@ -126,15 +126,17 @@ def scaled_thresholds(z: np.ndarray, window: int, level: float) -> Thresholds:
 def window_sums(history: np.ndarray, x: np.ndarray, window: int, block: int = 65536) -> np.ndarray:
     """Sums of the last ``window`` values of ``concat(history, x)`` ending at each ``x[k]``.
 
-    ``history`` holds the ``window`` values before ``x`` (zeros where none exist). The cumulative
-    sum restarts every ``block`` samples, so that its rounding error stays bounded by the block
-    rather than growing with the record.
+    ``history`` holds the ``window`` values before ``x`` (zeros where none exist). Both may have
+    leading dimensions (rows summed independently, in one pass: a batch's two statistics). The
+    cumulative sum restarts every ``block`` samples, so that its rounding error stays bounded by
+    the block rather than growing with the record.
     """
-    ext = np.concatenate((history, x))
-    out = np.empty(len(x))
-    for b in range(0, len(x), block):
+    ext = np.concatenate((history, x), axis=-1)
+    n = x.shape[-1]
+    out = np.empty(x.shape)
+    for b in range(0, n, block):
         # c[i] = ext[b] + ... + ext[b + i], so the window ending at x[b + k] is c[k + N] - c[k]
-        c = np.cumsum(ext[b:b + block + window])
-        m = min(block, len(x) - b)
-        np.subtract(c[window:window + m], c[:m], out=out[b:b + m])
+        c = np.cumsum(ext[..., b:b + block + window], axis=-1)
+        m = min(block, n - b)
+        np.subtract(c[..., window:window + m], c[..., :m], out=out[..., b:b + m])
     return out
