@@ -77,7 +77,7 @@ def test_streaming_variance_recursion_matches_direct_sum_over_a_wide_dynamic_ran
     y = rng.normal(size=6000)
     model = ArxModel((-0.9,), (0.1,), 1)
     state = {**kernel.empty_state(model, 30, 50), "u2": (u_hist ** 2).tolist()}
-    update, _ = kernel.build(model, 1e-4, 1e-3, lam, 30, 50, state)
+    update = kernel.build(model, 1e-4, 1e-3, lam, 30, 50, state)
     got = np.array([update(float(a), float(b))[1] for a, b in zip(u, y)])
     energy = lagged_energy(np.concatenate((u_hist ** 2, u ** 2)), lam, 30)[30:]
     want = 1e-4 + 1e-3 * energy

@@ -80,9 +80,12 @@ class AlarmTracker:
         import numpy as np
 
         i = _INDEX[test]
-        decisions = np.asarray(rejected)[tested]
-        if not self._run[i] and (decisions == self._active[i]).all():
-            return []   # the common case: every decision agrees with the alarm state
+        if not self._run[i]:
+            # the common case: every decision that counts agrees with the alarm state (one
+            # operation: no rejection that counts, or, while active, no acceptance that counts)
+            against = np.logical_and(tested, np.logical_not(rejected) if self._active[i] else rejected)
+            if not against.any():
+                return []
         events = []
         for i in np.flatnonzero(tested):
             event = self.observe(test, bool(rejected[i]), t=float(t[i]), statistic=float(statistic[i]),

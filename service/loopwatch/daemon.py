@@ -32,6 +32,7 @@ import queue
 import re
 import signal
 import socket
+import struct
 import sys
 import threading
 import time
@@ -59,8 +60,10 @@ def default_daemon_id() -> str:
     return re.sub(r"[^A-Za-z0-9_-]", "-", socket.gethostname()) or "loopwatch"
 
 
-_unpack = msgpack.unpackb
-SINGLE_BYTES = 64   # at most this long, a payload may be one sample {t, u, y}
+# a single sample as msgpack packs {"t": float, "u": float, "y": float}: each key, then 0xcb and
+# the big-endian double
+_SINGLE = struct.Struct(">4sd3sd3sd")
+_T, _U, _Y = b"\x83\xa1t\xcb", b"\xa1u\xcb", b"\xa1y\xcb"
 
 
 def _drop(payload: bytes) -> None:
@@ -503,7 +506,8 @@ class Daemon:
             # here, against about 500k: measured in benchmarks/README.md.
             def callback(sample: zenoh.Sample) -> None:
                 if taking[0]:
-                    deliver(sample.payload.to_bytes())
+                    handle = inlet.handle   # attached: straight to the handler, a call less
+                    (deliver if handle is None else handle)(sample.payload.to_bytes())
         inlet.subscriber = self.session.declare_subscriber(spec.samples, callback)
 
     def _ingest_worker(self, q: queue.Queue) -> None:
@@ -559,16 +563,13 @@ class Daemon:
             if len(payload) > self.max_message_bytes:
                 self._bad_input(h, "too_large", f"{len(payload)} bytes, limit {self.max_message_bytes}")
                 return
-            # The hot path: a map of exactly three finite floats t, u, y (three float64 and their
-            # keys make 34 bytes; a batch is longer, and is not decoded twice). Anything else, or
-            # anything the runner does not take as it is, goes the general way.
-            try:
-                d = _unpack(payload) if len(payload) <= SINGLE_BYTES else None
-            except Exception:
-                d = None
-            if type(d) is dict and len(d) == 3:
-                t, u, y = d.get("t"), d.get("u"), d.get("y")
-                if type(t) is float and type(u) is float and type(y) is float and (t + u + y) * 0.0 == 0.0:
+            # The hot path: {"t": float, "u": float, "y": float} as msgpack writes it, 34 bytes
+            # read with one struct call (msgpack and the checks of its dict cost twice as much).
+            # Anything else (other key orders too), or anything the runner does not take as it
+            # is, goes the general way.
+            if len(payload) == 34:
+                h1, t, h2, u, h3, y = _SINGLE.unpack(payload)
+                if h1 == _T and h2 == _U and h3 == _Y and (t + u + y) * 0.0 == 0.0:
                     out = h.runner.fast_single(t, u, y)
                     if out.__class__ is bytes:
                         h.stats_pub.put(out)

@@ -129,11 +129,10 @@ class Detector:
         self.noise: NoiseEstimate | None = None
         self.thresholds: Thresholds | None = None
         self.training: dict = {}
-        self._export = None
 
     @property
     def fitted(self) -> bool:
-        return self._export is not None
+        return "update" in self.__dict__   # the kernel, bound by _restore()
 
     # -- training -----------------------------------------------------------------------------
 
@@ -245,9 +244,12 @@ class Detector:
     # -- state --------------------------------------------------------------------------------
 
     def _restore(self, state: dict) -> None:
-        self.update, self._export = kernel.build(
+        self.update = kernel.build(
             self.model, self.noise.sigma_w2, self.noise.alpha, self.noise.lam,
             self.spec.undermodelling.lags, self.spec.test.window, state)
+
+    def _export(self) -> dict:
+        return kernel.export(self.update, self.model, self.spec.undermodelling.lags)
 
     def params(self) -> dict:
         """The trained baseline, for status displays: model, variances and thresholds."""

@@ -51,7 +51,7 @@ class EstimationError(RuntimeError):
     """The maximum-likelihood optimisation did not converge."""
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, slots=True)
 class NoiseEstimate:
     """The estimated variances, and how the optimiser got there."""
 

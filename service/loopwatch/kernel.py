@@ -27,8 +27,10 @@ operations a sample instead of an L-term sum at each wrap). The window sums are 
 every N samples. Both bound the drift by what one ring's worth of updates can accumulate
 (amortised O(1)).
 
-The state is exported as plain lists (:func:`build` takes it back), which is what the detector
-persists and what its vectorised ``process()`` continues from.
+The state is the closure's cells: :func:`export` reads them by name into plain lists (which
+:func:`build` takes back), which is what the detector persists and what its vectorised
+``process()`` continues from. A second closure to export them would cost every loop about a
+third of a kilobyte.
 """
 
 from __future__ import annotations
@@ -44,7 +46,7 @@ import numpy as np
 
 from .model import ArxModel
 
-__all__ = ["FIELDS", "build", "empty_state"]
+__all__ = ["FIELDS", "build", "empty_state", "export"]
 
 #: What ``update()`` returns, in order.
 FIELDS = ("residual", "variance", "statistic", "mean_statistic")
@@ -136,13 +138,7 @@ def factory(sw, al, lam, lam_tail, w_rev, y_hist, u_hist, u2, zs, filled, nan, p
             return e, var, S, M
         return e, var, nan, nan
 
-    def export():
-        return {{"y_hist": [{', '.join(ys)}], "u_hist": [{', '.join(us)}],
-                "u2": {"ring[pu:" + str(lags) + "].tolist() + ring[:pu].tolist()" if lags else "[]"},
-                "z": ring[pz:] + ring[{lags}:pz], "filled": filled,
-                "phase": [{"pu" if lags else 0}, pz - {lags}], "sums": [s, S, M]}}
-
-    return update, export
+    return update
 """
 
 
@@ -183,8 +179,9 @@ def _weights(lam: float, lags: int) -> tuple[float, ...]:
 
 
 def build(model: ArxModel, sigma_w2: float, alpha: float, lam: float, lags: int, window: int,
-          state: dict) -> tuple[Callable[[float, float], tuple], Callable[[], dict]]:
-    """Make ``(update, export)`` for a trained detector, continuing from ``state``.
+          state: dict) -> Callable[[float, float], tuple]:
+    """Make ``update`` for a trained detector, continuing from ``state`` (:func:`export` gives
+    the state back).
 
     ``update(u, y)`` returns the tuple of :data:`FIELDS`. ``state`` has ``y_hist``
     and ``u_hist`` (most recent first), ``u2`` (the last L squared input deviations, oldest
@@ -198,3 +195,16 @@ def build(model: ArxModel, sigma_w2: float, alpha: float, lam: float, lags: int,
         float(sigma_w2), float(alpha), float(lam), float(lam) ** (lags + 1), _weights(float(lam), lags),
         list(state["y_hist"]), list(state["u_hist"]), list(state["u2"]), doubles(state["z"]),
         int(state["filled"]), math.nan, *state.get("phase", (0, 0)), state.get("sums"))
+
+
+def export(update: Callable, model: ArxModel, lags: int) -> dict:
+    """The state of the kernel ``update`` (made by :func:`build` for ``model`` and ``lags``), in
+    the form that :func:`build` takes."""
+    cells = dict(zip(update.__code__.co_freevars, (c.cell_contents for c in update.__closure__)))
+    ring = cells["rv"].obj
+    pu, pz = cells.get("pu", 0), cells["pz"]
+    return {"y_hist": [cells[f"y_{i}"] for i in range(1, len(model.a) + 1)],
+            "u_hist": [cells[f"u_{i}"] for i in range(1, model.u_lags + 1)],
+            "u2": ring[pu:lags].tolist() + ring[:pu].tolist(),
+            "z": ring[pz:] + ring[lags:pz], "filled": cells["filled"],
+            "phase": [pu, pz - lags], "sums": [cells.get("s", 0.0), cells["S"], cells["M"]]}

@@ -25,7 +25,7 @@ from dataclasses import dataclass
 import numpy as np
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, slots=True)
 class ArxModel:
     """ARX coefficients, input delay and operating point."""
 

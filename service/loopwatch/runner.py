@@ -394,14 +394,14 @@ class LoopRunner:
                                     np.zeros(hi - lo, bool) if "alarm" in f else np.full(hi - lo, np.nan))
             cat = {f: np.concatenate(parts[f]) for f in fields}
         stat, mean = cat["statistic"], cat["mean_statistic"]
-        decided = tested & ~np.isnan(stat)
-        self.counters["tested"] += int(tested.sum())
+        decided = ~np.isnan(stat) if a.tested is None else tested & ~np.isnan(stat)
+        self.counters["tested"] += n if a.tested is None else int(tested.sum())
         t = np.asarray(a.t, float)
         self._decide_array(out, "variance", cat["alarm"], decided, t, stat, th.lower, th.upper)
         if self.spec.alarm.mean:
             self._decide_array(out, "mean", cat["mean_alarm"], decided, t, mean, th.mean_lower, th.mean_upper)
-        if decided.any():
-            last = int(np.flatnonzero(decided)[-1])
+        if decided[-1] or decided.any():
+            last = n - 1 if decided[-1] else int(np.flatnonzero(decided)[-1])
             self._note(float(t[last]), float(stat[last]))
         if not batch and n == 1:
             # one sample in (released by the reorder buffer, say): the scalar form, as always

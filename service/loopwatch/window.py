@@ -40,7 +40,7 @@ import numpy as np
 from scipy.stats import chi2, norm
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, slots=True)
 class Thresholds:
     """The band of each test, and where it came from."""
 
