@@ -574,8 +574,11 @@ class Bench:
 
 def breakdown(quick: bool) -> dict:
     """The daemon's per-message Python work in-process, without zenoh, stage by stage, on a
-    trained runner: ``decode_samples`` (of which ``msgpack.unpackb``), ``runner.feed`` (of which
-    the detector step) and ``encode`` of the stats. Each stage runs over a list of messages, so
+    trained runner. A single sample: ``hot_path`` (what the daemon runs for one: the struct read
+    and ``runner.fast_single``, giving the stats bytes; ``hot_path_share`` is the fraction it
+    finished), and for information the general path that any other message takes:
+    ``decode_samples`` (of which ``msgpack.unpackb``), ``runner.feed`` (of which the detector
+    step) and ``encode`` of the stats. A batch: the general path. Each stage runs over a list of messages, so
     the figures are per message (single) or per sample (batches of 1000); ``min`` is the least
     disturbed repeat on a shared machine, ``median`` the typical one."""
     import msgpack
@@ -603,8 +606,19 @@ def breakdown(quick: bool) -> dict:
     packb = msgpack.Packer(use_bin_type=True).pack
     unpackb, decode, feed, encode = msgpack.unpackb, wire.decode_samples, runner.feed, wire.encode
     update = runner.detector.update
-    single: dict[str, list] = {k: [] for k in ("msgpack_unpackb", "decode_samples", "runner_feed",
+    single: dict[str, list] = {k: [] for k in ("hot_path", "msgpack_unpackb", "decode_samples", "runner_feed",
                                                "detector_update", "encode_stats")}
+    # the daemon's hot path for a single sample, as Daemon._on_payload runs it (its private layout)
+    from loopwatch.daemon import _SINGLE, _T, _U, _Y
+    fast, unpack34 = runner.fast_single, _SINGLE.unpack
+
+    def hot(payload):
+        h1, a, h2, b, h3, c = unpack34(payload)
+        if h1 == _T and h2 == _U and h3 == _Y and (a + b + c) * 0.0 == 0.0:
+            return fast(a, b, c)
+        return None
+
+    hot_share = []
     batched: dict[str, list] = {k: [] for k in ("msgpack_unpackb", "decode_samples", "runner_feed",
                                                 "detector_process", "encode_stats")}
 
@@ -626,6 +640,10 @@ def breakdown(quick: bool) -> dict:
             update(a, b)
         single["detector_update"].append((time.perf_counter_ns() - t0) / n / 1e3)
         timed(lambda o: encode(o.stats), outs, single["encode_stats"], n * 1e3)
+        t, u, y = plant.run(n)
+        payloads = [packb({"t": a, "u": b, "y": c}) for a, b, c in zip(t, u, y)]
+        got = timed(hot, payloads, single["hot_path"], n * 1e3)
+        hot_share.append(sum(type(g) is bytes for g in got) / n)   # samples the hot path finished
 
         t, u, y = plant.run(n)
         payloads = [packb({"t": t[j:j + batch], "u": u[j:j + batch], "y": y[j:j + batch]})
@@ -637,16 +655,20 @@ def breakdown(quick: bool) -> dict:
         timed(lambda uy: runner.detector.process(*uy), arrays, batched["detector_process"], n)
         timed(lambda o: encode(o.stats), outs, batched["encode_stats"], n)
 
-    def summary(stages, unit):
+    def summary(stages, unit, key):
         out = {k: {"min": min(v), "median": median(v)} for k, v in stages.items()}
-        # the daemon's own path is decode + feed + encode (unpackb and the detector are parts)
+        # the general path is decode + feed + encode (unpackb and the detector are parts)
         for stat in ("min", "median"):
-            out.setdefault("total", {})[stat] = sum(out[k][stat] for k in ("decode_samples", "runner_feed",
-                                                                           "encode_stats"))
+            out.setdefault(key, {})[stat] = sum(out[k][stat] for k in ("decode_samples", "runner_feed",
+                                                                       "encode_stats"))
         out["unit"] = unit
         return out
 
-    s, b = summary(single, "us per message"), summary(batched, "ns per sample")
+    s, b = summary(single, "us per message", "general_total"), summary(batched, "ns per sample", "total")
+    # a single sample takes the hot path (struct read, runner.fast_single, pre-packed stats);
+    # the general path is what any other message takes
+    s["total"] = s["hot_path"]
+    s["hot_path_share"] = min(hot_share)
     s["implied_max_messages_per_s"] = 1e6 / s["total"]["min"]
     b["implied_max_samples_per_s"] = 1e9 / b["total"]["min"]
     return {"single": s, f"batch{batch}": b, "repeats": repeats, "samples_per_repeat": n,

@@ -80,7 +80,7 @@ def write_baselines(root: Path, loops: int, window: int) -> Path:
     entries = [entry(i, window) for i in range(loops)]
     spec0 = LoopSpec.model_validate(entries[0])
     det = Detector(spec0).fit(tr.u[:3000], tr.y[:3000])
-    det.training["period"] = 1.0   # the load is 1 sample/s: the gap tolerance becomes 5 s
+    det.training = {**det.training, "period": 1.0}   # the load is 1 sample/s: the gap tolerance becomes 5 s
     # a full window of real values, as a loop has after N samples (zeros would all be one object,
     # and the memory per loop would be measured too low)
     det.process(tr.u[3000:START], tr.y[3000:START])

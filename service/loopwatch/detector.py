@@ -22,7 +22,9 @@ True
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from dataclasses import dataclass
+from types import MappingProxyType
 
 import numpy as np
 
@@ -34,6 +36,7 @@ from .undermodelling import lagged_energy
 from .window import Thresholds, chi2_thresholds, scaled_thresholds, window_sums
 
 STATE_VERSION = 1
+_TRAINING_KEYS: dict[tuple, tuple] = {}
 
 
 class NotFittedError(RuntimeError):
@@ -128,7 +131,21 @@ class Detector:
         self.model: ArxModel | None = None
         self.noise: NoiseEstimate | None = None
         self.thresholds: Thresholds | None = None
-        self.training: dict = {}
+        self.training = {}
+
+    @property
+    def training(self) -> Mapping:
+        """What the fit saw: ``samples``, ``residual_std``, ``z_mean``, ``z_var``,
+        ``z_lag1_autocorrelation`` and (from a daemon) ``period``; read-only (assign a new dict)."""
+        return MappingProxyType(dict(zip(self._training_keys, self._training_values)))
+
+    @training.setter
+    def training(self, summary: Mapping) -> None:
+        # kept as the values and a tuple of keys shared by every detector with the same keys: a
+        # daemon holds thousands, and a dict of six costs three times as much
+        keys = tuple(summary)
+        self._training_keys = _TRAINING_KEYS.setdefault(keys, keys)
+        self._training_values = tuple(summary.values())
 
     @property
     def fitted(self) -> bool:

@@ -90,11 +90,11 @@ def _source(model: ArxModel, lags: int, window: int) -> str:
     end = lags + window
     # the window's exact sums: numpy's for a long window (a Python sum of 500 products costs
     # about 36 us, 70 ns a sample; numpy's about 5 us), a Python sum for a short one
-    resum = (f"v = frombuffer(ring, float, {window}, {8 * lags})\n            S = float(v @ v)\n"
+    resum = (f"v = frombuffer(rv, float, {window}, {8 * lags})\n            S = float(v @ v)\n"
              f"            M = float(v.sum())" if window >= 64 else
              f"S = sum(map(mul, rv[{lags}:], rv[{lags}:]))\n            M = sum(rv[{lags}:])")
     return f"""
-def factory(sw, al, lam, lam_tail, w_rev, y_hist, u_hist, u2, zs, filled, nan, pu, pz, sums):
+def factory(sw, al, lam, lam_tail, w_rev, y_hist, u_hist, u2, zs, filled, pu, pz, sums):
     {', '.join(ys + ['_'])} = y_hist + [None]
     {', '.join(us + ['_'])} = u_hist + [None]
     if sums is None:
@@ -146,7 +146,8 @@ def factory(sw, al, lam, lam_tail, w_rev, y_hist, u_hist, u2, zs, filled, nan, p
 def _factory(model: ArxModel, lags: int, window: int) -> Callable:
     """The compiled kernel factory for a model's orders and coefficients (cached: compiling
     costs far more than building a kernel from it)."""
-    namespace = {"mul": mul, "array": array, "frombuffer": np.frombuffer, "sqrt": math.sqrt}
+    # globals of the kernel, not cells: a cell is 40 bytes a loop
+    namespace = {"mul": mul, "array": array, "frombuffer": np.frombuffer, "sqrt": math.sqrt, "nan": math.nan}
     exec(compile(_source(model, lags, window),
                  f"<loopwatch kernel na={len(model.a)} nb={len(model.b)} nk={model.nk}>", "exec"), namespace)
     return namespace["factory"]
@@ -194,7 +195,7 @@ def build(model: ArxModel, sigma_w2: float, alpha: float, lam: float, lags: int,
     return _factory(model, lags, window)(
         float(sigma_w2), float(alpha), float(lam), float(lam) ** (lags + 1), _weights(float(lam), lags),
         list(state["y_hist"]), list(state["u_hist"]), list(state["u2"]), doubles(state["z"]),
-        int(state["filled"]), math.nan, *state.get("phase", (0, 0)), state.get("sums"))
+        int(state["filled"]), *state.get("phase", (0, 0)), state.get("sums"))
 
 
 def export(update: Callable, model: ArxModel, lags: int) -> dict:

@@ -560,7 +560,7 @@ class LoopRunner:
             det.fit(u, y)
         except Exception as exc:  # any failure becomes the loop's reason, never a dead thread
             return f"{type(exc).__name__}: {exc}"
-        det.training["period"] = float(np.median(np.diff(t))) if len(t) > 1 else math.nan
+        det.training = {**det.training, "period": float(np.median(np.diff(t))) if len(t) > 1 else math.nan}
         return det
 
     def commission(self, trained: Detector | str) -> Output:
