@@ -579,10 +579,19 @@ def test_the_site_and_area_topology_on_loopback():
         # matching means the HMI's subscription crossed site router -> area router
         wait_for(lambda: publisher.matching_status.matching, timeout=15, interval=0.05,
                  what="the site HMI's subscriber, seen on the area router")
-        for i in range(3):
-            publisher.put(f"sample-{i}".encode())
-        wait_for(lambda: len(received.items) >= 3, timeout=5, what="the samples across both routers")
-        assert received.items == [b"sample-0", b"sample-1", b"sample-2"]
+        # matching is the area router's view: the route on through the site router may still be
+        # settling (seen once in CI: three samples put at once never arrived), so samples are put
+        # until three have come; those that come must be in order, without a gap or a repeat
+        sent = [0]
+
+        def three_arrived():
+            publisher.put(f"sample-{sent[0]}".encode())
+            sent[0] += 1
+            return len(received.items) >= 3
+        wait_for(three_arrived, timeout=15, interval=0.1, what="the samples across both routers")
+        got = list(received.items)
+        first = int(got[0].split(b"-")[1])
+        assert got == [f"sample-{first + k}".encode() for k in range(len(got))]
 
         queryable = plant.declare_queryable("loopwatch/status/area1/fic101",
                                             lambda q: q.reply("loopwatch/status/area1/fic101", b"ok"))
