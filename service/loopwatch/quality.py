@@ -75,7 +75,8 @@ class QualityGate:
         self._flagged = any(flags.values())   # kept in step by _set: read on every sample
         self.flags = flags if self._flagged else _ALL_OFF
         self.was_tested = bool(s.get("was_tested", True))
-        self.heap: list = [tuple(x) for x in s.get("heap", [])]
+        # the reorder buffer; a shared empty tuple until something is held (most gates never do)
+        self.heap: list | tuple = [tuple(x) for x in s["heap"]] if s.get("heap") else ()
         self.bridge = bool(s.get("bridge", False))   # keep the window across the next untested stretch
         if self.gap is None and s.get("gap") is not None:
             self.gap = float(s["gap"])
@@ -89,7 +90,8 @@ class QualityGate:
     def admit(self, t: list, u: list, y: list, seq: list | None = None, mode: list | None = None) -> Admitted:
         """Account one message's samples (lists of equal length)."""
         if not self.spec.reorder and self._clean(t, u, y, seq, mode):
-            return Admitted(t, u, y, None, arrays=self._arrays)
+            arrays, self._arrays = self._arrays, None   # not kept: a batch's arrays are 16 KB
+            return Admitted(t, u, y, None, arrays=arrays)
         if type(t) is np.ndarray:   # sample by sample from here: Python floats, not numpy's
             t, u, y = t.tolist(), u.tolist(), y.tolist()
         out = Admitted()
@@ -219,6 +221,8 @@ class QualityGate:
         elif any(h[0] == t for h in self.heap):
             self._refuse(out, "duplicate_t")
         else:
+            if not self.heap:
+                self.heap = []
             heapq.heappush(self.heap, (t, u, y, seq, mode))
 
     @staticmethod
