@@ -60,6 +60,10 @@ def default_daemon_id() -> str:
     return re.sub(r"[^A-Za-z0-9_-]", "-", socket.gethostname()) or "loopwatch"
 
 
+# every put of the daemon: BLOCK (nothing computed is silently lost), and REMOTE (nothing in the
+# daemon's own session subscribes to its outputs)
+_BLOCK, _REMOTE = zenoh.CongestionControl.BLOCK, zenoh.Locality.REMOTE
+
 # a single sample as msgpack packs {"t": float, "u": float, "y": float}: each key, then 0xcb and
 # the big-endian double
 _SINGLE = struct.Struct(">4sd3sd3sd")
@@ -158,9 +162,6 @@ class _KeyPut:
 
     def undeclare(self) -> None:
         pass
-
-
-_BLOCK, _REMOTE = zenoh.CongestionControl.BLOCK, zenoh.Locality.REMOTE
 
 
 def _version(state: dict | None) -> tuple[int, int]:
@@ -265,7 +266,7 @@ class Daemon:
             s.declare_queryable(f"{wire.daemon_key(self.daemon_id)}/status", self._guard(self._on_daemon_query)),
             s.declare_queryable(wire.ALL_STATE, self._guard(self._on_state_query)),
             # the other daemons' states only: our own would cost a thread hand-off each
-            s.declare_subscriber(wire.ALL_STATE, self._guard(self._on_state), allowed_origin=zenoh.Locality.REMOTE),
+            s.declare_subscriber(wire.ALL_STATE, self._guard(self._on_state), allowed_origin=_REMOTE),
             s.liveliness().declare_subscriber(wire.ALL_DAEMONS, self._guard(self._on_daemon_token), history=True),
             s.declare_subscriber(wire.ALL_REGISTRY, self._guard(self._on_registration)),
             s.declare_queryable(wire.ALL_REGISTRY, self._guard(self._on_registry_query)),
@@ -690,16 +691,20 @@ class Daemon:
     def _replicate(self, h: _Loop, state: dict | None = None, *, held: bool = True) -> bytes:
         """Publish the loop's state on ``loopwatch/state/<loop>``; returns its bytes."""
         state = state if state is not None else h.runner.to_state()
-        meta = self._next_meta(h, held)
-        state["ownership"] = meta
-        data = msgpack.packb(state, use_bin_type=True)
+        meta, data = self._stamped(h, state, held)
         h.flushed = state["counters"]["samples"]
         self._put_state(meta, data)
         return data
 
+    def _stamped(self, h: _Loop, state: dict, held: bool) -> tuple[dict, bytes]:
+        """The next metadata of the loop's copies, and the state's bytes carrying it."""
+        meta = self._next_meta(h, held)
+        state["ownership"] = meta
+        return meta, msgpack.packb(state, use_bin_type=True)
+
     def _put_state(self, meta: dict, data: bytes) -> None:
         self.session.put(wire.state_key(meta["loop"]), data, attachment=msgpack.packb(meta),
-                         congestion_control=zenoh.CongestionControl.BLOCK, allowed_destination=zenoh.Locality.REMOTE)
+                         congestion_control=_BLOCK, allowed_destination=_REMOTE)
 
     def _next_meta(self, h: _Loop, held: bool) -> dict:
         h.seq += 1
@@ -714,7 +719,7 @@ class Daemon:
     def _event(self, loop: str, event: str, reason: str | None = None) -> None:
         self.session.put(wire.events_key(loop), wire.encode(
             {"loop": loop, "daemon": self.daemon_id, "event": event, "reason": reason}),
-            congestion_control=zenoh.CongestionControl.BLOCK, allowed_destination=zenoh.Locality.REMOTE)
+            congestion_control=_BLOCK, allowed_destination=_REMOTE)
 
     # -- registry over Zenoh ------------------------------------------------------------------------
 
@@ -915,7 +920,7 @@ class Daemon:
         is logged and ends the replies (the daemon went away meanwhile, or the session closes)."""
         try:
             for reply in self.session.get(selector, timeout=timeout, consolidation=zenoh.ConsolidationMode.NONE,
-                                          allowed_destination=zenoh.Locality.REMOTE):
+                                          allowed_destination=_REMOTE):
                 if reply.ok is not None:
                     yield reply.ok
         except Exception as exc:
@@ -974,11 +979,8 @@ class Daemon:
             with h.runner.lock:
                 if h.runner.closed:
                     continue
-                state = h.runner.to_state()
-                meta = self._next_meta(h, True)
-            state["ownership"] = meta
-            query.reply(wire.state_key(meta["loop"]), msgpack.packb(state, use_bin_type=True),
-                        attachment=msgpack.packb(meta))
+                meta, data = self._stamped(h, h.runner.to_state(), True)
+            query.reply(wire.state_key(meta["loop"]), data, attachment=msgpack.packb(meta))
         for meta, data in orphans:
             query.reply(wire.state_key(meta["loop"]), data, attachment=msgpack.packb(meta))
 

@@ -24,11 +24,11 @@ from pathlib import Path
 import yaml
 from pydantic import ValidationError
 
+from .spec import LoopSpec
+
 # libyaml's loader where PyYAML was built with it: a plant registry of 10,000 entries loads in
 # seconds instead of minutes. Both are safe loaders (plain data only).
 SAFE_LOADER = getattr(yaml, "CSafeLoader", yaml.SafeLoader)
-
-from .spec import LoopSpec
 
 
 class RegistryError(ValueError):

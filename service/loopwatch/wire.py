@@ -287,7 +287,7 @@ def _pack_array(a: np.ndarray) -> bytes:
     if a.dtype == bool:
         return _array_head(len(a)) + np.where(a, 0xC3, 0xC2).astype(np.uint8).tobytes()
     if not np.isfinite(a).all():   # NaN (not decided) goes as nil: elements of two sizes
-        return _packb([v if v == v and v - v == 0.0 else None for v in a.tolist()])
+        return _packb([finite_or_none(v) for v in a.tolist()])
     out = np.empty(len(a), _F64)
     out["tag"] = 0xCB
     out["v"] = a
