@@ -10,7 +10,7 @@ Targets (from the issue, for this 2-core machine):
 
 Three processes, all on 127.0.0.1:
 
-* the daemon, ``python -m loopwatch.cli serve ... --listen tcp/127.0.0.1:PORT`` (it embeds a
+* the daemon, ``python -m loopwatch.commands.cli serve ... --listen tcp/127.0.0.1:PORT`` (it embeds a
   router), with a registry file of four loops that the run first trains;
 * the load generator, this script with ``--worker``, a zenoh client that publishes msgpack
   samples with congestion control BLOCK (``put``'s default is DROP) and reports its send times;
@@ -45,8 +45,22 @@ import time
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
-from _common import (client_config, die_with_parent, emit, environment, free_port, load_average,  # noqa: E402
-                     log, median, package_version, percentile, ratio, router_config, stop_process, wait_until)
+from _common import (  # noqa: E402
+    client_config,
+    die_with_parent,
+    emit,
+    environment,
+    free_port,
+    load_average,
+    log,
+    median,
+    package_version,
+    percentile,
+    ratio,
+    router_config,
+    stop_process,
+    wait_until,
+)
 
 TARGETS = {"single_msgs_per_s": 100_000.0, "batched_samples_per_s": 2_000_000.0,
            "latency_p99_ms": 2.0, "hot_registration_s": 2.0}
@@ -331,7 +345,7 @@ class Bench:
         daemon_err = self.daemon_err = open(self.daemon_log, "w")
         log(f"starting the daemon on tcp/127.0.0.1:{self.dport} and the baseline router on {self.rport}")
         self.daemon = subprocess.Popen(
-            [sys.executable, "-m", "loopwatch.cli", "serve", "--registry", registry,
+            [sys.executable, "-m", "loopwatch.commands.cli", "serve", "--registry", registry,
              "--state-dir", os.path.join(self.tmp, "state"), "--listen", f"tcp/127.0.0.1:{self.dport}",
              "--daemon-id", DAEMON_ID], stdout=daemon_err, stderr=daemon_err, stdin=subprocess.DEVNULL,
             preexec_fn=die_with_parent)
@@ -583,9 +597,8 @@ def breakdown(quick: bool) -> dict:
     disturbed repeat on a shared machine, ``median`` the typical one."""
     import msgpack
     import numpy as np
-
     from loopwatch import wire
-    from loopwatch.runner import LoopRunner
+    from loopwatch.monitor.runner import LoopRunner
     from loopwatch.spec import LoopSpec
 
     spec = LoopSpec.model_validate({"id": "bench/x", **loop_entry("bench/plant/x")})
@@ -608,9 +621,9 @@ def breakdown(quick: bool) -> dict:
     update = runner.detector.update
     single: dict[str, list] = {k: [] for k in ("hot_path", "msgpack_unpackb", "decode_samples", "runner_feed",
                                                "detector_update", "encode_stats")}
-    # the daemon's hot path for a single sample, as Daemon._on_payload runs it (its private layout)
-    from loopwatch.daemon import _SINGLE, _T, _U, _Y
-    fast, unpack34 = runner.fast_single, _SINGLE.unpack
+    # the daemon's hot path for a single sample, as the daemon's ingest runs it
+    fast, unpack34 = runner.fast_single, wire.SINGLE.unpack
+    _T, _U, _Y = wire.SINGLE_HEADS
 
     def hot(payload):
         h1, a, h2, b, h3, c = unpack34(payload)

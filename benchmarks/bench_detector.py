@@ -46,7 +46,8 @@ def make_spec(lags: int, estimator: str = "diagonal", training: int = 5000):
 
 
 def fitted_detector(lags: int, seed: int):
-    from loopwatch import Detector, plants
+    from loopwatch import Detector
+    from loopwatch.sim import plants
 
     train = plants.dc_motor(seed=seed).run(5000)
     return Detector(make_spec(lags)).fit(train.u, train.y)
@@ -136,7 +137,7 @@ def bench_update(lags: int, pairs, repeats: int) -> dict:
 
 
 def bench_process(n: int, repeats: int) -> dict:
-    from loopwatch import plants
+    from loopwatch.sim import plants
 
     det = fitted_detector(20, seed=1)
     log(f"process: simulating {n} samples")
@@ -155,7 +156,8 @@ def bench_process(n: int, repeats: int) -> dict:
 
 
 def bench_fit(estimator: str, repeats: int, target: bool) -> dict:
-    from loopwatch import Detector, plants
+    from loopwatch import Detector
+    from loopwatch.sim import plants
 
     spec = make_spec(30, estimator)
     traces = [plants.dc_motor(seed=100 + r).run(5000) for r in range(repeats + 1)]
@@ -211,7 +213,7 @@ def main(argv=None) -> int:
         return 0
     n_process = args.process_samples or (200_000 if args.quick else 1_000_000)
 
-    from loopwatch import plants
+    from loopwatch.sim import plants
 
     started = time.perf_counter()
     env = environment()

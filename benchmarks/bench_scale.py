@@ -37,8 +37,19 @@ import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import (die_with_parent, emit, environment, free_port, load_average, log, median,  # noqa: E402
-                     ratio, rounded, stop_process, wait_until)
+from _common import (  # noqa: E402
+    die_with_parent,
+    emit,
+    environment,
+    free_port,
+    load_average,
+    log,
+    median,
+    ratio,
+    rounded,
+    stop_process,
+    wait_until,
+)
 
 MODEL = {"a": [-0.893], "b": [0.1067], "nk": 1}
 TRACE = 50_000   # samples of the DC motor trace
@@ -60,7 +71,7 @@ def entry(i: int, window: int) -> dict:
 
 
 def trace():
-    from loopwatch import plants
+    from loopwatch.sim import plants
     return plants.dc_motor(seed=11).run(TRACE)
 
 
@@ -71,9 +82,8 @@ def write_baselines(root: Path, loops: int, window: int) -> Path:
     trace from START on, the same for every loop) continue its trajectory without a jump."""
     import msgpack
     import yaml
-
-    from loopwatch.detector import Detector
-    from loopwatch.runner import LoopRunner
+    from loopwatch.core.detector import Detector
+    from loopwatch.monitor.runner import LoopRunner
     from loopwatch.spec import LoopSpec
 
     tr = trace()
@@ -106,7 +116,6 @@ def generate_main(args) -> int:
     """Paced: ``--rate`` samples/s per loop, for ``--seconds``; or batched as fast as possible."""
     import msgpack
     import zenoh
-
     from _common import client_config
 
     tr = trace()
@@ -162,7 +171,6 @@ def raw_main(args) -> int:
     import threading
 
     import zenoh
-
     from _common import router_config
 
     stop = threading.Event()
@@ -224,7 +232,7 @@ class Proc:
 
 
 def serve(tmp: Path, name: str, registry: Path | None, state: Path, *zargs: str, workers: int) -> Proc:
-    argv = [sys.executable, "-m", "loopwatch.cli", "serve", "--state-dir", str(state), "--daemon-id", name,
+    argv = [sys.executable, "-m", "loopwatch.commands.cli", "serve", "--state-dir", str(state), "--daemon-id", name,
             "--ingest-workers", str(workers), "--flush-interval", "30", *zargs]
     if registry is not None:
         argv += ["--registry", str(registry)]
@@ -242,7 +250,6 @@ def started(p: Proc, timeout: float) -> dict:
 def daemon_status(port: int, names: list[str]) -> list[dict]:
     import msgpack
     import zenoh
-
     from _common import client_config
 
     with zenoh.open(client_config(port)) as s:
@@ -345,7 +352,7 @@ def two_daemons(tmp: Path, loops: int, batch: int, messages: int, repeats: int, 
     base = tmp / "two"
     registry = write_baselines(base, loops, 500)
     port = free_port()
-    router = Proc([sys.executable, "-m", "loopwatch.cli", "router", "--listen", f"tcp/127.0.0.1:{port}"],
+    router = Proc([sys.executable, "-m", "loopwatch.commands.cli", "router", "--listen", f"tcp/127.0.0.1:{port}"],
                   tmp / "router.log")
     runs = {1: [], 2: []}
     try:

@@ -19,9 +19,9 @@ import json
 import sys
 
 import numpy as np
-
-from loopwatch import Detector, LoopSpec, plants
-from loopwatch.alarms import AlarmTracker
+from loopwatch import Detector, LoopSpec
+from loopwatch.monitor.alarms import AlarmTracker
+from loopwatch.sim import plants
 
 MODELS = {
     # the paper's model (13) for its plant; identified first-order models for the others

@@ -2,7 +2,7 @@
 
 Processes, all on 127.0.0.1:
 
-* the daemon, ``python -m loopwatch.cli serve --registry R --state-dir D --listen
+* the daemon, ``python -m loopwatch.commands.cli serve --registry R --state-dir D --listen
   tcp/127.0.0.1:PORT --daemon-id soak`` (it embeds a router), with ``--loops`` DC motor loops
   (default 50) in a registry made by ``clients/plant.py --print-registry``;
 * the plant, ``python clients/plant.py --loops ... --connect tcp/127.0.0.1:PORT``, paced at
@@ -39,8 +39,17 @@ from pathlib import Path
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
-from _common import (client_config, die_with_parent, emit, environment, free_port, load_average,  # noqa: E402
-                     log, stop_process, wait_until)
+from _common import (  # noqa: E402
+    client_config,
+    die_with_parent,
+    emit,
+    environment,
+    free_port,
+    load_average,
+    log,
+    stop_process,
+    wait_until,
+)
 
 ROOT = Path(__file__).resolve().parents[1]
 PLANT = ROOT / "clients" / "plant.py"
@@ -156,7 +165,7 @@ def main(argv=None) -> int:
         reg.write_text(text)
         port = free_port()
         daemon_log = open(tmp / "daemon.log", "w")
-        daemon = subprocess.Popen([sys.executable, "-m", "loopwatch.cli", "serve", "--registry", str(reg),
+        daemon = subprocess.Popen([sys.executable, "-m", "loopwatch.commands.cli", "serve", "--registry", str(reg),
                                    "--state-dir", str(tmp / "state"), "--listen", f"tcp/127.0.0.1:{port}",
                                    "--daemon-id", DAEMON_ID],
                                   stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=daemon_log,

@@ -1,4 +1,4 @@
-"""loopwatch-plant: publish simulated control loops (the plants of loopwatch.plants) over Zenoh.
+"""loopwatch-plant: publish simulated control loops (the plants of loopwatch.sim.plants) over Zenoh.
 
 Each loop publishes its samples, msgpack maps ``{"t", "u", "y", "seq", "r"}`` (and ``mode``
 when a manual period is scheduled for it), on its own key, ``plant/<loop id>/samples`` by
@@ -32,11 +32,19 @@ from dataclasses import dataclass, field
 import numpy as np
 import yaml
 import zenoh
-
-from clients.common import level, non_negative_int, parse_args, positive, stop_on_signals, usage_error
-from loopwatch import plants, wire
+from loopwatch import wire
+from loopwatch.daemon.zconfig import add_zenoh_arguments, make_config
+from loopwatch.sim import plants
 from loopwatch.spec import is_loop_id
-from loopwatch.zconfig import add_zenoh_arguments, make_config
+
+from clients.common import (
+    level,
+    non_negative_int,
+    parse_args,
+    positive,
+    stop_on_signals,
+    usage_error,
+)
 
 PROG = "loopwatch-plant"
 

@@ -22,12 +22,12 @@ import time
 
 import yaml
 import zenoh
+from loopwatch import wire
+from loopwatch.daemon.zconfig import add_zenoh_arguments, make_config
+from loopwatch.spec import LoopSpec, is_loop_id
+from loopwatch.spec.registry import RegistryError, parse_text
 
 from clients.common import parse_args, positive, usage_error
-from loopwatch import wire
-from loopwatch.registry import RegistryError, parse_text
-from loopwatch.spec import LoopSpec, is_loop_id
-from loopwatch.zconfig import add_zenoh_arguments, make_config
 
 PROG = "loopwatch-registrar"
 

@@ -21,11 +21,11 @@ import sys
 from datetime import datetime, timezone
 
 import zenoh
+from loopwatch import wire
+from loopwatch.daemon.zconfig import add_zenoh_arguments, make_config
+from loopwatch.spec import is_loop_id
 
 from clients.common import parse_args, positive, usage_error
-from loopwatch import wire
-from loopwatch.spec import is_loop_id
-from loopwatch.zconfig import add_zenoh_arguments, make_config
 
 PROG = "loopwatch-status"
 COLUMNS = ("RANK", "LOOP", "STATE", "SEVERITY", "STATISTIC", "BAND", "ALARMS", "SAMPLES", "REJECTED")

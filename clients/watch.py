@@ -23,10 +23,10 @@ from collections import OrderedDict
 from datetime import datetime, timezone
 
 import zenoh
+from loopwatch import wire
+from loopwatch.daemon.zconfig import add_zenoh_arguments, make_config
 
 from clients.common import parse_args, positive, stop_on_signals, usage_error
-from loopwatch import wire
-from loopwatch.zconfig import add_zenoh_arguments, make_config
 
 PROG = "loopwatch-watch"
 ALL_HEALTH = wire.health_key("**")

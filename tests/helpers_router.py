@@ -54,7 +54,9 @@ def spawn(port: int, *, timeout: float = 20.0) -> subprocess.Popen:
     reader.start()
     reader.join(timeout)
     if not got or not got[0].startswith("ready"):
-        from conftest import stop   # here, not at the top: this file also runs as the router script
+        from conftest import (
+            stop,  # here, not at the top: this file also runs as the router script
+        )
         stop(proc)
         raise AssertionError(f"router on port {port} did not start within {timeout} s "
                              f"(exit code {proc.poll()})")

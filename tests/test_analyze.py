@@ -8,10 +8,10 @@ import sys
 
 import numpy as np
 import pytest
-
-from loopwatch import Detector, LoopSpec, plants
-from loopwatch.analyze import OUTPUT_COLUMNS
-from loopwatch.cli import main
+from loopwatch import Detector, LoopSpec
+from loopwatch.commands.analyze import OUTPUT_COLUMNS
+from loopwatch.commands.cli import main
+from loopwatch.sim import plants
 
 PAPER_SPEC = """\
 model: {a: [-0.8930], b: [0.1067], nk: 1}
@@ -273,7 +273,7 @@ def test_exit_codes_of_the_real_command(motor, tmp_path):
     _, spec, _ = motor
     bad = tmp_path / "bad.csv"
     bad.write_text("t,u,y\n1,0.5,0.1\n2,0.5,x1\n")
-    cmd = [sys.executable, "-m", "loopwatch.cli", "analyze", "--spec", str(spec), "--csv", str(bad),
+    cmd = [sys.executable, "-m", "loopwatch.commands.cli", "analyze", "--spec", str(spec), "--csv", str(bad),
            "--out", str(tmp_path / "out.csv")]
     proc = subprocess.run(cmd, capture_output=True, text=True, timeout=60)
     assert proc.returncode == 2

@@ -20,11 +20,10 @@ import msgpack
 import pytest
 import yaml
 import zenoh
-
 from conftest import free_port, wait_for
 from loopwatch import wire
 from loopwatch.daemon import Daemon
-from loopwatch.registry import load_text
+from loopwatch.spec.registry import load_text
 
 ROOT = Path(__file__).resolve().parents[1]
 CLIENTS = ROOT / "clients"
@@ -32,7 +31,6 @@ if str(ROOT) not in sys.path:   # to import the clients package from a source tr
     sys.path.insert(0, str(ROOT))
 
 from clients import plant, registrar, status, watch  # noqa: E402
-
 
 # -- helpers ------------------------------------------------------------------------------------------
 

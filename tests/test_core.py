@@ -7,15 +7,16 @@ import math
 import msgpack
 import numpy as np
 import pytest
-from hypothesis import given, settings, strategies as st
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from loopwatch import Detector, LoopSpec, NotFittedError
+from loopwatch.core import kernel
+from loopwatch.core.estimation import estimate, marginal_nll
+from loopwatch.core.model import ArxModel, identify
+from loopwatch.core.undermodelling import lag_matrix, lagged_energy
+from loopwatch.core.window import chi2_thresholds, scaled_thresholds, window_sums
 from scipy.signal import lfilter
 from scipy.stats import chi2, multivariate_normal, norm
-
-from loopwatch import Detector, LoopSpec, NotFittedError, kernel
-from loopwatch.estimation import estimate, marginal_nll
-from loopwatch.model import ArxModel, identify
-from loopwatch.undermodelling import lag_matrix, lagged_energy
-from loopwatch.window import chi2_thresholds, scaled_thresholds, window_sums
 
 
 def arx_data(n=4000, seed=0, a=(-0.7, 0.1), b=(0.5, 0.25), nk=2, noise=0.05):
@@ -268,7 +269,7 @@ def test_marginal_likelihood_inflates_alpha_under_feedback_on_the_papers_loop():
     # The paper's closed loop: u(t-1) carries w(t-1) through the controller, so the marginal
     # (open-loop) likelihood explains noise with undermodelling. Measured: alpha about 6-40
     # against about 1e-5 for the diagonal likelihood.
-    from loopwatch import plants
+    from loopwatch.sim import plants
 
     train = plants.dc_motor(seed=0).run(3000)
     fits = {}

@@ -14,10 +14,10 @@ import time
 import msgpack
 import pytest
 import zenoh
-
 from conftest import Collector, free_port, wait_for, zconf
-from loopwatch import plants, wire
+from loopwatch import wire
 from loopwatch.daemon import Daemon
+from loopwatch.sim import plants
 
 TRAIN, WINDOW = 3000, 500
 
@@ -298,7 +298,7 @@ def test_a_bad_message_is_rejected_alone_and_counted(tmp_path, port, client_sess
 
 def run_serve(tmp_path, registry, port, *extra):
     return subprocess.Popen(
-        [sys.executable, "-m", "loopwatch.cli", "serve", "--registry", str(registry), "--state-dir",
+        [sys.executable, "-m", "loopwatch.commands.cli", "serve", "--registry", str(registry), "--state-dir",
          str(tmp_path / "state"), "--listen", f"tcp/127.0.0.1:{port}", "--daemon-id", "proc", *extra],
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
 

@@ -6,7 +6,7 @@ import sys
 
 def test_demo_detects_the_injected_fault_and_writes_its_png(tmp_path):
     out = tmp_path / "demo"
-    proc = subprocess.run([sys.executable, "-m", "loopwatch.cli", "demo", "--out", str(out), "--speed", "800",
+    proc = subprocess.run([sys.executable, "-m", "loopwatch.commands.cli", "demo", "--out", str(out), "--speed", "800",
                            "--samples", "6000", "--fault-at", "4500", "--timeout", "80"],
                           capture_output=True, text=True, timeout=120)
     assert proc.returncode == 0, proc.stdout + proc.stderr

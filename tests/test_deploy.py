@@ -5,7 +5,7 @@
   routers listen on).
 * The systemd units are parsed with configparser, the compose file with ``yaml.safe_load`` and the
   Containerfile line by line; every command they run is parsed by the real argument parser of the
-  console script it names (``loopwatch`` through ``loopwatch.cli.main`` itself, with the chosen
+  console script it names (``loopwatch`` through ``loopwatch.commands.cli.main`` itself, with the chosen
   sub-command's ``run`` replaced), so that a renamed or removed option fails here.
 * ``loopwatch router`` runs for real as a subprocess on free loopback ports: alone, with clients
   made from the committed client files, and as the site/area topology of deploy/README.md.
@@ -32,9 +32,9 @@ import pytest
 import yaml
 import zenoh
 from conftest import free_port, wait_for
-from loopwatch import cli
-from loopwatch.registry import load_file
-from loopwatch.router import router_config
+from loopwatch.commands import cli
+from loopwatch.commands.router import router_config
+from loopwatch.spec.registry import load_file
 
 ROOT = Path(__file__).resolve().parent.parent
 DEPLOY = ROOT / "deploy"
@@ -145,7 +145,7 @@ def parse_invocation(argv: list[str], monkeypatch) -> tuple[str, object]:
     if script not in scripts:
         pytest.fail(f"{script} is not a console script of the project ({sorted(scripts)})")
     module_name, _, func = scripts[script].partition(":")
-    if (module_name, func) == ("loopwatch.cli", "main"):
+    if (module_name, func) == ("loopwatch.commands.cli", "main"):
         command = argv[1]
         if command not in cli.COMMANDS:
             pytest.fail(f"loopwatch {command}: no such sub-command")
@@ -155,7 +155,7 @@ def parse_invocation(argv: list[str], monkeypatch) -> tuple[str, object]:
         try:
             assert cli.main(argv[1:]) == 0
         except SystemExit as exc:
-            pytest.fail(f"loopwatch.cli rejects {shlex.join(argv)} (exit {exc.code})")
+            pytest.fail(f"loopwatch.commands.cli rejects {shlex.join(argv)} (exit {exc.code})")
         [args] = seen
         # argparse takes unambiguous prefixes: with them refused, an option renamed to a longer
         # name (--state-dir to --state-directory) fails here too
@@ -392,7 +392,7 @@ def test_router_help_names_zenohd_and_the_loopback_default(capsys):
 
 
 def _router_args(monkeypatch, *argv):
-    module = importlib.import_module("loopwatch.router")
+    module = importlib.import_module("loopwatch.commands.router")
     seen = []
     monkeypatch.setattr(module, "run", lambda args: seen.append(args) or 0)
     assert cli.main(["router", *argv]) == 0
@@ -430,7 +430,7 @@ class Router:
     """``loopwatch router ARGS`` as a process of its own; its JSON log lines are collected."""
 
     def __init__(self, *args: str):
-        self.proc = subprocess.Popen([sys.executable, "-m", "loopwatch.cli", "router", *args], env=clean_env(),
+        self.proc = subprocess.Popen([sys.executable, "-m", "loopwatch.commands.cli", "router", *args], env=clean_env(),
                                      stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
                                      text=True)
         self.lines: list[str] = []
@@ -540,7 +540,7 @@ def test_loopwatch_router_routes_between_clients_and_stops_on_sigterm(tmp_path):
 def test_loopwatch_router_rejects_a_bad_config_file_with_exit_2(tmp_path, no_loopwatch_env, capsys):
     bad = tmp_path / "bad.json5"
     bad.write_text('{ mode: "router", listen: { endpoint: ["tcp/127.0.0.1:7447"] } }')   # endpoints
-    out = subprocess.run([sys.executable, "-m", "loopwatch.cli", "router", "--zenoh-config", str(bad)],
+    out = subprocess.run([sys.executable, "-m", "loopwatch.commands.cli", "router", "--zenoh-config", str(bad)],
                          env=clean_env(), capture_output=True, text=True, timeout=30, check=False)
     assert out.returncode == 2, out.stderr
     assert str(bad) in out.stderr and "endpoint" in out.stderr    # the file and zenoh's complaint

@@ -18,17 +18,17 @@ import threading
 import time
 from pathlib import Path
 
+import helpers_router
 import msgpack
 import yaml
 import zenoh
-
-import helpers_router
 from conftest import Collector, free_port, stop, wait_for, zconf
-from loopwatch import plants, wire
+from loopwatch import wire
 from loopwatch.daemon import Daemon
-from loopwatch.logs import EventLog
-from loopwatch.runner import LoopRunner
-from loopwatch.store import StateStore
+from loopwatch.daemon.logs import EventLog
+from loopwatch.daemon.store import StateStore
+from loopwatch.monitor.runner import LoopRunner
+from loopwatch.sim import plants
 
 TRAIN, WINDOW = 3000, 500
 LEASE_S = 10.0   # zenoh's default transport/link/tx/lease
@@ -84,9 +84,9 @@ def loop_status(session, loop: str) -> dict | None:
 
 
 def serve(log: Path, *args: str) -> subprocess.Popen:
-    """``python -m loopwatch.cli serve ARGS`` with its stderr (the JSON log) going to ``log``."""
+    """``python -m loopwatch.commands.cli serve ARGS`` with its stderr (the JSON log) going to ``log``."""
     with open(log, "w") as err:
-        return subprocess.Popen([sys.executable, "-m", "loopwatch.cli", "serve", *map(str, args)],
+        return subprocess.Popen([sys.executable, "-m", "loopwatch.commands.cli", "serve", *map(str, args)],
                                 stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=err)
 
 
@@ -405,7 +405,8 @@ def test_daemon_as_client_reconnects_after_a_router_restart(tmp_path):
 PUBLISHER = textwrap.dedent("""
     import json, sys, time
     import zenoh
-    from loopwatch import plants, wire
+    from loopwatch.sim import plants
+    from loopwatch import wire
 
     port, loop, n, fault_at, seed = int(sys.argv[1]), sys.argv[2], int(sys.argv[3]), int(sys.argv[4]), int(sys.argv[5])
     conf = zenoh.Config()

@@ -6,15 +6,14 @@ import subprocess
 import sys
 
 import pytest
-
-from loopwatch.ownership import Membership, assign, check_shard, in_shard, owner
+from loopwatch.daemon.ownership import Membership, assign, check_shard, in_shard, owner
 
 LOOPS = [f"site/area{i % 13}/fic{i}" for i in range(6000)]
 
 
 def test_the_assignment_is_the_same_in_another_process():
     # hash() is salted per process; the weight must not be
-    code = ("from loopwatch.ownership import assign; import json; "
+    code = ("from loopwatch.daemon.ownership import assign; import json; "
             f"print(json.dumps(assign({LOOPS[:200]!r}, ['a', 'b', 'c'])))")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
     import json

@@ -9,9 +9,8 @@ import sys
 
 import numpy as np
 import pytest
-
-from loopwatch import paper
-from loopwatch.cli import main
+from loopwatch.commands import paper
+from loopwatch.commands.cli import main
 
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 

@@ -1,4 +1,4 @@
-"""Tests of loopwatch.plants against independent computations."""
+"""Tests of loopwatch.sim.plants against independent computations."""
 
 from __future__ import annotations
 
@@ -8,10 +8,8 @@ import time
 
 import numpy as np
 import pytest
-from scipy import signal
-
-from loopwatch import plants
-from loopwatch.plants import (
+from loopwatch.sim import plants
+from loopwatch.sim.plants import (
     FAULT_KINDS,
     PLANTS,
     Backlash,
@@ -28,6 +26,7 @@ from loopwatch.plants import (
     sopdt,
     square_wave,
 )
+from scipy import signal
 
 # Paper, eq. (12) and (14), typed in again rather than imported.
 B12 = [0.0, 0.0, 0.059, -0.0272]

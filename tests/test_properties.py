@@ -13,12 +13,12 @@ import numpy as np
 import pytest
 from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
-from pydantic import ValidationError
-
-from loopwatch import plants, wire
-from loopwatch.runner import LoopRunner
+from loopwatch import wire
+from loopwatch.monitor.runner import LoopRunner
+from loopwatch.sim import plants
 from loopwatch.spec import LoopSpec
 from loopwatch.wire import SampleBlock
+from pydantic import ValidationError
 
 # -- the wire decoder against the pydantic schema ----------------------------------------------------
 

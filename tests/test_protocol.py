@@ -10,7 +10,6 @@ from pathlib import Path
 import msgpack
 import numpy as np
 import pytest
-
 from loopwatch import wire
 
 DOC = (Path(__file__).resolve().parents[1] / "docs" / "protocol.md").read_text()
@@ -112,8 +111,7 @@ def test_batches_off_the_fast_path_are_decoded_or_refused_as_before(payload, rea
 def test_the_daemons_single_sample_layout_is_what_msgpack_writes():
     # the daemon reads {"t", "u", "y"} with one struct call: if msgpack ever wrote these bytes
     # differently, every sample would take the slow way (correct, but at half the rate)
-    from loopwatch import daemon
-
     payload = msgpack.packb({"t": 12.5, "u": -0.25, "y": 1e-3})
-    h1, t, h2, u, h3, y = daemon._SINGLE.unpack(payload)
-    assert (h1, h2, h3) == (daemon._T, daemon._U, daemon._Y) and (t, u, y) == (12.5, -0.25, 1e-3)
+    h1, t, h2, u, h3, y = wire.SINGLE.unpack(payload)
+    assert (h1, h2, h3) == wire.SINGLE_HEADS and (t, u, y) == (12.5, -0.25, 1e-3)
+    assert wire.read_single(payload) == (12.5, -0.25, 1e-3)

@@ -8,13 +8,13 @@ import math
 import msgpack
 import numpy as np
 import pytest
-
-from loopwatch import plants, wire
-from loopwatch.alarms import AlarmTracker
-from loopwatch.quality import QualityGate
-from loopwatch.registry import parse_entry
-from loopwatch.runner import LoopRunner
+from loopwatch import wire
+from loopwatch.monitor.alarms import AlarmTracker
+from loopwatch.monitor.quality import QualityGate
+from loopwatch.monitor.runner import LoopRunner
+from loopwatch.sim import plants
 from loopwatch.spec import QualitySpec
+from loopwatch.spec.registry import parse_entry
 from loopwatch.wire import SampleBlock
 
 TRAIN, WINDOW = 3000, 500

@@ -12,13 +12,13 @@ import sys
 import time
 from pathlib import Path
 
+import helpers_router
 import msgpack
 import zenoh
-
-import helpers_router
-from conftest import StatsLog as Stats, free_port, stop, wait_for, zconf
+from conftest import StatsLog as Stats
+from conftest import free_port, stop, wait_for, zconf
 from loopwatch import wire
-from loopwatch.ownership import assign
+from loopwatch.daemon.ownership import assign
 from test_faults import alarm_sequence_is_consistent, distinct_events, log_events, serve
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -34,10 +34,11 @@ from pathlib import Path
 import msgpack
 import pytest
 import zenoh
-
 from conftest import Collector, free_port, wait_for
-from loopwatch import plants, wire
-from loopwatch.daemon import Daemon, add_arguments, daemon_config
+from loopwatch import wire
+from loopwatch.commands.serve import add_arguments, daemon_config
+from loopwatch.daemon import Daemon
+from loopwatch.sim import plants
 
 DEPLOY = Path(__file__).resolve().parent.parent / "deploy" / "security"
 ROLES = ("daemon", "plant-publisher", "engineering", "hmi")
@@ -526,7 +527,7 @@ def test_loopwatch_serve_runs_from_the_daemon_file(site, tmp_path):
     """The documented command, as a process of its own (with ``--mode client``: see below)."""
     (tmp_path / "registry.yaml").write_text(REGISTRY)
     env = {k: v for k, v in os.environ.items() if not k.startswith("LOOPWATCH_")}
-    proc = subprocess.Popen([sys.executable, "-m", "loopwatch.cli", "serve", "--zenoh-config", str(site.file("daemon")),
+    proc = subprocess.Popen([sys.executable, "-m", "loopwatch.commands.cli", "serve", "--zenoh-config", str(site.file("daemon")),
                              "--mode", "client", "--registry", str(tmp_path / "registry.yaml"),
                              "--state-dir", str(tmp_path / "state"), "--daemon-id", "cli1"],
                             env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)

@@ -4,8 +4,7 @@ from __future__ import annotations
 
 import msgpack
 import pytest
-
-from loopwatch.store import StateStore
+from loopwatch.daemon.store import StateStore
 
 
 def test_a_batch_of_states_is_saved_whole(tmp_path):

@@ -6,10 +6,10 @@ embedding's input-dependent undermodelling term to the noise, and a chi-squared 
 window of N of them decides whether the process has changed.
 """
 
-from .detector import Batch, Detector, NotFittedError
-from .estimation import EstimationError, NoiseEstimate
-from .model import ArxModel
-from .spec import LoopSpec
+from loopwatch.core.detector import Batch, Detector, NotFittedError
+from loopwatch.core.estimation import EstimationError, NoiseEstimate
+from loopwatch.core.model import ArxModel
+from loopwatch.spec import LoopSpec
 
 __all__ = ["ArxModel", "Batch", "Detector", "EstimationError", "LoopSpec", "NoiseEstimate",
            "NotFittedError"]

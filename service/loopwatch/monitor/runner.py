@@ -9,7 +9,7 @@ daemon owns the I/O (Zenoh, files, threads); the runner owns the rules:
   (manual, saturated, frozen, after a gap) restarts the collection.
 * ``fitting``: samples that arrive meanwhile are kept and tested as soon as the fit is done,
   so commissioning loses none.
-* ``monitoring`` and ``alarm``: every sample that the :class:`~loopwatch.quality.QualityGate`
+* ``monitoring`` and ``alarm``: every sample that the :class:`~loopwatch.monitor.quality.QualityGate`
   passes as testable is tested; the others keep the model's history going but take no part in
   a decision, and the window restarts after them.
 * ``failed``: the fit failed; the reason is in the status until a retrain is requested.
@@ -33,11 +33,11 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .alarms import TESTS, AlarmTracker
-from .detector import Detector
-from .quality import Admitted, QualityGate
-from .spec import LoopSpec
-from .wire import SampleBlock, StatsEncoder, finite_or_none
+from loopwatch.core.detector import Detector
+from loopwatch.monitor.alarms import TESTS, AlarmTracker
+from loopwatch.monitor.quality import Admitted, QualityGate
+from loopwatch.spec import LoopSpec
+from loopwatch.wire import SampleBlock, StatsEncoder, finite_or_none
 
 STATE_VERSION = 2
 MAX_SHELVE_S = 24 * 3600.0

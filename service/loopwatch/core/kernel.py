@@ -44,7 +44,7 @@ from typing import Callable
 
 import numpy as np
 
-from .model import ArxModel
+from loopwatch.core.model import ArxModel
 
 __all__ = ["FIELDS", "build", "empty_state", "export"]
 

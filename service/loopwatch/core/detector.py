@@ -1,6 +1,7 @@
 """The reduced-model change detector: fit on normal operation, then test every sample.
 
->>> from loopwatch import Detector, LoopSpec, plants
+>>> from loopwatch import Detector, LoopSpec
+>>> from loopwatch.sim import plants
 >>> spec = LoopSpec.model_validate({
 ...     "model": {"a": [-0.8930], "b": [0.1067], "nk": 1},
 ...     "undermodelling": {"lags": 20}, "training": {"samples": 3000},
@@ -28,12 +29,17 @@ from types import MappingProxyType
 
 import numpy as np
 
-from . import kernel
-from .estimation import NoiseEstimate, estimate
-from .model import ArxModel, equation_error, identify
-from .spec import LoopSpec
-from .undermodelling import lagged_energy
-from .window import Thresholds, chi2_thresholds, scaled_thresholds, window_sums
+from loopwatch.core import kernel
+from loopwatch.core.estimation import NoiseEstimate, estimate
+from loopwatch.core.model import ArxModel, equation_error, identify
+from loopwatch.core.undermodelling import lagged_energy
+from loopwatch.core.window import (
+    Thresholds,
+    chi2_thresholds,
+    scaled_thresholds,
+    window_sums,
+)
+from loopwatch.spec import LoopSpec
 
 STATE_VERSION = 1
 _TRAINING_KEYS: dict[tuple, tuple] = {}
@@ -160,7 +166,7 @@ class Detector:
         ------
         ValueError
             On bad or too few training data.
-        loopwatch.estimation.EstimationError
+        loopwatch.core.estimation.EstimationError
             When the maximum-likelihood optimisation fails.
         """
         u, y = _as_arrays(u, y, "training data")
@@ -202,7 +208,7 @@ class Detector:
 
     def update(self, u: float, y: float) -> tuple[float, float, float, float]:
         """Test one sample; returns ``(residual, variance, statistic, mean_statistic)``
-        (:data:`loopwatch.kernel.FIELDS`), the statistics NaN until the window is full. The
+        (:data:`loopwatch.core.kernel.FIELDS`), the statistics NaN until the window is full. The
         decisions are ``self.thresholds.rejects(statistic, mean_statistic)``.
 
         After :meth:`fit` this name is bound to the streaming kernel itself (a closure), because

@@ -29,8 +29,8 @@ import time
 
 import zenoh
 
-from .logs import EventLog
-from .zconfig import DEFAULT_ENDPOINT, make_config
+from loopwatch.daemon.logs import EventLog
+from loopwatch.daemon.zconfig import DEFAULT_ENDPOINT, make_config
 
 PROG = "loopwatch router"
 

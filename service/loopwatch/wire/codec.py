@@ -1,16 +1,8 @@
-"""The wire: key expressions and msgpack message schemas, shared by the daemon and the clients.
+"""The msgpack codec: messages to bytes and back, with the daemon's hot paths hand-written.
 
-Every message is a msgpack map. The pydantic models below are the schemas (``docs/protocol.md``
-describes the same); the sample decoder on the daemon's hot path is hand-written for speed and
-is tested to accept exactly what :class:`Sample` and :class:`SampleBatch` accept.
-
->>> payload = encode({"t": 1.0, "u": 0.5, "y": 0.49})
->>> decode_samples(payload)
-SampleBlock(t=[1.0], u=[0.5], y=[0.49], seq=None, mode=None, batch=False)
->>> decode_samples(encode({"t": [1.0, 2.0], "u": [0.5], "y": [0.4, 0.5]}))
-Traceback (most recent call last):
-...
-loopwatch.wire.WireError: unequal_length: batch arrays differ in length (t 2, u 1, y 2)
+The sample decoder is tested to accept exactly what :class:`~loopwatch.wire.messages.Sample` and
+:class:`~loopwatch.wire.messages.SampleBatch` accept, and the stats encoder to give exactly the
+bytes of :func:`encode`.
 """
 
 from __future__ import annotations
@@ -19,202 +11,11 @@ import functools
 import math
 import struct
 from dataclasses import dataclass
-from typing import Literal
 
 import msgpack
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel
 
-PREFIX = "loopwatch"
-
-
-# -- key expressions ---------------------------------------------------------------------------
-
-def stats_key(loop: str) -> str:
-    return f"{PREFIX}/loops/{loop}/stats"
-
-
-def alarms_key(loop: str) -> str:
-    return f"{PREFIX}/loops/{loop}/alarms"
-
-
-def events_key(loop: str) -> str:
-    """Registry outcomes (accepted, rejected, removed) and state changes of one loop."""
-    return f"{PREFIX}/loops/{loop}/events"
-
-
-def health_key(loop: str) -> str:
-    """Rejected input and data-quality reports of one loop (rate-limited)."""
-    return f"{PREFIX}/loops/{loop}/health"
-
-
-def registry_key(loop: str) -> str:
-    return f"{PREFIX}/registry/{loop}"
-
-
-def status_key(loop: str) -> str:
-    return f"{PREFIX}/status/{loop}"
-
-
-def command_key(loop: str, command: str) -> str:
-    return f"{PREFIX}/command/{loop}/{command}"
-
-
-def daemon_key(daemon: str) -> str:
-    """The liveliness token of a daemon."""
-    return f"{PREFIX}/daemons/{daemon}"
-
-
-def state_key(loop: str) -> str:
-    """The replicated state of a loop (its owner publishes; every daemon keeps the latest)."""
-    return f"{PREFIX}/state/{loop}"
-
-
-ALL_ALARMS = f"{PREFIX}/loops/**/alarms"
-ALL_EVENTS = f"{PREFIX}/loops/**/events"
-ALL_HEALTH = f"{PREFIX}/loops/**/health"
-ALL_REGISTRY = f"{PREFIX}/registry/**"
-ALL_STATUS = f"{PREFIX}/status/**"
-ALL_COMMANDS = f"{PREFIX}/command/**"
-ALL_DAEMONS = f"{PREFIX}/daemons/*"
-ALL_STATE = f"{PREFIX}/state/**"
-
-
-def loop_of(key: str, prefix: str, suffix: str = "") -> str:
-    """The loop id inside ``prefix/<loop id>/suffix``."""
-    head = f"{PREFIX}/{prefix}/"
-    tail = f"/{suffix}" if suffix else ""
-    if not key.startswith(head) or not key.endswith(tail) or len(key) <= len(head) + len(tail):
-        raise ValueError(f"key {key!r} is not of the form {head}<loop id>{tail}")
-    return key[len(head):len(key) - len(tail)]
-
-
-# -- schemas -------------------------------------------------------------------------------------
-
-class _Message(BaseModel):
-    model_config = ConfigDict(extra="allow")
-
-
-class Sample(_Message):
-    """One sample of one loop, on the loop's ``samples:`` key."""
-
-    model_config = ConfigDict(extra="allow", strict=True)
-    t: float = Field(allow_inf_nan=False, description="sample time, seconds")
-    u: float = Field(allow_inf_nan=False, description="controller output (valve demand)")
-    y: float = Field(allow_inf_nan=False, description="measured process value")
-    seq: int | None = Field(None, description="publisher's sequence number")
-    r: float | None = Field(None, allow_inf_nan=False, description="setpoint")
-    mode: Literal["auto", "manual"] | None = None
-
-
-class SampleBatch(_Message):
-    """Several samples of one loop: the map of :class:`Sample` with equal-length arrays."""
-
-    model_config = ConfigDict(extra="allow", strict=True)
-    t: list[float]
-    u: list[float]
-    y: list[float]
-    seq: list[int] | None = None
-    r: list[float] | None = None
-    mode: list[Literal["auto", "manual"]] | Literal["auto", "manual"] | None = None
-
-
-class Stats(_Message):
-    """``loopwatch/loops/<loop>/stats``: one per input message.
-
-    For a batch input, ``t``, ``residual``, ``variance``, ``statistic``, ``mean_statistic``,
-    ``alarm`` and ``mean_alarm`` are arrays with one entry per sample; the bands are the loop's
-    and stay scalars. Numbers that do not exist yet (no model while training, a window not yet
-    full) are nil.
-    """
-
-    loop: str
-    daemon: str
-    state: str
-    t: float | list[float]
-    residual: float | None | list[float | None]
-    variance: float | None | list[float | None]
-    statistic: float | None | list[float | None]
-    lower: float | None
-    upper: float | None
-    alarm: bool | list[bool]
-    mean_statistic: float | None | list[float | None]
-    mean_lower: float | None
-    mean_upper: float | None
-    mean_alarm: bool | list[bool]
-
-
-class Alarm(_Message):
-    """``loopwatch/loops/<loop>/alarms``: sent only on transitions."""
-
-    loop: str
-    event_id: str = Field(description="stable and unique: '<loop>#<n>' with n counting per loop")
-    kind: Literal["raised", "cleared"]
-    test: Literal["variance", "mean"]
-    t: float
-    statistic: float | None
-    lower: float | None
-    upper: float | None
-    daemon: str
-
-
-class LoopEvent(_Message):
-    """``loopwatch/loops/<loop>/events``: registry outcomes and state changes."""
-
-    loop: str
-    daemon: str
-    event: str  # registered, replaced, unchanged, rejected, unregistered, trained, training_failed, retraining
-    reason: str | None = None
-
-
-class Health(_Message):
-    """``loopwatch/loops/<loop>/health``: refused input and data-quality changes.
-
-    At most one message a second for each (event, reason) of a loop; ``suppressed`` counts the
-    messages of that kind left out since the last one sent.
-    """
-
-    loop: str
-    daemon: str
-    event: str  # rejected, gap, frozen, frozen_end, manual, manual_end, saturated, saturated_end,
-    #             stale, stale_end, sample_loss, seq_reset
-    reason: str | None = Field(None, description="for 'rejected': why, as counted in the status")
-    t: float | None = Field(None, description="sample time concerned, when there is one")
-    detail: str
-    suppressed: int = 0
-
-
-class LoopStatus(_Message):
-    """The reply of ``loopwatch/status/<loop>``."""
-
-    loop: str
-    daemon: str
-    state: str
-    rank: int = 0
-    severity: float | None = None
-    statistic: float | None = None
-    t: float | None = None
-    params: dict = {}
-    alarms: dict = {}
-    alarm_detail: dict = {}
-    quality: dict = {}
-    counters: dict = {}
-    reason: str | None = None
-
-
-class StateMeta(_Message):
-    """The attachment of a ``loopwatch/state/<loop>`` message, whose payload is the loop's whole
-    state (msgpack; the daemon's own format, versioned). Readers order copies by
-    ``(generation, seq)`` and need not decode the payload to do so."""
-
-    loop: str
-    daemon: str = Field(description="the daemon that published this copy")
-    generation: int = Field(description="one more than the copy its holder started from")
-    seq: int = Field(description="counts this holder's copies within the generation")
-    held: bool = Field(description="true while the daemon processes the loop; false once it released it")
-
-
-# -- codec -----------------------------------------------------------------------------------------
 
 class WireError(ValueError):
     """A message that does not fit its schema; ``reason`` is a short code for counting."""
@@ -482,3 +283,28 @@ def _band_parts(lower: float, upper: float, mean_lower: float, mean_upper: float
 def finite_or_none(v: float) -> float | None:
     """NaN (a window not yet full) goes on the wire as nil."""
     return None if v != v or math.isinf(v) else v
+
+
+# -- the single sample, both halves of the hot path ---------------------------------------------
+
+#: a single sample as msgpack packs ``{"t": float, "u": float, "y": float}``: each key, then 0xcb
+#: and the big-endian double (34 bytes); :func:`read_single` and the daemon's hot path read it so
+SINGLE = struct.Struct(">4sd3sd3sd")
+SINGLE_HEADS = (b"\x83\xa1t\xcb", b"\xa1u\xcb", b"\xa1y\xcb")
+
+
+def read_single(payload: bytes) -> tuple[float, float, float] | None:
+    """``(t, u, y)`` of a payload in exactly the form :data:`SINGLE` with finite numbers, or
+    None for anything else (which :func:`decode_samples` then reads, or refuses with its reason).
+
+    >>> read_single(encode({"t": 1.0, "u": 0.5, "y": 0.25}))
+    (1.0, 0.5, 0.25)
+    >>> read_single(encode({"u": 0.5, "t": 1.0, "y": 0.25})) is None
+    True
+    """
+    if len(payload) != SINGLE.size:
+        return None
+    h1, t, h2, u, h3, y = SINGLE.unpack(payload)
+    if (h1, h2, h3) != SINGLE_HEADS or (t + u + y) * 0.0 != 0.0:
+        return None
+    return t, u, y

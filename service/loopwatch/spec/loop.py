@@ -89,7 +89,7 @@ class UndermodellingSpec(_Section):
     ``lags`` is the FIR length L; ``lags: 0`` disregards undermodelling
     (``sigma2(k) = sigma_w2``). ``estimator`` chooses the likelihood that estimates
     ``sigma_w2, alpha, lambda``: ``diagonal`` (the default) or ``marginal``; see
-    :mod:`loopwatch.estimation` for what each assumes.
+    :mod:`loopwatch.core.estimation` for what each assumes.
     """
 
     lags: int = Field(20, ge=0, le=1000)
@@ -108,7 +108,7 @@ class TestSpec(_Section):
     ``window`` is N, ``level`` the two-sided level of both the variance and the mean test, and
     ``calibration`` where the thresholds come from: ``chi2`` (the paper's chi2(N) quantiles) or
     ``scaled`` (a ``g * chi2(h)`` law matched to the window sum's mean and variance estimated on
-    the training data; see :mod:`loopwatch.window`).
+    the training data; see :mod:`loopwatch.core.window`).
     """
 
     __test__ = False  # not a pytest class, despite its name
@@ -119,7 +119,7 @@ class TestSpec(_Section):
 
 
 class AlarmSpec(_Section):
-    """How test decisions become alarm events (see :mod:`loopwatch.alarms`).
+    """How test decisions become alarm events (see :mod:`loopwatch.monitor.alarms`).
 
     ``on_delay`` consecutive rejecting samples raise an alarm and ``off_delay`` consecutive
     accepting ones clear it. The default on-delay of 100 samples, with the default level 1e-4,
@@ -138,7 +138,7 @@ class AlarmSpec(_Section):
 
 
 class QualitySpec(_Section):
-    """Data-quality rules (see :mod:`loopwatch.quality`); the defaults suit a steady sampler.
+    """Data-quality rules (see :mod:`loopwatch.monitor.quality`); the defaults suit a steady sampler.
 
     ``gap``: seconds between samples beyond which the window restarts; by default five times
     the training records' median sample period. ``frozen``: consecutive samples with exactly the

@@ -41,7 +41,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.optimize import minimize
 
-from .undermodelling import lag_matrix
+from loopwatch.core.undermodelling import lag_matrix
 
 #: lambda is kept inside (LAMBDA_MIN, LAMBDA_MAX); ending on either is reported.
 LAMBDA_MIN, LAMBDA_MAX = 1e-4, 1.0 - 1e-6
@@ -102,7 +102,7 @@ def estimate(eps: np.ndarray, ud: np.ndarray, lags: int, *, estimator: str = "di
     Residuals whose variance really is ``0.01 + 0.01 * sum 0.6^i u(k-i)^2``:
 
     >>> import numpy as np
-    >>> from loopwatch.undermodelling import lagged_energy
+    >>> from loopwatch.core.undermodelling import lagged_energy
     >>> rng = np.random.default_rng(1)
     >>> u = rng.normal(size=20000)
     >>> s2 = 0.01 + 0.01 * lagged_energy(u**2, 0.6, 10)

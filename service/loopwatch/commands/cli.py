@@ -12,11 +12,11 @@ import sys
 
 #: sub-command -> (module, one-line help)
 COMMANDS = {
-    "paper": ("loopwatch.paper", "reproduce Section 5 of the paper on its simulated DC motor-generator"),
-    "analyze": ("loopwatch.analyze", "replay a recorded CSV (t,u,y) through a loop's detector"),
-    "serve": ("loopwatch.daemon", "run the monitoring daemon over Zenoh"),
-    "demo": ("loopwatch.demo", "run daemon, simulated plant and alarm watcher on an embedded router"),
-    "router": ("loopwatch.router", "run an embedded Zenoh router (for sites without zenohd)"),
+    "paper": ("loopwatch.commands.paper", "reproduce Section 5 of the paper on its simulated DC motor-generator"),
+    "analyze": ("loopwatch.commands.analyze", "replay a recorded CSV (t,u,y) through a loop's detector"),
+    "serve": ("loopwatch.commands.serve", "run the monitoring daemon over Zenoh"),
+    "demo": ("loopwatch.commands.demo", "run daemon, simulated plant and alarm watcher on an embedded router"),
+    "router": ("loopwatch.commands.router", "run an embedded Zenoh router (for sites without zenohd)"),
 }
 
 

@@ -24,7 +24,7 @@ import msgpack
 import yaml
 import zenoh
 
-from . import wire
+from loopwatch import wire
 
 #: the demo plant: the paper's loop, two variants of it, and two other kinds of loop
 LOOPS = [
@@ -92,7 +92,7 @@ def run(args: argparse.Namespace) -> int:
         _say(f"loopwatch demo: daemon with an embedded router on {endpoint}; registry {registry}")
         with open(out / "daemon.log", "w") as log:
             daemon = subprocess.Popen(
-                [sys.executable, "-m", "loopwatch.cli", "serve", "--registry", str(registry),
+                [sys.executable, "-m", "loopwatch.commands.cli", "serve", "--registry", str(registry),
                  "--state-dir", str(out / "state"), "--listen", endpoint, "--daemon-id", "demo"],
                 stdout=log, stderr=log, env=env)
         procs.append(daemon)

@@ -51,11 +51,11 @@ import numpy as np
 import yaml
 from pydantic import ValidationError
 
-from .detector import Batch, Detector
-from .estimation import EstimationError
-from .paper import HelpFormatter, pyplot
-from .registry import format_validation
-from .spec import LoopSpec
+from loopwatch.commands.paper import HelpFormatter, pyplot
+from loopwatch.core.detector import Batch, Detector
+from loopwatch.core.estimation import EstimationError
+from loopwatch.spec import LoopSpec
+from loopwatch.spec.registry import format_validation
 
 REQUIRED = ("t", "u", "y")
 OPTIONAL = ("r", "mode")
@@ -158,7 +158,7 @@ def parse_number(text: str, name: str, row: int, column: str) -> float:
     >>> parse_number("abc", "IN.csv", 17, "u")
     Traceback (most recent call last):
     ...
-    loopwatch.analyze.InputError: IN.csv: row 17, column 'u': 'abc' is not a number
+    loopwatch.commands.analyze.InputError: IN.csv: row 17, column 'u': 'abc' is not a number
     """
     stripped = text.strip()
     if not stripped:

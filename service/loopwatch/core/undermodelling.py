@@ -7,7 +7,7 @@ coefficients ``E[eta_i^2] = alpha * lambda^i``. Under "no change" the residual v
 
 where ``u`` is the input's deviation from the operating point. The sum is called the lagged
 *energy* here. This module has the vectorised path; the streaming O(1) recursion lives in the
-detector's kernel (:mod:`loopwatch.kernel`) and is tested against :func:`lagged_energy`.
+detector's kernel (:mod:`loopwatch.core.kernel`) and is tested against :func:`lagged_energy`.
 
 >>> import numpy as np
 >>> u = np.array([1.0, 2.0, 0.0, 0.0])

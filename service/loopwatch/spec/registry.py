@@ -13,7 +13,7 @@ and ``samples`` required. Errors name the file, the entry and the field:
 ... '''), "plant.yaml")
 Traceback (most recent call last):
 ...
-loopwatch.registry.RegistryError: plant.yaml: loops[0] (area1/fic101): test.window: Input should be greater than or equal to 1
+loopwatch.spec.registry.RegistryError: plant.yaml: loops[0] (area1/fic101): test.window: Input should be greater than or equal to 1
 """
 
 from __future__ import annotations
@@ -24,7 +24,7 @@ from pathlib import Path
 import yaml
 from pydantic import ValidationError
 
-from .spec import LoopSpec
+from loopwatch.spec import LoopSpec
 
 # libyaml's loader where PyYAML was built with it: a plant registry of 10,000 entries loads in
 # seconds instead of minutes. Both are safe loaders (plain data only).

@@ -32,7 +32,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .spec import QualitySpec
+from loopwatch.spec import QualitySpec
 
 CONDITIONS = ("manual", "saturated", "frozen", "warmup")
 # shared by every gate with no condition on (most of them): a dict of its own is made when one goes on

@@ -4,7 +4,7 @@ The paper's example is the process (12) under the PI controller (14), monitored 
 first-order model (13), ``L = 20`` lags of undermodelling and the test (11) at level 0.05, once
 with ``N = 1`` (Figures 6 and 7) and once with ``N = 500`` (Figures 8 and 9). The paper gives
 neither the reference signal nor the poles after its fault; this module uses the square wave of
-:func:`loopwatch.plants.dc_motor` (0.5 and 1.0, period 400) and its ``poles`` fault, the
+:func:`loopwatch.sim.plants.dc_motor` (0.5 and 1.0, period 400) and its ``poles`` fault, the
 denominator ``1 - 1.70 q^-1 + 0.75 q^-2``.
 
 Three records are simulated: a training record (``seed``), a fault-free test record
@@ -13,7 +13,7 @@ Three records are simulated: a training record (``seed``), a fault-free test rec
 whatever the faults, the faulty record equals the fault-free one before the fault, so the two
 differ only by what the fault does.
 
-Everything statistical is done by :class:`~loopwatch.detector.Detector`; this module only
+Everything statistical is done by :class:`~loopwatch.core.detector.Detector`; this module only
 builds the specs, runs the plant, and counts. The ``N = 1`` thresholds come from detectors
 with ``window = 1``: their statistic is ``eps^2 / sigma2(k)`` and their upper threshold
 ``c_{1-a/2}``, so "``eps^2 > c_{1-a/2} sigma2(k)``" is "statistic above upper". The noise-only
@@ -41,10 +41,10 @@ from pathlib import Path
 import numpy as np
 from pydantic import ValidationError
 
-from . import plants
-from .detector import Batch, Detector
-from .estimation import EstimationError
-from .spec import LoopSpec
+from loopwatch.core.detector import Batch, Detector
+from loopwatch.core.estimation import EstimationError
+from loopwatch.sim import plants
+from loopwatch.spec import LoopSpec
 
 #: Model (13): ``y(t) = 0.8930 y(t-1) + 0.1067 u(t-1)``.
 MODEL = {"a": [-0.8930], "b": [0.1067], "nk": 1}

@@ -37,7 +37,7 @@ Conventions
 
 Examples
 --------
->>> from loopwatch.plants import dc_motor
+>>> from loopwatch.sim.plants import dc_motor
 >>> loop = dc_motor(seed=1)
 >>> fault = loop.schedule("poles@1200")
 >>> trace = loop.run(2000)

@@ -1,0 +1,1 @@
+"""The ``loopwatch`` commands: one module each, with ``add_arguments`` and ``run``."""

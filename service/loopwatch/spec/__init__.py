@@ -1,0 +1,15 @@
+"""The registry's schema (:class:`LoopSpec` and its sections) and its YAML files."""
+
+from loopwatch.spec.loop import (
+                                 AlarmSpec,
+                                 LoopSpec,
+                                 ModelSpec,
+                                 QualitySpec,
+                                 TestSpec,
+                                 TrainingSpec,
+                                 UndermodellingSpec,
+                                 is_loop_id,
+)
+
+__all__ = ["AlarmSpec", "LoopSpec", "ModelSpec", "QualitySpec", "TestSpec", "TrainingSpec",
+           "UndermodellingSpec", "is_loop_id"]

@@ -1,0 +1,131 @@
+"""The message schemas: every message is a msgpack map described by one of these models
+(``docs/protocol.md`` describes the same, and ``tests/test_protocol.py`` checks that it does)."""
+
+from __future__ import annotations
+
+from typing import Literal
+
+from pydantic import BaseModel, ConfigDict, Field
+
+
+class _Message(BaseModel):
+    model_config = ConfigDict(extra="allow")
+
+
+class Sample(_Message):
+    """One sample of one loop, on the loop's ``samples:`` key."""
+
+    model_config = ConfigDict(extra="allow", strict=True)
+    t: float = Field(allow_inf_nan=False, description="sample time, seconds")
+    u: float = Field(allow_inf_nan=False, description="controller output (valve demand)")
+    y: float = Field(allow_inf_nan=False, description="measured process value")
+    seq: int | None = Field(None, description="publisher's sequence number")
+    r: float | None = Field(None, allow_inf_nan=False, description="setpoint")
+    mode: Literal["auto", "manual"] | None = None
+
+
+class SampleBatch(_Message):
+    """Several samples of one loop: the map of :class:`Sample` with equal-length arrays."""
+
+    model_config = ConfigDict(extra="allow", strict=True)
+    t: list[float]
+    u: list[float]
+    y: list[float]
+    seq: list[int] | None = None
+    r: list[float] | None = None
+    mode: list[Literal["auto", "manual"]] | Literal["auto", "manual"] | None = None
+
+
+class Stats(_Message):
+    """``loopwatch/loops/<loop>/stats``: one per input message.
+
+    For a batch input, ``t``, ``residual``, ``variance``, ``statistic``, ``mean_statistic``,
+    ``alarm`` and ``mean_alarm`` are arrays with one entry per sample; the bands are the loop's
+    and stay scalars. Numbers that do not exist yet (no model while training, a window not yet
+    full) are nil.
+    """
+
+    loop: str
+    daemon: str
+    state: str
+    t: float | list[float]
+    residual: float | None | list[float | None]
+    variance: float | None | list[float | None]
+    statistic: float | None | list[float | None]
+    lower: float | None
+    upper: float | None
+    alarm: bool | list[bool]
+    mean_statistic: float | None | list[float | None]
+    mean_lower: float | None
+    mean_upper: float | None
+    mean_alarm: bool | list[bool]
+
+
+class Alarm(_Message):
+    """``loopwatch/loops/<loop>/alarms``: sent only on transitions."""
+
+    loop: str
+    event_id: str = Field(description="stable and unique: '<loop>#<n>' with n counting per loop")
+    kind: Literal["raised", "cleared"]
+    test: Literal["variance", "mean"]
+    t: float
+    statistic: float | None
+    lower: float | None
+    upper: float | None
+    daemon: str
+
+
+class LoopEvent(_Message):
+    """``loopwatch/loops/<loop>/events``: registry outcomes and state changes."""
+
+    loop: str
+    daemon: str
+    event: str  # registered, replaced, unchanged, rejected, unregistered, trained, training_failed, retraining
+    reason: str | None = None
+
+
+class Health(_Message):
+    """``loopwatch/loops/<loop>/health``: refused input and data-quality changes.
+
+    At most one message a second for each (event, reason) of a loop; ``suppressed`` counts the
+    messages of that kind left out since the last one sent.
+    """
+
+    loop: str
+    daemon: str
+    event: str  # rejected, gap, frozen, frozen_end, manual, manual_end, saturated, saturated_end,
+    #             stale, stale_end, sample_loss, seq_reset
+    reason: str | None = Field(None, description="for 'rejected': why, as counted in the status")
+    t: float | None = Field(None, description="sample time concerned, when there is one")
+    detail: str
+    suppressed: int = 0
+
+
+class LoopStatus(_Message):
+    """The reply of ``loopwatch/status/<loop>``."""
+
+    loop: str
+    daemon: str
+    state: str
+    rank: int = 0
+    severity: float | None = None
+    statistic: float | None = None
+    t: float | None = None
+    params: dict = {}
+    alarms: dict = {}
+    alarm_detail: dict = {}
+    quality: dict = {}
+    counters: dict = {}
+    reason: str | None = None
+
+
+class StateMeta(_Message):
+    """The attachment of a ``loopwatch/state/<loop>`` message, whose payload is the loop's whole
+    state (msgpack; the daemon's own format, versioned). Readers order copies by
+    ``(generation, seq)`` and need not decode the payload to do so."""
+
+    loop: str
+    daemon: str = Field(description="the daemon that published this copy")
+    generation: int = Field(description="one more than the copy its holder started from")
+    seq: int = Field(description="counts this holder's copies within the generation")
+    held: bool = Field(description="true while the daemon processes the loop; false once it released it")
