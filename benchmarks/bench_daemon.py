@@ -618,7 +618,7 @@ def breakdown(quick: bool) -> dict:
     repeats = 3 if quick else 7
     packb = msgpack.Packer(use_bin_type=True).pack
     unpackb, decode, feed, encode = msgpack.unpackb, wire.decode_samples, runner.feed, wire.encode
-    update = runner.detector.update
+    update = runner.detector.step   # the kernel the hot path runs
     single: dict[str, list] = {k: [] for k in ("hot_path", "msgpack_unpackb", "decode_samples", "runner_feed",
                                                "detector_update", "encode_stats")}
     # the daemon's hot path for a single sample, as the daemon's ingest runs it

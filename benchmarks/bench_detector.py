@@ -2,8 +2,11 @@
 
 Targets (from the issue):
 
-* ``Detector.update(u, y)``: at most 2 us per sample, and no slower than river's
+* ``Detector.update(u, y)`` (the public API: it returns the detector, whose attributes hold
+  the results): at most 2 us per sample, and no slower than river's
   ``drift.PageHinkley.update`` measured in the same run over the same Python loop;
+* ``Detector.step(u, y)`` (the bare kernel, the daemon's hot path): reported beside it, to be
+  compared with the ``update()`` figures of earlier runs (``benchmarks/README.md``);
 * ``Detector.process(u, y)``: at most 100 ns per sample (1e6 samples);
 * ``Detector.fit`` on 5000 training samples with L=30 (diagonal estimator): under 100 ms.
 
@@ -92,27 +95,34 @@ def pagehinkley():
 
 def bench_update(lags: int, pairs, repeats: int) -> dict:
     det = fitted_detector(lags, seed=1)
-    update = det.update          # the bound kernel closure, in a local
+    update = det.update          # the public API: a method that returns the detector
+    step = det.step              # the bare kernel closure
     ph = pagehinkley()
     if ph is None:
         log("river is not installed: update() is measured without its baseline")
         ph = lambda x: None  # noqa: E731  (stands in so that the loop is the same)
     # warm both (first calls build caches, page memory in)
     time_loop(update, pairs[:5000], False)
+    time_loop(step, pairs[:5000], False)
     time_loop(ph, pairs[:5000], True)
-    ours, theirs, empty, paired = [], [], [], []
+    ours, steps, theirs, empty, paired, step_paired = [], [], [], [], [], []
     for r in range(repeats):
         if r % 2 == 0:
             a = time_loop(update, pairs, False)
+            c = time_loop(step, pairs, False)
             b = time_loop(ph, pairs, True)
         else:
             b = time_loop(ph, pairs, True)
+            c = time_loop(step, pairs, False)
             a = time_loop(update, pairs, False)
         ours.append(a)
+        steps.append(c)
         theirs.append(b)
         paired.append(a / b)
+        step_paired.append(c / b)
         empty.append(time_empty(pairs))
-        log(f"update L={lags} repeat {r + 1}/{repeats}: ours {a:.0f} ns, PageHinkley {b:.0f} ns")
+        log(f"update L={lags} repeat {r + 1}/{repeats}: update {a:.0f} ns, step {c:.0f} ns, "
+            f"PageHinkley {b:.0f} ns")
     med, ph_med = median(ours), median(theirs)
     ratio_med = median(paired)
     if pagehinkley() is None:
@@ -121,6 +131,8 @@ def bench_update(lags: int, pairs, repeats: int) -> dict:
                 "error": "river is not installed (pip install -e .[bench])", "repeats_ns": ours}
     return {
         "ns_per_sample": med,
+        "step_ns_per_sample": median(steps),
+        "ratio_step_to_pagehinkley": median(step_paired),
         "target_ns": UPDATE_TARGET_NS,
         "pagehinkley_ns_per_sample": ph_med,
         "ratio_ours_to_pagehinkley": ratio_med,
@@ -131,6 +143,7 @@ def bench_update(lags: int, pairs, repeats: int) -> dict:
         "meets_target": med <= UPDATE_TARGET_NS and ratio_med <= 1.0,
         "loop_overhead_ns": median(empty),
         "repeats_ns": ours,
+        "step_repeats_ns": steps,
         "pagehinkley_repeats_ns": theirs,
         "paired_ratios": paired,
     }

@@ -23,7 +23,7 @@ import time
 import yaml
 import zenoh
 from loopwatch import wire
-from loopwatch.daemon.zconfig import add_zenoh_arguments, make_config
+from loopwatch.commands.args import add_zenoh_arguments, make_config
 from loopwatch.spec import LoopSpec, is_loop_id
 from loopwatch.spec.registry import RegistryError, parse_text
 

@@ -22,7 +22,7 @@ from datetime import datetime, timezone
 
 import zenoh
 from loopwatch import wire
-from loopwatch.daemon.zconfig import add_zenoh_arguments, make_config
+from loopwatch.commands.args import add_zenoh_arguments, make_config
 from loopwatch.spec import is_loop_id
 
 from clients.common import parse_args, positive, usage_error

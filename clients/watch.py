@@ -24,7 +24,7 @@ from datetime import datetime, timezone
 
 import zenoh
 from loopwatch import wire
-from loopwatch.daemon.zconfig import add_zenoh_arguments, make_config
+from loopwatch.commands.args import add_zenoh_arguments, make_config
 
 from clients.common import parse_args, positive, stop_on_signals, usage_error
 

@@ -23,6 +23,7 @@ import zenoh
 from conftest import free_port, wait_for
 from loopwatch import wire
 from loopwatch.daemon import Daemon
+from loopwatch.sim import catalog
 from loopwatch.spec.registry import load_text
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -131,7 +132,7 @@ LOOPS = ["area1/dcmotor1=dc_motor",
 # -- the plant publisher on its own --------------------------------------------------------------------
 
 def test_registry_entries_match_the_plants():
-    entries = plant.registry_entries(["area1/dcmotor1=dc_motor", "area1/dcmotor1b=dc_motor:seed=9",
+    entries = catalog.registry_entries(["area1/dcmotor1=dc_motor", "area1/dcmotor1b=dc_motor:seed=9",
                                       "area1/dcmotor2=dc_motor:gain=1.2,time_scale=1.5", "area2/fic101=fopdt",
                                       "area2/fic102=fopdt:delay=2", "area2/tic7=sopdt"],
                                      key_pattern="site/{loop}/s", training_samples=1000, window=100)
@@ -149,7 +150,7 @@ def test_registry_entries_match_the_plants():
     r = run_client("plant", "--print-registry", "--training-samples", "1000", "--window", "100")
     assert r.returncode == 0, r.stderr
     specs = load_text(r.stdout, "printed")
-    assert list(specs) == [s.partition("=")[0] for s in plant.DEFAULT_LOOPS]
+    assert list(specs) == [s.partition("=")[0] for s in catalog.DEFAULT_LOOPS]
     assert specs["area1/dcmotor1"].samples == "plant/area1/dcmotor1/samples"
 
 
@@ -167,10 +168,10 @@ def test_simulations_are_deterministic_and_use_the_protocol_forms():
     assert "mode" not in a[0]
     wire.SampleBatch.model_validate(a[0])
 
-    loop = plant.parse_loop("x/a=dc_motor")
-    _, fault = plant.parse_fault("x/a@0.3s:gain:1.5", 10.0, ["x/a"])
+    loop = catalog.parse_loop("x/a=dc_motor")
+    _, fault = catalog.parse_fault("x/a@0.3s:gain:1.5", 10.0, ["x/a"])
     assert (fault.kind, fault.at, fault.magnitude) == ("gain", 3, 1.5)
-    (sim,) = plant.build([loop], rate=10.0, faults=[("x/a", fault)], manual=[plant.parse_manual("x/a@0.2-0.4", 10.0, ["x/a"])])
+    (sim,) = plant.build([loop], rate=10.0, faults=[("x/a", fault)], manual=[catalog.parse_manual("x/a@0.2-0.4", 10.0, ["x/a"])])
     singles = [sim.message(1, False) for _ in range(6)]
     for m in singles:
         wire.Sample.model_validate(m)
@@ -244,7 +245,7 @@ def test_plant_fault_raises_alarm_that_the_watcher_prints_and_status_ranks_first
 
 
 def test_status_retrain_command(tmp_path, capsys):
-    entries = plant.registry_entries(["area1/dcmotor1=dc_motor"], **SMALL)
+    entries = catalog.registry_entries(["area1/dcmotor1=dc_motor"], **SMALL)
     with running_daemon(tmp_path, yaml.safe_dump({"loops": entries})) as (daemon, port):
         ep = endpoint(port)
         sims = plant.build(["area1/dcmotor1=dc_motor"], rate=10.0)

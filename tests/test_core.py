@@ -217,10 +217,9 @@ def test_streaming_equals_batch(cuts, window, lags):
             continue
         if streaming:
             for a, b in zip(u[k:end], y[k:end]):
-                r = dict(zip(kernel.FIELDS, mixed.update(float(a), float(b))))
-                r["alarm"] = mixed.thresholds.rejects(r["statistic"], r["mean_statistic"])[0]
+                mixed.update(float(a), float(b))
                 for f in got:
-                    got[f].append(r[f])
+                    got[f].append(getattr(mixed, f))
         else:
             out = mixed.process(u[k:end], y[k:end])
             for f in got:
@@ -238,7 +237,7 @@ def test_state_round_trips_through_msgpack_and_continues_exactly():
     clone = Detector.from_state(msgpack.unpackb(msgpack.packb(det.to_state())))
     assert clone.params() == det.params()
     for a, b in zip(u[123:400], y[123:400]):
-        r1, r2 = det.update(float(a), float(b)), clone.update(float(a), float(b))
+        r1, r2 = det.step(float(a), float(b)), clone.step(float(a), float(b))
         assert r1 == r2 or (r1[:2] == r2[:2] and math.isnan(r1[2]) and math.isnan(r2[2]))
 
 
@@ -252,15 +251,15 @@ def test_unfitted_state_round_trips_and_wrong_versions_are_refused():
 
 def test_statistic_is_nan_until_the_window_is_full_then_reset_empties_it():
     det, u, y = fitted(test={"window": 10})
-    stats = [det.update(float(a), float(b))[2] for a, b in zip(u[:12], y[:12])]
+    stats = [det.update(float(a), float(b)).statistic for a, b in zip(u[:12], y[:12])]
     assert all(math.isnan(s) for s in stats[:9]) and not any(math.isnan(s) for s in stats[9:])
     det.reset_window()
-    assert math.isnan(det.update(float(u[12]), float(y[12]))[2])
+    assert math.isnan(det.update(float(u[12]), float(y[12])).statistic)
 
 
 def test_window_of_one_is_the_squared_normalised_residual():
     det, u, y = fitted(test={"window": 1})
-    residual, variance, statistic, _ = det.update(float(u[0]), float(y[0]))
+    residual, variance, statistic, _ = det.step(float(u[0]), float(y[0]))
     assert statistic == pytest.approx(residual ** 2 / variance, rel=1e-12)
     assert (det.thresholds.lower, det.thresholds.upper) == pytest.approx(tuple(chi2.ppf([0.025, 0.975], 1)))
 
@@ -286,3 +285,36 @@ def test_marginal_likelihood_inflates_alpha_under_feedback_on_the_papers_loop():
         out = det.process(test.u, test.y)
         ratio = float(np.mean(out.residual ** 2 / out.variance))
         assert (0.3 < ratio < 3.0) if est == "diagonal" else ratio < 0.05, (est, ratio)
+
+
+def test_update_returns_the_detector_with_read_only_results():
+    det, u, y = fitted(test={"window": 5})
+    r = det.step(float(u[0]), float(y[0]))   # the bare kernel: the attributes stay as they were
+    assert math.isnan(det.residual) and det.alarm is False
+    assert det.update(float(u[1]), float(y[1])) is det
+    assert math.isfinite(det.residual) and det.variance > 0 and math.isnan(r[2])
+    for _ in range(5):
+        det.update(float(u[2]), float(y[2]))
+    assert math.isfinite(det.statistic) and math.isfinite(det.mean_statistic)
+    assert det.alarm == det.thresholds.rejects(det.statistic, det.mean_statistic)[0]
+    for name in ("residual", "variance", "statistic", "mean_statistic", "alarm", "mean_alarm"):
+        with pytest.raises(AttributeError):
+            setattr(det, name, 0.0)
+    with pytest.raises(NotFittedError):
+        Detector(spec()).step(1.0, 2.0)
+
+
+def test_process_with_a_tested_mask_restarts_the_window_after_untested_runs():
+    det, u, y = fitted(test={"window": 20})
+    twin = Detector.from_state(det.to_state())
+    tested = np.ones(200, bool)
+    tested[50:60] = False
+    out = det.process(u[:200], y[:200], tested=tested)
+    assert np.isnan(out.statistic[50:60]).all() and not out.alarm[50:60].any()
+    # after the untested run the window fills again from empty: 19 samples without a statistic
+    assert np.isnan(out.statistic[60:79]).all() and np.isfinite(out.statistic[79:]).all()
+    # the model's history went on through the untested run: residuals as without the mask
+    ref = twin.process(u[:200], y[:200])
+    np.testing.assert_allclose(out.residual[60:], ref.residual[60:], rtol=1e-12)
+    with pytest.raises(ValueError, match="tested has shape"):
+        det.process(u[:3], y[:3], tested=[True])

@@ -34,6 +34,7 @@ import zenoh
 from conftest import free_port, wait_for
 from loopwatch.commands import cli
 from loopwatch.commands.router import router_config
+from loopwatch.sim import catalog
 from loopwatch.spec.registry import load_file
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -358,10 +359,9 @@ def test_the_compose_commands_are_valid_invocations(monkeypatch, no_loopwatch_en
 
 
 def test_the_compose_plant_publishes_the_loops_of_the_registry_example(monkeypatch, no_loopwatch_env):
-    from clients import plant
 
     _, args = parse_invocation(compose_argv(compose()["services"]["plant"]), monkeypatch)
-    simulated = {e["id"]: e for e in plant.registry_entries(args.loops, key_pattern=args.key_pattern)}
+    simulated = {e["id"]: e for e in catalog.registry_entries(args.loops, key_pattern=args.key_pattern)}
     registered = {e["id"]: e for e in yaml.safe_load((DEPLOY / "registry.example.yaml").read_text())["loops"]}
     assert set(simulated) == set(registered)
     for loop, entry in registered.items():

@@ -51,8 +51,9 @@ import numpy as np
 import yaml
 from pydantic import ValidationError
 
-from loopwatch.commands.paper import HelpFormatter, pyplot
-from loopwatch.core.detector import Batch, Detector
+from loopwatch.commands.args import HelpFormatter
+from loopwatch.commands.figures import pyplot
+from loopwatch.core.detector import Detector
 from loopwatch.core.estimation import EstimationError
 from loopwatch.spec import LoopSpec
 from loopwatch.spec.registry import format_validation
@@ -277,37 +278,18 @@ def training_rows(manual: np.ndarray, samples: int, name: str, spec_name: str) -
     return start, stop
 
 
-def runs(mask: np.ndarray):
-    """``(start, stop, value)`` of each run of equal values in a boolean array.
-
-    >>> list(runs(np.array([False, False, True, False])))
-    [(0, 2, False), (2, 3, True), (3, 4, False)]
-    """
-    mask = np.asarray(mask, bool)
-    if not mask.size:
-        return
-    edges = np.flatnonzero(mask[1:] != mask[:-1]) + 1
-    bounds = np.concatenate(([0], edges, [mask.size]))
-    for a, b in zip(bounds[:-1], bounds[1:]):
-        yield int(a), int(b), bool(mask[a])
-
-
 # -- the replay --------------------------------------------------------------------------------
 
 def replay(det: Detector, u: np.ndarray, y: np.ndarray, manual: np.ndarray) -> dict[str, np.ndarray]:
     """Test the samples; one float array per field of :data:`FIELDS`, NaN on manual rows.
 
     The alarms are 0.0 or 1.0 (NaN on manual rows), so that every field has the same type.
+    Manual rows carry the model's history on, and the window restarts after them.
     """
-    out = {f: np.full(len(u), np.nan) for f in FIELDS}
-    for start, stop, is_manual in runs(manual):
-        batch: Batch = det.process(u[start:stop], y[start:stop])
-        if is_manual:
-            # the samples kept the model's history right; the window must not span the stretch
-            det.reset_window()
-            continue
-        for f in FIELDS:
-            out[f][start:stop] = getattr(batch, f)
+    batch = det.process(u, y, tested=~manual)
+    out = {f: np.array(getattr(batch, f), float) for f in FIELDS}
+    for f in FIELDS:
+        out[f][manual] = np.nan
     return out
 
 

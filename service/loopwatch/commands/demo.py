@@ -25,6 +25,8 @@ import yaml
 import zenoh
 
 from loopwatch import wire
+from loopwatch.commands.figures import pyplot
+from loopwatch.sim.catalog import parse_loop, registry_entries
 
 #: the demo plant: the paper's loop, two variants of it, and two other kinds of loop
 LOOPS = [
@@ -75,8 +77,6 @@ def _stop(proc: subprocess.Popen, timeout: float = 5.0) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from clients.plant import parse_loop, registry_entries
-
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     endpoint = f"tcp/127.0.0.1:{args.port or _free_port()}"
@@ -226,11 +226,9 @@ def _summary(statuses: list[dict], alarms: list[dict]) -> None:
 
 
 def _plot(faulty: dict, fault_at: float, raised: list[dict], path: Path) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
     import numpy as np
+
+    plt = pyplot()
 
     t = np.array(faulty["t"], float)
     s = np.array([np.nan if v is None else v for v in faulty["statistic"]], float)

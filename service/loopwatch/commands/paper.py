@@ -41,6 +41,9 @@ from pathlib import Path
 import numpy as np
 from pydantic import ValidationError
 
+from loopwatch.commands.args import HelpFormatter, int_at_least
+from loopwatch.commands.args import level as test_level
+from loopwatch.commands.figures import pyplot
 from loopwatch.core.detector import Batch, Detector
 from loopwatch.core.estimation import EstimationError
 from loopwatch.sim import plants
@@ -411,24 +414,6 @@ def format_table(summary: dict) -> str:
     return "\n".join(rows)
 
 
-def pyplot():
-    """Import matplotlib's pyplot with the file-only Agg backend.
-
-    Raises
-    ------
-    RuntimeError
-        With an installation hint, when matplotlib is not installed.
-    """
-    try:
-        import matplotlib
-    except ImportError:
-        raise RuntimeError("plotting needs matplotlib, which is not installed; "
-                           "install it with: pip install 'loopwatch[plots]'") from None
-    matplotlib.use("Agg")  # no display: the figures only go to files
-    import matplotlib.pyplot as plt
-    return plt
-
-
 def write_figures(rep: Reproduction, directory: str | Path) -> list[Path]:
     """Write the PNGs of Figures 2 to 9 (names in :data:`FIGURES`) into ``directory``."""
     plt = pyplot()
@@ -525,32 +510,6 @@ def write_figures(rep: Reproduction, directory: str | Path) -> list[Path]:
 
 # -- command line ------------------------------------------------------------------------------
 
-class HelpFormatter(argparse.ArgumentDefaultsHelpFormatter, argparse.RawDescriptionHelpFormatter):
-    """Defaults in the option help, except the empty ones, and the epilog laid out as written."""
-
-    def _get_help_string(self, action):
-        if action.default is None or action.default is False:
-            return action.help  # "(default: None)" on an optional path says nothing
-        return super()._get_help_string(action)
-
-
-def _int_at_least(low: int):
-    def parse(text: str) -> int:
-        value = int(text)
-        if value < low:
-            raise argparse.ArgumentTypeError(f"must be an integer >= {low}, got {value}")
-        return value
-    parse.__name__ = "integer"  # argparse names the type in its error message
-    return parse
-
-
-def _level(text: str) -> float:
-    value = float(text)
-    if not 0.0 < value < 1.0:
-        raise argparse.ArgumentTypeError(f"must be strictly between 0 and 1, got {value}")
-    return value
-
-
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """The options of ``loopwatch paper``."""
     parser.formatter_class = HelpFormatter
@@ -567,15 +526,15 @@ the two-sided rate is reported too. Exit status 2 on inconsistent settings.
                         help="write the PNGs of Figures 2 to 9 into DIR (needs matplotlib)")
     parser.add_argument("--seed", type=int, default=DEFAULTS["seed"],
                         help="noise seed of the training record; the test records use SEED+1")
-    parser.add_argument("--train", type=_int_at_least(1), default=DEFAULTS["train"],
+    parser.add_argument("--train", type=int_at_least(1), default=DEFAULTS["train"],
                         help="training samples")
-    parser.add_argument("--samples", type=_int_at_least(WINDOW + 1), default=DEFAULTS["samples"],
+    parser.add_argument("--samples", type=int_at_least(WINDOW + 1), default=DEFAULTS["samples"],
                         help="length of the fault-free and of the faulty test record")
-    parser.add_argument("--fault-at", type=_int_at_least(1), default=DEFAULTS["fault_at"],
+    parser.add_argument("--fault-at", type=int_at_least(1), default=DEFAULTS["fault_at"],
                         help="first sample of the faulty record with the pole fault")
-    parser.add_argument("--lags", type=_int_at_least(0), default=DEFAULTS["lags"],
+    parser.add_argument("--lags", type=int_at_least(0), default=DEFAULTS["lags"],
                         help="FIR length L of the undermodelling")
-    parser.add_argument("--level", type=_level, default=DEFAULTS["level"],
+    parser.add_argument("--level", type=test_level, default=DEFAULTS["level"],
                         help="level of the two-sided test (11)")
 
 

@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import signal
 import sys
 import threading
@@ -29,8 +28,8 @@ import time
 
 import zenoh
 
+from loopwatch.commands.args import DEFAULT_ENDPOINT, add_zenoh_arguments, make_config
 from loopwatch.daemon.logs import EventLog
-from loopwatch.daemon.zconfig import DEFAULT_ENDPOINT, make_config
 
 PROG = "loopwatch router"
 
@@ -44,25 +43,17 @@ EPILOG = (
 )
 
 
-def _env_list(name: str) -> list[str]:
-    return [e.strip() for e in os.environ.get(name, "").split(",") if e.strip()]
-
-
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.description = (f"{p.description}. " if p.description else "") + \
         "The official zenohd is the production router wherever it is available; see below."
     p.epilog = EPILOG
-    g = p.add_argument_group("zenoh (the mode is always router)")
-    g.add_argument("--listen", "-l", action="append", default=None, metavar="ENDPOINT",
-                   help="endpoint to listen on, repeatable; without it, the file's listen endpoints, else "
-                        f"{DEFAULT_ENDPOINT} (loopback only: give e.g. tcp/0.0.0.0:7447 to accept other "
-                        "hosts) [env LOOPWATCH_ZENOH_LISTEN]")
-    g.add_argument("--connect", "-e", action="append", default=None, metavar="ENDPOINT",
-                   help="endpoint of another router to connect to (an area router to its site router), "
-                        "repeatable [env LOOPWATCH_ZENOH_CONNECT]")
-    g.add_argument("--zenoh-config", "-c", default=os.environ.get("LOOPWATCH_ZENOH_CONFIG"), metavar="FILE",
-                   help="zenoh JSON5 configuration file, applied first (e.g. deploy/zenoh/area-router.json5) "
-                        "[env LOOPWATCH_ZENOH_CONFIG]")
+    add_zenoh_arguments(
+        p, title="zenoh (the mode is always router)", mode=False,
+        listen_help="endpoint to listen on, repeatable; without it, the file's listen endpoints, "
+                    f"else {DEFAULT_ENDPOINT} (loopback only: give e.g. tcp/0.0.0.0:7447 to accept "
+                    "other hosts)",
+        connect_help="endpoint of another router to connect to (an area router to its site "
+                     "router), repeatable")
 
 
 def _mode_values(value) -> list[str]:
@@ -80,7 +71,7 @@ def router_config(args: argparse.Namespace) -> zenoh.Config:
     """The router's Config: the file, then ``--connect``/``--listen``, mode router, and the
     loopback default listener when nothing says where to listen."""
     args.mode = "router"
-    listen_given = bool(args.listen) or bool(_env_list("LOOPWATCH_ZENOH_LISTEN"))
+    listen_given = bool(args.listen)
     conf = make_config(args, default_connect=False)
     if not listen_given and not (args.zenoh_config and _file_sets_listen(conf)):
         conf.insert_json5("listen/endpoints", json.dumps([DEFAULT_ENDPOINT]))

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import os
 import re
 import signal
 import sys
@@ -12,43 +11,47 @@ from pathlib import Path
 
 import zenoh
 
+from loopwatch.commands.args import (
+    DEFAULT_ENDPOINT,
+    EnvDefault,
+    add_zenoh_arguments,
+    make_config,
+)
 from loopwatch.daemon.daemon import Daemon, default_daemon_id
 from loopwatch.daemon.logs import EventLog
 from loopwatch.daemon.ownership import check_shard
-from loopwatch.daemon.zconfig import DEFAULT_ENDPOINT, add_zenoh_arguments, make_config
 from loopwatch.spec.registry import RegistryError
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    env = os.environ.get
-    p.add_argument("--registry", default=env("LOOPWATCH_REGISTRY"), metavar="FILE",
-                   help="YAML registry of loops, watched for changes [env LOOPWATCH_REGISTRY]")
-    p.add_argument("--state-dir", default=env("LOOPWATCH_STATE_DIR", "./loopwatch-state"), metavar="DIR",
-                   help="where trained baselines and Zenoh registrations persist [env LOOPWATCH_STATE_DIR]")
-    p.add_argument("--daemon-id", default=env("LOOPWATCH_DAEMON_ID", default_daemon_id()),
-                   help="this daemon's id, [A-Za-z0-9_-] [env LOOPWATCH_DAEMON_ID]")
-    p.add_argument("--watch-interval", type=float, default=float(env("LOOPWATCH_WATCH_INTERVAL", "1.0")),
-                   help="seconds between checks of the registry file [env LOOPWATCH_WATCH_INTERVAL]")
-    p.add_argument("--flush-interval", type=float, default=float(env("LOOPWATCH_FLUSH_INTERVAL", "5.0")),
-                   help="seconds between flushes of every loop's state [env LOOPWATCH_FLUSH_INTERVAL]")
-    p.add_argument("--shard", default=env("LOOPWATCH_SHARD"), metavar="KEYEXPR",
-                   help="run only loops whose ids match this key expression (area1/**); they then run only "
-                        "on daemons of this shard while one is live [env LOOPWATCH_SHARD]")
-    p.add_argument("--settle", type=float, default=float(env("LOOPWATCH_SETTLE", "0.5")), metavar="SECONDS",
-                   help="how long a starting daemon lets the others see it before it takes unheld loops "
-                        "[env LOOPWATCH_SETTLE]")
-    p.add_argument("--ingest-workers", type=int, default=int(env("LOOPWATCH_INGEST_WORKERS", "0")), metavar="N",
-                   help="0: a callback thread per loop (fastest for a few hundred loops); N > 0: N worker "
-                        "threads for all loops (thousands of loops) [env LOOPWATCH_INGEST_WORKERS]")
+    def opt(flag: str, envvar: str, **kw) -> None:
+        p.add_argument(flag, action=EnvDefault, envvar=envvar, **kw)
+    opt("--registry", "LOOPWATCH_REGISTRY", metavar="FILE",
+        help="YAML registry of loops, watched for changes")
+    opt("--state-dir", "LOOPWATCH_STATE_DIR", default="./loopwatch-state", metavar="DIR",
+        help="where trained baselines and Zenoh registrations persist")
+    opt("--daemon-id", "LOOPWATCH_DAEMON_ID", default=default_daemon_id(),
+        help="this daemon's id, [A-Za-z0-9_-]")
+    opt("--watch-interval", "LOOPWATCH_WATCH_INTERVAL", type=float, default=1.0,
+        help="seconds between checks of the registry file")
+    opt("--flush-interval", "LOOPWATCH_FLUSH_INTERVAL", type=float, default=5.0,
+        help="seconds between flushes of every loop's state")
+    opt("--shard", "LOOPWATCH_SHARD", metavar="KEYEXPR",
+        help="run only loops whose ids match this key expression (area1/**); they then run only "
+             "on daemons of this shard while one is live")
+    opt("--settle", "LOOPWATCH_SETTLE", type=float, default=0.5, metavar="SECONDS",
+        help="how long a starting daemon lets the others see it before it takes unheld loops")
+    opt("--ingest-workers", "LOOPWATCH_INGEST_WORKERS", type=int, default=0, metavar="N",
+        help="0: a callback thread per loop (fastest for a few hundred loops); N > 0: N worker "
+             "threads for all loops (thousands of loops)")
     add_zenoh_arguments(p, default_mode=None)
 
 
 def daemon_config(args: argparse.Namespace) -> zenoh.Config:
     """The daemon embeds a router on :data:`DEFAULT_ENDPOINT` unless told to join others."""
     if args.mode is None and not args.zenoh_config:   # a config file's own mode stands
-        args.mode = "client" if args.connect or os.environ.get("LOOPWATCH_ZENOH_CONNECT") else "router"
-    if args.mode != "client" and not args.listen and not os.environ.get("LOOPWATCH_ZENOH_LISTEN") \
-            and not args.zenoh_config:
+        args.mode = "client" if args.connect else "router"
+    if args.mode != "client" and not args.listen and not args.zenoh_config:
         args.listen = [DEFAULT_ENDPOINT]
     conf = make_config(args)
     if args.mode == "client" and not args.zenoh_config:

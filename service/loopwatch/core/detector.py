@@ -1,5 +1,10 @@
 """The reduced-model change detector: fit on normal operation, then test every sample.
 
+As river's drift detectors do, :meth:`Detector.update` takes one sample and returns the
+detector, whose read-only attributes then say what the sample gave: ``residual`` (7),
+``variance`` (10), ``statistic`` (8), ``mean_statistic``, and the decisions ``alarm`` (11) and
+``mean_alarm``.
+
 >>> from loopwatch import Detector, LoopSpec
 >>> from loopwatch.sim import plants
 >>> spec = LoopSpec.model_validate({
@@ -13,17 +18,19 @@ True
 >>> loop = plants.dc_motor(seed=2)
 >>> _ = loop.schedule(plants.Fault("poles", at=2000))
 >>> trace = loop.run(4000)
->>> out = det.process(trace.u, trace.y)
+>>> out = det.process(trace.u[:-1], trace.y[:-1])
 >>> bool(out.alarm[:2000].any()), bool(out.alarm[2000:].any())
 (False, True)
->>> residual, variance, statistic, mean_statistic = det.update(float(trace.u[-1]), float(trace.y[-1]))
->>> det.thresholds.rejects(statistic, mean_statistic)[0], statistic > det.thresholds.upper
-(True, True)
+>>> det.update(float(trace.u[-1]), float(trace.y[-1])).alarm
+True
+>>> det.statistic > det.thresholds.upper
+True
 """
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+import math
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from types import MappingProxyType
 
@@ -43,6 +50,8 @@ from loopwatch.spec import LoopSpec
 
 STATE_VERSION = 1
 _TRAINING_KEYS: dict[tuple, tuple] = {}
+_NOTHING_YET = (math.nan, math.nan, math.nan, math.nan)   # what update() gave, before any
+Step = Callable[[float, float], tuple[float, float, float, float]]
 
 
 class NotFittedError(RuntimeError):
@@ -65,6 +74,16 @@ class Batch:
 
     def __len__(self) -> int:
         return len(self.residual)
+
+    def untested(self) -> Batch:
+        """The same samples as not tested: NaN numbers and no alarm."""
+        nan, no = np.full(len(self), np.nan), np.zeros(len(self), bool)
+        return Batch(nan, nan, nan, no, nan, no, self.thresholds)
+
+    @staticmethod
+    def concatenate(parts: list[Batch], thresholds: Thresholds) -> Batch:
+        fields = ("residual", "variance", "statistic", "alarm", "mean_statistic", "mean_alarm")
+        return Batch(*(np.concatenate([getattr(p, f) for p in parts]) for f in fields), thresholds)
 
     lower = property(lambda self: np.broadcast_to(self.thresholds.lower, len(self)))
     upper = property(lambda self: np.broadcast_to(self.thresholds.upper, len(self)))
@@ -117,6 +136,10 @@ def _floats(state: dict) -> dict:
     return out
 
 
+def _not_fitted(u: float, y: float) -> tuple[float, float, float, float]:
+    raise NotFittedError("the detector has no trained baseline: call fit() first")
+
+
 class Detector:
     """The paper's change detector for one loop.
 
@@ -132,12 +155,20 @@ class Detector:
     gives the same numbers as the same samples one by one (to rounding, about 1e-12 relative).
     """
 
+    #: The bare streaming kernel (:mod:`loopwatch.core.kernel`): ``step(u, y)`` tests one
+    #: sample and returns ``(residual, variance, statistic, mean_statistic)``, the statistics
+    #: NaN until the window is full, and sets none of the attributes. For a hot path that
+    #: decides itself (``thresholds.rejects``); it raises NotFittedError before :meth:`fit`.
+    step: Step
+
     def __init__(self, spec: LoopSpec):
         self.spec = spec
         self.model: ArxModel | None = None
         self.noise: NoiseEstimate | None = None
         self.thresholds: Thresholds | None = None
         self.training = {}
+        self.step = _not_fitted
+        self._last = _NOTHING_YET
 
     @property
     def training(self) -> Mapping:
@@ -147,15 +178,47 @@ class Detector:
 
     @training.setter
     def training(self, summary: Mapping) -> None:
-        # kept as the values and a tuple of keys shared by every detector with the same keys: a
-        # daemon holds thousands, and a dict of six costs three times as much
+        # the values, and a tuple of keys shared by every detector with the same keys: a daemon
+        # holds thousands of these summaries
         keys = tuple(summary)
         self._training_keys = _TRAINING_KEYS.setdefault(keys, keys)
         self._training_values = tuple(summary.values())
 
     @property
     def fitted(self) -> bool:
-        return "update" in self.__dict__   # the kernel, bound by _restore()
+        return self.step is not _not_fitted
+
+    # -- what the last update() gave ------------------------------------------------------------
+
+    @property
+    def residual(self) -> float:
+        """The residual (7) of the last sample: ``A(q) y - B(q) u`` on the deviations."""
+        return self._last[0]
+
+    @property
+    def variance(self) -> float:
+        """Its variance under "no change" (10): the noise plus the undermodelling term."""
+        return self._last[1]
+
+    @property
+    def statistic(self) -> float:
+        """The window statistic (8), NaN until the window is full."""
+        return self._last[2]
+
+    @property
+    def mean_statistic(self) -> float:
+        """The sum of the window's normalised residuals, NaN until the window is full."""
+        return self._last[3]
+
+    @property
+    def alarm(self) -> bool:
+        """Whether the variance test (11) rejects "no change" (False until the window is full)."""
+        return self.fitted and bool(self.thresholds.rejects(self._last[2], self._last[3])[0])
+
+    @property
+    def mean_alarm(self) -> bool:
+        """Whether the mean test rejects (False until the window is full)."""
+        return self.fitted and bool(self.thresholds.rejects(self._last[2], self._last[3])[1])
 
     # -- training -----------------------------------------------------------------------------
 
@@ -206,21 +269,48 @@ class Detector:
 
     # -- testing ------------------------------------------------------------------------------
 
-    def update(self, u: float, y: float) -> tuple[float, float, float, float]:
-        """Test one sample; returns ``(residual, variance, statistic, mean_statistic)``
-        (:data:`loopwatch.core.kernel.FIELDS`), the statistics NaN until the window is full. The
-        decisions are ``self.thresholds.rejects(statistic, mean_statistic)``.
+    def update(self, u: float, y: float) -> Detector:
+        """Test one sample; returns the detector, whose attributes (``residual``, ``variance``,
+        ``statistic``, ``mean_statistic``, ``alarm``, ``mean_alarm``) now describe it.
 
-        After :meth:`fit` this name is bound to the streaming kernel itself (a closure), because
-        an extra Python call per sample would cost about a third of the per-sample budget.
+        Raises
+        ------
+        NotFittedError
+            Before :meth:`fit`.
+        ValueError
+            On a sample that is not finite (the state is then unchanged).
         """
-        raise NotFittedError("the detector has no trained baseline: call fit() first")
+        self._last = self.step(u, y)
+        return self
 
-    def process(self, u, y) -> Batch:
-        """Test an array of samples at once; the same numbers as repeated :meth:`update`."""
+    def process(self, u, y, *, tested=None, resets=()) -> Batch:
+        """Test an array of samples at once; the same numbers as repeated :meth:`update`.
+
+        ``tested`` (a boolean mask, default all) marks the samples that may be tested: the
+        others only carry the model's history on (their statistics are NaN and their decisions
+        False), and the window restarts before each tested run that follows one of them, and
+        at each index in ``resets`` (a gap before that sample, say).
+        """
         if not self.fitted:
             raise NotFittedError("the detector has no trained baseline: call fit() first")
         u, y = _as_arrays(u, y, "samples")
+        if tested is None and not resets:
+            return self._process(u, y)
+        n = len(u)
+        mask = np.ones(n, bool) if tested is None else np.asarray(tested, bool)
+        if mask.shape != (n,):
+            raise ValueError(f"samples: tested has shape {mask.shape}, the samples {(n,)}")
+        restart = {int(i) for i in resets} | set((np.flatnonzero(~mask[:-1] & mask[1:]) + 1).tolist())
+        edges = sorted(set((np.flatnonzero(np.diff(mask)) + 1).tolist()) | restart - {0})
+        parts = []
+        for lo, hi in zip([0, *edges], [*edges, n]):
+            if mask[lo] and lo in restart:
+                self.reset_window()
+            part = self._process(u[lo:hi], y[lo:hi])
+            parts.append(part if mask[lo] else part.untested())
+        return Batch.concatenate(parts, self.thresholds)
+
+    def _process(self, u: np.ndarray, y: np.ndarray) -> Batch:
         model, noise, th = self.model, self.noise, self.thresholds
         lags, window = self.spec.undermodelling.lags, self.spec.test.window
         st = self._export()
@@ -253,8 +343,8 @@ class Detector:
             "z": z_tail, "filled": int(min(window, st["filled"] + n)), "sums": sums,
         })
         with np.errstate(invalid="ignore"):
-            return Batch(eps, var, stat, (stat < th.lower) | (stat > th.upper), mean,
-                         (mean < th.mean_lower) | (mean > th.mean_upper), th)
+            alarm, mean_alarm = th.rejects(stat, mean)
+        return Batch(eps, var, stat, alarm, mean, mean_alarm, th)
 
     def reset_window(self) -> None:
         """Empty the test window (after a gap, say); the model's history is kept."""
@@ -267,12 +357,12 @@ class Detector:
     # -- state --------------------------------------------------------------------------------
 
     def _restore(self, state: dict) -> None:
-        self.update = kernel.build(
+        self.step = kernel.build(
             self.model, self.noise.sigma_w2, self.noise.alpha, self.noise.lam,
             self.spec.undermodelling.lags, self.spec.test.window, state)
 
     def _export(self) -> dict:
-        return kernel.export(self.update, self.model, self.spec.undermodelling.lags)
+        return kernel.export(self.step, self.model, self.spec.undermodelling.lags)
 
     def params(self) -> dict:
         """The trained baseline, for status displays: model, variances and thresholds."""
@@ -287,8 +377,7 @@ class Detector:
         state = {"version": STATE_VERSION, "spec": self.spec.dump()}
         if self.fitted:
             kernel_state = self._export()
-            # the window as float64 bytes: 4 KB at N=500 instead of 500 floats, which cost
-            # memory and time on every save, copy and load
+            # the window as float64 bytes, not a list of floats: smaller and faster to save
             kernel_state["z"] = kernel.double_bytes(kernel_state["z"])
             state.update(model=self.model.as_dict(), noise=self.noise.as_dict(),
                          thresholds=self.thresholds.as_dict(), training=dict(self.training),

@@ -16,8 +16,8 @@ Per sample it
    last N values of ``z`` (the square that leaves the window is recomputed, bit for bit the
    one that entered it);
 4. returns the tuple ``(residual, variance, statistic, mean_statistic)`` (:data:`FIELDS`), the
-   two statistics NaN until the window is full. A tuple, not a named object: building one costs
-   about a third of what an object with four attributes costs, which is a tenth of the budget.
+   two statistics NaN until the window is full. A tuple, not a named object: the cheapest
+   result to build (``benchmarks/README.md``, "What the hot path's shape is for").
 
 The recursion subtracts, so rounding could build up where the input's energy falls by orders
 of magnitude within L samples and lambda is near 1 (the error of the large terms stays while
@@ -29,8 +29,7 @@ every N samples. Both bound the drift by what one ring's worth of updates can ac
 
 The state is the closure's cells: :func:`export` reads them by name into plain lists (which
 :func:`build` takes back), which is what the detector persists and what its vectorised
-``process()`` continues from. A second closure to export them would cost every loop about a
-third of a kilobyte.
+``process()`` continues from (a second closure to export them would cost every loop memory).
 """
 
 from __future__ import annotations
@@ -88,8 +87,7 @@ def _source(model: ArxModel, lags: int, window: int) -> str:
             h = 0.0""" if lags else """
         var = sw"""
     end = lags + window
-    # the window's exact sums: numpy's for a long window (a Python sum of 500 products costs
-    # about 36 us, 70 ns a sample; numpy's about 5 us), a Python sum for a short one
+    # the window's exact sums: numpy's for a long window (the faster there), Python's for a short one
     resum = (f"v = frombuffer(rv, float, {window}, {8 * lags})\n            S = float(v @ v)\n"
              f"            M = float(v.sum())" if window >= 64 else
              f"S = sum(map(mul, rv[{lags}:], rv[{lags}:]))\n            M = sum(rv[{lags}:])")
@@ -104,10 +102,8 @@ def factory(sw, al, lam, lam_tail, w_rev, y_hist, u_hist, u2, zs, filled, pu, pz
     else:
         s, S, M = sums
     # Both rings in one array of doubles, the L squared inputs then the N normalised residuals,
-    # rotated back to where they were written (they are handed over oldest first). An array
-    # takes 8 bytes a slot where a list takes a pointer and a float object (32 bytes): at N=500
-    # that is most of a loop's memory. It is read and written through a memoryview, which is
-    # as fast as a list (an array's own item access costs about 90 ns more per sample).
+    # rotated back to where they were written (they are handed over oldest first): a quarter
+    # of a list's memory, read and written through a memoryview, as fast as a list.
     ring = array("d", u2[len(u2) - pu:] + u2[:len(u2) - pu]) + zs[len(zs) - pz:] + zs[:len(zs) - pz]
     rv = memoryview(ring)
     pz += {lags}
@@ -146,7 +142,7 @@ def factory(sw, al, lam, lam_tail, w_rev, y_hist, u_hist, u2, zs, filled, pu, pz
 def _factory(model: ArxModel, lags: int, window: int) -> Callable:
     """The compiled kernel factory for a model's orders and coefficients (cached: compiling
     costs far more than building a kernel from it)."""
-    # globals of the kernel, not cells: a cell is 40 bytes a loop
+    # globals of the kernel, not cells: a cell is memory in every loop
     namespace = {"mul": mul, "array": array, "frombuffer": np.frombuffer, "sqrt": math.sqrt, "nan": math.nan}
     exec(compile(_source(model, lags, window),
                  f"<loopwatch kernel na={len(model.a)} nb={len(model.b)} nk={model.nk}>", "exec"), namespace)

@@ -61,11 +61,15 @@ class Thresholds:
     def from_dict(cls, d: dict) -> Thresholds:
         return cls(**{k: (str(v) if k == "calibration" else float(v)) for k, v in d.items()})
 
-    def rejects(self, statistic: float, mean_statistic: float) -> tuple[bool, bool]:
-        """The decisions (11) of the variance test and of the mean test (False while the window
-        is not full: the statistics are NaN then)."""
-        return (statistic < self.lower or statistic > self.upper,
-                mean_statistic < self.mean_lower or mean_statistic > self.mean_upper)
+    def rejects(self, statistic, mean_statistic):
+        """The decisions (11) of the variance test and of the mean test, for numbers or arrays
+        alike (False while the window is not full: the statistics are NaN then).
+
+        >>> Thresholds(1.0, 5.0, -2.0, 2.0).rejects(9.0, 0.0)
+        (True, False)
+        """
+        return ((statistic < self.lower) | (statistic > self.upper),
+                (mean_statistic < self.mean_lower) | (mean_statistic > self.mean_upper))
 
 
 def chi2_band(window: int, level: float) -> tuple[float, float]:

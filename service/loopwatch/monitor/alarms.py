@@ -1,4 +1,12 @@
-"""Alarm events from test decisions: transitions only, with an on-delay and an off-delay.
+"""Alarms: events from test decisions (transitions only, with an on-delay and an off-delay), and
+their ISA-18.2 life cycle as an operator sees it (annunciation, acknowledgement, shelving).
+
+:class:`AlarmTracker` turns decisions into transitions; :class:`Annunciator` adds what
+operators do with them: a raised alarm is unacknowledged until acknowledged, a shelved test's
+transitions are not annunciated (at the end of the shelving the current state is, if operators
+have not heard it), and every annunciated event passes through an outbox that the caller
+persists before it publishes, so that a crash in between re-publishes it (with the same
+``event_id``) rather than losing it.
 
 >>> a = AlarmTracker("area1/fic101", on_delay=2, off_delay=3)
 >>> [a.observe("variance", rejected, t=float(t), statistic=9.0, lower=1.0, upper=5.0)
@@ -12,7 +20,11 @@
 
 from __future__ import annotations
 
+import time
+from collections.abc import Callable, Iterator
+
 TESTS = ("variance", "mean")
+MAX_SHELVE_S = 24 * 3600.0
 
 
 class AlarmTracker:
@@ -27,7 +39,7 @@ class AlarmTracker:
     with it instead of calling :meth:`observe`.
     """
 
-    # a daemon holds one tracker per loop: slots and two-item lists, not dicts (about 0.4 KB less)
+    # one per loop: slots and two-item lists, not dicts (memory: benchmarks/README.md)
     __slots__ = ("loop", "on_delay", "off_delay", "_active", "_run", "_events", "calm")
 
     def __init__(self, loop: str, *, on_delay: int = 1, off_delay: int = 1, state: dict | None = None):
@@ -114,3 +126,147 @@ class AlarmTracker:
 
 _INDEX = {t: i for i, t in enumerate(TESTS)}
 _CALM = {(a, m): (a, m) for a in (False, True) for m in (False, True)}   # shared, not one per loop
+
+
+class Lifecycle:
+    """The ISA-18.2 state of one test's alarm beyond active or not (a daemon holds thousands:
+    slots, not a dict)."""
+
+    __slots__ = ("acknowledged", "shelved_until", "annunciated")
+
+    def __init__(self, acknowledged: bool = True, shelved_until: float | None = None,
+                 annunciated: bool = False):
+        self.acknowledged = acknowledged
+        self.shelved_until = shelved_until   # wall-clock seconds, or None
+        self.annunciated = annunciated       # whether operators last heard "raised"
+
+    def as_dict(self) -> dict:
+        return {"acknowledged": self.acknowledged, "shelved_until": self.shelved_until,
+                "annunciated": self.annunciated}
+
+
+class Lifecycles:
+    """A :class:`Lifecycle` for each test, looked up by the test's name like a dict (slots, not
+    a dict: one per loop)."""
+
+    __slots__ = TESTS
+
+    def __init__(self, state: dict | None = None):
+        for test in TESTS:
+            life = (state or {}).get(test)
+            setattr(self, test, Lifecycle(**{k: life[k] for k in Lifecycle.__slots__ if k in life})
+                    if life else Lifecycle())
+
+    def __getitem__(self, test: str) -> Lifecycle:
+        return getattr(self, test)
+
+    def __contains__(self, test: str) -> bool:
+        return test in TESTS
+
+    def items(self) -> Iterator[tuple[str, Lifecycle]]:
+        return ((test, getattr(self, test)) for test in TESTS)
+
+
+class Annunciator(AlarmTracker):
+    """An :class:`AlarmTracker` with the ISA-18.2 life cycle and the outbox of one loop.
+
+    >>> a = Annunciator("area1/fic101", "d1", wall=lambda: 1000.0)
+    >>> raised = a.observe("variance", True, t=5.0, statistic=9.0, lower=1.0, upper=5.0)
+    >>> a.annunciate(raised)["event_id"], a.lifecycle["variance"].acknowledged
+    ('area1/fic101#1', False)
+    >>> a.acknowledge(["variance"]), a.lifecycle["variance"].acknowledged
+    (['variance'], True)
+    >>> a.shelve(["variance"], minutes=30), a.shelved("variance")
+    (2800.0, True)
+    >>> cleared = a.observe("variance", False, t=6.0, statistic=3.0, lower=1.0, upper=5.0)
+    >>> a.annunciate(cleared) is None, len(a.outbox)   # shelved: not annunciated
+    (True, 1)
+    """
+
+    __slots__ = ("daemon", "wall", "lifecycle", "outbox")
+
+    def __init__(self, loop: str, daemon: str, *, on_delay: int = 1, off_delay: int = 1,
+                 state: dict | None = None, lifecycle: dict | None = None, outbox=(),
+                 wall: Callable[[], float] = time.time):
+        super().__init__(loop, on_delay=on_delay, off_delay=off_delay, state=state)
+        self.daemon = daemon
+        self.wall = wall
+        self.lifecycle = Lifecycles(lifecycle)
+        self.outbox: tuple[dict, ...] = tuple(outbox)   # a tuple: mostly empty, and () is shared
+
+    def shelved(self, test: str) -> bool:
+        until = self.lifecycle[test].shelved_until
+        return until is not None and self.wall() < until
+
+    def annunciate(self, event: dict) -> dict | None:
+        """A transition the tracker made: its life cycle follows, and it goes to the outbox
+        unless the test is shelved. Returns the event to publish, or None."""
+        if event["kind"] == "raised":
+            self.lifecycle[event["test"]].acknowledged = False
+        if self.shelved(event["test"]):
+            return None   # annunciation waits for the end of the shelving
+        return self._announce(event)
+
+    def _announce(self, event: dict) -> dict:
+        event["daemon"] = self.daemon
+        self.lifecycle[event["test"]].annunciated = event["kind"] == "raised"
+        self.outbox = (*self.outbox, event)
+        return event
+
+    def published(self, event_ids) -> None:
+        """These outbox events have been published."""
+        done = set(event_ids)
+        self.outbox = tuple(e for e in self.outbox if e["event_id"] not in done)
+
+    def acknowledge(self, tests: list[str]) -> list[str]:
+        """Acknowledge the active, unacknowledged alarms of ``tests``; returns those acknowledged."""
+        acked = [t for t in tests if self.active[t] and not self.lifecycle[t].acknowledged]
+        for t in acked:
+            self.lifecycle[t].acknowledged = True
+        return acked
+
+    def shelve(self, tests: list[str], minutes: float) -> float:
+        """Shelve ``tests`` for ``minutes`` (at most a day); returns the wall-clock end."""
+        if not 0 < minutes * 60 <= MAX_SHELVE_S:
+            raise ValueError(f"minutes={minutes:g} is outside (0, {MAX_SHELVE_S / 60:g}]")
+        until = self.wall() + minutes * 60.0
+        for t in tests:
+            self.lifecycle[t].shelved_until = until
+        return until
+
+    def unshelve(self, test: str, *, t, statistic, lower, upper) -> dict | None:
+        """End the shelving of ``test``; returns the event that tells operators the current
+        state, when they have not heard it."""
+        self.lifecycle[test].shelved_until = None
+        if self.active[test] == self.lifecycle[test].annunciated:
+            return None
+        return self._announce(self.restate(test, t=t, statistic=statistic, lower=lower, upper=upper))
+
+    def expired(self) -> list[str]:
+        """The tests whose shelving time is up (their shelving is not yet ended)."""
+        now = self.wall()
+        return [test for test, life in self.lifecycle.items()
+                if life.shelved_until is not None and now >= life.shelved_until]
+
+    def clear_all(self, *, t) -> list[dict]:
+        """Clear every active alarm (the loop is retrained or removed: no longer monitored) and
+        return the events to publish; a removal ends the shelving too."""
+        out = []
+        for test in TESTS:
+            event = self.clear(test, t=t)
+            if event is None:
+                continue
+            shown = self.annunciate(event)
+            if shown is None and self.lifecycle[test].annunciated:
+                shown = self._announce(event)
+            if shown is not None:
+                out.append(shown)
+        return out
+
+    def detail(self) -> dict:
+        """The status's ``alarm_detail``: each test's activity, acknowledgement and shelving."""
+        now = self.wall()
+        return {t: {"active": self.active[t], "acknowledged": life.acknowledged,
+                    "shelved_until": life.shelved_until
+                    if life.shelved_until and life.shelved_until > now else None}
+                for t, life in self.lifecycle.items()}

@@ -81,6 +81,11 @@ class QualityGate:
         if self.gap is None and s.get("gap") is not None:
             self.gap = float(s["gap"])
 
+    def done_until(self) -> float | None:
+        """The time of the latest sample taken (passed on, or held to be put back in order)."""
+        return max((t for t in [self.last_t, *(x[0] for x in self.heap)] if t is not None),
+                   default=None)
+
     def to_state(self) -> dict:
         return {"last_t": self.last_t, "last_seq": self.last_seq, "last_y": self.last_y, "same": self.same,
                 "warm": self.warm, "flags": dict(self.flags), "was_tested": self.was_tested,
@@ -90,7 +95,7 @@ class QualityGate:
     def admit(self, t: list, u: list, y: list, seq: list | None = None, mode: list | None = None) -> Admitted:
         """Account one message's samples (lists of equal length)."""
         if not self.spec.reorder and self._clean(t, u, y, seq, mode):
-            arrays, self._arrays = self._arrays, None   # not kept: a batch's arrays are 16 KB
+            arrays, self._arrays = self._arrays, None   # not kept past the batch: a loop's largest object
             return Admitted(t, u, y, None, arrays=arrays)
         if type(t) is np.ndarray:   # sample by sample from here: Python floats, not numpy's
             t, u, y = t.tolist(), u.tolist(), y.tolist()

@@ -14,17 +14,14 @@ daemon owns the I/O (Zenoh, files, threads); the runner owns the rules:
   a decision, and the window restarts after them.
 * ``failed``: the fit failed; the reason is in the status until a retrain is requested.
 
-Alarms follow the ISA-18.2 life cycle: raised after ``alarm.on_delay`` rejections, cleared after
-``alarm.off_delay`` acceptances, acknowledged by an operator, shelved for a limited time (while
-shelved, transitions are not annunciated; at the end of the shelving the current state is).
-Missing data (a stale loop, untested samples) never clears an active alarm. Alarm events pass
-through an outbox that is persisted before they are published, so that a crash in between
-re-publishes them (with the same ``event_id``) rather than losing them.
+Alarms follow the ISA-18.2 life cycle of :class:`~loopwatch.monitor.alarms.Annunciator`: raised
+after ``alarm.on_delay`` rejections, cleared after ``alarm.off_delay`` acceptances,
+acknowledged, shelved for a limited time. Missing data (a stale loop, untested samples) never
+clears an active alarm. Commissioning is :mod:`loopwatch.monitor.commissioning`.
 """
 
 from __future__ import annotations
 
-import math
 import threading
 import time
 import types
@@ -34,54 +31,14 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from loopwatch.core.detector import Detector
-from loopwatch.monitor.alarms import TESTS, AlarmTracker
+from loopwatch.monitor.alarms import TESTS, Annunciator
+from loopwatch.monitor.commissioning import Commissioning, train
 from loopwatch.monitor.quality import Admitted, QualityGate
 from loopwatch.spec import LoopSpec
 from loopwatch.wire import SampleBlock, StatsEncoder, finite_or_none
 
 STATE_VERSION = 2
-MAX_SHELVE_S = 24 * 3600.0
-_NO_TRAINING = ((), (), ())   # shared by every loop that is not collecting training data
-_NONE_YET = types.MappingProxyType({})   # shared read-only empty counts (an empty dict is 64 bytes)
-
-
-class Lifecycle:
-    """The ISA-18.2 state of one test's alarm beyond active or not (a daemon holds thousands:
-    slots, not a dict)."""
-
-    __slots__ = ("acknowledged", "shelved_until", "annunciated")
-
-    def __init__(self, acknowledged: bool = True, shelved_until: float | None = None, annunciated: bool = False):
-        self.acknowledged = acknowledged
-        self.shelved_until = shelved_until   # wall-clock seconds, or None
-        self.annunciated = annunciated       # whether operators last heard "raised"
-
-    def as_dict(self) -> dict:
-        return {"acknowledged": self.acknowledged, "shelved_until": self.shelved_until,
-                "annunciated": self.annunciated}
-
-
-class Lifecycles:
-    """A :class:`Lifecycle` for each test, looked up by the test's name like a dict (slots: a
-    dict of two entries costs three times as much)."""
-
-    __slots__ = TESTS
-
-    def __init__(self):
-        for test in TESTS:
-            setattr(self, test, Lifecycle())
-
-    def __getitem__(self, test: str) -> Lifecycle:
-        return getattr(self, test)
-
-    def __setitem__(self, test: str, life: Lifecycle) -> None:
-        setattr(self, test, life)
-
-    def __contains__(self, test: str) -> bool:
-        return test in TESTS
-
-    def items(self):
-        return ((test, getattr(self, test)) for test in TESTS)
+_NONE_YET = types.MappingProxyType({})   # shared read-only empty counts: most loops count nothing
 
 
 @dataclass
@@ -117,23 +74,22 @@ class LoopRunner:
         self.counters = {"samples": 0, "tested": 0, "lost": 0, "training_restarts": 0, "alarms_raised": 0,
                          "rejected": _NONE_YET, "untested": _NONE_YET}   # made on the first count
         self.last_t = self.last_statistic = None   # of the last sample, and of the last decision
-        self.lifecycle = Lifecycles()
-        self.outbox: tuple[dict, ...] = ()   # a tuple: a loop's is mostly empty, and () is shared
         self.stale = False
         self.closed = False   # handed over to another daemon: input is no longer taken
         self._arrival, self._seen = mono(), 0
-        self._train: tuple = _NO_TRAINING   # t, u, y collected for the fit
-        self._pending: list[SampleBlock | Admitted] | tuple = ()   # received while fitting, in order
-        alarm_state, gate_state, events = None, None, 0
+        self._commissioning: Commissioning | None = Commissioning()   # None once commissioned
+        alarm_state, gate_state, events, lifecycle, outbox = None, None, 0, None, ()
         if saved is not None:
             events = int(saved.get("alarm", {}).get("events", 0))
             dump = spec.dump()   # made when needed, not kept: thousands of loops
             if saved.get("spec") == dump and saved.get("version") == STATE_VERSION:
                 self._restore(saved, dump)
                 alarm_state, gate_state = saved.get("alarm"), saved.get("quality")
-        self.alarms = AlarmTracker(self.loop, on_delay=spec.alarm.on_delay,
-                                   off_delay=spec.alarm.off_delay or spec.test.window,
-                                   state=alarm_state or {"events": events})
+                lifecycle, outbox = saved.get("lifecycle"), saved.get("outbox", ())
+        self.alarms = Annunciator(self.loop, daemon, on_delay=spec.alarm.on_delay,
+                                  off_delay=spec.alarm.off_delay or spec.test.window,
+                                  state=alarm_state or {"events": events}, lifecycle=lifecycle,
+                                  outbox=outbox, wall=wall)
         self.gate = QualityGate(spec.quality, warmup=self._warmup(), state=gate_state)
         self._encoder: StatsEncoder | None = None
         self._baseline_changed()
@@ -145,8 +101,8 @@ class LoopRunner:
         testing = th is not None and self.state in ("monitoring", "alarm")
         self._encoder = StatsEncoder(self.loop, self.daemon, th.lower, th.upper, th.mean_lower,
                                      th.mean_upper) if testing else None
-        self._band = (th.lower, th.upper, th.mean_lower, th.mean_upper) if testing else None
-        self._update = self.detector.update if testing else None
+        self._rejects = th.rejects if testing else None
+        self._step = self.detector.step if testing else None
         self._mean_alarms = self.spec.alarm.mean
 
     def _warmup(self) -> int:
@@ -161,13 +117,13 @@ class LoopRunner:
         if det and "kernel" in det:
             self.detector = Detector.from_state(det, self.spec if det.get("spec") == dump else None)
             self.state = saved.get("state") if saved.get("state") in ("monitoring", "alarm") else "monitoring"
+            self._commissioning = None
         elif saved.get("state") == "failed":
             self.state, self.reason = "failed", saved.get("reason")
+            self._commissioning = None
         else:
-            training = saved.get("training") or {}
-            if training.get("t"):
-                self._train = (list(training["t"]), list(training.get("u", [])), list(training.get("y", [])))
-            if len(self._train[0]) >= self.spec.training.samples:
+            self._commissioning = Commissioning(saved.get("training"))
+            if self._commissioning.complete(self.spec.training.samples):
                 self.state = "fitting"   # stopped before the fit was in: the daemon fits at once
         for key in self.counters:
             if key in saved.get("counters", {}):
@@ -175,30 +131,29 @@ class LoopRunner:
                 self.counters[key] = (dict(value) if value else _NONE_YET) if isinstance(value, dict) else value
         last = saved.get("last", {})
         self.last_t, self.last_statistic = last.get("t"), last.get("statistic")
-        for test, life in saved.get("lifecycle", {}).items():
-            if test in self.lifecycle:
-                self.lifecycle[test] = Lifecycle(**{k: life[k] for k in Lifecycle.__slots__ if k in life})
-        self.outbox = tuple(saved.get("outbox", ()))
 
     def to_state(self) -> dict:
         with self.lock:
             state = {"version": STATE_VERSION, "spec": self.spec.dump(),
                      "state": self.state, "reason": self.reason, "alarm": self.alarms.to_state(),
-                     "lifecycle": {k: v.as_dict() for k, v in self.lifecycle.items()},
-                     "outbox": list(self.outbox), "quality": self.gate.to_state(),
+                     "lifecycle": {k: v.as_dict() for k, v in self.alarms.lifecycle.items()},
+                     "outbox": list(self.alarms.outbox), "quality": self.gate.to_state(),
                      "counters": {k: (dict(v) if isinstance(v, Mapping) else v) for k, v in self.counters.items()},
                      "last": {"t": self.last_t, "statistic": self.last_statistic},
                      "detector": self.detector.to_state() if self.detector.fitted else None}
-            if self.state in ("training", "fitting"):
-                state["training"] = {"t": list(self._train[0]), "u": list(self._train[1]),
-                                     "y": list(self._train[2])}
+            if self.state in ("training", "fitting") and self._commissioning is not None:
+                state["training"] = self._commissioning.to_state()
             return state
+
+    @property
+    def outbox(self) -> tuple[dict, ...]:
+        """Alarm events persisted but not yet published (a crash may have come in between)."""
+        return self.alarms.outbox
 
     def published(self, event_ids) -> None:
         """The daemon has published these outbox events."""
         with self.lock:
-            done = set(event_ids)
-            self.outbox = tuple(e for e in self.outbox if e["event_id"] not in done)
+            self.alarms.published(event_ids)
 
     def release(self) -> dict:
         """Stop taking input (another daemon takes the loop over) and return the final state.
@@ -208,6 +163,11 @@ class LoopRunner:
             self.closed = True
             self._encoder = None   # the fast path now declines, and feed() drops
             return self.to_state()
+
+    def done_until(self) -> float | None:
+        """The time of the latest sample this loop has taken: a new owner skips what precedes it."""
+        with self.lock:
+            return self.gate.done_until()
 
     def resumed(self) -> None:
         """The state came from a daemon that died: the hole in time since its last copy is a gap
@@ -242,7 +202,7 @@ class LoopRunner:
             self.counters["samples"] += len(block.t)
             if self.state == "fitting":
                 # held back and tested once the fit is in: its stats come then
-                self._hold(block)
+                self._commissioning.hold(block)
                 return out
             admitted = self.gate.admit(block.t, block.u, block.y, block.seq, block.mode)
             self._account(out, admitted)
@@ -271,10 +231,8 @@ class LoopRunner:
             counters = self.counters
             counters["samples"] += 1
             counters["tested"] += 1
-            residual, variance, stat, mean = self._update(u, y)
-            lower, upper, mean_lower, mean_upper = self._band
-            alarm = stat < lower or stat > upper
-            mean_alarm = mean < mean_lower or mean > mean_upper
+            residual, variance, stat, mean = self._step(u, y)
+            alarm, mean_alarm = self._rejects(stat, mean)
             calm = self.alarms.calm
             if stat == stat and calm is not None and alarm == calm[0] and (
                     not self._mean_alarms or mean_alarm == calm[1]):
@@ -332,67 +290,31 @@ class LoopRunner:
                 if th is not None else {"lower": None, "upper": None, "mean_lower": None, "mean_upper": None})
         return {**self._head(), "state": self.state, **numbers, **band}
 
-    def _hold(self, item: SampleBlock | Admitted) -> None:
-        """Keep what arrives while the fit runs, to test it once the fit is in."""
-        if not self._pending:
-            self._pending = []
-        self._pending.append(item)
-
     def _collect(self, out: Output, a: Admitted, batch: bool) -> None:
-        if self._train is _NO_TRAINING:
-            self._train = ([], [], [])
-        t, u, y = self._train
         need = self.spec.training.samples
-        start = 0
-        if a.tested is not None and not all(a.tested):
-            # keep only what follows the last untestable sample: training needs contiguous data
-            start = len(a.tested) - a.tested[::-1].index(False)
-            t.clear(), u.clear(), y.clear()
+        restarted, overflow = self._commissioning.collect(a, need)
+        if restarted:
             self.counters["training_restarts"] += 1
-        take = min(len(a.t) - start, need - len(t))
-        for into, values in ((t, a.t), (u, a.u), (y, a.y)):
-            part = values[start:start + take]
-            into.extend(part.tolist() if type(part) is np.ndarray else part)
         out.stats = self._untested_stats(a.t, batch)
-        if len(t) >= need:
+        if self._commissioning.complete(need):
             self.state = "fitting"
-            rest = start + take
-            if rest < len(a.t):
-                # what overflows the training set is tested once the fit is done; the gate has
-                # passed it already
-                self._hold(Admitted(a.t[rest:], a.u[rest:], a.y[rest:], None if a.tested is None
-                                              else a.tested[rest:], [i - rest for i in a.resets if i >= rest]))
+            if overflow is not None:
+                self._commissioning.hold(overflow)
             out.fit = True
 
     def _test(self, out: Output, a: Admitted, batch: bool) -> None:
         det, th = self.detector, self.detector.thresholds
         if not batch and a.tested is None:
-            r = det.update(a.u[0], a.y[0])
+            r = det.step(a.u[0], a.y[0])
             self.counters["tested"] += 1
             self._decided(out, a.t[0], r, *th.rejects(r[2], r[3]))
             return
         n = len(a.t)
         u, y = a.arrays if a.arrays is not None else (np.asarray(a.u, float), np.asarray(a.y, float))
-        fields = ("residual", "variance", "statistic", "mean_statistic", "alarm", "mean_alarm")
-        if a.tested is None and not a.resets:   # the common case: one process() for the lot
-            tested = np.ones(n, bool)
-            res = det.process(u, y)
-            cat = {f: getattr(res, f) for f in fields}
-        else:
-            tested = np.ones(n, bool) if a.tested is None else np.array(a.tested)
-            parts: dict[str, list] = {f: [] for f in fields}
-            # one process() per run of equal testability; the untested runs only advance the
-            # model's history, and the window restarts before each tested run that follows one
-            resets = set(a.resets)
-            edges = sorted(set((np.flatnonzero(np.diff(tested)) + 1).tolist()) | resets - {0})
-            for lo, hi in zip([0] + edges, edges + [n]):
-                if tested[lo] and lo in resets:
-                    det.reset_window()
-                res = det.process(u[lo:hi], y[lo:hi])
-                for f in fields:
-                    parts[f].append(getattr(res, f) if tested[lo] else
-                                    np.zeros(hi - lo, bool) if "alarm" in f else np.full(hi - lo, np.nan))
-            cat = {f: np.concatenate(parts[f]) for f in fields}
+        res = det.process(u, y, tested=a.tested, resets=a.resets)
+        cat = {f: getattr(res, f) for f in
+               ("residual", "variance", "statistic", "mean_statistic", "alarm", "mean_alarm")}
+        tested = np.ones(n, bool) if a.tested is None else np.array(a.tested)
         stat, mean = cat["statistic"], cat["mean_statistic"]
         decided = ~np.isnan(stat) if a.tested is None else tested & ~np.isnan(stat)
         self.counters["tested"] += n if a.tested is None else int(tested.sum())
@@ -423,28 +345,14 @@ class LoopRunner:
             self._transition(out, event)
 
     def _transition(self, out: Output, event: dict) -> None:
-        """An alarm changed state: annunciate it unless shelved."""
-        test = event["test"]
-        life = self.lifecycle[test]
+        """An alarm changed state: the loop's state follows, and operators hear it unless shelved."""
         out.persist = True
         if event["kind"] == "raised":
             self.counters["alarms_raised"] += 1
-            life.acknowledged = False
         self.state = "alarm" if any(self.alarms.active.values()) else "monitoring"
-        if self._shelved(test):
-            return   # the tracker moved on; annunciation waits for the end of the shelving
-        self._annunciate(out, event)
-
-    def _annunciate(self, out: Output, event: dict) -> None:
-        event["daemon"] = self.daemon
-        self.lifecycle[event["test"]].annunciated = event["kind"] == "raised"
-        self.outbox = (*self.outbox, event)
-        out.alarms.append(event)
-        out.persist = True
-
-    def _shelved(self, test: str) -> bool:
-        until = self.lifecycle[test].shelved_until
-        return until is not None and self.wall() < until
+        shown = self.alarms.annunciate(event)
+        if shown is not None:
+            out.alarms.append(shown)
 
     def _note(self, t, stat: float) -> None:
         self.last_t = t
@@ -474,9 +382,7 @@ class LoopRunner:
                     raise ValueError(f"unknown test {test!r}: use one of {', '.join(TESTS)}")
             out = Output(persist=True)
             if name == "ack":
-                acked = [t for t in tests if self.alarms.active[t] and not self.lifecycle[t].acknowledged]
-                for t in acked:
-                    self.lifecycle[t].acknowledged = True
+                acked = self.alarms.acknowledge(tests)
                 out.events.append({**self._head(), "event": "acknowledged", "reason": ",".join(acked) or None})
                 return out, {"result": "ok", "acknowledged": acked}
             if name == "shelve":
@@ -484,29 +390,26 @@ class LoopRunner:
                     minutes = float(params.get("minutes", "60"))
                 except ValueError:
                     raise ValueError(f"minutes={params.get('minutes')!r} is not a number") from None
-                if not 0 < minutes * 60 <= MAX_SHELVE_S:
-                    raise ValueError(f"minutes={minutes:g} is outside (0, {MAX_SHELVE_S / 60:g}]")
-                until = self.wall() + minutes * 60.0
-                for t in tests:
-                    self.lifecycle[t].shelved_until = until
+                until = self.alarms.shelve(tests, minutes)
                 out.events.append({**self._head(), "event": "shelved",
                                    "reason": f"{','.join(tests)} until {until:.0f}"})
                 return out, {"result": "ok", "shelved": tests, "until": until}
             if name == "unshelve":
                 for t in tests:
-                    self.lifecycle[t].shelved_until = None
-                    self._reconcile(out, t)
+                    self._unshelve(out, t)
                 out.events.append({**self._head(), "event": "unshelved", "reason": ",".join(tests)})
                 return out, {"result": "ok", "unshelved": tests}
             raise ValueError(f"unknown command {name!r}")
 
-    def _reconcile(self, out: Output, test: str) -> None:
+    def _unshelve(self, out: Output, test: str) -> None:
         """After shelving: annunciate the alarm's current state if operators have not seen it."""
-        if self.alarms.active[test] != self.lifecycle[test].annunciated:
-            event = self.alarms.restate(test, t=self.last_t, statistic=self.last_statistic,
-                                        lower=self.detector.thresholds.lower if self.detector.fitted else None,
-                                        upper=self.detector.thresholds.upper if self.detector.fitted else None)
-            self._annunciate(out, event)
+        th = self.detector.thresholds
+        event = self.alarms.unshelve(test, t=self.last_t, statistic=self.last_statistic,
+                                     lower=th.lower if th is not None else None,
+                                     upper=th.upper if th is not None else None)
+        if event is not None:
+            out.alarms.append(event)
+            out.persist = True
 
     def tick(self) -> Output:
         """Timers: the loop goes stale when no sample came within ``quality.stale`` seconds, and
@@ -519,12 +422,10 @@ class LoopRunner:
                 self._seen, self._arrival = seen, now
             elif not self.stale and now - self._arrival > self.spec.quality.stale:
                 self._go_stale(out, f"no sample for {self.spec.quality.stale:g} s")
-            for test, life in self.lifecycle.items():
-                if life.shelved_until is not None and self.wall() >= life.shelved_until:
-                    life.shelved_until = None
-                    out.events.append({**self._head(), "event": "unshelved", "reason": f"{test}: time is up"})
-                    self._reconcile(out, test)
-                    out.persist = True
+            for test in self.alarms.expired():
+                out.events.append({**self._head(), "event": "unshelved", "reason": f"{test}: time is up"})
+                self._unshelve(out, test)
+                out.persist = True
             return out
 
     def publisher_gone(self) -> Output:
@@ -554,14 +455,9 @@ class LoopRunner:
         """Fit a detector on the collected data, without the lock (slow: call it off the sample
         path). Returns the detector, or the reason it could not be fitted."""
         with self.lock:
-            t, u, y = np.array(self._train[0]), np.array(self._train[1]), np.array(self._train[2])
-        det = Detector(self.spec)
-        try:
-            det.fit(u, y)
-        except Exception as exc:  # any failure becomes the loop's reason, never a dead thread
-            return f"{type(exc).__name__}: {exc}"
-        det.training = {**det.training, "period": float(np.median(np.diff(t))) if len(t) > 1 else math.nan}
-        return det
+            c = self._commissioning
+            t, u, y = (list(c.t), list(c.u), list(c.y)) if c is not None else ([], [], [])
+        return train(self.spec, t, u, y)
 
     def commission(self, trained: Detector | str) -> Output:
         """Install what :meth:`train` returned and test the samples that arrived meanwhile.
@@ -572,10 +468,10 @@ class LoopRunner:
             if self.state != "fitting":  # retrained or replaced meanwhile
                 return Output()
             out = Output(persist=True)
-            self._train = _NO_TRAINING
+            backlog = self._commissioning.pending if self._commissioning is not None else []
+            self._commissioning = None
             if isinstance(trained, str):
                 self.state, self.reason = "failed", trained
-                self._pending = ()
                 out.events.append({**self._head(), "event": "training_failed", "reason": trained})
                 return out
             self.detector, self.state, self.reason = trained, "monitoring", None
@@ -584,7 +480,6 @@ class LoopRunner:
                 self.gate.gap = 5.0 * trained.training["period"]
             self.gate.warmup = self._warmup()
             out.events.append({**self._head(), "event": "trained", "reason": None})
-            backlog, self._pending = self._pending, ()
             for item in backlog:
                 step = Output()
                 if isinstance(item, Admitted):
@@ -607,19 +502,18 @@ class LoopRunner:
             self.detector = Detector(self.spec)
             self.state, self.reason = "training", None
             self._baseline_changed()
-            self._train, self._pending = _NO_TRAINING, ()
+            self._commissioning = Commissioning()
             out.events.append({**self._head(), "event": "retraining", "reason": None})
             return out
 
     def _clear_all(self, out: Output) -> None:
         # a loop that is recommissioned or removed is no longer monitored: say so rather than
         # leave an alarm standing that nothing will ever clear
-        for test in TESTS:
-            event = self.alarms.clear(test, t=self.last_t)
-            if event is not None:
-                self._transition(out, event)
-                if self._shelved(test) and self.lifecycle[test].annunciated:
-                    self._annunciate(out, event)   # a removal ends the shelving too
+        shown = self.alarms.clear_all(t=self.last_t)
+        if shown or self.state == "alarm":
+            out.persist = True
+            self.state = "monitoring" if self.state == "alarm" else self.state
+        out.alarms.extend(shown)
 
     def close(self) -> Output:
         """The loop is being unregistered: clear what is active."""
@@ -632,18 +526,14 @@ class LoopRunner:
 
     def status(self) -> dict:
         with self.lock:
-            now = self.wall()
-            alarm_detail = {
-                t: {"active": self.alarms.active[t], "acknowledged": life.acknowledged,
-                    "shelved_until": life.shelved_until if life.shelved_until and life.shelved_until > now
-                    else None}
-                for t, life in self.lifecycle.items()}
+            alarm_detail = self.alarms.detail()
             quality = {**self.gate.flags, "stale": self.stale, "gap_tolerance": self.gate.gap}
             return {**self._head(), "state": self.state, "reason": self.reason,
                     "t": self.last_t, "statistic": self.last_statistic,
                     "severity": self.severity(), "params": self.detector.params(),
                     "alarms": self.alarms.active, "alarm_detail": alarm_detail, "quality": quality,
                     "counters": {**{k: (dict(v) if isinstance(v, Mapping) else v) for k, v in self.counters.items()},
-                                 "training_collected": len(self._train[0]),
+                                 "training_collected": len(self._commissioning.t)
+                                 if self._commissioning is not None else 0,
                                  "training_needed": self.spec.training.samples,
                                  "alarm_events": self.alarms.events}}

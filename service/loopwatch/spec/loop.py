@@ -219,8 +219,7 @@ class LoopSpec(_Section):
         # equal sections become one (frozen, so sharing is safe) object, and so do their dumps.
         for name in SECTIONS:
             self.__dict__[name] = _shared(getattr(self, name))[0]
-        # so does the set of the fields given (about 0.7 KB with six of them): the model is
-        # frozen, and pydantic copies the set before it changes it (model_copy)
+        # so does the set of the fields given (safe: pydantic copies it before a change)
         given = self.__pydantic_fields_set__
         object.__setattr__(self, "__pydantic_fields_set__", _FIELDS_SETS.setdefault(frozenset(given), given))
         return self

@@ -83,8 +83,8 @@ def _array_head(n: int) -> bytes:
 
 
 def _pack_array(a: np.ndarray) -> bytes:
-    """The msgpack bytes of a 1-D array of booleans or floats, packed by numpy (msgpack costs
-    about 30 ns a value, and a batch's stats have seven arrays)."""
+    """The msgpack bytes of a 1-D array of booleans or floats, packed by numpy (element by
+    element, msgpack would be a batch's largest cost)."""
     if a.dtype == bool:
         return _array_head(len(a)) + np.where(a, 0xC3, 0xC2).astype(np.uint8).tobytes()
     if not np.isfinite(a).all():   # NaN (not decided) goes as nil: elements of two sizes
@@ -236,8 +236,8 @@ _RESIDUAL, _VARIANCE, _STATISTIC, _MEAN_STATISTIC = (_packb(k) + b"\xcb" for k i
 class StatsEncoder:
     """The bytes of single-sample :class:`Stats` messages, fast.
 
-    Encoding a 14-key map with msgpack costs about 2 us; most of it is constant for a loop (its
-    id, the daemon, the bands) or of fixed layout (floats, booleans). This packs the constant
+    A stats map is mostly constant for a loop (its id, the daemon, the bands) or of fixed
+    layout (floats, booleans). This packs the constant
     parts once and the changing numbers with one :mod:`struct` call, giving bytes that decode to
     exactly what ``encode(stats_dict)`` gives (``tests/test_protocol.py`` checks it).
     """
@@ -266,7 +266,7 @@ class StatsEncoder:
 
 @functools.lru_cache(maxsize=1024)
 def _packer(fmt: str):
-    """Shared by the encoders of loops whose ids are as long (a Struct costs about 0.5 KB)."""
+    """Shared by the encoders of loops whose ids are as long (a Struct per loop would add up)."""
     return struct.Struct(fmt).pack
 
 

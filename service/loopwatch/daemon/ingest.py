@@ -1,0 +1,214 @@
+"""Ingest: the loops' subscribers and the sample path, from a Zenoh callback to the runner.
+
+By default zenoh-python runs each subscriber's callback on a thread of its own, so a loop whose
+callback is slow delays only that loop; that costs an OS thread per loop. With ``workers`` W > 0
+the callbacks only queue the payload, on zenoh's own thread, and W worker threads process the
+loops (each loop always on the same worker, in order): the choice for thousands of loops.
+"""
+
+from __future__ import annotations
+
+import functools
+import queue
+import threading
+from typing import TYPE_CHECKING, Any, Callable
+
+import zenoh
+
+from loopwatch import wire
+from loopwatch.daemon.ownership import weight
+from loopwatch.daemon.shell import Collaborator, Context
+from loopwatch.spec import LoopSpec
+
+if TYPE_CHECKING:
+    from loopwatch.daemon.handle import LoopHandle
+    from loopwatch.daemon.publishing import Publishing
+
+BUFFER_LIMIT = 100_000   # messages a loop keeps while it waits to be handed over
+QUEUE_LIMIT = 10_000     # messages queued for one ingest worker
+_T, _U, _Y = wire.SINGLE_HEADS
+
+
+def _drop(payload: bytes) -> None:
+    """The handler of a loop handed over: its next owner has these messages."""
+
+
+class Inlet:
+    """A loop's input. It forwards each payload to the loop's handler once one is attached, and
+    keeps the payloads until then: a daemon that waits for a loop to be handed over subscribes
+    first, so that it has every message the old owner did not process."""
+
+    __slots__ = ("handle", "buffer", "lock", "subscriber", "overflow")
+
+    def __init__(self) -> None:
+        self.handle: Callable[[bytes], None] | None = None
+        self.buffer: list[bytes] | None = []
+        self.lock = threading.Lock()
+        self.subscriber: Any = None
+        self.overflow = 0
+
+    def deliver(self, payload: bytes) -> None:
+        handle = self.handle
+        if handle is None:
+            with self.lock:
+                handle = self.handle
+                if handle is None:
+                    assert self.buffer is not None
+                    if len(self.buffer) < BUFFER_LIMIT:
+                        self.buffer.append(payload)
+                    else:
+                        self.overflow += 1
+                    return
+        handle(payload)
+
+    def attach(self, handle: Callable[[bytes], None], replay: Callable[[bytes], None]) -> None:
+        """Replay what was kept (``replay`` per payload), then forward to ``handle``; under the
+        lock, so that a message arriving meanwhile waits and comes after the kept ones."""
+        with self.lock:
+            for payload in self.buffer or ():
+                replay(payload)
+            self.buffer = None   # never used again: the handle is set from now on
+            self.handle = handle
+
+    def detach(self) -> None:
+        self.handle = _drop
+
+
+class _Forward:
+    """A subscriber's callback in worker mode: the payload goes to the loop's worker queue (a
+    slotted object, not a closure: a daemon holds one per loop)."""
+
+    __slots__ = ("taking", "put", "deliver")
+
+    def __init__(self, taking: list, put: Callable, deliver: Callable[[bytes], None]):
+        self.taking, self.put, self.deliver = taking, put, deliver
+
+    def __call__(self, sample: zenoh.Sample) -> None:
+        if self.taking[0]:
+            self.put((self.deliver, sample.payload.to_bytes()))
+
+
+class Ingest(Collaborator):
+    """The loops' subscribers and the sample path.
+
+    Every handler catches and counts its own exceptions (zenoh would only log them), and the
+    loop goes on with its next message. Its lock is each inlet's own.
+    """
+
+    def __init__(self, ctx: Context, publishing: Publishing, *, workers: int = 0,
+                 max_message_bytes: int = 4 << 20):
+        self.ctx = ctx
+        self.publishing = publishing
+        self.max_message_bytes = max_message_bytes
+        self._taking = [True]   # False once stopping: the subscribers' callbacks drop what comes
+        # bounded: when the workers fall behind, zenoh's thread waits, and with BLOCK the
+        # publishers do, instead of the queue growing without limit
+        self._queues: list[queue.Queue] = [queue.Queue(maxsize=QUEUE_LIMIT) for _ in range(workers)]
+
+    @property
+    def workers(self) -> int:
+        return len(self._queues)
+
+    def start(self) -> None:
+        for i, q in enumerate(self._queues):
+            self.ctx.thread(self._worker, f"loopwatch-ingest-{i}", q)
+
+    def stop(self) -> None:
+        """Input stops here; the loops' subscribers go with the session at the end (closing it
+        takes 0.04 s with 10,000 of them, undeclaring them one by one 2.6 s)."""
+        self._taking[0] = False
+        for q in self._queues:
+            q.put(None)   # the workers finish what is queued, then stop
+        self.ctx.join("loopwatch-ingest")
+
+    def subscribe(self, loop: str, spec: LoopSpec, inlet: Inlet) -> None:
+        assert self.ctx.session is not None
+        deliver = inlet.deliver
+        taking = self._taking
+        callback: Any
+        if self._queues:
+            # each loop always on the same worker, so that its messages stay in order
+            put = self._queues[weight(loop, "ingest") % len(self._queues)].put
+            callback = zenoh.handlers.Callback(_Forward(taking, put, deliver), indirect=False)
+        else:
+            # zenoh-python runs this on a Python thread of the subscriber's own; the alternative
+            # (on zenoh's receive thread, indirect=False) caps a session's rate (benchmarks/)
+            def callback(sample: zenoh.Sample) -> None:
+                if taking[0]:
+                    handle = inlet.handle   # attached: straight to the handler, a call less
+                    (deliver if handle is None else handle)(sample.payload.to_bytes())
+        inlet.subscriber = self.ctx.session.declare_subscriber(spec.samples, callback)
+
+    def unsubscribe(self, inlet: Inlet) -> None:
+        inlet.detach()
+        self.ctx.undeclare(inlet.subscriber)
+
+    def attach(self, h: LoopHandle) -> None:
+        """Start delivering the loop's input to its runner, the kept messages first."""
+        h.inlet.attach(functools.partial(self._on_payload, h), self._replay_handler(h))
+        if h.inlet.overflow:   # counted, not silent: the wait outlasted the buffer
+            h.runner.reject("handover_buffer_full", h.inlet.overflow)
+            self.ctx.log.warning("handover_buffer_full", loop=h.loop, dropped=h.inlet.overflow,
+                                 kept=BUFFER_LIMIT)
+
+    def _worker(self, q: queue.Queue) -> None:
+        get = q.get
+        while True:
+            item = get()
+            if item is None:
+                return
+            item[0](item[1])   # the handler catches and counts its own exceptions
+
+    def _on_payload(self, h: LoopHandle, payload: bytes, _unpack: Callable = wire.SINGLE.unpack,
+                    _t: bytes = _T, _u: bytes = _U, _y: bytes = _Y) -> None:
+        """One message's payload for loop ``h``: the daemon's hot path. Bound per loop with a
+        partial (a closure with its cells costs a daemon of thousands of loops more memory)."""
+        try:
+            if len(payload) > self.max_message_bytes:
+                self.bad_input(h, "too_large", f"{len(payload)} bytes, limit {self.max_message_bytes}")
+                return
+            # the common single sample read with one struct call (wire.read_single, inlined);
+            # anything else, or anything the runner does not take as it is, goes the general way
+            if len(payload) == 34:
+                h1, t, h2, u, h3, y = _unpack(payload)
+                if h1 == _t and h2 == _u and h3 == _y and (t + u + y) * 0.0 == 0.0:
+                    out = h.runner.fast_single(t, u, y)
+                    if out.__class__ is bytes:
+                        h.stats_pub.put(out)
+                        return
+                    if out is not None:
+                        self.publishing.publish(h, out)
+                        return
+            try:
+                block = wire.decode_samples(payload)
+            except wire.WireError as exc:
+                self.bad_input(h, exc.reason, exc.detail)
+                return
+            out = h.runner.feed(block)
+            if out.alarms or out.events or out.health or out.fit or out.persist:
+                self.publishing.publish(h, out)
+            elif out.stats is not None:
+                h.stats_pub.put(wire.encode(out.stats))
+        except Exception as exc:
+            self.ctx.failed("sample_callback_failed", exc, loop=h.loop)
+
+    def _replay_handler(self, h: LoopHandle) -> Callable[[bytes], None]:
+        """The handler of the messages kept while the loop was held elsewhere: the samples the
+        previous owner already processed are skipped."""
+        runner = h.runner
+
+        def replay(payload: bytes) -> None:
+            try:
+                block = wire.decode_samples(payload)
+            except wire.WireError as exc:
+                self.bad_input(h, exc.reason, exc.detail)
+                return
+            block = block.after(runner.done_until())
+            if block is not None:
+                self.publishing.publish(h, runner.feed(block))
+        return replay
+
+    def bad_input(self, h: LoopHandle, reason: str, detail: str) -> None:
+        h.runner.reject(reason)
+        self.publishing.health(h, {"loop": h.loop, "daemon": self.ctx.daemon_id, "event": "rejected",
+                                   "reason": reason, "t": None, "detail": detail})

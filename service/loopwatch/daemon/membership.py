@@ -1,0 +1,155 @@
+"""Membership: the live daemons (their liveliness tokens) and their shards, and the thread that
+re-places the loops when either changes or another daemon's copy of a loop arrives."""
+
+from __future__ import annotations
+
+import threading
+import time
+from typing import TYPE_CHECKING, Any
+
+import zenoh
+
+from loopwatch import wire
+from loopwatch.daemon.ownership import Membership
+from loopwatch.daemon.shell import Collaborator, Context
+
+if TYPE_CHECKING:
+    from loopwatch.daemon.placement import Placement
+    from loopwatch.daemon.replication import Replication
+
+
+class Members(Collaborator):
+    """:class:`~loopwatch.daemon.ownership.Membership` behind a lock, fed by the daemons' tokens.
+
+    Its lock is the innermost of the daemon's: nothing is called while it is held.
+    """
+
+    def __init__(self, ctx: Context, shard: str | None):
+        self.ctx = ctx
+        self.shard = shard
+        self.placement: Placement | None = None       # set by the daemon: what is re-placed
+        self.replication: Replication | None = None   # set by the daemon: copies to apply
+        self._view = Membership(ctx.daemon_id, shard)
+        self._lock = threading.Lock()
+        self._wake = threading.Event()
+        self._due: float | None = None   # when every loop's ownership is to be looked at again
+        self._token: Any = None
+        self._subscriber: Any = None
+
+    # -- the view ------------------------------------------------------------------------------
+
+    def mine(self, loop: str) -> bool:
+        with self._lock:
+            return self._view.mine(loop)
+
+    def owner(self, loop: str) -> str | None:
+        with self._lock:
+            return self._view.owner(loop)
+
+    def present(self, daemon: str | None) -> bool:
+        with self._lock:
+            return daemon in self._view.present
+
+    @property
+    def shards(self) -> dict[str, str | None]:
+        """The known daemons and their shards (a copy)."""
+        with self._lock:
+            return dict(self._view.shards)
+
+    @property
+    def pending(self) -> set[str]:
+        """Daemons present whose shard is still to be learned."""
+        with self._lock:
+            return self._view.pending
+
+    # -- lifecycle -----------------------------------------------------------------------------
+
+    def start(self) -> None:
+        s = self.ctx.session
+        assert s is not None
+        self._subscriber = s.liveliness().declare_subscriber(
+            wire.ALL_DAEMONS, self.ctx.guard(self._on_token), history=True)
+        self.ctx.thread(self._run, "loopwatch-members")
+
+    def declare(self) -> None:
+        """Declare this daemon's own token: from now on the others count it in."""
+        assert self.ctx.session is not None
+        self._token = self.ctx.session.liveliness().declare_token(wire.daemon_key(self.ctx.daemon_id))
+
+    def withdraw(self) -> None:
+        """Undeclare this daemon's token (after its final states, which the next owners start from)."""
+        self.ctx.undeclare(self._token)
+        self._token = None
+
+    def stop(self) -> None:
+        self.withdraw()
+        self.ctx.undeclare(self._subscriber)
+        self._wake.set()
+
+    def wake(self) -> None:
+        self._wake.set()
+
+    def schedule(self, delay: float) -> None:
+        """Look at every loop's ownership again in ``delay`` seconds (or sooner, if asked)."""
+        due = time.monotonic() + delay
+        with self._lock:
+            self._due = due if self._due is None else min(self._due, due)
+
+    # -- the thread ----------------------------------------------------------------------------
+
+    def _on_token(self, sample: zenoh.Sample) -> None:
+        daemon = str(sample.key_expr).rpartition("/")[2]
+        if daemon == self.ctx.daemon_id:
+            return
+        if sample.kind == zenoh.SampleKind.DELETE:
+            with self._lock:
+                self._view.left(daemon)
+            self.ctx.log.info("daemon_left", peer=daemon)
+            # a moment's grace for the final states it published just before it left
+            self.schedule(0.1)
+        else:
+            with self._lock:
+                new = self._view.seen(daemon)
+            if new:
+                self.ctx.log.info("daemon_seen", peer=daemon)   # the thread asks its shard
+                self._wake.set()
+
+    def _run(self) -> None:
+        """Applies the others' copies, learns the shards of daemons newly seen (asking them), and
+        re-places the loops when the membership changed."""
+        while not self.ctx.stopping.is_set():
+            self._wake.wait(0.02)
+            self._wake.clear()
+            try:
+                self._apply_copies()
+            except Exception as exc:
+                self.ctx.failed("state_apply_failed", exc)
+            for daemon in sorted(self.pending):
+                info = self.ctx.ask(f"{wire.daemon_key(daemon)}/status")
+                if info is None:
+                    continue
+                with self._lock:
+                    if daemon not in self._view.pending:
+                        continue
+                    self._view.joined(daemon, info.get("shard"))
+                self.ctx.log.info("daemon_joined", peer=daemon, shard=info.get("shard"))
+                self.schedule(0.0)   # its token means it is ready for the loops it owns
+            with self._lock:
+                due = self._due is not None and time.monotonic() >= self._due
+            if due and self.placement is not None and self.placement.claims_open:
+                with self._lock:
+                    self._due = None
+                self.placement.reconcile_all()
+
+    def _apply_copies(self) -> None:
+        if self.replication is None or self.placement is None:
+            return
+        for meta in self.replication.incoming():
+            loop = meta["loop"]
+            if meta["held"] and self.placement.runs(loop):
+                # two holders: views of the membership differed (a partition healing, say).
+                # The one that is not the owner by its own view lets go.
+                self.ctx.counters["conflicts"] += 1
+                self.ctx.log.warning("loop_held_twice", loop=loop, other=meta["daemon"],
+                                     owner=self.owner(loop))
+            self.placement.reconcile(loop)
