@@ -61,10 +61,11 @@ from _common import (  # noqa: E402
     stop_process,
     wait_until,
 )
+from loopwatch.sim.plants import PAPER_MODEL  # noqa: E402
 
 TARGETS = {"single_msgs_per_s": 100_000.0, "batched_samples_per_s": 2_000_000.0,
            "latency_p99_ms": 2.0, "hot_registration_s": 2.0}
-MODEL = {"a": [-0.8930], "b": [0.1067], "nk": 1}
+MODEL = PAPER_MODEL   # the paper's model (13)
 TRAINING = 3000
 LOOPS = 4
 DAEMON_ID = "bench"

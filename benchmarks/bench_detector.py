@@ -32,11 +32,12 @@ import time
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
 from _common import emit, environment, load_average, log, median, package_version, ratio  # noqa: E402
+from loopwatch.sim.plants import PAPER_MODEL  # noqa: E402
 
 UPDATE_TARGET_NS = 2000.0
 PROCESS_TARGET_NS = 100.0
 FIT_TARGET_MS = 100.0
-MODEL = {"a": [-0.8930], "b": [0.1067], "nk": 1}
+MODEL = PAPER_MODEL   # the paper's model (13)
 WINDOW = 500
 
 

@@ -50,8 +50,9 @@ from _common import (  # noqa: E402
     stop_process,
     wait_until,
 )
+from loopwatch.sim.plants import PAPER_MODEL  # noqa: E402
 
-MODEL = {"a": [-0.893], "b": [0.1067], "nk": 1}
+MODEL = PAPER_MODEL   # the paper's model (13)
 TRACE = 50_000   # samples of the DC motor trace
 START = 4_000    # every loop's baseline ends at this sample of the trace, and its load continues it
 T0 = 10_000.0    # the sample time of the load's first sample

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import functools
 import math
 import signal
 import sys
@@ -50,6 +51,19 @@ def parse_args(parser: argparse.ArgumentParser, argv: list[str] | None):
         return parser.parse_args(argv)
     except SystemExit as exc:
         return int(exc.code or 0)
+
+
+def command(make_parser):
+    """A client's ``cli(argv=None) -> int`` from its body ``(parser, args) -> int``: the parser
+    is made and the arguments parsed first, and ``--help`` or a usage error returns its code."""
+    def wrap(body):
+        @functools.wraps(body)
+        def cli(argv: list[str] | None = None) -> int:
+            parser = make_parser()
+            args = parse_args(parser, argv)
+            return args if isinstance(args, int) else body(parser, args)
+        return cli
+    return wrap
 
 
 def usage_error(parser: argparse.ArgumentParser, message: str) -> int:

@@ -43,9 +43,9 @@ from loopwatch.sim.catalog import (
 )
 
 from clients.common import (
+    command,
     level,
     non_negative_int,
-    parse_args,
     positive,
     stop_on_signals,
     usage_error,
@@ -225,11 +225,8 @@ def make_parser() -> argparse.ArgumentParser:
     return p
 
 
-def cli(argv: list[str] | None = None) -> int:
-    parser = make_parser()
-    args = parse_args(parser, argv)
-    if isinstance(args, int):
-        return args
+@command(make_parser)
+def cli(parser: argparse.ArgumentParser, args: argparse.Namespace) -> int:
     if "{loop}" not in args.key_pattern:
         return usage_error(parser, f"--key-pattern {args.key_pattern!r} must contain {{loop}}")
     try:

@@ -27,7 +27,7 @@ from loopwatch.commands.args import add_zenoh_arguments, make_config
 from loopwatch.spec import LoopSpec, is_loop_id
 from loopwatch.spec.registry import RegistryError, parse_text
 
-from clients.common import parse_args, positive, usage_error
+from clients.common import command, positive, usage_error
 
 PROG = "loopwatch-registrar"
 
@@ -291,11 +291,8 @@ def make_parser() -> argparse.ArgumentParser:
     return p
 
 
-def cli(argv: list[str] | None = None) -> int:
-    parser = make_parser()
-    args = parse_args(parser, argv)
-    if isinstance(args, int):
-        return args
+@command(make_parser)
+def cli(parser: argparse.ArgumentParser, args: argparse.Namespace) -> int:
     try:
         if args.command == "register":
             items = register_items(args.loop, args.entry, args.from_registry)

@@ -25,7 +25,7 @@ from loopwatch import wire
 from loopwatch.commands.args import add_zenoh_arguments, make_config
 from loopwatch.spec import is_loop_id
 
-from clients.common import parse_args, positive, usage_error
+from clients.common import command, positive, usage_error
 
 PROG = "loopwatch-status"
 COLUMNS = ("RANK", "LOOP", "STATE", "SEVERITY", "STATISTIC", "BAND", "ALARMS", "SAMPLES", "REJECTED")
@@ -185,11 +185,8 @@ def make_parser() -> argparse.ArgumentParser:
     return p
 
 
-def cli(argv: list[str] | None = None) -> int:
-    parser = make_parser()
-    args = parse_args(parser, argv)
-    if isinstance(args, int):
-        return args
+@command(make_parser)
+def cli(parser: argparse.ArgumentParser, args: argparse.Namespace) -> int:
     if args.selector and (args.retrain or args.daemons):
         return usage_error(parser, "SELECTOR goes with neither --retrain nor --daemons")
     if args.retrain is not None and not is_loop_id(args.retrain):

@@ -26,7 +26,7 @@ import zenoh
 from loopwatch import wire
 from loopwatch.commands.args import add_zenoh_arguments, make_config
 
-from clients.common import parse_args, positive, stop_on_signals, usage_error
+from clients.common import command, positive, stop_on_signals, usage_error
 
 PROG = "loopwatch-watch"
 ALL_HEALTH = wire.health_key("**")
@@ -142,11 +142,8 @@ def make_parser() -> argparse.ArgumentParser:
     return p
 
 
-def cli(argv: list[str] | None = None) -> int:
-    parser = make_parser()
-    args = parse_args(parser, argv)
-    if isinstance(args, int):
-        return args
+@command(make_parser)
+def cli(parser: argparse.ArgumentParser, args: argparse.Namespace) -> int:
     keys = list(args.key or [wire.ALL_ALARMS])
     if args.events:
         keys += [k for k in (wire.ALL_EVENTS, ALL_HEALTH) if k not in keys]

@@ -48,9 +48,10 @@ from loopwatch.core.detector import Batch, Detector
 from loopwatch.core.estimation import EstimationError
 from loopwatch.sim import plants
 from loopwatch.spec import LoopSpec
+from loopwatch.spec.registry import format_validation
 
 #: Model (13): ``y(t) = 0.8930 y(t-1) + 0.1067 u(t-1)``.
-MODEL = {"a": [-0.8930], "b": [0.1067], "nk": 1}
+MODEL = plants.PAPER_MODEL
 #: The reference (not given in the paper): a square wave, low, high and period in samples.
 REFERENCE = {"low": 0.5, "high": 1.0, "period": 400}
 #: The paper's measurement noise, sigma_w = 0.01.
@@ -538,15 +539,6 @@ the two-sided rate is reported too. Exit status 2 on inconsistent settings.
                         help="level of the two-sided test (11)")
 
 
-def _validation_message(exc: ValidationError) -> str:
-    parts = []
-    for err in exc.errors():
-        loc = ".".join(str(p) for p in err["loc"])
-        msg = err["msg"].removeprefix("Value error, ")
-        parts.append(f"{loc}: {msg}" if loc else msg)
-    return "; ".join(parts)
-
-
 def run(args: argparse.Namespace) -> int:
     """Run ``loopwatch paper``; 0 on success, 2 on bad settings."""
     if args.plots:
@@ -559,7 +551,7 @@ def run(args: argparse.Namespace) -> int:
         rep = reproduce(seed=args.seed, train=args.train, samples=args.samples,
                         fault_at=args.fault_at, lags=args.lags, level=args.level)
     except ValidationError as exc:
-        print(f"loopwatch paper: {_validation_message(exc)}", file=sys.stderr)
+        print(f"loopwatch paper: {format_validation(exc)}", file=sys.stderr)
         return 2
     except (ValueError, EstimationError) as exc:  # inconsistent lengths, or a failed fit
         print(f"loopwatch paper: {exc}", file=sys.stderr)

@@ -34,8 +34,7 @@ DEFAULT_LOOPS = (
 )
 DEFAULT_KEY_PATTERN = "plant/{loop}/samples"
 
-#: The paper's reduced model (13) of the DC motor-generator.
-PAPER_MODEL = {"a": [-0.8930], "b": [0.1067], "nk": 1}
+PAPER_MODEL = plants.PAPER_MODEL
 
 # plant keywords that a loop spec may not set: the controller is a pair, and the sample period
 # is set by --rate for every loop alike

@@ -61,6 +61,7 @@ import numpy as np
 
 __all__ = [
     "FAULT_KINDS",
+    "PAPER_MODEL",
     "PLANTS",
     "Backlash",
     "ClosedLoop",
@@ -86,6 +87,8 @@ DC_MOTOR_B = (0.0, 0.0, 0.059, -0.0272)
 DC_MOTOR_A = (1.0, -1.7558, 0.7923)
 DC_MOTOR_FAULTY_A = (1.0, -1.70, 0.75)
 DC_MOTOR_PI = (0.0308, -0.000621)
+#: The paper's reduced model (13) of the DC motor-generator, as a registry's ``model:`` section.
+PAPER_MODEL = {"a": [-0.8930], "b": [0.1067], "nk": 1}
 
 # Standard normals are drawn in blocks because a per-sample generator call
 # dominates the cost of a step; block draws give the same stream either way.
