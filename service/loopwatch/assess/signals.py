@@ -1,0 +1,82 @@
+"""Signal helpers shared by the assessments: stretches in automatic, detrending, correlations.
+
+>>> x = np.sin(2 * np.pi * np.arange(400) / 40)
+>>> rho = autocorrelation(x)
+>>> round(float(rho[0]), 6), int(np.argmax(rho[10:])) + 10
+(1.0, 40)
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+#: relative spread below which a signal is taken as constant (no assessment can use it)
+CONSTANT_SPREAD = 1e-9
+
+
+class Unassessable(ValueError):
+    """The data cannot support an assessment; the message is the reason reported with ``null``."""
+
+
+def longest_run(auto: np.ndarray) -> slice:
+    """The longest stretch of consecutive ``True`` samples (the first of equal ones).
+
+    >>> longest_run(np.array([True, False, True, True, False]))
+    slice(2, 4, None)
+    >>> longest_run(np.array([False, False]))
+    slice(0, 0, None)
+    """
+    a = np.asarray(auto, dtype=bool)
+    if not a.any():
+        return slice(0, 0)
+    edges = np.diff(np.r_[0, a.astype(np.int8), 0])
+    starts, stops = np.flatnonzero(edges == 1), np.flatnonzero(edges == -1)
+    k = int(np.argmax(stops - starts))
+    return slice(int(starts[k]), int(stops[k]))
+
+
+def detrend(x: np.ndarray, name: str, minimum: int) -> np.ndarray:
+    """``x`` less its least-squares line; :class:`Unassessable` if too short or constant.
+
+    >>> detrend(np.arange(5.0), "y", 3)
+    Traceback (most recent call last):
+    ...
+    loopwatch.assess.signals.Unassessable: y is constant after removing its trend
+    """
+    x = np.asarray(x, dtype=np.float64)
+    if len(x) < minimum:
+        raise Unassessable(f"{len(x)} samples of {name}, at least {minimum} needed")
+    t = np.arange(len(x), dtype=np.float64)
+    t -= t.mean()
+    centred = x - x.mean()
+    out = centred - t * (t @ centred) / (t @ t)
+    scale = max(float(np.max(np.abs(x))), 1.0)
+    if float(np.std(out)) <= CONSTANT_SPREAD * scale:
+        raise Unassessable(f"{name} is constant after removing its trend")
+    return out
+
+
+def autocorrelation(x: np.ndarray) -> np.ndarray:
+    """Biased autocorrelation of a zero-mean ``x`` at lags ``0 .. n-1``, normalised to 1 at 0."""
+    return cross_correlation(x, x)[len(x) - 1:]
+
+
+def cross_correlation(x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """``sum_t x(t) y(t+k) / (n sx sy)`` for ``k = -(n-1) .. n-1`` (index ``k + n - 1``), by FFT."""
+    n = len(x)
+    size = 1 << (2 * n - 1).bit_length()
+    fx, fy = np.fft.rfft(x, size), np.fft.rfft(y, size)
+    full = np.fft.irfft(np.conj(fx) * fy, size)
+    c = np.r_[full[size - n + 1:], full[:n]]
+    return c / np.sqrt(float(x @ x) * float(y @ y))
+
+
+def zero_crossings(x: np.ndarray, start: int = 0) -> np.ndarray:
+    """Where ``x`` changes sign, at or after index ``start``, linearly interpolated (fractional index).
+
+    >>> zero_crossings(np.array([1.0, -1.0, -1.0, 3.0]))
+    array([0.5 , 2.25])
+    """
+    s = np.asarray(x[start:], dtype=np.float64)
+    i = np.flatnonzero(np.signbit(s[:-1]) != np.signbit(s[1:]))
+    return start + i + s[i] / (s[i] - s[i + 1])
