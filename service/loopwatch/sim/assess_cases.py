@@ -5,8 +5,8 @@ Every case is the same first-order-plus-dead-time flow-like loop (gain 1, time c
 dead time 2 samples of 1 s, SIMC PI), run for a warm-up and then :data:`SAMPLES` samples, with a
 disturbance ``d`` added to the measurement. ``d`` enters the error exactly as ``-d`` on the
 reference would, so the loop is simulated with the reference ``r - d`` and ``d`` is added to
-the recorded ``y`` afterwards. The valve is :class:`~loopwatch.plants.StictionValve`, the
-two-parameter (S, J) model of Choudhury et al. (2005), or :class:`~loopwatch.plants.Backlash`.
+the recorded ``y`` afterwards. The valve is :class:`~loopwatch.sim.plants.StictionValve`, the
+two-parameter (S, J) model of Choudhury et al. (2005), or :class:`~loopwatch.sim.plants.Backlash`.
 
 >>> case = simulate_case("external_150", seed=0)
 >>> len(case.u), case.truth
@@ -21,7 +21,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from loopwatch.plants import Fault, fopdt, random_steps
+from loopwatch.sim.plants import Fault, fopdt, random_steps
 
 #: recorded samples per run (the daemon's default horizon), after WARM_UP samples
 SAMPLES, WARM_UP = 3600, 400
