@@ -73,7 +73,7 @@ def assess(
         reasons["service_factor"] = "no samples"
     if u_limits is None:
         out["saturation"] = None
-        reasons["saturation"] = "the actuator limits are unknown (give u_min and u_max)"
+        reasons["saturation"] = "the actuator limits are unknown: give quality.u_min and u_max"
     elif not auto.any():
         out["saturation"] = None
         reasons["saturation"] = "no sample in automatic"
@@ -102,7 +102,7 @@ def assess(
     out["stiction"] = _stiction(ur, yr, e, osc, sample_time, reasons, run)
     if dead_time is None:
         out["harris_index"] = None
-        reasons["harris_index"] = "the dead time is unknown (give it, or a spec with model.nk)"
+        reasons["harris_index"] = "the dead time is unknown: give it, or a spec with model.nk"
     else:
         try:
             detrend(e, "the control error", 1)

@@ -8,8 +8,8 @@ mode. The output has one row per tested row.
 Input
 -----
 A header with the columns ``t``, ``u``, ``y`` (names are matched without surrounding blanks and
-case), optionally ``r`` (accepted and not used: the detector needs only ``u`` and ``y``) and
-``mode``; any other column is ignored. ``t``, ``u`` and ``y`` must be finite numbers and ``t``
+case), optionally ``r`` (a finite number, read for ``loopwatch assess``; the detector needs only
+``u`` and ``y``) and ``mode``; any other column is ignored. ``t``, ``u`` and ``y`` must be finite numbers and ``t``
 must increase strictly. Blank lines are skipped and not counted: row N is the N-th data row.
 
 Manual mode
@@ -140,12 +140,14 @@ def _reason(exc: Exception) -> str:
 
 @dataclass(frozen=True)
 class Samples:
-    """The rows of a CSV: time, input, output, and whether each row is in manual mode."""
+    """The rows of a CSV: time, input, output, whether each row is in manual mode, and the set
+    point when the CSV has an ``r`` column."""
 
     t: np.ndarray
     u: np.ndarray
     y: np.ndarray
     manual: np.ndarray
+    r: np.ndarray | None = None
 
     def __len__(self) -> int:
         return len(self.t)
@@ -228,9 +230,9 @@ def _parse(reader, name: str) -> Samples:
         elif column in REQUIRED:
             raise InputError(f"{name}: header: required column '{column}' is missing "
                              f"(found: {', '.join(h.strip() for h in header) or 'nothing'})")
-    it, iu, iy, im = index["t"], index["u"], index["y"], index.get("mode")
+    it, iu, iy, im, ir = index["t"], index["u"], index["y"], index.get("mode"), index.get("r")
     width = len(header)
-    t, u, y, manual = [], [], [], []
+    t, u, y, manual, r = [], [], [], [], []
     row = 0
     for fields in reader:
         if not fields:
@@ -246,9 +248,12 @@ def _parse(reader, name: str) -> Samples:
         u.append(parse_number(fields[iu], name, row, "u"))
         y.append(parse_number(fields[iy], name, row, "y"))
         manual.append(parse_mode(fields[im], name, row) if im is not None else False)
+        if ir is not None:
+            r.append(parse_number(fields[ir], name, row, "r"))
     if not t:
         raise InputError(f"{name}: no data rows after the header")
-    return Samples(np.array(t), np.array(u), np.array(y), np.array(manual, bool))
+    return Samples(np.array(t), np.array(u), np.array(y), np.array(manual, bool),
+                   np.array(r) if ir is not None else None)
 
 
 def training_rows(manual: np.ndarray, samples: int, name: str, spec_name: str) -> tuple[int, int]:

@@ -16,6 +16,7 @@ COMMANDS = {
     "analyze": ("loopwatch.commands.analyze", "replay a recorded CSV (t,u,y) through a loop's detector"),
     "serve": ("loopwatch.commands.serve", "run the monitoring daemon over Zenoh"),
     "demo": ("loopwatch.commands.demo", "run daemon, simulated plant and alarm watcher on an embedded router"),
+    "assess": ("loopwatch.commands.assess", "assess a recorded CSV (t,u,y): oscillation, stiction, Harris index"),
     "router": ("loopwatch.commands.router", "run an embedded Zenoh router (for sites without zenohd)"),
 }
 

@@ -1,0 +1,195 @@
+"""Loop assessments: bad input gives null with a reason, the simulated verdicts, the real records'
+reader, and the ``loopwatch assess`` command run as a process on real files."""
+
+from __future__ import annotations
+
+import json
+import math
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from loopwatch.assess import assess
+from loopwatch.commands.cli import main
+from loopwatch.sim.assess_cases import CASES, simulate_case
+
+ROOT = Path(__file__).resolve().parents[1]
+KEYS = {"service_factor", "saturation", "oscillation", "stiction", "harris_index"}
+
+
+def _assess(case):
+    return assess(case.u, case.y, case.r, sample_time=case.sample_time,
+                  dead_time=case.dead_time, u_limits=(0.0, 100.0))
+
+
+# -- bad input ---------------------------------------------------------------------------------
+
+def test_a_short_record_gives_null_with_reasons():
+    out = assess(np.arange(20.0), np.arange(20.0) ** 0.5, sample_time=1.0, dead_time=2)
+    assert out["oscillation"] is None and out["stiction"] is None and out["harris_index"] is None
+    for key in ("oscillation", "stiction", "harris_index"):
+        assert "20 samples" in out["reasons"][key]
+    assert out["service_factor"] == 1.0
+
+
+def test_a_constant_record_gives_null_with_reasons():
+    n = 1000
+    out = assess(np.full(n, 3.0), np.full(n, 7.0), np.full(n, 7.0), sample_time=1.0, dead_time=1)
+    assert out["oscillation"] is None and "constant" in out["reasons"]["oscillation"]
+    assert out["stiction"] is None and "constant" in out["reasons"]["stiction"]
+    assert out["harris_index"] is None and "constant" in out["reasons"]["harris_index"]
+    assert out["variability"]["std"] == 0.0
+
+
+def test_manual_throughout_gives_null_and_a_zero_service_factor():
+    case = simulate_case("healthy_coloured", 0)
+    out = assess(case.u, case.y, case.r, np.ones(len(case.u), bool), sample_time=1.0,
+                 dead_time=2, u_limits=(0.0, 100.0))
+    assert out["service_factor"] == 0.0
+    for key in ("saturation", "variability", "oscillation", "stiction", "harris_index"):
+        assert out[key] is None
+        assert out["reasons"][key] == "no sample in automatic"
+
+
+def test_the_longest_automatic_stretch_is_assessed():
+    case = simulate_case("external_60", 0)
+    manual = np.zeros(len(case.u), bool)
+    manual[:600] = True
+    out = assess(case.u, case.y, case.r, manual, sample_time=1.0)
+    assert out["service_factor"] == pytest.approx(3000 / 3600)
+    assert out["oscillation"]["detected"]
+    assert out["oscillation"]["period_s"] == pytest.approx(60.0, rel=0.1)
+
+
+def test_mismatched_lengths_are_an_error_naming_them():
+    with pytest.raises(ValueError, match="one length"):
+        assess(np.zeros(10), np.zeros(9), sample_time=1.0)
+
+
+# -- the simulated verdicts (the issue's targets) ----------------------------------------------
+
+@pytest.mark.parametrize("name", ["healthy_white", "healthy_coloured", "healthy_steps"])
+def test_healthy_loops_are_not_oscillating_nor_sticking(name):
+    for seed in range(5):
+        out = _assess(simulate_case(name, seed))
+        assert set(out) >= KEYS
+        assert not out["oscillation"]["detected"], (name, seed)
+        assert not out["stiction"]["detected"], (name, seed)
+
+
+@pytest.mark.parametrize("name", ["aggressive", "external_60", "external_150"])
+def test_linear_oscillations_are_found_with_their_period_and_are_not_stiction(name):
+    for seed in range(5):
+        case = simulate_case(name, seed)
+        out = _assess(case)
+        assert out["oscillation"]["detected"], (name, seed)
+        assert out["oscillation"]["period_s"] == pytest.approx(case.period_s, rel=0.10)
+        assert not out["stiction"]["detected"], (name, seed)
+
+
+def test_a_sticking_valve_is_found():
+    found = [_assess(simulate_case("stiction_S3_J1", seed))["stiction"] for seed in range(5)]
+    assert all(s["detected"] for s in found)
+    assert all(s["methods"]["curve_fit"]["verdict"] for s in found)
+
+
+def test_every_case_runs_and_its_json_is_finite():
+    for name in CASES:
+        text = json.dumps(_assess(simulate_case(name, 1)), allow_nan=False)
+        assert json.loads(text)["stiction"]["methods"].keys() == {
+            "bicoherence", "cross_correlation", "curve_fit"}
+
+
+# -- the real records --------------------------------------------------------------------------
+
+def test_the_real_records_are_all_read_and_assessed():
+    sys.path.insert(0, str(ROOT / "benchmarks"))
+    try:
+        import stiction_plant
+    finally:
+        sys.path.remove(str(ROOT / "benchmarks"))
+    paths = sorted(stiction_plant.DATA.glob("*/*.txt.gz"))
+    assert len(paths) == 47
+    rec = stiction_plant.read_record(paths[0])
+    assert rec["sample_time"] == 10.0 and len(rec["u"]) == 751
+    assert np.all(np.isfinite(rec["u"])) and np.all(np.isfinite(rec["y"]))
+    out = assess(rec["u"], rec["y"], rec["r"], rec["manual"], sample_time=10.0)
+    assert out["stiction"] is not None and out["oscillation"] is not None
+
+
+# -- the command -------------------------------------------------------------------------------
+
+def _write_csv(path: Path, case, mode: str = "auto") -> Path:
+    rows = [f"{k * case.sample_time},{float(u)!r},{float(y)!r},{float(r)!r},{mode}"
+            for k, (u, y, r) in enumerate(zip(case.u, case.y, case.r))]
+    path.write_text("t,u,y,r,mode\n" + "\n".join(rows) + "\n")
+    return path
+
+
+def _loopwatch(*args) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "loopwatch.commands.cli", "assess", *args],
+                          capture_output=True, text=True, timeout=120)
+
+
+def test_the_command_prints_the_json_object(tmp_path):
+    csv = _write_csv(tmp_path / "loop.csv", simulate_case("stiction_S3_J1", 0))
+    spec = tmp_path / "loop.yaml"
+    spec.write_text("model: {na: 1, nb: 1, nk: 2}\nquality: {u_min: 0, u_max: 100}\n")
+    done = _loopwatch("--csv", str(csv), "--spec", str(spec), "--json")
+    assert done.returncode == 0, done.stderr
+    out = json.loads(done.stdout)
+    assert set(out) >= KEYS
+    assert out["stiction"]["detected"] is True
+    assert {"detected", "period_s", "amplitude", "regularity"} <= set(out["oscillation"])
+    assert 0.0 < out["harris_index"] <= 1.0
+    assert out["saturation"] == 0.0
+    assert out["sample_time"] == 1.0
+
+
+def test_the_summary_and_the_plot(tmp_path, capsys):
+    csv = _write_csv(tmp_path / "loop.csv", simulate_case("external_150", 0))
+    png = tmp_path / "loop.png"
+    assert main(["assess", "--csv", str(csv), "--plot", str(png)]) == 0
+    text = capsys.readouterr().out
+    assert "OSCILLATING: period 150 s" in text
+    assert "no stiction" in text
+    assert "Harris index n/a (the dead time is unknown" in text
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_a_directory_gives_one_row_per_loop_ranked(tmp_path):
+    for name in ("healthy_coloured", "stiction_S3_J1", "external_60"):
+        _write_csv(tmp_path / f"{name}.csv", simulate_case(name, 0))
+    done = _loopwatch("--csv", str(tmp_path), "--json")
+    assert done.returncode == 0, done.stderr
+    loops = json.loads(done.stdout)["loops"]
+    assert [row["loop"] for row in loops] == ["stiction_S3_J1", "external_60", "healthy_coloured"]
+    assert all(math.isfinite(row["score"]) for row in loops)
+    table = _loopwatch("--csv", str(tmp_path))
+    assert table.stdout.splitlines()[1].split()[:2] == ["1", "stiction_S3_J1"]
+
+
+def test_bad_input_exits_2_naming_the_problem(tmp_path):
+    bad = tmp_path / "bad.csv"
+    bad.write_text("t,u,y\n0,1,2\n1,abc,2\n")
+    done = _loopwatch("--csv", str(bad))
+    assert done.returncode == 2
+    assert "bad.csv: row 2, column 'u': 'abc' is not a number" in done.stderr
+    assert _loopwatch("--csv", str(tmp_path), "--plot", str(tmp_path / "x.png")).returncode == 2
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    done = _loopwatch("--csv", str(empty))
+    assert done.returncode == 2 and "no *.csv" in done.stderr
+    assert "--sample-time" in _loopwatch("--csv", str(bad), "--sample-time", "0").stderr
+
+
+def test_a_manual_record_is_assessed_as_null(tmp_path):
+    csv = _write_csv(tmp_path / "loop.csv", simulate_case("healthy_white", 0), mode="manual")
+    done = _loopwatch("--csv", str(csv), "--json")
+    assert done.returncode == 0, done.stderr
+    out = json.loads(done.stdout)
+    assert out["service_factor"] == 0.0 and out["oscillation"] is None
+    assert out["reasons"]["stiction"] == "no sample in automatic"
