@@ -4,7 +4,7 @@ Pure functions of one loop's recorded signals (numpy and scipy only); see ``docs
 for the methods, their references and thresholds, and their measured rates.
 """
 
-from .report import assess
+from .report import assess, score
 from .signals import Unassessable
 
-__all__ = ["assess", "Unassessable"]
+__all__ = ["assess", "score", "Unassessable"]

@@ -114,6 +114,22 @@ def assess(
     return out
 
 
+def score(a: dict) -> float:
+    """A loop's bad-actor score from its assessments, in ``[0, 4]``; larger is worse.
+
+    ``stiction.index + oscillating + (1 - service_factor) + saturation``, each term in
+    ``[0, 1]`` and a ``null`` one counting 0.
+
+    >>> score({"stiction": {"index": 0.667}, "oscillation": {"detected": True},
+    ...        "service_factor": 0.9, "saturation": None})
+    1.767
+    """
+    stiction = a["stiction"]["index"] if a["stiction"] else 0.0
+    oscillating = 1.0 if a["oscillation"] and a["oscillation"]["detected"] else 0.0
+    manual = 1.0 - a["service_factor"] if a["service_factor"] is not None else 0.0
+    return round(float(stiction + oscillating + manual + (a["saturation"] or 0.0)), 6)
+
+
 def _reason(exc: Exception, run: slice) -> str:
     text = str(exc)
     if run.stop == run.start:

@@ -6,8 +6,8 @@ The CSV has the columns of ``loopwatch analyze`` (``t``, ``u``, ``y``, optional 
 oscillation, valve stiction by three methods with a combined verdict, and the Harris index.
 A directory of CSVs gives one row per loop (per file), ranked worst first.
 
-Ranking score (larger is worse): ``stiction.index + oscillating + (1 - service_factor) +
-saturation``, each term in ``[0, 1]`` and an absent one counting 0; ties keep the file order.
+Ranking: by :func:`loopwatch.assess.score` (``stiction.index + oscillating + (1 -
+service_factor) + saturation``), worst first; ties keep the file order.
 """
 
 from __future__ import annotations
@@ -19,7 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
-from loopwatch.assess import assess
+from loopwatch.assess import assess, score
 from loopwatch.commands.analyze import InputError, load_spec, read_samples
 from loopwatch.commands.paper import HelpFormatter, pyplot
 
@@ -71,14 +71,6 @@ def assess_file(path: Path, *, spec=None, sample_time: float | None = None,
     out = assess(samples.u, samples.y, samples.r, samples.manual, sample_time=sample_time,
                  dead_time=dead_time, u_limits=limits)
     return out, {"u": samples.u, "y": samples.y, "r": samples.r}
-
-
-def score(a: dict) -> float:
-    """The ranking score of one assessment (see the module doc)."""
-    stiction = a["stiction"]["index"] if a["stiction"] else 0.0
-    oscillating = 1.0 if a["oscillation"] and a["oscillation"]["detected"] else 0.0
-    manual = 1.0 - a["service_factor"] if a["service_factor"] is not None else 0.0
-    return float(stiction + oscillating + manual + (a["saturation"] or 0.0))
 
 
 def _num(x, fmt: str = ".3g") -> str:

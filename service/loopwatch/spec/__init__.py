@@ -2,6 +2,7 @@
 
 from loopwatch.spec.loop import (
                                  AlarmSpec,
+                                 AssessSpec,
                                  LoopSpec,
                                  ModelSpec,
                                  QualitySpec,
@@ -11,5 +12,5 @@ from loopwatch.spec.loop import (
                                  is_loop_id,
 )
 
-__all__ = ["AlarmSpec", "LoopSpec", "ModelSpec", "QualitySpec", "TestSpec", "TrainingSpec",
+__all__ = ["AlarmSpec", "AssessSpec", "LoopSpec", "ModelSpec", "QualitySpec", "TestSpec", "TrainingSpec",
            "UndermodellingSpec", "is_loop_id"]

@@ -165,6 +165,20 @@ class QualitySpec(_Section):
         return self
 
 
+class AssessSpec(_Section):
+    """The loop assessments run online (see :mod:`loopwatch.monitor.assessor`, docs/assessments.md).
+
+    ``horizon``: the last samples assessed; ``every``: new samples between two refreshes;
+    ``dead_time``: samples, for the Harris index (default the model's ``nk``, at least 1);
+    ``enabled: false`` turns them off for the loop.
+    """
+
+    enabled: bool = True
+    horizon: int = Field(3600, ge=256, le=1_000_000)
+    every: int = Field(300, ge=1, le=1_000_000)
+    dead_time: int | None = Field(None, ge=1, le=10_000)
+
+
 class LoopSpec(_Section):
     """One control loop: its model, undermodelling, training and test settings.
 
@@ -183,6 +197,7 @@ class LoopSpec(_Section):
     test: TestSpec = TestSpec()
     alarm: AlarmSpec = AlarmSpec()
     quality: QualitySpec = QualitySpec()
+    assess: AssessSpec = AssessSpec()
 
     @field_validator("id")
     @classmethod
@@ -234,7 +249,7 @@ class LoopSpec(_Section):
         return out
 
 
-SECTIONS = ("model", "undermodelling", "training", "test", "alarm", "quality")
+SECTIONS = ("model", "undermodelling", "training", "test", "alarm", "quality", "assess")
 _SHARED: dict[tuple[str, str], tuple[_Section, dict]] = {}
 _DUMPS: dict[int, tuple[_Section, dict]] = {}   # by id of a shared section, which _SHARED keeps alive
 _FIELDS_SETS: dict[frozenset, set] = {}
