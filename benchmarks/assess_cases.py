@@ -1,4 +1,4 @@
-"""Seeded rates of every assessment verdict on the simulated cases of ``loopwatch.sim.assess_cases``.
+"""Seeded rates of every assessment verdict on the simulated cases (``loopwatch.sim.assess_cases``).
 
 Prints one JSON object: for each case and ``--seeds`` seeds (0, 1, ...), how many runs were
 called oscillating, how many stiction (combined and per method: True / False / no verdict),

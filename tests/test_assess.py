@@ -3,6 +3,7 @@ reader, and the ``loopwatch assess`` command run as a process on real files."""
 
 from __future__ import annotations
 
+import csv
 import json
 import math
 import subprocess
@@ -105,19 +106,31 @@ def test_every_case_runs_and_its_json_is_finite():
 
 # -- the real records --------------------------------------------------------------------------
 
-def test_the_real_records_are_all_read_and_assessed():
+def _stiction_plant():
     sys.path.insert(0, str(ROOT / "benchmarks"))
     try:
         import stiction_plant
     finally:
         sys.path.remove(str(ROOT / "benchmarks"))
-    paths = sorted(stiction_plant.DATA.glob("*/*.txt.gz"))
-    assert len(paths) == 47
-    rec = stiction_plant.read_record(paths[0])
-    assert rec["sample_time"] == 10.0 and len(rec["u"]) == 751
-    assert np.all(np.isfinite(rec["u"])) and np.all(np.isfinite(rec["y"]))
-    out = assess(rec["u"], rec["y"], rec["r"], rec["manual"], sample_time=10.0)
-    assert out["stiction"] is not None and out["oscillation"] is not None
+    return stiction_plant
+
+
+def test_the_real_records_read_as_their_manifest_describes_them():
+    plant = _stiction_plant()
+    with open(plant.DATA / "MANIFEST.csv", encoding="utf-8") as fh:
+        manifest = list(csv.DictReader(fh))
+    assert len(manifest) == 47 == len(list(plant.DATA.glob("*/*.txt.gz")))
+    for row in manifest:
+        rec = plant.read_record(plant.DATA / row["file"])
+        assert rec["sample_time"] == float(row["Ts_s"])
+        assert len(rec["u"]) == int(row["n_rows"])
+        assert np.mean(rec["u"]) == pytest.approx(float(row["op_mean"]), abs=1e-3)
+        assert np.std(rec["u"], ddof=1) == pytest.approx(float(row["op_sd"]), abs=2e-3)
+        assert np.std(rec["y"], ddof=1) == pytest.approx(float(row["pv_sd"]), abs=2e-3)
+        assert np.mean(~rec["manual"]) == pytest.approx(float(row["mode_auto_frac"]))
+        out = assess(rec["u"], rec["y"], rec["r"], rec["manual"], sample_time=10.0)
+        assert out["setpoint_changes"] == int(row["sp_changes"])
+        assert out["stiction"] is not None and out["oscillation"] is not None
 
 
 # -- the command -------------------------------------------------------------------------------

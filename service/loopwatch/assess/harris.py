@@ -11,7 +11,7 @@ minimum-variance control, near 0 a loop far from it.
 >>> a = rng.standard_normal(3600)
 >>> round(harris_index(a, 1), 2)  # white error: nothing left for any controller to remove
 0.99
->>> e = np.convolve(a, 0.9 ** np.arange(60))[:3600]  # slow, predictable error (theory 1 - 0.9**2 = 0.19)
+>>> e = np.convolve(a, 0.9 ** np.arange(60))[:3600]  # slow, predictable: theory 1 - 0.9**2
 >>> round(harris_index(e, 1), 2)
 0.2
 """

@@ -73,7 +73,7 @@ def oscillation(e: np.ndarray, sample_time: float) -> dict:
 
 
 def significant_crossings(rho: np.ndarray, n: int) -> np.ndarray:
-    """The ACF's first :data:`CROSSINGS` zero crossings, up to the first insignificant half cycle."""
+    """The ACF's first :data:`CROSSINGS` crossings, up to its first insignificant half cycle."""
     z = zero_crossings(rho[: len(rho) * 3 // 4], start=1)[: CROSSINGS + 1]
     if len(z) < 2:
         return z

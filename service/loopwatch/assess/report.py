@@ -61,8 +61,9 @@ def assess(
     u, y = np.asarray(u, dtype=np.float64), np.asarray(y, dtype=np.float64)
     n = len(u)
     if len(y) != n or (r is not None and len(r) != n) or (manual is not None and len(manual) != n):
-        raise ValueError(f"u, y, r and manual must have one length; got {n}, {len(y)}, "
-                         f"{None if r is None else len(r)}, {None if manual is None else len(manual)}")
+        lengths = [n, len(y), None if r is None else len(r),
+                   None if manual is None else len(manual)]
+        raise ValueError(f"u, y, r and manual must have one length; got {lengths}")
     if not sample_time > 0:
         raise ValueError(f"sample_time must be > 0, got {sample_time}")
     auto = np.ones(n, bool) if manual is None else ~np.asarray(manual, dtype=bool)

@@ -72,7 +72,7 @@ def cross_correlation(x: np.ndarray, y: np.ndarray) -> np.ndarray:
 
 
 def zero_crossings(x: np.ndarray, start: int = 0) -> np.ndarray:
-    """Where ``x`` changes sign, at or after index ``start``, linearly interpolated (fractional index).
+    """Where ``x`` changes sign, at or after index ``start``, interpolated (fractional indices).
 
     >>> zero_crossings(np.array([1.0, -1.0, -1.0, 3.0]))
     array([0.5 , 2.25])

@@ -89,7 +89,7 @@ def aggressive_controller(c0: float, c1: float) -> tuple[tuple[float, float], fl
     return (low * c0, low * c1), 2.0 * np.pi / abs(float(np.angle(mode)))
 
 
-#: name -> (truth, description); the rest of the case is built in simulate_case
+#: name -> description; simulate_case builds each case from its name
 CASES = {
     "healthy_white": "SIMC PI, white measurement noise only",
     "healthy_coloured": "SIMC PI, AR(1) load disturbance (pole 0.97) and white noise",
@@ -123,8 +123,8 @@ def simulate_case(name: str, seed: int = 0) -> Case:
         else np.full(total, LEVEL)
     setpoint[50:] += KICK
     reference = setpoint - d
-    loop = fopdt(seed, gain=GAIN, tau=TAU, delay=DELAY, noise_std=NOISE, dt=SAMPLE_TIME, tauc=LAMBDA,
-                 reference=lambda k: float(reference[k]))
+    loop = fopdt(seed, gain=GAIN, tau=TAU, delay=DELAY, noise_std=NOISE, dt=SAMPLE_TIME,
+                 tauc=LAMBDA, reference=lambda k: float(reference[k]))
     if name == "aggressive":
         (c0, c1), period_samples = aggressive_controller(loop.c0, loop.c1)
         loop.c0, loop.c1 = c0, c1
