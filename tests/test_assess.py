@@ -206,3 +206,16 @@ def test_a_manual_record_is_assessed_as_null(tmp_path):
     out = json.loads(done.stdout)
     assert out["service_factor"] == 0.0 and out["oscillation"] is None
     assert out["reasons"]["stiction"] == "no sample in automatic"
+
+
+def test_the_sticking_tep_valve_oscillates_and_the_normal_run_does_not():
+    # Tennessee Eastman (Braatz data): IDV(14) makes the reactor cooling-water valve stick and
+    # loop 10 (XMV(10) column 50 -> XMEAS(21) column 20) limit-cycle; d00_te is normal operation
+    data = ROOT / "benchmarks" / "data" / "tep"
+    verdicts = {}
+    for run in ("d00_te", "d14_te"):
+        x = np.loadtxt(data / f"{run}.dat.gz")[160:]
+        verdicts[run] = assess(x[:, 50], x[:, 20], sample_time=180.0)["oscillation"]
+    assert not verdicts["d00_te"]["detected"]
+    assert verdicts["d14_te"]["detected"]
+    assert verdicts["d14_te"]["period_s"] < 3 * 180.0   # a fast limit cycle of ~2 samples
