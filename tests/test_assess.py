@@ -65,6 +65,17 @@ def test_the_longest_automatic_stretch_is_assessed():
     assert out["oscillation"]["period_s"] == pytest.approx(60.0, rel=0.1)
 
 
+def test_a_short_automatic_stretch_is_named_in_the_reason():
+    case = simulate_case("healthy_white", 0)
+    manual = np.ones(len(case.u), bool)
+    manual[1000:1050] = False
+    out = assess(case.u, case.y, case.r, manual, sample_time=1.0, dead_time=2)
+    assert out["oscillation"] is None
+    assert out["reasons"]["oscillation"] == ("the longest automatic stretch (samples 1001-1050): "
+                                             "50 samples of the control error, at least 100 needed")
+    assert out["service_factor"] == pytest.approx(50 / 3600)
+
+
 def test_mismatched_lengths_are_an_error_naming_them():
     with pytest.raises(ValueError, match="one length"):
         assess(np.zeros(10), np.zeros(9), sample_time=1.0)

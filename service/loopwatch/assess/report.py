@@ -14,7 +14,7 @@ Every assessment that the data cannot support is ``null`` and its reason is in `
 (False, True)
 >>> flat = assess(np.ones(50), np.ones(50), sample_time=1.0)
 >>> flat["oscillation"], flat["reasons"]["oscillation"]
-(None, '50 samples in automatic, at least 100 needed')
+(None, '50 samples of the control error, at least 100 needed')
 """
 
 from __future__ import annotations
@@ -98,9 +98,9 @@ def assess(
         osc = oscillation.oscillation(e, sample_time)
     except Unassessable as exc:
         osc = None
-        reasons["oscillation"] = _reason(exc, run)
+        reasons["oscillation"] = _reason(exc, run, n)
     out["oscillation"] = osc
-    out["stiction"] = _stiction(ur, yr, e, osc, sample_time, reasons, run)
+    out["stiction"] = _stiction(ur, yr, e, osc, sample_time, reasons, run, n)
     if dead_time is None:
         out["harris_index"] = None
         reasons["harris_index"] = "the dead time is unknown: give it, or a spec with model.nk"
@@ -110,7 +110,7 @@ def assess(
             out["harris_index"] = harris.harris_index(e, int(dead_time))
         except Unassessable as exc:
             out["harris_index"] = None
-            reasons["harris_index"] = _reason(exc, run)
+            reasons["harris_index"] = _reason(exc, run, n)
     out["reasons"] = reasons
     return out
 
@@ -131,21 +131,21 @@ def score(a: dict) -> float:
     return round(float(stiction + oscillating + manual + (a["saturation"] or 0.0)), 6)
 
 
-def _reason(exc: Exception, run: slice) -> str:
-    text = str(exc)
+def _reason(exc: Exception, run: slice, n: int) -> str:
     if run.stop == run.start:
         return "no sample in automatic"
-    return text.replace("samples of the control error", "samples in automatic").replace(
-        " samples,", " samples in automatic,", 1)
+    if run.stop - run.start < n:
+        return f"the longest automatic stretch (samples {run.start + 1}-{run.stop}): {exc}"
+    return str(exc)
 
 
-def _stiction(u, y, e, osc, sample_time, reasons, run) -> dict | None:
+def _stiction(u, y, e, osc, sample_time, reasons, run, n) -> dict | None:
     try:
         x = detrend(e, "the control error", MIN_STICTION_SAMPLES)
         du = detrend(u, "u", MIN_STICTION_SAMPLES)
         dy = detrend(y, "y", MIN_STICTION_SAMPLES)
     except Unassessable as exc:
-        reasons["stiction"] = _reason(exc, run)
+        reasons["stiction"] = _reason(exc, run, n)
         return None
     methods: dict[str, dict] = {}
     try:
