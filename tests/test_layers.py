@@ -11,8 +11,9 @@ import loopwatch
 
 PACKAGE = Path(loopwatch.__file__).parent
 COMMANDS = PACKAGE / "commands"
-# what a command module may share with the others: argument parsing, figures and the table
-SHARED = {"args", "figures", "cli", "__init__"}
+# what a command module may share with the others: argument parsing, figures, the user's input
+# files and the table
+SHARED = {"args", "figures", "inputs", "cli", "__init__"}
 
 
 def imports(path: Path) -> set[str]:
@@ -29,7 +30,7 @@ def imports(path: Path) -> set[str]:
 
 def test_core_and_monitor_leave_zenoh_out():
     code = ("import sys, loopwatch.core, loopwatch.monitor.runner, loopwatch.monitor.commissioning, "
-            "loopwatch.spec, loopwatch.wire; "
+            "loopwatch.monitor.assessor, loopwatch.assess, loopwatch.spec, loopwatch.wire; "
             "bad = sorted(m for m in sys.modules if m.split('.')[0] == 'zenoh' "
             "or m.startswith(('loopwatch.daemon', 'loopwatch.commands'))); print(bad)")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60,
@@ -42,6 +43,12 @@ def test_core_imports_only_core_and_the_spec():
         bad = {m for m in imports(path)
                if not m.startswith(("loopwatch.core", "loopwatch.spec")) and m != "loopwatch"}
         assert not bad, f"{path.name} imports {sorted(bad)}"
+
+
+def test_the_assessments_import_no_other_layer():
+    for path in (PACKAGE / "assess").glob("*.py"):
+        bad = {m for m in imports(path) if not m.startswith("loopwatch.assess")}
+        assert not bad, f"assess/{path.name} imports {sorted(bad)}"
 
 
 def test_monitor_does_not_import_the_daemon_or_the_commands():

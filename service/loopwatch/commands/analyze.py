@@ -48,22 +48,16 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-import yaml
-from pydantic import ValidationError
 
 from loopwatch.commands.args import HelpFormatter
 from loopwatch.commands.figures import pyplot
+from loopwatch.commands.inputs import InputError, Samples, load_spec, read_samples, reason
 from loopwatch.core.detector import Detector
 from loopwatch.core.estimation import EstimationError
-from loopwatch.spec import LoopSpec
-from loopwatch.spec.registry import format_validation
 
-REQUIRED = ("t", "u", "y")
-OPTIONAL = ("r", "mode")
 FIELDS = ("residual", "variance", "statistic", "lower", "upper", "alarm", "mean_statistic",
           "mean_lower", "mean_upper", "mean_alarm")
 OUTPUT_COLUMNS = ("t", *FIELDS, "mode")
-MODES = {"": False, "auto": False, "manual": True}  # value -> is manual
 
 EPILOG = """\
 IN.csv: a header with t,u,y (required), r and mode (optional); other columns are ignored.
@@ -81,179 +75,6 @@ OUT.csv: one row per tested row: t,residual,variance,statistic,lower,upper,alarm
 Exit status: 0 on success, 2 on a bad spec, CSV or training set (one message on stderr naming
   the file, row and column).
 """
-
-
-class InputError(Exception):
-    """A problem with the user's files, as the one message that ``run`` prints."""
-
-
-# -- the spec ----------------------------------------------------------------------------------
-
-def format_validation_error(name: str, exc: ValidationError) -> str:
-    """``name: loc.of.field: message`` for each pydantic error, joined with ``"; "``.
-
-    >>> try:
-    ...     LoopSpec.model_validate({"model": {"a": [0.5], "b": [1.0]}, "test": {"levle": 1}})
-    ... except ValidationError as exc:
-    ...     print(format_validation_error("LOOP.yaml", exc))
-    LOOP.yaml: test.levle: Extra inputs are not permitted
-    """
-    return f"{name}: {format_validation(exc)}"
-
-
-def load_spec(path: str | Path) -> LoopSpec:
-    """Read and validate one loop entry from a YAML file.
-
-    Raises
-    ------
-    InputError
-        Naming the file, and the line or the field, on any problem.
-    """
-    name = str(path)
-    try:
-        text = Path(path).read_text(encoding="utf-8")
-    except (OSError, UnicodeDecodeError) as exc:
-        raise InputError(f"{name}: cannot read the file: {_reason(exc)}") from None
-    try:
-        entry = yaml.safe_load(text)
-    except yaml.MarkedYAMLError as exc:
-        mark = exc.problem_mark or exc.context_mark
-        where = f"line {mark.line + 1}, column {mark.column + 1}: " if mark else ""
-        raise InputError(f"{name}: {where}{exc.problem or exc.context} (YAML syntax)") from None
-    except yaml.YAMLError as exc:
-        raise InputError(f"{name}: not valid YAML: {exc}") from None
-    if not isinstance(entry, dict):
-        got = "nothing" if entry is None else f"a {type(entry).__name__}"
-        raise InputError(f"{name}: expected one loop entry (a YAML mapping with 'model', ...), "
-                         f"got {got}")
-    try:
-        return LoopSpec.model_validate(entry)
-    except ValidationError as exc:
-        raise InputError(format_validation_error(name, exc)) from None
-
-
-def _reason(exc: Exception) -> str:
-    return exc.strerror if isinstance(exc, OSError) and exc.strerror else str(exc)
-
-
-# -- the CSV -----------------------------------------------------------------------------------
-
-@dataclass(frozen=True)
-class Samples:
-    """The rows of a CSV: time, input, output, whether each row is in manual mode, and the set
-    point when the CSV has an ``r`` column."""
-
-    t: np.ndarray
-    u: np.ndarray
-    y: np.ndarray
-    manual: np.ndarray
-    r: np.ndarray | None = None
-
-    def __len__(self) -> int:
-        return len(self.t)
-
-
-def parse_number(text: str, name: str, row: int, column: str) -> float:
-    """A finite float from one CSV field, or an :class:`InputError` naming where it was.
-
-    >>> parse_number(" 1.5e-3 ", "IN.csv", 1, "u")
-    0.0015
-    >>> parse_number("abc", "IN.csv", 17, "u")
-    Traceback (most recent call last):
-    ...
-    loopwatch.commands.analyze.InputError: IN.csv: row 17, column 'u': 'abc' is not a number
-    """
-    stripped = text.strip()
-    if not stripped:
-        raise InputError(f"{name}: row {row}, column '{column}': the value is empty")
-    try:
-        value = float(stripped)
-    except ValueError:
-        raise InputError(f"{name}: row {row}, column '{column}': {stripped!r} is not a number") from None
-    if not math.isfinite(value):
-        raise InputError(f"{name}: row {row}, column '{column}': {stripped!r} is not a finite number")
-    return value
-
-
-def parse_mode(text: str, name: str, row: int) -> bool:
-    """True for a manual row; ``auto`` and empty are automatic, anything else is an error.
-
-    An unknown mode is an error rather than "automatic", so that a typo cannot put manual
-    samples into the training.
-
-    >>> parse_mode(" MANUAL ", "IN.csv", 3), parse_mode("", "IN.csv", 4)
-    (True, False)
-    """
-    key = text.strip().lower()
-    if key not in MODES:
-        raise InputError(f"{name}: row {row}, column 'mode': {text.strip()!r} is neither "
-                         "'auto' nor 'manual' (nor empty, which means auto)")
-    return MODES[key]
-
-
-def read_samples(path: str | Path) -> Samples:
-    """Read ``t, u, y`` and ``mode`` from a CSV file (see the module doc for the format).
-
-    Raises
-    ------
-    InputError
-        Naming the file, the row and the column, on the first problem found.
-    """
-    name = str(path)
-    try:
-        # utf-8-sig: spreadsheets often start the file with a byte-order mark, which would
-        # otherwise become part of the first column's name
-        with open(path, newline="", encoding="utf-8-sig") as fh:
-            return _parse(csv.reader(fh), name)
-    except OSError as exc:
-        raise InputError(f"{name}: cannot read the file: {_reason(exc)}") from None
-    except UnicodeDecodeError as exc:
-        raise InputError(f"{name}: not a UTF-8 text file ({exc.reason})") from None
-    except csv.Error as exc:
-        raise InputError(f"{name}: not a valid CSV file: {exc}") from None
-
-
-def _parse(reader, name: str) -> Samples:
-    header = next(reader, None)
-    while header is not None and not header:
-        header = next(reader, None)
-    if header is None:
-        raise InputError(f"{name}: the file is empty; expected a header with columns t,u,y")
-    names = [h.strip().lower() for h in header]
-    index = {}
-    for column in REQUIRED + OPTIONAL:
-        where = [i for i, n in enumerate(names) if n == column]
-        if len(where) > 1:
-            raise InputError(f"{name}: header: column '{column}' appears {len(where)} times")
-        if where:
-            index[column] = where[0]
-        elif column in REQUIRED:
-            raise InputError(f"{name}: header: required column '{column}' is missing "
-                             f"(found: {', '.join(h.strip() for h in header) or 'nothing'})")
-    it, iu, iy, im, ir = index["t"], index["u"], index["y"], index.get("mode"), index.get("r")
-    width = len(header)
-    t, u, y, manual, r = [], [], [], [], []
-    row = 0
-    for fields in reader:
-        if not fields:
-            continue  # a blank line
-        row += 1
-        if len(fields) != width:
-            raise InputError(f"{name}: row {row}: {len(fields)} fields, but the header has {width}")
-        tk = parse_number(fields[it], name, row, "t")
-        if t and not tk > t[-1]:
-            raise InputError(f"{name}: row {row}, column 't': {tk!r} does not come after the "
-                             f"previous row's {t[-1]!r} (t must increase)")
-        t.append(tk)
-        u.append(parse_number(fields[iu], name, row, "u"))
-        y.append(parse_number(fields[iy], name, row, "y"))
-        manual.append(parse_mode(fields[im], name, row) if im is not None else False)
-        if ir is not None:
-            r.append(parse_number(fields[ir], name, row, "r"))
-    if not t:
-        raise InputError(f"{name}: no data rows after the header")
-    return Samples(np.array(t), np.array(u), np.array(y), np.array(manual, bool),
-                   np.array(r) if ir is not None else None)
 
 
 def training_rows(manual: np.ndarray, samples: int, name: str, spec_name: str) -> tuple[int, int]:
@@ -430,12 +251,12 @@ def analyze(spec_path, csv_path, out_path, plot_path=None) -> str:
     try:
         write_output(out_path, samples.t[test], fields, samples.manual[test])
     except OSError as exc:
-        raise InputError(f"{out_path}: cannot write: {_reason(exc)}") from None
+        raise InputError(f"{out_path}: cannot write: {reason(exc)}") from None
     if plot_path is not None:
         try:
             plot(plot_path, samples.t[test], fields, spec.test.window)
         except OSError as exc:
-            raise InputError(f"{plot_path}: cannot write: {_reason(exc)}") from None
+            raise InputError(f"{plot_path}: cannot write: {reason(exc)}") from None
     return summary(det, samples, (start, stop), fields, (csv_name, str(out_path)))
 
 

@@ -1,7 +1,7 @@
 """``loopwatch assess``: the loop assessments of a recorded CSV, offline.
 
 The CSV has the columns of ``loopwatch analyze`` (``t``, ``u``, ``y``, optional ``r`` and
-``mode``) and is read by the same reader. The assessments are those of :mod:`loopwatch.assess`
+``mode``) and is read by the same reader (:mod:`loopwatch.commands.inputs`). The assessments are those of :mod:`loopwatch.assess`
 (see ``docs/assessments.md``): service factor, saturation, variability and set-point changes,
 oscillation, valve stiction by three methods with a combined verdict, and the Harris index.
 A directory of CSVs gives one row per loop (per file), ranked worst first.
@@ -20,8 +20,9 @@ from pathlib import Path
 import numpy as np
 
 from loopwatch.assess import assess, score
-from loopwatch.commands.analyze import InputError, load_spec, read_samples
-from loopwatch.commands.paper import HelpFormatter, pyplot
+from loopwatch.commands.args import HelpFormatter
+from loopwatch.commands.figures import pyplot
+from loopwatch.commands.inputs import InputError, load_spec, read_samples, reason
 
 EPILOG = """\
 IN.csv: the columns of `loopwatch analyze`: t,u,y (required), r and mode (optional).
@@ -190,5 +191,5 @@ def _run(args: argparse.Namespace) -> str:
         try:
             plot(args.plot, signals, a)
         except OSError as exc:
-            raise InputError(f"{args.plot}: cannot write: {exc.strerror or exc}") from None
+            raise InputError(f"{args.plot}: cannot write: {reason(exc)}") from None
     return json.dumps(a, allow_nan=False) if args.json else summary(str(source), a)
