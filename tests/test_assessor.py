@@ -13,7 +13,7 @@ from loopwatch.spec import AssessSpec, LoopSpec
 def _feed(a: Assessor, name: str, seed: int = 0, start: float = 0.0) -> float:
     c = simulate_case(name, seed)
     t = start + np.arange(len(c.u)) * c.sample_time
-    a.extend(t, c.u, c.y, c.r)
+    a.extend(t, c.u, c.y)
     return float(t[-1]) + c.sample_time
 
 
@@ -24,7 +24,7 @@ def _refresh(a: Assessor) -> list[str]:
 
 def test_the_registry_section_has_the_issue_defaults_and_checks_its_values():
     spec = LoopSpec.model_validate({"model": {"a": [-0.9], "b": [0.1]}})
-    assert (spec.assess.horizon, spec.assess.enabled) == (3600, True)
+    assert (spec.assess.horizon, spec.assess.every, spec.assess.enabled) == (3600, 300, False)
     assert "assess" in spec.dump()
     with pytest.raises(ValueError, match="horizon"):
         LoopSpec.model_validate({"model": {"a": [-0.9], "b": [0.1]}, "assess": {"horizon": 10}})
@@ -33,7 +33,7 @@ def test_the_registry_section_has_the_issue_defaults_and_checks_its_values():
 
 
 def test_verdict_changes_are_events_and_repeats_are_not():
-    a = Assessor(AssessSpec(), dead_time=2, u_limits=(0.0, 100.0))
+    a = Assessor(AssessSpec(enabled=True), dead_time=2, u_limits=(0.0, 100.0))
     assert a.status() is None and a.score() == 0.0
     t = _feed(a, "healthy_coloured")
     assert _refresh(a) == []
@@ -51,7 +51,7 @@ def test_verdict_changes_are_events_and_repeats_are_not():
 
 
 def test_due_needs_a_full_horizon_and_every_new_samples():
-    a = Assessor(AssessSpec(horizon=1000, every=250))
+    a = Assessor(AssessSpec(enabled=True, horizon=1000, every=250))
     a.extend(np.arange(999.0), np.zeros(999), np.zeros(999))
     assert not a.due
     a.add(999.0, 0.0, 0.0)
@@ -61,27 +61,50 @@ def test_due_needs_a_full_horizon_and_every_new_samples():
     assert not a.due
     a.add(1249.0, 0.0, 0.0)
     assert a.due
-    assert not Assessor(AssessSpec(horizon=256, every=1, enabled=False)).due
+    assert not Assessor(AssessSpec(horizon=256, every=1)).due       # not enabled
 
 
 def test_the_ring_keeps_the_last_horizon_in_time_order():
-    a = Assessor(AssessSpec(horizon=300, every=1))
-    a.extend(np.arange(250.0), np.arange(250.0), -np.arange(250.0), np.ones(250))
+    a = Assessor(AssessSpec(enabled=True, horizon=300, every=1))
+    a.extend(np.arange(250.0), np.arange(250.0), -np.arange(250.0))
     for k in range(250, 400):
-        a.add(float(k), float(k), -float(k), None if k == 390 else 1.0, manual=k > 395)
-    a.extend(np.arange(400.0, 1400.0), np.arange(400.0, 1400.0), -np.arange(400.0, 1400.0))
+        a.add(2.0 * k, float(k), -float(k), manual=k > 395)
     snap = a.snapshot()
-    assert np.array_equal(snap.t, np.arange(1100.0, 1400.0))
-    assert np.array_equal(snap.u, snap.t) and np.array_equal(snap.y, -snap.t)
-    assert snap.r is None                            # a sample without r: no set point
-    assert not snap.manual.any()
+    assert np.array_equal(snap.u, np.arange(100.0, 400.0)) and np.array_equal(snap.y, -snap.u)
+    assert np.flatnonzero(snap.manual).tolist() == [296, 297, 298, 299]
+    assert snap.t == 798.0 and snap.sample_time == pytest.approx((798.0 - 0.0) / 399)
+    a.extend(np.arange(1000.0, 2000.0), np.arange(1000.0), -np.arange(1000.0))
+    snap = a.snapshot()
+    assert np.array_equal(snap.u, np.arange(700.0, 1000.0)) and not snap.manual.any()
+    assert snap.sample_time == 1.0 and snap.u.dtype == np.float64
+
+
+def test_the_runner_feeds_its_assessor_and_turns_changes_into_loop_events():
+    from loopwatch.monitor.runner import LoopRunner
+    from loopwatch.wire import SampleBlock
+    spec = LoopSpec.model_validate({"id": "a/b", "samples": "plant/a/b", "model": {
+        "na": 1, "nb": 1, "nk": 2}, "assess": {"enabled": True, "horizon": 1200, "every": 600}})
+    runner = LoopRunner(spec, "d1")
+    assert runner.assessment_due() is None and runner.status()["assessments"] is None
+    c = simulate_case("external_60", 0)
+    t = np.arange(len(c.u), dtype=float)
+    runner.feed(SampleBlock(t[:1200], c.u[:1200], c.y[:1200], None, None, True))
+    snap = runner.assessment_due()
+    assert snap is not None and len(snap.u) == 1200 and snap.dead_time == 2
+    out = runner.assessed(compute(snap))
+    assert [(e["loop"], e["event"]) for e in out.events] == [("a/b", "oscillating")]
+    assert runner.status()["assessments"]["period_s"] == pytest.approx(60.0, rel=0.1)
+    assert runner.assessment_due() is None                     # counted from the snapshot on
+    off = LoopRunner(LoopSpec.model_validate({"id": "a/c", "samples": "plant/a/c", "model": {
+        "na": 1, "nb": 1}}), "d1")
+    assert off.assessor is None and off.status()["assessments"] is None
 
 
 def test_a_null_assessment_keeps_the_verdict_and_bad_input_gives_none():
-    a = Assessor(AssessSpec(horizon=3600, every=3600))
+    a = Assessor(AssessSpec(enabled=True, horizon=3600, every=3600))
     _feed(a, "external_60")
     assert _refresh(a) == ["oscillating"]
     a.extend(np.arange(4000.0, 7600.0), np.full(3600, 5.0), np.full(3600, 5.0))
     assert _refresh(a) == []                         # constant: oscillation null, not "ended"
     assert a.status()["oscillating"] is True
-    assert compute(Assessor(AssessSpec(horizon=256)).snapshot()) is None
+    assert compute(Assessor(AssessSpec(enabled=True, horizon=256)).snapshot()) is None

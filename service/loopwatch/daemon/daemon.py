@@ -11,6 +11,7 @@
 * :class:`~loopwatch.daemon.registry.Registry`: the watched file and the Zenoh registrations.
 * :class:`~loopwatch.daemon.queryables.Queryables`: status, commands, the daemon's status.
 * :class:`~loopwatch.daemon.flusher.Flusher`: timers and periodic saves.
+* :class:`~loopwatch.daemon.assessing.Assessing`: the loop assessments, off the sample path.
 
 SIGINT and SIGTERM (``loopwatch serve``) stop the input first, then hand the loops over, flush,
 undeclare and close, well within 5 s.
@@ -26,6 +27,7 @@ from types import TracebackType
 
 import zenoh
 
+from loopwatch.daemon.assessing import Assessing
 from loopwatch.daemon.fitter import Fitter
 from loopwatch.daemon.flusher import Flusher
 from loopwatch.daemon.handle import LoopHandle
@@ -101,6 +103,7 @@ class Daemon:
                                      members=self.members, registry=self.registry, shard=self.shard)
         self.flusher = Flusher(ctx, store, placement=self.placement, publishing=self.publishing,
                                replication=self.replication, interval=flush_interval)
+        self.assessing = Assessing(ctx, placement=self.placement, publishing=self.publishing)
         self.session: zenoh.Session | None = None
         self._started = self._stopped = False
 
@@ -158,6 +161,7 @@ class Daemon:
         self.ctx.stopping.wait(self.settle)
         self.placement.open_claims()
         self.flusher.start()
+        self.assessing.start()
         self.registry.run_threads()
         counts = self.placement.counts()
         self.log.info("daemon_started", loops=counts["loops"], registered=counts["registered"],

@@ -20,9 +20,23 @@ if TYPE_CHECKING:
 COMMANDS = ("retrain", "ack", "shelve", "unshelve")
 
 
+def badness(status: dict) -> tuple[float, float, float]:
+    """A loop's place in the "bad actors" list, worst first: the change test's severity while
+    the statistic is outside its band (in band widths; 0 inside it or before the first window),
+    then the assessments' score (:func:`loopwatch.assess.score`, 0 to 4: stiction index,
+    oscillating, time in manual, saturation), then the severity itself (the loops nearest their
+    band's edge first, those without a decision last). The change alarm comes first: it is the
+    monitor's own finding, and band widths and the score have no common unit."""
+    severity = status["severity"]
+    assessed = status.get("assessments")
+    return (-(max(severity, 0.0) if severity is not None else 0.0),
+            -(assessed["score"] if assessed else 0.0),
+            -severity if severity is not None else float("inf"))
+
+
 def rank(statuses: list[dict]) -> list[dict]:
-    """The "bad actors" order: the loops furthest outside their band first; ranks from 1."""
-    statuses.sort(key=lambda s: -s["severity"] if s["severity"] is not None else float("inf"))
+    """The "bad actors" order (:func:`badness`); ranks from 1."""
+    statuses.sort(key=badness)
     for i, status in enumerate(statuses, start=1):
         status["rank"] = i
     return statuses

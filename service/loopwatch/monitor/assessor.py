@@ -1,28 +1,34 @@
 """One loop's online assessments, without I/O: a rolling horizon of samples, refreshed every
 ``assess.every`` samples, and the verdict changes announced as events.
 
-The daemon keeps an :class:`Assessor` per loop and feeds it every admitted sample
-(:meth:`Assessor.add`, :meth:`Assessor.extend`: a copy into a ring, no computation). When
-:attr:`Assessor.due`, it takes a :meth:`Assessor.snapshot` (a copy of the horizon) and computes
-:func:`compute` off the sample path, then hands the result back to :meth:`Assessor.apply`,
-which keeps it for the status map and returns the events of the verdicts that changed:
-``oscillating``, ``oscillation_ended``, ``stiction_suspected``, ``stiction_cleared``.
+The runner keeps an :class:`Assessor` per loop with ``assess.enabled`` and feeds it every
+admitted sample (:meth:`Assessor.add`, :meth:`Assessor.extend`: a copy into a ring, no
+computation). When :attr:`Assessor.due`, the daemon takes a :meth:`Assessor.snapshot` (a copy of
+the horizon), computes :func:`compute` off the sample path, and hands the result back to
+:meth:`Assessor.apply`, which keeps it for the status map and returns the events of the verdicts
+that changed: ``oscillating``, ``oscillation_ended``, ``stiction_suspected``,
+``stiction_cleared``.
+
+The ring holds ``u`` and ``y`` as 32-bit floats and the mode as a byte: 9 bytes a sample, 32 KB
+for the default horizon of 3,600. The set point does not reach the runner, so the error is ``y``
+less its trend; the sample time is the mean step of ``t`` since the previous refresh.
 
 >>> from loopwatch.spec import AssessSpec
->>> a = Assessor(AssessSpec(horizon=600, every=600), dead_time=2)
+>>> a = Assessor(AssessSpec(enabled=True, horizon=600, every=600), dead_time=2)
 >>> k = np.arange(600)
 >>> y = np.sin(2 * np.pi * k / 50.0) + 0.05 * np.random.default_rng(0).standard_normal(600)
->>> a.extend(k * 1.0, -y, y, np.zeros(600))
+>>> a.extend(k * 2.0, -y, y)
 >>> a.due
 True
 >>> [e["event"] for e in a.apply(compute(a.snapshot()))]
 ['oscillating']
 >>> a.status()["oscillating"], round(a.status()["period_s"])
-(True, 50)
+(True, 100)
 """
 
 from __future__ import annotations
 
+from array import array
 from dataclasses import dataclass
 
 import numpy as np
@@ -35,11 +41,11 @@ from loopwatch.spec import AssessSpec
 class Snapshot:
     """A copy of the horizon, and what the assessments need besides."""
 
-    t: np.ndarray
     u: np.ndarray
     y: np.ndarray
-    r: np.ndarray | None
     manual: np.ndarray
+    sample_time: float | None
+    t: float
     dead_time: int | None
     u_limits: tuple[float, float] | None
 
@@ -47,21 +53,23 @@ class Snapshot:
 def compute(snap: Snapshot) -> dict | None:
     """The assessments of a snapshot (pure; the slow part, to run off the sample path).
 
-    ``None`` when the horizon's sample time cannot be told (fewer than two samples).
+    ``None`` when the sample time cannot be told (fewer than two samples, or ``t`` not moving).
     """
-    if len(snap.t) < 2:
+    if snap.sample_time is None or not snap.sample_time > 0:
         return None
-    sample_time = float(np.median(np.diff(snap.t)))
-    if not sample_time > 0:
-        return None
-    out = assess(snap.u, snap.y, snap.r, snap.manual, sample_time=sample_time,
+    out = assess(snap.u, snap.y, None, snap.manual, sample_time=snap.sample_time,
                  dead_time=snap.dead_time, u_limits=snap.u_limits)
-    out["t"] = float(snap.t[-1])
+    out["t"] = snap.t
     return out
 
 
 class Assessor:
     """The rolling horizon and latest assessments of one loop."""
+
+    # slots: add() runs on the sample path, and slot access is the cheaper
+    __slots__ = ("section", "dead_time", "u_limits", "_u", "_y", "_manual", "_views", "_size",
+                 "_next", "_count", "_since", "_t_first", "_t_last", "_sample_time", "_latest",
+                 "_verdicts")
 
     def __init__(self, section: AssessSpec, *, dead_time: int | None = None,
                  u_limits: tuple[float, float] | None = None) -> None:
@@ -69,40 +77,53 @@ class Assessor:
         self.dead_time = section.dead_time if section.dead_time is not None else dead_time
         self.u_limits = u_limits
         n = section.horizon
-        self._t, self._u, self._y, self._r = (np.zeros(n) for _ in range(4))
-        self._manual = np.zeros(n, bool)
+        # array rings: a scalar store costs a sample far less than numpy's; numpy views over the
+        # same memory take blocks and make the snapshot
+        self._u, self._y, self._manual = array("f", bytes(4 * n)), array("f", bytes(4 * n)), \
+            array("b", bytes(n))
+        self._views = (np.frombuffer(self._u, np.float32), np.frombuffer(self._y, np.float32),
+                       np.frombuffer(self._manual, np.int8))
+        self._size = n
+        self._next = 0           # the ring's next slot
         self._count = 0          # samples ever added
         self._since = 0          # samples added since the last snapshot
+        self._t_first = self._t_last = 0.0   # of the samples since the last snapshot
+        self._sample_time: float | None = None
         self._latest: dict | None = None
         self._verdicts = {"oscillating": False, "stiction": False}
 
     # -- the sample path: copies only ------------------------------------------------------
 
-    def add(self, t: float, u: float, y: float, r: float | None = None,
-            manual: bool = False) -> None:
+    def add(self, t: float, u: float, y: float, manual: bool = False) -> None:
         """One sample into the ring."""
-        i = self._count % self.section.horizon
-        self._t[i], self._u[i], self._y[i] = t, u, y
-        self._r[i] = np.nan if r is None else r
+        i = self._next
+        self._u[i] = u
+        self._y[i] = y
         self._manual[i] = manual
+        if not self._since:
+            self._t_first = t
+        self._t_last = t
+        self._next = i + 1 if i + 1 < self._size else 0
         self._count += 1
         self._since += 1
 
-    def extend(self, t, u, y, r=None, manual=None) -> None:
-        """A block of samples into the ring (arrays of one length; ``r`` may hold NaN)."""
-        t = np.asarray(t, float)
+    def extend(self, t, u, y, manual=None) -> None:
+        """A block of samples into the ring (sequences of one length)."""
         n, size = len(t), self.section.horizon
         if n == 0:
             return
         keep = slice(max(0, n - size), n)
-        cols = (t, np.asarray(u, float), np.asarray(y, float),
-                np.full(n, np.nan) if r is None else np.asarray(r, float),
-                np.zeros(n, bool) if manual is None else np.asarray(manual, bool))
+        cols = (np.asarray(u, np.float32), np.asarray(y, np.float32),
+                np.zeros(n, np.int8) if manual is None else np.asarray(manual, np.int8))
         idx = (self._count + np.arange(n)[keep]) % size
-        for ring, col in zip((self._t, self._u, self._y, self._r, self._manual), cols):
-            ring[idx] = col[keep]
+        for view, col in zip(self._views, cols):
+            view[idx] = col[keep]
+        if not self._since:
+            self._t_first = float(t[0])
+        self._t_last = float(t[-1])
         self._count += n
         self._since += n
+        self._next = self._count % size
 
     @property
     def due(self) -> bool:
@@ -114,12 +135,13 @@ class Assessor:
         """A copy of the horizon in time order; restarts the count to the next refresh."""
         size = self.section.horizon
         n = min(self._count, size)
-        order = (np.arange(self._count - n, self._count)) % size
-        r = self._r[order]
+        order = np.arange(self._count - n, self._count) % size
+        u, y, manual = (view[order] for view in self._views)
+        if self._since >= 2 and self._t_last > self._t_first:
+            self._sample_time = (self._t_last - self._t_first) / (self._since - 1)
         self._since = 0
-        return Snapshot(self._t[order], self._u[order], self._y[order],
-                        None if np.isnan(r).any() else r, self._manual[order].copy(),
-                        self.dead_time, self.u_limits)
+        return Snapshot(u.astype(np.float64), y.astype(np.float64), manual.astype(bool),
+                        self._sample_time, self._t_last, self.dead_time, self.u_limits)
 
     # -- the result ----------------------------------------------------------------------------
 
@@ -169,7 +191,7 @@ class Assessor:
             "stiction": self._verdicts["stiction"],
             "stiction_index": st["index"] if st else None,
             "stiction_confidence": st["confidence"] if st else None,
-            "harris_index": a["harris_index"],
+            "harris_index": a["harris_index"], "score": score(a),
         }
 
     def score(self) -> float:

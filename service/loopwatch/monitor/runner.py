@@ -32,6 +32,7 @@ import numpy as np
 
 from loopwatch.core.detector import Detector
 from loopwatch.monitor.alarms import TESTS, Annunciator
+from loopwatch.monitor.assessor import Assessor, Snapshot
 from loopwatch.monitor.commissioning import Commissioning, train
 from loopwatch.monitor.quality import Admitted, QualityGate
 from loopwatch.spec import LoopSpec
@@ -91,6 +92,7 @@ class LoopRunner:
                                   state=alarm_state or {"events": events}, lifecycle=lifecycle,
                                   outbox=outbox, wall=wall)
         self.gate = QualityGate(spec.quality, warmup=self._warmup(), state=gate_state)
+        self.assessor = _assessor(spec)
         self._encoder: StatsEncoder | None = None
         self._baseline_changed()
 
@@ -209,6 +211,7 @@ class LoopRunner:
             if not len(admitted.t):
                 return out
             self.last_t = float(admitted.t[-1])
+            self._assess_later(admitted, block.mode)
             if self.state in ("monitoring", "alarm"):
                 self._test(out, admitted, block.batch)
             elif self.state == "training":
@@ -232,6 +235,8 @@ class LoopRunner:
             counters["samples"] += 1
             counters["tested"] += 1
             residual, variance, stat, mean = self._step(u, y)
+            if self.assessor is not None:
+                self.assessor.add(t, u, y)
             alarm, mean_alarm = self._rejects(stat, mean)
             calm = self.alarms.calm
             if stat == stat and calm is not None and alarm == calm[0] and (
@@ -487,6 +492,7 @@ class LoopRunner:
                 else:
                     admitted, batch = self.gate.admit(item.t, item.u, item.y, item.seq, item.mode), item.batch
                     self._account(step, admitted)
+                    self._assess_later(admitted, item.mode)
                 if len(admitted.t):
                     self._test(step, admitted, batch)
                     out.backlog.append(step.stats)
@@ -524,6 +530,32 @@ class LoopRunner:
 
     # -- status -------------------------------------------------------------------------------
 
+    # -- assessments (docs/assessments.md): the snapshot and the result under the lock, the
+    #    computation between them off the sample path ------------------------------------------
+
+    def _assess_later(self, admitted: Admitted, mode: list | None) -> None:
+        """Copy admitted samples into the assessments' horizon."""
+        if self.assessor is not None and len(admitted.t):
+            # the modes line up with the admitted samples unless the gate refused some
+            manual = ([m == "manual" for m in mode]
+                      if mode is not None and len(mode) == len(admitted.t) else None)
+            self.assessor.extend(admitted.t, admitted.u, admitted.y, manual)
+
+    def assessment_due(self) -> Snapshot | None:
+        """A copy of the assessments' horizon when a refresh is due, else None."""
+        with self.lock:
+            a = self.assessor
+            return a.snapshot() if a is not None and not self.closed and a.due else None
+
+    def assessed(self, result: dict | None) -> Output:
+        """Keep the assessments computed from a snapshot; the changed verdicts are loop events."""
+        with self.lock:
+            out = Output()
+            if self.assessor is not None and not self.closed:
+                out.events = [{**self._head(), "event": e["event"], "reason": e["reason"]}
+                              for e in self.assessor.apply(result)]
+            return out
+
     def status(self) -> dict:
         with self.lock:
             alarm_detail = self.alarms.detail()
@@ -532,8 +564,18 @@ class LoopRunner:
                     "t": self.last_t, "statistic": self.last_statistic,
                     "severity": self.severity(), "params": self.detector.params(),
                     "alarms": self.alarms.active, "alarm_detail": alarm_detail, "quality": quality,
+                    "assessments": self.assessor.status() if self.assessor is not None else None,
                     "counters": {**{k: (dict(v) if isinstance(v, Mapping) else v) for k, v in self.counters.items()},
                                  "training_collected": len(self._commissioning.t)
                                  if self._commissioning is not None else 0,
                                  "training_needed": self.spec.training.samples,
                                  "alarm_events": self.alarms.events}}
+
+
+def _assessor(spec: LoopSpec) -> Assessor | None:
+    """The loop's online assessments, with the model's dead time and the actuator's limits."""
+    if not spec.assess.enabled:
+        return None
+    q = spec.quality
+    limits = (q.u_min, q.u_max) if q.u_min is not None and q.u_max is not None else None
+    return Assessor(spec.assess, dead_time=spec.model.nk or None, u_limits=limits)

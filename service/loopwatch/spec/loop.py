@@ -168,12 +168,13 @@ class QualitySpec(_Section):
 class AssessSpec(_Section):
     """The loop assessments run online (see :mod:`loopwatch.monitor.assessor`, docs/assessments.md).
 
-    ``horizon``: the last samples assessed; ``every``: new samples between two refreshes;
-    ``dead_time``: samples, for the Harris index (default the model's ``nk``, at least 1);
-    ``enabled: false`` turns them off for the loop.
+    ``enabled``: off by default, because the horizon's ring costs 9 bytes a sample (32 KB at the
+    default 3,600), more than the rest of a loop; ``horizon``: the last samples assessed;
+    ``every``: new samples between two refreshes; ``dead_time``: samples, for the Harris index
+    (default the model's ``nk``).
     """
 
-    enabled: bool = True
+    enabled: bool = False
     horizon: int = Field(3600, ge=256, le=1_000_000)
     every: int = Field(300, ge=1, le=1_000_000)
     dead_time: int | None = Field(None, ge=1, le=10_000)

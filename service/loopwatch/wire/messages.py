@@ -80,7 +80,8 @@ class LoopEvent(_Message):
 
     loop: str
     daemon: str
-    event: str  # registered, replaced, unchanged, rejected, unregistered, trained, training_failed, retraining
+    event: str  # registered, replaced, unchanged, rejected, unregistered, trained, training_failed, retraining,
+    #             oscillating, oscillation_ended, stiction_suspected, stiction_cleared (assessments)
     reason: str | None = None
 
 
@@ -117,6 +118,8 @@ class LoopStatus(_Message):
     quality: dict = {}
     counters: dict = {}
     reason: str | None = None
+    assessments: dict | None = Field(None, description="the latest loop assessments "
+                                     "(docs/assessments.md); null until the first refresh")
 
 
 class StateMeta(_Message):

@@ -1,0 +1,86 @@
+"""The online assessments in the daemon, over real Zenoh sessions on loopback: the verdict
+change is an event on the loop's events key, the status map carries them, and the ranking uses
+them."""
+
+from __future__ import annotations
+
+import msgpack
+import zenoh
+from conftest import Collector, wait_for, zconf
+from loopwatch import wire
+from loopwatch.daemon import Daemon
+from loopwatch.daemon.queryables import rank
+from loopwatch.sim.assess_cases import simulate_case
+
+ENTRY = """
+  - id: {id}
+    samples: plant/{id}/samples
+    model: {{na: 1, nb: 1, nk: 2}}
+    undermodelling: {{lags: 10}}
+    training: {{samples: 500}}
+    test: {{window: 200}}
+    assess: {{enabled: {enabled}, horizon: 1200, every: 300}}
+"""
+
+
+def _publish(session: zenoh.Session, loop: str, case, batch: int = 100) -> None:
+    pub = session.declare_publisher(f"plant/{loop}/samples",
+                                    congestion_control=zenoh.CongestionControl.BLOCK)
+    try:
+        for k in range(0, len(case.u), batch):
+            s = slice(k, k + batch)
+            pub.put(wire.encode({"t": [float(v) for v in range(k, min(k + batch, len(case.u)))],
+                                 "u": case.u[s].tolist(), "y": case.y[s].tolist()}))
+    finally:
+        pub.undeclare()
+
+
+def _status(session: zenoh.Session) -> dict[str, dict]:
+    out = {}
+    for reply in session.get("loopwatch/status/**", timeout=5.0):
+        assert reply.ok is not None, reply.err.payload.to_string()
+        s = msgpack.unpackb(reply.ok.payload.to_bytes())
+        out[s["loop"]] = s
+    return out
+
+
+def test_an_oscillating_loop_is_announced_and_shown_in_its_status(tmp_path, port, client_session):
+    path = tmp_path / "registry.yaml"
+    path.write_text("loops:\n" + ENTRY.format(id="a/osc", enabled="true")
+                    + ENTRY.format(id="a/off", enabled="false"))
+    with Daemon(zconf("router", listen=port), registry=path, state_dir=tmp_path / "state",
+                daemon_id="t1", watch_interval=0.1) as d:
+        c = client_session(port)
+        events = Collector(c, "loopwatch/loops/**/events")
+        try:
+            wait_for(lambda: len(d.loops) == 2, what="both loops running")
+            case = simulate_case("external_60", 0)
+            _publish(c, "a/osc", case)
+            _publish(c, "a/off", case)
+            found = wait_for(lambda: events.messages(loop="a/osc", event="oscillating"),
+                             timeout=30.0, what="the oscillating event")
+            wire.LoopEvent.model_validate(found[0])
+            assert found[0]["reason"].startswith("period ")
+            wait_for(lambda: all(s["counters"]["samples"] == 3600 for s in _status(c).values()),
+                     what="every sample taken")
+            status = _status(c)
+            for s in status.values():
+                wire.LoopStatus.model_validate(s)
+            a = status["a/osc"]["assessments"]
+            assert a["oscillating"] is True and 54.0 <= a["period_s"] <= 66.0
+            assert a["stiction"] is False and a["score"] >= 1.0
+            assert status["a/off"]["assessments"] is None
+            assert not events.messages(loop="a/off", event="oscillating")
+            assert not events.messages(event="stiction_suspected")
+        finally:
+            events.close()
+
+
+def test_the_ranking_puts_an_alarm_first_then_the_assessments():
+    def s(loop, severity, score=None):
+        return {"loop": loop, "severity": severity,
+                "assessments": None if score is None else {"score": score}}
+    ranked = rank([s("quiet", -0.5), s("sticky", -0.4, 1.667), s("alarm", 0.2, 0.0),
+                   s("new", None), s("edge", -0.1, 0.0), s("osc", -0.9, 1.0)])
+    assert [r["loop"] for r in ranked] == ["alarm", "sticky", "osc", "edge", "quiet", "new"]
+    assert [r["rank"] for r in ranked] == [1, 2, 3, 4, 5, 6]
