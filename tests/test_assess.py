@@ -230,3 +230,13 @@ def test_the_sticking_tep_valve_oscillates_and_the_normal_run_does_not():
     assert not verdicts["d00_te"]["detected"]
     assert verdicts["d14_te"]["detected"]
     assert verdicts["d14_te"]["period_s"] < 3 * 180.0   # a fast limit cycle of ~2 samples
+
+
+def test_the_dead_time_option_gives_the_harris_index(tmp_path):
+    csv_path = _write_csv(tmp_path / "loop.csv", simulate_case("healthy_coloured", 0))
+    one = json.loads(_loopwatch("--csv", str(csv_path), "--json", "--dead-time", "1").stdout)
+    two = json.loads(_loopwatch("--csv", str(csv_path), "--json", "--dead-time", "2").stdout)
+    # a longer dead time leaves more of the error to every controller: a higher index
+    assert 0.0 < one["harris_index"] < two["harris_index"] <= 1.0
+    bad = _loopwatch("--csv", str(csv_path), "--dead-time", "0")
+    assert bad.returncode == 2 and "--dead-time: must be >= 1 sample" in bad.stderr
