@@ -2,7 +2,9 @@
 
 ``loopwatch-status [SELECTOR]`` queries ``loopwatch/status/**`` (or the loops the selector names,
 e.g. ``area1/**``) and prints one row per loop, worst first (by ``rank``): rank, loop, state,
-severity, statistic, band, active alarms, samples and rejected messages. ``--json`` prints the
+severity, statistic, band, active alarms, the assessments' findings (``osc:<period>s``,
+``stiction:<index>``, ``harris:<index>``, for loops with ``assess.enabled``), samples and rejected
+messages. ``--json`` prints the
 raw status maps, one JSON object per line.
 
 ``--retrain LOOP`` asks the daemon to drop the loop's baseline and commission it again.
@@ -28,7 +30,8 @@ from loopwatch.spec import is_loop_id
 from clients.common import command, positive, usage_error
 
 PROG = "loopwatch-status"
-COLUMNS = ("RANK", "LOOP", "STATE", "SEVERITY", "STATISTIC", "BAND", "ALARMS", "SAMPLES", "REJECTED")
+COLUMNS = ("RANK", "LOOP", "STATE", "SEVERITY", "STATISTIC", "BAND", "ALARMS", "ASSESSED", "SAMPLES",
+           "REJECTED")
 
 
 def status_selector(selector: str | None) -> str:
@@ -53,6 +56,27 @@ def _sort_key(s: dict):
     return (rank if isinstance(rank, int) else 1 << 30, -sev, str(s.get("loop")))
 
 
+def assessed(a: dict | None) -> str:
+    """The status's ``assessments`` in one cell without blanks: what was found, or ``-``.
+
+    >>> assessed({"oscillating": True, "period_s": 61.2, "stiction": True, "stiction_index": 0.667,
+    ...           "harris_index": 0.31})
+    'osc:61s,stiction:0.67,harris:0.31'
+    >>> assessed(None), assessed({"oscillating": False, "stiction": False, "harris_index": None})
+    ('-', 'ok')
+    """
+    if not a:
+        return "-"
+    found = []
+    if a.get("oscillating") and isinstance(a.get("period_s"), (int, float)):
+        found.append(f"osc:{a['period_s']:.0f}s")
+    if a.get("stiction"):
+        found.append(f"stiction:{_num(a.get('stiction_index'))}")
+    if isinstance(a.get("harris_index"), (int, float)):
+        found.append(f"harris:{_num(a['harris_index'])}")
+    return ",".join(found) or "ok"
+
+
 def row(s: dict) -> tuple[str, ...]:
     """The table row of one status map."""
     counters = s.get("counters") or {}
@@ -66,7 +90,8 @@ def row(s: dict) -> tuple[str, ...]:
     alarms = ",".join(test for test, active in sorted((s.get("alarms") or {}).items()) if active) or "-"
     rejected = counters.get("rejected") or {}
     return (str(s.get("rank", "-")), str(s.get("loop", "?")), state, _num(s.get("severity")),
-            _num(s.get("statistic")), band, alarms, str(counters.get("samples", "-")),
+            _num(s.get("statistic")), band, alarms, assessed(s.get("assessments")),
+            str(counters.get("samples", "-")),
             str(sum(v for v in rejected.values() if isinstance(v, int))))
 
 

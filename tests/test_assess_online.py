@@ -84,3 +84,11 @@ def test_the_ranking_puts_an_alarm_first_then_the_assessments():
                    s("new", None), s("edge", -0.1, 0.0), s("osc", -0.9, 1.0)])
     assert [r["loop"] for r in ranked] == ["alarm", "sticky", "osc", "edge", "quiet", "new"]
     assert [r["rank"] for r in ranked] == [1, 2, 3, 4, 5, 6]
+
+
+def test_the_status_client_shows_the_findings_in_one_cell():
+    from clients.status import assessed
+    assert assessed(None) == "-"
+    assert assessed({"oscillating": False, "stiction": False, "harris_index": None}) == "ok"
+    assert assessed({"oscillating": True, "period_s": 59.7, "stiction": True,
+                     "stiction_index": 0.667, "harris_index": 0.05}) == "osc:60s,stiction:0.67,harris:0.05"

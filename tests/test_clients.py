@@ -228,7 +228,7 @@ def test_plant_fault_raises_alarm_that_the_watcher_prints_and_status_ranks_first
             assert table.returncode == 0, table.stderr
             header, first, *rest = table.stdout.splitlines()
             assert header.split() == ["RANK", "LOOP", "STATE", "SEVERITY", "STATISTIC", "BAND", "ALARMS",
-                                      "SAMPLES", "REJECTED"]
+                                      "ASSESSED", "SAMPLES", "REJECTED"]
             assert first.split()[:3] == ["1", "area1/dcmotor1", "alarm"] and "variance" in first
             assert first.split()[-2:] == ["3000", "0"] and len(rest) == 2
 
