@@ -1,0 +1,160 @@
+"""Calibration of the sequential tests on finite, correlated training innovations.
+
+Siegmund's approximation (:mod:`loopwatch.core.sequential`) assumes i.i.d. increments. The
+training innovations of a real loop are only approximately white: the undermodelling leaves
+bursts after set-point steps, so ``z^2`` is correlated. Two corrections, both from the training
+record only:
+
+1. the **long-run variance** of each CUSUM's increments (Bartlett-weighted autocovariances)
+   replaces their variance in the diffusion approximation (its ratio is the ``inflation``);
+2. a **moving-block bootstrap** of the training innovations (Kuensch 1989) simulates run
+   lengths at a threshold whose ARL the simulation can measure (the target divided by
+   ``MC_FACTOR``), and the threshold is moved to the target along the approximation's slope
+   ``d log ARL / dh = omega``.
+
+A training record too short for the target says so (:attr:`Calibration.supported` False, with
+the reason): the innovation variance that normalises ``z`` is itself estimated, and when an
+error of two of its standard errors would bring the ARL below ``arl0 / SUPPORT_FACTOR`` the
+record cannot support the target.
+
+>>> rng = np.random.default_rng(3)
+>>> e = rng.normal(size=6000)
+>>> z = (e + 0.5 * np.r_[0.0, e[:-1]]) / np.sqrt(1.25)   # still correlated: an MA(1)
+>>> cal = calibrate(z, arl0=20_000, seed=0)
+>>> cal.supported, round(cal.inflation["mean_up"], 1)
+(True, 1.5)
+>>> [round(t.h, 1) for t in cal.tests]
+[26.7, 26.3, 9.6, 9.5]
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.optimize import brentq
+
+from loopwatch.core import sequential
+
+#: the bootstrap measures the ARL at the target divided by this (enough alarms to count)
+MC_FACTOR = 100.0
+#: bootstrap samples per expected alarm at the reduced target
+MC_ALARMS = 60
+#: a record supports ARL0 if a 2-standard-error variance error keeps ARL >= arl0 / this
+SUPPORT_FACTOR = 10.0
+
+
+def long_run_variance(x: np.ndarray, max_lag: int | None = None) -> float:
+    """``sum_{|j| < m} (1 - |j|/m) c(j)``, the Bartlett estimate of ``n var(mean x)``.
+
+    >>> e = np.random.default_rng(0).normal(size=100_000)
+    >>> round(long_run_variance(e + np.r_[0.0, e[:-1]]), 1)   # (1 + 1)^2 = 4, within its sampling error
+    4.2
+    """
+    x = np.asarray(x, float) - np.mean(x)
+    n = len(x)
+    m = max_lag if max_lag is not None else max(10, min(n // 20, int(4 * n ** (1 / 3))))
+    m = min(m, n - 1)
+    spec = np.fft.rfft(x, 2 * n)
+    acov = np.fft.irfft(spec * np.conj(spec))[:m] / n
+    w = 1.0 - np.arange(m) / m
+    return float(acov[0] + 2.0 * np.sum(w[1:] * acov[1:]))
+
+
+def block_bootstrap(x: np.ndarray, n: int, block: int, rng: np.random.Generator) -> np.ndarray:
+    """``n`` samples made of random blocks of ``block`` consecutive samples of ``x``."""
+    if not 1 <= block <= len(x):
+        raise ValueError(f"block length must be in [1, {len(x)}], got {block}")
+    starts = rng.integers(0, len(x) - block + 1, size=-(-n // block))
+    idx = (starts[:, None] + np.arange(block)[None, :]).ravel()[:n]
+    return x[idx]
+
+
+@dataclass(frozen=True)
+class Calibration:
+    """Thresholds of the sequential tests and what the training record said about them."""
+
+    tests: tuple[sequential.Cusum, ...]
+    inflation: dict[str, float]
+    mc_arl: dict[str, float]          # bootstrap ARL at the reduced threshold, per test
+    supported: bool
+    reason: str = ""
+    worst_arl: float = math.inf
+    params: dict = field(default_factory=dict)
+
+
+def calibrate(z: np.ndarray, arl0: float, *, shift: float = 0.5, ratio: float = 2.0,
+              block: int | None = None, seed: int = 0) -> Calibration:
+    """Thresholds for a combined ARL0 of ``arl0`` from normalised training innovations ``z``.
+
+    Each threshold is the largest of: Siegmund's with the long-run variance, the bootstrap's
+    (the simulation only ever raises a threshold: with few simulated alarms it cannot lower one
+    safely), each then raised by what keeps the ARL at its target when the innovation variance
+    is one standard error larger than its training estimate.
+    """
+    z = np.asarray(z, float)
+    n = len(z)
+    if n < 200:
+        raise ValueError(f"{n} training innovations are too few to calibrate the tests (need 200)")
+    if not np.all(np.isfinite(z)):
+        raise ValueError("training innovations are not finite")
+    white = sequential.design(arl0, shift=shift, ratio=ratio)
+    inflation = {}
+    for t in white:
+        s = t.increments(z)
+        inflation[t.name] = max(long_run_variance(s) / float(np.var(s)), 1e-3)
+    tests = sequential.design(arl0, shift=shift, ratio=ratio, inflation=inflation)
+    share = len(tests) * arl0
+    block = block or max(20, int(round(n ** (1 / 3))) * 4)
+    rng = np.random.default_rng(seed)
+    m = int(MC_ALARMS * share / MC_FACTOR)
+    zb = block_bootstrap(z, m, min(block, n), rng)
+    # the variance that normalises z is estimated: its standard error from the z^2 correlation
+    tau = long_run_variance(z * z) / max(float(np.var(z * z)), 1e-12)
+    se = math.sqrt(2.0 * max(tau, 1.0) / n)
+    out, mc = [], {}
+    for t in tests:
+        h1 = sequential.siegmund_threshold(share / MC_FACTOR, t.drift, t.spread, t.omega)
+        k = len(sequential.alarms(t.increments(zb), h1))
+        arl1 = m / max(k, 0.5)
+        mc[t.name] = arl1
+        h = max(t.h, h1 + (math.log(share) - math.log(arl1)) / t.omega)
+        robust = sequential.siegmund_threshold(share, *moments_at(t, 1.0 + se))
+        out.append(t.with_threshold(h + max(robust - t.h, 0.0)))
+    tests = tuple(out)
+    worst = 1.0 / sum(1.0 / _arl_at(t, 1.0 + 2.0 * se) for t in tests)
+    supported = worst >= arl0 / SUPPORT_FACTOR
+    reason = "" if supported else (
+        f"{n} training samples cannot support arl0={arl0:g}: the innovation variance is known to "
+        f"+-{100 * se:.1f} % (1 s.e.), and 2 s.e. too low would give an ARL of {worst:.0f} samples")
+    return Calibration(tests, inflation, mc, supported, reason, worst,
+                       {"block": block, "bootstrap_samples": m, "variance_se": se})
+
+
+def moments_at(t: sequential.Cusum, factor: float) -> tuple[float, float, float]:
+    """Drift, spread and adjustment coefficient of a test's increments when the innovations'
+    variance is ``factor`` times the one they were normalised by (the inflation kept)."""
+    f_corr = (t.spread / sequential.white_moments(t.kind, t.sign, t.design)[1]) ** 2
+    if t.kind == "mean":
+        return t.drift, t.spread * math.sqrt(factor), t.omega / factor
+    r = t.design if t.sign > 0 else 1.0 / t.design
+    a, c = -0.5 * math.log(r), 0.5 * (1.0 - 1.0 / r)
+    drift = a + c * factor
+    if drift >= 0:
+        return drift, t.spread * factor, math.nan
+    # E exp(w (a + c z^2)) = exp(w a) (1 - 2 w c f)^(-1/2) = 1, z ~ N(0, f), w != 0
+    g = lambda w: w * a - 0.5 * math.log(1.0 - 2.0 * w * c * factor)  # noqa: E731
+    edge = 1.0 / (2.0 * c * factor) if c > 0 else math.inf
+    lo, hi = 1e-6, min(edge * (1 - 1e-12), 1e3)
+    omega = float(brentq(g, lo, hi)) if g(lo) * g(hi) < 0 else -2.0 * drift / (t.spread ** 2)
+    return drift, t.spread * factor, omega / f_corr
+
+
+def _arl_at(t: sequential.Cusum, factor: float) -> float:
+    """Siegmund's ARL of a test at its threshold when the innovation variance is ``factor``."""
+    drift, spread, omega = moments_at(t, factor)
+    if drift >= 0:
+        # no negative drift left: the statistic climbs to h at about the drift's pace
+        return t.h / max(drift, 1e-12)
+    return sequential.siegmund_arl(drift, spread, t.h, omega)

@@ -1,0 +1,135 @@
+"""The whitened-innovation monitor: noise model, undermodelling, calibrated CUSUMs, score test.
+
+It puts :mod:`~loopwatch.core.structure`, :mod:`~loopwatch.core.noise`,
+:mod:`~loopwatch.core.calibration`, :mod:`~loopwatch.core.sequential` and
+:mod:`~loopwatch.core.local` together on whole records (the offline form; the streaming one
+belongs in the Detector). The normalised innovation is
+
+    ``z(k) = e(k) / sqrt(sigma_e2 + alpha sum_{i=1..L} lambda^i u_f(k-i)^2)``,
+
+``e = D(q) [A(q) y - B(q) u]`` and ``u_f = D(q) u``: the paper's variance law carried over to
+the whitened signals (``docs/method.md``, "The undermodelling term under the noise filter").
+
+>>> import numpy as np
+>>> from loopwatch.sim.regulation import regulating_fopdt
+>>> loop = regulating_fopdt(seed=4)
+>>> train = loop.run(5000)
+>>> mon = InnovationMonitor.fit(train.u, train.y, arl0=604_800)
+>>> mon.structure.nk, mon.calibration.supported
+(6, True)
+>>> test = loop.run(20_000)
+>>> {k: len(v) for k, v in mon.alarms(test.u, test.y).items()}
+{'mean_up': 0, 'mean_down': 0, 'variance_up': 0, 'variance_down': 0, 'score': 0}
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from loopwatch.core import calibration as cal
+from loopwatch.core import sequential
+from loopwatch.core.local import ScoreTest
+from loopwatch.core.noise import ArarxModel, identify_ararx, whiten
+from loopwatch.core.structure import MAX_DELAY, Structure, select
+from loopwatch.estimation import NoiseEstimate, estimate
+from loopwatch.undermodelling import lagged_energy
+
+#: the tests that share the ARL0 of the combined monitor
+N_TESTS = len(sequential.TESTS) + 1
+
+
+@dataclass(frozen=True)
+class InnovationMonitor:
+    """A fitted monitor; :meth:`alarms` and :meth:`flags` run it on a record."""
+
+    structure: Structure
+    model: ArarxModel
+    noise: NoiseEstimate
+    lags: int
+    calibration: cal.Calibration
+    score: ScoreTest
+    arl0: float
+
+    @classmethod
+    def fit(cls, u, y, *, arl0: float, structure: Structure | dict | None = None,
+            lags: int = 20, block: int = 500, max_delay: int = MAX_DELAY,
+            seed: int = 0) -> InnovationMonitor:
+        """Identify, estimate and calibrate on a training record.
+
+        ``arl0`` is the combined mean run length between false alarms (samples): the four
+        CUSUMs and the score test get ``N_TESTS * arl0`` each. ``structure`` gives ``na, nb, nk``
+        and ``nd`` (a dict) instead of selecting them.
+
+        Raises ``ValueError`` with the reason when the record cannot identify the model.
+        """
+        u = np.asarray(u, float)
+        y = np.asarray(y, float)
+        if isinstance(structure, dict):
+            structure = Structure(int(structure["na"]), int(structure["nb"]), int(structure["nk"]),
+                                  int(structure["nd"]))
+        s = structure or select(u, y, max_delay=max_delay)
+        model = identify_ararx(u, y, na=s.na, nb=s.nb, nk=s.nk, nd=s.nd)
+        e = model.innovations(u, y)
+        uf = whiten(model.d, u - model.arx.u0)
+        skip = max(0, lags - model.arx.lag)
+        noise = estimate(e[skip:], uf, lags)
+        z = (e / np.sqrt(_variance(noise, uf, lags, model)))[skip:]
+        share = N_TESTS * arl0
+        calib = cal.calibrate(z, share / len(sequential.TESTS), seed=seed)
+        score = ScoreTest.fit(model, u, y, block=block, arl0=share)
+        return cls(s, model, noise, lags, calib, score, float(arl0))
+
+    def normalised(self, u, y) -> np.ndarray:
+        """``z(k)`` for the samples ``k = model.lag ..`` of a record."""
+        u = np.asarray(u, float)
+        e = self.model.innovations(u, np.asarray(y, float))
+        uf = whiten(self.model.d, u - self.model.arx.u0)
+        return e / np.sqrt(_variance(self.noise, uf, self.lags, self.model))
+
+    def alarms(self, u, y) -> dict[str, list[int]]:
+        """Sample indices of each test's alarms over a record (a CUSUM restarts after each)."""
+        z = self.normalised(u, y)
+        lag = self.model.lag
+        out = {t.name: [k + lag for k in sequential.alarms(t.increments(z), t.h)]
+               for t in self.calibration.tests}
+        stats = self.score.statistics(self.model, u, y)
+        b = self.score.block
+        out["score"] = [(i + 1) * b - 1 + lag for i in np.flatnonzero(stats > self.score.threshold)]
+        return out
+
+    def flags(self, u, y) -> dict[str, np.ndarray]:
+        """Per sample, whether each test is in alarm: a CUSUM while above its threshold (no
+        restart), the score test over the block after a rejecting block."""
+        n = len(y)
+        z = self.normalised(u, y)
+        lag = self.model.lag
+        out = {}
+        for t in self.calibration.tests:
+            f = np.zeros(n, bool)
+            f[lag:] = sequential.cusum_path(t.increments(z)) > t.h
+            out[t.name] = f
+        f = np.zeros(n, bool)
+        b = self.score.block
+        for i in np.flatnonzero(self.score.statistics(self.model, u, y) > self.score.threshold):
+            end = (i + 1) * b + lag
+            f[end:end + b] = True
+        out["score"] = f
+        return out
+
+    def params(self) -> dict:
+        return {"structure": self.structure.as_dict(), "model": self.model.as_dict(),
+                "noise": self.noise.as_dict(), "inflation": self.calibration.inflation,
+                "thresholds": {t.name: t.h for t in self.calibration.tests},
+                "score": {"block": self.score.block, "threshold": self.score.threshold,
+                          "dof": self.score.dof},
+                "supported": self.calibration.supported, "reason": self.calibration.reason}
+
+
+def _variance(noise: NoiseEstimate, uf: np.ndarray, lags: int, model: ArarxModel) -> np.ndarray:
+    """``sigma_e2 + alpha * energy(u_f)`` aligned with the innovations."""
+    if lags == 0 or noise.alpha == 0.0:
+        return np.full(len(uf) - model.arx.lag, noise.sigma_w2)
+    energy = lagged_energy(uf * uf, noise.lam, lags)
+    return noise.sigma_w2 + noise.alpha * energy[model.arx.lag:]

@@ -1,0 +1,115 @@
+"""The local approach to a change of the model's parameters (Basseville and Nikiforov 1993,
+sec. 4.2.9 and 7.2; Benveniste, Basseville and Moustakides 1987).
+
+While the model ``theta0`` holds, the score of the prediction error with respect to the
+parameters, ``H(k) = psi(k) e(k) / sigma`` with ``psi = -de/dtheta``, has mean zero; a change
+``theta0 -> theta0 + delta / sqrt(N)`` gives the normalised sum ``zeta = N^-1/2 sum H`` the mean
+``I delta`` (``I`` the Fisher information), so that ``zeta^T Sigma^-1 zeta`` is chi2(d) under no
+change and non-central chi2 after it. For the ARARX innovation
+``e = D(q) [A(q) y - B(q) u]`` the score directions are the filtered regressors
+``psi = [-D y(k-1), ..., -D y(k-na), D u(k-nk), ..., D u(k-nk-nb+1)]``.
+
+A change of gain or dynamics moves the innovations' correlation with these regressors long
+before it grows their variance: this is the test for the gain change the variance tests miss.
+
+``Sigma`` is the long-run covariance of ``H`` on the training record (Bartlett weights), which
+is ``I`` when the innovations are white and remains right when they are not quite. The test is
+run on consecutive, non-overlapping blocks of ``N`` samples, so that its false-alarm rate is
+exactly ``level`` per block, ``ARL0 = N / level``.
+
+>>> import numpy as np
+>>> from loopwatch.core.noise import identify_ararx
+>>> rng = np.random.default_rng(0)
+>>> def loop(n, gain):
+...     u = np.repeat(rng.normal(size=n // 25), 25); y = np.zeros(n)
+...     for k in range(1, n):
+...         y[k] = 0.9 * y[k - 1] + gain * 0.1 * u[k - 1] + 0.05 * rng.normal()
+...     return u, y
+>>> m = identify_ararx(*loop(4000, 1.0), na=1, nb=1, nk=1, nd=0)
+>>> test = ScoreTest.fit(m, *loop(4000, 1.0), block=500, arl0=1e5)
+>>> test.dof, round(test.threshold, 1)
+(2, 10.6)
+>>> bool(np.any(test.statistics(m, *loop(3000, 1.0)) > test.threshold))
+False
+>>> bool(np.any(test.statistics(m, *loop(3000, 1.3)) > test.threshold))
+True
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.stats import chi2
+
+from loopwatch.core.noise import ArarxModel, whiten
+
+
+def score_directions(model: ArarxModel, u: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """``psi(k)`` (rows), aligned with :meth:`ArarxModel.innovations`."""
+    arx = model.arx
+    uf = whiten(model.d, np.asarray(u, float) - arx.u0)
+    yf = whiten(model.d, np.asarray(y, float) - arx.y0)
+    n, lag = len(yf), arx.lag
+    cols = [-yf[lag - i:n - i] for i in range(1, len(arx.a) + 1)]
+    cols += [uf[lag - arx.nk - j:n - arx.nk - j] for j in range(len(arx.b))]
+    return np.column_stack(cols)
+
+
+def long_run_covariance(h: np.ndarray, max_lag: int) -> np.ndarray:
+    """Bartlett-weighted ``sum_j (1 - |j|/m) Gamma(j)`` of the rows of ``h`` (mean removed)."""
+    h = h - h.mean(axis=0)
+    n = len(h)
+    s = h.T @ h / n
+    for j in range(1, max_lag):
+        g = h[j:].T @ h[:-j] / n
+        s += (1.0 - j / max_lag) * (g + g.T)
+    return s
+
+
+@dataclass(frozen=True)
+class ScoreTest:
+    """The chi2(d) test of the normalised score over blocks of ``block`` samples."""
+
+    block: int
+    level: float
+    threshold: float
+    whitener: np.ndarray    # Sigma^-1/2, so that the statistic is a plain sum of squares
+    sigma: float
+
+    @property
+    def dof(self) -> int:
+        return self.whitener.shape[0]
+
+    @classmethod
+    def fit(cls, model: ArarxModel, u: np.ndarray, y: np.ndarray, *, block: int, arl0: float,
+            max_lag: int = 50) -> ScoreTest:
+        """Sigma from the training record; the level that gives ``arl0`` samples between alarms.
+
+        Raises ``ValueError`` when the score's covariance is singular (a regressor without
+        excitation) or the training record is shorter than four blocks.
+        """
+        if block < 10:
+            raise ValueError(f"score test block must be >= 10 samples, got {block}")
+        if not arl0 > block:
+            raise ValueError(f"arl0 ({arl0}) must exceed the block ({block})")
+        sigma = float(np.sqrt(model.sigma2))
+        h = score_directions(model, u, y) * (model.innovations(u, y) / sigma)[:, None]
+        if len(h) < 4 * block:
+            raise ValueError(f"{len(h)} training samples are too few for score blocks of {block}")
+        cov = long_run_covariance(h, max_lag)
+        w, v = np.linalg.eigh(cov)
+        if not w[0] > 1e-9 * w[-1]:
+            raise ValueError("the score's covariance is singular: a regressor is not excited "
+                             "in the training data")
+        level = block / arl0
+        return cls(block, level, float(chi2.isf(level, cov.shape[0])),
+                   (v / np.sqrt(w)).T, sigma)
+
+    def statistics(self, model: ArarxModel, u: np.ndarray, y: np.ndarray) -> np.ndarray:
+        """The chi2 statistic of each complete block of a record (block ``i`` ends at innovation
+        ``(i + 1) * block - 1``)."""
+        h = score_directions(model, u, y) * (model.innovations(u, y) / self.sigma)[:, None]
+        nb = len(h) // self.block
+        sums = h[:nb * self.block].reshape(nb, self.block, -1).sum(axis=1) / np.sqrt(self.block)
+        return np.sum((sums @ self.whitener.T) ** 2, axis=1)
