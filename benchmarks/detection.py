@@ -10,6 +10,10 @@ seeds (training record and test record from different seeds):
   within the record).
 
 Usage: ``python benchmarks/detection.py [--quick] [--seeds K] [--samples N]``.
+
+The comparison of this window test with the whitened-innovation tests (CUSUMs, the local
+approach's score test) on the loop in regulation and the Tennessee Eastman records is
+``benchmarks/detection_tests.py`` (issue 11; table in ``docs/method.md``).
 """
 
 from __future__ import annotations

@@ -24,7 +24,7 @@ record cannot support the target.
 >>> cal.supported, round(cal.inflation["mean_up"], 1)
 (True, 1.5)
 >>> [round(t.h, 1) for t in cal.tests]
-[26.7, 26.3, 9.6, 9.5]
+[27.2, 26.8, 10.1, 9.5]
 """
 
 from __future__ import annotations
@@ -49,7 +49,7 @@ def long_run_variance(x: np.ndarray, max_lag: int | None = None) -> float:
     """``sum_{|j| < m} (1 - |j|/m) c(j)``, the Bartlett estimate of ``n var(mean x)``.
 
     >>> e = np.random.default_rng(0).normal(size=100_000)
-    >>> round(long_run_variance(e + np.r_[0.0, e[:-1]]), 1)   # (1 + 1)^2 = 4, within its sampling error
+    >>> round(long_run_variance(e + np.r_[0.0, e[:-1]]), 1)   # (1 + 1)^2 = 4, to sampling error
     4.2
     """
     x = np.asarray(x, float) - np.mean(x)

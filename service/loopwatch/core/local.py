@@ -13,9 +13,15 @@ A change of gain or dynamics moves the innovations' correlation with these regre
 before it grows their variance: this is the test for the gain change the variance tests miss.
 
 ``Sigma`` is the long-run covariance of ``H`` on the training record (Bartlett weights), which
-is ``I`` when the innovations are white and remains right when they are not quite. The test is
-run on consecutive, non-overlapping blocks of ``N`` samples, so that its false-alarm rate is
-exactly ``level`` per block, ``ARL0 = N / level``.
+is ``I`` when the innovations are white and remains right when they are not quite. On a
+reduced model it is still too small out of sample: the best parameters of a misspecified model
+depend on the excitation (set-point steps against load disturbances), and a training record's
+own score sums to zero by construction. So ``Sigma`` is scaled by a leave-one-block-out
+cross-validation on the training record (the least-squares estimate without block ``j`` is
+exact at fixed ``D``: ``theta_-j = theta - G_-j^-1 Psi_j^T e_j``): the scale is the mean of
+the held-out blocks' statistics divided by ``d``, when it exceeds 1. The test is run on
+consecutive, non-overlapping blocks of ``N`` samples, so that its false-alarm rate is
+``level`` per block, ``ARL0 = N / level``, as far as chi2(d) describes the scaled statistic.
 
 >>> import numpy as np
 >>> from loopwatch.core.noise import identify_ararx
@@ -67,6 +73,23 @@ def long_run_covariance(h: np.ndarray, max_lag: int) -> np.ndarray:
     return s
 
 
+def held_out_scale(model: ArarxModel, u: np.ndarray, y: np.ndarray, cov: np.ndarray,
+                   block: int) -> float:
+    """Mean over training blocks of ``zeta_j^T cov^-1 zeta_j / d``, each block's score taken at
+    the estimate fitted without it."""
+    psi = score_directions(model, u, y)
+    e = model.innovations(u, y)
+    gram = psi.T @ psi
+    inv = np.linalg.inv(cov)
+    stats = []
+    for j in range(len(e) // block):
+        pj, ej = psi[j * block:(j + 1) * block], e[j * block:(j + 1) * block]
+        ej = ej + pj @ np.linalg.solve(gram - pj.T @ pj, pj.T @ ej)
+        zeta = pj.T @ ej / np.sqrt(block * model.sigma2)
+        stats.append(float(zeta @ inv @ zeta))
+    return float(np.mean(stats)) / cov.shape[0]
+
+
 @dataclass(frozen=True)
 class ScoreTest:
     """The chi2(d) test of the normalised score over blocks of ``block`` samples."""
@@ -98,10 +121,12 @@ class ScoreTest:
         if len(h) < 4 * block:
             raise ValueError(f"{len(h)} training samples are too few for score blocks of {block}")
         cov = long_run_covariance(h, max_lag)
-        w, v = np.linalg.eigh(cov)
+        w = np.linalg.eigvalsh(cov)
         if not w[0] > 1e-9 * w[-1]:
             raise ValueError("the score's covariance is singular: a regressor is not excited "
                              "in the training data")
+        cov = cov * max(1.0, held_out_scale(model, u, y, cov, block))
+        w, v = np.linalg.eigh(cov)
         level = block / arl0
         return cls(block, level, float(chi2.isf(level, cov.shape[0])),
                    (v / np.sqrt(w)).T, sigma)

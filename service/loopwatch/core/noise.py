@@ -31,7 +31,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from loopwatch.model import ArxModel, equation_error, identify
+from loopwatch.core.model import ArxModel, equation_error, identify
 
 #: the largest pole modulus of 1/D(q) accepted: beyond it the noise model is not stationary
 MAX_NOISE_POLE = 0.995
@@ -59,7 +59,8 @@ class ArarxModel:
 
 
 def whiten(d: tuple[float, ...] | np.ndarray, x: np.ndarray) -> np.ndarray:
-    """``D(q) x`` for the samples that have ``len(d)`` predecessors (``len(x) - len(d)`` values)."""
+    """``D(q) x`` for the samples that have ``len(d)`` predecessors (``len(x) - len(d)`` values);
+    ``x`` may be a matrix, filtered along its rows (the regressors of a GLS step)."""
     p = len(d)
     out = x[p:].copy()
     for i, di in enumerate(d, start=1):

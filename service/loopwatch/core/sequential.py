@@ -152,26 +152,31 @@ def design(arl0: float, *, shift: float = 0.5, ratio: float = 2.0,
 
 
 def cusum_path(s: np.ndarray, g0: float = 0.0) -> np.ndarray:
-    """``g(k) = max(0, g(k-1) + s(k))`` without restarts, vectorised (``C - running min C``)."""
-    c = np.cumsum(np.r_[g0, s])
-    return (c - np.minimum.accumulate(c))[1:]
+    """``g(k) = max(0, g(k-1) + s(k))`` from ``g(-1) = g0`` without restarts, vectorised:
+    with ``C(k) = g0 + s(0) + ... + s(k)``, ``g(k) = C(k) - min(0, min_{j <= k} C(j))``."""
+    c = g0 + np.cumsum(s)
+    return c - np.minimum(np.minimum.accumulate(c), 0.0)
 
 
 def alarms(s: np.ndarray, h: float, block: int = 65536) -> list[int]:
-    """Indices where a CUSUM of increments ``s`` with threshold ``h`` alarms; it restarts at 0."""
+    """Indices where a CUSUM of increments ``s`` with threshold ``h`` alarms; it restarts at 0.
+
+    The record is scanned in chunks that start small after each alarm and double while none
+    is found, so that frequent alarms do not cost a full chunk each.
+    """
     out: list[int] = []
-    start, g0 = 0, 0.0
+    start, g0, size = 0, 0.0, 256
     n = len(s)
     while start < n:
-        stop = min(n, start + block)
+        stop = min(n, start + size)
         g = cusum_path(s[start:stop], g0)
         hit = np.flatnonzero(g > h)
         if len(hit):
             k = start + int(hit[0])
             out.append(k)
-            start, g0 = k + 1, 0.0
+            start, g0, size = k + 1, 0.0, 256
         else:
-            start, g0 = stop, float(g[-1])
+            start, g0, size = stop, float(g[-1]), min(2 * size, block)
     return out
 
 

@@ -9,7 +9,8 @@ sec. 16.4-16.5, "cross-validation" with a BIC penalty). The search is greedy, to
 1. the dead time ``nk = 1 .. max_delay`` with ``na = nb = 2`` and a long AR noise model
    (``nd = 4``, so that a coloured equation error does not pull the delay);
 2. ``na = 1 .. 3``, ``nb = 1 .. 3`` at that dead time and the next, ``nd = 4``;
-3. the noise order ``nd`` by BIC on the equation error (:func:`loopwatch.core.noise.select_noise_order`).
+3. the noise order ``nd`` by BIC on the equation error
+   (:func:`loopwatch.core.noise.select_noise_order`).
 
 A dead time chosen at the bound of the search is refused (the loop's real dead time may be
 longer). All candidates' criterion values are returned, for the status and ``analyze``.
@@ -71,21 +72,12 @@ def validation_criterion(ud: np.ndarray, yd: np.ndarray, na: int, nb: int, nk: i
     eps = target - phi @ theta
     if nd:
         d, _ = fit_ar(eps[:m], nd)
-        theta, *_ = np.linalg.lstsq(_whiten_columns(d, phi[:m]), whiten(d, target[:m]),
-                                    rcond=None)
+        theta, *_ = np.linalg.lstsq(whiten(d, phi[:m]), whiten(d, target[:m]), rcond=None)
         eps = whiten(d, target - phi @ theta)
     v = eps[m - len(target) + len(eps):] if nd else eps[m:]
     nv = len(v)
     p = na + nb + nd
     return float(nv * np.log(np.mean(v * v)) + p * np.log(nv))
-
-
-def _whiten_columns(d: np.ndarray, phi: np.ndarray) -> np.ndarray:
-    p = len(d)
-    out = phi[p:].copy()
-    for i, di in enumerate(d, start=1):
-        out += di * phi[p - i:len(phi) - i]
-    return out
 
 
 def select(u: np.ndarray, y: np.ndarray, *, max_delay: int = MAX_DELAY, max_order: int = 3,
@@ -115,8 +107,8 @@ def select(u: np.ndarray, y: np.ndarray, *, max_delay: int = MAX_DELAY, max_orde
               for nk in range(1, max_delay + 1)}
     nk = min(delays, key=delays.get)
     if nk == max_delay:
-        raise ValueError(f"the dead time came out at the bound of its search ({max_delay} samples): "
-                         "raise the bound or give nk")
+        raise ValueError(f"the dead time came out at the bound of its search ({max_delay} "
+                         "samples): raise the bound or give nk")
     # nb = 2 in the delay search ties nk with nk + 1 when the first tap is the only one
     orders = {(na, nb, k): validation_criterion(ud, yd, na, nb, k, nd, split, start)
               for k in range(nk, min(nk + 1, max_delay) + 1)

@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from loopwatch import plants
+from loopwatch.sim import plants
 
 _BLOCK = 4096
 
