@@ -30,10 +30,11 @@ import numpy as np
 
 from loopwatch.core import calibration as cal
 from loopwatch.core import sequential
-from loopwatch.core.local import ScoreTest
+from loopwatch.core.estimation import NoiseEstimate, estimate
+from loopwatch.core.local import ScoreTest, filtered_directions
+from loopwatch.core.model import equation_error
 from loopwatch.core.noise import ArarxModel, identify_ararx, whiten
 from loopwatch.core.structure import MAX_DELAY, Structure, select
-from loopwatch.core.estimation import NoiseEstimate, estimate
 from loopwatch.core.undermodelling import lagged_energy
 
 #: the tests that share the ARL0 of the combined monitor
@@ -81,22 +82,34 @@ class InnovationMonitor:
         score = ScoreTest.fit(model, u, y, block=block, arl0=share)
         return cls(s, model, noise, lags, calib, score, float(arl0))
 
+    def _filtered(self, u, y) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``u_f``, ``y_f`` and the innovations: ``e = A(q) y_f - B(q) u_f``, since ``D``
+        commutes with ``A`` and ``B`` (one filtering of each signal serves everything)."""
+        arx = self.model.arx
+        uf = whiten(self.model.d, np.asarray(u, float) - arx.u0)
+        yf = whiten(self.model.d, np.asarray(y, float) - arx.y0)
+        return uf, yf, equation_error(arx, uf, yf, arx.lag)
+
+    def _z(self, uf: np.ndarray, e: np.ndarray) -> np.ndarray:
+        return e / np.sqrt(_variance(self.noise, uf, self.lags, self.model))
+
     def normalised(self, u, y) -> np.ndarray:
         """``z(k)`` for the samples ``k = model.lag ..`` of a record."""
-        u = np.asarray(u, float)
-        e = self.model.innovations(u, np.asarray(y, float))
-        uf = whiten(self.model.d, u - self.model.arx.u0)
-        return e / np.sqrt(_variance(self.noise, uf, self.lags, self.model))
+        uf, _, e = self._filtered(u, y)
+        return self._z(uf, e)
+
+    def _score(self, uf: np.ndarray, yf: np.ndarray, e: np.ndarray) -> np.ndarray:
+        return self.score.block_statistics(filtered_directions(self.model, uf, yf), e)
 
     def alarms(self, u, y) -> dict[str, list[int]]:
         """Sample indices of each test's alarms over a record (a CUSUM restarts after each)."""
-        z = self.normalised(u, y)
+        uf, yf, e = self._filtered(u, y)
+        z = self._z(uf, e)
         lag = self.model.lag
         out = {t.name: [k + lag for k in sequential.alarms(t.increments(z), t.h)]
                for t in self.calibration.tests}
-        stats = self.score.statistics(self.model, u, y)
         b = self.score.block
-        rejected = np.flatnonzero(stats > self.score.threshold)
+        rejected = np.flatnonzero(self._score(uf, yf, e) > self.score.threshold)
         out["score"] = [int((i + 1) * b - 1 + lag) for i in rejected]
         return out
 
@@ -104,7 +117,8 @@ class InnovationMonitor:
         """Per sample, whether each test is in alarm: a CUSUM while above its threshold (no
         restart), the score test over the block after a rejecting block."""
         n = len(y)
-        z = self.normalised(u, y)
+        uf, yf, e = self._filtered(u, y)
+        z = self._z(uf, e)
         lag = self.model.lag
         out = {}
         for t in self.calibration.tests:
@@ -113,7 +127,7 @@ class InnovationMonitor:
             out[t.name] = f
         f = np.zeros(n, bool)
         b = self.score.block
-        for i in np.flatnonzero(self.score.statistics(self.model, u, y) > self.score.threshold):
+        for i in np.flatnonzero(self._score(uf, yf, e) > self.score.threshold):
             end = (i + 1) * b + lag
             f[end:end + b] = True
         out["score"] = f

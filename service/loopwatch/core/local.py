@@ -54,8 +54,13 @@ from loopwatch.core.noise import ArarxModel, whiten
 def score_directions(model: ArarxModel, u: np.ndarray, y: np.ndarray) -> np.ndarray:
     """``psi(k)`` (rows), aligned with :meth:`ArarxModel.innovations`."""
     arx = model.arx
-    uf = whiten(model.d, np.asarray(u, float) - arx.u0)
-    yf = whiten(model.d, np.asarray(y, float) - arx.y0)
+    return filtered_directions(model, whiten(model.d, np.asarray(u, float) - arx.u0),
+                               whiten(model.d, np.asarray(y, float) - arx.y0))
+
+
+def filtered_directions(model: ArarxModel, uf: np.ndarray, yf: np.ndarray) -> np.ndarray:
+    """``psi(k)`` from the filtered deviations ``u_f = D(q)(u - u0)``, ``y_f = D(q)(y - y0)``."""
+    arx = model.arx
     n, lag = len(yf), arx.lag
     cols = [-yf[lag - i:n - i] for i in range(1, len(arx.a) + 1)]
     cols += [uf[lag - arx.nk - j:n - arx.nk - j] for j in range(len(arx.b))]
@@ -134,7 +139,12 @@ class ScoreTest:
     def statistics(self, model: ArarxModel, u: np.ndarray, y: np.ndarray) -> np.ndarray:
         """The chi2 statistic of each complete block of a record (block ``i`` ends at innovation
         ``(i + 1) * block - 1``)."""
-        h = score_directions(model, u, y) * (model.innovations(u, y) / self.sigma)[:, None]
-        nb = len(h) // self.block
-        sums = h[:nb * self.block].reshape(nb, self.block, -1).sum(axis=1) / np.sqrt(self.block)
+        return self.block_statistics(score_directions(model, u, y), model.innovations(u, y))
+
+    def block_statistics(self, psi: np.ndarray, e: np.ndarray) -> np.ndarray:
+        """:meth:`statistics` from the score directions and the innovations."""
+        nb = len(e) // self.block
+        m = nb * self.block
+        h = psi[:m] * (e[:m] / self.sigma)[:, None]
+        sums = h.reshape(nb, self.block, -1).sum(axis=1) / np.sqrt(self.block)
         return np.sum((sums @ self.whitener.T) ** 2, axis=1)

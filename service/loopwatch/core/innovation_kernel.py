@@ -1,0 +1,142 @@
+"""The streaming form of the whitened-innovation monitor: one sample in, O(1), no numpy.
+
+Per sample, as :class:`loopwatch.core.innovation.InnovationMonitor` does on a whole record:
+
+1. the equation error ``eps = A(q) y - B(q) u`` on the deviations from the operating point;
+2. the innovation ``e = D(q) eps`` and the filtered input ``u_f = D(q) u``;
+3. the variance ``sigma_e2 + alpha s`` with the lagged energy of ``u_f`` advanced by the
+   recursion of :mod:`loopwatch.core.kernel` (replaced by an exact pass sum every L samples);
+4. ``z = e / sigma`` and the four CUSUMs of :mod:`loopwatch.core.sequential`, each restarted at
+   0 when it crosses its threshold.
+
+``update(u, y)`` returns ``(innovation, variance, z, alarms)``, ``alarms`` a bit mask of the
+tests that crossed at this sample (bit i for ``calibration.tests[i]``); the first ``model.lag``
+samples fill the histories and return NaN and 0. Like the paper's kernel it is generated
+Python for the model's orders, so that the arithmetic is plain float operations on local
+cells. Persisting its state (``export``) is not written yet.
+
+>>> import numpy as np
+>>> from loopwatch.core.innovation import InnovationMonitor
+>>> from loopwatch.sim.regulation import regulating_fopdt
+>>> loop = regulating_fopdt(seed=4)
+>>> tr = loop.run(5000)
+>>> mon = InnovationMonitor.fit(tr.u, tr.y, arl0=604_800)
+>>> update = build(mon)
+>>> test = loop.run(3000)
+>>> z = [update(u, y)[2] for u, y in zip(test.u, test.y)][mon.model.lag:]
+>>> bool(np.allclose(z, mon.normalised(test.u, test.y), rtol=1e-9, atol=1e-12))
+True
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+from typing import Callable
+
+from loopwatch.core.innovation import InnovationMonitor
+
+
+def _source(monitor: InnovationMonitor) -> str:
+    """The kernel factory's source for a fitted monitor: its coefficients are literals, so
+    that the per-sample arithmetic reads no cells but the state."""
+    m, arx, noise = monitor.model, monitor.model.arx, monitor.noise
+    na, nd, nk, nb = len(arx.a), len(m.d), arx.nk, len(arx.b)
+    lags = monitor.lags if noise.alpha > 0.0 else 0
+    lam = float(noise.lam)
+    nr = nk + nb - 1                       # past inputs the process part needs
+    ring = nr > nd                         # a long dead time reads a ring, not named cells
+    ys = [f"y_{i}" for i in range(1, na + 1)]
+    us = [f"u_{i}" for i in range(1, nd + 1)]
+    ps = [f"p_{i}" for i in range(1, nd + 1)]
+    tests = monitor.calibration.tests
+    gs = [f"g_{i}" for i in range(len(tests))]
+    cells = ys + us + ps + gs + ["filled"] + (["pu", "s", "h"] if lags else []) + \
+        (["pr"] if ring else [])
+
+    def past_u(j: int) -> str:
+        return "u" if j == 0 else (f"uring[pr - {j}]" if ring else f"u_{j}")
+
+    eps = ("y" + "".join(f" + {c!r} * y_{i}" for i, c in enumerate(arx.a, start=1))
+           + "".join(f" - {c!r} * {past_u(nk + j)}" for j, c in enumerate(arx.b)))
+    e = "eps" + "".join(f" + {c!r} * p_{i}" for i, c in enumerate(m.d, start=1))
+    uf = "u" + "".join(f" + {c!r} * u_{i}" for i, c in enumerate(m.d, start=1))
+    shifts = ([f"{ys[i]} = {ys[i - 1]}" for i in range(na - 1, 0, -1)] + (["y_1 = y"] if na else [])
+              + [f"{us[i]} = {us[i - 1]}" for i in range(nd - 1, 0, -1)]
+              + (["u_1 = u"] if nd else [])
+              + [f"{ps[i]} = {ps[i - 1]}" for i in range(nd - 1, 0, -1)]
+              + (["p_1 = eps"] if nd else []))
+    if ring:
+        shifts += ["uring[pr] = u", "pr += 1", f"if pr == {nr}:", "    pr = 0"]
+    i8, i12 = "\n        ", "\n            "
+    energy = f"""
+        uu = uf * uf
+        s = {lam!r} * (s + uu) - {lam ** (lags + 1)!r} * er[pu]
+        h = {lam!r} * (h + uu)
+        er[pu] = uu
+        pu += 1
+        if pu == {lags}:
+            pu = 0
+            s = h
+            h = 0.0""" if lags else ""
+    var = f"{noise.sigma_w2!r} + {noise.alpha!r} * s" if lags else f"{noise.sigma_w2!r}"
+    steps = []
+    for i, t in enumerate(tests):
+        if t.kind == "mean":
+            inc = f"{'' if t.sign > 0 else '-'}z - {0.5 * t.design!r}"
+        else:
+            r = t.design if t.sign > 0 else 1.0 / t.design
+            inc = f"{-0.5 * math.log(r)!r} + {0.5 * (1.0 - 1.0 / r)!r} * zz"
+        steps.append(f"""
+        g_{i} += {inc}
+        if g_{i} < 0.0:
+            g_{i} = 0.0
+        elif g_{i} > {t.h!r}:
+            g_{i} = 0.0
+            alarm |= {1 << i}""")
+    zero = [c for c in cells if c not in ("filled", "pu", "pr")]
+    return f"""
+def factory():
+    {' = '.join(zero)} = 0.0
+    filled = pu = pr = 0
+    er = [0.0] * {max(lags, 1)}
+    uring = [0.0] * {max(nr, 1)}
+
+    def update(u, y):
+        nonlocal {', '.join(cells)}
+        if (u + y) * 0.0 != 0.0:
+            raise ValueError(f"non-finite sample u={{u!r}}, y={{y!r}}")
+        u -= {arx.u0!r}
+        y -= {arx.y0!r}
+        eps = {eps}
+        if filled < {m.lag}:
+            # the histories fill; u_f and eps are zero where the record has no history for them
+            uf = {uf} if filled >= {nd} else 0.0
+            if filled < {arx.lag}:
+                eps = 0.0{energy.replace(i8, i12)}
+            filled += 1
+            {i12.join(shifts)}
+            return nan, nan, nan, 0
+        uf = {uf}
+        e = {e}
+        var = {var}{energy}
+        {i8.join(shifts)}
+        z = e / sqrt(var)
+        zz = z * z
+        alarm = 0{''.join(steps)}
+        return e, var, z, alarm
+
+    return update
+"""
+
+
+@functools.lru_cache(maxsize=256)
+def _factory(source: str) -> Callable:
+    namespace = {"sqrt": math.sqrt, "nan": math.nan}
+    exec(compile(source, "<innovation kernel>", "exec"), namespace)
+    return namespace["factory"]
+
+
+def build(monitor: InnovationMonitor) -> Callable[[float, float], tuple]:
+    """``update(u, y)`` for a fitted monitor, from empty histories."""
+    return _factory(_source(monitor))()

@@ -1,0 +1,41 @@
+"""The streaming innovation kernel reproduces the monitor's whole-record results."""
+
+import math
+
+import numpy as np
+import pytest
+
+from loopwatch.core.innovation import InnovationMonitor
+from loopwatch.core.innovation_kernel import build
+from loopwatch.sim import plants
+from loopwatch.sim.regulation import regulating_fopdt
+
+
+def _stream(update, u, y):
+    out = [update(a, b) for a, b in zip(u.tolist(), y.tolist())]
+    return np.array([o[2] for o in out]), [o[3] for o in out]
+
+
+@pytest.mark.parametrize("structure", [None, {"na": 1, "nb": 2, "nk": 23, "nd": 2},
+                                       {"na": 2, "nb": 1, "nk": 1, "nd": 0}])
+def test_stream_equals_record(structure):
+    loop = regulating_fopdt(seed=21)
+    tr = loop.run(5000)
+    mon = InnovationMonitor.fit(tr.u, tr.y, arl0=20_000, structure=structure)
+    loop.schedule(plants.Fault("noise", at=loop.k + 1500, magnitude=2.0))
+    test = loop.run(4000)
+    z, bits = _stream(build(mon), test.u, test.y)
+    lag = mon.model.lag
+    assert np.all(np.isnan(z[:lag]))
+    np.testing.assert_allclose(z[lag:], mon.normalised(test.u, test.y), rtol=1e-9, atol=1e-12)
+    batch = mon.alarms(test.u, test.y)
+    for i, t in enumerate(mon.calibration.tests):
+        assert [k for k, b in enumerate(bits) if b >> i & 1] == batch[t.name], t.name
+    assert any(bits)                       # the noise change is caught, so the check has teeth
+
+
+def test_non_finite_sample_is_refused():
+    tr = plants.dc_motor(seed=3).run(5000)
+    update = build(InnovationMonitor.fit(tr.u, tr.y, arl0=1e5))
+    with pytest.raises(ValueError, match="non-finite sample"):
+        update(math.nan, 1.0)
