@@ -127,6 +127,19 @@ def test_fopdt_with_an_identified_model(tmp_path, capsys):
     assert "(identified)" in capsys.readouterr().err
 
 
+def test_auto_orders_are_chosen_and_reported(tmp_path, capsys):
+    """A model entry with ``auto`` orders: the structure chosen, and its criteria, on stderr."""
+    from loopwatch.sim.regulation import regulating_fopdt
+
+    trace = regulating_fopdt(seed=12).run(7000)
+    spec = tmp_path / "auto.yaml"
+    spec.write_text("model: {na: auto, nb: auto, nk: auto}\ntraining: {samples: 5000}\n")
+    csv_path = write_csv(tmp_path / "auto.csv", trace, header=("t", "u", "y"))
+    assert run_analyze(spec, csv_path, tmp_path / "out.csv") == 0
+    err = capsys.readouterr().err
+    assert "structure chosen: na=2 nb=1 nk=6" in err and "best candidates: delay" in err
+
+
 def test_manual_rows_are_left_out_of_training_and_test(motor, tmp_path):
     trace, spec, _ = motor
     mode = ["manual"] * 50 + ["auto"] * (TRAIN + 700) + ["Manual"] * 100 + [""] * 2000

@@ -43,3 +43,48 @@ def test_unidentifiable_training_is_refused_with_the_reason():
         select(u[:300], y[:300])
     with pytest.raises(ValueError, match="not finite"):
         select(np.r_[u[:-1], np.nan], y)
+
+
+def _auto_spec(**model):
+    from loopwatch import LoopSpec
+
+    return LoopSpec.model_validate({"model": {"na": "auto", "nb": "auto", "nk": "auto", **model},
+                                    "training": {"samples": 5000}})
+
+
+def test_detector_with_auto_orders_reports_its_choice_and_keeps_it_in_its_state():
+    import msgpack
+
+    from loopwatch import Detector
+
+    tr = regulating_fopdt(seed=12).run(5000)
+    spec = _auto_spec()
+    det = Detector(spec).fit(tr.u, tr.y)
+    chosen = det.params()["training"]["structure"]
+    assert chosen["nk"] == det.model.nk == 6
+    assert (chosen["na"], chosen["nb"]) == (len(det.model.a), len(det.model.b))
+    assert len(chosen["criteria"]["delay"]) == 60
+    back = Detector.from_state(msgpack.unpackb(msgpack.packb(det.to_state())), spec)
+    assert back.params()["training"]["structure"] == chosen
+    # a given order is kept, the others searched
+    fixed = Detector(_auto_spec(na=1)).fit(tr.u, tr.y)
+    assert len(fixed.model.a) == 1 and fixed.model.nk in (5, 6)   # first order: 5 fits best
+
+
+def test_auto_orders_that_cannot_be_identified_fail_the_training_with_the_reason():
+    from loopwatch.monitor.commissioning import train
+
+    u, y = _plant(5000, 60)                        # the dead time is at the search's bound
+    reason = train(_auto_spec(), np.arange(5000.0), u, y)
+    assert isinstance(reason, str) and "at the bound of its search (60 samples)" in reason
+    reason = train(_auto_spec(), np.arange(5000.0), np.ones(5000), y)
+    assert isinstance(reason, str) and "constant" in reason
+
+
+def test_auto_is_refused_with_coefficients():
+    from pydantic import ValidationError
+
+    from loopwatch import LoopSpec
+
+    with pytest.raises(ValidationError, match="'auto' orders are for an identified model"):
+        LoopSpec.model_validate({"model": {"a": [-0.9], "b": [0.1], "nk": "auto"}})

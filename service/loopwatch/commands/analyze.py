@@ -348,6 +348,15 @@ def summary(det: Detector, samples: Samples, train: tuple[int, int], fields: dic
         f"  tested {len(tested)} rows ({int(tested.sum())} manual, skipped), "
         f"{int(full.sum())} with a full window",
     ]
+    chosen = p["training"].get("structure")
+    if chosen is not None:
+        # 'auto' orders: the choice and the best few candidates of each search
+        best = {k: sorted(v.items(), key=lambda kv: kv[1])[:3]
+                for k, v in chosen["criteria"].items()}
+        lines.insert(2, f"  structure chosen: na={chosen['na']} nb={chosen['nb']} "
+                        f"nk={chosen['nk']} (noise order {chosen['nd']}); best candidates: "
+                        + "; ".join(f"{k} " + ", ".join(f"{c}={v:.1f}" for c, v in b)
+                                    for k, b in best.items() if b))
     if full.any():
         lines.append(f"  (11) rejects H0 in {np.mean(alarm[full] > 0.5):.2%} of the full windows "
                      f"({episodes(alarm)} alarm episodes); the mean test in "

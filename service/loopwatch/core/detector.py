@@ -39,6 +39,7 @@ import numpy as np
 from loopwatch.core import kernel
 from loopwatch.core.estimation import NoiseEstimate, estimate
 from loopwatch.core.model import ArxModel, equation_error, identify
+from loopwatch.core.structure import select
 from loopwatch.core.undermodelling import lagged_energy
 from loopwatch.core.window import (
     Thresholds,
@@ -173,7 +174,9 @@ class Detector:
     @property
     def training(self) -> Mapping:
         """What the fit saw: ``samples``, ``residual_std``, ``z_mean``, ``z_var``,
-        ``z_lag1_autocorrelation`` and (from a daemon) ``period``; read-only (assign a new dict)."""
+        ``z_lag1_autocorrelation``, ``structure`` (the orders chosen for a model with ``auto``
+        orders, and the criterion values of every candidate) and (from a daemon) ``period``;
+        read-only (assign a new dict)."""
         return MappingProxyType(dict(zip(self._training_keys, self._training_values)))
 
     @training.setter
@@ -235,7 +238,15 @@ class Detector:
         u, y = _as_arrays(u, y, "training data")
         spec, lags = self.spec, self.spec.undermodelling.lags
         m = spec.model
-        if m.identified:
+        structure = None
+        if m.selected:
+            # 'auto' orders: chosen on the training record, the choice kept for params
+            fixed = {k: (None if v == "auto" else v) for k, v in (("na", m.na), ("nb", m.nb),
+                                                                 ("nk", m.nk))}
+            structure = select(u, y, **fixed)
+            model = identify(u, y, na=structure.na, nb=structure.nb, nk=structure.nk,
+                             u0=m.u0, y0=m.y0)
+        elif m.identified:
             model = identify(u, y, na=m.na, nb=m.nb, nk=m.nk, u0=m.u0, y0=m.y0)
         else:
             model = ArxModel(tuple(m.a), tuple(m.b), m.nk, m.u0 or 0.0, m.y0 or 0.0)
@@ -261,6 +272,8 @@ class Detector:
             "z_var": float(z.var()),
             "z_lag1_autocorrelation": float(np.corrcoef(z[:-1], z[1:])[0, 1]),
         }
+        if structure is not None:
+            self.training = {**self.training, "structure": structure.as_dict()}
         state = kernel.empty_state(model, lags, window)
         state.update(y_hist=_tail(yd, len(model.a))[::-1], u_hist=_tail(ud, model.u_lags)[::-1],
                      u2=_tail(ud * ud, lags))

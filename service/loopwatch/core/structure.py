@@ -34,9 +34,8 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from loopwatch.core.noise import fit_ar, select_noise_order, whiten
+from loopwatch.spec.loop import MAX_DELAY
 
-#: the default bound of the dead-time search, in samples
-MAX_DELAY = 60
 #: the AR noise order used while the process structure is searched
 SEARCH_NOISE_ORDER = 4
 
@@ -80,9 +79,11 @@ def validation_criterion(ud: np.ndarray, yd: np.ndarray, na: int, nb: int, nk: i
     return float(nv * np.log(np.mean(v * v)) + p * np.log(nv))
 
 
-def select(u: np.ndarray, y: np.ndarray, *, max_delay: int = MAX_DELAY, max_order: int = 3,
+def select(u: np.ndarray, y: np.ndarray, *, na: int | None = None, nb: int | None = None,
+           nk: int | None = None, max_delay: int = MAX_DELAY, max_order: int = 3,
            max_noise_order: int = 10, validation: float = 0.3) -> Structure:
-    """Choose ``na, nb, nk, nd`` on a training record (see the module docstring).
+    """Choose ``na, nb, nk, nd`` on a training record (see the module docstring); an order
+    given (not None) is kept and only the others are searched.
 
     Raises
     ------
@@ -96,23 +97,32 @@ def select(u: np.ndarray, y: np.ndarray, *, max_delay: int = MAX_DELAY, max_orde
         raise ValueError("training data for structure selection are not finite")
     if np.ptp(u) <= 1e-12 * max(1.0, float(np.max(np.abs(u)))):
         raise ValueError("the training input is constant: no structure can be identified")
-    start = max_delay + max_order + SEARCH_NOISE_ORDER
+    top = max(max_order, na or 0, nb or 0)
+    start = max(max_delay, nk or 0) + top + SEARCH_NOISE_ORDER
     split = start + int((1.0 - validation) * (len(y) - start))
-    if split - start < 20 * (2 * max_order + SEARCH_NOISE_ORDER) or len(y) - split < 100:
+    if split - start < 20 * (2 * top + SEARCH_NOISE_ORDER) or len(y) - split < 100:
         raise ValueError(f"{len(y)} training samples are too few for a structure search with "
                          f"dead times up to {max_delay}")
     ud, yd = u - u.mean(), y - y.mean()
     nd = SEARCH_NOISE_ORDER
-    delays = {nk: validation_criterion(ud, yd, 2, 2, nk, nd, split, start)
-              for nk in range(1, max_delay + 1)}
-    nk = min(delays, key=delays.get)
-    if nk == max_delay:
-        raise ValueError(f"the dead time came out at the bound of its search ({max_delay} "
-                         "samples): raise the bound or give nk")
-    # nb = 2 in the delay search ties nk with nk + 1 when the first tap is the only one
-    orders = {(na, nb, k): validation_criterion(ud, yd, na, nb, k, nd, split, start)
-              for k in range(nk, min(nk + 1, max_delay) + 1)
-              for na in range(1, max_order + 1) for nb in range(1, max_order + 1)}
+    delays: dict[int, float] = {}
+    if nk is None:
+        # the search's own orders, whatever is given: a first-order search in closed loop
+        # cannot tell the dead time from the feedback
+        delays = {k: validation_criterion(ud, yd, 2, 2, k, nd, split, start)
+                  for k in range(1, max_delay + 1)}
+        nk = min(delays, key=delays.get)
+        if nk == max_delay:
+            raise ValueError(f"the dead time came out at the bound of its search ({max_delay} "
+                             "samples): raise the bound or give nk")
+        # nb = 2 in the delay search ties nk with nk + 1 when the first tap is the only one
+        nks = range(nk, min(nk + 1, max_delay) + 1)
+    else:
+        nks = (nk,)
+    nas = range(1, max_order + 1) if na is None else (na,)
+    nbs = range(1, max_order + 1) if nb is None else (nb,)
+    orders = {(a, b, k): validation_criterion(ud, yd, a, b, k, nd, split, start)
+              for k in nks for a in nas for b in nbs}
     na, nb, nk = min(orders, key=orders.get)
     phi = _columns(ud, yd, na, nb, nk, start)
     theta, *_ = np.linalg.lstsq(phi, yd[start:], rcond=None)

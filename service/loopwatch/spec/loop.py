@@ -18,7 +18,7 @@ model
 from __future__ import annotations
 
 import re
-from typing import Literal
+from typing import Annotated, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
@@ -26,6 +26,8 @@ from pydantic import BaseModel, ConfigDict, Field, field_validator, model_valida
 #: (``site1/area2/fic101``) maps onto Zenoh key expressions.
 LOOP_ID_PATTERN = r"^[A-Za-z0-9_-]+(/[A-Za-z0-9_-]+)*$"
 _LOOP_ID = re.compile(LOOP_ID_PATTERN)
+#: the bound of the dead-time search of a model whose ``nk`` is ``auto``, in samples
+MAX_DELAY = 60
 
 
 def is_loop_id(text: str) -> bool:
@@ -42,7 +44,11 @@ class ModelSpec(_Section):
 
     ``A = 1 + a1 q^-1 + ... + a_na q^-na`` and ``B = q^-nk (b1 + b2 q^-1 + ...)``. Give the
     coefficients ``a`` and ``b``, or only the orders ``na``, ``nb`` (and ``nk``) to identify them
-    by least squares from the training samples. ``u0``, ``y0`` is the operating point that is
+    by least squares from the training samples. An order given as ``auto`` is chosen on the
+    training data (:mod:`loopwatch.core.structure`: ``na`` and ``nb`` up to 3, the dead time
+    ``nk`` up to :data:`MAX_DELAY` samples, by a validation criterion); the choice and its criterion
+    values are in the detector's ``params``, and a dead time at the bound fails the training.
+    ``u0``, ``y0`` is the operating point that is
     subtracted from the signals; when the model is identified and no operating point is given,
     the training means are used, because an ARX model without an intercept fitted to raw
     signals far from zero would otherwise be biased.
@@ -50,9 +56,9 @@ class ModelSpec(_Section):
 
     a: list[float] | None = None
     b: list[float] | None = None
-    na: int | None = Field(None, ge=0, le=20)
-    nb: int | None = Field(None, ge=1, le=20)
-    nk: int = Field(1, ge=0, le=200)
+    na: Annotated[int, Field(ge=0, le=20)] | Literal["auto"] | None = None
+    nb: Annotated[int, Field(ge=1, le=20)] | Literal["auto"] | None = None
+    nk: Annotated[int, Field(ge=0, le=200)] | Literal["auto"] = 1
     u0: float | None = None
     y0: float | None = None
 
@@ -60,6 +66,9 @@ class ModelSpec(_Section):
     def _coefficients_or_orders(self) -> ModelSpec:
         given = self.a is not None, self.b is not None
         if given == (True, True):
+            if self.selected:
+                raise ValueError("'auto' orders are for an identified model: give them without "
+                                 "the coefficients 'a' and 'b'")
             if not self.b:
                 raise ValueError("'b' needs at least one coefficient")
             for name, order, coef in (("na", self.na, self.a), ("nb", self.nb, self.b)):
@@ -81,6 +90,11 @@ class ModelSpec(_Section):
     def identified(self) -> bool:
         """True when the coefficients must be identified from training data."""
         return self.a is None
+
+    @property
+    def selected(self) -> bool:
+        """True when some order is ``auto``, to be chosen on the training data."""
+        return "auto" in (self.na, self.nb, self.nk)
 
 
 class UndermodellingSpec(_Section):
@@ -205,7 +219,10 @@ class LoopSpec(_Section):
     @model_validator(mode="after")
     def _enough_training(self) -> LoopSpec:
         m = self.model
-        needed = max(m.na, m.nk + m.nb - 1, self.undermodelling.lags) + 10 * (m.na + m.nb + 3)
+        # an 'auto' order counts at its search's largest value
+        na, nb = (3 if o == "auto" else o for o in (m.na, m.nb))
+        nk = MAX_DELAY if m.nk == "auto" else m.nk
+        needed = max(na, nk + nb - 1, self.undermodelling.lags) + 10 * (na + nb + 3)
         if self.training.samples < needed:
             raise ValueError(
                 f"training.samples is {self.training.samples}, but this model and "
