@@ -278,3 +278,29 @@ def test_quality_gate_state_round_trips():
     a, b = g.admit([5.0, 6.0], [0.1] * 2, [0.3] * 2), g2.admit([5.0, 6.0], [0.1] * 2, [0.3] * 2)
     assert (a.t, a.tested) == (b.t, b.tested)
     assert math.isinf(QualityGate(QualitySpec(), warmup=1)._gap)
+
+
+def test_a_state_saved_before_a_spec_section_was_added_is_restored_not_retrained():
+    # an upgrade adds a section to the spec (assess:, say): the states saved by the older
+    # version must go on, not be thrown away with their baselines and alarm states
+    from loopwatch.monitor.runner import LoopRunner
+    from loopwatch.spec import LoopSpec
+    from loopwatch.sim import plants
+
+    spec = LoopSpec.model_validate({"id": "a/b", "samples": "plant/a/b", "model": plants.PAPER_MODEL,
+                                    "training": {"samples": 600}, "test": {"window": 50}})
+    runner = LoopRunner(spec, "d1")
+    trace = plants.dc_motor(seed=3).run(700)
+    from loopwatch import wire
+    runner.feed(wire.decode_samples(wire.encode({"t": trace.t.tolist(), "u": trace.u.tolist(),
+                                                 "y": trace.y.tolist()})))
+    runner.commission(runner.train())
+    assert runner.state == "monitoring"
+    state = runner.to_state()
+    for dumped in (state["spec"], state["detector"]["spec"]):
+        del dumped["assess"]   # as a version without that section saved it
+    again = LoopRunner(spec, "d1", state)
+    assert again.state == "monitoring" and again.detector.fitted
+    assert again.detector.thresholds == runner.detector.thresholds
+    other = LoopSpec.model_validate({**spec.dump(), "test": {"window": 60}})
+    assert LoopRunner(other, "d1", state).state == "training"   # a different spec still retrains

@@ -405,7 +405,7 @@ class Detector:
         daemon holds thousands of detectors and need not hold each spec twice."""
         if state.get("version") != STATE_VERSION:
             raise ValueError(f"detector state version {state.get('version')!r} is not {STATE_VERSION}")
-        if spec is not None and spec.dump() != state["spec"]:
+        if spec is not None and not spec.describes(state["spec"]):
             raise ValueError("the spec given is not the one the detector state was made with")
         det = cls(spec if spec is not None else LoopSpec.model_validate(state["spec"]))
         if "kernel" in state:

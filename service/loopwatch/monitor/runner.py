@@ -82,9 +82,8 @@ class LoopRunner:
         alarm_state, gate_state, events, lifecycle, outbox = None, None, 0, None, ()
         if saved is not None:
             events = int(saved.get("alarm", {}).get("events", 0))
-            dump = spec.dump()   # made when needed, not kept: thousands of loops
-            if saved.get("spec") == dump and saved.get("version") == STATE_VERSION:
-                self._restore(saved, dump)
+            if saved.get("version") == STATE_VERSION and spec.describes(saved.get("spec")):
+                self._restore(saved)
                 alarm_state, gate_state = saved.get("alarm"), saved.get("quality")
                 lifecycle, outbox = saved.get("lifecycle"), saved.get("outbox", ())
         self.alarms = Annunciator(self.loop, daemon, on_delay=spec.alarm.on_delay,
@@ -114,10 +113,10 @@ class LoopRunner:
 
     # -- persistence --------------------------------------------------------------------------
 
-    def _restore(self, saved: dict, dump: dict) -> None:
+    def _restore(self, saved: dict) -> None:
         det = saved.get("detector")
         if det and "kernel" in det:
-            self.detector = Detector.from_state(det, self.spec if det.get("spec") == dump else None)
+            self.detector = Detector.from_state(det, self.spec if self.spec.describes(det.get("spec")) else None)
             self.state = saved.get("state") if saved.get("state") in ("monitoring", "alarm") else "monitoring"
             self._commissioning = None
         elif saved.get("state") == "failed":

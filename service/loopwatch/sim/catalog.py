@@ -64,8 +64,15 @@ class LoopDef:
 
 
 def _parameters(kind: str) -> dict[str, inspect.Parameter]:
-    sig = inspect.signature(plants.PLANTS[kind])
-    return {name: p for name, p in sig.parameters.items() if name != "seed"}
+    """The keywords a plant kind takes (its ``**options`` spelled out from SIMC_OPTIONS)."""
+    params = {}
+    for name, p in inspect.signature(plants.PLANTS[kind]).parameters.items():
+        if p.kind is inspect.Parameter.VAR_KEYWORD:
+            params.update({k: inspect.Parameter(k, inspect.Parameter.KEYWORD_ONLY, default=v)
+                           for k, v in plants.SIMC_OPTIONS.items()})
+        elif name != "seed":
+            params[name] = p
+    return params
 
 
 def _number(text: str, what: str) -> float | int:

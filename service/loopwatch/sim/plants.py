@@ -59,6 +59,16 @@ from typing import Callable, Iterable, Sequence
 
 import numpy as np
 
+from loopwatch.sim.actuators import Backlash, StictionValve
+from loopwatch.sim.faults import FAULT_KINDS, Fault
+from loopwatch.sim.references import (
+    Reference,
+    RefFn,
+    constant,
+    random_steps,
+    square_wave,
+)
+
 __all__ = [
     "FAULT_KINDS",
     "PAPER_MODEL",
@@ -80,7 +90,6 @@ __all__ = [
     "square_wave",
 ]
 
-FAULT_KINDS = ("poles", "gain", "bias", "drift", "noise", "stiction", "deadband")
 
 # Paper, eq. (12) and (14), and the faulty denominator we chose for it.
 DC_MOTOR_B = (0.0, 0.0, 0.059, -0.0272)
@@ -94,307 +103,6 @@ PAPER_MODEL = {"a": [-0.8930], "b": [0.1067], "nk": 1}
 # dominates the cost of a step; block draws give the same stream either way.
 _NOISE_BLOCK = 4096
 
-RefFn = Callable[[int], float]
-
-
-# --------------------------------------------------------------------------
-# Reference signals
-# --------------------------------------------------------------------------
-
-def square_wave(low: float = 0.5, high: float = 1.0, period: int = 400) -> RefFn:
-    """Square-wave reference, ``low`` for the first half of each period.
-
-    Parameters
-    ----------
-    low, high : float
-        Levels of the wave.
-    period : int
-        Period in samples (must be >= 2).
-
-    Returns
-    -------
-    callable
-        ``r(k) -> float``.
-
-    Examples
-    --------
-    >>> r = square_wave(0.0, 1.0, period=4)
-    >>> [r(k) for k in range(6)]
-    [0.0, 0.0, 1.0, 1.0, 0.0, 0.0]
-    """
-    period = operator.index(period)
-    if period < 2:
-        raise ValueError(f"square_wave period must be >= 2, got {period}")
-    low, high = float(low), float(high)
-    half = period / 2.0
-
-    def r(k: int) -> float:
-        return low if (k % period) < half else high
-
-    return r
-
-
-def constant(value: float) -> RefFn:
-    """Constant reference ``r(k) = value``."""
-    value = float(value)
-
-    def r(k: int) -> float:
-        return value
-
-    return r
-
-
-def random_steps(
-    low: float = 0.5,
-    high: float = 1.0,
-    *,
-    min_hold: int = 100,
-    max_hold: int = 400,
-    seed: int = 0,
-) -> RefFn:
-    """Piecewise-constant reference with random levels and hold times.
-
-    Levels are uniform on ``[low, high]``, hold times uniform integers on
-    ``[min_hold, max_hold]``.  The reference has its own generator, so it
-    does not disturb the plant's noise stream, and it may be evaluated at
-    any ``k`` in any order.
-
-    Examples
-    --------
-    >>> r = random_steps(seed=3)
-    >>> r(10) == random_steps(seed=3)(10)
-    True
-    """
-    min_hold, max_hold = operator.index(min_hold), operator.index(max_hold)
-    if not 1 <= min_hold <= max_hold:
-        raise ValueError(f"need 1 <= min_hold <= max_hold, got {min_hold}, {max_hold}")
-    rng = np.random.default_rng(seed)
-    starts: list[int] = [0]
-    levels: list[float] = [float(rng.uniform(low, high))]
-
-    def r(k: int) -> float:
-        if k < 0:
-            raise ValueError(f"reference index must be >= 0, got {k}")
-        # Segments are generated lazily so the signal is unbounded in k.
-        while starts[-1] <= k:
-            starts.append(starts[-1] + int(rng.integers(min_hold, max_hold + 1)))
-            levels.append(float(rng.uniform(low, high)))
-        return levels[bisect.bisect_right(starts, k) - 1]
-
-    return r
-
-
-class Reference:
-    """Namespace for the reference constructors (same as the module functions)."""
-
-    square_wave = staticmethod(square_wave)
-    constant = staticmethod(constant)
-    random_steps = staticmethod(random_steps)
-
-
-# --------------------------------------------------------------------------
-# Faults
-# --------------------------------------------------------------------------
-
-@dataclass(frozen=True)
-class Fault:
-    """A change injected into a loop from sample ``at`` onwards.
-
-    Parameters
-    ----------
-    kind : str
-        One of :data:`FAULT_KINDS`:
-
-        ``poles``
-            Process denominator changes (the DC motor: ``1 - 1.70 q^-1 +
-            0.75 q^-2``; other plants: the dominant pole(s) ``p -> p**(1/m)``,
-            i.e. their time constant times ``m``).  The numerator is kept, so
-            the DC gain changes too, as in the paper.
-        ``gain``
-            Process numerator times ``m``.
-        ``bias``
-            Constant sensor offset ``m`` added to y.
-        ``drift``
-            Sensor offset growing by ``m`` per sample (``m`` at sample ``at``).
-        ``noise``
-            Measurement noise std times ``m``.
-        ``stiction``
-            Sticky valve, :class:`StictionValve` with ``S = m``, ``J = jump``.
-        ``deadband``
-            Backlash of total width ``m``, :class:`Backlash`.
-    at : int
-        First sample the fault acts on.
-    magnitude : float or None
-        ``m`` above; ``None`` means the plant's default
-        (:meth:`ClosedLoop.default_magnitude`).
-    jump : float or None
-        Slip jump ``J`` of a stiction fault (default ``S / 2``); must be
-        ``None`` for other kinds.
-
-    Repeated faults compose: gains and noise factors multiply, biases and
-    drift rates add, actuator faults chain; a second ``poles`` fault replaces
-    the first (both are computed from the nominal denominator).
-    """
-
-    kind: str
-    at: int = 0
-    magnitude: float | None = None
-    jump: float | None = None
-
-    def __post_init__(self) -> None:
-        if self.kind not in FAULT_KINDS:
-            raise ValueError(f"unknown fault kind {self.kind!r}; expected one of {FAULT_KINDS}")
-        try:
-            at = operator.index(self.at)
-        except TypeError:
-            raise ValueError(f"fault 'at' must be an integer sample index, got {self.at!r}") from None
-        if at < 0:
-            raise ValueError(f"fault 'at' must be >= 0, got {at}")
-        object.__setattr__(self, "at", at)
-        if self.magnitude is not None:
-            m = float(self.magnitude)
-            if not math.isfinite(m):
-                raise ValueError(f"fault magnitude must be finite, got {self.magnitude!r}")
-            if self.kind in ("poles", "noise") and m <= 0:
-                raise ValueError(f"{self.kind} fault magnitude must be > 0, got {m}")
-            if self.kind in ("stiction", "deadband") and m < 0:
-                raise ValueError(f"{self.kind} fault magnitude must be >= 0, got {m}")
-            object.__setattr__(self, "magnitude", m)
-        if self.jump is not None:
-            if self.kind != "stiction":
-                raise ValueError(f"'jump' only applies to stiction faults, not {self.kind!r}")
-            j = float(self.jump)
-            if not (math.isfinite(j) and j >= 0):
-                raise ValueError(f"stiction jump must be finite and >= 0, got {self.jump!r}")
-            if self.magnitude is not None and j > self.magnitude:
-                raise ValueError(f"stiction jump J={j} exceeds S={self.magnitude}")
-            object.__setattr__(self, "jump", j)
-
-    @classmethod
-    def parse(cls, text: str, *, at: int = 0) -> "Fault":
-        """Parse ``kind[:magnitude[:jump]][@at]``, e.g. ``"gain:1.5@3000"``.
-
-        ``jump`` is accepted for ``stiction`` only.  ``at`` in the text wins
-        over the keyword.
-
-        Raises
-        ------
-        ValueError
-            Naming ``text``, on an unknown kind or a malformed number.
-
-        Examples
-        --------
-        >>> Fault.parse("gain:1.5@3000")
-        Fault(kind='gain', at=3000, magnitude=1.5, jump=None)
-        >>> Fault.parse("poles").magnitude is None
-        True
-        """
-        if not isinstance(text, str):
-            raise ValueError(f"fault spec must be a string, got {text!r}")
-        spec = text.strip()
-        if "@" in spec:
-            spec, _, at_text = spec.partition("@")
-            try:
-                at = int(at_text.strip())
-            except ValueError:
-                raise ValueError(f"bad fault spec {text!r}: 'at' {at_text!r} is not an integer") from None
-        parts = [p.strip() for p in spec.split(":")]
-        kind = parts[0].lower()
-        if kind not in FAULT_KINDS:
-            raise ValueError(f"bad fault spec {text!r}: unknown kind {parts[0]!r}; expected one of {FAULT_KINDS}")
-        max_parts = 3 if kind == "stiction" else 2
-        if len(parts) > max_parts:
-            raise ValueError(f"bad fault spec {text!r}: too many ':' fields for {kind!r}")
-        numbers: list[float | None] = []
-        for p in parts[1:]:
-            try:
-                numbers.append(float(p))
-            except ValueError:
-                raise ValueError(f"bad fault spec {text!r}: {p!r} is not a number") from None
-        numbers += [None] * (2 - len(numbers))
-        try:
-            return cls(kind, at, numbers[0], numbers[1])
-        except ValueError as exc:
-            raise ValueError(f"bad fault spec {text!r}: {exc}") from None
-
-
-# --------------------------------------------------------------------------
-# Actuator models
-# --------------------------------------------------------------------------
-
-class StictionValve:
-    """Two-parameter stick-slip valve (deadband+stickband ``S``, slip jump ``J``).
-
-    Our own formulation of the behaviour described by Choudhury et al. (2005):
-    while moving, the position runs along ``v = u - d (S - J) / 2`` (``d`` =
-    direction of motion).  When the demand stops or reverses the valve sticks
-    where it is.  It breaks free once the demand has moved more than ``S``
-    from where it stuck in the reverse direction, or more than ``J`` in the
-    same direction, and then jumps back onto the moving line, a jump of
-    ``J``.  ``J = 0`` is pure deadband-like sticking, ``J = S`` jumps straight
-    to the demand.  A demand that creeps monotonically onto its final value
-    never stops the valve, so a noise-free overdamped loop can settle without
-    the stick-slip hunting that measurement noise provokes.
-
-    Parameters
-    ----------
-    s, j : float
-        ``S >= 0`` and ``0 <= J <= S`` in units of ``u``.
-    u0 : float
-        Demand (= position) when the valve starts sticking.
-    """
-
-    def __init__(self, s: float, j: float, u0: float) -> None:
-        if not (0 <= j <= s):
-            raise ValueError(f"stiction needs 0 <= J <= S, got S={s}, J={j}")
-        self.s, self.j = float(s), float(j)
-        self.v = float(u0)
-        self._half_db = (self.s - self.j) / 2.0
-        self._u_prev = float(u0)
-        self._u_stuck = float(u0)
-        self._dir = 0.0
-        self._stuck = True
-
-    def __call__(self, u: float) -> float:
-        du = u - self._u_prev
-        self._u_prev = u
-        if not self._stuck:
-            if (du > 0 and self._dir > 0) or (du < 0 and self._dir < 0):
-                self.v = u - self._dir * self._half_db
-                return self.v
-            self._stuck = True
-            self._u_stuck = u - du
-        diff = u - self._u_stuck
-        # Continuing the last motion only needs the static friction (J) to be
-        # overcome; reversing must also cross the deadband, hence S.
-        threshold = self.j if diff * self._dir > 0 else self.s
-        if abs(diff) > threshold:
-            self._stuck = False
-            self._dir = 1.0 if diff > 0 else -1.0
-            self.v = u - self._dir * self._half_db
-        return self.v
-
-
-class Backlash:
-    """Backlash (deadband) of total width ``band``.
-
-    The position only moves when the demand is more than ``band / 2`` away
-    from it, and then lags the demand by ``band / 2``; after a reversal the
-    demand must travel ``band`` before the position follows.
-    """
-
-    def __init__(self, band: float, u0: float) -> None:
-        if band < 0:
-            raise ValueError(f"backlash band must be >= 0, got {band}")
-        self.half = float(band) / 2.0
-        self.v = float(u0)
-
-    def __call__(self, u: float) -> float:
-        if u > self.v + self.half:
-            self.v = u - self.half
-        elif u < self.v - self.half:
-            self.v = u + self.half
-        return self.v
 
 
 # --------------------------------------------------------------------------
@@ -850,20 +558,33 @@ def dc_motor(
     )
 
 
-def fopdt(
-    seed: int | None = 0,
-    *,
-    gain: float = 2.0,
-    tau: float = 20.0,
-    delay: int = 5,
-    noise_std: float = 0.02,
-    dt: float = 1.0,
-    reference: RefFn | float | None = None,
-    controller: Sequence[float] | None = None,
-    tauc: float | None = None,
-    u_min: float | None = None,
-    u_max: float | None = None,
-) -> ClosedLoop:
+#: The keywords that every SIMC-tuned plant (:func:`fopdt`, :func:`sopdt`) takes beyond its
+#: process and sample time, with their defaults: measurement noise std, reference (default a square
+#: wave), controller ``(c0, c1)`` overriding the SIMC tuning, SIMC's closed-loop time constant
+#: (default the effective dead time), controller-output limits.
+SIMC_OPTIONS: dict[str, object] = {"noise_std": 0.02, "reference": None, "controller": None,
+                                   "tauc": None, "u_min": None, "u_max": None}
+
+
+def _simc_loop(name: str, b: list[float], a: list[float], *, gain: float, tau: float,
+               theta: float, dt: float, period: int, seed: int | None, options: dict) -> ClosedLoop:
+    """A process under SIMC PI, the keywords of :data:`SIMC_OPTIONS` checked and defaulted."""
+    unknown = set(options) - set(SIMC_OPTIONS)
+    if unknown:
+        raise TypeError(f"{name}() got unexpected keyword arguments {sorted(unknown)}")
+    o = {**SIMC_OPTIONS, **options}
+    pi = _controller(o["controller"], simc_pi(gain, tau, theta, dt, o["tauc"]))
+    reference = o["reference"] if o["reference"] is not None else square_wave(0.0, 1.0, period)
+    valve = 0.02 / abs(gain)
+    return ClosedLoop(
+        b, a, *pi, reference=reference, noise_std=o["noise_std"], dt=dt, seed=seed,
+        u_min=o["u_min"], u_max=o["u_max"], name=name,
+        fault_defaults={"stiction": valve, "deadband": valve},
+    )
+
+
+def fopdt(seed: int | None = 0, *, gain: float = 2.0, tau: float = 20.0, delay: int = 5,
+          dt: float = 1.0, **options: object) -> ClosedLoop:
     """First-order plus dead time ``K e^{-theta s}/(tau s + 1)`` under SIMC PI.
 
     Zero-order-hold discretisation: ``x(t) = p x(t-1) + K (1-p) u(t-1-delay)``,
@@ -877,12 +598,10 @@ def fopdt(
         Process gain ``K`` and time constant (time units).
     delay : int
         Dead time in samples, beyond the hold's one sample.
-    controller : (c0, c1), optional
-        Overrides the SIMC tuning.
-    tauc : float, optional
-        SIMC closed-loop time constant (default the effective dead time).
-    reference : callable or float, optional
-        Default square wave 0/1, period 300.
+    dt : float
+        Sample time.
+    **options
+        Those of :data:`SIMC_OPTIONS`; the default reference is a square wave 0/1, period 300.
 
     Returns
     -------
@@ -893,16 +612,8 @@ def fopdt(
         raise ValueError("fopdt needs delay >= 0, tau > 0, gain != 0")
     p = _first_order_zoh(tau, dt)
     b = [0.0] * delay + [gain * (1.0 - p)]
-    a = [1.0, -p]
-    pi = _controller(controller, simc_pi(gain, tau, delay * dt + dt / 2.0, dt, tauc))
-    if reference is None:
-        reference = square_wave(0.0, 1.0, 300)
-    valve = 0.02 / abs(gain)
-    return ClosedLoop(
-        b, a, *pi, reference=reference, noise_std=noise_std, dt=dt, seed=seed,
-        u_min=u_min, u_max=u_max, name="fopdt",
-        fault_defaults={"stiction": valve, "deadband": valve},
-    )
+    return _simc_loop("fopdt", b, [1.0, -p], gain=gain, tau=tau, theta=delay * dt + dt / 2.0,
+                      dt=dt, period=300, seed=seed, options=options)
 
 
 def _sopdt_zoh(gain: float, tau1: float, tau2: float, dt: float) -> tuple[list[float], list[float]]:
@@ -920,21 +631,8 @@ def _sopdt_zoh(gain: float, tau1: float, tau2: float, dt: float) -> tuple[list[f
     return b, a
 
 
-def sopdt(
-    seed: int | None = 0,
-    *,
-    gain: float = 1.0,
-    tau1: float = 15.0,
-    tau2: float = 5.0,
-    delay: int = 3,
-    noise_std: float = 0.02,
-    dt: float = 1.0,
-    reference: RefFn | float | None = None,
-    controller: Sequence[float] | None = None,
-    tauc: float | None = None,
-    u_min: float | None = None,
-    u_max: float | None = None,
-) -> ClosedLoop:
+def sopdt(seed: int | None = 0, *, gain: float = 1.0, tau1: float = 15.0, tau2: float = 5.0,
+          delay: int = 3, dt: float = 1.0, **options: object) -> ClosedLoop:
     """Second-order plus dead time ``K e^{-theta s}/((tau1 s+1)(tau2 s+1))`` under SIMC PI.
 
     Exact zero-order-hold discretisation of the two real poles, ``delay``
@@ -948,8 +646,10 @@ def sopdt(
         Process gain and time constants (time units).
     delay : int
         Dead time in samples, beyond the hold's one sample.
-    reference : callable or float, optional
-        Default square wave 0/1, period 400.
+    dt : float
+        Sample time.
+    **options
+        Those of :data:`SIMC_OPTIONS`; the default reference is a square wave 0/1, period 400.
 
     Returns
     -------
@@ -961,15 +661,9 @@ def sopdt(
     tau1, tau2 = max(tau1, tau2), min(tau1, tau2)
     b2, a = _sopdt_zoh(gain, tau1, tau2, dt)
     b = [0.0] * delay + b2
-    theta = delay * dt + tau2 / 2.0 + dt / 2.0
-    pi = _controller(controller, simc_pi(gain, tau1 + tau2 / 2.0, theta, dt, tauc))
-    if reference is None:
-        reference = square_wave(0.0, 1.0, 400)
-    return ClosedLoop(
-        b, a, *pi, reference=reference, noise_std=noise_std, dt=dt, seed=seed,
-        u_min=u_min, u_max=u_max, name="sopdt",
-        fault_defaults={"stiction": 0.02 / abs(gain), "deadband": 0.02 / abs(gain)},
-    )
+    return _simc_loop("sopdt", b, a, gain=gain, tau=tau1 + tau2 / 2.0,
+                      theta=delay * dt + tau2 / 2.0 + dt / 2.0, dt=dt, period=400, seed=seed,
+                      options=options)
 
 
 PLANTS: dict[str, Callable[..., ClosedLoop]] = {"dc_motor": dc_motor, "fopdt": fopdt, "sopdt": sopdt}

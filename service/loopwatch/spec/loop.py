@@ -257,6 +257,19 @@ class LoopSpec(_Section):
         object.__setattr__(self, "__pydantic_fields_set__", _FIELDS_SETS.setdefault(frozenset(given), given))
         return self
 
+    def describes(self, dumped: dict | None) -> bool:
+        """Whether ``dumped`` (a saved :meth:`dump`) is this spec: the same dump, or one made
+        before a section was added that, filled with the new section's defaults, is this spec
+        (so that a state saved by an older version is not thrown away on an upgrade)."""
+        if dumped is None:
+            return False
+        if dumped == self.dump():
+            return True
+        try:
+            return LoopSpec.model_validate(dumped).dump() == self.dump()
+        except ValueError:   # pydantic's ValidationError is one
+            return False
+
     def dump(self) -> dict:
         """``model_dump(mode="json")``, with the sections' dicts shared between specs: read-only."""
         out = {"id": self.id, "samples": self.samples, "noise_variance": self.noise_variance}
