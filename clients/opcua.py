@@ -38,7 +38,7 @@ from clients.common import parse_args, usage_error
 from clients.opcua_config import BridgeConfig, ConfigError, Loop, load_config
 from clients.plant import liveliness_key
 from loopwatch import wire
-from loopwatch.zconfig import add_zenoh_arguments, make_config
+from loopwatch.daemon.zconfig import add_zenoh_arguments, make_config
 
 try:  # the optional extra "opcua"
     from asyncua import Client, ua
@@ -62,11 +62,6 @@ def severity_of(status: int) -> int:
     (0, 1, 2, 2)
     """
     return min(status >> 30, BAD)
-
-
-def bridge_status_key(name: str) -> str:
-    """Where a bridge reports its own health."""
-    return f"{wire.PREFIX}/bridges/{name}/status"
 
 
 def epoch(ts: datetime | None) -> float | None:
@@ -199,7 +194,7 @@ class Bridge:
             loop.samples, congestion_control=zenoh.CongestionControl.BLOCK) for loop in config.loops}
         self.tokens: list = []
         self.client = None
-        self.status_key = bridge_status_key(config.name)
+        self.status_key = wire.bridge_status_key(config.name)
         self.health = {"bridge": config.name, "endpoint": config.endpoint, "state": "starting",
                        "loops": len(config.loops), "connects": 0, "disconnects": 0, "last_error": None,
                        "connected_since": None, "gaps": 0, "last_gap": None, "published": 0, "bad": 0,

@@ -27,7 +27,7 @@ from typing import Literal
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
-from loopwatch.registry import SAFE_LOADER, format_validation
+from loopwatch.spec.registry import SAFE_LOADER, format_validation
 from loopwatch.spec import is_loop_id
 
 # the security policies that asyncua's client implements with a certificate

@@ -20,7 +20,7 @@ from cryptography import x509
 from cryptography.hazmat.primitives import serialization
 from cryptography.x509.oid import ExtendedKeyUsageOID
 
-from loopwatch import plants
+from loopwatch.sim import plants
 
 NS_URI = "urn:loopwatch:test-dcs"
 

@@ -42,6 +42,7 @@ def documented_fields(title: str) -> set[str]:
     ("## Registry", wire.LoopEvent),
     ("## Status", wire.LoopStatus),
     ("### Replicated state", wire.StateMeta),
+    ("## Bridges", wire.BridgeStatus),
 ])
 def test_each_documented_message_lists_the_fields_of_its_schema(title, model):
     doc = documented_fields(title)
@@ -53,10 +54,12 @@ def test_the_key_expressions_of_the_page_are_those_of_wire():
     keys = {"loopwatch/loops/<loop>/stats": wire.stats_key, "loopwatch/loops/<loop>/alarms": wire.alarms_key,
             "loopwatch/loops/<loop>/events": wire.events_key, "loopwatch/loops/<loop>/health": wire.health_key,
             "loopwatch/registry/<loop>": wire.registry_key, "loopwatch/status/<loop>": wire.status_key,
-            "loopwatch/daemons/<daemon>": wire.daemon_key, "loopwatch/state/<loop>": wire.state_key}
+            "loopwatch/daemons/<daemon>": wire.daemon_key, "loopwatch/state/<loop>": wire.state_key,
+            "loopwatch/bridges/<bridge>/status": wire.bridge_status_key}
     for documented, make in keys.items():
         assert f"`{documented}`" in DOC
-        assert make("<loop>" if "<loop>" in documented else "<daemon>") == documented
+        name = next(n for n in ("<loop>", "<daemon>", "<bridge>") if n in documented)
+        assert make(name) == documented
     assert wire.command_key("<loop>", "<command>") == "loopwatch/command/<loop>/<command>"
     assert "`loopwatch/command/<loop>/<command>`" in DOC
 
@@ -115,3 +118,34 @@ def test_the_daemons_single_sample_layout_is_what_msgpack_writes():
     h1, t, h2, u, h3, y = wire.SINGLE.unpack(payload)
     assert (h1, h2, h3) == wire.SINGLE_HEADS and (t, u, y) == (12.5, -0.25, 1e-3)
     assert wire.read_single(payload) == (12.5, -0.25, 1e-3)
+
+
+def test_quality_is_read_in_both_forms_and_refused_when_unknown():
+    one = wire.decode_samples(wire.encode({"t": 1.0, "u": 0.5, "y": 0.4, "quality": "bad"}))
+    assert one.quality == ["bad"]
+    assert wire.decode_samples(wire.encode({"t": 1.0, "u": 0.5, "y": 0.4, "quality": "good"})).quality is None
+    batch = wire.decode_samples(wire.encode({"t": [1.0, 2.0], "u": [0.5, 0.5], "y": [0.4, 0.4],
+                                             "quality": ["good", "uncertain"]}))
+    assert batch.quality == ["good", "uncertain"]
+    assert wire.decode_samples(wire.encode({"t": [1.0, 2.0], "u": [0.5, 0.5], "y": [0.4, 0.4],
+                                            "quality": "bad"})).quality == ["bad", "bad"]
+    for bad, reason in (({"t": 1.0, "u": 0.5, "y": 0.4, "quality": "Bad"}, "wrong_type"),
+                        ({"t": [1.0, 2.0], "u": [0.5, 0.5], "y": [0.4, 0.4], "quality": ["good"]}, "unequal_length")):
+        with pytest.raises(wire.WireError) as exc:
+            wire.decode_samples(wire.encode(bad))
+        assert exc.value.reason == reason
+    wire.Sample.model_validate({"t": 1.0, "u": 0.5, "y": 0.4, "quality": "uncertain"})
+
+
+def test_bad_samples_are_not_tested_and_uncertain_ones_are_tested_and_counted():
+    # what the page's quality-gate table says of `quality`, through the gate itself
+    from loopwatch.monitor.quality import QualityGate
+    from loopwatch.spec import QualitySpec
+    gate = QualityGate(QualitySpec(gap=5.0, frozen=0), warmup=2)
+    n = 10
+    quality = ["good", "bad", "bad", "good", "good", "good", "uncertain", "uncertain", "good", "good"]
+    a = gate.admit([float(k) for k in range(n)], [0.5] * n, [0.1 * k for k in range(n)], quality=quality)
+    assert a.tested == [True, False, False, False, False, True, True, True, True, True]
+    assert a.untested == {"bad_quality": 2, "warmup": 2} and a.flagged == {"uncertain": 2}
+    assert [e["event"] for e in a.events] == ["bad_quality", "bad_quality_end", "uncertain", "uncertain_end"]
+    assert a.resets == [5]

@@ -8,8 +8,11 @@ gaps), and marks samples that must not be tested:
 * ``saturated``: ``u`` sits at an actuator limit, so the loop is open;
 * ``frozen``: ``y`` has not changed for ``frozen`` samples, a sensor fault that is evidence
   neither for nor against a process change;
-* ``warmup``: the first samples after a gap in time or a frozen stretch, while the model's lags
-  refill with real data.
+* ``bad_quality``: the source marks the value bad (``quality: bad``, an OPC UA Bad status);
+* ``warmup``: the first samples after a gap in time, a frozen or a bad stretch, while the model's
+  lags refill with real data.
+
+A sample whose source marks it ``uncertain`` is tested, counted (``flagged``) and reported.
 
 The window restarts whenever testing resumes after untested samples, so that no untested
 residual is ever part of a decision. Every change of condition becomes an event.
@@ -34,9 +37,11 @@ import numpy as np
 
 from loopwatch.spec import QualitySpec
 
-CONDITIONS = ("manual", "saturated", "frozen", "warmup")
-# shared by every gate with no condition on (most of them): a dict of its own is made when one goes on
-_ALL_OFF = types.MappingProxyType(dict.fromkeys(CONDITIONS, False))
+CONDITIONS = ("manual", "saturated", "frozen", "bad_quality", "warmup")
+# the flags: the conditions that stop testing, and one that only marks the samples
+FLAGS = (*CONDITIONS, "uncertain")
+# shared by every gate with no flag on (most of them): a dict of its own is made when one goes on
+_ALL_OFF = types.MappingProxyType(dict.fromkeys(FLAGS, False))
 
 
 @dataclass
@@ -49,6 +54,7 @@ class Admitted:
     tested: list | None = field(default_factory=list)  # None: every sample may be tested
     resets: list = field(default_factory=list)    # indices before which the window restarts
     untested: dict = field(default_factory=dict)  # condition -> samples not tested for it
+    flagged: dict = field(default_factory=dict)   # "uncertain" -> samples tested though uncertain
     events: list = field(default_factory=list)    # {"event", "t", "detail"}
     rejected: dict = field(default_factory=dict)  # reason -> samples refused
     lost: int = 0                                  # samples missing by seq
@@ -71,7 +77,7 @@ class QualityGate:
         self.last_y = s.get("last_y")
         self.same = int(s.get("same", 0))        # consecutive samples equal to last_y
         self.warm = int(s.get("warm", 0))        # warm-up samples still to go
-        flags = {c: bool(s.get("flags", {}).get(c, False)) for c in CONDITIONS}
+        flags = {c: bool(s.get("flags", {}).get(c, False)) for c in FLAGS}
         self._flagged = any(flags.values())   # kept in step by _set: read on every sample
         self.flags = flags if self._flagged else _ALL_OFF
         self.was_tested = bool(s.get("was_tested", True))
@@ -92,9 +98,10 @@ class QualityGate:
                 "heap": [list(x) for x in self.heap], "gap": self.gap,
                 "bridge": self.bridge}
 
-    def admit(self, t: list, u: list, y: list, seq: list | None = None, mode: list | None = None) -> Admitted:
-        """Account one message's samples (lists of equal length)."""
-        if not self.spec.reorder and self._clean(t, u, y, seq, mode):
+    def admit(self, t: list, u: list, y: list, seq: list | None = None, mode: list | None = None,
+              quality: list | None = None) -> Admitted:
+        """Account one message's samples (lists of equal length; ``quality`` None: all good)."""
+        if quality is None and not self.spec.reorder and self._clean(t, u, y, seq, mode):
             arrays, self._arrays = self._arrays, None   # not kept past the batch: a loop's largest object
             return Admitted(t, u, y, None, arrays=arrays)
         if type(t) is np.ndarray:   # sample by sample from here: Python floats, not numpy's
@@ -103,14 +110,15 @@ class QualityGate:
         n = len(t)
         seqs = seq if seq is not None else [None] * n
         modes = mode if mode is not None else [None] * n
+        qualities = quality if quality is not None else [None] * n
         if self.spec.reorder:
             for i in range(n):
-                self._push(out, t[i], u[i], y[i], seqs[i], modes[i])
+                self._push(out, t[i], u[i], y[i], seqs[i], modes[i], qualities[i])
             while len(self.heap) > self.spec.reorder:
                 self._one(out, *heapq.heappop(self.heap))
         else:
             for i in range(n):
-                self._one(out, t[i], u[i], y[i], seqs[i], modes[i])
+                self._one(out, t[i], u[i], y[i], seqs[i], modes[i], qualities[i])
         return out
 
     def _clean(self, t, u, y, seq, mode) -> bool:
@@ -220,7 +228,7 @@ class QualityGate:
             self._one(out, *heapq.heappop(self.heap))
         return out
 
-    def _push(self, out: Admitted, t, u, y, seq, mode) -> None:
+    def _push(self, out: Admitted, t, u, y, seq, mode, quality=None) -> None:
         if self.last_t is not None and t <= self.last_t:
             self._refuse(out, "late" if t < self.last_t else "duplicate_t")
         elif any(h[0] == t for h in self.heap):
@@ -228,7 +236,7 @@ class QualityGate:
         else:
             if not self.heap:
                 self.heap = []
-            heapq.heappush(self.heap, (t, u, y, seq, mode))
+            heapq.heappush(self.heap, (t, u, y, seq, mode, quality))
 
     @staticmethod
     def _refuse(out: Admitted, reason: str) -> None:
@@ -245,7 +253,7 @@ class QualityGate:
             if condition != "warmup":   # implied by the gap or frozen event that started it
                 self._event(out, condition if on else f"{condition}_end", t, detail)
 
-    def _one(self, out: Admitted, t, u, y, seq, mode) -> None:
+    def _one(self, out: Admitted, t, u, y, seq, mode, quality=None) -> None:
         last_t = self.last_t
         if last_t is not None and t <= last_t:
             self._refuse(out, "duplicate_t" if t == last_t else "t_backwards")
@@ -280,6 +288,17 @@ class QualityGate:
         lo, hi = self.spec.u_min, self.spec.u_max
         saturated = (lo is not None and u <= lo) or (hi is not None and u >= hi)
         self._set(out, "saturated", saturated, t, f"u = {u!r} at its limit" if saturated else "u off its limits")
+        bad = quality == "bad"
+        if bad != self.flags["bad_quality"]:
+            self._set(out, "bad_quality", bad, t, "the source marks the value bad" if bad else
+                      "the source's value is good again")
+            if not bad:
+                self.warm = self.warmup   # the model's lags hold the bad stretch's values
+        uncertain = quality == "uncertain"
+        self._set(out, "uncertain", uncertain, t, "the source marks the value uncertain" if uncertain else
+                  "the source's value is no longer uncertain")
+        if uncertain:
+            out.flagged["uncertain"] = out.flagged.get("uncertain", 0) + 1
         self._set(out, "warmup", self.warm > 0, t, f"{self.warm} samples refill the model's lags" if self.warm else
                   "model history valid again")
         reasons = [c for c in CONDITIONS if self.flags[c]]

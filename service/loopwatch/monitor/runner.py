@@ -72,8 +72,9 @@ class LoopRunner:
         self.detector = Detector(spec)
         self.state = "training"
         self.reason: str | None = None
+        # the dicts are made on the first count
         self.counters = {"samples": 0, "tested": 0, "lost": 0, "training_restarts": 0, "alarms_raised": 0,
-                         "rejected": _NONE_YET, "untested": _NONE_YET}   # made on the first count
+                         "rejected": _NONE_YET, "untested": _NONE_YET, "flagged": _NONE_YET}
         self.last_t = self.last_statistic = None   # of the last sample, and of the last decision
         self.stale = False
         self.closed = False   # handed over to another daemon: input is no longer taken
@@ -205,7 +206,7 @@ class LoopRunner:
                 # held back and tested once the fit is in: its stats come then
                 self._commissioning.hold(block)
                 return out
-            admitted = self.gate.admit(block.t, block.u, block.y, block.seq, block.mode)
+            admitted = self.gate.admit(block.t, block.u, block.y, block.seq, block.mode, block.quality)
             self._account(out, admitted)
             if not len(admitted.t):
                 return out
@@ -267,6 +268,8 @@ class LoopRunner:
             self._count("rejected", reason, n)
         for cond, n in a.untested.items():
             self._count("untested", cond, n)
+        for flag, n in a.flagged.items():
+            self._count("flagged", flag, n)
         c["lost"] += a.lost
         for e in a.events:
             out.health.append(self._health(e["event"], e["t"], e["detail"]))
@@ -489,7 +492,8 @@ class LoopRunner:
                 if isinstance(item, Admitted):
                     admitted, batch = item, True
                 else:
-                    admitted, batch = self.gate.admit(item.t, item.u, item.y, item.seq, item.mode), item.batch
+                    admitted = self.gate.admit(item.t, item.u, item.y, item.seq, item.mode, item.quality)
+                    batch = item.batch
                     self._account(step, admitted)
                     self._assess_later(admitted, item.mode)
                 if len(admitted.t):

@@ -3,7 +3,7 @@ clients share (``docs/protocol.md``).
 
 >>> payload = encode({"t": 1.0, "u": 0.5, "y": 0.49})
 >>> decode_samples(payload)
-SampleBlock(t=[1.0], u=[0.5], y=[0.49], seq=None, mode=None, batch=False)
+SampleBlock(t=[1.0], u=[0.5], y=[0.49], seq=None, mode=None, batch=False, quality=None)
 >>> decode_samples(encode({"t": [1.0, 2.0], "u": [0.5], "y": [0.4, 0.5]}))
 Traceback (most recent call last):
 ...
@@ -33,6 +33,7 @@ from loopwatch.wire.keys import (
                                   ALL_STATUS,
                                   PREFIX,
                                   alarms_key,
+                                  bridge_status_key,
                                   command_key,
                                   daemon_key,
                                   events_key,
@@ -45,6 +46,7 @@ from loopwatch.wire.keys import (
 )
 from loopwatch.wire.messages import (
                                   Alarm,
+                                  BridgeStatus,
                                   Health,
                                   LoopEvent,
                                   LoopStatus,
@@ -56,9 +58,9 @@ from loopwatch.wire.messages import (
 
 __all__ = [
     "ALL_ALARMS", "ALL_COMMANDS", "ALL_DAEMONS", "ALL_EVENTS", "ALL_HEALTH", "ALL_REGISTRY",
-    "ALL_STATE", "ALL_STATUS", "PREFIX", "SINGLE", "SINGLE_HEADS", "Alarm", "Health", "LoopEvent",
-    "LoopStatus", "Sample", "SampleBatch", "SampleBlock", "StateMeta", "Stats", "StatsEncoder",
-    "WireError", "alarms_key", "command_key", "daemon_key", "decode", "decode_samples", "encode",
-    "events_key", "finite_or_none", "health_key", "loop_of", "read_single", "registry_key",
+    "ALL_STATE", "ALL_STATUS", "PREFIX", "SINGLE", "SINGLE_HEADS", "Alarm", "BridgeStatus", "Health",
+    "LoopEvent", "LoopStatus", "Sample", "SampleBatch", "SampleBlock", "StateMeta", "Stats", "StatsEncoder",
+    "WireError", "alarms_key", "bridge_status_key", "command_key", "daemon_key", "decode", "decode_samples",
+    "encode", "events_key", "finite_or_none", "health_key", "loop_of", "read_single", "registry_key",
     "state_key", "stats_key", "status_key",
 ]

@@ -29,7 +29,8 @@ class WireError(ValueError):
 @dataclass
 class SampleBlock:
     """Decoded samples of one message: ``t``, ``u`` and ``y`` are float64 numpy arrays for a
-    batch and lists of one float for a single sample; ``seq`` and ``mode`` are lists or None."""
+    batch and lists of one float for a single sample; ``seq``, ``mode`` and ``quality`` are lists
+    or None (``quality`` None: every sample is good)."""
 
     t: list | np.ndarray
     u: list | np.ndarray
@@ -37,6 +38,7 @@ class SampleBlock:
     seq: list | None
     mode: list | None
     batch: bool
+    quality: list | None = None
 
     def after(self, t0: float | None) -> SampleBlock | None:
         """The samples later than ``t0`` (all when it is None), or None when there are none."""
@@ -48,7 +50,8 @@ class SampleBlock:
 
         def pick(xs):
             return None if xs is None else xs[keep] if type(xs) is np.ndarray else [xs[i] for i in keep]
-        return SampleBlock(pick(self.t), pick(self.u), pick(self.y), pick(self.seq), pick(self.mode), self.batch)
+        return SampleBlock(pick(self.t), pick(self.u), pick(self.y), pick(self.seq), pick(self.mode), self.batch,
+                           pick(self.quality))
 
 
 _packb = msgpack.Packer(use_bin_type=True).pack
@@ -188,7 +191,7 @@ def decode_samples(payload: bytes) -> SampleBlock:
         t, u, y = d["t"], d["u"], d["y"]
     except KeyError as exc:
         raise WireError("missing_field", f"field {exc.args[0]!r} is missing") from None
-    seq, mode = d.get("seq"), d.get("mode")
+    seq, mode, quality = d.get("seq"), d.get("mode"), d.get("quality")
     if type(t) is list:
         if not (type(u) is list and type(y) is list):
             raise WireError("wrong_type", "batch: t, u and y must all be arrays")
@@ -218,7 +221,9 @@ def decode_samples(payload: bytes) -> SampleBlock:
             for i, v in enumerate(mode):
                 if v not in ("auto", "manual"):
                     raise WireError("wrong_type", f"mode[{i}] must be 'auto' or 'manual', got {v!r}")
-        return SampleBlock(np.array(t, float), np.array(u, float), np.array(y, float), seq, mode, True)
+        if quality is not None:
+            quality = _qualities(quality, n)
+        return SampleBlock(np.array(t, float), np.array(u, float), np.array(y, float), seq, mode, True, quality)
     t, u, y = _number(t, "t"), _number(u, "u"), _number(y, "y")
     if d.get("r") is not None:
         _number(d["r"], "r")   # the setpoint is not used, but is no less checked
@@ -226,7 +231,28 @@ def decode_samples(payload: bytes) -> SampleBlock:
         raise WireError("wrong_type", f"seq must be an integer, got {type(seq).__name__}")
     if mode is not None and mode not in ("auto", "manual"):
         raise WireError("wrong_type", f"mode must be 'auto' or 'manual', got {mode!r}")
-    return SampleBlock([t], [u], [y], None if seq is None else [seq], None if mode is None else [mode], False)
+    if quality is not None:
+        quality = _qualities(quality, None)
+    return SampleBlock([t], [u], [y], None if seq is None else [seq], None if mode is None else [mode], False,
+                       quality)
+
+
+QUALITIES = ("good", "uncertain", "bad")
+
+
+def _qualities(quality, n: int | None) -> list | None:
+    """A message's ``quality`` as a list of one entry per sample, or None when all are good
+    (``n`` None: a single sample, whose quality is a string)."""
+    if n is None or type(quality) is str:
+        if quality not in QUALITIES:
+            raise WireError("wrong_type", f"quality must be one of {', '.join(QUALITIES)}, got {quality!r}")
+        return None if quality == "good" else [quality] * (n or 1)
+    if type(quality) is not list or len(quality) != n:
+        raise WireError("unequal_length", "batch: quality must be a string or an array of length n")
+    for i, v in enumerate(quality):
+        if v not in QUALITIES:
+            raise WireError("wrong_type", f"quality[{i}] must be one of {', '.join(QUALITIES)}, got {v!r}")
+    return None if all(v == "good" for v in quality) else quality
 
 
 _RESIDUAL, _VARIANCE, _STATISTIC, _MEAN_STATISTIC = (_packb(k) + b"\xcb" for k in (

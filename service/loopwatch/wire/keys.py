@@ -47,6 +47,11 @@ def state_key(loop: str) -> str:
     return f"{PREFIX}/state/{loop}"
 
 
+def bridge_status_key(bridge: str) -> str:
+    """Where a bridge (``loopwatch-opcua``) reports its own health: put and queryable."""
+    return f"{PREFIX}/bridges/{bridge}/status"
+
+
 ALL_ALARMS = f"{PREFIX}/loops/**/alarms"
 ALL_EVENTS = f"{PREFIX}/loops/**/events"
 ALL_HEALTH = f"{PREFIX}/loops/**/health"

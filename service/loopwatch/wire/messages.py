@@ -22,6 +22,8 @@ class Sample(_Message):
     seq: int | None = Field(None, description="publisher's sequence number")
     r: float | None = Field(None, allow_inf_nan=False, description="setpoint")
     mode: Literal["auto", "manual"] | None = None
+    quality: Literal["good", "uncertain", "bad"] | None = Field(
+        None, description="the source's quality (OPC UA status): bad is not tested, uncertain is counted")
 
 
 class SampleBatch(_Message):
@@ -34,6 +36,7 @@ class SampleBatch(_Message):
     seq: list[int] | None = None
     r: list[float] | None = None
     mode: list[Literal["auto", "manual"]] | Literal["auto", "manual"] | None = None
+    quality: list[Literal["good", "uncertain", "bad"]] | Literal["good", "uncertain", "bad"] | None = None
 
 
 class Stats(_Message):
@@ -132,3 +135,26 @@ class StateMeta(_Message):
     generation: int = Field(description="one more than the copy its holder started from")
     seq: int = Field(description="counts this holder's copies within the generation")
     held: bool = Field(description="true while the daemon processes the loop; false once it released it")
+
+
+class BridgeStatus(_Message):
+    """``loopwatch/bridges/<bridge>/status``: a bridge's own health, put at every change and
+    periodically, and the reply to a query on the same key."""
+
+    bridge: str
+    endpoint: str = Field(description="the OPC UA server it reads")
+    state: Literal["starting", "connecting", "connected", "reconnecting", "stopped"]
+    loops: int
+    connects: int = Field(description="successful connections, the first included")
+    disconnects: int = Field(description="connections lost")
+    connected_since: float | None = Field(description="epoch seconds, nil while not connected")
+    last_error: str | None
+    gaps: int = Field(description="stretches without data that a reconnection ended")
+    last_gap: dict | None = Field(description="{start, end, seconds} of the latest")
+    published: int = Field(description="samples published")
+    bad: int = Field(description="of them with quality bad")
+    uncertain: int = Field(description="of them with quality uncertain")
+    writes: int = Field(description="write-back values written")
+    write_errors: int
+    started: float
+    t: float = Field(description="when this status was made, epoch seconds")
