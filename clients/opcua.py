@@ -4,7 +4,8 @@
 ``python clients/opcua.py``). For each loop of the configuration it subscribes to the loop's
 nodes (monitored items sampled at the loop's period), and once a period forms one sample from
 the latest values: ``t`` is the newest source timestamp of ``y`` and ``u`` (a period in which
-neither changed gives no sample), ``quality`` the worst OPC UA status of the loop's values
+neither changed gives no sample, unless a value is Bad: a server sends a Bad value once, and the
+bad stretch goes on as one bad sample a period), ``quality`` the worst OPC UA status of the loop's values
 (``bad``: the daemon does not test the sample; ``uncertain``: tested and counted), ``mode`` from
 the mode node and the configuration's ``auto`` values. Samples go out as the protocol's msgpack
 maps, with a liveliness token ``<samples key>/alive`` per loop held while the server is
@@ -100,6 +101,8 @@ class LoopSampler:
     >>> s.update("y", 0.6, 11.0, 0x40000000); s.update("mode", "MAN", 11.0, 0)
     >>> s.sample()
     {'t': 11.0, 'u': 0.2, 'y': 0.6, 'seq': 1, 'mode': 'manual', 'quality': 'uncertain'}
+    >>> s.update("y", None, 12.0, 0x808D0000); s.sample()["quality"], s.sample()["t"]   # Bad, then silence
+    ('bad', 13.0)
     """
 
     config: Loop
@@ -128,10 +131,13 @@ class LoopSampler:
         if yv is None or uv is None:
             return None
         t = max(y.t, u.t)
-        if self.last_t is not None and t <= self.last_t:
-            return None
-        msg = {"t": t, "u": uv, "y": yv, "seq": self.seq}
         severity = max(slot.severity for slot in self.latest.values())
+        if self.last_t is not None and t <= self.last_t:
+            if severity < BAD:
+                return None
+            # a server sends a Bad value once and then nothing: the bad stretch goes on a period a sample
+            t = self.last_t + self.config.period
+        msg = {"t": t, "u": uv, "y": yv, "seq": self.seq}
         r = self.latest.get("r")
         if r is not None and _number(r.value) is not None:
             msg["r"] = _number(r.value)
