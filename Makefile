@@ -7,7 +7,7 @@ STAMP := $(VENV)/.installed-stamp
 $(STAMP): pyproject.toml
 	python3 -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip
-	$(PY) -m pip install --quiet -e '.[test,plots,opcua]'
+	$(PY) -m pip install --quiet -e '.[test,plots,opcua,parquet]'
 	touch $(STAMP)
 
 .PHONY: demo test bench install

@@ -224,12 +224,24 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     """The options of ``loopwatch analyze``."""
     parser.formatter_class = HelpFormatter
     parser.epilog = EPILOG
-    parser.add_argument("--spec", required=True, metavar="LOOP.yaml",
-                        help="one loop entry (model, undermodelling, training, test)")
-    parser.add_argument("--csv", required=True, metavar="IN.csv", help="the recorded samples")
-    parser.add_argument("--out", required=True, metavar="OUT.csv", help="the per-sample results")
+    which = parser.add_mutually_exclusive_group(required=True)
+    which.add_argument("--spec", metavar="LOOP.yaml",
+                       help="one loop entry (model, undermodelling, training, test)")
+    which.add_argument("--registry", metavar="PLANT.yaml",
+                       help="every loop of a registry file, from a historian's wide export: each entry "
+                            "names its tag columns under columns: {u, y, r, mode}")
+    source = parser.add_mutually_exclusive_group(required=True)
+    source.add_argument("--csv", metavar="IN.csv", help="the recorded samples (with --registry: a wide CSV)")
+    source.add_argument("--parquet", metavar="IN.parquet",
+                        help="with --registry: a wide Parquet file (needs pyarrow, extra 'parquet')")
+    parser.add_argument("--out", required=True, metavar="OUT",
+                        help="the per-sample results: a CSV file with --spec, a directory with --registry")
     parser.add_argument("--plot", metavar="OUT.png",
                         help="draw the statistic with its band, and the residual (needs matplotlib)")
+    parser.add_argument("--time-column", metavar="NAME",
+                        help="with --registry: the time column (default: the first column)")
+    parser.add_argument("--no-plots", action="store_true",
+                        help="with --registry: no PNG per loop in the report")
 
 
 def analyze(spec_path, csv_path, out_path, plot_path=None) -> str:
@@ -248,14 +260,8 @@ def analyze(spec_path, csv_path, out_path, plot_path=None) -> str:
             raise InputError(f"--plot: {exc}") from None
     spec = load_spec(spec_path)
     samples = read_samples(csv_path)
-    start, stop = training_rows(samples.manual, spec.training.samples, csv_name, spec_name)
-    det = Detector(spec)
-    try:
-        det.fit(samples.u[start:stop], samples.y[start:stop])
-    except (EstimationError, ValueError) as exc:
-        raise InputError(f"{csv_name}: training rows {start + 1}-{stop}: {exc}") from None
+    det, (start, stop), fields = train_and_test(spec, samples, csv_name, spec_name)
     test = slice(stop, None)
-    fields = replay(det, samples.u[test], samples.y[test], samples.manual[test])
     try:
         write_output(out_path, samples.t[test], fields, samples.manual[test])
     except OSError as exc:
@@ -268,8 +274,33 @@ def analyze(spec_path, csv_path, out_path, plot_path=None) -> str:
     return summary(det, samples, (start, stop), fields, (csv_name, str(out_path)))
 
 
+def train_and_test(spec: LoopSpec, samples: Samples, csv_name: str, spec_name: str):
+    """Train on the first automatic rows, test the rest: ``(detector, (start, stop), fields)``."""
+    start, stop = training_rows(samples.manual, spec.training.samples, csv_name, spec_name)
+    det = Detector(spec)
+    try:
+        det.fit(samples.u[start:stop], samples.y[start:stop])
+    except (EstimationError, ValueError) as exc:
+        raise InputError(f"{csv_name}: training rows {start + 1}-{stop}: {exc}") from None
+    test = slice(stop, None)
+    return det, (start, stop), replay(det, samples.u[test], samples.y[test], samples.manual[test])
+
+
 def run(args: argparse.Namespace) -> int:
     """Run ``loopwatch analyze``; 0 on success, 2 on bad input (one message on stderr)."""
+    if args.registry is not None:
+        from loopwatch.commands.historian import analyze_registry   # the wide-export form
+        try:
+            report = analyze_registry(args.registry, args.csv, args.parquet, args.out,
+                                      plots=not args.no_plots, time_column=args.time_column)
+        except InputError as exc:
+            print(exc, file=sys.stderr)
+            return 2
+        print(report, file=sys.stderr)
+        return 0
+    if args.csv is None or args.parquet is not None:
+        print("loopwatch analyze: --spec reads --csv IN.csv (--parquet goes with --registry)", file=sys.stderr)
+        return 2
     try:
         report = analyze(args.spec, args.csv, args.out, args.plot)
     except InputError as exc:

@@ -194,6 +194,16 @@ class AssessSpec(_Section):
     dead_time: int | None = Field(None, ge=1, le=10_000)
 
 
+class ColumnsSpec(_Section):
+    """Where a loop's tags are in a historian's wide export (``loopwatch analyze --registry``):
+    the column names of ``u``, ``y`` and, optionally, ``r`` and ``mode``."""
+
+    u: str = Field(min_length=1)
+    y: str = Field(min_length=1)
+    r: str | None = Field(None, min_length=1)
+    mode: str | None = Field(None, min_length=1)
+
+
 class LoopSpec(_Section):
     """One control loop: its model, undermodelling, training and test settings.
 
@@ -213,6 +223,7 @@ class LoopSpec(_Section):
     alarm: AlarmSpec = AlarmSpec()
     quality: QualitySpec = QualitySpec()
     assess: AssessSpec = AssessSpec()
+    columns: ColumnsSpec | None = None
 
     @field_validator("id")
     @classmethod
@@ -277,6 +288,8 @@ class LoopSpec(_Section):
             section = getattr(self, name)
             known = _DUMPS.get(id(section))
             out[name] = known[1] if known is not None and known[0] is section else section.model_dump(mode="json")
+        if self.columns is not None:   # only where given: the daemon's entries are as before
+            out["columns"] = self.columns.model_dump(mode="json")
         return out
 
 

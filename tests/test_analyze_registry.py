@@ -1,0 +1,106 @@
+"""``loopwatch analyze --registry``: every loop of a registry from a historian's wide export."""
+
+from __future__ import annotations
+
+import csv
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+import yaml
+from loopwatch.sim import plants
+
+N, TRAIN, WINDOW = 3000, 1000, 200
+
+
+def export(tmp_path, faulty=(1,), loops=4, blank=None):
+    cols, entries = {}, []
+    for i in range(loops):
+        p = plants.dc_motor(seed=40 + i)
+        if i in faulty:
+            p.schedule(plants.Fault("poles", at=2000))
+        tr = p.run(N)
+        cols[f"FIC{i}.OP"], cols[f"FIC{i}.PV"] = tr.u, tr.y
+        entries.append({"id": f"area1/fic{i}", "samples": f"plant/area1/fic{i}/samples", "model": {"a": [-0.893], "b": [0.1067], "nk": 1},
+                        "training": {"samples": TRAIN}, "test": {"window": WINDOW},
+                        "columns": {"u": f"FIC{i}.OP", "y": f"FIC{i}.PV"}})
+    path = tmp_path / "export.csv"
+    with open(path, "w", newline="") as fh:
+        w = csv.writer(fh)
+        w.writerow(["time", *cols])
+        for k in range(N):
+            row = [repr(float(tr.t[k]))] + [repr(float(v[k])) for v in cols.values()]
+            if blank is not None and k == blank[0]:
+                row[blank[1]] = ""
+            w.writerow(row)
+    registry = tmp_path / "plant.yaml"
+    registry.write_text(yaml.safe_dump({"loops": entries}))
+    return registry, path, tr.t
+
+
+def analyze(*args):
+    return subprocess.run([sys.executable, "-m", "loopwatch.commands.cli", "analyze", *map(str, args)],
+                          capture_output=True, text=True, timeout=300)
+
+
+def test_every_loop_is_analysed_and_the_faulty_one_ranks_first(tmp_path):
+    registry, path, t = export(tmp_path)
+    out = tmp_path / "out"
+    done = analyze("--registry", registry, "--csv", path, "--out", out)
+    assert done.returncode == 0, done.stderr
+    with open(out / "summary.csv") as fh:
+        rows = list(csv.DictReader(fh))
+    assert [r["loop"] for r in rows][0] == "area1/fic1" and rows[0]["state"] == "alarm"
+    assert 2000 <= float(rows[0]["first_alarm_t"]) < 2300
+    assert all(r["alarms"] == "0" for r in rows[1:]), rows
+    assert [r["rank"] for r in rows] == ["1", "2", "3", "4"]
+    for i in range(4):
+        with open(out / "loops" / "area1" / f"fic{i}.csv") as fh:
+            assert sum(1 for _ in fh) == N - TRAIN + 1
+        assert (out / "plots" / "area1" / f"fic{i}.png").stat().st_size > 1000
+    report = (out / "report.md").read_text()
+    assert "| 1 | area1/fic1 | alarm |" in report and "plots/area1/fic1.png" in report
+
+
+def test_each_loop_gives_what_analyze_spec_gives_for_it(tmp_path):
+    registry, path, t = export(tmp_path, loops=2)
+    out = tmp_path / "out"
+    assert analyze("--registry", registry, "--csv", path, "--out", out, "--no-plots").returncode == 0
+    entry = yaml.safe_load(registry.read_text())["loops"][1]
+    with open(path) as fh:
+        rows = list(csv.DictReader(fh))
+    single = tmp_path / "single.csv"
+    with open(single, "w", newline="") as fh:
+        w = csv.writer(fh)
+        w.writerow(["t", "u", "y"])
+        for r in rows:
+            w.writerow([r["time"], r["FIC1.OP"], r["FIC1.PV"]])
+    spec = tmp_path / "loop.yaml"
+    spec.write_text(yaml.safe_dump({k: v for k, v in entry.items() if k not in ("columns", "samples", "id")}))
+    assert analyze("--spec", spec, "--csv", single, "--out", tmp_path / "one.csv").returncode == 0
+    assert (tmp_path / "one.csv").read_text() == (out / "loops" / "area1" / "fic1.csv").read_text()
+
+
+def test_parquet_gives_the_same_summary(tmp_path):
+    pa = pytest.importorskip("pyarrow")
+    import pyarrow.parquet as pq
+    registry, path, t = export(tmp_path, loops=2)
+    with open(path) as fh:
+        rows = list(csv.DictReader(fh))
+    pq.write_table(pa.table({c: np.array([float(r[c]) for r in rows]) for c in rows[0]}), tmp_path / "e.parquet")
+    assert analyze("--registry", registry, "--csv", path, "--out", tmp_path / "a", "--no-plots").returncode == 0
+    assert analyze("--registry", registry, "--parquet", tmp_path / "e.parquet", "--out", tmp_path / "b",
+                   "--no-plots").returncode == 0
+    assert (tmp_path / "a" / "summary.csv").read_text() == (tmp_path / "b" / "summary.csv").read_text()
+
+
+def test_bad_input_names_the_entry_or_the_cell(tmp_path):
+    registry, path, t = export(tmp_path, loops=2, blank=(16, 3))
+    done = analyze("--registry", registry, "--csv", path, "--out", tmp_path / "out")
+    assert done.returncode == 2 and "row 17, column 'FIC1.OP': the value is empty" in done.stderr, done.stderr
+    doc = yaml.safe_load(registry.read_text())
+    del doc["loops"][1]["columns"]
+    registry.write_text(yaml.safe_dump(doc))
+    done = analyze("--registry", registry, "--csv", path, "--out", tmp_path / "out")
+    assert done.returncode == 2 and "loops[1] (area1/fic1): columns: required" in done.stderr, done.stderr
