@@ -74,7 +74,8 @@ def epoch(ts: datetime | None) -> float | None:
 
 
 class BridgeError(RuntimeError):
-    """A failure that retrying cannot mend (a refused identity): the bridge stops."""
+    """A failure that retrying cannot mend (a refused identity, an unknown node): the bridge
+    stops with exit code 2, as for a bad configuration, rather than retry a wrong password."""
 
 
 # -- one loop: latest values in, one sample per period out -------------------------------------------
@@ -477,9 +478,9 @@ def cli(argv: list[str] | None = None) -> int:
 
     try:
         asyncio.run(main())
-    except BridgeError as exc:
+    except BridgeError as exc:   # a refused identity or an unknown node: fix the configuration
         print(f"{PROG}: {exc}", file=sys.stderr)
-        return 1
+        return 2
     except zenoh.ZError as exc:
         print(f"{PROG}: zenoh: {exc}", file=sys.stderr)
         return 1

@@ -52,7 +52,7 @@ TOPOLOGY = {   # file -> mode
     "publisher-client.json5": "client",
     "hmi-client.json5": "client",
 }
-UNITS = ("loopwatch-router.service", "loopwatch-daemon.service")
+UNITS = ("loopwatch-router.service", "loopwatch-daemon.service", "loopwatch-opcua.service")
 
 
 def conf_get(conf: zenoh.Config, key: str):
@@ -181,8 +181,8 @@ def installed_file(path: str) -> Path:
     assert path.startswith(ETC), path
     rel = path[len(ETC):]
     candidate = DEPLOY / rel
-    if rel == "registry.yaml":
-        candidate = DEPLOY / "registry.example.yaml"
+    if rel in ("registry.yaml", "bridge.yaml"):
+        candidate = DEPLOY / rel.replace(".yaml", ".example.yaml")
     assert candidate.is_file(), f"{path}: nothing in deploy/ is installed there"
     return candidate
 
@@ -247,7 +247,8 @@ def test_the_daemon_unit_owns_its_state_directory():
 
 
 def test_the_unit_commands_are_real_loopwatch_invocations(monkeypatch, no_loopwatch_env):
-    expected = {"loopwatch-router.service": "router", "loopwatch-daemon.service": "serve"}
+    expected = {"loopwatch-router.service": "router", "loopwatch-daemon.service": "serve",
+                "loopwatch-opcua.service": "loopwatch-opcua"}
     for name, command in expected.items():
         argv = shlex.split(read_unit(name)["Service"]["ExecStart"])
         assert argv[0].startswith("/"), "systemd wants an absolute path"
@@ -256,6 +257,9 @@ def test_the_unit_commands_are_real_loopwatch_invocations(monkeypatch, no_loopwa
         installed_file(args.zenoh_config)
         if command == "router":
             assert args.zenoh_config == ETC + "zenoh/area-router.json5"
+        elif command == "loopwatch-opcua":
+            assert args.zenoh_config == ETC + "zenoh/publisher-client.json5"
+            assert installed_file(args.config) == DEPLOY / "bridge.example.yaml"
         else:
             assert args.zenoh_config == ETC + "zenoh/daemon-client.json5"
             assert args.registry == ETC + "registry.yaml"
@@ -270,7 +274,7 @@ def test_systemd_analyze_verify_accepts_the_units(tmp_path):
     assert exe, "the loopwatch console script is not installed"
     for name in UNITS:
         text = (SYSTEMD_DIR / name).read_text()
-        assert "/opt/loopwatch/venv/bin/loopwatch " in text
+        assert "/opt/loopwatch/venv/bin/loopwatch" in text
         (tmp_path / name).write_text(text.replace("/opt/loopwatch/venv/bin/loopwatch", exe))
     out = subprocess.run(["systemd-analyze", "verify", *(str(tmp_path / n) for n in UNITS)],
                          capture_output=True, text=True, timeout=30, check=False)
@@ -305,7 +309,7 @@ def test_the_containerfile_builds_a_non_root_loopwatch_image():
         max(i for i, (w, _) in enumerate(ins) if w == "RUN"), "a RUN after USER would run as the user"
     volumes = [json.loads(rest) for word, rest in ins if word == "VOLUME"]
     assert ["/var/lib/loopwatch"] in volumes
-    assert any(word == "RUN" and "pip install ." in rest for word, rest in ins)
+    assert any(word == "RUN" and ("pip install ." in rest or "pip install '.[" in rest) for word, rest in ins)
     # every COPY source exists in the build context, the repository root
     for word, rest in ins:
         if word == "COPY":
@@ -321,10 +325,11 @@ def compose() -> dict:
 def test_the_compose_file_runs_router_daemon_plant_and_watcher_on_a_private_network():
     doc = compose()
     services = doc["services"]
-    assert set(services) == {"router", "daemon", "plant", "watch"}
+    assert set(services) == {"router", "daemon", "plant", "watch", "opcua"}
     assert doc["networks"]["plant"]["internal"] is True
     for name, svc in services.items():
-        assert svc["networks"] == ["plant"], name
+        # the bridge alone also reaches the DCS's network, and only with its profile
+        assert svc["networks"] == (["plant", "dcs"] if name == "opcua" else ["plant"]), name
         assert "ports" not in svc, name
         build = svc["build"]
         assert (CONTAINER_DIR / build["context"] / build["dockerfile"]).resolve() == \
@@ -344,7 +349,8 @@ def compose_argv(svc: dict) -> list[str]:
 
 def test_the_compose_commands_are_valid_invocations(monkeypatch, no_loopwatch_env):
     services = compose()["services"]
-    expected = {"router": "router", "daemon": "serve", "plant": "loopwatch-plant", "watch": "loopwatch-watch"}
+    expected = {"router": "router", "daemon": "serve", "plant": "loopwatch-plant", "watch": "loopwatch-watch",
+                "opcua": "loopwatch-opcua"}
     for name, what in expected.items():
         got, args = parse_invocation(compose_argv(services[name]), monkeypatch)
         assert got == what, name
@@ -370,6 +376,18 @@ def test_the_compose_plant_publishes_the_loops_of_the_registry_example(monkeypat
         assert entry["quality"]["liveliness"] == simulated[loop]["quality"]["liveliness"], loop
     for fault in args.fault:
         assert fault.split("@")[0] in registered
+
+
+def test_the_bridge_example_is_a_valid_bridge_configuration_for_a_loop_of_the_registry_example():
+    from clients.opcua_config import parse_config
+
+    bridge = parse_config(yaml.safe_load((DEPLOY / "bridge.example.yaml").read_text()), "bridge.example.yaml")
+    assert compose()["services"]["opcua"]["profiles"] == ["opcua"]
+    registered = load_file(DEPLOY / "registry.example.yaml")
+    for loop in bridge.loops:
+        entry = registered[loop.id]
+        assert entry.samples == loop.samples
+        assert entry.quality.liveliness == f"{loop.samples}/alive"   # the bridge's token
 
 
 def test_the_readme_describes_every_file():

@@ -206,7 +206,7 @@ def test_an_encrypted_endpoint_with_certificates_and_a_password(tmp_path, port, 
                 wait_for(lambda: len(samples.messages()) > 20, timeout=30, what="samples over SignAndEncrypt")
                 alive(proc)
             with bridge(config, port, env={"LOOPWATCH_OPCUA_PASSWORD": "wrong"}) as proc:
-                assert proc.wait(timeout=30) == 1
+                assert proc.wait(timeout=30) == 2
                 err = proc.stderr.read()
                 assert "refused the user 'loopwatch'" in err and "LOOPWATCH_OPCUA_PASSWORD" in err, err
         finally:

@@ -96,9 +96,35 @@ services:
       router: {condition: service_healthy}
     restart: on-failure
 
+  # the OPC UA bridge, instead of the simulated plant, where a DCS speaks OPC UA: not started
+  # by default (docker compose --profile opcua up); it alone also reaches the DCS's network.
+  # The password comes from the environment compose runs in; the certificates from the host's
+  # /etc/loopwatch/opcua (bridge.example.yaml names them relative to /etc/loopwatch).
+  opcua:
+    <<: *image
+    profiles: [opcua]
+    entrypoint: ["loopwatch-opcua"]
+    command:
+      - --config
+      - /etc/loopwatch/bridge.yaml
+      - --zenoh-config
+      - /etc/loopwatch/zenoh/publisher-client.json5
+      - --connect
+      - tcp/router:7447
+    environment:
+      LOOPWATCH_OPCUA_PASSWORD: ${LOOPWATCH_OPCUA_PASSWORD:-}
+    volumes:
+      - ../bridge.example.yaml:/etc/loopwatch/bridge.yaml:ro
+      - /etc/loopwatch/opcua:/etc/loopwatch/opcua:ro
+    networks: [plant, dcs]
+    depends_on:
+      router: {condition: service_healthy}
+    restart: on-failure
+
 volumes:
   state: {}
 
 networks:
   plant:
     internal: true
+  dcs: {}
