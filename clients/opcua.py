@@ -33,6 +33,7 @@ from dataclasses import dataclass, field
 from datetime import datetime, timezone
 
 import msgpack
+import numpy as np
 import zenoh
 
 from clients.common import parse_args, usage_error
@@ -109,6 +110,7 @@ class LoopSampler:
     config: Loop
     latest: dict[str, Latest] = field(default_factory=dict)
     last_t: float | None = None
+    arrived: float | None = None   # time.monotonic() of the latest update of y or u
     seq: int = 0
     counts: dict[str, int] = field(default_factory=lambda: {"published": 0, "bad": 0, "uncertain": 0})
 
@@ -124,6 +126,8 @@ class LoopSampler:
             slot.value = value
         slot.t = t if t is not None else time.time()
         slot.severity = severity
+        if role in ("y", "u"):
+            self.arrived = time.monotonic()
 
     def sample(self) -> dict | None:
         """The next sample, or None when y or u is missing or neither changed since the last one."""
@@ -152,6 +156,28 @@ class LoopSampler:
         self.seq += 1
         self.counts["published"] += 1
         return msg
+
+
+def tick_phase(arrivals: np.ndarray, period: float) -> float | None:
+    """Where in the period (seconds, on the arrivals' clock) a tick falls furthest from the
+    updates: half a period after their circular mean; None when the updates are spread over the
+    whole period (a server that updates faster than the loops' period), where any phase will do.
+
+    A server that updates at the loop's period, sampled at that period from another clock,
+    aliases: a loop whose updates arrive near the tick loses one sample now and then and repeats
+    none. Ticking half a period after the updates avoids it.
+
+    >>> round(tick_phase(np.array([10.1, 11.12, 12.09, 13.95]), 1.0), 2)
+    0.57
+    >>> tick_phase(np.linspace(0.0, 0.99, 100), 1.0) is None
+    True
+    """
+    angles = (2.0 * math.pi / period) * np.mod(arrivals, period)
+    c, s = float(np.cos(angles).mean()), float(np.sin(angles).mean())
+    if math.hypot(c, s) < 0.5:
+        return None
+    mean = math.atan2(s, c) * period / (2.0 * math.pi)
+    return (mean + 0.5 * period) % period
 
 
 def _number(v) -> float | None:
@@ -192,6 +218,11 @@ class Bridge:
 
     #: how many monitored items one CreateMonitoredItems request carries
     CHUNK = 500
+    #: seconds between asyncua's probes of the server's state, and each probe's time-out: a busy
+    #: server answers a probe late, and a shorter one takes that for a lost connection (a closed
+    #: connection, as at a server restart, is seen at once all the same)
+    WATCHDOG = 5.0
+    REQUEST_TIMEOUT = 10.0
 
     def __init__(self, config: BridgeConfig, session: zenoh.Session):
         self.config = config
@@ -245,7 +276,7 @@ class Bridge:
     # -- OPC UA --
     async def _connect(self):
         cfg = self.config
-        client = Client(cfg.endpoint, timeout=4.0, watchdog_intervall=1.0)
+        client = Client(cfg.endpoint, timeout=self.REQUEST_TIMEOUT, watchdog_intervall=self.WATCHDOG)
         client.name = client.description = f"loopwatch-opcua {cfg.name}"
         client.application_uri = f"urn:loopwatch:opcua:{cfg.name}"
         if cfg.security is not None:
@@ -301,22 +332,40 @@ class Bridge:
                         raise BridgeError(f"node {node.nodeid.to_string()}: {result.name} (is it in the "
                                           "server's address space?)")
 
+    #: ticks between two placements of the tick half a period after the updates
+    ALIGN_EVERY = 5
+
     async def _tick(self, period: float, loops: list[Loop], stop: asyncio.Event) -> None:
         """Form and publish the samples of the loops with this period, once a period."""
         samplers = [(self.samplers[loop.id], self.publishers[loop.id]) for loop in loops]
-        loop_clock = asyncio.get_running_loop()
-        next_at = loop_clock.time() + period
+        next_at = time.monotonic() + period
+        ticks = 0
         while not stop.is_set():
-            delay = next_at - loop_clock.time()
+            delay = next_at - time.monotonic()
             if delay > 0:
                 await asyncio.sleep(delay)
             next_at += period
-            if next_at < loop_clock.time():   # fell behind (a busy core): skip, do not burst
-                next_at = loop_clock.time() + period
+            if next_at < time.monotonic():   # fell behind (a busy core): skip, do not burst
+                next_at = time.monotonic() + period
             for sampler, pub in samplers:
                 msg = sampler.sample()
                 if msg is not None:
                     pub.put(msgpack.packb(msg))
+            ticks += 1
+            if ticks % self.ALIGN_EVERY == 0:
+                next_at = self._aligned(next_at, period, [s for s, _ in samplers])
+
+    @staticmethod
+    def _aligned(next_at: float, period: float, samplers: list[LoopSampler]) -> float:
+        """The next tick moved to half a period after the updates (:func:`tick_phase`): only
+        ever earlier, since a shortened interval holds at most one update and loses none."""
+        now = time.monotonic()
+        arrivals = np.array([s.arrived for s in samplers if s.arrived is not None and now - s.arrived < 2 * period])
+        phase = tick_phase(arrivals, period) if len(arrivals) else None
+        if phase is None:
+            return next_at
+        late = (next_at - phase) % period
+        return next_at - late if late > 0.1 * period else next_at
 
     async def _connected(self, stop: asyncio.Event) -> None:
         """One connection: subscribe, publish until the server goes or ``stop``."""

@@ -130,24 +130,28 @@ def episodes(alarm: np.ndarray) -> int:
 
 def _cell(value: float) -> str:
     # repr is the shortest string that reads back as the same float
-    return "" if math.isnan(value) else repr(float(value))
+    return "" if value != value else repr(value)
 
 
 def write_output(path: str | Path, t: np.ndarray, fields: dict[str, np.ndarray],
                  manual: np.ndarray) -> None:
-    """Write OUT.csv (columns :data:`OUTPUT_COLUMNS`)."""
+    """Write OUT.csv (columns :data:`OUTPUT_COLUMNS`).
+
+    The bytes are what ``csv.writer`` writes (no cell needs quoting: numbers and two words),
+    made a column at a time: a historian import writes 10^8 cells."""
+    flags = {"alarm", "mean_alarm"}
+    manual = np.asarray(manual, bool)
+    columns = [[repr(v) for v in t.tolist()]]
+    for f in FIELDS:
+        if f in flags:
+            text = np.where(np.nan_to_num(fields[f]) > 0.5, "1", "0").tolist()
+        else:
+            text = [_cell(v) for v in fields[f].tolist()]
+        columns.append([("" if m else v) for v, m in zip(text, manual.tolist())] if manual.any() else text)
+    columns.append(np.where(manual, "manual", "auto").tolist())
     with open(path, "w", newline="", encoding="utf-8") as fh:
-        w = csv.writer(fh)
-        w.writerow(OUTPUT_COLUMNS)
-        columns = [fields[f].tolist() for f in FIELDS]
-        flags = {"alarm", "mean_alarm"}
-        for i, tk in enumerate(t.tolist()):
-            if manual[i]:
-                w.writerow([repr(tk), *[""] * len(FIELDS), "manual"])
-                continue
-            cells = [str(int(col[i])) if f in flags else _cell(col[i])
-                     for f, col in zip(FIELDS, columns)]
-            w.writerow([repr(tk), *cells, "auto"])
+        fh.write(",".join(OUTPUT_COLUMNS) + "\r\n")
+        fh.writelines(",".join(row) + "\r\n" for row in zip(*columns))
 
 
 def summary(det: Detector, samples: Samples, train: tuple[int, int], fields: dict,

@@ -1,0 +1,438 @@
+"""Benchmark of the plant inputs: the OPC UA bridge, and the historian bulk import.
+
+**Bridge.** How many loops at 1 Hz one ``loopwatch-opcua`` process carries from one OPC UA
+server, and the end-to-end latency from a value change on the server to the sample, and to the
+daemon's stats, on Zenoh. Processes, all on 127.0.0.1:
+
+* the OPC UA server (this script with ``--server``): asyncua, N loops of two variables (PV, OP),
+  all written ``--server-rate`` times a second (default 1, the loops' period: the case where the
+  bridge must place its tick between the updates, ``clients.opcua.tick_phase``), each write
+  stamped with the wall-clock time as its source timestamp;
+* the bridge, ``python clients/opcua.py --config B --connect ...``, period 1 s for every loop;
+* the daemon, ``loopwatch serve`` (it embeds the router), with the N loops registered (they stay
+  in training: the stats path without the detector, whose cost ``bench_daemon.py`` measures);
+* this script, a zenoh client that takes every sample and every stats message, and reads the
+  bridge's and the baseline's CPU time from /proc.
+
+The same-run baseline is a bare asyncua client (this script with ``--bare``) subscribed to the
+same nodes in the same way, that only counts the notifications: the cost of OPC UA itself in
+Python, which the bridge cannot go below. The bridge "carries" N loops when, over the
+measurement, it published at least 99 % of the N samples a second due and its process used
+less than one core.
+
+Latency = arrival time on Zenoh minus the sample's ``t`` (the server's source timestamp, same
+clock). It includes the wait for the bridge's next tick (up to one period: the bridge forms one
+sample per period), so its median is about half a period by design.
+
+**Bulk import.** ``loopwatch analyze --registry --parquet ... --no-plots`` on R loops of n
+samples each (simulated DC motors, the paper's model, 3000 training samples, N = 500), timed as
+a subprocess; baseline: ``loopwatch analyze --spec`` on one of those loops' CSV, run once per loop
+(what an engineer would do without the bulk import). The full 1,000 loops x 10^5 samples is not
+run on this shared machine by default: ``--loops``/``--samples`` choose the size, and the JSON
+states the per-loop time and the extrapolation to the full size.
+
+    python benchmarks/bench_opcua.py                     # ~10 min
+    python benchmarks/bench_opcua.py --quick             # ~2 min smoke run
+
+Prints one JSON object on stdout; progress goes to stderr.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import datetime
+import os
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+
+from _common import (  # noqa: E402
+    client_config,
+    die_with_parent,
+    emit,
+    environment,
+    free_port,
+    load_average,
+    log,
+    median,
+    package_version,
+    percentile,
+    ratio,
+    stop_process,
+    wait_until,
+)
+
+ROOT = Path(__file__).resolve().parents[1]
+NS = 2
+
+
+def node(i: int, name: str) -> str:
+    return f"ns={NS};s=L{i:05d}.{name}"
+
+
+# -- the OPC UA server (--server) ----------------------------------------------------------------------
+
+async def serve(port: int, loops: int, seconds: float, rate: float) -> None:
+    from asyncua import Server, ua
+    import numpy as np
+
+    server = Server()
+    await server.init()
+    server.set_endpoint(f"opc.tcp://127.0.0.1:{port}/bench/")
+    server.set_security_policy([ua.SecurityPolicyType.NoSecurity])
+    idx = await server.register_namespace("urn:loopwatch:bench")
+    assert idx == NS
+    ids = []
+    for i in range(loops):
+        for name in ("PV", "OP"):
+            nid = ua.NodeId(f"L{i:05d}.{name}", idx)
+            await server.nodes.objects.add_variable(nid, f"L{i:05d}.{name}", 0.0)
+            ids.append(nid)
+    rng = np.random.default_rng(1)
+    async with server:
+        print("ready", flush=True)
+        clock = asyncio.get_running_loop()
+        end = clock.time() + seconds
+        next_at = clock.time()
+        while clock.time() < end:
+            await asyncio.sleep(max(0.0, next_at - clock.time()))
+            next_at += 1.0 / rate
+            started = time.perf_counter()
+            now = datetime.datetime.now(datetime.timezone.utc)
+            values = rng.normal(size=len(ids)).tolist()
+            for nid, v in zip(ids, values):
+                await server.write_attribute_value(nid, ua.DataValue(ua.Variant(v, ua.VariantType.Double),
+                                                                     SourceTimestamp=now, ServerTimestamp=now))
+            print(f"round {time.perf_counter() - started}", flush=True)
+
+
+# -- the bare baseline client (--bare) -------------------------------------------------------------------
+
+async def bare(endpoint: str, loops: int, seconds: float) -> None:
+    from asyncua import Client, ua
+
+    count = [0]
+
+    class Handler:
+        def datachange_notification(self, node, val, data):
+            count[0] += 1
+
+    client = Client(endpoint, timeout=30)
+    await client.connect()
+    try:
+        sub = await client.create_subscription(1000.0, Handler())
+        nodes = [client.get_node(ua.NodeId.from_string(node(i, n))) for i in range(loops) for n in ("PV", "OP")]
+        for k in range(0, len(nodes), 500):
+            await sub.subscribe_data_change(nodes[k:k + 500], queuesize=1, sampling_interval=1000.0)
+        print("subscribed", flush=True)
+        end = time.monotonic() + seconds
+        while time.monotonic() < end:
+            await asyncio.sleep(0.5)
+            print(f"count {count[0]}", flush=True)
+    finally:
+        await client.disconnect()
+    print(f"notifications {count[0]}", flush=True)
+
+
+# -- measuring ---------------------------------------------------------------------------------------------
+
+def cpu_seconds(pid: int) -> float:
+    """User plus system CPU time of a process, from /proc (Linux)."""
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def start(argv: list[str], **kw) -> subprocess.Popen:
+    return subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True,
+                            preexec_fn=die_with_parent, **kw)
+
+
+def wait_line(proc: subprocess.Popen, prefix: str, timeout: float) -> str:
+    box: list[str] = []
+
+    def read():
+        for line in proc.stdout:
+            if line.startswith(prefix):
+                box.append(line.strip())
+                return
+
+    t = threading.Thread(target=read, daemon=True)
+    t.start()
+    t.join(timeout)
+    if not box:
+        raise RuntimeError(f"{proc.args[:3]}: no {prefix!r} line within {timeout} s")
+    return box[0]
+
+
+def _open(zenoh, port: int):
+    try:
+        return zenoh.open(client_config(port))
+    except zenoh.ZError:
+        return None
+
+
+def registry_text(loops: int) -> str:
+    import yaml
+
+    return yaml.safe_dump({"loops": [
+        {"id": f"bench/l{i:05d}", "samples": f"plant/bench/l{i:05d}/samples",
+         "model": {"a": [-0.893], "b": [0.1067], "nk": 1}, "training": {"samples": 3000},
+         "quality": {"liveliness": f"plant/bench/l{i:05d}/samples/alive"}} for i in range(loops)]})
+
+
+def bridge_text(loops: int, endpoint: str) -> str:
+    import yaml
+
+    return yaml.safe_dump({"name": "bench", "endpoint": endpoint, "loops": [
+        {"id": f"bench/l{i:05d}", "samples": f"plant/bench/l{i:05d}/samples", "period": 1.0,
+         "nodes": {"y": node(i, "PV"), "u": node(i, "OP")}} for i in range(loops)]})
+
+
+def server_rounds(proc: subprocess.Popen) -> list[float]:
+    """The server's write rounds (seconds each), as it reports them, from a reader thread."""
+    rounds: list[float] = []
+
+    def read():
+        for line in proc.stdout:
+            if line.startswith("round "):
+                rounds.append(float(line.split()[1]))
+    threading.Thread(target=read, daemon=True).start()
+    return rounds
+
+
+def bridge_run(loops: int, measure: float, work: Path, rate: float) -> dict:
+    import msgpack
+    import zenoh
+
+    opc_port, z_port = free_port(), free_port()
+    endpoint = f"opc.tcp://127.0.0.1:{opc_port}/bench/"
+    (work / "plant.yaml").write_text(registry_text(loops))
+    (work / "bridge.yaml").write_text(bridge_text(loops, endpoint))
+    total = measure + 60.0
+    procs = {}
+    result: dict = {"loops": loops}
+    try:
+        procs["server"] = start([sys.executable, __file__, "--server", str(opc_port), str(loops), str(total + 60),
+                                 str(rate)])
+        wait_line(procs["server"], "ready", 300)
+        rounds = server_rounds(procs["server"])
+        procs["daemon"] = start([sys.executable, "-m", "loopwatch.commands.cli", "serve", "--registry",
+                                 str(work / "plant.yaml"), "--state-dir", str(work / f"state{loops}"),
+                                 "--listen", f"tcp/127.0.0.1:{z_port}", "--daemon-id", "bench",
+                                 "--ingest-workers", "2"])
+        session = wait_until(lambda: _open(zenoh, z_port), 60, interval=0.5)   # the daemon's router is up
+        if session is None:
+            raise RuntimeError("the daemon's router did not come up within 60 s")
+        samples, stats = [], []
+        lock = threading.Lock()
+
+        def on_sample(s):
+            now = time.time()
+            with lock:
+                samples.append((now, msgpack.unpackb(s.payload.to_bytes())["t"]))
+
+        def on_stats(s):
+            now = time.time()
+            with lock:
+                stats.append((now, msgpack.unpackb(s.payload.to_bytes())["t"]))
+
+        subs = [session.declare_subscriber("plant/bench/**", on_sample),
+                session.declare_subscriber("loopwatch/loops/bench/**/stats", on_stats)]
+        try:
+            wait_until(lambda: list(session.get("loopwatch/daemons/bench/status", timeout=2.0)), 60)
+            connect_started = time.monotonic()
+            procs["bridge"] = start([sys.executable, str(ROOT / "clients" / "opcua.py"), "--config",
+                                     str(work / "bridge.yaml"), "--connect", f"tcp/127.0.0.1:{z_port}"])
+            # connected and subscribed: every loop has published
+            seen = wait_until(lambda: len(samples) >= loops, 300, interval=0.5)
+            if not seen:
+                raise RuntimeError(f"{loops} loops: the bridge did not publish every loop within 300 s")
+            result["connect_and_subscribe_s"] = time.monotonic() - connect_started
+            time.sleep(5.0)   # steady state
+            with lock:
+                samples.clear()
+                stats.clear()
+            cpu0, t0 = cpu_seconds(procs["bridge"].pid), time.time()
+            time.sleep(measure)
+            cpu1, t1 = cpu_seconds(procs["bridge"].pid), time.time()
+            health = [msgpack.unpackb(r.ok.payload.to_bytes()) for r in
+                      session.get("loopwatch/bridges/bench/status", timeout=5.0) if r.ok is not None]
+            result["bridge_status"] = {k: health[0].get(k) for k in ("connects", "disconnects", "last_error")} \
+                if health else None
+            with lock:
+                got = [(a, t) for a, t in samples if t0 <= t < t1 - 2.0]
+                st = [(a, t) for a, t in stats if t0 <= t < t1 - 2.0]
+        finally:
+            for sub in subs:
+                sub.undeclare()
+            session.close()
+        span = (t1 - 2.0) - t0
+        lat = [a - t for a, t in got]
+        # one burst a tick: how long the bridge takes to put a tick's N samples on Zenoh
+        arrivals = sorted(a for a, _ in got)
+        bursts, first = [], arrivals[0] if arrivals else None
+        for prev, cur in zip(arrivals, arrivals[1:]):
+            if cur - prev > 0.3:
+                bursts.append(prev - first)
+                first = cur
+        slat = [a - t for a, t in st]
+        result.update({
+            "seconds": span,
+            "samples_per_s": len(got) / span, "due_per_s": float(loops),
+            "delivered_share": len(got) / (loops * span),
+            "server_rate_hz": rate, "server_round_s_median": median(rounds),
+            "bridge_cpu_share": (cpu1 - cpu0) / (t1 - t0),
+            "tick_burst_s": {"median": median(bursts), "max": max(bursts, default=None)},
+            "latency_sample_s": {"min": min(lat, default=None), "median": median(lat), "p99": percentile(lat, 99),
+                                 "max": max(lat, default=None)},
+            "latency_stats_s": {"median": median(slat), "p99": percentile(slat, 99),
+                                "stats_per_s": len(st) / span},
+        })
+    finally:
+        for name in ("bridge", "daemon"):
+            stop_process(procs.get(name))
+        server = procs.get("server")
+        stop_process(server)
+    # the baseline: a bare asyncua client against a fresh server of the same size
+    procs = {}
+    try:
+        opc_port = free_port()
+        endpoint = f"opc.tcp://127.0.0.1:{opc_port}/bench/"
+        procs["server"] = start([sys.executable, __file__, "--server", str(opc_port), str(loops), str(measure + 400),
+                                 str(rate)])
+        wait_line(procs["server"], "ready", 300)
+        server_rounds(procs["server"])   # drained, so that its pipe never fills
+        procs["bare"] = start([sys.executable, __file__, "--bare", endpoint, str(loops), str(measure + 30)])
+        wait_line(procs["bare"], "subscribed", 300)
+        counts = []
+
+        def read_counts():
+            for line in procs["bare"].stdout:
+                if line.startswith("count "):
+                    counts.append((time.monotonic(), int(line.split()[1])))
+        threading.Thread(target=read_counts, daemon=True).start()
+        time.sleep(5.0)
+        cpu0, t0, c0 = cpu_seconds(procs["bare"].pid), time.time(), counts[-1]
+        time.sleep(measure)
+        cpu1, t1, c1 = cpu_seconds(procs["bare"].pid), time.time(), counts[-1]
+        result["bare_client_cpu_share"] = (cpu1 - cpu0) / (t1 - t0)
+        result["bare_notifications_per_s"] = (c1[1] - c0[1]) / (c1[0] - c0[0])
+        result["ratio_bridge_cpu_to_bare"] = ratio(result["bridge_cpu_share"], result["bare_client_cpu_share"])
+    finally:
+        for proc in procs.values():
+            stop_process(proc)
+    result["carried"] = result["delivered_share"] >= 0.99 and result["bridge_cpu_share"] < 1.0
+    log(f"bridge {loops} loops: {result['samples_per_s']:.0f}/{loops} samples/s, cpu "
+        f"{result['bridge_cpu_share']:.2f} (bare {result['bare_client_cpu_share']:.2f}), latency median "
+        f"{result['latency_sample_s']['median']:.3f} s p99 {result['latency_sample_s']['p99']:.3f} s")
+    return result
+
+
+# -- bulk import ---------------------------------------------------------------------------------------------
+
+def bulk_run(loops: int, n: int, work: Path) -> dict:
+    import csv
+
+    import numpy as np
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+    import yaml
+
+    from loopwatch.sim import plants
+
+    d = work / f"bulk{loops}x{n}"
+    d.mkdir()
+    cols, entries = {}, []
+    for i in range(loops):
+        tr = plants.dc_motor(seed=1000 + i).run(n)
+        cols[f"L{i:05d}.OP"], cols[f"L{i:05d}.PV"] = tr.u, tr.y
+        entries.append({"id": f"bench/l{i:05d}", "samples": f"plant/bench/l{i:05d}/samples",
+                        "model": {"a": [-0.893], "b": [0.1067], "nk": 1}, "training": {"samples": 3000},
+                        "test": {"window": 500}, "columns": {"u": f"L{i:05d}.OP", "y": f"L{i:05d}.PV"}})
+    pq.write_table(pa.table({"time": tr.t, **cols}), d / "export.parquet")
+    (d / "plant.yaml").write_text(yaml.safe_dump({"loops": entries}))
+    started = time.perf_counter()
+    done = subprocess.run([sys.executable, "-m", "loopwatch.commands.cli", "analyze", "--registry", str(d / "plant.yaml"),
+                           "--parquet", str(d / "export.parquet"), "--out", str(d / "out"), "--no-plots"],
+                          capture_output=True, text=True)
+    bulk_s = time.perf_counter() - started
+    if done.returncode != 0:
+        raise RuntimeError(f"analyze --registry failed: {done.stderr}")
+    # the baseline: analyze --spec once per loop, on a few loops' own CSV
+    spec = d / "loop.yaml"
+    spec.write_text(yaml.safe_dump({k: v for k, v in entries[0].items() if k not in ("id", "samples", "columns")}))
+    single = []
+    for i in range(min(loops, 3)):
+        path = d / f"one{i}.csv"
+        with open(path, "w", newline="") as fh:
+            w = csv.writer(fh)
+            w.writerow(["t", "u", "y"])
+            w.writerows(zip(tr.t.tolist(), cols[f"L{i:05d}.OP"].tolist(), cols[f"L{i:05d}.PV"].tolist()))
+        started = time.perf_counter()
+        subprocess.run([sys.executable, "-m", "loopwatch.commands.cli", "analyze", "--spec", str(spec), "--csv",
+                        str(path), "--out", str(d / f"one{i}.out.csv")], capture_output=True, check=True)
+        single.append(time.perf_counter() - started)
+    per_loop = bulk_s / loops
+    result = {"loops": loops, "samples": n, "seconds": bulk_s, "seconds_per_loop": per_loop,
+              "single_spec_seconds_per_loop": median(single),
+              "ratio_bulk_per_loop_to_single": ratio(per_loop, median(single)),
+              "summary": done.stderr.strip().splitlines()[1:2]}
+    log(f"bulk {loops} loops x {n}: {bulk_s:.1f} s ({per_loop:.2f} s a loop; analyze --spec "
+        f"{median(single):.2f} s a loop)")
+    return result
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--quick", action="store_true")
+    p.add_argument("--loops", type=int, nargs="*", help="bridge sizes (default 500 1000 2000 3000)")
+    p.add_argument("--bulk", type=int, nargs="*", metavar="LOOPSxSAMPLES",
+                   help="bulk sizes as pairs: loops samples ... (default 20 100000 100 10000)")
+    p.add_argument("--measure", type=float, default=30.0, help="seconds of each bridge measurement")
+    p.add_argument("--server-rate", type=float, default=1.0, help="value updates a second on the server")
+    args = p.parse_args()
+    sizes = args.loops or ([200, 1000] if args.quick else [500, 1000, 2000, 3000])
+    bulk = args.bulk or ([5, 20000] if args.quick else [20, 100_000, 100, 10_000])
+    measure = 10.0 if args.quick else args.measure
+    out: dict = {"benchmark": "opcua", "environment": {**environment(), "asyncua": package_version("asyncua"),
+                                                        "pyarrow": package_version("pyarrow")},
+                 "bridge": [], "bulk": [], "errors": []}
+    with tempfile.TemporaryDirectory(prefix="bench-opcua-") as tmp:
+        for loops in sizes:
+            try:
+                out["bridge"].append(bridge_run(loops, measure, Path(tmp), args.server_rate))
+            except Exception as exc:   # reported in the JSON, the other sizes go on
+                out["errors"].append(f"bridge {loops}: {exc}")
+                log(f"bridge {loops}: {exc}")
+        for loops, n in zip(bulk[::2], bulk[1::2]):
+            try:
+                out["bulk"].append(bulk_run(loops, n, Path(tmp)))
+            except Exception as exc:
+                out["errors"].append(f"bulk {loops}x{n}: {exc}")
+                log(f"bulk {loops}x{n}: {exc}")
+    carried = [r["loops"] for r in out["bridge"] if r["carried"]]
+    out["bridge_max_loops_carried"] = max(carried, default=0)
+    out["bridge_target_loops"] = 2000
+    out["bridge_meets_target"] = out["bridge_max_loops_carried"] >= 2000
+    if out["bulk"]:
+        # the bulk import's cost is linear in loops (one after another) and about linear in samples
+        # beyond the training: the full size from the largest-n run's time a loop and a sample
+        big = max(out["bulk"], key=lambda r: r["samples"])
+        out["bulk_full_size_estimate_s"] = big["seconds_per_loop"] * 1000 * (100_000 / big["samples"])
+    out["environment"]["loadavg_end"] = load_average()
+    emit(out)
+
+
+if __name__ == "__main__":
+    if len(sys.argv) > 1 and sys.argv[1] == "--server":
+        asyncio.run(serve(int(sys.argv[2]), int(sys.argv[3]), float(sys.argv[4]), float(sys.argv[5])))
+    elif len(sys.argv) > 1 and sys.argv[1] == "--bare":
+        asyncio.run(bare(sys.argv[2], int(sys.argv[3]), float(sys.argv[4])))
+    else:
+        main()
