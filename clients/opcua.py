@@ -38,6 +38,7 @@ import zenoh
 
 from clients.common import parse_args, usage_error
 from clients.opcua_config import BridgeConfig, ConfigError, Loop, load_config
+from clients.opcua_writeback import Writeback, WritebackError
 from clients.plant import liveliness_key
 from loopwatch import wire
 from loopwatch.daemon.zconfig import add_zenoh_arguments, make_config
@@ -222,6 +223,8 @@ class Bridge:
     #: server answers a probe late, and a shorter one takes that for a lost connection (a closed
     #: connection, as at a server restart, is seen at once all the same)
     WATCHDOG = 5.0
+    #: publishing intervals a period (the monitored items are sampled at the period)
+    PUBLISHES = 4
     REQUEST_TIMEOUT = 10.0
 
     def __init__(self, config: BridgeConfig, session: zenoh.Session):
@@ -249,6 +252,12 @@ class Bridge:
             counts = {k: sum(s.counts[k] for s in self.samplers.values()) for k in ("published", "bad", "uncertain")}
             self.health.update(counts)
             return {**self.health, "t": time.time()}
+
+    def count(self, counter: str, error: str | None = None) -> None:
+        with self._lock:
+            self.health[counter] += 1
+            if error is not None:
+                self.health["last_error"] = error
 
     def _set(self, **changes) -> None:
         with self._lock:
@@ -323,7 +332,9 @@ class Bridge:
                         routes[nid] = []
                         nodes.append(client.get_node(nid))
                     routes[nid].append((self.samplers[loop.id], role))
-            sub = await client.create_subscription(period * 1000.0, _Handler(routes, lost))
+            # published four times a period: a change waits at most a quarter period in the server, and
+            # a server's 1 Hz writes never fall twice into one publishing interval (one update lost)
+            sub = await client.create_subscription(period * 1000.0 / self.PUBLISHES, _Handler(routes, lost))
             for i in range(0, len(nodes), self.CHUNK):
                 chunk = nodes[i:i + self.CHUNK]
                 results = await sub.subscribe_data_change(chunk, queuesize=1, sampling_interval=period * 1000.0)
@@ -422,6 +433,8 @@ class Bridge:
                     await self._connected(stop)
                 except BridgeError:
                     raise
+                except WritebackError as exc:
+                    raise BridgeError(str(exc)) from None
                 except (OSError, asyncio.TimeoutError, ConnectionError, ua.UaError) as exc:
                     self.health["last_error"] = f"{type(exc).__name__}: {exc}"
                     log.warning("OPC UA: %s", self.health["last_error"])
@@ -470,8 +483,6 @@ if uaerrors is not None:
 
 async def serve(config: BridgeConfig, conf: zenoh.Config, stop: asyncio.Event | None = None) -> None:
     """Run a bridge until ``stop`` (or a :class:`BridgeError`)."""
-    from clients.opcua_writeback import Writeback
-
     stop = stop or asyncio.Event()
     session = zenoh.open(conf)
     bridge = None

@@ -45,6 +45,13 @@ class _Strict(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
 
 
+def _chunks(value: str, what: str) -> str:
+    """A loop id or a bridge name: what becomes part of a key expression."""
+    if not is_loop_id(value):
+        raise ValueError(f"{what} {value!r} must be '/'-separated chunks of [A-Za-z0-9_-]")
+    return value
+
+
 def _node_id(value: str) -> str:
     if not _NODE_ID.fullmatch(value):
         raise ValueError(f"{value!r} is not an OPC UA node id such as 'ns=2;s=FIC101.PV' or 'i=2258'")
@@ -102,12 +109,7 @@ class Loop(_Strict):
     nodes: Nodes
     auto: list[int | str] | None = Field(None, description="mode values that mean automatic")
 
-    @field_validator("id")
-    @classmethod
-    def _loop_id(cls, value: str) -> str:
-        if not is_loop_id(value):
-            raise ValueError(f"loop id {value!r} must be '/'-separated chunks of [A-Za-z0-9_-]")
-        return value
+    _loop_id = field_validator("id")(classmethod(lambda cls, v: _chunks(v, "loop id")))
 
     @field_validator("samples")
     @classmethod
@@ -177,12 +179,7 @@ class BridgeConfig(_Strict):
             raise ValueError(f"{value!r} is not an opc.tcp:// endpoint URL")
         return value
 
-    @field_validator("name")
-    @classmethod
-    def _name(cls, value: str) -> str:
-        if not is_loop_id(value):
-            raise ValueError(f"bridge name {value!r} must be '/'-separated chunks of [A-Za-z0-9_-]")
-        return value
+    _name = field_validator("name")(classmethod(lambda cls, v: _chunks(v, "bridge name")))
 
     @model_validator(mode="after")
     def _consistent(self) -> BridgeConfig:

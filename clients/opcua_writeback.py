@@ -34,6 +34,10 @@ except ImportError:  # pragma: no cover
 
 log = logging.getLogger("loopwatch-opcua")
 
+
+class WritebackError(RuntimeError):
+    """A write-back node that the server does not have: the configuration is wrong."""
+
 _INTEGERS = {"SByte", "Byte", "Int16", "UInt16", "Int32", "UInt32", "Int64", "UInt64"}
 _FLOATS = {"Float", "Double"}
 
@@ -112,7 +116,11 @@ class Writeback:
                 text = getattr(targets, what)
                 if text is not None:
                     node = client.get_node(ua.NodeId.from_string(text))
-                    vtype = await node.read_data_type_as_variant_type()
+                    try:
+                        vtype = await node.read_data_type_as_variant_type()
+                    except ua.UaStatusCodeError as exc:   # not the server's: fix the file
+                        raise WritebackError(f"writeback.loops.{loop}.{what}: node {text}: "
+                                             f"{type(exc).__name__}") from None
                     nodes[(loop, what)] = (node, vtype)
         next_query = 0.0
         while not stop.is_set():
@@ -134,15 +142,15 @@ class Writeback:
             encoded = encode_for(what, value, vtype.name)
             if self.written.get((loop, what)) == encoded:
                 continue
+            # noted as written even when refused: tried again when the value changes, not at every wake
+            self.written[(loop, what)] = encoded
             try:
                 await node.write_value(ua.DataValue(ua.Variant(encoded, vtype)))
             except ua.UaError as exc:
-                self.bridge.health["write_errors"] += 1
-                self.bridge.health["last_error"] = f"writeback {loop} {what}: {exc}"
+                self.bridge.count("write_errors", f"writeback {loop} {what}: {exc}")
                 log.warning("writeback %s %s to %s: %s", loop, what, node.nodeid.to_string(), exc)
                 continue
-            self.written[(loop, what)] = encoded
-            self.bridge.health["writes"] += 1
+            self.bridge.count("writes")
 
     def close(self) -> None:
         for sub in self._subs:

@@ -221,3 +221,22 @@ def test_a_bad_configuration_is_refused_naming_the_field(tmp_path):
                           capture_output=True, text=True, timeout=60)
     assert done.returncode == 2
     assert "loops.0.nodes.y" in done.stderr and "is not an OPC UA node id" in done.stderr, done.stderr
+
+
+def test_a_writeback_node_the_server_lacks_is_refused_naming_it(tmp_path, port):
+    dcs = SimulatedDcs(free_port(), {TAG: plants.dc_motor(seed=15)}, dt=DT)
+    writeback = {"loops": {LOOP: {"state": "ns=2;s=NOPE.LW_STATE"}}}
+    router = zenoh_router(port)
+    try:
+        with dcs_running(dcs), bridge(bridge_config(tmp_path / "bridge.yaml", dcs, writeback=writeback), port) as proc:
+            assert proc.wait(timeout=30) == 2
+            err = proc.stderr.read()
+            assert f"writeback.loops.{LOOP}.state: node ns=2;s=NOPE.LW_STATE: BadNodeIdUnknown" in err, err
+    finally:
+        router.close()
+
+
+def zenoh_router(port: int):
+    import zenoh
+
+    return zenoh.open(zconf("router", listen=port))
