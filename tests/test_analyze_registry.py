@@ -55,6 +55,10 @@ def test_every_loop_is_analysed_and_the_faulty_one_ranks_first(tmp_path):
     assert 2000 <= float(rows[0]["first_alarm_t"]) < 2300
     assert all(r["alarms"] == "0" for r in rows[1:]), rows
     assert [r["rank"] for r in rows] == ["1", "2", "3", "4"]
+    # the loop assessments of each whole record (docs/assessments.md), with the model's nk as dead time
+    for r in rows:
+        assert float(r["service_factor"]) == 1.0 and 0.0 < float(r["harris_index"]) <= 1.0, r
+        assert r["oscillating"] in ("True", "False") and float(r["assess_score"]) >= 0.0
     for i in range(4):
         with open(out / "loops" / "area1" / f"fic{i}.csv") as fh:
             assert sum(1 for _ in fh) == N - TRAIN + 1

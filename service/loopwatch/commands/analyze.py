@@ -31,6 +31,18 @@ mean_alarm,mode`` with floats at full precision (``repr``). ``alarm`` is 1 when 
 test (11) rejects H0 and ``mean_alarm`` when the mean test does; both are 0 while the window is
 filling, when ``statistic`` and ``mean_statistic`` are empty.
 
+Every loop of a registry (``--registry``)
+-----------------------------------------
+``loopwatch analyze --registry PLANT.yaml --csv EXPORT.csv --out DIR`` (or ``--parquet``, with
+pyarrow): a historian's wide export, a time column (``--time-column``, default the first) and
+one column per tag. Each registry entry names its columns under ``columns: {u, y, r, mode}``
+(``r`` and ``mode`` optional); every value a loop uses must be a finite number (a blank cell is
+an error naming the row and the column, not a skipped sample). Each loop is trained and tested
+as above; in ``DIR``: ``loops/<loop id>.csv`` (each loop's OUT.csv), ``summary.csv`` ranked worst
+first (:func:`rank`; columns :data:`SUMMARY_COLUMNS`, then the loop assessments of the whole
+record, :func:`assessed`) and ``report.md`` with one PNG per loop (``plots/``, unless
+``--no-plots``). A loop whose training fails is reported ``failed`` with its reason.
+
 Errors
 ------
 A bad spec, CSV or training set exits with status 2 and one line on stderr that names the
@@ -44,19 +56,34 @@ import argparse
 import csv
 import math
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
 
 from loopwatch.commands.args import HelpFormatter
 from loopwatch.commands.figures import pyplot
-from loopwatch.commands.inputs import InputError, Samples, load_spec, read_samples, reason
+from loopwatch.assess import assess, score
+from loopwatch.commands.inputs import (
+    InputError,
+    Samples,
+    load_spec,
+    numbers,
+    parse_mode,
+    read_samples,
+    read_wide,
+    reason,
+)
 from loopwatch.core.detector import Detector
 from loopwatch.core.estimation import EstimationError
+from loopwatch.spec import LoopSpec
+from loopwatch.spec.registry import RegistryError, load_file
 
 FIELDS = ("residual", "variance", "statistic", "lower", "upper", "alarm", "mean_statistic",
           "mean_lower", "mean_upper", "mean_alarm")
 OUTPUT_COLUMNS = ("t", *FIELDS, "mode")
+#: the summary of ``--registry``, before the assessments' columns
+SUMMARY_COLUMNS = ("rank", "loop", "state", "alarms", "first_alarm_t", "rejected_share", "tested", "error")
 
 EPILOG = """\
 IN.csv: a header with t,u,y (required), r and mode (optional); other columns are ignored.
@@ -293,7 +320,6 @@ def train_and_test(spec: LoopSpec, samples: Samples, csv_name: str, spec_name: s
 def run(args: argparse.Namespace) -> int:
     """Run ``loopwatch analyze``; 0 on success, 2 on bad input (one message on stderr)."""
     if args.registry is not None:
-        from loopwatch.commands.historian import analyze_registry   # the wide-export form
         try:
             report = analyze_registry(args.registry, args.csv, args.parquet, args.out,
                                       plots=not args.no_plots, time_column=args.time_column)
@@ -312,3 +338,181 @@ def run(args: argparse.Namespace) -> int:
         return 2
     print(report, file=sys.stderr)
     return 0
+
+
+# -- every loop of a registry, from a historian's wide export (--registry) ---------------------
+
+def _entries(registry) -> dict[str, LoopSpec]:
+    try:
+        specs = load_file(registry)
+    except RegistryError as exc:
+        raise InputError(str(exc)) from None
+    if not specs:
+        raise InputError(f"{registry}: no loops")
+    for i, (loop, spec) in enumerate(specs.items()):
+        if spec.columns is None:
+            raise InputError(f"{registry}: loops[{i}] ({loop}): columns: required by analyze --registry "
+                             "(the tag columns: {u: ..., y: ..., r: ..., mode: ...})")
+    return specs
+
+
+def _file_of(loop: str) -> str:
+    return loop   # loop ids are '/'-separated safe chunks: they make nested paths as they are
+
+
+def analyze_registry(registry, csv_path, parquet_path, out_dir, *, plots: bool = True,
+                     time_column: str | None = None) -> str:
+    """Do the whole of ``analyze --registry``; returns the printed summary."""
+    started = time.perf_counter()
+    specs = _entries(registry)
+    wanted = set()
+    for spec in specs.values():
+        c = spec.columns
+        wanted.update(v for v in (c.u, c.y, c.r, c.mode) if v is not None)
+    name, tcol, table = read_wide(csv_path, parquet_path, wanted, time_column)
+    t = numbers(table[tcol], name, tcol)
+    back = np.flatnonzero(np.diff(t) <= 0)
+    if back.size:
+        raise InputError(f"{name}: row {back[0] + 2}, column '{tcol}': {t[back[0] + 1]!r} does not come "
+                         f"after the previous row's {t[back[0]]!r} (time must increase)")
+    read = time.perf_counter()
+    sample_time = float(np.median(np.diff(t))) if len(t) > 1 else 1.0
+    out = Path(out_dir)
+    try:
+        (out / "loops").mkdir(parents=True, exist_ok=True)
+        if plots:
+            (out / "plots").mkdir(exist_ok=True)
+    except OSError as exc:
+        raise InputError(f"{out}: cannot create the output directory: {exc.strerror or exc}") from None
+    converted: dict[str, np.ndarray] = {}
+
+    def column(col: str) -> np.ndarray:
+        if col not in converted:
+            converted[col] = numbers(table[col], name, col)
+        return converted[col]
+
+    rows = []
+    for loop, spec in specs.items():
+        c = spec.columns
+        manual = np.zeros(len(t), bool)
+        if c.mode is not None:
+            manual = np.array([parse_mode("" if v is None else str(v), name, i + 1)
+                               for i, v in enumerate(table[c.mode])], bool)
+        samples = Samples(t, column(c.u), column(c.y), manual, None if c.r is None else column(c.r))
+        row = {"loop": loop, "state": "failed", "alarms": 0, "first_alarm_t": None, "rejected_share": None,
+               "tested": 0, "error": None}
+        try:
+            det, (_, stop), fields = train_and_test(spec, samples, name, str(registry))
+        except InputError as exc:
+            row["error"] = str(exc)
+            row.update(assessed(spec, samples, sample_time))
+            rows.append(row)
+            continue
+        test = slice(stop, None)
+        path = out / "loops" / f"{_file_of(loop)}.csv"
+        path.parent.mkdir(parents=True, exist_ok=True)
+        write_output(path, t[test], fields, manual[test])
+        alarm = fields["alarm"]
+        full = ~np.isnan(fields["statistic"])
+        first = np.flatnonzero(alarm > 0.5)
+        row.update(state="alarm" if alarm[-1] > 0.5 else "monitoring", alarms=episodes(alarm),
+                   first_alarm_t=float(t[stop + first[0]]) if first.size else None,
+                   rejected_share=float(np.mean(alarm[full] > 0.5)) if full.any() else None,
+                   tested=int((~manual[test]).sum()))
+        row.update(assessed(spec, samples, sample_time))
+        if plots:
+            png = out / "plots" / f"{_file_of(loop)}.png"
+            png.parent.mkdir(parents=True, exist_ok=True)
+            plot(png, t[test], fields, spec.test.window)
+            row["plot"] = str(png.relative_to(out))
+        rows.append(row)
+    ranked = rank(rows)
+    write_summary(out / "summary.csv", ranked)
+    write_report(out / "report.md", ranked, name, str(registry))
+    done = time.perf_counter()
+    alarmed = sum(r["alarms"] > 0 for r in ranked)
+    failed = sum(r["state"] == "failed" for r in ranked)
+    return (f"loopwatch analyze: {len(ranked)} loops of {registry} from {name} ({len(t)} rows) -> {out}\n"
+            f"  {alarmed} with alarms, {failed} failed to train; read in {read - started:.1f} s, "
+            f"analysed in {done - read:.1f} s\n"
+            f"  summary: {out / 'summary.csv'}, report: {out / 'report.md'}")
+
+
+def assessed(spec: LoopSpec, samples: Samples, sample_time: float) -> dict:
+    """The loop assessments of the whole record (``docs/assessments.md``), as summary columns;
+    the dead time is ``assess.dead_time`` or the model's ``nk``, the limits ``quality.u_min``
+    and ``u_max`` when both are given."""
+    q = spec.quality
+    limits = (q.u_min, q.u_max) if q.u_min is not None and q.u_max is not None else None
+    dead = spec.assess.dead_time if spec.assess.dead_time is not None else spec.model.nk
+    a = assess(samples.u, samples.y, samples.r, samples.manual, sample_time=sample_time, dead_time=dead,
+               u_limits=limits)
+    osc, sti = a["oscillation"], a["stiction"]
+    return {"assess_score": score(a), "service_factor": a["service_factor"],
+            "oscillating": None if osc is None else osc["detected"],
+            "period_s": None if osc is None or not osc["detected"] else osc["period_s"],
+            "stiction": None if sti is None else sti["detected"],
+            "stiction_index": None if sti is None else sti["index"], "harris_index": a["harris_index"]}
+
+
+def rank(rows: list[dict]) -> list[dict]:
+    """Worst first: an alarm standing at the end, then alarm episodes, then the assessments'
+    score, then the rejecting share; loops that failed to train last.
+
+    >>> [r["loop"] for r in rank([
+    ...     {"loop": "a", "state": "monitoring", "alarms": 0, "assess_score": 1.2, "rejected_share": 0.0},
+    ...     {"loop": "b", "state": "alarm", "alarms": 1, "assess_score": 0.0, "rejected_share": 0.2},
+    ...     {"loop": "c", "state": "failed", "alarms": 0, "assess_score": 2.0, "rejected_share": None},
+    ...     {"loop": "d", "state": "monitoring", "alarms": 3, "assess_score": 0.0, "rejected_share": 0.1},
+    ...     {"loop": "e", "state": "monitoring", "alarms": 0, "assess_score": 0.1, "rejected_share": 0.0}])]
+    ['b', 'd', 'a', 'e', 'c']
+    """
+    def key(r):
+        return (r["state"] == "failed", r["state"] != "alarm", -r["alarms"], -(r.get("assess_score") or 0.0),
+                -(r["rejected_share"] or 0.0))
+    ranked = sorted(rows, key=key)
+    return [{"rank": i + 1, **r} for i, r in enumerate(ranked)]
+
+
+def _columns(rows: list[dict]) -> list[str]:
+    extra = [k for r in rows for k in r if k not in SUMMARY_COLUMNS and k != "plot"]
+    return [*SUMMARY_COLUMNS, *dict.fromkeys(extra)]
+
+
+def _text(v) -> str:
+    if v is None:
+        return ""
+    if isinstance(v, float):
+        return repr(v) if math.isfinite(v) else ""
+    return str(v)
+
+
+def write_summary(path: Path, rows: list[dict]) -> None:
+    columns = _columns(rows)
+    with open(path, "w", newline="", encoding="utf-8") as fh:
+        w = csv.writer(fh)
+        w.writerow(columns)
+        for r in rows:
+            w.writerow([_text(r.get(c)) for c in columns])
+
+
+def write_report(path: Path, rows: list[dict], source: str, registry: str) -> None:
+    columns = [c for c in _columns(rows) if c != "error"]
+    lines = [f"# loopwatch: bad actors of {source}", "",
+             f"{len(rows)} loops of `{registry}`, worst first. Each loop was trained on its first "
+             "`training.samples` automatic rows and tested on the rest (`loops/<loop>.csv`).", "",
+             "| " + " | ".join(columns) + " |", "|" + "---|" * len(columns)]
+    for r in rows:
+        cells = [_text(r.get(c)) if c != "rejected_share" or r.get(c) is None else f"{r[c]:.2%}"
+                 for c in columns]
+        lines.append("| " + " | ".join(cells) + " |")
+    failed = [r for r in rows if r.get("error")]
+    if failed:
+        lines += ["", "## Not analysed", ""] + [f"- `{r['loop']}`: {r['error']}" for r in failed]
+    plotted = [r for r in rows if r.get("plot")]
+    if plotted:
+        lines += ["", "## Loops", ""]
+        for r in plotted:
+            lines += [f"### {r['rank']}. {r['loop']} ({r['state']}, {r['alarms']} alarms)", "",
+                      f"![{r['loop']}]({r['plot']})", ""]
+    path.write_text("\n".join(lines) + "\n", encoding="utf-8")

@@ -2,7 +2,8 @@
 
 Shared by ``loopwatch analyze`` and ``loopwatch assess``; the CSV's format is described in
 :mod:`loopwatch.commands.analyze`: a header with ``t``, ``u``, ``y`` (required), ``r`` and
-``mode`` (optional), other columns ignored.
+``mode`` (optional), other columns ignored. A historian's wide export (``analyze --registry``)
+is a time column and one column per tag, as CSV or Parquet (:func:`read_wide`).
 """
 
 from __future__ import annotations
@@ -196,3 +197,120 @@ def _parse(reader, name: str) -> Samples:
         raise InputError(f"{name}: no data rows after the header")
     return Samples(np.array(t), np.array(u), np.array(y), np.array(manual, bool),
                    np.array(r) if ir is not None else None)
+
+
+# -- a historian's wide export ---------------------------------------------------------------
+
+def _pyarrow():
+    try:
+        import pyarrow  # noqa: F401
+        import pyarrow.csv
+        import pyarrow.parquet
+    except ImportError:
+        return None
+    return pyarrow
+
+
+def read_wide(csv_path, parquet_path, wanted: set[str], time_column: str | None):
+    """``(name, time column name, {column: array})``: the columns that the loops use, as float
+    arrays (``mode`` columns as strings)."""
+    pa = _pyarrow()
+    if parquet_path is not None:
+        if pa is None:
+            raise InputError("--parquet: reading Parquet needs pyarrow: pip install 'loopwatch[parquet]'")
+        name = str(parquet_path)
+        try:
+            schema = pa.parquet.read_schema(parquet_path)
+        except (OSError, pa.ArrowException) as exc:
+            raise InputError(f"{name}: cannot read the Parquet file: {exc}") from None
+        header = list(schema.names)
+        tcol = _time_column(header, time_column, name)
+        _check_columns(header, wanted, name)
+        table = pa.parquet.read_table(parquet_path, columns=[tcol, *sorted(wanted - {tcol})])
+        return name, tcol, {c: table.column(c).to_numpy(zero_copy_only=False) for c in table.column_names}
+    name = str(csv_path)
+    try:
+        with open(csv_path, newline="", encoding="utf-8-sig") as fh:
+            header = [h.strip() for h in next(csv.reader(fh), [])]
+    except OSError as exc:
+        raise InputError(f"{name}: cannot read the file: {exc.strerror or exc}") from None
+    if not header:
+        raise InputError(f"{name}: the file is empty; expected a header: a time column and one column per tag")
+    tcol = _time_column(header, time_column, name)
+    _check_columns(header, wanted, name)
+    if pa is not None:   # about 20 times faster than the csv module on a plant's export
+        opts = pa.csv.ConvertOptions(include_columns=[tcol, *sorted(wanted - {tcol})],
+                                     column_types={c: pa.string() for c in [tcol, *wanted]},
+                                     strings_can_be_null=False)
+        try:
+            table = pa.csv.read_csv(csv_path, read_options=pa.csv.ReadOptions(encoding="utf-8"),
+                                    convert_options=opts)
+        except pa.ArrowException as exc:
+            raise InputError(f"{name}: not a valid CSV file: {exc}") from None
+        text = {c.strip(): table.column(c).to_numpy(zero_copy_only=False) for c in table.column_names}
+    else:
+        text = _read_csv_columns(csv_path, header, {tcol, *wanted}, name)
+    return name, tcol, text
+
+
+def _read_csv_columns(path, header: list[str], wanted: set[str], name: str) -> dict:
+    index = {c: header.index(c) for c in wanted}
+    cols: dict[str, list] = {c: [] for c in wanted}
+    with open(path, newline="", encoding="utf-8-sig") as fh:
+        reader = csv.reader(fh)
+        next(reader)
+        row = 0
+        for fields in reader:
+            if not fields:
+                continue
+            row += 1
+            if len(fields) != len(header):
+                raise InputError(f"{name}: row {row}: {len(fields)} fields, but the header has {len(header)}")
+            for c, i in index.items():
+                cols[c].append(fields[i])
+    return {c: np.array(v, dtype=object) for c, v in cols.items()}
+
+
+def _time_column(header: list[str], time_column: str | None, name: str) -> str:
+    if time_column is None:
+        return header[0]
+    if time_column not in header:
+        raise InputError(f"{name}: header: --time-column {time_column!r} is not a column")
+    return time_column
+
+
+def _check_columns(header: list[str], wanted: set[str], name: str) -> None:
+    dup = sorted({h for h in header if header.count(h) > 1})
+    if dup:
+        raise InputError(f"{name}: header: column {dup[0]!r} appears {header.count(dup[0])} times")
+    missing = sorted(wanted - set(header))
+    if missing:
+        raise InputError(f"{name}: header: column {missing[0]!r} (named in the registry) is missing"
+                         + (f", and {len(missing) - 1} more" if len(missing) > 1 else ""))
+
+
+def numbers(values: np.ndarray, name: str, column: str) -> np.ndarray:
+    """A column as finite floats; the first bad cell is an error naming its row.
+
+    >>> numbers(np.array(["1", " 2.5"], dtype=object), "X.csv", "FIC101.PV")
+    array([1. , 2.5])
+    >>> numbers(np.array(["1", ""], dtype=object), "X.csv", "FIC101.PV")
+    Traceback (most recent call last):
+    ...
+    loopwatch.commands.inputs.InputError: X.csv: row 2, column 'FIC101.PV': the value is empty
+    """
+    if values.dtype.kind == "f":
+        out = values.astype(float)
+    else:
+        try:
+            out = values.astype(float)
+        except (ValueError, TypeError):
+            out = None
+        if out is None:
+            for i, v in enumerate(values):   # the slow way, only to name the culprit
+                parse_number(str(v), name, i + 1, column)
+    bad = np.flatnonzero(~np.isfinite(out))
+    if bad.size:
+        parse_number(str(values[bad[0]]) if values[bad[0]] is not None else "", name, int(bad[0]) + 1, column)
+        raise InputError(f"{name}: row {bad[0] + 1}, column '{column}': not a finite number")
+    return out

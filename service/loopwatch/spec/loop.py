@@ -288,8 +288,8 @@ class LoopSpec(_Section):
             section = getattr(self, name)
             known = _DUMPS.get(id(section))
             out[name] = known[1] if known is not None and known[0] is section else section.model_dump(mode="json")
-        if self.columns is not None:   # only where given: the daemon's entries are as before
-            out["columns"] = self.columns.model_dump(mode="json")
+        # no columns: they are where an offline export keeps the tags, and adding them to a
+        # running plant's registry must not retrain its loops
         return out
 
 
