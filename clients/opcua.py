@@ -41,7 +41,7 @@ from clients.opcua_config import BridgeConfig, ConfigError, Loop, load_config
 from clients.opcua_writeback import Writeback, WritebackError
 from clients.plant import liveliness_key
 from loopwatch import wire
-from loopwatch.daemon.zconfig import add_zenoh_arguments, make_config
+from loopwatch.commands.args import add_zenoh_arguments, make_config
 
 try:  # the optional extra "opcua"
     from asyncua import Client, ua
