@@ -395,10 +395,15 @@ def main() -> None:
     p.add_argument("--bulk", type=int, nargs="*", metavar="LOOPSxSAMPLES",
                    help="bulk sizes as pairs: loops samples ... (default 20 100000 100 10000)")
     p.add_argument("--measure", type=float, default=30.0, help="seconds of each bridge measurement")
+    p.add_argument("--only", choices=("bridge", "bulk"), help="run one half only")
     p.add_argument("--server-rate", type=float, default=1.0, help="value updates a second on the server")
     args = p.parse_args()
     sizes = args.loops or ([200, 1000] if args.quick else [500, 1000, 2000, 3000])
     bulk = args.bulk or ([5, 20000] if args.quick else [20, 100_000, 100, 10_000])
+    if args.only == "bulk":
+        sizes = []
+    elif args.only == "bridge":
+        bulk = []
     measure = 10.0 if args.quick else args.measure
     out: dict = {"benchmark": "opcua", "environment": {**environment(), "asyncua": package_version("asyncua"),
                                                         "pyarrow": package_version("pyarrow")},
