@@ -10,7 +10,7 @@ $(STAMP): pyproject.toml
 	$(PY) -m pip install --quiet -e '.[test,plots]'
 	touch $(STAMP)
 
-.PHONY: demo test bench install
+.PHONY: demo test test-fast bench install
 install: $(STAMP)
 
 demo: $(STAMP)
@@ -18,6 +18,10 @@ demo: $(STAMP)
 
 test: $(STAMP)
 	$(PY) -m pytest -q
+
+# the pure tests only: no Zenoh session, no process of its own, none over about 5 s
+test-fast: $(STAMP)
+	$(PY) -m pytest -q -m "not zenoh and not slow"
 
 bench: $(STAMP)
 	$(PY) -m pip install --quiet -e '.[bench]'

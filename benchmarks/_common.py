@@ -1,4 +1,5 @@
-"""Helpers shared by the benchmark scripts: ports, zenoh configs, statistics, JSON output.
+"""Helpers shared by the benchmark scripts: statistics, JSON output, processes (ports and zenoh
+configs come from ``loopwatch.testing``, shared with the tests).
 
 The benchmarks are scripts, not tests. Each prints one JSON object on stdout and its progress on
 stderr, so that ``python benchmarks/bench_x.py > result.json`` keeps only the figures.
@@ -10,13 +11,12 @@ import json
 import math
 import os
 import platform
-import socket
-import subprocess
 import sys
 import time
 
-#: every zenoh endpoint of the benchmarks is on loopback
-HOST = "127.0.0.1"
+# ports, loopback configs and ending a process are shared with the tests (loopwatch.testing)
+from loopwatch.testing import HOST, client_config, endpoint, free_port, router_config, zenoh_config  # noqa: F401
+from loopwatch.testing.processes import stop_process  # noqa: F401
 
 
 def log(*parts) -> None:
@@ -25,39 +25,6 @@ def log(*parts) -> None:
 
 
 _T0 = time.perf_counter()
-
-
-def free_port() -> int:
-    """A TCP port on loopback that was free a moment ago."""
-    with socket.socket() as s:
-        s.bind((HOST, 0))
-        return s.getsockname()[1]
-
-
-def endpoint(port: int) -> str:
-    return f"tcp/{HOST}:{port}"
-
-
-def zenoh_config(mode: str, *, listen: int | None = None, connect: int | None = None):
-    """A zenoh Config on loopback with multicast scouting off (zenoh imported only when used)."""
-    import zenoh
-
-    conf = zenoh.Config()
-    conf.insert_json5("mode", json.dumps(mode))
-    if listen is not None:
-        conf.insert_json5("listen/endpoints", json.dumps([endpoint(listen)]))
-    if connect is not None:
-        conf.insert_json5("connect/endpoints", json.dumps([endpoint(connect)]))
-    conf.insert_json5("scouting/multicast/enabled", "false")
-    return conf
-
-
-def router_config(port: int):
-    return zenoh_config("router", listen=port)
-
-
-def client_config(port: int):
-    return zenoh_config("client", connect=port)
 
 
 # -- statistics ------------------------------------------------------------------------------------
@@ -156,23 +123,6 @@ def die_with_parent() -> None:
         ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGTERM)   # PR_SET_PDEATHSIG
     except Exception:
         pass
-
-
-def stop_process(proc: subprocess.Popen | None, timeout: float = 10.0) -> int | None:
-    """Terminate, wait up to ``timeout`` s, then kill; returns the exit code."""
-    if proc is None:
-        return None
-    if proc.poll() is None:
-        try:
-            proc.terminate()
-            proc.wait(timeout=timeout)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            try:
-                proc.wait(timeout=5.0)
-            except subprocess.TimeoutExpired:
-                pass
-    return proc.returncode
 
 
 def wait_until(condition, timeout: float, interval: float = 0.05):

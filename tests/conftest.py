@@ -1,150 +1,113 @@
-"""Shared helpers for the tests that use real Zenoh sessions on loopback."""
+"""Fixtures of the tests; the helpers they use are in ``loopwatch.testing``.
+
+Every session, collector and daemon a fixture makes is closed at teardown, whatever the test did.
+"""
 
 from __future__ import annotations
 
-import json
-import socket
-import subprocess
-import threading
-import time
+import io
+import sys
+from pathlib import Path
 
-import msgpack
 import pytest
 import zenoh
+from loopwatch.daemon import Daemon
+from loopwatch.daemon.logs import EventLog
+from loopwatch.testing import Collector, client_config, free_port, router_config
+from loopwatch.testing.secure import Site, make_pki
 
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def zconf(mode: str, *, listen: int | None = None, connect: int | None = None) -> zenoh.Config:
-    conf = zenoh.Config()
-    conf.insert_json5("mode", json.dumps(mode))
-    if listen is not None:
-        conf.insert_json5("listen/endpoints", json.dumps([f"tcp/127.0.0.1:{listen}"]))
-    if connect is not None:
-        conf.insert_json5("connect/endpoints", json.dumps([f"tcp/127.0.0.1:{connect}"]))
-    conf.insert_json5("scouting/multicast/enabled", "false")
-    return conf
-
-
-def wait_for(condition, timeout: float = 10.0, what: str = "condition", interval: float = 0.02):
-    """Poll ``condition`` until it returns something truthy; fail after ``timeout`` seconds."""
-    deadline = time.monotonic() + timeout
-    while True:
-        value = condition()
-        if value:
-            return value
-        if time.monotonic() > deadline:
-            raise AssertionError(f"timed out after {timeout} s waiting for {what}")
-        time.sleep(interval)
-
-
-def stop(proc: subprocess.Popen | None, timeout: float = 5.0) -> None:
-    """Terminate, then kill if it lingers; always reap and close its pipes."""
-    if proc is None:
-        return
-    if proc.poll() is None:
-        proc.terminate()
-        try:
-            proc.wait(timeout=timeout)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait(timeout=timeout)
-    for stream in (proc.stdout, proc.stderr):
-        if stream is not None:
-            stream.close()
-
-
-class Collector:
-    """A subscriber that keeps every decoded msgpack message with its key."""
-
-    def __init__(self, session: zenoh.Session, key: str):
-        self.items: list[tuple[str, dict]] = []
-        self._lock = threading.Lock()
-        self._sub = session.declare_subscriber(key, self._on)
-
-    def _on(self, sample: zenoh.Sample) -> None:
-        with self._lock:
-            self.items.append((str(sample.key_expr), msgpack.unpackb(sample.payload.to_bytes())))
-
-    def messages(self, **match) -> list[dict]:
-        with self._lock:
-            return [m for _, m in self.items if all(m.get(k) == v for k, v in match.items())]
-
-    def close(self) -> None:
-        self._sub.undeclare()
-
-
-class StatsLog:
-    """Every message on ``loopwatch/loops/**/stats``: (arrival time, loop, daemon, sample times,
-    state), for the tests where loops move between daemons."""
-
-    def __init__(self, session: zenoh.Session):
-        self.rows: list[tuple[float, str, str, list, str]] = []
-        self.lock = threading.Lock()
-        self.sub = session.declare_subscriber("loopwatch/loops/**/stats", self._on)
-
-    def _on(self, sample: zenoh.Sample) -> None:
-        m = msgpack.unpackb(sample.payload.to_bytes())
-        t = m["t"] if isinstance(m["t"], list) else [m["t"]]
-        with self.lock:
-            self.rows.append((time.monotonic(), m["loop"], m["daemon"], t, m["state"]))
-
-    def of(self, loop: str | None = None, daemon: str | None = None) -> list[tuple]:
-        with self.lock:
-            return [r for r in self.rows if (loop is None or r[1] == loop) and (daemon is None or r[2] == daemon)]
-
-    def since(self, t0: float) -> list[tuple]:
-        with self.lock:
-            return [r for r in self.rows if r[0] >= t0]
-
-    def times(self, loop: str) -> list[float]:
-        return [t for r in self.of(loop) for t in r[3]]
-
-    def owners(self, t0: float) -> dict[str, set[str]]:
-        """The daemons whose stats each loop had since ``t0``."""
-        out: dict[str, set[str]] = {}
-        for _, loop, daemon, _, _ in self.since(t0):
-            out.setdefault(loop, set()).add(daemon)
-        return out
-
-    def monitoring(self, t0: float) -> set[str]:
-        return {r[1] for r in self.since(t0) if r[4] in ("monitoring", "alarm")}
-
-    def no_sample_twice(self) -> None:
-        """Each sample time of each loop is in the stats once: no sample processed by two
-        daemons (nor twice by one)."""
-        seen: dict[str, dict[float, str]] = {}
-        with self.lock:
-            rows = list(self.rows)
-        for _, loop, daemon, ts, _ in rows:
-            mine = seen.setdefault(loop, {})
-            for t in ts:
-                assert t not in mine, f"{loop}: sample t={t} processed by {mine[t]} and by {daemon}"
-                mine[t] = daemon
-
-    def close(self) -> None:
-        self.sub.undeclare()
+ROOT = Path(__file__).resolve().parents[1]
 
 
 @pytest.fixture
 def port() -> int:
+    """A free loopback port: the test's router (or daemon with an embedded router) listens on it."""
     return free_port()
 
 
 @pytest.fixture
-def client_session(request):
-    """A factory of client sessions, all closed at teardown."""
-    sessions = []
+def client_session():
+    """A factory of client sessions of a router on a port, all closed at teardown."""
+    sessions: list[zenoh.Session] = []
 
     def open_client(port: int) -> zenoh.Session:
-        s = zenoh.open(zconf("client", connect=port))
+        s = zenoh.open(client_config(port))
         sessions.append(s)
         return s
 
     yield open_client
-    for s in sessions:
+    for s in reversed(sessions):
         s.close()
+
+
+@pytest.fixture
+def router(port):
+    """A bare router session (nothing else on it) listening on ``port``."""
+    session = zenoh.open(router_config(port))
+    yield session
+    session.close()
+
+
+@pytest.fixture
+def collect(client_session):
+    """A factory of :class:`Collector` subscribers, all undeclared at teardown (before the client
+    sessions close)."""
+    made: list[Collector] = []
+
+    def collector(session: zenoh.Session, key: str, **kw) -> Collector:
+        c = Collector(session, key, **kw)
+        made.append(c)
+        return c
+
+    yield collector
+    for c in reversed(made):
+        c.close()
+
+
+@pytest.fixture
+def make_daemon(tmp_path, port):
+    """A factory of started daemons, all stopped at teardown. By default a daemon embeds a router
+    on ``port``, keeps its state in ``tmp_path/state`` and reads ``tmp_path/registry.yaml`` when
+    given its ``text``; ``registry`` names another file, ``conf`` another Zenoh config. Its JSON
+    log is kept in memory (unless ``log`` is given) and written out at teardown, so that pytest
+    shows it with a failure and a stopping daemon never writes to a capture already closed."""
+    made: list[Daemon] = []
+    logs: list[io.StringIO] = []
+
+    def start(text: str | None = None, *, registry: Path | None = None, conf: zenoh.Config | None = None,
+              listen: int | None = None, daemon_id: str = "t1", **kw) -> Daemon:
+        if text is not None:
+            registry = tmp_path / "registry.yaml"
+            registry.write_text(text)
+        kw.setdefault("state_dir", tmp_path / "state")
+        if "log" not in kw:
+            logs.append(io.StringIO())
+            kw["log"] = EventLog(daemon_id, stream=logs[-1])
+        d = Daemon(conf or router_config(listen or port), registry=registry, daemon_id=daemon_id, **kw)
+        made.append(d)
+        d.start()
+        return d
+
+    yield start
+    for d in reversed(made):
+        d.stop()
+    for log in logs:
+        sys.stderr.write(log.getvalue())
+
+
+@pytest.fixture(scope="session")
+def pki(tmp_path_factory) -> dict:
+    """The secured site's throw-away PKI and passwords (made once: openssl takes a while)."""
+    return make_pki(tmp_path_factory.mktemp("pki"))
+
+
+@pytest.fixture
+def site(pki, tmp_path):
+    """The secured site of ``deploy/security``: its router runs in this process, on a free port."""
+    s = Site(pki, tmp_path, ROOT / "deploy" / "security")
+    router = zenoh.open(s.config("router"))
+    try:
+        yield s
+    finally:
+        s.close()
+        router.close()

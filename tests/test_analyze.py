@@ -269,6 +269,7 @@ def test_unwritable_output(motor, tmp_path, capsys):
     assert "out.csv: cannot write" in capsys.readouterr().err
 
 
+@pytest.mark.slow
 def test_exit_codes_of_the_real_command(motor, tmp_path):
     _, spec, _ = motor
     bad = tmp_path / "bad.csv"

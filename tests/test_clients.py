@@ -13,17 +13,14 @@ import subprocess
 import sys
 import threading
 import time
-from contextlib import contextmanager
 from pathlib import Path
 
 import msgpack
 import pytest
 import yaml
-import zenoh
-from conftest import free_port, wait_for
 from loopwatch import wire
-from loopwatch.daemon import Daemon
 from loopwatch.spec.registry import load_text
+from loopwatch.testing import client_config, endpoint, free_port, wait_for
 
 ROOT = Path(__file__).resolve().parents[1]
 CLIENTS = ROOT / "clients"
@@ -33,44 +30,6 @@ if str(ROOT) not in sys.path:   # to import the clients package from a source tr
 from clients import plant, registrar, status, watch  # noqa: E402
 
 # -- helpers ------------------------------------------------------------------------------------------
-
-def endpoint(port: int) -> str:
-    return f"tcp/127.0.0.1:{port}"
-
-
-def zconf(mode: str, port: int) -> zenoh.Config:
-    conf = zenoh.Config()
-    conf.insert_json5("mode", json.dumps(mode))
-    conf.insert_json5("listen/endpoints" if mode == "router" else "connect/endpoints", json.dumps([endpoint(port)]))
-    conf.insert_json5("scouting/multicast/enabled", "false")
-    return conf
-
-
-@contextmanager
-def running_daemon(tmp_path: Path, registry_text: str | None = None, daemon_id: str = "t1"):
-    """A daemon with an embedded router on a free port; yields (daemon, port)."""
-    port = free_port()
-    registry = None
-    if registry_text is not None:
-        registry = tmp_path / "registry.yaml"
-        registry.write_text(registry_text)
-    daemon = Daemon(zconf("router", port), registry=registry, state_dir=tmp_path / "state", daemon_id=daemon_id)
-    try:
-        daemon.start()
-        yield daemon, port
-    finally:
-        daemon.stop()
-
-
-@contextmanager
-def router(port: int):
-    """A bare router with nothing on it: no daemon answers."""
-    session = zenoh.open(zconf("router", port))
-    try:
-        yield session
-    finally:
-        session.close()
-
 
 class Proc:
     """A client process whose stdout and stderr lines are collected by reader threads."""
@@ -118,7 +77,7 @@ def run_client(name: str, *args: str, timeout: float = 30.0, input: str | None =
 
 
 def statuses(port: int) -> list[dict]:
-    return status.query_status(zconf("client", port), timeout=3.0)[0]
+    return status.query_status(client_config(port), timeout=3.0)[0]
 
 
 # small sizes, so that commissioning takes 100 s of plant time at 10 samples a second
@@ -182,88 +141,91 @@ def test_simulations_are_deterministic_and_use_the_protocol_forms():
 
 # -- plant -> daemon -> watcher, status --------------------------------------------------------------
 
-def test_plant_fault_raises_alarm_that_the_watcher_prints_and_status_ranks_first(tmp_path):
+@pytest.mark.zenoh
+@pytest.mark.slow
+def test_plant_fault_raises_alarm_that_the_watcher_prints_and_status_ranks_first(make_daemon, port):
     r = run_client("plant", "--print-registry", "--training-samples", "1000", "--window", "100",
                    *[a for s in LOOPS for a in ("--loops", s)])
     assert r.returncode == 0, r.stderr
     procs: list[Proc] = []
-    with running_daemon(tmp_path, r.stdout) as (daemon, port):
-        try:
-            ep = endpoint(port)
-            watcher = Proc("watch", "--connect", ep, "--key", wire.alarms_key("area1/dcmotor1"),
-                           "--count", "1", "--timeout", "40")
-            procs.append(watcher)
-            wait_for(lambda: any("watching" in line for line in watcher.err), 15, "the watcher to subscribe")
-            # 300 s of plant time at 10 Hz, 1000 times faster than real time; the paper's pole change
-            # hits dcmotor1 at 150 s (sample 1500, well after the 1000 training samples)
-            publisher = Proc("plant", "--connect", ep, *[a for s in LOOPS for a in ("--loops", s)],
-                             "--fault", "area1/dcmotor1@150s:poles", "--manual", "area2/fic101@200-210",
-                             "--rate", "10", "--duration", "300", "--speed", "1000", "--batch", "50")
-            procs.append(publisher)
-            assert publisher.wait(30) == 0, publisher.text()
-            for loop_id in ("area1/dcmotor1", "area1/dcmotor2", "area2/fic101"):
-                assert any(line.startswith(f"{loop_id} (") and ": 3000 samples in 60 messages" in line
-                           for line in publisher.out), publisher.text()
-
-            assert watcher.wait(30) == 0, watcher.text()
-            (line,) = watcher.out
-            assert " RAISED variance area1/dcmotor1 t=" in line and "id=area1/dcmotor1#" in line
-            t = float(line.split(" t=")[1].split()[0])
-            assert t >= 150.0    # the alarm's t is the sample time we published, after the fault
-
-            # every sample has been processed: the faulty loop is the worst of the plant
-            # counted on arrival is not yet tested: wait until every sample past training was
-            # tested or accounted as manual (the fits run in the background)
-            wait_for(lambda: [s["counters"]["tested"] + s["counters"]["untested"].get("manual", 0)
-                              for s in statuses(port)] == [2000] * 3, 15, "the daemon to process every sample")
-            ranked = statuses(port)
-            assert [s["rank"] for s in ranked] == [1, 2, 3]
-            assert ranked[0]["loop"] == "area1/dcmotor1" and ranked[0]["state"] == "alarm"
-            assert ranked[0]["alarms"]["variance"] and ranked[0]["severity"] > 0
-            fic = next(s for s in ranked if s["loop"] == "area2/fic101")
-            assert fic["counters"]["untested"]["manual"] == 100    # 200-210 s at 10 Hz were published as manual
-
-            table = run_client("status", "--connect", ep)
-            assert table.returncode == 0, table.stderr
-            header, first, *rest = table.stdout.splitlines()
-            assert header.split() == ["RANK", "LOOP", "STATE", "SEVERITY", "STATISTIC", "BAND", "ALARMS",
-                                      "SAMPLES", "REJECTED"]
-            assert first.split()[:3] == ["1", "area1/dcmotor1", "alarm"] and "variance" in first
-            assert first.split()[-2:] == ["3000", "0"] and len(rest) == 2
-
-            one = run_client("status", "--connect", ep, "--json", "area2/**")
-            assert one.returncode == 0, one.stderr
-            assert [json.loads(x)["loop"] for x in one.stdout.splitlines()] == ["area2/fic101"]
-
-            daemons = run_client("status", "--connect", ep, "--daemons")
-            assert daemons.returncode == 0, daemons.stderr
-            assert daemons.stdout.startswith("t1  loops=3  states=alarm:1,monitoring:2"), daemons.stdout
-        finally:
-            for p in procs:
-                p.stop()
-
-
-def test_status_retrain_command(tmp_path, capsys):
-    entries = plant.registry_entries(["area1/dcmotor1=dc_motor"], **SMALL)
-    with running_daemon(tmp_path, yaml.safe_dump({"loops": entries})) as (daemon, port):
+    daemon = make_daemon(r.stdout)
+    try:
         ep = endpoint(port)
-        sims = plant.build(["area1/dcmotor1=dc_motor"], rate=10.0)
-        plant.main(zconf("client", port), sims, rate=10.0, speed=None, batch=100, samples=1200)
-        assert "area1/dcmotor1 (dc_motor, seed" in capsys.readouterr().out
-        # commissioned: monitoring, or already in alarm (small training, small window)
-        wait_for(lambda: [s["state"] for s in statuses(port)] in (["monitoring"], ["alarm"]), 15, "commissioning")
+        watcher = Proc("watch", "--connect", ep, "--key", wire.alarms_key("area1/dcmotor1"),
+                       "--count", "1", "--timeout", "40")
+        procs.append(watcher)
+        wait_for(lambda: any("watching" in line for line in watcher.err), 15, "the watcher to subscribe")
+        # 300 s of plant time at 10 Hz, 1000 times faster than real time; the paper's pole change
+        # hits dcmotor1 at 150 s (sample 1500, well after the 1000 training samples)
+        publisher = Proc("plant", "--connect", ep, *[a for s in LOOPS for a in ("--loops", s)],
+                         "--fault", "area1/dcmotor1@150s:poles", "--manual", "area2/fic101@200-210",
+                         "--rate", "10", "--duration", "300", "--speed", "1000", "--batch", "50")
+        procs.append(publisher)
+        assert publisher.wait(30) == 0, publisher.text()
+        for loop_id in ("area1/dcmotor1", "area1/dcmotor2", "area2/fic101"):
+            assert any(line.startswith(f"{loop_id} (") and ": 3000 samples in 60 messages" in line
+                       for line in publisher.out), publisher.text()
 
-        assert status.cli(["--connect", ep, "--retrain", "area1/dcmotor1"]) == 0
-        assert capsys.readouterr().out == "area1/dcmotor1: retrain ok (daemon t1)\n"
-        (s,) = statuses(port)
-        assert s["state"] == "training" and s["counters"]["training_collected"] == 0
+        assert watcher.wait(30) == 0, watcher.text()
+        (line,) = watcher.out
+        assert " RAISED variance area1/dcmotor1 t=" in line and "id=area1/dcmotor1#" in line
+        t = float(line.split(" t=")[1].split()[0])
+        assert t >= 150.0    # the alarm's t is the sample time we published, after the fault
 
-        assert status.cli(["--connect", ep]) == 0
-        assert "training 0/1000" in capsys.readouterr().out
+        # every sample has been processed: the faulty loop is the worst of the plant
+        # counted on arrival is not yet tested: wait until every sample past training was
+        # tested or accounted as manual (the fits run in the background)
+        wait_for(lambda: [s["counters"]["tested"] + s["counters"]["untested"].get("manual", 0)
+                          for s in statuses(port)] == [2000] * 3, 15, "the daemon to process every sample")
+        ranked = statuses(port)
+        assert [s["rank"] for s in ranked] == [1, 2, 3]
+        assert ranked[0]["loop"] == "area1/dcmotor1" and ranked[0]["state"] == "alarm"
+        assert ranked[0]["alarms"]["variance"] and ranked[0]["severity"] > 0
+        fic = next(s for s in ranked if s["loop"] == "area2/fic101")
+        assert fic["counters"]["untested"]["manual"] == 100    # 200-210 s at 10 Hz were published as manual
 
-        assert status.cli(["--connect", ep, "--retrain", "area9/nope", "--timeout", "2"]) == 1
-        err = capsys.readouterr().err
-        assert "area9/nope: retrain refused" in err and "not registered" in err
+        table = run_client("status", "--connect", ep)
+        assert table.returncode == 0, table.stderr
+        header, first, *rest = table.stdout.splitlines()
+        assert header.split() == ["RANK", "LOOP", "STATE", "SEVERITY", "STATISTIC", "BAND", "ALARMS",
+                                  "SAMPLES", "REJECTED"]
+        assert first.split()[:3] == ["1", "area1/dcmotor1", "alarm"] and "variance" in first
+        assert first.split()[-2:] == ["3000", "0"] and len(rest) == 2
+
+        one = run_client("status", "--connect", ep, "--json", "area2/**")
+        assert one.returncode == 0, one.stderr
+        assert [json.loads(x)["loop"] for x in one.stdout.splitlines()] == ["area2/fic101"]
+
+        daemons = run_client("status", "--connect", ep, "--daemons")
+        assert daemons.returncode == 0, daemons.stderr
+        assert daemons.stdout.startswith("t1  loops=3  states=alarm:1,monitoring:2"), daemons.stdout
+    finally:
+        for p in procs:
+            p.stop()
+
+
+@pytest.mark.zenoh
+def test_status_retrain_command(make_daemon, port, capsys):
+    entries = plant.registry_entries(["area1/dcmotor1=dc_motor"], **SMALL)
+    daemon = make_daemon(yaml.safe_dump({"loops": entries}))
+    ep = endpoint(port)
+    sims = plant.build(["area1/dcmotor1=dc_motor"], rate=10.0)
+    plant.main(client_config(port), sims, rate=10.0, speed=None, batch=100, samples=1200)
+    assert "area1/dcmotor1 (dc_motor, seed" in capsys.readouterr().out
+    # commissioned: monitoring, or already in alarm (small training, small window)
+    wait_for(lambda: [s["state"] for s in statuses(port)] in (["monitoring"], ["alarm"]), 15, "commissioning")
+
+    assert status.cli(["--connect", ep, "--retrain", "area1/dcmotor1"]) == 0
+    assert capsys.readouterr().out == "area1/dcmotor1: retrain ok (daemon t1)\n"
+    (s,) = statuses(port)
+    assert s["state"] == "training" and s["counters"]["training_collected"] == 0
+
+    assert status.cli(["--connect", ep]) == 0
+    assert "training 0/1000" in capsys.readouterr().out
+
+    assert status.cli(["--connect", ep, "--retrain", "area9/nope", "--timeout", "2"]) == 1
+    err = capsys.readouterr().err
+    assert "area9/nope: retrain refused" in err and "not registered" in err
 
 
 # -- the registrar ---------------------------------------------------------------------------------------
@@ -278,76 +240,78 @@ loops:
 """
 
 
-def test_registrar_register_replace_reject_list_unregister(tmp_path, capsys):
+@pytest.mark.zenoh
+@pytest.mark.slow
+def test_registrar_register_replace_reject_list_unregister(tmp_path, make_daemon, port, capsys):
     good = {"samples": "plant/area9/x/samples", "model": {"na": 1, "nb": 1, "nk": 3},
             "training": {"samples": 1000}, "test": {"window": 100}}
     (tmp_path / "good.yaml").write_text(yaml.safe_dump(good))
     (tmp_path / "wider.json").write_text(json.dumps({**good, "test": {"window": 200}}))
     (tmp_path / "bad.yaml").write_text(yaml.safe_dump({**good, "test": {"window": 0}}))
-    with running_daemon(tmp_path, FILE_LOOP) as (daemon, port):
-        ep = endpoint(port)
-        base = ["--connect", ep, "--timeout", "5"]
+    daemon = make_daemon(FILE_LOOP)
+    ep = endpoint(port)
+    base = ["--connect", ep, "--timeout", "5"]
 
-        # as a process, from a file
-        r = run_client("registrar", "register", "area9/x", "--entry", str(tmp_path / "good.yaml"), *base)
-        assert (r.returncode, r.stdout) == (0, "area9/x: registered (daemon t1)\n"), r.stderr
+    # as a process, from a file
+    r = run_client("registrar", "register", "area9/x", "--entry", str(tmp_path / "good.yaml"), *base)
+    assert (r.returncode, r.stdout) == (0, "area9/x: registered (daemon t1)\n"), r.stderr
 
-        # the same entry again changes nothing, and the daemon says nothing: reported, not a timeout
-        assert registrar.cli(["register", "area9/x", "--entry", str(tmp_path / "good.yaml"), *base]) == 0
-        assert capsys.readouterr().out == "area9/x: unchanged (this entry is already registered)\n"
+    # the same entry again changes nothing, and the daemon says nothing: reported, not a timeout
+    assert registrar.cli(["register", "area9/x", "--entry", str(tmp_path / "good.yaml"), *base]) == 0
+    assert capsys.readouterr().out == "area9/x: unchanged (this entry is already registered)\n"
 
-        assert registrar.cli(["register", "area9/x", "--entry", str(tmp_path / "wider.json"), *base]) == 0
-        assert capsys.readouterr().out == "area9/x: replaced (daemon t1)\n"
+    assert registrar.cli(["register", "area9/x", "--entry", str(tmp_path / "wider.json"), *base]) == 0
+    assert capsys.readouterr().out == "area9/x: replaced (daemon t1)\n"
 
-        # a bad entry: exit 1 and the daemon's reason, naming the field
-        assert registrar.cli(["register", "area9/x", "--entry", str(tmp_path / "bad.yaml"), *base]) == 1
-        out = capsys.readouterr().out
-        assert out.startswith("area9/x: rejected (daemon t1): ") and "test.window" in out
+    # a bad entry: exit 1 and the daemon's reason, naming the field
+    assert registrar.cli(["register", "area9/x", "--entry", str(tmp_path / "bad.yaml"), *base]) == 1
+    out = capsys.readouterr().out
+    assert out.startswith("area9/x: rejected (daemon t1): ") and "test.window" in out
 
-        # the file's loops cannot be replaced over Zenoh
-        assert registrar.cli(["register", "area1/fromfile", "--entry", str(tmp_path / "good.yaml"), *base]) == 1
-        assert "registry file" in capsys.readouterr().out
+    # the file's loops cannot be replaced over Zenoh
+    assert registrar.cli(["register", "area1/fromfile", "--entry", str(tmp_path / "good.yaml"), *base]) == 1
+    assert "registry file" in capsys.readouterr().out
 
-        assert registrar.cli(["list", *base]) == 0
-        lines = capsys.readouterr().out.splitlines()
-        assert lines[0].split() == ["LOOP", "SOURCE", "SAMPLES", "MODEL"]
-        assert lines[1].split()[:3] == ["area1/fromfile", "file", "plant/area1/fromfile/samples"]
-        assert lines[2].split()[:3] == ["area9/x", "zenoh", "plant/area9/x/samples"]
-        assert "identified na=1 nb=1 nk=3" in lines[2]
-        assert registrar.cli(["list", "area9/**", "--json", *base]) == 0
-        (entry,) = [json.loads(x) for x in capsys.readouterr().out.splitlines()]
-        assert entry["id"] == "area9/x" and entry["test"]["window"] == 200 and entry["source"] == "zenoh"
+    assert registrar.cli(["list", *base]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    assert lines[0].split() == ["LOOP", "SOURCE", "SAMPLES", "MODEL"]
+    assert lines[1].split()[:3] == ["area1/fromfile", "file", "plant/area1/fromfile/samples"]
+    assert lines[2].split()[:3] == ["area9/x", "zenoh", "plant/area9/x/samples"]
+    assert "identified na=1 nb=1 nk=3" in lines[2]
+    assert registrar.cli(["list", "area9/**", "--json", *base]) == 0
+    (entry,) = [json.loads(x) for x in capsys.readouterr().out.splitlines()]
+    assert entry["id"] == "area9/x" and entry["test"]["window"] == 200 and entry["source"] == "zenoh"
 
-        assert registrar.cli(["unregister", "area9/x", *base]) == 0
-        assert capsys.readouterr().out == "area9/x: unregistered (daemon t1)\n"
-        assert registrar.cli(["unregister", "area9/x", *base]) == 1
-        assert "not registered" in capsys.readouterr().out
+    assert registrar.cli(["unregister", "area9/x", *base]) == 0
+    assert capsys.readouterr().out == "area9/x: unregistered (daemon t1)\n"
+    assert registrar.cli(["unregister", "area9/x", *base]) == 1
+    assert "not registered" in capsys.readouterr().out
 
-        # every entry of a registry file, and an entry on stdin that names its own id
-        reg = {"loops": [{**good, "id": "area9/a", "samples": "p/a"}, {**good, "id": "area9/b", "samples": "p/b"}]}
-        (tmp_path / "more.yaml").write_text(yaml.safe_dump(reg))
-        assert registrar.cli(["register", "--from-registry", str(tmp_path / "more.yaml"), *base]) == 0
-        assert capsys.readouterr().out.splitlines() == ["area9/a: registered (daemon t1)",
-                                                        "area9/b: registered (daemon t1)"]
-        r = run_client("registrar", "register", "--entry", "-", *base,
-                       input=json.dumps({**good, "id": "area9/c", "samples": "p/c"}))
-        assert (r.returncode, r.stdout) == (0, "area9/c: registered (daemon t1)\n"), r.stderr
-        assert sorted(daemon.loops) == ["area1/fromfile", "area9/a", "area9/b", "area9/c"]
+    # every entry of a registry file, and an entry on stdin that names its own id
+    reg = {"loops": [{**good, "id": "area9/a", "samples": "p/a"}, {**good, "id": "area9/b", "samples": "p/b"}]}
+    (tmp_path / "more.yaml").write_text(yaml.safe_dump(reg))
+    assert registrar.cli(["register", "--from-registry", str(tmp_path / "more.yaml"), *base]) == 0
+    assert capsys.readouterr().out.splitlines() == ["area9/a: registered (daemon t1)",
+                                                    "area9/b: registered (daemon t1)"]
+    r = run_client("registrar", "register", "--entry", "-", *base,
+                   input=json.dumps({**good, "id": "area9/c", "samples": "p/c"}))
+    assert (r.returncode, r.stdout) == (0, "area9/c: registered (daemon t1)\n"), r.stderr
+    assert sorted(daemon.loops) == ["area1/fromfile", "area9/a", "area9/b", "area9/c"]
 
 
-def test_clients_report_when_no_daemon_answers(tmp_path, capsys):
+@pytest.mark.zenoh
+def test_clients_report_when_no_daemon_answers(tmp_path, router, port, capsys):
     (tmp_path / "e.yaml").write_text("model: {na: 1, nb: 1}\nsamples: p/x\n")
-    port = free_port()
-    with router(port):
-        base = ["--connect", endpoint(port), "--timeout", "0.5"]
-        t = time.monotonic()
-        assert registrar.cli(["register", "area9/x", "--entry", str(tmp_path / "e.yaml"), *base]) == 3
-        assert registrar.cli(["unregister", "area9/x", *base]) == 3
-        assert status.cli(["--retrain", "area9/x", *base]) == 3
-        assert status.cli(["--daemons", *base]) == 3
-        assert time.monotonic() - t < 10
-        err = capsys.readouterr().err
-        assert "no daemon answered within 0.5 s" in err and "no live daemon" in err
+    # the router fixture: a bare router, no daemon on it
+    base = ["--connect", endpoint(port), "--timeout", "0.5"]
+    t = time.monotonic()
+    assert registrar.cli(["register", "area9/x", "--entry", str(tmp_path / "e.yaml"), *base]) == 3
+    assert registrar.cli(["unregister", "area9/x", *base]) == 3
+    assert status.cli(["--retrain", "area9/x", *base]) == 3
+    assert status.cli(["--daemons", *base]) == 3
+    assert time.monotonic() - t < 10
+    err = capsys.readouterr().err
+    assert "no daemon answered within 0.5 s" in err and "no live daemon" in err
     # and nothing to connect to at all is an error, not a hang
     assert registrar.cli(["list", "--connect", endpoint(free_port())]) == 1
     assert "zenoh" in capsys.readouterr().err
@@ -355,27 +319,28 @@ def test_clients_report_when_no_daemon_answers(tmp_path, capsys):
 
 # -- the watcher -------------------------------------------------------------------------------------------
 
-def test_watcher_dedupes_alarms_and_prints_json_events_and_health():
-    port = free_port()
-    with router(port) as session:
-        watcher = Proc("watch", "--connect", endpoint(port), "--events", "--json", "--count", "3", "--timeout", "20")
-        pubs = []
-        try:
-            pubs = [session.declare_publisher(k) for k in (wire.alarms_key("a/b"), wire.events_key("a/b"),
-                                                           wire.health_key("a/b"))]
-            wait_for(lambda: all(p.matching_status.matching for p in pubs), 15, "the watcher's subscriptions")
-            alarm = {"loop": "a/b", "event_id": "a/b#1", "kind": "raised", "test": "variance", "t": 12.5,
-                     "statistic": 200.0, "lower": 60.0, "upper": 150.0, "daemon": "d"}
-            pubs[0].put(msgpack.packb(alarm))
-            pubs[0].put(msgpack.packb(alarm))     # at-least-once delivery: the same event again
-            pubs[1].put(msgpack.packb({"loop": "a/b", "daemon": "d", "event": "trained", "reason": None}))
-            pubs[2].put(msgpack.packb({"loop": "a/b", "daemon": "d", "event": "rejected", "reason": "wrong_type",
-                                       "detail": "t must be a number", "count": 1}))
-            assert watcher.wait(20) == 0, watcher.text()
-        finally:
-            for p in pubs:
-                p.undeclare()
-            watcher.stop()
+@pytest.mark.zenoh
+@pytest.mark.slow
+def test_watcher_dedupes_alarms_and_prints_json_events_and_health(router, port):
+    session = router
+    watcher = Proc("watch", "--connect", endpoint(port), "--events", "--json", "--count", "3", "--timeout", "20")
+    pubs = []
+    try:
+        pubs = [session.declare_publisher(k) for k in (wire.alarms_key("a/b"), wire.events_key("a/b"),
+                                                       wire.health_key("a/b"))]
+        wait_for(lambda: all(p.matching_status.matching for p in pubs), 15, "the watcher's subscriptions")
+        alarm = {"loop": "a/b", "event_id": "a/b#1", "kind": "raised", "test": "variance", "t": 12.5,
+                 "statistic": 200.0, "lower": 60.0, "upper": 150.0, "daemon": "d"}
+        pubs[0].put(msgpack.packb(alarm))
+        pubs[0].put(msgpack.packb(alarm))     # at-least-once delivery: the same event again
+        pubs[1].put(msgpack.packb({"loop": "a/b", "daemon": "d", "event": "trained", "reason": None}))
+        pubs[2].put(msgpack.packb({"loop": "a/b", "daemon": "d", "event": "rejected", "reason": "wrong_type",
+                                   "detail": "t must be a number", "count": 1}))
+        assert watcher.wait(20) == 0, watcher.text()
+    finally:
+        for p in pubs:
+            p.undeclare()
+        watcher.stop()
     # one line each: the duplicate was dropped (each subscriber has its own callback thread, so
     # lines of different keys may come in any order)
     got = sorted((json.loads(line) for line in watcher.out), key=lambda g: g["key"])
@@ -392,12 +357,12 @@ def test_watcher_dedupes_alarms_and_prints_json_events_and_health():
                                                                               "band=[-, -] id=a/b#2")
 
 
-def test_watcher_timeout_exit_status(capsys):
-    port = free_port()
-    with router(port):
-        ep = endpoint(port)
-        assert watch.cli(["--connect", ep, "--timeout", "0.3"]) == 0             # no count asked
-        assert watch.cli(["--connect", ep, "--timeout", "0.3", "--count", "1"]) == 1
+@pytest.mark.zenoh
+def test_watcher_timeout_exit_status(router, port, capsys):
+    # the router fixture: a bare router, no daemon on it
+    ep = endpoint(port)
+    assert watch.cli(["--connect", ep, "--timeout", "0.3"]) == 0             # no count asked
+    assert watch.cli(["--connect", ep, "--timeout", "0.3", "--count", "1"]) == 1
     assert capsys.readouterr().out == ""
 
 
@@ -431,6 +396,7 @@ def test_bad_arguments_exit_2_naming_the_argument(client, argv, named, capsys):
     assert named in capsys.readouterr().err
 
 
+@pytest.mark.slow
 def test_bad_arguments_exit_2_as_processes():
     r = run_client("plant", "--fault", "area9/nope@120s:poles", "--samples", "10")
     assert r.returncode == 2 and "--fault 'area9/nope@120s:poles': unknown loop id" in r.stderr

@@ -17,17 +17,29 @@ import time
 from pathlib import Path
 
 import msgpack
+import pytest
 import zenoh
-from conftest import Collector, free_port, wait_for, zconf
-from conftest import StatsLog as Stats
 from loopwatch import wire
 from loopwatch.daemon import Daemon
 from loopwatch.daemon.logs import EventLog
 from loopwatch.daemon.ownership import assign
-from test_faults import entry, fault_trace, put_batches, write_registry
-from test_security import LOOP as SECURE_LOOP
-from test_security import REGISTRY as SECURE_REGISTRY
-from test_security import pki, site  # noqa: F401 (the secured site's fixtures)
+from loopwatch.testing import StatsLog as Stats
+from loopwatch.testing import (
+    Collector,
+    client_config,
+    entry,
+    fault_trace,
+    free_port,
+    holds,
+    put_batches,
+    router_config,
+    wait_for,
+    wait_routed,
+    write_registry,
+)
+from loopwatch.testing.secure import SECURE_LOOP, SECURE_REGISTRY
+
+pytestmark = pytest.mark.zenoh
 
 TRAIN, WINDOW = 300, 50          # the DC motor trains in a moment with these
 BLOCK = zenoh.CongestionControl.BLOCK
@@ -46,20 +58,20 @@ class Cluster:
         self.logs: dict[str, io.StringIO] = {}
         self.sessions: list[zenoh.Session] = []
         self.closers: list = []
-        self.router = zenoh.open(zconf("router", listen=self.port))
+        self.router = zenoh.open(router_config(self.port))
 
     def daemon(self, name: str, registry: Path | None = None, **kw) -> Daemon:
         kw.setdefault("settle", 0.2)
         kw.setdefault("watch_interval", 0.1)
         self.logs[name] = io.StringIO()
-        d = Daemon(zconf("client", connect=self.port), registry=registry, state_dir=self.tmp / f"state-{name}",
+        d = Daemon(client_config(self.port), registry=registry, state_dir=self.tmp / f"state-{name}",
                    daemon_id=name, log=EventLog(name, stream=self.logs[name]), **kw)
         self.daemons[name] = d
         d.start()
         return d
 
     def client(self) -> zenoh.Session:
-        s = zenoh.open(zconf("client", connect=self.port))
+        s = zenoh.open(client_config(self.port))
         self.sessions.append(s)
         return s
 
@@ -84,8 +96,9 @@ class Cluster:
         self.router.close()
 
 
-@contextlib.contextmanager
+@pytest.fixture
 def cluster(tmp_path: Path):
+    """A router on a free port; daemons and clients started by the test, all closed at teardown."""
     c = Cluster(tmp_path)
     try:
         yield c
@@ -136,40 +149,39 @@ AREA1 = [f"area1/m{i}" for i in range(6)]
 AREA2 = [f"area2/m{i}" for i in range(6)]
 
 
-def test_a_shard_pins_its_area_and_its_loops_fall_back_when_its_daemon_stops(tmp_path):
+def test_a_shard_pins_its_area_and_its_loops_fall_back_when_its_daemon_stops(tmp_path, cluster):
     split = assign(AREA2, ["B", "C"])
     fallback = assign(AREA1, ["B", "C"])
     assert set(split.values()) == {"B", "C"} and set(fallback.values()) == {"B", "C"}, "names that split"
     reg = registry_of(tmp_path, AREA1 + AREA2)
-    with cluster(tmp_path) as cl:
-        a = cl.daemon("A", reg, shard="area1/**")
-        b = cl.daemon("B", reg)
-        c = cl.daemon("C", reg)
-        ds = (a, b, c)
-        expected = {**{loop: "A" for loop in AREA1}, **split}
-        wait_for(lambda: placed_as(ds, expected), timeout=5, what="A runs area1, B and C split area2")
-        assert set(a.loops) == set(AREA1)
-        assert set(b.loops) | set(c.loops) == set(AREA2) and set(b.loops) and set(c.loops)
-        # every daemon knows every loop and every daemon's shard
-        assert all(set(d.applied) == set(AREA1 + AREA2) for d in ds)
-        assert all(d.members.shards == {"A": "area1/**", "B": None, "C": None} for d in ds)
-        time.sleep(QUIET)
-        assert placed_as(ds, expected), running(ds)   # steady: no loop on two daemons, none dropped
+    cl = cluster
+    a = cl.daemon("A", reg, shard="area1/**")
+    b = cl.daemon("B", reg)
+    c = cl.daemon("C", reg)
+    ds = (a, b, c)
+    expected = {**{loop: "A" for loop in AREA1}, **split}
+    wait_for(lambda: placed_as(ds, expected), timeout=5, what="A runs area1, B and C split area2")
+    assert set(a.loops) == set(AREA1)
+    assert set(b.loops) | set(c.loops) == set(AREA2) and set(b.loops) and set(c.loops)
+    # every daemon knows every loop and every daemon's shard
+    assert all(set(d.applied) == set(AREA1 + AREA2) for d in ds)
+    assert all(d.members.shards == {"A": "area1/**", "B": None, "C": None} for d in ds)
+    # steady: no loop on two daemons, none dropped
+    holds(lambda: placed_as(ds, expected), QUIET, "the placement", explain=lambda: running(ds))
 
-        taken = b.counters["taken_over"] + c.counters["taken_over"]
-        stopped = time.monotonic()
-        a.stop()
-        after = {**fallback, **split}
-        wait_for(lambda: placed_as((b, c), after), timeout=5, what="area1 falls back to B and C")
-        fell_back = time.monotonic() - stopped
-        assert all(d.members.shards == {"B": None, "C": None} for d in (b, c))
-        # from A's final (released) states, not from scratch (the counter moves just after the
-        # loop is in ``loops``: waited for, not read at once)
-        wait_for(lambda: b.counters["taken_over"] + c.counters["taken_over"] - taken == len(AREA1), timeout=2,
-                 what="area1 taken over from A's copies")
-        time.sleep(QUIET)
-        assert placed_as((b, c), after), running((b, c))
-        cl.no_trouble_logged()
+    taken = b.counters["taken_over"] + c.counters["taken_over"]
+    stopped = time.monotonic()
+    a.stop()
+    after = {**fallback, **split}
+    wait_for(lambda: placed_as((b, c), after), timeout=5, what="area1 falls back to B and C")
+    fell_back = time.monotonic() - stopped
+    assert all(d.members.shards == {"B": None, "C": None} for d in (b, c))
+    # from A's final (released) states, not from scratch (the counter moves just after the
+    # loop is in ``loops``: waited for, not read at once)
+    wait_for(lambda: b.counters["taken_over"] + c.counters["taken_over"] - taken == len(AREA1), timeout=2,
+             what="area1 taken over from A's copies")
+    holds(lambda: placed_as((b, c), after), QUIET, "the fallback placement", explain=lambda: running((b, c)))
+    cl.no_trouble_logged()
     print({"fell_back_s": round(fell_back, 3)})
 
 
@@ -189,63 +201,64 @@ def registry_replies(session) -> list[tuple[str, dict]]:
             if r.ok is not None]
 
 
-def test_a_registration_is_applied_by_every_daemon_run_by_its_owner_and_announced_once(tmp_path):
+def test_a_registration_is_applied_by_every_daemon_run_by_its_owner_and_announced_once(tmp_path, cluster):
     loops = [f"area{i % 3}/z{i}" for i in range(6)]
     owners = assign(loops, ["A", "B"])
     assert set(owners.values()) == {"A", "B"}
     bad = "area9/bad"
-    with cluster(tmp_path) as cl:
-        a = cl.daemon("A")
-        b = cl.daemon("B")
-        ds = (a, b)
-        wait_for(lambda: all(set(d.members.shards) == {"A", "B"} for d in ds), timeout=5, what="each sees the other")
-        tool = cl.client()
-        events = Collector(tool, wire.ALL_EVENTS)
-        cl.closers.append(events.close)
-        time.sleep(0.3)   # the subscription reaches the router
-        for loop in loops:
-            tool.put(wire.registry_key(loop), registration(loop))
-        wait_for(lambda: all(set(d.applied) == set(loops) for d in ds), timeout=5, what="applied by both")
-        wait_for(lambda: placed_as(ds, owners), timeout=5, what="each loop run by its owner only")
-        wait_for(lambda: len(events.messages(event="registered")) >= len(loops), timeout=5, what="registered events")
-        time.sleep(QUIET)
-        registered = events.messages(event="registered")
-        assert sorted(e["loop"] for e in registered) == sorted(loops), "one registered event per loop"
-        assert all(e["daemon"] == owners[e["loop"]] for e in registered), "announced by the owner"
-        assert all(d.applied[loop][1] == "zenoh" for d in ds for loop in loops)
+    cl = cluster
+    a = cl.daemon("A")
+    b = cl.daemon("B")
+    ds = (a, b)
+    wait_for(lambda: all(set(d.members.shards) == {"A", "B"} for d in ds), timeout=5, what="each sees the other")
+    tool = cl.client()
+    events = Collector(tool, wire.ALL_EVENTS)
+    cl.closers.append(events.close)
+    wait_routed(cl.router, wire.events_key(loops[0]))
+    for loop in loops:
+        tool.put(wire.registry_key(loop), registration(loop))
+    wait_for(lambda: all(set(d.applied) == set(loops) for d in ds), timeout=5, what="applied by both")
+    wait_for(lambda: placed_as(ds, owners), timeout=5, what="each loop run by its owner only")
+    wait_for(lambda: len(events.messages(event="registered")) >= len(loops), timeout=5, what="registered events")
+    holds(lambda: len(events.messages(event="registered")) == len(loops), QUIET, "one registered event per loop")
+    registered = events.messages(event="registered")
+    assert sorted(e["loop"] for e in registered) == sorted(loops), "one registered event per loop"
+    assert all(e["daemon"] == owners[e["loop"]] for e in registered), "announced by the owner"
+    assert all(d.applied[loop][1] == "zenoh" for d in ds for loop in loops)
 
-        listed = registry_replies(tool)
-        assert sorted(k for k, _ in listed) == sorted(wire.registry_key(loop) for loop in loops), "each entry once"
-        assert all(v["source"] == "zenoh" and v["test"]["window"] == WINDOW for _, v in listed)
+    listed = registry_replies(tool)
+    assert sorted(k for k, _ in listed) == sorted(wire.registry_key(loop) for loop in loops), "each entry once"
+    assert all(v["source"] == "zenoh" and v["test"]["window"] == WINDOW for _, v in listed)
 
-        # an invalid entry: rejected by both, announced once, applied by neither
-        tool.put(wire.registry_key(bad), registration(bad, window=0))
-        wait_for(lambda: events.messages(loop=bad, event="rejected"), timeout=5, what="the rejection")
-        wait_for(lambda: all(d.counters["registrations_rejected"] == 1 for d in ds), timeout=5,
-                 what="both daemons refused it")
-        time.sleep(QUIET)
-        rejected = events.messages(loop=bad)
-        assert len(rejected) == 1 and rejected[0]["event"] == "rejected", rejected
-        assert rejected[0]["daemon"] == assign([bad], ["A", "B"])[bad] and "test.window" in rejected[0]["reason"]
-        assert all(bad not in d.applied and bad not in d.loops for d in ds)
+    # an invalid entry: rejected by both, announced once, applied by neither
+    tool.put(wire.registry_key(bad), registration(bad, window=0))
+    wait_for(lambda: events.messages(loop=bad, event="rejected"), timeout=5, what="the rejection")
+    wait_for(lambda: all(d.counters["registrations_rejected"] == 1 for d in ds), timeout=5,
+             what="both daemons refused it")
+    holds(lambda: len(events.messages(loop=bad)) == 1, QUIET, "one event of the bad entry")
+    rejected = events.messages(loop=bad)
+    assert len(rejected) == 1 and rejected[0]["event"] == "rejected", rejected
+    assert rejected[0]["daemon"] == assign([bad], ["A", "B"])[bad] and "test.window" in rejected[0]["reason"]
+    assert all(bad not in d.applied and bad not in d.loops for d in ds)
 
-        # delete: unregistered on both, announced once
-        gone = loops[:2]
-        for loop in gone:
-            tool.delete(wire.registry_key(loop))
-        wait_for(lambda: all(not set(gone) & set(d.applied) for d in ds), timeout=5, what="unregistered on both")
-        wait_for(lambda: len(events.messages(event="unregistered")) >= len(gone), timeout=5,
-                 what="unregistered events")
-        time.sleep(QUIET)
-        unregistered = events.messages(event="unregistered")
-        assert sorted(e["loop"] for e in unregistered) == sorted(gone)
-        assert all(e["daemon"] == owners[e["loop"]] for e in unregistered)
-        assert placed_as(ds, {loop: owners[loop] for loop in loops[2:]}), running(ds)
-        assert sorted(k for k, _ in registry_replies(tool)) == sorted(wire.registry_key(loop) for loop in loops[2:])
-        cl.no_trouble_logged()
+    # delete: unregistered on both, announced once
+    gone = loops[:2]
+    for loop in gone:
+        tool.delete(wire.registry_key(loop))
+    wait_for(lambda: all(not set(gone) & set(d.applied) for d in ds), timeout=5, what="unregistered on both")
+    wait_for(lambda: len(events.messages(event="unregistered")) >= len(gone), timeout=5,
+             what="unregistered events")
+    holds(lambda: len(events.messages(event="unregistered")) == len(gone), QUIET,
+          "one unregistered event per loop")
+    unregistered = events.messages(event="unregistered")
+    assert sorted(e["loop"] for e in unregistered) == sorted(gone)
+    assert all(e["daemon"] == owners[e["loop"]] for e in unregistered)
+    assert placed_as(ds, {loop: owners[loop] for loop in loops[2:]}), running(ds)
+    assert sorted(k for k, _ in registry_replies(tool)) == sorted(wire.registry_key(loop) for loop in loops[2:])
+    cl.no_trouble_logged()
 
 
-def test_a_daemon_joining_after_a_zenoh_registration_leaves_no_loop_unrun(tmp_path):
+def test_a_daemon_joining_after_a_zenoh_registration_leaves_no_loop_unrun(tmp_path, cluster):
     """Zenoh registrations persist in each daemon's own state directory, and a starting daemon asks
     the others for theirs (``loopwatch/registry/**?zenoh``). So B, joining after a registration,
     has the loops, takes those that hash to it, and every loop runs on exactly one daemon and is
@@ -253,24 +266,25 @@ def test_a_daemon_joining_after_a_zenoh_registration_leaves_no_loop_unrun(tmp_pa
     loops = [f"area{i % 3}/z{i}" for i in range(6)]
     owners = assign(loops, ["A", "B"])
     assert set(owners.values()) == {"A", "B"}
-    with cluster(tmp_path) as cl:
-        a = cl.daemon("A")
-        tool = cl.client()
-        for loop in loops:
-            tool.put(wire.registry_key(loop), registration(loop))
-        wait_for(lambda: set(a.loops) == set(loops), timeout=5, what="A runs every registered loop")
-        b = cl.daemon("B")
-        wait_for(lambda: "B" in a.members.shards and "A" in b.members.shards, timeout=3, what="A and B see each other")
-        time.sleep(QUIET)   # A acts upon B's arrival
-        # whoever runs them: each registered loop on exactly one daemon, and listed once
-        wait_for(lambda: set(running((a, b))) == set(loops), timeout=3, what="every registered loop running")
-        assert all(len(ds) == 1 for ds in running((a, b)).values()), running((a, b))
-        assert sorted(k for k, _ in registry_replies(tool)) == sorted(wire.registry_key(loop) for loop in loops)
+    cl = cluster
+    a = cl.daemon("A")
+    tool = cl.client()
+    for loop in loops:
+        tool.put(wire.registry_key(loop), registration(loop))
+    wait_for(lambda: set(a.loops) == set(loops), timeout=5, what="A runs every registered loop")
+    b = cl.daemon("B")
+    wait_for(lambda: "B" in a.members.shards and "A" in b.members.shards, timeout=3, what="A and B see each other")
+    # A acts upon B's arrival: B takes the loops that hash to it
+    wait_for(lambda: placed_as((a, b), owners), timeout=5, what="each loop on its owner")
+    # whoever runs them: each registered loop on exactly one daemon, and listed once
+    wait_for(lambda: set(running((a, b))) == set(loops), timeout=3, what="every registered loop running")
+    assert all(len(ds) == 1 for ds in running((a, b)).values()), running((a, b))
+    assert sorted(k for k, _ in registry_replies(tool)) == sorted(wire.registry_key(loop) for loop in loops)
 
 
 # -- 3. a late joiner learns the states, then takes everything over at a graceful stop ----------------------
 
-def test_a_late_joiner_learns_the_states_and_takes_over_without_retraining(tmp_path):
+def test_a_late_joiner_learns_the_states_and_takes_over_without_retraining(tmp_path, cluster):
     loops = [f"lj/m{i}" for i in range(4)]
     owners = assign(loops, ["A", "B"])
     moved = sorted(loop for loop in loops if owners[loop] == "B")
@@ -278,73 +292,73 @@ def test_a_late_joiner_learns_the_states_and_takes_over_without_retraining(tmp_p
     assert moved and kept
     traces = {loop: fault_trace(40 + i, TRAIN + 300) for i, loop in enumerate(loops)}
     reg = registry_of(tmp_path, loops)
-    with cluster(tmp_path) as cl:
-        tool = cl.client()
-        stats = Stats(tool)
-        cl.closers.append(stats.close)
-        # flush intervals far beyond the test: the only state publications are the ones the
-        # daemon makes at events (training done, claims, releases) and the answer to a query
-        a = cl.daemon("A", reg, flush_interval=60.0)
-        assert set(a.loops) == set(loops)
-        time.sleep(0.3)
-        train(tool, loops, traces)
-        wait_for(lambda: all(a.loops[loop].runner.state == "monitoring"
-                             and a.loops[loop].runner.counters["samples"] == TRAIN + 100 for loop in loops),
-                 timeout=10, what="every loop monitoring on A")
-        thresholds = {loop: a.loops[loop].runner.detector.thresholds for loop in loops}
+    cl = cluster
+    tool = cl.client()
+    stats = Stats(tool)
+    cl.closers.append(stats.close)
+    # flush intervals far beyond the test: the only state publications are the ones the
+    # daemon makes at events (training done, claims, releases) and the answer to a query
+    a = cl.daemon("A", reg, flush_interval=60.0)
+    assert set(a.loops) == set(loops)
+    wait_routed(cl.router, wire.stats_key(loops[0]))
+    train(tool, loops, traces)
+    wait_for(lambda: all(a.loops[loop].runner.state == "monitoring"
+                         and a.loops[loop].runner.counters["samples"] == TRAIN + 100 for loop in loops),
+             timeout=10, what="every loop monitoring on A")
+    thresholds = {loop: a.loops[loop].runner.detector.thresholds for loop in loops}
 
-        b = cl.daemon("B", reg, flush_interval=60.0)
-        # right after its start: copies of the loops A still runs, from B's start-up query
-        learned = [e for e in cl.log("B") if e["event"] == "states_learned"]
-        assert learned and learned[0]["copies"] == len(loops), learned
-        for loop in kept:
-            assert loop in b.replicas, f"B has no copy of {loop}"
-            meta, data = b.replicas[loop]
-            assert meta["daemon"] == "A" and meta["held"] is True
-            state = msgpack.unpackb(data, raw=False, strict_map_key=False)
-            assert state["state"] == "monitoring" and state["counters"]["samples"] == TRAIN + 100
-            assert state["detector"] is not None
-        wait_for(lambda: placed_as((a, b), owners), timeout=5, what="B takes its share")
-        wait_for(lambda: b.counters["taken_over"] == len(moved) and a.counters["handed_over"] == len(moved),
-                 timeout=2, what="handed over by A, taken over by B")
-        assert all(loop in b.replicas for loop in kept), "the copies of A's loops stay"
+    b = cl.daemon("B", reg, flush_interval=60.0)
+    # right after its start: copies of the loops A still runs, from B's start-up query
+    learned = [e for e in cl.log("B") if e["event"] == "states_learned"]
+    assert learned and learned[0]["copies"] == len(loops), learned
+    for loop in kept:
+        assert loop in b.replicas, f"B has no copy of {loop}"
+        meta, data = b.replicas[loop]
+        assert meta["daemon"] == "A" and meta["held"] is True
+        state = msgpack.unpackb(data, raw=False, strict_map_key=False)
+        assert state["state"] == "monitoring" and state["counters"]["samples"] == TRAIN + 100
+        assert state["detector"] is not None
+    wait_for(lambda: placed_as((a, b), owners), timeout=5, what="B takes its share")
+    wait_for(lambda: b.counters["taken_over"] == len(moved) and a.counters["handed_over"] == len(moved),
+             timeout=2, what="handed over by A, taken over by B")
+    assert all(loop in b.replicas for loop in kept), "the copies of A's loops stay"
 
-        # more samples while both run: each loop on its owner
-        for loop in loops:
-            tool.put(f"plant/{loop}/samples", wire.encode({"t": traces[loop].t[400:450].tolist(),
-                                                          "u": traces[loop].u[400:450].tolist(),
-                                                          "y": traces[loop].y[400:450].tolist()}))
-        wait_for(lambda: all(runner_of((a, b), loop) and runner_of((a, b), loop).counters["samples"] == 450
-                             for loop in loops), timeout=5, what="450 samples counted on every loop")
-        counted = {loop: dict(runner_of((a, b), loop).counters) for loop in loops}
+    # more samples while both run: each loop on its owner
+    for loop in loops:
+        tool.put(f"plant/{loop}/samples", wire.encode({"t": traces[loop].t[400:450].tolist(),
+                                                      "u": traces[loop].u[400:450].tolist(),
+                                                      "y": traces[loop].y[400:450].tolist()}))
+    wait_for(lambda: all(runner_of((a, b), loop) and runner_of((a, b), loop).counters["samples"] == 450
+                         for loop in loops), timeout=5, what="450 samples counted on every loop")
+    counted = {loop: dict(runner_of((a, b), loop).counters) for loop in loops}
 
-        a.stop()   # graceful: the final states, released, then the token goes
-        wait_for(lambda: placed_as((b,), {loop: "B" for loop in loops}), timeout=5, what="B runs every loop")
-        for loop in loops:
-            r = b.loops[loop].runner
-            assert r.state == "monitoring" and r.detector.fitted, (loop, r.state)
-            assert r.detector.thresholds == thresholds[loop], f"{loop} was retrained"
-            assert r.counters["samples"] == counted[loop]["samples"] == 450
-            assert r.counters["tested"] == counted[loop]["tested"]
-            assert r.counters["training_restarts"] == 0
+    a.stop()   # graceful: the final states, released, then the token goes
+    wait_for(lambda: placed_as((b,), {loop: "B" for loop in loops}), timeout=5, what="B runs every loop")
+    for loop in loops:
+        r = b.loops[loop].runner
+        assert r.state == "monitoring" and r.detector.fitted, (loop, r.state)
+        assert r.detector.thresholds == thresholds[loop], f"{loop} was retrained"
+        assert r.counters["samples"] == counted[loop]["samples"] == 450
+        assert r.counters["tested"] == counted[loop]["tested"]
+        assert r.counters["training_restarts"] == 0
 
-        for loop in loops:
-            tool.put(f"plant/{loop}/samples", wire.encode({"t": traces[loop].t[450:500].tolist(),
-                                                          "u": traces[loop].u[450:500].tolist(),
-                                                          "y": traces[loop].y[450:500].tolist()}))
-        wait_for(lambda: all(b.loops[loop].runner.counters["samples"] == 500 for loop in loops), timeout=5,
-                 what="B counts on from A's 450")
-        wait_for(lambda: all(450.0 in [t for r in stats.of(loop, "B") for t in r[3]] for loop in loops),
-                 timeout=5, what="B's stats of the last batch")
-        for loop in loops:
-            mine = stats.of(loop, "B")
-            assert {r[4] for r in mine} == {"monitoring"}, f"{loop}: B's stats states {({r[4] for r in mine})}"
-            theirs = stats.of(loop, "A")
-            assert {r[4] for r in theirs} <= {"training", "monitoring"} and theirs
-            # each sample once, from whichever daemon ran the loop when it came
-            times = stats.times(loop)
-            assert sorted(times) == [float(k) for k in range(500)] == sorted(set(times))
-        cl.no_trouble_logged()
+    for loop in loops:
+        tool.put(f"plant/{loop}/samples", wire.encode({"t": traces[loop].t[450:500].tolist(),
+                                                      "u": traces[loop].u[450:500].tolist(),
+                                                      "y": traces[loop].y[450:500].tolist()}))
+    wait_for(lambda: all(b.loops[loop].runner.counters["samples"] == 500 for loop in loops), timeout=5,
+             what="B counts on from A's 450")
+    wait_for(lambda: all(450.0 in [t for r in stats.of(loop, "B") for t in r[3]] for loop in loops),
+             timeout=5, what="B's stats of the last batch")
+    for loop in loops:
+        mine = stats.of(loop, "B")
+        assert {r[4] for r in mine} == {"monitoring"}, f"{loop}: B's stats states {({r[4] for r in mine})}"
+        theirs = stats.of(loop, "A")
+        assert {r[4] for r in theirs} <= {"training", "monitoring"} and theirs
+        # each sample once, from whichever daemon ran the loop when it came
+        times = stats.times(loop)
+        assert sorted(times) == [float(k) for k in range(500)] == sorted(set(times))
+    cl.no_trouble_logged()
 
 
 # -- 4. no sample processed twice, none lost, when a daemon joins while data flows -----------------------
@@ -377,7 +391,7 @@ class Streamer(threading.Thread):
                 k += 1
                 delay = began + (k - self.START) / RATE - time.monotonic()
                 if delay > 0:
-                    time.sleep(delay)
+                    time.sleep(delay)   # paced: RATE samples a second
         except Exception as exc:   # reported by the test
             self.error = exc
 
@@ -388,7 +402,8 @@ class Streamer(threading.Thread):
             pub.undeclare()
 
 
-def test_a_daemon_joining_while_data_flows_makes_no_sample_processed_twice_nor_lost(tmp_path):
+@pytest.mark.slow
+def test_a_daemon_joining_while_data_flows_makes_no_sample_processed_twice_nor_lost(tmp_path, cluster):
     loops = [f"flow/m{i}" for i in range(9)]
     two = assign(loops, ["A", "B"])
     three = assign(loops, ["A", "B", "C"])
@@ -396,66 +411,68 @@ def test_a_daemon_joining_while_data_flows_makes_no_sample_processed_twice_nor_l
     assert len(to_c) == 3 and {two[loop] for loop in to_c} == {"A", "B"}, "a third moves, from both"
     traces = {loop: fault_trace(60 + i, TRAIN + 100 + 1200) for i, loop in enumerate(loops)}
     reg = registry_of(tmp_path, loops)
-    with cluster(tmp_path) as cl:
-        a = cl.daemon("A", reg, flush_interval=1.0)
-        b = cl.daemon("B", reg, flush_interval=1.0)
-        wait_for(lambda: placed_as((a, b), two), timeout=5, what="A and B share the loops")
-        tool = cl.client()
-        stats = Stats(tool)
-        cl.closers.append(stats.close)
-        time.sleep(0.3)
-        train(tool, loops, traces)
-        wait_for(lambda: all(runner_of((a, b), loop).state == "monitoring" for loop in loops), timeout=10,
-                 what="every loop monitoring")
-        streamer = Streamer(tool, traces)
-        cl.closers.append(streamer.close)
-        streamer.start()
-        time.sleep(1.0)
-        handed = a.counters["handed_over"] + b.counters["handed_over"]   # B's share, when B started
-        joined = time.monotonic()
-        c = cl.daemon("C", reg, flush_interval=1.0)
-        wait_for(lambda: placed_as((a, b, c), three), timeout=5, what="C takes its share")
-        moved_by = time.monotonic() - joined
-        time.sleep(1.5)
-        streamer.close()
-        assert streamer.error is None, repr(streamer.error)
-        sent = [k for _, k in streamer.sent]
-        after_join = [k for when, k in streamer.sent if when >= joined]
-        assert len(after_join) > RATE, "samples kept flowing across the handover"
-        expected = [float(k) for k in range(TRAIN + 100)] + [float(k) for k in sent]
+    cl = cluster
+    a = cl.daemon("A", reg, flush_interval=1.0)
+    b = cl.daemon("B", reg, flush_interval=1.0)
+    wait_for(lambda: placed_as((a, b), two), timeout=5, what="A and B share the loops")
+    tool = cl.client()
+    stats = Stats(tool)
+    cl.closers.append(stats.close)
+    wait_routed(cl.router, wire.stats_key(loops[0]))
+    train(tool, loops, traces)
+    wait_for(lambda: all(runner_of((a, b), loop).state == "monitoring" for loop in loops), timeout=10,
+             what="every loop monitoring")
+    streamer = Streamer(tool, traces)
+    cl.closers.append(streamer.close)
+    streamer.start()
+    wait_for(lambda: len(streamer.sent) >= RATE, timeout=10, what="a second's samples streamed")
+    handed = a.counters["handed_over"] + b.counters["handed_over"]   # B's share, when B started
+    joined = time.monotonic()
+    c = cl.daemon("C", reg, flush_interval=1.0)
+    wait_for(lambda: placed_as((a, b, c), three), timeout=5, what="C takes its share")
+    placed = time.monotonic()
+    moved_by = placed - joined
+    wait_for(lambda: sum(when >= placed for when, _ in streamer.sent) >= 1.5 * RATE, timeout=10,
+             what="1.5 s of samples streamed after the handover")
+    streamer.close()
+    assert streamer.error is None, repr(streamer.error)
+    sent = [k for _, k in streamer.sent]
+    after_join = [k for when, k in streamer.sent if when >= joined]
+    assert len(after_join) > RATE, "samples kept flowing across the handover"
+    expected = [float(k) for k in range(TRAIN + 100)] + [float(k) for k in sent]
 
-        def complete():
-            return all(len(stats.times(loop)) >= len(expected) for loop in loops)
-        with contextlib.suppress(AssertionError):
-            wait_for(complete, timeout=10, what="every sample's stats")
-        time.sleep(0.3)
+    def complete():
+        return all(len(stats.times(loop)) >= len(expected) for loop in loops)
+    with contextlib.suppress(AssertionError):
+        wait_for(complete, timeout=10, what="every sample's stats")
+    holds(lambda: not stats.twice(), 0.3, "each sample's stats once", explain=stats.twice)
 
-        report = {"sent_per_loop": len(sent), "after_join": len(after_join), "moved": to_c,
-                  "handover_s": round(moved_by, 3)}
-        twice, missing = {}, {}
-        for loop in loops:
-            times = stats.times(loop)
-            seen: dict[float, int] = {}
-            for t in times:
-                seen[t] = seen.get(t, 0) + 1
-            twice[loop] = sorted(t for t, n in seen.items() if n > 1)
-            missing[loop] = sorted(set(expected) - set(seen))
-        print(report, {"missing": {k: len(v) for k, v in missing.items()}})
-        # nothing processed twice, on any loop (across the three daemons)
-        assert not any(twice.values()), {loop: ts[:10] for loop, ts in twice.items() if ts}
-        # nothing lost on the loops that moved to C, after C's start (the planned handover)
-        lost_after = {loop: [t for t in missing[loop] if t >= float(after_join[0])] for loop in to_c}
-        assert not any(lost_after.values()), \
-            {loop: (len(ts), ts[:10]) for loop, ts in lost_after.items() if ts} | report
-        # nor anywhere else: the loops that stayed lose nothing either
-        assert not any(missing.values()), {loop: (len(ts), ts[:10]) for loop, ts in missing.items() if ts}
-        # and they did move: C's stats for its loops, none from C for the others
-        for loop in loops:
-            by = {r[2] for r in stats.of(loop) if r[3][0] >= float(after_join[-1]) - 50}
-            assert by == {three[loop]}, (loop, by)
-        assert c.counters["taken_over"] == len(to_c)
-        assert a.counters["handed_over"] + b.counters["handed_over"] - handed == len(to_c)
-        cl.no_trouble_logged()
+    report = {"sent_per_loop": len(sent), "after_join": len(after_join), "moved": to_c,
+              "handover_s": round(moved_by, 3)}
+    twice, missing = {}, {}
+    for loop in loops:
+        times = stats.times(loop)
+        seen: dict[float, int] = {}
+        for t in times:
+            seen[t] = seen.get(t, 0) + 1
+        twice[loop] = sorted(t for t, n in seen.items() if n > 1)
+        missing[loop] = sorted(set(expected) - set(seen))
+    print(report, {"missing": {k: len(v) for k, v in missing.items()}})
+    # nothing processed twice, on any loop (across the three daemons)
+    assert not any(twice.values()), {loop: ts[:10] for loop, ts in twice.items() if ts}
+    # nothing lost on the loops that moved to C, after C's start (the planned handover)
+    lost_after = {loop: [t for t in missing[loop] if t >= float(after_join[0])] for loop in to_c}
+    assert not any(lost_after.values()), \
+        {loop: (len(ts), ts[:10]) for loop, ts in lost_after.items() if ts} | report
+    # nor anywhere else: the loops that stayed lose nothing either
+    assert not any(missing.values()), {loop: (len(ts), ts[:10]) for loop, ts in missing.items() if ts}
+    # and they did move: C's stats for its loops, none from C for the others
+    for loop in loops:
+        by = {r[2] for r in stats.of(loop) if r[3][0] >= float(after_join[-1]) - 50}
+        assert by == {three[loop]}, (loop, by)
+    assert c.counters["taken_over"] == len(to_c)
+    assert a.counters["handed_over"] + b.counters["handed_over"] - handed == len(to_c)
+    cl.no_trouble_logged()
 
 
 # -- 5. the secured site: only a daemon may publish a loop's state ----------------------------------------
@@ -465,14 +482,14 @@ def test_a_daemon_joining_while_data_flows_makes_no_sample_processed_twice_nor_l
 # put on loopwatch/state/**.
 
 
-def secured_daemon(site, tmp_path: Path, name: str) -> Daemon:  # noqa: F811
+def secured_daemon(site, tmp_path: Path, name: str) -> Daemon:
     registry = tmp_path / "registry.yaml"
     registry.write_text(SECURE_REGISTRY)
     return Daemon(site.config("daemon"), registry=registry, state_dir=tmp_path / f"state-{name}", daemon_id=name,
                   watch_interval=0.1, settle=0.2, log=EventLog(name, stream=io.StringIO()))
 
 
-def test_only_a_daemon_identity_may_publish_a_loops_state(site, tmp_path):  # noqa: F811
+def test_only_a_daemon_identity_may_publish_a_loops_state(site, tmp_path):
     """The HMI and the plant publisher cannot put on ``loopwatch/state/<loop>``: a daemon does not
     receive it. The positive control is a second session with the daemon's identity."""
     d = secured_daemon(site, tmp_path, "sec1")
@@ -492,16 +509,14 @@ def test_only_a_daemon_identity_may_publish_a_loops_state(site, tmp_path):  # no
         forge(plant, "plant")
         forge(probe, "probe")
         wait_for(lambda: "area1/probe" in d.replicas, timeout=3, what="the daemon identity's state at the daemon")
-        deadline = time.monotonic() + QUIET
-        while time.monotonic() < deadline:
-            assert not {"area1/hmi", "area1/plant"} & set(d.replicas), "a state put by the HMI or the plant arrived"
-            time.sleep(0.02)
+        holds(lambda: not {"area1/hmi", "area1/plant"} & set(d.replicas), QUIET,
+              "no state put by the HMI or the plant at the daemon")
         assert set(d.replicas) == {"area1/probe"} and set(d.loops) == {SECURE_LOOP}
     finally:
         d.stop()
 
 
-def test_two_daemons_on_the_secured_site_share_the_loop(site, tmp_path):  # noqa: F811
+def test_two_daemons_on_the_secured_site_share_the_loop(site, tmp_path):
     """What the missing rules cost: each daemon alone thinks it is the only one and runs the loop."""
     ds = [secured_daemon(site, tmp_path, name) for name in ("sec1", "sec2")]
     try:

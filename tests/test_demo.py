@@ -3,7 +3,11 @@
 import subprocess
 import sys
 
+import pytest
 
+
+@pytest.mark.zenoh
+@pytest.mark.slow
 def test_demo_detects_the_injected_fault_and_writes_its_png(tmp_path):
     out = tmp_path / "demo"
     proc = subprocess.run([sys.executable, "-m", "loopwatch.commands.cli", "demo", "--out", str(out), "--speed", "800",

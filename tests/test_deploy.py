@@ -31,7 +31,7 @@ from pathlib import Path
 import pytest
 import yaml
 import zenoh
-from conftest import free_port, wait_for
+from loopwatch.testing import free_port, wait_for
 from loopwatch.commands import cli
 from loopwatch.commands.router import router_config
 from loopwatch.spec.registry import load_file
@@ -262,6 +262,7 @@ def test_the_unit_commands_are_real_loopwatch_invocations(monkeypatch, no_loopwa
 
 
 @pytest.mark.skipif(shutil.which("systemd-analyze") is None, reason="no systemd-analyze on this machine")
+@pytest.mark.slow
 def test_systemd_analyze_verify_accepts_the_units(tmp_path):
     """With ExecStart pointed at this venv's loopwatch (the units name /opt/loopwatch/venv), it
     must pass without a single warning: an unknown or misspelt key is only a warning."""
@@ -493,6 +494,8 @@ def _close(*sessions) -> None:
             s.close()
 
 
+@pytest.mark.zenoh
+@pytest.mark.slow
 def test_loopwatch_router_routes_between_clients_and_stops_on_sigterm(tmp_path):
     """A daemon-client.json5 client opened *before* the router waits for it; a publisher client
     then reaches the subscriber through the router; SIGTERM ends it with 0 within 5 s."""
@@ -507,7 +510,7 @@ def test_loopwatch_router_routes_between_clients_and_stops_on_sigterm(tmp_path):
     early.start()
     router = pub = None
     try:
-        time.sleep(0.3)   # the client is trying before the router exists
+        time.sleep(0.3)   # the client is trying before the router exists (nothing to observe: it retries inside zenoh)
         router = Router("--zenoh-config", str(conf_file))
         started = router.started()
         assert started["listen"] == [f"tcp/127.0.0.1:{port}"] and started["config"] == str(conf_file)
@@ -537,6 +540,7 @@ def test_loopwatch_router_routes_between_clients_and_stops_on_sigterm(tmp_path):
         _close(*opened)
 
 
+@pytest.mark.slow
 def test_loopwatch_router_rejects_a_bad_config_file_with_exit_2(tmp_path, no_loopwatch_env, capsys):
     bad = tmp_path / "bad.json5"
     bad.write_text('{ mode: "router", listen: { endpoint: ["tcp/127.0.0.1:7447"] } }')   # endpoints
@@ -553,6 +557,8 @@ def test_loopwatch_router_rejects_a_bad_config_file_with_exit_2(tmp_path, no_loo
         assert needle in capsys.readouterr().err, argv
 
 
+@pytest.mark.zenoh
+@pytest.mark.slow
 def test_the_site_and_area_topology_on_loopback():
     """deploy/zenoh's site and area router files, only their endpoints moved to loopback: a
     publisher on the area router reaches a subscriber on the site router, and a query from the

@@ -16,19 +16,29 @@ import sys
 import textwrap
 import threading
 import time
-from pathlib import Path
 
-import helpers_router
-import msgpack
-import yaml
+import pytest
 import zenoh
-from conftest import Collector, free_port, stop, wait_for, zconf
 from loopwatch import wire
-from loopwatch.daemon import Daemon
 from loopwatch.daemon.logs import EventLog
 from loopwatch.daemon.store import StateStore
 from loopwatch.monitor.runner import LoopRunner
-from loopwatch.sim import plants
+from loopwatch.testing import (
+    client_config,
+    entry,
+    fault_trace,
+    free_port,
+    holds,
+    loop_status,
+    put_batches,
+    query,
+    wait_for,
+    write_registry,
+)
+from loopwatch.testing.events import alarm_sequence_is_consistent, distinct_events
+from loopwatch.testing.processes import Lines, log_events, serve, spawn_router, stop_process, wait_log
+
+pytestmark = [pytest.mark.zenoh, pytest.mark.slow]
 
 TRAIN, WINDOW = 3000, 500
 LEASE_S = 10.0   # zenoh's default transport/link/tx/lease
@@ -36,127 +46,6 @@ BLOCK = zenoh.CongestionControl.BLOCK
 
 
 # -- helpers ---------------------------------------------------------------------------------------
-
-def entry(loop: str, *, train: int = TRAIN, window: int = WINDOW, quality: dict | None = None) -> dict:
-    """A registry entry like tests/test_daemon.py's ENTRY: the paper's model of the DC motor."""
-    e = {"id": loop, "samples": f"plant/{loop}/samples", "model": {"a": [-0.8930], "b": [0.1067], "nk": 1},
-         "undermodelling": {"lags": 20}, "training": {"samples": train},
-         "test": {"window": window, "level": 0.001}}
-    if quality:
-        e["quality"] = quality
-    return e
-
-
-def write_registry(path: Path, *entries: dict) -> Path:
-    path.write_text(yaml.safe_dump({"loops": list(entries)}, sort_keys=False))
-    return path
-
-
-def fault_trace(seed: int, n: int, at: int | None = None):
-    loop = plants.dc_motor(seed=seed)
-    if at is not None:
-        loop.schedule(plants.Fault("poles", at=at))
-    return loop.run(n)
-
-
-def put_batches(pub, trace, start: int, stop: int, batch: int = 100) -> int:
-    """Publish samples [start, stop) of ``trace`` in batches, with ``seq``; returns the messages."""
-    messages = 0
-    for k in range(start, stop, batch):
-        e = min(k + batch, stop)
-        pub.put(wire.encode({"t": trace.t[k:e].tolist(), "u": trace.u[k:e].tolist(),
-                             "y": trace.y[k:e].tolist(), "seq": list(range(k, e))}))
-        messages += 1
-    return messages
-
-
-def query(session, selector: str, timeout: float = 5.0) -> list[dict]:
-    out = []
-    for reply in session.get(selector, timeout=timeout):
-        assert reply.ok is not None, reply.err.payload.to_string()
-        out.append(msgpack.unpackb(reply.ok.payload.to_bytes()))
-    return out
-
-
-def loop_status(session, loop: str) -> dict | None:
-    found = query(session, wire.status_key(loop))
-    return found[0] if found else None
-
-
-def serve(log: Path, *args: str) -> subprocess.Popen:
-    """``python -m loopwatch.commands.cli serve ARGS`` with its stderr (the JSON log) going to ``log``."""
-    with open(log, "w") as err:
-        return subprocess.Popen([sys.executable, "-m", "loopwatch.commands.cli", "serve", *map(str, args)],
-                                stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=err)
-
-
-def log_events(log: Path) -> list[dict]:
-    events = []
-    for line in log.read_text().splitlines():
-        if line.startswith("{"):
-            try:
-                events.append(json.loads(line))
-            except ValueError:   # a line being written
-                pass
-    return events
-
-
-def wait_log(log: Path, event: str, proc: subprocess.Popen, timeout: float = 20.0) -> dict:
-    def found():
-        if proc.poll() is not None:
-            raise AssertionError(f"the process exited ({proc.returncode}) before {event!r}:\n{log.read_text()}")
-        return next((e for e in log_events(log) if e["event"] == event), None)
-    return wait_for(found, timeout=timeout, what=f"{event!r} in {log.name}")
-
-
-def close_all(*things) -> None:
-    """Undeclare collectors and publishers, then close sessions, whatever fails on the way."""
-    for thing in things:
-        if thing is None:
-            continue
-        try:
-            (thing.close if isinstance(thing, (Collector, zenoh.Session)) else thing.undeclare)()
-        except Exception:
-            pass
-
-
-class Lines:
-    """The lines a process writes on stdout, read by a thread."""
-
-    def __init__(self, proc: subprocess.Popen):
-        self.lines: list[str] = []
-        self._thread = threading.Thread(target=self._read, args=(proc.stdout,), daemon=True)
-        self._thread.start()
-
-    def _read(self, stream) -> None:
-        for line in stream:
-            self.lines.append(line.strip())
-
-    def find(self, prefix: str) -> str | None:
-        return next((line for line in self.lines if line.startswith(prefix)), None)
-
-
-def distinct_events(alarms: list[dict]) -> list[dict]:
-    """The alarm events once each: a re-send (at-least-once delivery) keeps its event id and must
-    say exactly what the first sending said."""
-    first: dict[str, dict] = {}
-    for a in alarms:
-        key = {k: a[k] for k in ("event_id", "kind", "test", "t")}
-        if a["event_id"] in first:
-            assert first[a["event_id"]] == key, f"event id {a['event_id']} reused for another event"
-        else:
-            first[a["event_id"]] = key
-    return list(first.values())
-
-
-def alarm_sequence_is_consistent(alarms: list[dict]) -> None:
-    """Per test, the kinds alternate raised, cleared, raised, ...: never a second 'raised' (with a
-    new event id) for an alarm that stands."""
-    for test in ("variance", "mean"):
-        kinds = [a["kind"] for a in alarms if a["test"] == test]
-        assert kinds == [("raised", "cleared")[i % 2] for i in range(len(kinds))], \
-            f"{test}: a second 'raised' without a 'cleared' between: {kinds}"
-
 
 def serve_router(log: Path, reg: Path, state_dir: Path, port: int, daemon_id: str) -> subprocess.Popen:
     """``loopwatch serve`` embedding a router on ``port``, flushing every second."""
@@ -172,7 +61,7 @@ def alarms_logged(*logs: Path) -> list[dict]:
 
 # -- 1. the daemon SIGKILLed mid-stream, then restarted ----------------------------------------------
 
-def test_daemon_sigkill_mid_stream_then_restart_keeps_baseline_and_alarm(tmp_path):
+def test_daemon_sigkill_mid_stream_then_restart_keeps_baseline_and_alarm(tmp_path, client_session, collect):
     """``loopwatch serve`` (embedding a router, flushing every second) is SIGKILLed while a DC
     motor with a poles fault streams in and its alarm stands. Restarted on the same state
     directory it is at once in ``alarm`` with the same trained parameters (no retraining), raises
@@ -191,18 +80,16 @@ def test_daemon_sigkill_mid_stream_then_restart_keeps_baseline_and_alarm(tmp_pat
     mid, total = first + 1000, first + 2000
     trace = fault_trace(31, total, at=fault_at)
     logs = [tmp_path / "life1.log", tmp_path / "life2.log"]
-    d1 = d2 = c1 = c2 = streamer = None
+    d1 = d2 = streamer = None
     stop_streaming = threading.Event()
-    entities: list = []
     try:
         # -- life 1: train, raise the alarm, persist; SIGKILL while samples keep coming
         port1 = free_port()
         d1 = serve_router(logs[0], reg, state_dir, port1, "k1")
         wait_log(logs[0], "daemon_started", d1)
-        c1 = zenoh.open(zconf("client", connect=port1))
-        alarms1 = Collector(c1, wire.alarms_key(loop))
+        c1 = client_session(port1)
+        alarms1 = collect(c1, wire.alarms_key(loop))
         pub1 = c1.declare_publisher(f"plant/{loop}/samples", congestion_control=BLOCK)
-        entities += [alarms1, pub1]
         wait_for(lambda: pub1.matching_status.matching, what="the daemon's sample subscriber")
         put_batches(pub1, trace, 0, first)
         raised = wait_for(lambda: alarms1.messages(kind="raised"), timeout=20, what="the alarm raised")
@@ -222,7 +109,7 @@ def test_daemon_sigkill_mid_stream_then_restart_keeps_baseline_and_alarm(tmp_pat
                     return
                 put_batches(pub1, trace, k, k + 100)
                 progress["next"] = k + 100
-                time.sleep(0.1)
+                time.sleep(0.1)   # paced at 1000 samples/s, so that the SIGKILL lands mid-stream
 
         streamer = threading.Thread(target=stream, daemon=True)
         streamer.start()
@@ -234,8 +121,7 @@ def test_daemon_sigkill_mid_stream_then_restart_keeps_baseline_and_alarm(tmp_pat
         stop_streaming.set()
         streamer.join(timeout=5)
         first_life_alarms = alarms1.messages()
-        close_all(*entities, c1)
-        entities, c1 = [], None
+        alarms1.close()
         saved = store.load_loop(loop)
         kept = saved["counters"]["samples"]
         assert saved["state"] == "alarm" and first <= kept < mid - 100
@@ -246,18 +132,17 @@ def test_daemon_sigkill_mid_stream_then_restart_keeps_baseline_and_alarm(tmp_pat
         started = wait_log(logs[1], "loop_started", d2)
         assert started["state"] == "alarm", "restored as it was, not training"
         wait_log(logs[1], "daemon_started", d2)
-        c2 = zenoh.open(zconf("client", connect=port2))
+        c2 = client_session(port2)
         after = wait_for(lambda: loop_status(c2, loop), what="the status after the restart")
         assert after["state"] == "alarm" and after["alarms"]["variance"]
         assert after["params"] == before["params"], "the trained baseline is kept, not retrained"
         assert after["counters"]["samples"] == kept and after["counters"]["training_collected"] == 0
         assert after["counters"]["alarm_events"] == 1
-        alarms2 = Collector(c2, wire.alarms_key(loop))
-        events2 = Collector(c2, wire.events_key(loop))
-        stats2 = Collector(c2, wire.stats_key(loop))
-        health2 = Collector(c2, wire.health_key(loop))
+        alarms2 = collect(c2, wire.alarms_key(loop))
+        events2 = collect(c2, wire.events_key(loop))
+        stats2 = collect(c2, wire.stats_key(loop))
+        health2 = collect(c2, wire.health_key(loop))
         pub2 = c2.declare_publisher(f"plant/{loop}/samples", congestion_control=BLOCK)
-        entities += [alarms2, events2, stats2, health2, pub2]
         wait_for(lambda: pub2.matching_status.matching, what="the restarted daemon's sample subscriber")
         sent = put_batches(pub2, trace, mid, total)
         wait_for(lambda: len(stats2.messages()) == sent, timeout=20, what="stats of every message after the restart")
@@ -285,12 +170,11 @@ def test_daemon_sigkill_mid_stream_then_restart_keeps_baseline_and_alarm(tmp_pat
         stop_streaming.set()
         if streamer is not None:
             streamer.join(timeout=5)
-        close_all(*entities, c1, c2)
-        stop(d1)
-        stop(d2)
+        stop_process(d1)
+        stop_process(d2)
 
 
-def test_an_alarm_published_before_a_crash_is_not_published_again_on_restart(tmp_path):
+def test_an_alarm_published_before_a_crash_is_not_published_again_on_restart(tmp_path, client_session, collect):
     """The alarm is raised by the last message before a quiet spell longer than the flush
     interval; the daemon is then SIGKILLed and restarted. The event was published seconds before
     the crash, so the restarted daemon has nothing to re-send. (It does re-send it: the outbox
@@ -301,17 +185,15 @@ def test_an_alarm_published_before_a_crash_is_not_published_again_on_restart(tmp
     state_dir = tmp_path / "state"
     trace = fault_trace(36, TRAIN + 1500, at=TRAIN + 500)
     logs = [tmp_path / "life1.log", tmp_path / "life2.log"]
-    d1 = d2 = c1 = None
-    entities: list = []
+    d1 = d2 = None
     try:
         port = free_port()
         d1 = serve_router(logs[0], reg, state_dir, port, "k1")
         wait_log(logs[0], "daemon_started", d1)
-        c1 = zenoh.open(zconf("client", connect=port))
-        alarms = Collector(c1, wire.alarms_key(loop))
-        stats = Collector(c1, wire.stats_key(loop))
+        c1 = client_session(port)
+        alarms = collect(c1, wire.alarms_key(loop))
+        stats = collect(c1, wire.stats_key(loop))
         pub = c1.declare_publisher(f"plant/{loop}/samples", congestion_control=BLOCK)
-        entities += [alarms, stats, pub]
         wait_for(lambda: pub.matching_status.matching, what="the daemon's sample subscriber")
         sent = put_batches(pub, trace, 0, TRAIN)
         wait_for(lambda: (s := loop_status(c1, loop)) and s["state"] == "monitoring", timeout=20, what="trained")
@@ -328,14 +210,13 @@ def test_an_alarm_published_before_a_crash_is_not_published_again_on_restart(tmp
         wait_log(logs[1], "daemon_started", d2)
         assert alarms_logged(logs[1]) == [], "the restarted daemon re-sent an event published before the crash"
     finally:
-        close_all(*entities, c1)
-        stop(d1)
-        stop(d2)
+        stop_process(d1)
+        stop_process(d2)
 
 
 # -- 2. the router SIGKILLed and restarted ------------------------------------------------------------
 
-def test_daemon_as_client_reconnects_after_a_router_restart(tmp_path):
+def test_daemon_as_client_reconnects_after_a_router_restart(tmp_path, port, client_session, collect):
     """A router process, ``loopwatch serve --mode client`` connected to it, a publisher client
     (this test's session); the router is SIGKILLed and restarted on the same port. The daemon
     reconnects by itself: its liveliness token is visible through the new router (to the old
@@ -346,21 +227,18 @@ def test_daemon_as_client_reconnects_after_a_router_restart(tmp_path):
     reg = write_registry(tmp_path / "registry.yaml", entry(loop, train=300, window=100))
     trace = fault_trace(32, 600)
     log = tmp_path / "daemon.log"
-    port = free_port()
-    router = daemon = c = c2 = None
-    entities: list = []
+    router = daemon = None
     try:
-        router = helpers_router.spawn(port)
+        router = spawn_router(port)
         daemon = serve(log, "--connect", f"tcp/127.0.0.1:{port}", "--mode", "client", "--registry", reg,
                        "--state-dir", tmp_path / "state", "--daemon-id", "k2")
         wait_log(log, "daemon_started", daemon)
-        c = zenoh.open(zconf("client", connect=port))
+        c = client_session(port)
         tokens: list[tuple[str, str]] = []
         token_sub = c.liveliness().declare_subscriber(
             wire.daemon_key("k2"), lambda s: tokens.append((str(s.kind).rpartition(".")[2], str(s.key_expr))), history=True)
-        stats = Collector(c, wire.stats_key(loop))
+        stats = collect(c, wire.stats_key(loop))
         pub = c.declare_publisher(f"plant/{loop}/samples", congestion_control=BLOCK)
-        entities += [token_sub, stats, pub]
         wait_for(lambda: ("PUT", wire.daemon_key("k2")) in tokens, what="the daemon's token")
         wait_for(lambda: pub.matching_status.matching, what="the daemon's sample subscriber")
         sent = put_batches(pub, trace, 0, 400)
@@ -369,20 +247,19 @@ def test_daemon_as_client_reconnects_after_a_router_restart(tmp_path):
 
         router.send_signal(signal.SIGKILL)
         assert router.wait(timeout=5) == -signal.SIGKILL
-        stop(router)
+        stop_process(router)
         killed = time.monotonic()
         wait_for(lambda: tokens[-1][0] == "DELETE", what="the token gone with the router")
-        router = helpers_router.spawn(port)
+        router = spawn_router(port)
         restarted = time.monotonic()
         wait_for(lambda: tokens[-1][0] == "PUT", timeout=15, what="the daemon's token through the new router")
         reconnected = time.monotonic()
         assert daemon.poll() is None, "the daemon kept running"
 
-        c2 = zenoh.open(zconf("client", connect=port))   # a newcomer sees it too
+        c2 = client_session(port)   # a newcomer sees it too
         seen: list[str] = []
         newcomer = c2.liveliness().declare_subscriber(wire.daemon_key("k2"), lambda s: seen.append(str(s.kind).rpartition(".")[2]),
                                                       history=True)
-        entities.append(newcomer)
         wait_for(lambda: "PUT" in seen, what="the token seen by a new session")
 
         wait_for(lambda: pub.matching_status.matching, timeout=10, what="the daemon's subscriber again")
@@ -394,10 +271,9 @@ def test_daemon_as_client_reconnects_after_a_router_restart(tmp_path):
         print(f"\nrouter restart: killed -> restarted {restarted - killed:.2f} s, "
               f"restarted -> daemon token back {reconnected - restarted:.2f} s")
     finally:
-        close_all(*entities, c, c2)
-        stop(daemon)
+        stop_process(daemon)
         if router is not None:
-            stop(router)
+            stop_process(router)
 
 
 # -- 3. a publisher killed without a clean close ------------------------------------------------------
@@ -432,14 +308,8 @@ PUBLISHER = textwrap.dedent("""
 """)
 
 
-def in_process_daemon(tmp_path, port, reg, daemon_id, **kw) -> Daemon:
-    d = Daemon(zconf("router", listen=port), registry=reg, state_dir=tmp_path / "state", daemon_id=daemon_id,
-               watch_interval=0.1, **kw)
-    d.start()
-    return d
-
-
-def test_publisher_sigkilled_makes_the_loop_stale_at_once_and_the_alarm_stays(tmp_path):
+def test_publisher_sigkilled_makes_the_loop_stale_at_once_and_the_alarm_stays(tmp_path, port, make_daemon,
+                                                                               client_session, collect):
     """The entry names the publisher's liveliness token (``quality.liveliness``); the publisher,
     a process of its own, declares it and streams a faulty DC motor until an alarm stands. Its
     SIGKILL makes the loop ``stale`` (health message and status) well within the lease (the TCP
@@ -451,15 +321,12 @@ def test_publisher_sigkilled_makes_the_loop_stale_at_once_and_the_alarm_stays(tm
     reg = write_registry(tmp_path / "registry.yaml",
                          entry(loop, quality={"liveliness": f"plant/{loop}/alive", "stale": 30}))
     n, fault_at = TRAIN + 1500, TRAIN + 500
-    port = free_port()
-    d = c = publisher = None
-    entities: list = []
+    publisher = None
     try:
-        d = in_process_daemon(tmp_path, port, reg, "k3")
-        c = zenoh.open(zconf("client", connect=port))
-        alarms = Collector(c, wire.alarms_key(loop))
-        health = Collector(c, wire.health_key(loop))
-        entities += [alarms, health]
+        make_daemon(registry=reg, daemon_id="k3", watch_interval=0.1)
+        c = client_session(port)
+        alarms = collect(c, wire.alarms_key(loop))
+        health = collect(c, wire.health_key(loop))
         script = tmp_path / "publisher.py"
         script.write_text(PUBLISHER)
         publisher = subprocess.Popen([sys.executable, str(script), str(port), loop, str(n), str(fault_at), "33"],
@@ -481,60 +348,48 @@ def test_publisher_sigkilled_makes_the_loop_stale_at_once_and_the_alarm_stays(tm
         st = loop_status(c, loop)
         assert st["quality"]["stale"] is True
         assert st["state"] == "alarm" and st["alarms"]["variance"] is True
-        time.sleep(0.3)   # a clear, if one came, would come now
-        assert alarms.messages(kind="cleared") == []
+        holds(lambda: alarms.messages(kind="cleared") == [], 0.3, "no clear after the publisher's death")
         assert [a["kind"] for a in alarms.messages()] == ["raised"]
         assert loop_status(c, loop)["alarms"]["variance"] is True
         print(f"\npublisher SIGKILL -> stale health message in {elapsed * 1000:.0f} ms")
         assert elapsed < LEASE_S + 1.0
     finally:
-        close_all(*entities, c)
-        stop(publisher)
-        if d is not None:
-            d.stop()
+        stop_process(publisher)
 
 
-def test_a_silent_loop_without_liveliness_goes_stale_after_quality_stale(tmp_path):
+def test_a_silent_loop_without_liveliness_goes_stale_after_quality_stale(tmp_path, port, make_daemon,
+                                                                           client_session, collect):
     """The timer path: no liveliness token, ``quality.stale: 1.0``. One second of silence after
     the last sample makes the loop stale (the daemon checks once a second, so within about two);
     the next sample ends it."""
     loop = "k3/t1"
     reg = write_registry(tmp_path / "registry.yaml", entry(loop, quality={"stale": 1.0}))
     trace = fault_trace(34, 500)
-    port = free_port()
-    d = c = None
-    entities: list = []
-    try:
-        d = in_process_daemon(tmp_path, port, reg, "k3t", health_interval=0.1)
-        c = zenoh.open(zconf("client", connect=port))
-        health = Collector(c, wire.health_key(loop))
-        stats = Collector(c, wire.stats_key(loop))
-        pub = c.declare_publisher(f"plant/{loop}/samples", congestion_control=BLOCK)
-        entities += [health, stats, pub]
-        wait_for(lambda: pub.matching_status.matching, what="the daemon's sample subscriber")
-        sent = put_batches(pub, trace, 0, 400)
-        last_put = time.monotonic()
-        wait_for(lambda: len(stats.messages()) == sent, what="the stats")
-        # an earlier 'stale' (silence before the first sample) has t None: look for this one
-        stale = wait_for(lambda: [m for m in health.messages(event="stale") if m["t"] == 399.0],
-                         timeout=5.0, interval=0.01, what="the loop stale")
-        elapsed = time.monotonic() - last_put
-        assert 1.0 <= elapsed < 4.0, elapsed
-        assert "no sample for 1 s" in stale[0]["detail"]
-        assert loop_status(c, loop)["quality"]["stale"] is True
-        put_batches(pub, trace, 400, 401)
-        wait_for(lambda: health.messages(event="stale_end"), what="stale_end")
-        assert loop_status(c, loop)["quality"]["stale"] is False
-    finally:
-        close_all(*entities, c)
-        if d is not None:
-            d.stop()
+    make_daemon(registry=reg, daemon_id="k3t", watch_interval=0.1, health_interval=0.1)
+    c = client_session(port)
+    health = collect(c, wire.health_key(loop))
+    stats = collect(c, wire.stats_key(loop))
+    pub = c.declare_publisher(f"plant/{loop}/samples", congestion_control=BLOCK)
+    wait_for(lambda: pub.matching_status.matching, what="the daemon's sample subscriber")
+    sent = put_batches(pub, trace, 0, 400)
+    last_put = time.monotonic()
+    wait_for(lambda: len(stats.messages()) == sent, what="the stats")
+    # an earlier 'stale' (silence before the first sample) has t None: look for this one
+    stale = wait_for(lambda: [m for m in health.messages(event="stale") if m["t"] == 399.0],
+                     timeout=5.0, interval=0.01, what="the loop stale")
+    elapsed = time.monotonic() - last_put
+    assert 1.0 <= elapsed < 4.0, elapsed
+    assert "no sample for 1 s" in stale[0]["detail"]
+    assert loop_status(c, loop)["quality"]["stale"] is True
+    put_batches(pub, trace, 400, 401)
+    wait_for(lambda: health.messages(event="stale_end"), what="stale_end")
+    assert loop_status(c, loop)["quality"]["stale"] is False
 
 
 # -- 4. a subscriber callback that raises ------------------------------------------------------------
 
 def test_a_raising_sample_callback_is_counted_and_logged_and_the_next_messages_are_processed(
-        tmp_path, monkeypatch):
+        tmp_path, monkeypatch, port, make_daemon, client_session, collect):
     """Fault injection: ``LoopRunner.feed`` is wrapped, for this loop only, so that it raises
     RuntimeError for the third message and then behaves as before. The wrapper is installed on
     the class before the daemon starts, because the daemon binds ``runner.feed`` once, when it
@@ -559,34 +414,25 @@ def test_a_raising_sample_callback_is_counted_and_logged_and_the_next_messages_a
 
     monkeypatch.setattr(LoopRunner, "feed", feed)
     trace = fault_trace(35, 1000)
-    port = free_port()
     stream = io.StringIO()
-    d = c = None
-    entities: list = []
-    try:
-        d = in_process_daemon(tmp_path, port, reg, "k4", log=EventLog("k4", stream=stream))
-        c = zenoh.open(zconf("client", connect=port))
-        stats = Collector(c, wire.stats_key(loop))
-        pub = c.declare_publisher(f"plant/{loop}/samples", congestion_control=BLOCK)
-        entities += [stats, pub]
-        wait_for(lambda: pub.matching_status.matching, what="the daemon's sample subscriber")
-        sent = put_batches(pub, trace, 0, 1000)           # 10 messages; the third raises
-        wait_for(lambda: len(stats.messages()) == sent - 1, what="stats of the other nine")
-        assert calls["n"] == sent
-        got = [m["t"][0] for m in stats.messages()]
-        assert got == [float(k) for k in range(0, 1000, 100) if k != 200], "the messages after it are processed"
-        st = loop_status(c, loop)
-        assert st["counters"]["samples"] == 900
-        daemon = query(c, f"{wire.daemon_key('k4')}/status")
-        assert daemon[0]["counters"]["callback_errors"] == 1
-        lines = [json.loads(line) for line in stream.getvalue().splitlines()]
-        failed = [e for e in lines if e["event"] == "sample_callback_failed"]
-        assert len(failed) == 1
-        assert failed[0]["level"] == "error" and failed[0]["loop"] == loop
-        assert failed[0]["reason"] == "RuntimeError: injected fault in feed"
-        # the seq gap that the lost message leaves is reported as such, not hidden
-        assert st["counters"]["lost"] == 100
-    finally:
-        close_all(*entities, c)
-        if d is not None:
-            d.stop()
+    make_daemon(registry=reg, daemon_id="k4", watch_interval=0.1, log=EventLog("k4", stream=stream))
+    c = client_session(port)
+    stats = collect(c, wire.stats_key(loop))
+    pub = c.declare_publisher(f"plant/{loop}/samples", congestion_control=BLOCK)
+    wait_for(lambda: pub.matching_status.matching, what="the daemon's sample subscriber")
+    sent = put_batches(pub, trace, 0, 1000)           # 10 messages; the third raises
+    wait_for(lambda: len(stats.messages()) == sent - 1, what="stats of the other nine")
+    assert calls["n"] == sent
+    got = [m["t"][0] for m in stats.messages()]
+    assert got == [float(k) for k in range(0, 1000, 100) if k != 200], "the messages after it are processed"
+    st = loop_status(c, loop)
+    assert st["counters"]["samples"] == 900
+    daemon = query(c, f"{wire.daemon_key('k4')}/status")
+    assert daemon[0]["counters"]["callback_errors"] == 1
+    lines = [json.loads(line) for line in stream.getvalue().splitlines()]
+    failed = [e for e in lines if e["event"] == "sample_callback_failed"]
+    assert len(failed) == 1
+    assert failed[0]["level"] == "error" and failed[0]["loop"] == loop
+    assert failed[0]["reason"] == "RuntimeError: injected fault in feed"
+    # the seq gap that the lost message leaves is reported as such, not hidden
+    assert st["counters"]["lost"] == 100

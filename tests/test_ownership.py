@@ -11,6 +11,7 @@ from loopwatch.daemon.ownership import Membership, assign, check_shard, in_shard
 LOOPS = [f"site/area{i % 13}/fic{i}" for i in range(6000)]
 
 
+@pytest.mark.slow
 def test_the_assignment_is_the_same_in_another_process():
     # hash() is salted per process; the weight must not be
     code = ("from loopwatch.daemon.ownership import assign; import json; "

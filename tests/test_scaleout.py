@@ -12,14 +12,17 @@ import sys
 import time
 from pathlib import Path
 
-import helpers_router
 import msgpack
+import pytest
 import zenoh
-from conftest import StatsLog as Stats
-from conftest import free_port, stop, wait_for, zconf
 from loopwatch import wire
 from loopwatch.daemon.ownership import assign
-from test_faults import alarm_sequence_is_consistent, distinct_events, log_events, serve
+from loopwatch.testing import StatsLog as Stats
+from loopwatch.testing import client_config, free_port, holds, wait_for
+from loopwatch.testing.events import alarm_sequence_is_consistent, distinct_events
+from loopwatch.testing.processes import log_events, serve, spawn_router, stop_process
+
+pytestmark = [pytest.mark.zenoh, pytest.mark.slow]
 
 ROOT = Path(__file__).resolve().parents[1]
 LEASE_S = 10.0       # zenoh's default transport/link/tx/lease
@@ -51,12 +54,12 @@ def test_three_daemons_share_the_loops_survive_a_sigkill_and_rebalance(tmp_path,
                                        capture_output=True, text=True, check=True).stdout)
     for loop in FAULTY:
         plant_args += ["--fault", f"{loop}@12s:poles"]
-    router = helpers_router.spawn(port)
+    router = spawn_router(port)
     procs: dict[str, subprocess.Popen] = {}
     plant = session = stats = alarms_sub = None
     alarms: list[dict] = []
     try:
-        session = zenoh.open(zconf("client", connect=port))
+        session = zenoh.open(client_config(port))
         stats = Stats(session)
         alarms_sub = session.declare_subscriber(wire.ALL_ALARMS, lambda s: alarms.append(
             msgpack.unpackb(s.payload.to_bytes())))
@@ -71,7 +74,8 @@ def test_three_daemons_share_the_loops_survive_a_sigkill_and_rebalance(tmp_path,
         # 1. every loop monitored, each by exactly one daemon: the one rendezvous hashing names
         wait_for(lambda: stats.monitoring(0) >= set(LOOPS), timeout=90, what="every loop monitoring")
         steady = time.monotonic()
-        time.sleep(2.0)
+        holds(lambda: all(len(d) == 1 for d in stats.owners(steady).values()), 2.0,
+              "each loop's stats from one daemon", explain=lambda: stats.owners(steady))
         owners = stats.owners(steady)
         assert set(owners) == set(LOOPS)
         assert all(len(d) == 1 for d in owners.values()), {k: v for k, v in owners.items() if len(v) > 1}
@@ -94,7 +98,8 @@ def test_three_daemons_share_the_loops_survive_a_sigkill_and_rebalance(tmp_path,
         takeover = max(min(r[0] for r in stats.since(killed) if r[1] == loop) for loop in moved) - killed
         assert takeover <= LEASE_S + 1
         after = assign(LOOPS, survivors)
-        time.sleep(1.0)
+        holds(lambda: all(d == {after[loop]} for loop, d in stats.owners(killed + takeover + 0.2).items()), 1.0,
+              "each loop's stats from its survivor only", explain=lambda: stats.owners(killed + takeover + 0.2))
         owners = stats.owners(killed + takeover + 0.2)
         assert {loop: d for loop, d in owners.items()} == {loop: {after[loop]} for loop in LOOPS}
         states = {r[1]: r[4] for r in stats.since(killed + takeover) if r[1] in FAULTY}
@@ -107,23 +112,23 @@ def test_three_daemons_share_the_loops_survive_a_sigkill_and_rebalance(tmp_path,
         restarted = time.monotonic()
         wait_for(lambda: {r[1] for r in stats.since(restarted) if r[2] == victim} >= set(moved), timeout=10,
                  what=f"{victim}'s loops back on it")
-        time.sleep(1.0)
+        time.sleep(1.0)   # the last 0.8 s read below then come after the handback (transient owners left out)
         back = {r[1] for r in stats.since(time.monotonic() - 0.8) if r[2] == victim}
         assert back == set(moved) and 0.2 < len(moved) / len(LOOPS) < 0.5, (len(moved), sorted(back))
         final = stats.owners(time.monotonic() - 0.8)
         assert all(len(d) == 1 for d in final.values())
-        time.sleep(0.5)
+        time.sleep(0.5)   # the rebalanced run goes on a while, for the whole-run checks below
     finally:
         if alarms_sub is not None:
             alarms_sub.undeclare()
         if stats is not None:
             stats.close()
-        stop(plant)
+        stop_process(plant)
         for proc in procs.values():
-            stop(proc)
+            stop_process(proc)
         if session is not None:
             session.close()
-        stop(router)
+        stop_process(router)
 
     # over the whole run: no sample processed twice, no alarm event raised twice
     stats.no_sample_twice()

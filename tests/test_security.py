@@ -20,43 +20,28 @@ allowed to receive subscriber declarations.)
 from __future__ import annotations
 
 import argparse
-import contextlib
 import json
 import os
 import re
-import secrets
-import shutil
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import msgpack
 import pytest
 import zenoh
-from conftest import Collector, free_port, wait_for
 from loopwatch import wire
 from loopwatch.commands.serve import add_arguments, daemon_config
 from loopwatch.daemon import Daemon
-from loopwatch.sim import plants
+from loopwatch.testing import Collector, batch, fault_trace, holds, ok_replies, wait_for
+from loopwatch.testing import loop_status as status_of
+from loopwatch.testing.secure import PLACEHOLDER, ROLES, SECURE_LOOP, SECURE_REGISTRY, SECURE_SAMPLES, SECURE_TOKEN, Site
+from loopwatch.testing.secure import SECURE_TRAIN as TRAIN
+from loopwatch.testing.secure import SECURE_WINDOW as WINDOW
 
 DEPLOY = Path(__file__).resolve().parent.parent / "deploy" / "security"
-ROLES = ("daemon", "plant-publisher", "engineering", "hmi")
-PLACEHOLDER = "/etc/loopwatch/"
-
-LOOP = "area1/fic101"
-SAMPLES = f"plant/{LOOP}/samples"
-TOKEN = f"plant/{LOOP}/alive"   # the publisher's liveliness token (quality.liveliness)
-TRAIN, WINDOW = 1000, 100
-REGISTRY = f"""loops:
-  - id: {LOOP}
-    samples: {SAMPLES}
-    model: {{a: [-0.8930], b: [0.1067], nk: 1}}
-    undermodelling: {{lags: 20}}
-    training: {{samples: {TRAIN}}}
-    test: {{window: {WINDOW}, level: 0.001}}
-    quality: {{liveliness: {TOKEN}}}
-"""
+LOOP, SAMPLES, TOKEN, REGISTRY = SECURE_LOOP, SECURE_SAMPLES, SECURE_TOKEN, SECURE_REGISTRY
+SEED, FAULT_AT = 2, 1300   # the plant's trace: the DC motor, a poles fault at sample 1300
 NEVER = 0.5  # seconds a negative check waits, after its positive control
 
 
@@ -74,133 +59,6 @@ class Results(Collector):
             super()._on(sample)
 
 
-def stays_false(condition, what: str, seconds: float = NEVER) -> None:
-    deadline = time.monotonic() + seconds
-    while time.monotonic() < deadline:
-        assert not condition(), what
-        time.sleep(0.02)
-    assert not condition(), what
-
-
-# -- certificates -------------------------------------------------------------------------------
-
-def _openssl(*args: str, cwd: Path) -> None:
-    subprocess.run(["openssl", *args], cwd=cwd, check=True, capture_output=True, timeout=30)
-
-
-def _make_ca(d: Path, name: str) -> None:
-    _openssl("req", "-x509", "-newkey", "ec", "-pkeyopt", "ec_paramgen_curve:prime256v1", "-nodes",
-             "-days", "2", "-subj", f"/CN={name}", "-keyout", "ca-key.pem", "-out", "ca.pem",
-             "-addext", "basicConstraints=critical,CA:TRUE", "-addext", "keyUsage=critical,keyCertSign,cRLSign",
-             cwd=d)
-
-
-def _make_leaf(d: Path, file: str, cn: str, extensions: str) -> None:
-    _openssl("req", "-newkey", "ec", "-pkeyopt", "ec_paramgen_curve:prime256v1", "-nodes", "-subj", f"/CN={cn}",
-             "-keyout", f"{file}-key.pem", "-out", f"{file}.csr", cwd=d)
-    (d / f"{file}.ext").write_text(extensions)
-    _openssl("x509", "-req", "-in", f"{file}.csr", "-CA", "ca.pem", "-CAkey", "ca-key.pem", "-CAcreateserial",
-             "-days", "2", "-out", f"{file}.pem", "-extfile", f"{file}.ext", cwd=d)
-
-
-SERVER_EXT = ("basicConstraints=CA:FALSE\nkeyUsage=critical,digitalSignature\nextendedKeyUsage=serverAuth\n"
-              "subjectAltName=DNS:localhost,IP:127.0.0.1\n")
-CLIENT_EXT = "basicConstraints=CA:FALSE\nkeyUsage=critical,digitalSignature\nextendedKeyUsage=clientAuth\n"
-
-
-@pytest.fixture(scope="module")
-def pki(tmp_path_factory):
-    """``etc``: what /etc/loopwatch holds on a real host; ``rogue``: a CA the router does not trust."""
-    if shutil.which("openssl") is None:
-        pytest.fail("the security tests need the openssl command (apt-get install -y openssl)")
-    root = tmp_path_factory.mktemp("pki")
-    etc, rogue = root / "etc", root / "rogue"
-    (etc / "tls").mkdir(parents=True)
-    rogue.mkdir()
-    tls = etc / "tls"
-    _make_ca(tls, "loopwatch test CA")
-    _make_leaf(tls, "router", "localhost", SERVER_EXT)
-    for role in ROLES:
-        _make_leaf(tls, role, role, CLIENT_EXT)
-    _make_ca(rogue, "someone else's CA")
-    _make_leaf(rogue, "engineering", "engineering", CLIENT_EXT)   # the right name, the wrong issuer
-    passwords = {role: secrets.token_urlsafe(16) for role in ROLES}
-    (etc / "usrpwd.txt").write_text("".join(f"{role}:{pw}\n" for role, pw in passwords.items()))
-    return {"etc": etc, "rogue": rogue, "passwords": passwords}
-
-
-# -- the site: a router, clients of it --------------------------------------------------------------
-
-class Site:
-    def __init__(self, pki: dict, workdir: Path):
-        self.etc: Path = pki["etc"]
-        self.rogue: Path = pki["rogue"]
-        self.passwords: dict[str, str] = pki["passwords"]
-        self.workdir = workdir
-        self.port = free_port()
-        self.sessions: list[zenoh.Session] = []
-
-    def config(self, name: str, *, password: str | None = None, user: str | None = None,
-               tls: dict | None = None, timeout_ms: int | None = None) -> zenoh.Config:
-        """A committed file with its placeholder paths pointed at ``etc``, loaded by zenoh."""
-        text = (DEPLOY / f"{name}.json5").read_text()
-        assert PLACEHOLDER in text
-        path = self.workdir / f"{name}.json5"
-        path.write_text(text.replace(PLACEHOLDER, f"{self.etc}/"))
-        conf = zenoh.Config.from_file(str(path))
-        endpoint = json.dumps([f"tls/localhost:{self.port}"])
-        if name == "router":
-            conf.insert_json5("listen/endpoints", endpoint)   # loopback only, not [::]
-            return conf
-        conf.insert_json5("connect/endpoints", endpoint)
-        conf.insert_json5("transport/auth/usrpwd/password", json.dumps(password or self.passwords[name]))
-        if user is not None:
-            conf.insert_json5("transport/auth/usrpwd/user", json.dumps(user))
-        for key, value in (tls or {}).items():
-            conf.insert_json5(f"transport/link/tls/{key}", json.dumps(value))
-        if timeout_ms is not None:
-            conf.insert_json5("connect/timeout_ms", json.dumps(timeout_ms))
-        return conf
-
-    def file(self, role: str) -> Path:
-        """The committed file as it would be installed: real paths, port and password."""
-        text = (DEPLOY / f"{role}.json5").read_text().replace(PLACEHOLDER, f"{self.etc}/")
-        text = text.replace(":7447\"", f":{self.port}\"")
-        placeholder = f'"CHANGE-ME-{role}-password"'
-        assert placeholder in text
-        path = self.workdir / f"installed-{role}.json5"
-        path.write_text(text.replace(placeholder, json.dumps(self.passwords[role])))
-        return path
-
-    def open(self, role: str, **kw) -> zenoh.Session:
-        s = zenoh.open(self.config(role, **kw))
-        self.sessions.append(s)
-        return s
-
-    def refused(self, role: str, **kw) -> str:
-        """Opening must fail; returns zenoh's reason."""
-        with pytest.raises(zenoh.ZError) as exc:
-            self.open(role, timeout_ms=300, **kw)
-        return str(exc.value)
-
-    def close(self) -> None:
-        for s in reversed(self.sessions):
-            with contextlib.suppress(Exception):
-                s.close()
-        self.sessions.clear()
-
-
-@pytest.fixture
-def site(pki, tmp_path):
-    s = Site(pki, tmp_path)
-    router = zenoh.open(s.config("router"))
-    try:
-        yield s
-    finally:
-        s.close()
-        router.close()
-
-
 @pytest.fixture
 def daemon(site, tmp_path):
     registry = tmp_path / "registry.yaml"
@@ -216,14 +74,8 @@ def daemon(site, tmp_path):
 
 # -- helpers over zenoh -------------------------------------------------------------------------------
 
-def ok_replies(session, selector: str, timeout: float = 2.0) -> list[tuple[str, bytes]]:
-    return [(str(r.ok.key_expr), r.ok.payload.to_bytes()) for r in session.get(selector, timeout=timeout)
-            if r.ok is not None]
-
-
 def loop_status(session, loop: str = LOOP) -> dict | None:
-    found = ok_replies(session, wire.status_key(loop))
-    return msgpack.unpackb(found[0][1]) if found else None
+    return status_of(session, loop)
 
 
 def samples_counted(session, loop: str = LOOP) -> int | None:
@@ -231,15 +83,8 @@ def samples_counted(session, loop: str = LOOP) -> int | None:
     return None if st is None else st["counters"]["samples"]
 
 
-def batch(trace, start: int, stop: int) -> bytes:
-    return wire.encode({"t": trace.t[start:stop].tolist(), "u": trace.u[start:stop].tolist(),
-                        "y": trace.y[start:stop].tolist()})
-
-
-def fault_trace(n: int = 2000, at: int = 1300):
-    loop = plants.dc_motor(seed=2)
-    loop.schedule(plants.Fault("poles", at=at))
-    return loop.run(n)
+def plant_trace(n: int = 2000):
+    return fault_trace(SEED, n, at=FAULT_AT)
 
 
 # -- the files ------------------------------------------------------------------------------------------
@@ -288,6 +133,7 @@ def test_every_config_file_parses_with_zenohs_own_parser_and_holds_no_secret():
 
 # -- authentication ---------------------------------------------------------------------------------------
 
+@pytest.mark.zenoh
 def test_a_wrong_or_missing_password_cannot_connect(site):
     site.open("engineering")                                  # the control: the right password connects
     site.refused("engineering", password="not-the-password")
@@ -295,6 +141,7 @@ def test_a_wrong_or_missing_password_cannot_connect(site):
     site.refused("engineering", user="intruder", password="whatever")
 
 
+@pytest.mark.zenoh
 def test_a_client_without_the_plants_certificate_cannot_connect(site):
     site.open("hmi")                                          # the control
     site.refused("hmi", tls={"enable_mtls": False, "connect_certificate": None, "connect_private_key": None})
@@ -306,6 +153,7 @@ def test_a_client_without_the_plants_certificate_cannot_connect(site):
 
 # -- what each role may do ------------------------------------------------------------------------------------
 
+@pytest.mark.zenoh
 def test_the_allowed_roles_do_their_jobs(site, daemon):
     eng = site.open("engineering")
     hmi = site.open("hmi")
@@ -338,7 +186,7 @@ def test_the_allowed_roles_do_their_jobs(site, daemon):
         # the plant publisher, with a declared BLOCK publisher as clients/plant.py has
         pub = plant.declare_publisher(SAMPLES, congestion_control=zenoh.CongestionControl.BLOCK)
         wait_for(lambda: pub.matching_status.matching, timeout=5, what="the daemon's subscriber, seen by the plant")
-        trace = fault_trace()
+        trace = plant_trace()
         for k in range(0, len(trace), 100):
             pub.put(batch(trace, k, k + 100))
         wait_for(lambda: samples_counted(eng) == len(trace), timeout=10, what="every sample counted")
@@ -362,10 +210,14 @@ def test_the_allowed_roles_do_their_jobs(site, daemon):
 
         # the plant publisher's liveliness token: when it goes, the daemon reports the loop stale
         # (the router handles the token's declaration and undeclaration in order, so the daemon
-        # hears both; the pause only makes it a token that lived)
+        # hears both; it is undeclared once a second daemon-identity session has seen it)
+        seen: list[str] = []
+        probe = site.open("daemon")
+        watching = probe.liveliness().declare_subscriber(TOKEN, lambda s: seen.append(str(s.kind)), history=True)
         token = plant.liveliness().declare_token(TOKEN)
-        time.sleep(0.2)
+        wait_for(lambda: any(k.endswith("PUT") for k in seen), timeout=5, what="the plant's token at the router")
         token.undeclare()
+        watching.undeclare()
         wait_for(lambda: hmi_health.messages(loop=LOOP, event="stale"), timeout=5, what="stale at the HMI")
         assert "liveliness" in hmi_health.messages(loop=LOOP, event="stale")[0]["detail"]
     finally:
@@ -374,6 +226,7 @@ def test_the_allowed_roles_do_their_jobs(site, daemon):
         live.undeclare()
 
 
+@pytest.mark.zenoh
 def test_an_hmi_cannot_inject_samples_register_publish_or_command(site, daemon):
     eng = site.open("engineering")
     hmi = site.open("hmi")
@@ -381,7 +234,7 @@ def test_an_hmi_cannot_inject_samples_register_publish_or_command(site, daemon):
     probe = site.open("daemon")   # a second session with the daemon's identity, for the controls
     events = Collector(eng, wire.ALL_EVENTS)
     alarms = Collector(eng, wire.ALL_ALARMS)
-    trace = fault_trace(n=400)
+    trace = plant_trace(n=400)
     try:
         wait_for(lambda: samples_counted(eng) == 0, timeout=5, what="the daemon's status")
         pub = plant.declare_publisher(SAMPLES, congestion_control=zenoh.CongestionControl.BLOCK)
@@ -393,7 +246,7 @@ def test_an_hmi_cannot_inject_samples_register_publish_or_command(site, daemon):
         hmi.put(SAMPLES, batch(trace, 100, 200))
         pub.put(batch(trace, 200, 300))
         wait_for(lambda: samples_counted(eng) >= 200, timeout=5, what="the plant's second batch")
-        stays_false(lambda: samples_counted(eng) != 200, "the HMI's samples reached the daemon")
+        holds(lambda: samples_counted(eng) == 200, NEVER, "200 samples (the HMI's never reach the daemon)")
         assert not loop_status(eng)["counters"]["rejected"]
         pub.undeclare()
 
@@ -404,8 +257,8 @@ def test_an_hmi_cannot_inject_samples_register_publish_or_command(site, daemon):
         hmi.delete(wire.registry_key("area9/eng"))
         eng.put(wire.registry_key("area9/eng2"), entry_json("area9/eng2"))
         wait_for(lambda: events.messages(loop="area9/eng2", event="registered"), timeout=5, what="the second")
-        stays_false(lambda: events.messages(loop="area9/hmi") or events.messages(event="unregistered"),
-                    "the HMI's registry put or delete had an effect")
+        holds(lambda: not (events.messages(loop="area9/hmi") or events.messages(event="unregistered")), NEVER,
+              "no effect of the HMI's registry put or delete")
         assert "area9/hmi" not in daemon.loops and "area9/eng" in daemon.loops
         assert wire.registry_key("area9/hmi") not in [k for k, _ in ok_replies(eng, wire.ALL_REGISTRY)]
 
@@ -416,8 +269,8 @@ def test_an_hmi_cannot_inject_samples_register_publish_or_command(site, daemon):
         hmi.put(wire.events_key(LOOP), wire.encode({"loop": LOOP, "daemon": "forged", "event": "trained"}))
         probe.put(wire.alarms_key(LOOP), wire.encode({**forged, "daemon": "probe"}))
         wait_for(lambda: alarms.messages(daemon="probe"), timeout=5, what="the daemon identity's alarm")
-        stays_false(lambda: alarms.messages(daemon="forged") or events.messages(daemon="forged"),
-                    "the HMI's forged alarm or event arrived")
+        holds(lambda: not (alarms.messages(daemon="forged") or events.messages(daemon="forged")), NEVER,
+              "no forged alarm or event of the HMI's")
 
         # queries: the HMI may query status only; not the commands, the registry, the daemons
         assert [msgpack.unpackb(p)["result"] for _, p in ok_replies(eng, wire.command_key(LOOP, "shelve"))] == ["ok"]
@@ -427,14 +280,15 @@ def test_an_hmi_cannot_inject_samples_register_publish_or_command(site, daemon):
         for selector in (wire.command_key(LOOP, "retrain"), wire.command_key(LOOP, "unshelve"), wire.ALL_COMMANDS,
                          wire.ALL_REGISTRY, wire.daemon_key("sec1") + "/status", "loopwatch/**"):
             assert not list(hmi.get(selector, timeout=NEVER)), f"the HMI got a reply (or an error) on {selector}"
-        stays_false(lambda: events.messages(loop=LOOP, event="retraining") or events.messages(event="unshelved"),
-                    "the HMI's command reached the daemon")
+        holds(lambda: not (events.messages(loop=LOOP, event="retraining") or events.messages(event="unshelved")),
+              NEVER, "no effect of the HMI's commands")
         assert loop_status(eng)["counters"]["training_collected"] == 200, "the loop was not retrained"
     finally:
         events.close()
         alarms.close()
 
 
+@pytest.mark.zenoh
 def test_a_plant_publisher_cannot_register_or_publish_results(site, daemon):
     eng = site.open("engineering")
     plant = site.open("plant-publisher")
@@ -446,7 +300,7 @@ def test_a_plant_publisher_cannot_register_or_publish_results(site, daemon):
         # the control for results: the daemon's own stats of the plant's samples arrive
         pub = plant.declare_publisher(SAMPLES, congestion_control=zenoh.CongestionControl.BLOCK)
         wait_for(lambda: pub.matching_status.matching, timeout=5, what="the daemon's subscriber, seen by the plant")
-        pub.put(batch(fault_trace(n=100), 0, 100))
+        pub.put(batch(plant_trace(n=100), 0, 100))
         wait_for(lambda: results.messages(loop=LOOP, daemon="sec1", state="training"), timeout=5,
                  what="the daemon's stats at engineering")
         pub.undeclare()
@@ -458,8 +312,8 @@ def test_a_plant_publisher_cannot_register_or_publish_results(site, daemon):
         probe.put(wire.alarms_key(LOOP), wire.encode({"loop": LOOP, "kind": "raised", "daemon": "probe"}))
         wait_for(lambda: events.messages(loop="area9/eng", event="registered"), timeout=5, what="engineering's")
         wait_for(lambda: results.messages(daemon="probe"), timeout=5, what="the daemon identity's alarm")
-        stays_false(lambda: events.messages(loop="area9/plant") or results.messages(daemon="forged"),
-                    "the plant publisher's registration or forged results arrived")
+        holds(lambda: not (events.messages(loop="area9/plant") or results.messages(daemon="forged")), NEVER,
+              "no registration nor forged result of the plant publisher's")
         assert "area9/plant" not in daemon.loops
         # and it reads nothing of loopwatch's
         for selector in (wire.ALL_STATUS, wire.ALL_REGISTRY, wire.command_key(LOOP, "retrain")):
@@ -469,6 +323,7 @@ def test_a_plant_publisher_cannot_register_or_publish_results(site, daemon):
         results.close()
 
 
+@pytest.mark.zenoh
 def test_a_role_needs_its_own_certificate_and_its_own_password(site, daemon):
     """The HMI's certificate with engineering's user and password connects (both are valid) but
     matches no subject, so it may do nothing."""
@@ -482,8 +337,8 @@ def test_a_role_needs_its_own_certificate_and_its_own_password(site, daemon):
         mixed.put(wire.registry_key("area9/mixed"), entry_json("area9/mixed"))
         eng.put(wire.registry_key("area9/eng"), entry_json("area9/eng"))
         wait_for(lambda: events.messages(loop="area9/eng", event="registered"), timeout=5, what="engineering's")
-        stays_false(lambda: events.messages(loop="area9/mixed") or mixed_events.messages(),
-                    "the mixed identity registered or received events")
+        holds(lambda: not (events.messages(loop="area9/mixed") or mixed_events.messages()), NEVER,
+              "no registration nor event for the mixed identity")
         assert "area9/mixed" not in daemon.loops
         assert not list(mixed.get(wire.ALL_STATUS, timeout=NEVER))
     finally:
@@ -492,10 +347,11 @@ def test_a_role_needs_its_own_certificate_and_its_own_password(site, daemon):
 
 
 
+@pytest.mark.zenoh
 def test_the_daemon_may_embed_the_router_itself(pki, tmp_path):
     """``loopwatch serve --zenoh-config router.json5``: one process fewer; the daemon's own
     entities are local to the router and the access control applies to every client."""
-    site = Site(pki, tmp_path)
+    site = Site(pki, tmp_path, DEPLOY)
     (tmp_path / "registry.yaml").write_text(REGISTRY)
     d = Daemon(site.config("router"), registry=tmp_path / "registry.yaml", state_dir=tmp_path / "state",
                daemon_id="embedded")
@@ -507,13 +363,13 @@ def test_the_daemon_may_embed_the_router_itself(pki, tmp_path):
         try:
             pub = plant.declare_publisher(SAMPLES, congestion_control=zenoh.CongestionControl.BLOCK)
             wait_for(lambda: pub.matching_status.matching, timeout=5, what="the daemon's subscriber")
-            trace = fault_trace(n=300)
+            trace = plant_trace(n=300)
             pub.put(batch(trace, 0, 100))
             wait_for(lambda: stats.messages(loop=LOOP, daemon="embedded"), timeout=5, what="stats at the HMI")
             hmi.put(SAMPLES, batch(trace, 100, 200))
             pub.put(batch(trace, 200, 300))
             wait_for(lambda: samples_counted(hmi) >= 200, timeout=5, what="the plant's second batch")
-            stays_false(lambda: samples_counted(hmi) != 200, "the HMI's samples reached the embedded daemon")
+            holds(lambda: samples_counted(hmi) == 200, NEVER, "200 samples (the HMI's never reach the embedded daemon)")
             pub.undeclare()
         finally:
             stats.close()
@@ -523,6 +379,8 @@ def test_the_daemon_may_embed_the_router_itself(pki, tmp_path):
 
 # -- the command line ---------------------------------------------------------------------------------
 
+@pytest.mark.zenoh
+@pytest.mark.slow
 def test_loopwatch_serve_runs_from_the_daemon_file(site, tmp_path):
     """The documented command, as a process of its own (with ``--mode client``: see below)."""
     (tmp_path / "registry.yaml").write_text(REGISTRY)

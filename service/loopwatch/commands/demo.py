@@ -13,7 +13,6 @@ import argparse
 import json
 import os
 import signal
-import socket
 import subprocess
 import sys
 import threading
@@ -25,6 +24,7 @@ import yaml
 import zenoh
 
 from loopwatch import wire
+from loopwatch.testing import free_port
 
 #: the demo plant: the paper's loop, two variants of it, and two other kinds of loop
 LOOPS = [
@@ -44,12 +44,6 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--samples", type=int, default=8000, help="samples per loop (1 s apart)")
     p.add_argument("--fault-at", type=int, default=5000, help="sample time (s) of the fault")
     p.add_argument("--timeout", type=float, default=90.0, help="give up after this many seconds")
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def _client(endpoint: str) -> zenoh.Session:
@@ -79,7 +73,7 @@ def run(args: argparse.Namespace) -> int:
 
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    endpoint = f"tcp/127.0.0.1:{args.port or _free_port()}"
+    endpoint = f"tcp/127.0.0.1:{args.port or free_port()}"
     registry = out / "registry.yaml"
     registry.write_text(yaml.safe_dump({"loops": registry_entries([parse_loop(s) for s in LOOPS])},
                                        sort_keys=False))
