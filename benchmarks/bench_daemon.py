@@ -61,10 +61,11 @@ from _common import (  # noqa: E402
     stop_process,
     wait_until,
 )
+from loopwatch.sim.plants import PAPER_MODEL  # noqa: E402
 
 TARGETS = {"single_msgs_per_s": 100_000.0, "batched_samples_per_s": 2_000_000.0,
            "latency_p99_ms": 2.0, "hot_registration_s": 2.0}
-MODEL = {"a": [-0.8930], "b": [0.1067], "nk": 1}
+MODEL = PAPER_MODEL   # the paper's model (13)
 TRAINING = 3000
 LOOPS = 4
 DAEMON_ID = "bench"
@@ -618,7 +619,7 @@ def breakdown(quick: bool) -> dict:
     repeats = 3 if quick else 7
     packb = msgpack.Packer(use_bin_type=True).pack
     unpackb, decode, feed, encode = msgpack.unpackb, wire.decode_samples, runner.feed, wire.encode
-    update = runner.detector.update
+    update = runner.detector.step   # the kernel the hot path runs
     single: dict[str, list] = {k: [] for k in ("hot_path", "msgpack_unpackb", "decode_samples", "runner_feed",
                                                "detector_update", "encode_stats")}
     # the daemon's hot path for a single sample, as the daemon's ingest runs it

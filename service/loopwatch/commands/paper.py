@@ -41,13 +41,17 @@ from pathlib import Path
 import numpy as np
 from pydantic import ValidationError
 
+from loopwatch.commands.args import HelpFormatter, int_at_least
+from loopwatch.commands.args import level as test_level
+from loopwatch.commands.figures import pyplot
 from loopwatch.core.detector import Batch, Detector
 from loopwatch.core.estimation import EstimationError
 from loopwatch.sim import plants
 from loopwatch.spec import LoopSpec
+from loopwatch.spec.registry import format_validation
 
 #: Model (13): ``y(t) = 0.8930 y(t-1) + 0.1067 u(t-1)``.
-MODEL = {"a": [-0.8930], "b": [0.1067], "nk": 1}
+MODEL = plants.PAPER_MODEL
 #: The reference (not given in the paper): a square wave, low, high and period in samples.
 REFERENCE = {"low": 0.5, "high": 1.0, "period": 400}
 #: The paper's measurement noise, sigma_w = 0.01.
@@ -411,24 +415,6 @@ def format_table(summary: dict) -> str:
     return "\n".join(rows)
 
 
-def pyplot():
-    """Import matplotlib's pyplot with the file-only Agg backend.
-
-    Raises
-    ------
-    RuntimeError
-        With an installation hint, when matplotlib is not installed.
-    """
-    try:
-        import matplotlib
-    except ImportError:
-        raise RuntimeError("plotting needs matplotlib, which is not installed; "
-                           "install it with: pip install 'loopwatch[plots]'") from None
-    matplotlib.use("Agg")  # no display: the figures only go to files
-    import matplotlib.pyplot as plt
-    return plt
-
-
 def write_figures(rep: Reproduction, directory: str | Path) -> list[Path]:
     """Write the PNGs of Figures 2 to 9 (names in :data:`FIGURES`) into ``directory``."""
     plt = pyplot()
@@ -525,32 +511,6 @@ def write_figures(rep: Reproduction, directory: str | Path) -> list[Path]:
 
 # -- command line ------------------------------------------------------------------------------
 
-class HelpFormatter(argparse.ArgumentDefaultsHelpFormatter, argparse.RawDescriptionHelpFormatter):
-    """Defaults in the option help, except the empty ones, and the epilog laid out as written."""
-
-    def _get_help_string(self, action):
-        if action.default is None or action.default is False:
-            return action.help  # "(default: None)" on an optional path says nothing
-        return super()._get_help_string(action)
-
-
-def _int_at_least(low: int):
-    def parse(text: str) -> int:
-        value = int(text)
-        if value < low:
-            raise argparse.ArgumentTypeError(f"must be an integer >= {low}, got {value}")
-        return value
-    parse.__name__ = "integer"  # argparse names the type in its error message
-    return parse
-
-
-def _level(text: str) -> float:
-    value = float(text)
-    if not 0.0 < value < 1.0:
-        raise argparse.ArgumentTypeError(f"must be strictly between 0 and 1, got {value}")
-    return value
-
-
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """The options of ``loopwatch paper``."""
     parser.formatter_class = HelpFormatter
@@ -567,25 +527,16 @@ the two-sided rate is reported too. Exit status 2 on inconsistent settings.
                         help="write the PNGs of Figures 2 to 9 into DIR (needs matplotlib)")
     parser.add_argument("--seed", type=int, default=DEFAULTS["seed"],
                         help="noise seed of the training record; the test records use SEED+1")
-    parser.add_argument("--train", type=_int_at_least(1), default=DEFAULTS["train"],
+    parser.add_argument("--train", type=int_at_least(1), default=DEFAULTS["train"],
                         help="training samples")
-    parser.add_argument("--samples", type=_int_at_least(WINDOW + 1), default=DEFAULTS["samples"],
+    parser.add_argument("--samples", type=int_at_least(WINDOW + 1), default=DEFAULTS["samples"],
                         help="length of the fault-free and of the faulty test record")
-    parser.add_argument("--fault-at", type=_int_at_least(1), default=DEFAULTS["fault_at"],
+    parser.add_argument("--fault-at", type=int_at_least(1), default=DEFAULTS["fault_at"],
                         help="first sample of the faulty record with the pole fault")
-    parser.add_argument("--lags", type=_int_at_least(0), default=DEFAULTS["lags"],
+    parser.add_argument("--lags", type=int_at_least(0), default=DEFAULTS["lags"],
                         help="FIR length L of the undermodelling")
-    parser.add_argument("--level", type=_level, default=DEFAULTS["level"],
+    parser.add_argument("--level", type=test_level, default=DEFAULTS["level"],
                         help="level of the two-sided test (11)")
-
-
-def _validation_message(exc: ValidationError) -> str:
-    parts = []
-    for err in exc.errors():
-        loc = ".".join(str(p) for p in err["loc"])
-        msg = err["msg"].removeprefix("Value error, ")
-        parts.append(f"{loc}: {msg}" if loc else msg)
-    return "; ".join(parts)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -600,7 +551,7 @@ def run(args: argparse.Namespace) -> int:
         rep = reproduce(seed=args.seed, train=args.train, samples=args.samples,
                         fault_at=args.fault_at, lags=args.lags, level=args.level)
     except ValidationError as exc:
-        print(f"loopwatch paper: {_validation_message(exc)}", file=sys.stderr)
+        print(f"loopwatch paper: {format_validation(exc)}", file=sys.stderr)
         return 2
     except (ValueError, EstimationError) as exc:  # inconsistent lengths, or a failed fit
         print(f"loopwatch paper: {exc}", file=sys.stderr)
