@@ -74,8 +74,15 @@ def make_daemon(tmp_path, port):
     made: list[Daemon] = []
     logs: list[io.StringIO] = []
 
-    def start(text: str | None = None, *, registry: Path | None = None, conf: zenoh.Config | None = None,
-              listen: int | None = None, daemon_id: str = "t1", **kw) -> Daemon:
+    def start(
+        text: str | None = None,
+        *,
+        registry: Path | None = None,
+        conf: zenoh.Config | None = None,
+        listen: int | None = None,
+        daemon_id: str = "t1",
+        **kw,
+    ) -> Daemon:
         if text is not None:
             registry = tmp_path / "registry.yaml"
             registry.write_text(text)
@@ -83,7 +90,9 @@ def make_daemon(tmp_path, port):
         if "log" not in kw:
             logs.append(io.StringIO())
             kw["log"] = EventLog(daemon_id, stream=logs[-1])
-        d = Daemon(conf or router_config(listen or port), registry=registry, daemon_id=daemon_id, **kw)
+        d = Daemon(
+            conf or router_config(listen or port), registry=registry, daemon_id=daemon_id, **kw
+        )
         made.append(d)
         d.start()
         return d

@@ -149,7 +149,7 @@ def test_plant_fault_raises_alarm_that_the_watcher_prints_and_status_ranks_first
                    *[a for s in LOOPS for a in ("--loops", s)])
     assert r.returncode == 0, r.stderr
     procs: list[Proc] = []
-    daemon = make_daemon(r.stdout)
+    make_daemon(r.stdout)
     try:
         ep = endpoint(port)
         watcher = Proc("watch", "--connect", ep, "--key", wire.alarms_key("area1/dcmotor1"),
@@ -208,7 +208,7 @@ def test_plant_fault_raises_alarm_that_the_watcher_prints_and_status_ranks_first
 @pytest.mark.zenoh
 def test_status_retrain_command(make_daemon, port, capsys):
     entries = catalog.registry_entries(["area1/dcmotor1=dc_motor"], **SMALL)
-    daemon = make_daemon(yaml.safe_dump({"loops": entries}))
+    make_daemon(yaml.safe_dump({"loops": entries}))
     ep = endpoint(port)
     sims = plant.build(["area1/dcmotor1=dc_motor"], rate=10.0)
     plant.main(client_config(port), sims, rate=10.0, speed=None, batch=100, samples=1200)

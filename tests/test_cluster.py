@@ -23,7 +23,6 @@ from loopwatch import wire
 from loopwatch.daemon import Daemon
 from loopwatch.daemon.logs import EventLog
 from loopwatch.daemon.ownership import assign
-from loopwatch.testing import StatsLog as Stats
 from loopwatch.testing import (
     Collector,
     client_config,
@@ -37,6 +36,7 @@ from loopwatch.testing import (
     wait_routed,
     write_registry,
 )
+from loopwatch.testing import StatsLog as Stats
 from loopwatch.testing.secure import SECURE_LOOP, SECURE_REGISTRY
 
 pytestmark = pytest.mark.zenoh
@@ -180,7 +180,8 @@ def test_a_shard_pins_its_area_and_its_loops_fall_back_when_its_daemon_stops(tmp
     # loop is in ``loops``: waited for, not read at once)
     wait_for(lambda: b.counters["taken_over"] + c.counters["taken_over"] - taken == len(AREA1), timeout=2,
              what="area1 taken over from A's copies")
-    holds(lambda: placed_as((b, c), after), QUIET, "the fallback placement", explain=lambda: running((b, c)))
+    holds(lambda: placed_as((b, c), after), QUIET, "the fallback placement",
+          explain=lambda: running((b, c)))
     cl.no_trouble_logged()
     print({"fell_back_s": round(fell_back, 3)})
 
@@ -220,7 +221,8 @@ def test_a_registration_is_applied_by_every_daemon_run_by_its_owner_and_announce
     wait_for(lambda: all(set(d.applied) == set(loops) for d in ds), timeout=5, what="applied by both")
     wait_for(lambda: placed_as(ds, owners), timeout=5, what="each loop run by its owner only")
     wait_for(lambda: len(events.messages(event="registered")) >= len(loops), timeout=5, what="registered events")
-    holds(lambda: len(events.messages(event="registered")) == len(loops), QUIET, "one registered event per loop")
+    holds(lambda: len(events.messages(event="registered")) == len(loops), QUIET,
+          "one registered event per loop")
     registered = events.messages(event="registered")
     assert sorted(e["loop"] for e in registered) == sorted(loops), "one registered event per loop"
     assert all(e["daemon"] == owners[e["loop"]] for e in registered), "announced by the owner"

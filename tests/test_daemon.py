@@ -14,7 +14,15 @@ import msgpack
 import pytest
 import zenoh
 from loopwatch import wire
-from loopwatch.testing import client_config, fault_trace, free_port, publish, query, wait_for, wait_routed
+from loopwatch.testing import (
+    client_config,
+    fault_trace,
+    free_port,
+    publish,
+    query,
+    wait_for,
+    wait_routed,
+)
 
 pytestmark = pytest.mark.zenoh
 

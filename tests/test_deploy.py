@@ -31,11 +31,11 @@ from pathlib import Path
 import pytest
 import yaml
 import zenoh
-from loopwatch.testing import free_port, wait_for
 from loopwatch.commands import cli
 from loopwatch.commands.router import router_config
 from loopwatch.sim import catalog
 from loopwatch.spec.registry import load_file
+from loopwatch.testing import free_port, wait_for
 
 ROOT = Path(__file__).resolve().parent.parent
 DEPLOY = ROOT / "deploy"
@@ -510,7 +510,8 @@ def test_loopwatch_router_routes_between_clients_and_stops_on_sigterm(tmp_path):
     early.start()
     router = pub = None
     try:
-        time.sleep(0.3)   # the client is trying before the router exists (nothing to observe: it retries inside zenoh)
+        # the client is trying before the router exists (inside zenoh.open: nothing to wait on)
+        time.sleep(0.3)
         router = Router("--zenoh-config", str(conf_file))
         started = router.started()
         assert started["listen"] == [f"tcp/127.0.0.1:{port}"] and started["config"] == str(conf_file)

@@ -16,6 +16,7 @@ import sys
 import textwrap
 import threading
 import time
+from pathlib import Path
 
 import pytest
 import zenoh
@@ -24,7 +25,6 @@ from loopwatch.daemon.logs import EventLog
 from loopwatch.daemon.store import StateStore
 from loopwatch.monitor.runner import LoopRunner
 from loopwatch.testing import (
-    client_config,
     entry,
     fault_trace,
     free_port,
@@ -36,7 +36,14 @@ from loopwatch.testing import (
     write_registry,
 )
 from loopwatch.testing.events import alarm_sequence_is_consistent, distinct_events
-from loopwatch.testing.processes import Lines, log_events, serve, spawn_router, stop_process, wait_log
+from loopwatch.testing.processes import (
+    Lines,
+    log_events,
+    serve,
+    spawn_router,
+    stop_process,
+    wait_log,
+)
 
 pytestmark = [pytest.mark.zenoh, pytest.mark.slow]
 
@@ -261,6 +268,7 @@ def test_daemon_as_client_reconnects_after_a_router_restart(tmp_path, port, clie
         newcomer = c2.liveliness().declare_subscriber(wire.daemon_key("k2"), lambda s: seen.append(str(s.kind).rpartition(".")[2]),
                                                       history=True)
         wait_for(lambda: "PUT" in seen, what="the token seen by a new session")
+        newcomer.undeclare()
 
         wait_for(lambda: pub.matching_status.matching, timeout=10, what="the daemon's subscriber again")
         sent += put_batches(pub, trace, 400, 600)
@@ -268,6 +276,7 @@ def test_daemon_as_client_reconnects_after_a_router_restart(tmp_path, port, clie
         st = wait_for(lambda: (s := loop_status(c2, loop)) and s["counters"]["samples"] == 600 and s,
                       what="every sample counted")
         assert st["state"] == "monitoring" and st["counters"]["tested"] == 300
+        token_sub.undeclare()
         print(f"\nrouter restart: killed -> restarted {restarted - killed:.2f} s, "
               f"restarted -> daemon token back {reconnected - restarted:.2f} s")
     finally:

@@ -112,7 +112,8 @@ def test_three_daemons_share_the_loops_survive_a_sigkill_and_rebalance(tmp_path,
         restarted = time.monotonic()
         wait_for(lambda: {r[1] for r in stats.since(restarted) if r[2] == victim} >= set(moved), timeout=10,
                  what=f"{victim}'s loops back on it")
-        time.sleep(1.0)   # the last 0.8 s read below then come after the handback (transient owners left out)
+        # the last 0.8 s read below then come after the handback (its transient owners left out)
+        time.sleep(1.0)
         back = {r[1] for r in stats.since(time.monotonic() - 0.8) if r[2] == victim}
         assert back == set(moved) and 0.2 < len(moved) / len(LOOPS) < 0.5, (len(moved), sorted(back))
         final = stats.owners(time.monotonic() - 0.8)

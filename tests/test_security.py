@@ -35,7 +35,15 @@ from loopwatch.commands.serve import add_arguments, daemon_config
 from loopwatch.daemon import Daemon
 from loopwatch.testing import Collector, batch, fault_trace, holds, ok_replies, wait_for
 from loopwatch.testing import loop_status as status_of
-from loopwatch.testing.secure import PLACEHOLDER, ROLES, SECURE_LOOP, SECURE_REGISTRY, SECURE_SAMPLES, SECURE_TOKEN, Site
+from loopwatch.testing.secure import (
+    PLACEHOLDER,
+    ROLES,
+    SECURE_LOOP,
+    SECURE_REGISTRY,
+    SECURE_SAMPLES,
+    SECURE_TOKEN,
+    Site,
+)
 from loopwatch.testing.secure import SECURE_TRAIN as TRAIN
 from loopwatch.testing.secure import SECURE_WINDOW as WINDOW
 

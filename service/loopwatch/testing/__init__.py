@@ -16,10 +16,37 @@ zenoh is imported where a session is made, not by importing this package.
 
 from loopwatch.testing.collect import Collector, StatsLog
 from loopwatch.testing.loops import batch, entry, fault_trace, publish, put_batches, write_registry
-from loopwatch.testing.net import HOST, client_config, endpoint, free_port, router_config, wait_routed, zenoh_config
+from loopwatch.testing.net import (
+    HOST,
+    client_config,
+    endpoint,
+    free_port,
+    router_config,
+    wait_routed,
+    zenoh_config,
+)
 from loopwatch.testing.queries import loop_status, ok_replies, query
 from loopwatch.testing.waits import holds, wait_for
 
-__all__ = ["HOST", "Collector", "StatsLog", "batch", "client_config", "endpoint", "entry", "fault_trace",
-           "free_port", "holds", "loop_status", "ok_replies", "publish", "put_batches", "query",
-           "router_config", "wait_for", "wait_routed", "write_registry", "zenoh_config"]
+__all__ = [
+    "HOST",
+    "Collector",
+    "StatsLog",
+    "batch",
+    "client_config",
+    "endpoint",
+    "entry",
+    "fault_trace",
+    "free_port",
+    "holds",
+    "loop_status",
+    "ok_replies",
+    "publish",
+    "put_batches",
+    "query",
+    "router_config",
+    "wait_for",
+    "wait_routed",
+    "write_registry",
+    "zenoh_config",
+]

@@ -18,7 +18,9 @@ class Collector:
     """A subscriber that keeps every message with its key, decoded by ``decode`` (msgpack unless
     told otherwise); ``messages(**match)`` are those whose fields equal ``match``."""
 
-    def __init__(self, session: zenoh.Session, key: str, decode: Callable[[bytes], Any] = msgpack.unpackb):
+    def __init__(
+        self, session: zenoh.Session, key: str, decode: Callable[[bytes], Any] = msgpack.unpackb
+    ):
         self.items: list[tuple[str, Any]] = []
         self._decode = decode
         self._lock = threading.Lock()
@@ -65,7 +67,11 @@ class StatsLog:
 
     def of(self, loop: str | None = None, daemon: str | None = None) -> list[tuple]:
         with self.lock:
-            return [r for r in self.rows if (loop is None or r[1] == loop) and (daemon is None or r[2] == daemon)]
+            return [
+                r
+                for r in self.rows
+                if (loop is None or r[1] == loop) and (daemon is None or r[2] == daemon)
+            ]
 
     def since(self, t0: float) -> list[tuple]:
         with self.lock:
@@ -94,8 +100,11 @@ class StatsLog:
             mine = by.setdefault(loop, {})
             for t in ts:
                 mine.setdefault(t, []).append(daemon)
-        return {loop: {t: ds for t, ds in mine.items() if len(ds) > 1} for loop, mine in by.items()
-                if any(len(ds) > 1 for ds in mine.values())}
+        return {
+            loop: {t: ds for t, ds in mine.items() if len(ds) > 1}
+            for loop, mine in by.items()
+            if any(len(ds) > 1 for ds in mine.values())
+        }
 
     def no_sample_twice(self) -> None:
         """Each sample time of each loop is in the stats once: no sample processed by two

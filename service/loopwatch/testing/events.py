@@ -26,5 +26,6 @@ def alarm_sequence_is_consistent(alarms: list[dict]) -> None:
     new event id) for an alarm that stands."""
     for test in ("variance", "mean"):
         kinds = [a["kind"] for a in alarms if a["test"] == test]
-        assert kinds == [("raised", "cleared")[i % 2] for i in range(len(kinds))], \
+        assert kinds == [("raised", "cleared")[i % 2] for i in range(len(kinds))], (
             f"{test}: a second 'raised' without a 'cleared' between: {kinds}"
+        )

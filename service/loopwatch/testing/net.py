@@ -31,8 +31,10 @@ def endpoint(port: int) -> str:
     return f"tcp/{HOST}:{port}"
 
 
-def zenoh_config(mode: str, *, listen: int | None = None, connect: int | None = None) -> zenoh.Config:
-    """A Config in ``mode`` listening on and/or connecting to loopback ports, multicast scouting off."""
+def zenoh_config(
+    mode: str, *, listen: int | None = None, connect: int | None = None
+) -> zenoh.Config:
+    """A Config in ``mode`` on loopback (listening, connecting or both), no multicast scouting."""
     import zenoh
 
     conf = zenoh.Config()
@@ -61,6 +63,10 @@ def wait_routed(session: zenoh.Session, key: str, timeout: float = 10.0) -> None
     """
     pub = session.declare_publisher(key)
     try:
-        wait_for(lambda: pub.matching_status.matching, timeout, what=f"a subscriber of {key} at the router")
+        wait_for(
+            lambda: pub.matching_status.matching,
+            timeout,
+            what=f"a subscriber of {key} at the router",
+        )
     finally:
         pub.undeclare()

@@ -33,10 +33,14 @@ def stop_process(proc: subprocess.Popen | None, timeout: float = 10.0) -> int | 
 
 
 def serve(log: Path, *args: object) -> subprocess.Popen:
-    """``python -m loopwatch.commands.cli serve ARGS`` with its stderr (the JSON log) going to ``log``."""
+    """``python -m loopwatch.commands.cli serve ARGS``, its stderr (the JSON log) into ``log``."""
     with open(log, "w") as err:
-        return subprocess.Popen([sys.executable, "-m", "loopwatch.commands.cli", "serve", *map(str, args)],
-                                stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=err)
+        return subprocess.Popen(
+            [sys.executable, "-m", "loopwatch.commands.cli", "serve", *map(str, args)],
+            stdin=subprocess.DEVNULL,
+            stdout=subprocess.DEVNULL,
+            stderr=err,
+        )
 
 
 def log_events(log: Path) -> list[dict]:
@@ -46,17 +50,21 @@ def log_events(log: Path) -> list[dict]:
         if line.startswith("{"):
             try:
                 events.append(json.loads(line))
-            except ValueError:   # a line being written
+            except ValueError:  # a line being written
                 pass
     return events
 
 
 def wait_log(log: Path, event: str, proc: subprocess.Popen, timeout: float = 20.0) -> dict:
     """The first ``event`` in ``log``; fails at once if ``proc`` exits first."""
+
     def found():
         if proc.poll() is not None:
-            raise AssertionError(f"the process exited ({proc.returncode}) before {event!r}:\n{log.read_text()}")
+            raise AssertionError(
+                f"the process exited ({proc.returncode}) before {event!r}:\n{log.read_text()}"
+            )
         return next((e for e in log_events(log) if e["event"] == event), None)
+
     return wait_for(found, timeout=timeout, what=f"{event!r} in {log.name}")
 
 
@@ -79,14 +87,19 @@ class Lines:
 def spawn_router(port: int, *, timeout: float = 20.0) -> subprocess.Popen:
     """A bare router process (:mod:`loopwatch.testing.router`) on ``port``, returned once it
     listens; raises if it does not within ``timeout`` s."""
-    proc = subprocess.Popen([sys.executable, "-m", "loopwatch.testing.router", str(port)],
-                            stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "loopwatch.testing.router", str(port)],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.DEVNULL,
+        text=True,
+    )
     got: list[str] = []
     reader = threading.Thread(target=lambda: got.append(proc.stdout.readline()), daemon=True)
     reader.start()
     reader.join(timeout)
     if not got or not got[0].startswith("ready"):
         stop_process(proc)
-        raise AssertionError(f"router on port {port} did not start within {timeout} s "
-                             f"(exit code {proc.poll()})")
+        raise AssertionError(
+            f"router on port {port} did not start within {timeout} s (exit code {proc.poll()})"
+        )
     return proc

@@ -21,10 +21,15 @@ def query(session: zenoh.Session, selector: str, timeout: float = 5.0) -> list[d
     return out
 
 
-def ok_replies(session: zenoh.Session, selector: str, timeout: float = 2.0) -> list[tuple[str, bytes]]:
+def ok_replies(
+    session: zenoh.Session, selector: str, timeout: float = 2.0
+) -> list[tuple[str, bytes]]:
     """(key, payload) of the good replies, the errors left out: for checks of who may ask what."""
-    return [(str(r.ok.key_expr), r.ok.payload.to_bytes()) for r in session.get(selector, timeout=timeout)
-            if r.ok is not None]
+    return [
+        (str(r.ok.key_expr), r.ok.payload.to_bytes())
+        for r in session.get(selector, timeout=timeout)
+        if r.ok is not None
+    ]
 
 
 def loop_status(session: zenoh.Session, loop: str, timeout: float = 5.0) -> dict | None:

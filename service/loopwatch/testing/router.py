@@ -26,7 +26,7 @@ def main(argv: list[str]) -> int:
     session = zenoh.open(router_config(port))
     try:
         print(f"ready {session.zid()}", flush=True)
-        while not stop.wait(0.2):   # a timed wait: the signal handler runs between two
+        while not stop.wait(0.2):  # a timed wait: the signal handler runs between two
             pass
     finally:
         session.close()

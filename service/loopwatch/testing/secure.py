@@ -38,9 +38,13 @@ SECURE_REGISTRY = f"""loops:
     quality: {{liveliness: {SECURE_TOKEN}}}
 """
 
-SERVER_EXT = ("basicConstraints=CA:FALSE\nkeyUsage=critical,digitalSignature\nextendedKeyUsage=serverAuth\n"
-              "subjectAltName=DNS:localhost,IP:127.0.0.1\n")
-CLIENT_EXT = "basicConstraints=CA:FALSE\nkeyUsage=critical,digitalSignature\nextendedKeyUsage=clientAuth\n"
+SERVER_EXT = (
+    "basicConstraints=CA:FALSE\nkeyUsage=critical,digitalSignature\nextendedKeyUsage=serverAuth\n"
+    "subjectAltName=DNS:localhost,IP:127.0.0.1\n"
+)
+CLIENT_EXT = (
+    "basicConstraints=CA:FALSE\nkeyUsage=critical,digitalSignature\nextendedKeyUsage=clientAuth\n"
+)
 
 
 def _openssl(*args: str, cwd: Path) -> None:
@@ -48,25 +52,74 @@ def _openssl(*args: str, cwd: Path) -> None:
 
 
 def _make_ca(d: Path, name: str) -> None:
-    _openssl("req", "-x509", "-newkey", "ec", "-pkeyopt", "ec_paramgen_curve:prime256v1", "-nodes",
-             "-days", "2", "-subj", f"/CN={name}", "-keyout", "ca-key.pem", "-out", "ca.pem",
-             "-addext", "basicConstraints=critical,CA:TRUE", "-addext", "keyUsage=critical,keyCertSign,cRLSign",
-             cwd=d)
+    _openssl(
+        "req",
+        "-x509",
+        "-newkey",
+        "ec",
+        "-pkeyopt",
+        "ec_paramgen_curve:prime256v1",
+        "-nodes",
+        "-days",
+        "2",
+        "-subj",
+        f"/CN={name}",
+        "-keyout",
+        "ca-key.pem",
+        "-out",
+        "ca.pem",
+        "-addext",
+        "basicConstraints=critical,CA:TRUE",
+        "-addext",
+        "keyUsage=critical,keyCertSign,cRLSign",
+        cwd=d,
+    )
 
 
 def _make_leaf(d: Path, file: str, cn: str, extensions: str) -> None:
-    _openssl("req", "-newkey", "ec", "-pkeyopt", "ec_paramgen_curve:prime256v1", "-nodes", "-subj", f"/CN={cn}",
-             "-keyout", f"{file}-key.pem", "-out", f"{file}.csr", cwd=d)
+    _openssl(
+        "req",
+        "-newkey",
+        "ec",
+        "-pkeyopt",
+        "ec_paramgen_curve:prime256v1",
+        "-nodes",
+        "-subj",
+        f"/CN={cn}",
+        "-keyout",
+        f"{file}-key.pem",
+        "-out",
+        f"{file}.csr",
+        cwd=d,
+    )
     (d / f"{file}.ext").write_text(extensions)
-    _openssl("x509", "-req", "-in", f"{file}.csr", "-CA", "ca.pem", "-CAkey", "ca-key.pem", "-CAcreateserial",
-             "-days", "2", "-out", f"{file}.pem", "-extfile", f"{file}.ext", cwd=d)
+    _openssl(
+        "x509",
+        "-req",
+        "-in",
+        f"{file}.csr",
+        "-CA",
+        "ca.pem",
+        "-CAkey",
+        "ca-key.pem",
+        "-CAcreateserial",
+        "-days",
+        "2",
+        "-out",
+        f"{file}.pem",
+        "-extfile",
+        f"{file}.ext",
+        cwd=d,
+    )
 
 
 def make_pki(root: Path) -> dict:
     """``etc``: what /etc/loopwatch holds on a real host; ``rogue``: a CA the router does not
     trust; ``passwords``: each role's, also written to ``etc/usrpwd.txt``."""
     if shutil.which("openssl") is None:
-        raise RuntimeError("the secured site needs the openssl command (apt-get install -y openssl)")
+        raise RuntimeError(
+            "the secured site needs the openssl command (apt-get install -y openssl)"
+        )
     etc, rogue = root / "etc", root / "rogue"
     (etc / "tls").mkdir(parents=True)
     rogue.mkdir()
@@ -76,7 +129,7 @@ def make_pki(root: Path) -> dict:
     for role in ROLES:
         _make_leaf(tls, role, role, CLIENT_EXT)
     _make_ca(rogue, "someone else's CA")
-    _make_leaf(rogue, "engineering", "engineering", CLIENT_EXT)   # the right name, the wrong issuer
+    _make_leaf(rogue, "engineering", "engineering", CLIENT_EXT)  # the right name, the wrong issuer
     passwords = {role: secrets.token_urlsafe(16) for role in ROLES}
     (etc / "usrpwd.txt").write_text("".join(f"{role}:{pw}\n" for role, pw in passwords.items()))
     return {"etc": etc, "rogue": rogue, "passwords": passwords}
@@ -95,8 +148,15 @@ class Site:
         self.port = free_port()
         self.sessions: list[zenoh.Session] = []
 
-    def config(self, name: str, *, password: str | None = None, user: str | None = None,
-               tls: dict | None = None, timeout_ms: int | None = None) -> zenoh.Config:
+    def config(
+        self,
+        name: str,
+        *,
+        password: str | None = None,
+        user: str | None = None,
+        tls: dict | None = None,
+        timeout_ms: int | None = None,
+    ) -> zenoh.Config:
         """A committed file with its placeholder paths pointed at ``etc``, loaded by zenoh."""
         text = (self.deploy / f"{name}.json5").read_text()
         assert PLACEHOLDER in text
@@ -105,10 +165,12 @@ class Site:
         conf = zenoh.Config.from_file(str(path))
         endpoint = json.dumps([f"tls/localhost:{self.port}"])
         if name == "router":
-            conf.insert_json5("listen/endpoints", endpoint)   # loopback only, not [::]
+            conf.insert_json5("listen/endpoints", endpoint)  # loopback only, not [::]
             return conf
         conf.insert_json5("connect/endpoints", endpoint)
-        conf.insert_json5("transport/auth/usrpwd/password", json.dumps(password or self.passwords[name]))
+        conf.insert_json5(
+            "transport/auth/usrpwd/password", json.dumps(password or self.passwords[name])
+        )
         if user is not None:
             conf.insert_json5("transport/auth/usrpwd/user", json.dumps(user))
         for key, value in (tls or {}).items():
@@ -120,7 +182,7 @@ class Site:
     def file(self, role: str) -> Path:
         """The committed file as it would be installed: real paths, port and password."""
         text = (self.deploy / f"{role}.json5").read_text().replace(PLACEHOLDER, f"{self.etc}/")
-        text = text.replace(":7447\"", f":{self.port}\"")
+        text = text.replace(':7447"', f':{self.port}"')
         placeholder = f'"CHANGE-ME-{role}-password"'
         assert placeholder in text
         path = self.workdir / f"installed-{role}.json5"

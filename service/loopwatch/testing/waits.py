@@ -9,9 +9,13 @@ from typing import TypeVar
 T = TypeVar("T")
 
 
-def wait_for(condition: Callable[[], T], timeout: float = 10.0, what: str = "condition",
-             interval: float = 0.02) -> T:
-    """Poll ``condition`` until it returns something truthy, and return that; fail after ``timeout`` s.
+def wait_for(
+    condition: Callable[[], T],
+    timeout: float = 10.0,
+    what: str = "condition",
+    interval: float = 0.02,
+) -> T:
+    """Poll ``condition`` until it returns something truthy and return it; fail after ``timeout`` s.
 
     >>> wait_for(lambda: [1], what="a list")
     [1]
@@ -26,8 +30,13 @@ def wait_for(condition: Callable[[], T], timeout: float = 10.0, what: str = "con
         time.sleep(interval)
 
 
-def holds(condition: Callable[[], object], seconds: float, what: str = "condition",
-          interval: float = 0.02, explain: Callable[[], object] | None = None) -> None:
+def holds(
+    condition: Callable[[], object],
+    seconds: float,
+    what: str = "condition",
+    interval: float = 0.02,
+    explain: Callable[[], object] | None = None,
+) -> None:
     """Check that ``condition`` stays truthy for ``seconds``: the "nothing more comes" check, made
     after a positive one (a wait that must last, checked all along rather than at its end).
 
