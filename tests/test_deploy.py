@@ -35,7 +35,7 @@ from loopwatch.commands import cli
 from loopwatch.commands.router import router_config
 from loopwatch.sim import catalog
 from loopwatch.spec.registry import load_file
-from loopwatch.testing import free_port, wait_for
+from loopwatch.testing import Collector, free_port, wait_for
 
 ROOT = Path(__file__).resolve().parent.parent
 DEPLOY = ROOT / "deploy"
@@ -482,12 +482,6 @@ def client_conf(name: str, port: int) -> zenoh.Config:
     return conf
 
 
-class Received:
-    def __init__(self, session: zenoh.Session, key: str):
-        self.items: list[bytes] = []
-        self.sub = session.declare_subscriber(key, lambda s: self.items.append(s.payload.to_bytes()))
-
-
 def _close(*sessions) -> None:
     for s in sessions:
         if s is not None:
@@ -519,16 +513,16 @@ def test_loopwatch_router_routes_between_clients_and_stops_on_sigterm(tmp_path):
         assert opened, "the daemon client did not wait for its router"
         sub = opened[0]
         assert started["zid"] in {str(z) for z in sub.info.routers_zid()}, "the process is not a router"
-        received = Received(sub, "plant/area1/fic101/samples")
+        received = Collector(sub, "plant/area1/fic101/samples", decode=bytes)
         pub = zenoh.open(client_conf("publisher-client.json5", port))
         publisher = pub.declare_publisher("plant/area1/fic101/samples",
                                           congestion_control=zenoh.CongestionControl.BLOCK)
         wait_for(lambda: publisher.matching_status.matching, timeout=5, what="the subscriber, seen by the publisher")
         publisher.put(b"sample-1")
-        wait_for(lambda: received.items, timeout=5, what="the sample through the router")
-        assert received.items == [b"sample-1"]
+        wait_for(received.payloads, timeout=5, what="the sample through the router")
+        assert received.payloads() == [b"sample-1"]
         publisher.undeclare()
-        received.sub.undeclare()
+        received.close()
         rc, took = router.terminate(timeout=5)   # clients still connected
         assert rc == 0 and took < 5, (rc, took, router.lines)
         [stopped] = router.events("router_stopped")
@@ -580,7 +574,7 @@ def test_the_site_and_area_topology_on_loopback():
         assert {str(z) for z in hmi.info.routers_zid()} == {site_started["zid"]}
         assert {str(z) for z in plant.info.routers_zid()} == {area_started["zid"]}
 
-        received = Received(hmi, "plant/area1/**")
+        received = Collector(hmi, "plant/area1/**", decode=bytes)
         publisher = plant.declare_publisher("plant/area1/fic101/samples",
                                             congestion_control=zenoh.CongestionControl.BLOCK)
         # matching means the HMI's subscription crossed site router -> area router
@@ -594,9 +588,9 @@ def test_the_site_and_area_topology_on_loopback():
         def three_arrived():
             publisher.put(f"sample-{sent[0]}".encode())
             sent[0] += 1
-            return len(received.items) >= 3
+            return len(received.payloads()) >= 3
         wait_for(three_arrived, timeout=15, interval=0.1, what="the samples across both routers")
-        got = list(received.items)
+        got = received.payloads()
         first = int(got[0].split(b"-")[1])
         assert got == [f"sample-{first + k}".encode() for k in range(len(got))]
 
@@ -607,7 +601,7 @@ def test_the_site_and_area_topology_on_loopback():
         assert wait_for(ask, timeout=10, interval=0.1, what="a reply across both routers") == [b"ok"]
         queryable.undeclare()
         publisher.undeclare()
-        received.sub.undeclare()
+        received.close()
         for router in (area, site):
             rc, took = router.terminate(timeout=5)
             assert rc == 0 and took < 5, (rc, took, router.lines)

@@ -68,16 +68,9 @@ class Results(Collector):
 
 
 @pytest.fixture
-def daemon(site, tmp_path):
-    registry = tmp_path / "registry.yaml"
-    registry.write_text(REGISTRY)
-    d = Daemon(site.config("daemon"), registry=registry, state_dir=tmp_path / "state", daemon_id="sec1",
-               watch_interval=0.1)
-    d.start()
-    try:
-        yield d
-    finally:
-        d.stop()
+def daemon(site, make_daemon):
+    """The site's daemon, a client of its router with the daemon's identity, running the loop."""
+    return make_daemon(REGISTRY, conf=site.config("daemon"), daemon_id="sec1", watch_interval=0.1)
 
 
 # -- helpers over zenoh -------------------------------------------------------------------------------
