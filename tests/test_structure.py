@@ -52,6 +52,7 @@ def _auto_spec(**model):
                                     "training": {"samples": 5000}})
 
 
+@pytest.mark.slow
 def test_detector_with_auto_orders_reports_its_choice_and_keeps_it_in_its_state():
     import msgpack
 
