@@ -10,6 +10,7 @@ import yaml
 
 from loopwatch import wire
 from loopwatch.sim import plants
+from loopwatch.sim.faults import Fault
 from loopwatch.testing.waits import wait_for
 
 if TYPE_CHECKING:
@@ -46,7 +47,7 @@ def fault_trace(seed: int, n: int, at: int | None = None, kind: str = "poles") -
     """
     loop = plants.dc_motor(seed=seed)
     if at is not None:
-        loop.schedule(plants.Fault(kind, at=at))
+        loop.schedule(Fault(kind, at=at))
     return loop.run(n)
 
 
