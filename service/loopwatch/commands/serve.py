@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import argparse
+import json
 import re
+import secrets
 import signal
 import sys
 import threading
@@ -17,7 +19,7 @@ from loopwatch.commands.args import (
     add_zenoh_arguments,
     make_config,
 )
-from loopwatch.daemon.daemon import Daemon, default_daemon_id
+from loopwatch.daemon.daemon import Daemon, DaemonIdInUse, default_daemon_id
 from loopwatch.daemon.logs import EventLog
 from loopwatch.daemon.ownership import check_shard
 from loopwatch.spec.registry import RegistryError
@@ -30,8 +32,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="YAML registry of loops, watched for changes")
     opt("--state-dir", "LOOPWATCH_STATE_DIR", default="./loopwatch-state", metavar="DIR",
         help="where trained baselines and Zenoh registrations persist")
-    opt("--daemon-id", "LOOPWATCH_DAEMON_ID", default=default_daemon_id(),
-        help="this daemon's id, [A-Za-z0-9_-]")
+    opt("--daemon-id", "LOOPWATCH_DAEMON_ID",
+        help="this daemon's id, [A-Za-z0-9_-]; default the host name and six hex digits of the "
+             "Zenoh session id, unique per process")
     opt("--watch-interval", "LOOPWATCH_WATCH_INTERVAL", type=float, default=1.0,
         help="seconds between checks of the registry file")
     opt("--flush-interval", "LOOPWATCH_FLUSH_INTERVAL", type=float, default=5.0,
@@ -63,7 +66,7 @@ def daemon_config(args: argparse.Namespace) -> zenoh.Config:
 
 
 def run(args: argparse.Namespace) -> int:
-    if not re.fullmatch(r"[A-Za-z0-9_-]+", args.daemon_id or ""):
+    if args.daemon_id is not None and not re.fullmatch(r"[A-Za-z0-9_-]+", args.daemon_id):
         print(f"loopwatch serve: --daemon-id {args.daemon_id!r} must be [A-Za-z0-9_-]+", file=sys.stderr)
         return 2
     try:
@@ -74,12 +77,18 @@ def run(args: argparse.Namespace) -> int:
     except ValueError as exc:
         print(f"loopwatch serve: {exc}", file=sys.stderr)
         return 2
-    log = EventLog(args.daemon_id)
     try:
         conf = daemon_config(args)
+        zid = json.loads(conf.get_json("id"))   # a config file's own id stands
+        if zid is None:
+            zid = secrets.token_hex(8)
+            conf.insert_json5("id", json.dumps(zid))
     except Exception as exc:
         print(f"loopwatch serve: bad zenoh configuration: {exc}", file=sys.stderr)
         return 2
+    if args.daemon_id is None:
+        args.daemon_id = default_daemon_id(str(zid))
+    log = EventLog(args.daemon_id)
     daemon = Daemon(conf, registry=Path(args.registry) if args.registry else None, state_dir=Path(args.state_dir),
                     daemon_id=args.daemon_id, log=log, watch_interval=args.watch_interval,
                     flush_interval=args.flush_interval, shard=args.shard, settle=args.settle,
@@ -91,6 +100,10 @@ def run(args: argparse.Namespace) -> int:
         daemon.start()
     except RegistryError as exc:
         print(f"loopwatch serve: {exc}", file=sys.stderr)
+        return 2
+    except DaemonIdInUse as exc:
+        print(f"loopwatch serve: {exc}", file=sys.stderr)
+        daemon.stop()
         return 2
     except Exception as exc:
         print(f"loopwatch serve: cannot start: {type(exc).__name__}: {exc}", file=sys.stderr)

@@ -27,6 +27,7 @@ from types import TracebackType
 
 import zenoh
 
+from loopwatch import wire
 from loopwatch.daemon.assessing import Assessing
 from loopwatch.daemon.fitter import Fitter
 from loopwatch.daemon.flusher import Flusher
@@ -45,8 +46,15 @@ from loopwatch.daemon.store import StateStore
 from loopwatch.spec import LoopSpec
 
 
-def default_daemon_id() -> str:
-    return re.sub(r"[^A-Za-z0-9_-]", "-", socket.gethostname()) or "loopwatch"
+class DaemonIdInUse(RuntimeError):
+    """Another live daemon has this daemon's id: two daemons would claim the same loops."""
+
+
+def default_daemon_id(zid: str) -> str:
+    """The host name and the first six hex digits of the Zenoh session id: unique per process, so
+    that several daemons on one host (one per core) never share an id."""
+    host = re.sub(r"[^A-Za-z0-9_-]", "-", socket.gethostname()) or "loopwatch"
+    return f"{host}-{zid[:6]}"
 
 
 class Daemon:
@@ -156,6 +164,11 @@ class Daemon:
         deadline = time.monotonic() + max(1.0, self.settle)
         while self.members.pending and time.monotonic() < deadline:   # the others' shards
             time.sleep(0.01)
+        if self.members.twin_alive():
+            raise DaemonIdInUse(
+                f"daemon id {self.daemon_id!r} is already alive (its liveliness token "
+                f"{wire.daemon_key(self.daemon_id)} is present): give each daemon its own "
+                f"--daemon-id, or leave the option out for a unique one")
         self.registry.apply_all()
         self.members.declare()
         self.ctx.stopping.wait(self.settle)

@@ -35,6 +35,7 @@ class Members(Collaborator):
         self._due: float | None = None   # when every loop's ownership is to be looked at again
         self._token: Any = None
         self._subscriber: Any = None
+        self._twin = False   # a token with this daemon's id, seen before it declared its own
 
     # -- the view ------------------------------------------------------------------------------
 
@@ -71,6 +72,20 @@ class Members(Collaborator):
             wire.ALL_DAEMONS, self.ctx.guard(self._on_token), history=True)
         self.ctx.thread(self._run, "loopwatch-members")
 
+    def twin_alive(self, timeout: float = 0.5) -> bool:
+        """Whether another live daemon has this daemon's id (asked before declaring the token):
+        the history subscriber's view, and a liveliness query to be sure."""
+        if self._twin:
+            return True
+        assert self.ctx.session is not None
+        key = wire.daemon_key(self.ctx.daemon_id)
+        try:
+            replies = list(self.ctx.session.liveliness().get(key, timeout=timeout))
+        except Exception as exc:   # the session is closing: no twin can be told apart then
+            self.ctx.log.warning("daemon_query_failed", selector=key, reason=str(exc))
+            return self._twin
+        return self._twin or any(r.ok is not None for r in replies)
+
     def declare(self) -> None:
         """Declare this daemon's own token: from now on the others count it in."""
         assert self.ctx.session is not None
@@ -100,6 +115,8 @@ class Members(Collaborator):
     def _on_token(self, sample: zenoh.Sample) -> None:
         daemon = str(sample.key_expr).rpartition("/")[2]
         if daemon == self.ctx.daemon_id:
+            if self._token is None and sample.kind == zenoh.SampleKind.PUT:
+                self._twin = True   # not ours: we have not declared ours yet
             return
         if sample.kind == zenoh.SampleKind.DELETE:
             with self._lock:
