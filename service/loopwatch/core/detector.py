@@ -30,13 +30,16 @@ True
 from __future__ import annotations
 
 import math
-from collections.abc import Callable, Mapping
+from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
 from types import MappingProxyType
+from typing import Any
 
 import numpy as np
+import numpy.typing as npt
 
 from loopwatch.core import kernel
+from loopwatch.core.arrays import Flags, Floats
 from loopwatch.core.estimation import NoiseEstimate, estimate
 from loopwatch.core.model import ArxModel, equation_error, identify
 from loopwatch.core.undermodelling import lagged_energy
@@ -49,9 +52,8 @@ from loopwatch.core.window import (
 from loopwatch.spec import LoopSpec
 
 STATE_VERSION = 1
-_TRAINING_KEYS: dict[tuple, tuple] = {}
+_TRAINING_KEYS: dict[tuple[str, ...], tuple[str, ...]] = {}
 _NOTHING_YET = (math.nan, math.nan, math.nan, math.nan)   # what update() gave, before any
-Step = Callable[[float, float], tuple[float, float, float, float]]
 
 
 class NotFittedError(RuntimeError):
@@ -64,12 +66,12 @@ class Batch:
     sample; the bands (``lower``, ``upper``, ``mean_lower``, ``mean_upper``) are read-only
     broadcasts of the detector's constants, made when asked for."""
 
-    residual: np.ndarray
-    variance: np.ndarray
-    statistic: np.ndarray
-    alarm: np.ndarray
-    mean_statistic: np.ndarray
-    mean_alarm: np.ndarray
+    residual: Floats
+    variance: Floats
+    statistic: Floats
+    alarm: Flags
+    mean_statistic: Floats
+    mean_alarm: Flags
     thresholds: Thresholds
 
     def __len__(self) -> int:
@@ -83,7 +85,9 @@ class Batch:
     @staticmethod
     def concatenate(parts: list[Batch], thresholds: Thresholds) -> Batch:
         fields = ("residual", "variance", "statistic", "alarm", "mean_statistic", "mean_alarm")
-        return Batch(*(np.concatenate([getattr(p, f) for p in parts]) for f in fields), thresholds)
+        eps, var, stat, alarm, mean, mean_alarm = (np.concatenate([getattr(p, f) for p in parts])
+                                                   for f in fields)
+        return Batch(eps, var, stat, alarm, mean, mean_alarm, thresholds)
 
     lower = property(lambda self: np.broadcast_to(self.thresholds.lower, len(self)))
     upper = property(lambda self: np.broadcast_to(self.thresholds.upper, len(self)))
@@ -91,7 +95,7 @@ class Batch:
     mean_upper = property(lambda self: np.broadcast_to(self.thresholds.mean_upper, len(self)))
 
 
-def _as_arrays(u, y, what: str) -> tuple[np.ndarray, np.ndarray]:
+def _as_arrays(u: npt.ArrayLike, y: npt.ArrayLike, what: str) -> tuple[Floats, Floats]:
     try:
         u = np.asarray(u, dtype=float)
         y = np.asarray(y, dtype=float)
@@ -109,12 +113,13 @@ def _as_arrays(u, y, what: str) -> tuple[np.ndarray, np.ndarray]:
     return u, y
 
 
-def _tail(x: np.ndarray, k: int) -> list[float]:
+def _tail(x: Floats, k: int) -> list[float]:
     """The last ``k`` values as floats (``x[-0:]`` would be all of them)."""
-    return x[len(x) - k:].tolist()
+    values: list[float] = x[len(x) - k:].tolist()
+    return values
 
 
-def _with_history(x: np.ndarray, offset: float, recent_first: list, hist: int) -> np.ndarray:
+def _with_history(x: Floats, offset: float, recent_first: list[float], hist: int) -> Floats:
     """``[0 ..., history oldest first, x - offset]``, ``hist`` values before ``x``, in one pass."""
     out = np.zeros(hist + len(x))
     out[hist - len(recent_first):hist] = recent_first[::-1]
@@ -125,7 +130,7 @@ def _with_history(x: np.ndarray, offset: float, recent_first: list, hist: int) -
     return out
 
 
-def _floats(state: dict) -> dict:
+def _floats(state: Mapping[str, Any]) -> kernel.KernelState:
     """A kernel state from outside (a file, the wire) with every number a Python float."""
     out = dict(state)
     for key in ("y_hist", "u_hist", "u2"):
@@ -159,7 +164,7 @@ class Detector:
     #: sample and returns ``(residual, variance, statistic, mean_statistic)``, the statistics
     #: NaN until the window is full, and sets none of the attributes. For a hot path that
     #: decides itself (``thresholds.rejects``); it raises NotFittedError before :meth:`fit`.
-    step: Step
+    step: kernel.Step
 
     def __init__(self, spec: LoopSpec):
         self.spec = spec
@@ -171,13 +176,13 @@ class Detector:
         self._last = _NOTHING_YET
 
     @property
-    def training(self) -> Mapping:
+    def training(self) -> Mapping[str, float]:
         """What the fit saw: ``samples``, ``residual_std``, ``z_mean``, ``z_var``,
         ``z_lag1_autocorrelation`` and (from a daemon) ``period``; read-only (assign a new dict)."""
         return MappingProxyType(dict(zip(self._training_keys, self._training_values)))
 
     @training.setter
-    def training(self, summary: Mapping) -> None:
+    def training(self, summary: Mapping[str, float]) -> None:
         # the values, and a tuple of keys shared by every detector with the same keys: a daemon
         # holds thousands of these summaries
         keys = tuple(summary)
@@ -213,16 +218,18 @@ class Detector:
     @property
     def alarm(self) -> bool:
         """Whether the variance test (11) rejects "no change" (False until the window is full)."""
-        return self.fitted and bool(self.thresholds.rejects(self._last[2], self._last[3])[0])
+        th = self.thresholds   # set exactly when fitted
+        return th is not None and bool(th.rejects(self._last[2], self._last[3])[0])
 
     @property
     def mean_alarm(self) -> bool:
         """Whether the mean test rejects (False until the window is full)."""
-        return self.fitted and bool(self.thresholds.rejects(self._last[2], self._last[3])[1])
+        th = self.thresholds
+        return th is not None and bool(th.rejects(self._last[2], self._last[3])[1])
 
     # -- training -----------------------------------------------------------------------------
 
-    def fit(self, u, y) -> Detector:
+    def fit(self, u: npt.ArrayLike, y: npt.ArrayLike) -> Detector:
         """Identify the model (if it has no coefficients), estimate the variances, calibrate.
 
         Raises
@@ -235,10 +242,12 @@ class Detector:
         u, y = _as_arrays(u, y, "training data")
         spec, lags = self.spec, self.spec.undermodelling.lags
         m = spec.model
-        if m.identified:
-            model = identify(u, y, na=m.na, nb=m.nb, nk=m.nk, u0=m.u0, y0=m.y0)
-        else:
+        if m.a is not None and m.b is not None:   # the coefficients given
             model = ArxModel(tuple(m.a), tuple(m.b), m.nk, m.u0 or 0.0, m.y0 or 0.0)
+        else:
+            # the spec's validator requires the orders when the coefficients are not given
+            assert m.na is not None and m.nb is not None
+            model = identify(u, y, na=m.na, nb=m.nb, nk=m.nk, u0=m.u0, y0=m.y0)
         start = max(model.lag, lags)
         if len(y) < start + 10 * (lags + 3):
             raise ValueError(f"training data: {len(y)} samples are too few for this model and L={lags}")
@@ -283,7 +292,8 @@ class Detector:
         self._last = self.step(u, y)
         return self
 
-    def process(self, u, y, *, tested=None, resets=()) -> Batch:
+    def process(self, u: npt.ArrayLike, y: npt.ArrayLike, *, tested: npt.ArrayLike | None = None,
+                resets: Iterable[int] = ()) -> Batch:
         """Test an array of samples at once; the same numbers as repeated :meth:`update`.
 
         ``tested`` (a boolean mask, default all) marks the samples that may be tested: the
@@ -302,16 +312,16 @@ class Detector:
             raise ValueError(f"samples: tested has shape {mask.shape}, the samples {(n,)}")
         restart = {int(i) for i in resets} | set((np.flatnonzero(~mask[:-1] & mask[1:]) + 1).tolist())
         edges = sorted(set((np.flatnonzero(np.diff(mask)) + 1).tolist()) | restart - {0})
-        parts = []
+        parts: list[Batch] = []
         for lo, hi in zip([0, *edges], [*edges, n]):
             if mask[lo] and lo in restart:
                 self.reset_window()
             part = self._process(u[lo:hi], y[lo:hi])
             parts.append(part if mask[lo] else part.untested())
-        return Batch.concatenate(parts, self.thresholds)
+        return Batch.concatenate(parts, self._baseline()[2])
 
     def _process(self, u: np.ndarray, y: np.ndarray) -> Batch:
-        model, noise, th = self.model, self.noise, self.thresholds
+        model, noise, th = self._baseline()
         lags, window = self.spec.undermodelling.lags, self.spec.test.window
         st = self._export()
         hist = model.lag
@@ -356,36 +366,45 @@ class Detector:
 
     # -- state --------------------------------------------------------------------------------
 
-    def _restore(self, state: dict) -> None:
-        self.step = kernel.build(
-            self.model, self.noise.sigma_w2, self.noise.alpha, self.noise.lam,
-            self.spec.undermodelling.lags, self.spec.test.window, state)
+    def _baseline(self) -> tuple[ArxModel, NoiseEstimate, Thresholds]:
+        """The trained model, noise and thresholds (raises NotFittedError before a fit)."""
+        model, noise, th = self.model, self.noise, self.thresholds
+        if model is None or noise is None or th is None:
+            raise NotFittedError("the detector has no trained baseline: call fit() first")
+        return model, noise, th
 
-    def _export(self) -> dict:
-        return kernel.export(self.step, self.model, self.spec.undermodelling.lags)
+    def _restore(self, state: Mapping[str, Any]) -> None:
+        model, noise, _ = self._baseline()
+        self.step = kernel.build(model, noise.sigma_w2, noise.alpha, noise.lam,
+                                 self.spec.undermodelling.lags, self.spec.test.window, state)
 
-    def params(self) -> dict:
+    def _export(self) -> kernel.KernelState:
+        return kernel.export(self.step, self._baseline()[0], self.spec.undermodelling.lags)
+
+    def params(self) -> dict[str, Any]:
         """The trained baseline, for status displays: model, variances and thresholds."""
         if not self.fitted:
             return {}
-        return {"model": self.model.as_dict(), **self.noise.as_dict(),
-                "thresholds": self.thresholds.as_dict(), "training": dict(self.training)}
+        model, noise, th = self._baseline()
+        return {"model": model.as_dict(), **noise.as_dict(),
+                "thresholds": th.as_dict(), "training": dict(self.training)}
 
-    def to_state(self) -> dict:
+    def to_state(self) -> dict[str, Any]:
         """A plain (msgpack-able) form of the whole detector, trained or not: dicts, lists,
         numbers, and the test window as bytes (``kernel.z``, little-endian float64)."""
-        state = {"version": STATE_VERSION, "spec": self.spec.dump()}
+        state: dict[str, Any] = {"version": STATE_VERSION, "spec": self.spec.dump()}
         if self.fitted:
+            model, noise, th = self._baseline()
             kernel_state = self._export()
             # the window as float64 bytes, not a list of floats: smaller and faster to save
             kernel_state["z"] = kernel.double_bytes(kernel_state["z"])
-            state.update(model=self.model.as_dict(), noise=self.noise.as_dict(),
-                         thresholds=self.thresholds.as_dict(), training=dict(self.training),
+            state.update(model=model.as_dict(), noise=noise.as_dict(),
+                         thresholds=th.as_dict(), training=dict(self.training),
                          kernel=kernel_state)
         return state
 
     @classmethod
-    def from_state(cls, state: dict, spec: LoopSpec | None = None) -> Detector:
+    def from_state(cls, state: Mapping[str, Any], spec: LoopSpec | None = None) -> Detector:
         """The detector that :meth:`to_state` described, continuing exactly where it stopped.
 
         ``spec``, when given, is the spec object to share (it must be the state's own): a

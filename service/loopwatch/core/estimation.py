@@ -35,12 +35,16 @@ its bound is reported in :attr:`NoiseEstimate.on_bound`.
 
 from __future__ import annotations
 
+import math
 import sys
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 from scipy.optimize import minimize
 
+from loopwatch.core.arrays import Floats
 from loopwatch.core.undermodelling import lag_matrix
 
 #: lambda is kept inside (LAMBDA_MIN, LAMBDA_MAX); ending on either is reported.
@@ -65,13 +69,13 @@ class NoiseEstimate:
     converged: bool = True
     message: str = ""
 
-    def as_dict(self) -> dict:
+    def as_dict(self) -> dict[str, Any]:
         return {"sigma_w2": self.sigma_w2, "alpha": self.alpha, "lambda": self.lam,
                 "estimator": self.estimator, "nll": self.nll, "iterations": self.iterations,
                 "on_bound": list(self.on_bound), "converged": self.converged, "message": self.message}
 
     @classmethod
-    def from_dict(cls, d: dict) -> NoiseEstimate:
+    def from_dict(cls, d: Mapping[str, Any]) -> NoiseEstimate:
         return cls(float(d["sigma_w2"]), float(d["alpha"]), float(d["lambda"]), str(d["estimator"]),
                    float(d["nll"]), int(d.get("iterations", 0)),
                    # interned: thousands of loops restored from disk share a handful of messages
@@ -135,9 +139,12 @@ def estimate(eps: np.ndarray, ud: np.ndarray, lags: int, *, estimator: str = "di
     raise ValueError(f"unknown estimator {estimator!r}: use 'diagonal' or 'marginal'")
 
 
-def _best_of(objective, starts, *, jac: bool, bounds, what: str):
+def _best_of(objective: Callable[[Floats], Any], starts: Sequence[Sequence[float]], *, jac: bool,
+             bounds: Sequence[tuple[float, float]], what: str) -> tuple[Any, bool, str]:
     """Minimise from each start; the best finite result, polished when it did not converge."""
-    results, messages = [], []
+    # scipy has no type stubs: its OptimizeResult is Any here
+    results: list[Any] = []
+    messages: list[str] = []
     for x0 in starts:
         res = minimize(objective, np.asarray(x0, float), jac=jac, method="L-BFGS-B", bounds=bounds,
                        options={"maxiter": 500})
@@ -180,12 +187,12 @@ def _diagonal(e2: np.ndarray, p2: np.ndarray, v: float, noise_variance: float | 
     scale_a = v / max(float(p2[:, 0].mean()), 1e-300)
     fixed = noise_variance is not None
 
-    def unpack(x):
-        if fixed:
+    def unpack(x: Floats) -> tuple[float, float, float]:
+        if noise_variance is not None:
             return float(noise_variance), x[0] * scale_a, x[1]
         return x[0] * v, x[1] * scale_a, x[2]
 
-    def nll_and_grad(x):
+    def nll_and_grad(x: Floats) -> tuple[float, Floats]:
         sw, al, lam = unpack(x)
         w = lam ** i
         s = p2 @ w
@@ -223,7 +230,7 @@ def marginal_nll(sw: float, al: float, lam: float, gram: np.ndarray, phi_e: np.n
     db = d * phi_e
     x = np.linalg.solve(chol, db)
     quad = (e2 - float(x @ x) / sw) / sw
-    logdet = n * np.log(sw) + 2.0 * float(np.sum(np.log(np.diag(chol))))
+    logdet: float = n * np.log(sw) + 2.0 * float(np.sum(np.log(np.diag(chol))))
     return 0.5 * (logdet + quad)
 
 
@@ -232,6 +239,8 @@ def _marginal(eps: np.ndarray, phi: np.ndarray, v: float, noise_variance: float 
 
     The logarithmic scaling lets the optimiser cover the many decades that alpha can take here.
     """
+    n: int
+    lags: int
     n, lags = phi.shape
     gram = phi.T @ phi
     phi_e = phi.T @ eps
@@ -239,16 +248,16 @@ def _marginal(eps: np.ndarray, phi: np.ndarray, v: float, noise_variance: float 
     scale_a = v / max(float(np.mean(phi[:, 0] ** 2)), 1e-300)
     fixed = noise_variance is not None
 
-    def unpack(x):
-        sw = float(noise_variance) if fixed else v * np.exp(x[0])
+    def unpack(x: Floats) -> tuple[float, float, float]:
+        sw = float(noise_variance) if noise_variance is not None else v * np.exp(x[0])
         la, ll = x[-2], x[-1]
         return sw, scale_a * np.exp(la), LAMBDA_MIN + (LAMBDA_MAX - LAMBDA_MIN) / (1.0 + np.exp(-ll))
 
-    def objective(x):
+    def objective(x: Floats) -> float:
         try:
             return marginal_nll(*unpack(x), gram, phi_e, e2, n) / n
         except np.linalg.LinAlgError:
-            return np.inf
+            return math.inf
 
     starts = [([] if fixed else [0.0]) + [la0, ll0] for la0 in (-6.0, 0.0, 6.0) for ll0 in (-1.0, 2.0)]
     bounds = ([] if fixed else [(-30.0, 5.0)]) + [(-40.0, 40.0), (-14.0, 14.0)]

@@ -38,20 +38,27 @@ import functools
 import math
 import sys
 from array import array
+from collections.abc import Callable, Iterable, Mapping
 from operator import mul
-from typing import Callable
+from typing import Any
 
 import numpy as np
 
+from loopwatch.core.arrays import Floats
 from loopwatch.core.model import ArxModel
 
-__all__ = ["FIELDS", "build", "empty_state", "export"]
+__all__ = ["FIELDS", "KernelState", "Step", "build", "empty_state", "export"]
 
 #: What ``update()`` returns, in order.
 FIELDS = ("residual", "variance", "statistic", "mean_statistic")
 
+#: ``update(u, y) -> (residual, variance, statistic, mean_statistic)``.
+Step = Callable[[float, float], tuple[float, float, float, float]]
+#: A kernel's state as plain data (see :func:`build` for its keys): what a file or the wire holds.
+KernelState = dict[str, Any]
 
-def empty_state(model: ArxModel, lags: int, window: int) -> dict:
+
+def empty_state(model: ArxModel, lags: int, window: int) -> KernelState:
     """A kernel state with no history: zeros everywhere and an empty window."""
     return {"y_hist": [0.0] * len(model.a), "u_hist": [0.0] * model.u_lags,
             "u2": [0.0] * lags, "z": [0.0] * window, "filled": 0}
@@ -139,17 +146,18 @@ def factory(sw, al, lam, lam_tail, w_rev, y_hist, u_hist, u2, zs, filled, pu, pz
 
 
 @functools.lru_cache(maxsize=512)
-def _factory(model: ArxModel, lags: int, window: int) -> Callable:
+def _factory(model: ArxModel, lags: int, window: int) -> Callable[..., Step]:
     """The compiled kernel factory for a model's orders and coefficients (cached: compiling
     costs far more than building a kernel from it)."""
     # globals of the kernel, not cells: a cell is memory in every loop
-    namespace = {"mul": mul, "array": array, "frombuffer": np.frombuffer, "sqrt": math.sqrt, "nan": math.nan}
+    namespace: dict[str, Any] = {"mul": mul, "array": array, "frombuffer": np.frombuffer, "sqrt": math.sqrt, "nan": math.nan}
     exec(compile(_source(model, lags, window),
                  f"<loopwatch kernel na={len(model.a)} nb={len(model.b)} nk={model.nk}>", "exec"), namespace)
-    return namespace["factory"]
+    factory: Callable[..., Step] = namespace["factory"]
+    return factory
 
 
-def double_bytes(values: array) -> bytes:
+def double_bytes(values: array[float]) -> bytes:
     """The little-endian float64 bytes of an ``array('d')``: how a window is saved."""
     if sys.byteorder != "little":
         values = array("d", values)
@@ -157,14 +165,14 @@ def double_bytes(values: array) -> bytes:
     return values.tobytes()
 
 
-def doubles(values) -> array:
+def doubles(values: bytes | bytearray | Floats | Iterable[float]) -> array[float]:
     """An ``array('d')`` of a list, an array, a numpy array, or little-endian float64 bytes."""
     if isinstance(values, (bytes, bytearray)):
         out = array("d", values)
         if sys.byteorder != "little":
             out.byteswap()
         return out
-    if hasattr(values, "dtype"):   # numpy: through its buffer, not element by element
+    if hasattr(values, "astype"):   # numpy: through its buffer, not element by element
         return array("d", values.astype("<f8", copy=False).tobytes())
     return array("d", values)
 
@@ -176,7 +184,7 @@ def _weights(lam: float, lags: int) -> tuple[float, ...]:
 
 
 def build(model: ArxModel, sigma_w2: float, alpha: float, lam: float, lags: int, window: int,
-          state: dict) -> Callable[[float, float], tuple]:
+          state: Mapping[str, Any]) -> Step:
     """Make ``update`` for a trained detector, continuing from ``state`` (:func:`export` gives
     the state back).
 
@@ -194,10 +202,10 @@ def build(model: ArxModel, sigma_w2: float, alpha: float, lam: float, lags: int,
         int(state["filled"]), *state.get("phase", (0, 0)), state.get("sums"))
 
 
-def export(update: Callable, model: ArxModel, lags: int) -> dict:
+def export(update: Step, model: ArxModel, lags: int) -> KernelState:
     """The state of the kernel ``update`` (made by :func:`build` for ``model`` and ``lags``), in
     the form that :func:`build` takes."""
-    cells = dict(zip(update.__code__.co_freevars, (c.cell_contents for c in update.__closure__)))
+    cells = dict(zip(update.__code__.co_freevars, (c.cell_contents for c in update.__closure__ or ())))
     ring = cells["rv"].obj
     pu, pz = cells.get("pu", 0), cells["pz"]
     return {"y_hist": [cells[f"y_{i}"] for i in range(1, len(model.a) + 1)],

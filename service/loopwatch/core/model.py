@@ -20,9 +20,13 @@ point. The residual is the equation error ``eps(t) = A(q) y(t) - B(q) u(t)``.
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
+
+from loopwatch.core.arrays import Floats
 
 
 @dataclass(frozen=True, slots=True)
@@ -50,23 +54,23 @@ class ArxModel:
         return equation_error(self, np.asarray(u, float) - self.u0, np.asarray(y, float) - self.y0,
                               self.lag)
 
-    def as_dict(self) -> dict:
+    def as_dict(self) -> dict[str, Any]:
         return {"a": list(self.a), "b": list(self.b), "nk": self.nk, "u0": self.u0, "y0": self.y0}
 
     @classmethod
-    def from_dict(cls, d: dict) -> ArxModel:
+    def from_dict(cls, d: Mapping[str, Any]) -> ArxModel:
         return cls(tuple(float(c) for c in d["a"]), tuple(float(c) for c in d["b"]), int(d["nk"]),
                    float(d["u0"]), float(d["y0"]))
 
 
-def equation_error(model: ArxModel, ud: np.ndarray, yd: np.ndarray, start: int) -> np.ndarray:
+def equation_error(model: ArxModel, ud: Floats, yd: Floats, start: int) -> Floats:
     """``A(q) yd - B(q) ud`` at indices ``start ..`` of deviation arrays (``start >= model.lag``).
 
     One vector operation per coefficient, so that the cost is that of the model order, not of a
     general filter.
     """
     n = len(yd)
-    eps = yd[start:].copy()
+    eps: Floats = yd[start:].copy()
     for i, ai in enumerate(model.a, start=1):
         eps += ai * yd[start - i:n - i]
     for j, bj in enumerate(model.b):

@@ -34,10 +34,14 @@ Calibrations
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from dataclasses import dataclass
+from typing import Any, overload
 
 import numpy as np
 from scipy.stats import chi2, norm
+
+from loopwatch.core.arrays import Flags, Floats
 
 
 @dataclass(frozen=True, slots=True)
@@ -52,16 +56,21 @@ class Thresholds:
     scale: float = 1.0   # g of g*chi2(h); 1 for chi2
     dof: float = 0.0     # h of g*chi2(h); N for chi2
 
-    def as_dict(self) -> dict:
+    def as_dict(self) -> dict[str, str | float]:
         return {"lower": self.lower, "upper": self.upper, "mean_lower": self.mean_lower,
                 "mean_upper": self.mean_upper, "calibration": self.calibration,
                 "scale": self.scale, "dof": self.dof}
 
     @classmethod
-    def from_dict(cls, d: dict) -> Thresholds:
-        return cls(**{k: (str(v) if k == "calibration" else float(v)) for k, v in d.items()})
+    def from_dict(cls, d: Mapping[str, Any]) -> Thresholds:
+        fields: dict[str, Any] = {k: (str(v) if k == "calibration" else float(v)) for k, v in d.items()}
+        return cls(**fields)
 
-    def rejects(self, statistic, mean_statistic):
+    @overload
+    def rejects(self, statistic: float, mean_statistic: float) -> tuple[bool, bool]: ...
+    @overload
+    def rejects(self, statistic: Floats, mean_statistic: Floats) -> tuple[Flags, Flags]: ...
+    def rejects(self, statistic: float | Floats, mean_statistic: float | Floats) -> tuple[Any, Any]:
         """The decisions (11) of the variance test and of the mean test, for numbers or arrays
         alike (False while the window is not full: the statistics are NaN then).
 
