@@ -21,7 +21,13 @@ persists before it publishes, so that a crash in between re-publishes it (with t
 from __future__ import annotations
 
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterable, Iterator, Mapping
+from typing import Any
+
+import numpy as np
+
+from loopwatch.core.arrays import Flags, Floats
+from loopwatch.wire.messages import AlarmMessage, AlarmTransition
 
 TESTS = ("variance", "mean")
 MAX_SHELVE_S = 24 * 3600.0
@@ -42,7 +48,8 @@ class AlarmTracker:
     # one per loop: slots and two-item lists, not dicts (memory: benchmarks/README.md)
     __slots__ = ("loop", "on_delay", "off_delay", "_active", "_run", "_events", "calm")
 
-    def __init__(self, loop: str, *, on_delay: int = 1, off_delay: int = 1, state: dict | None = None):
+    def __init__(self, loop: str, *, on_delay: int = 1, off_delay: int = 1,
+                 state: Mapping[str, Any] | None = None):
         self.loop = loop
         self.on_delay = on_delay
         self.off_delay = off_delay
@@ -52,10 +59,11 @@ class AlarmTracker:
         # consecutive decisions against the current alarm state
         self._run = [int(run.get("variance", 0)), int(run.get("mean", 0))]
         self._events = int(state.get("events", 0))
+        self.calm: tuple[bool, bool] | None
         self._changed()
 
     def _changed(self) -> None:
-        self.calm = None if any(self._run) else _CALM[tuple(self._active)]
+        self.calm = None if any(self._run) else _CALM[self._active[0], self._active[1]]
 
     @property
     def active(self) -> dict[str, bool]:
@@ -65,12 +73,14 @@ class AlarmTracker:
     def events(self) -> int:
         return self._events
 
-    def _event(self, kind: str, test: str, t, statistic, lower, upper) -> dict:
+    def _event(self, kind: str, test: str, t: float | None, statistic: float | None,
+               lower: float | None, upper: float | None) -> AlarmTransition:
         self._events += 1
         return {"loop": self.loop, "event_id": f"{self.loop}#{self._events}", "kind": kind, "test": test,
                 "t": t, "statistic": statistic, "lower": lower, "upper": upper}
 
-    def observe(self, test: str, rejected: bool, *, t: float, statistic, lower, upper) -> dict | None:
+    def observe(self, test: str, rejected: bool, *, t: float, statistic: float | None,
+                lower: float | None, upper: float | None) -> AlarmTransition | None:
         """Account one decision; returns the alarm event if this one makes a transition."""
         i = _INDEX[test]
         if rejected != self._active[i]:
@@ -87,10 +97,9 @@ class AlarmTracker:
             self._changed()
         return None
 
-    def observe_many(self, test: str, rejected, tested, t, statistic, *, lower, upper) -> list[dict]:
+    def observe_many(self, test: str, rejected: Flags, tested: Flags, t: Floats, statistic: Floats,
+                     *, lower: float | None, upper: float | None) -> list[AlarmTransition]:
         """:meth:`observe` for arrays of decisions; ``tested`` masks the samples that count."""
-        import numpy as np
-
         i = _INDEX[test]
         if not self._run[i]:
             # the common case: every decision that counts agrees with the alarm state (one
@@ -98,19 +107,20 @@ class AlarmTracker:
             against = np.logical_and(tested, np.logical_not(rejected) if self._active[i] else rejected)
             if not against.any():
                 return []
-        events = []
-        for i in np.flatnonzero(tested):
-            event = self.observe(test, bool(rejected[i]), t=float(t[i]), statistic=float(statistic[i]),
+        events: list[AlarmTransition] = []
+        for k in np.flatnonzero(tested):
+            event = self.observe(test, bool(rejected[k]), t=float(t[k]), statistic=float(statistic[k]),
                                  lower=lower, upper=upper)
             if event is not None:
                 events.append(event)
         return events
 
-    def restate(self, test: str, *, t, statistic, lower, upper) -> dict:
+    def restate(self, test: str, *, t: float | None, statistic: float | None, lower: float | None,
+                upper: float | None) -> AlarmTransition:
         """A fresh event stating the current state (after a shelving hid the transitions)."""
         return self._event("raised" if self._active[_INDEX[test]] else "cleared", test, t, statistic, lower, upper)
 
-    def clear(self, test: str, *, t) -> dict | None:
+    def clear(self, test: str, *, t: float | None) -> AlarmTransition | None:
         """Clear an active alarm whatever the statistic (the loop is retrained or removed)."""
         i = _INDEX[test]
         if not self._active[i]:
@@ -120,12 +130,12 @@ class AlarmTracker:
         self._changed()
         return self._event("cleared", test, t, None, None, None)
 
-    def to_state(self) -> dict:
+    def to_state(self) -> dict[str, Any]:
         return {"active": self.active, "run": dict(zip(TESTS, self._run)), "events": self._events}
 
 
 _INDEX = {t: i for i, t in enumerate(TESTS)}
-_CALM = {(a, m): (a, m) for a in (False, True) for m in (False, True)}   # shared, not one per loop
+_CALM: dict[tuple[bool, bool], tuple[bool, bool]] = {(a, m): (a, m) for a in (False, True) for m in (False, True)}   # shared, not one per loop
 
 
 class Lifecycle:
@@ -140,7 +150,7 @@ class Lifecycle:
         self.shelved_until = shelved_until   # wall-clock seconds, or None
         self.annunciated = annunciated       # whether operators last heard "raised"
 
-    def as_dict(self) -> dict:
+    def as_dict(self) -> dict[str, Any]:
         return {"acknowledged": self.acknowledged, "shelved_until": self.shelved_until,
                 "annunciated": self.annunciated}
 
@@ -151,14 +161,15 @@ class Lifecycles:
 
     __slots__ = TESTS
 
-    def __init__(self, state: dict | None = None):
+    def __init__(self, state: Mapping[str, Mapping[str, Any]] | None = None):
         for test in TESTS:
             life = (state or {}).get(test)
             setattr(self, test, Lifecycle(**{k: life[k] for k in Lifecycle.__slots__ if k in life})
                     if life else Lifecycle())
 
     def __getitem__(self, test: str) -> Lifecycle:
-        return getattr(self, test)
+        life: Lifecycle = getattr(self, test)
+        return life
 
     def __contains__(self, test: str) -> bool:
         return test in TESTS
@@ -186,19 +197,21 @@ class Annunciator(AlarmTracker):
     __slots__ = ("daemon", "wall", "lifecycle", "outbox")
 
     def __init__(self, loop: str, daemon: str, *, on_delay: int = 1, off_delay: int = 1,
-                 state: dict | None = None, lifecycle: dict | None = None, outbox=(),
+                 state: Mapping[str, Any] | None = None,
+                 lifecycle: Mapping[str, Mapping[str, Any]] | None = None,
+                 outbox: Iterable[AlarmMessage] = (),
                  wall: Callable[[], float] = time.time):
         super().__init__(loop, on_delay=on_delay, off_delay=off_delay, state=state)
         self.daemon = daemon
         self.wall = wall
         self.lifecycle = Lifecycles(lifecycle)
-        self.outbox: tuple[dict, ...] = tuple(outbox)   # a tuple: mostly empty, and () is shared
+        self.outbox: tuple[AlarmMessage, ...] = tuple(outbox)   # a tuple: mostly empty, and () is shared
 
     def shelved(self, test: str) -> bool:
         until = self.lifecycle[test].shelved_until
         return until is not None and self.wall() < until
 
-    def annunciate(self, event: dict) -> dict | None:
+    def annunciate(self, event: AlarmTransition) -> AlarmMessage | None:
         """A transition the tracker made: its life cycle follows, and it goes to the outbox
         unless the test is shelved. Returns the event to publish, or None."""
         if event["kind"] == "raised":
@@ -207,13 +220,13 @@ class Annunciator(AlarmTracker):
             return None   # annunciation waits for the end of the shelving
         return self._announce(event)
 
-    def _announce(self, event: dict) -> dict:
-        event["daemon"] = self.daemon
+    def _announce(self, transition: AlarmTransition) -> AlarmMessage:
+        event: AlarmMessage = {**transition, "daemon": self.daemon}
         self.lifecycle[event["test"]].annunciated = event["kind"] == "raised"
         self.outbox = (*self.outbox, event)
         return event
 
-    def published(self, event_ids) -> None:
+    def published(self, event_ids: Iterable[str]) -> None:
         """These outbox events have been published."""
         done = set(event_ids)
         self.outbox = tuple(e for e in self.outbox if e["event_id"] not in done)
@@ -234,7 +247,8 @@ class Annunciator(AlarmTracker):
             self.lifecycle[t].shelved_until = until
         return until
 
-    def unshelve(self, test: str, *, t, statistic, lower, upper) -> dict | None:
+    def unshelve(self, test: str, *, t: float | None, statistic: float | None,
+                 lower: float | None, upper: float | None) -> AlarmMessage | None:
         """End the shelving of ``test``; returns the event that tells operators the current
         state, when they have not heard it."""
         self.lifecycle[test].shelved_until = None
@@ -248,10 +262,10 @@ class Annunciator(AlarmTracker):
         return [test for test, life in self.lifecycle.items()
                 if life.shelved_until is not None and now >= life.shelved_until]
 
-    def clear_all(self, *, t) -> list[dict]:
+    def clear_all(self, *, t: float | None) -> list[AlarmMessage]:
         """Clear every active alarm (the loop is retrained or removed: no longer monitored) and
         return the events to publish; a removal ends the shelving too."""
-        out = []
+        out: list[AlarmMessage] = []
         for test in TESTS:
             event = self.clear(test, t=t)
             if event is None:
@@ -263,7 +277,7 @@ class Annunciator(AlarmTracker):
                 out.append(shown)
         return out
 
-    def detail(self) -> dict:
+    def detail(self) -> dict[str, dict[str, Any]]:
         """The status's ``alarm_detail``: each test's activity, acknowledgement and shelving."""
         now = self.wall()
         return {t: {"active": self.active[t], "acknowledged": life.acknowledged,

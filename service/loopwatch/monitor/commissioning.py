@@ -17,12 +17,16 @@ no sample.
 from __future__ import annotations
 
 import math
+from collections.abc import Mapping, Sequence
+from typing import Any
 
 import numpy as np
+import numpy.typing as npt
 
 from loopwatch.core.detector import Detector
 from loopwatch.monitor.quality import Admitted
 from loopwatch.spec import LoopSpec
+from loopwatch.wire import SampleBlock
 
 
 class Commissioning:
@@ -31,12 +35,12 @@ class Commissioning:
 
     __slots__ = ("t", "u", "y", "pending")
 
-    def __init__(self, saved: dict | None = None):
+    def __init__(self, saved: Mapping[str, Sequence[float]] | None = None):
         saved = saved or {}
         self.t: list[float] = list(saved.get("t", ()))
         self.u: list[float] = list(saved.get("u", ()))
         self.y: list[float] = list(saved.get("y", ()))
-        self.pending: list = []   # messages or admitted samples, in order of arrival
+        self.pending: list[SampleBlock | Admitted] = []   # in order of arrival
 
     def complete(self, need: int) -> bool:
         return len(self.t) >= need
@@ -48,7 +52,9 @@ class Commissioning:
         if a.tested is not None and not all(a.tested):
             # keep only what follows the last untestable sample: training needs contiguous data
             start = len(a.tested) - a.tested[::-1].index(False)
-            self.t.clear(), self.u.clear(), self.y.clear()
+            self.t.clear()
+            self.u.clear()
+            self.y.clear()
             restarted = True
         take = min(len(a.t) - start, need - len(self.t))
         for into, values in ((self.t, a.t), (self.u, a.u), (self.y, a.y)):
@@ -62,15 +68,15 @@ class Commissioning:
                                    None if a.tested is None else a.tested[rest:],
                                    [i - rest for i in a.resets if i >= rest])
 
-    def hold(self, item) -> None:
+    def hold(self, item: SampleBlock | Admitted) -> None:
         """Keep what arrives while the fit runs, to test it once the fit is in."""
         self.pending.append(item)
 
-    def to_state(self) -> dict:
+    def to_state(self) -> dict[str, list[float]]:
         return {"t": list(self.t), "u": list(self.u), "y": list(self.y)}
 
 
-def train(spec: LoopSpec, t, u, y) -> Detector | str:
+def train(spec: LoopSpec, t: npt.ArrayLike, u: npt.ArrayLike, y: npt.ArrayLike) -> Detector | str:
     """Fit a detector on training data (slow: off the sample path). Returns the detector, or
     the reason it could not be fitted: any failure becomes the loop's reason, never a raise."""
     det = Detector(spec)
@@ -78,7 +84,7 @@ def train(spec: LoopSpec, t, u, y) -> Detector | str:
         det.fit(np.asarray(u, float), np.asarray(y, float))
     except Exception as exc:
         return f"{type(exc).__name__}: {exc}"
-    t = np.asarray(t, float)
+    times = np.asarray(t, float)
     det.training = {**det.training,
-                    "period": float(np.median(np.diff(t))) if len(t) > 1 else math.nan}
+                    "period": float(np.median(np.diff(times))) if len(times) > 1 else math.nan}
     return det

@@ -28,37 +28,54 @@ from __future__ import annotations
 import heapq
 import math
 import types
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
+from typing import Any, TypedDict
 
 import numpy as np
 
+from loopwatch.core.arrays import Floats
 from loopwatch.spec import QualitySpec
 
 CONDITIONS = ("manual", "saturated", "frozen", "warmup")
 # shared by every gate with no condition on (most of them): a dict of its own is made when one goes on
 _ALL_OFF = types.MappingProxyType(dict.fromkeys(CONDITIONS, False))
 
+#: A message's samples: lists, or numpy arrays as a batch was decoded.
+Samples = list[float] | Floats
+#: A sample held for reordering: ``(t, u, y, seq, mode)``.
+Held = tuple[float, float, float, "int | None", "str | None"]
+
+
+class QualityEvent(TypedDict):
+    """A change of condition, for the loop's health key."""
+
+    event: str
+    t: float
+    detail: str
+
 
 @dataclass
 class Admitted:
     """The samples of one message that passed, in order, with what may be tested."""
 
-    t: list = field(default_factory=list)
-    u: list = field(default_factory=list)
-    y: list = field(default_factory=list)
-    tested: list | None = field(default_factory=list)  # None: every sample may be tested
-    resets: list = field(default_factory=list)    # indices before which the window restarts
-    untested: dict = field(default_factory=dict)  # condition -> samples not tested for it
-    events: list = field(default_factory=list)    # {"event", "t", "detail"}
-    rejected: dict = field(default_factory=dict)  # reason -> samples refused
+    t: Samples = field(default_factory=list)
+    u: Samples = field(default_factory=list)
+    y: Samples = field(default_factory=list)
+    tested: list[bool] | None = field(default_factory=list)  # None: every sample may be tested
+    resets: list[int] = field(default_factory=list)    # indices before which the window restarts
+    untested: dict[str, int] = field(default_factory=dict)  # condition -> samples not tested for it
+    events: list[QualityEvent] = field(default_factory=list)
+    rejected: dict[str, int] = field(default_factory=dict)  # reason -> samples refused
     lost: int = 0                                  # samples missing by seq
-    arrays: tuple | None = None                    # (u, y) as numpy arrays, when the gate made them
+    arrays: tuple[Floats, Floats] | None = None    # (u, y) as numpy arrays, when the gate made them
 
 
 class QualityGate:
     """Per-loop quality state. Not thread-safe: the runner's lock covers it."""
 
-    def __init__(self, spec: QualitySpec, *, warmup: int, gap: float | None = None, state: dict | None = None):
+    def __init__(self, spec: QualitySpec, *, warmup: int, gap: float | None = None,
+                 state: Mapping[str, Any] | None = None):
         self.spec = spec
         self._u_min = -math.inf if spec.u_min is None else spec.u_min
         self._u_max = math.inf if spec.u_max is None else spec.u_max
@@ -66,9 +83,9 @@ class QualityGate:
         self.warmup = warmup
         self.gap = spec.gap if spec.gap is not None else gap
         s = state or {}
-        self.last_t = s.get("last_t")
-        self.last_seq = s.get("last_seq")
-        self.last_y = s.get("last_y")
+        self.last_t: float | None = s.get("last_t")
+        self.last_seq: int | None = s.get("last_seq")
+        self.last_y: float | None = s.get("last_y")
         self.same = int(s.get("same", 0))        # consecutive samples equal to last_y
         self.warm = int(s.get("warm", 0))        # warm-up samples still to go
         flags = {c: bool(s.get("flags", {}).get(c, False)) for c in CONDITIONS}
@@ -76,8 +93,9 @@ class QualityGate:
         self.flags = flags if self._flagged else _ALL_OFF
         self.was_tested = bool(s.get("was_tested", True))
         # the reorder buffer; a shared empty tuple until something is held (most gates never do)
-        self.heap: list | tuple = [tuple(x) for x in s["heap"]] if s.get("heap") else ()
+        self.heap: list[Held] | tuple[()] = [tuple(x) for x in s["heap"]] if s.get("heap") else ()
         self.bridge = bool(s.get("bridge", False))   # keep the window across the next untested stretch
+        self._arrays: tuple[Floats, Floats] | None = None
         if self.gap is None and s.get("gap") is not None:
             self.gap = float(s["gap"])
 
@@ -86,34 +104,37 @@ class QualityGate:
         return max((t for t in [self.last_t, *(x[0] for x in self.heap)] if t is not None),
                    default=None)
 
-    def to_state(self) -> dict:
+    def to_state(self) -> dict[str, Any]:
         return {"last_t": self.last_t, "last_seq": self.last_seq, "last_y": self.last_y, "same": self.same,
                 "warm": self.warm, "flags": dict(self.flags), "was_tested": self.was_tested,
                 "heap": [list(x) for x in self.heap], "gap": self.gap,
                 "bridge": self.bridge}
 
-    def admit(self, t: list, u: list, y: list, seq: list | None = None, mode: list | None = None) -> Admitted:
+    def admit(self, t: Samples, u: Samples, y: Samples, seq: Sequence[int] | None = None,
+              mode: Sequence[str] | None = None) -> Admitted:
         """Account one message's samples (lists of equal length)."""
         if not self.spec.reorder and self._clean(t, u, y, seq, mode):
             arrays, self._arrays = self._arrays, None   # not kept past the batch: a loop's largest object
             return Admitted(t, u, y, None, arrays=arrays)
-        if type(t) is np.ndarray:   # sample by sample from here: Python floats, not numpy's
+        if isinstance(t, np.ndarray) and isinstance(u, np.ndarray) and isinstance(y, np.ndarray):
+            # sample by sample from here: Python floats, not numpy's
             t, u, y = t.tolist(), u.tolist(), y.tolist()
         out = Admitted()
         n = len(t)
-        seqs = seq if seq is not None else [None] * n
-        modes = mode if mode is not None else [None] * n
+        seqs: Sequence[int | None] = seq if seq is not None else [None] * n
+        modes: Sequence[str | None] = mode if mode is not None else [None] * n
         if self.spec.reorder:
             for i in range(n):
                 self._push(out, t[i], u[i], y[i], seqs[i], modes[i])
             while len(self.heap) > self.spec.reorder:
-                self._one(out, *heapq.heappop(self.heap))
+                self._one(out, *heapq.heappop(self.heap))  # type: ignore[arg-type]  # held: a list
         else:
             for i in range(n):
                 self._one(out, t[i], u[i], y[i], seqs[i], modes[i])
         return out
 
-    def _clean(self, t, u, y, seq, mode) -> bool:
+    def _clean(self, t: Samples, u: Samples, y: Samples, seq: Sequence[int] | None,
+               mode: Sequence[str] | None) -> bool:
         """The common case, checked without a Python loop per sample: in order, no gap, no
         loss, automatic, within limits, not frozen, nothing pending. Updates the state if so."""
         if not self.quiet:
@@ -161,7 +182,7 @@ class QualityGate:
         self._arrays = (ua, ya)   # handed on, so that nothing converts the lists again
         return True
 
-    def _runs_short(self, ya: np.ndarray, n: int) -> bool:
+    def _runs_short(self, ya: Floats, n: int) -> bool:
         """Whether no run of equal values reaches ``frozen``; if so, the last run is noted."""
         # run lengths of equal consecutive values, the first run continuing the last one
         change = np.empty(n, bool)
@@ -197,7 +218,7 @@ class QualityGate:
         self.last_t, self.last_y, self.same = t, y, same
         return True
 
-    def _first(self, t, u, y) -> bool:
+    def _first(self, t: float, u: float, y: float) -> bool:
         """The very first sample: nothing to compare its time with."""
         if not self.quiet or not self._u_min < u < self._u_max:
             return False
@@ -220,24 +241,26 @@ class QualityGate:
             self._one(out, *heapq.heappop(self.heap))
         return out
 
-    def _push(self, out: Admitted, t, u, y, seq, mode) -> None:
+    def _push(self, out: Admitted, t: float, u: float, y: float, seq: int | None,
+              mode: str | None) -> None:
         if self.last_t is not None and t <= self.last_t:
             self._refuse(out, "late" if t < self.last_t else "duplicate_t")
         elif any(h[0] == t for h in self.heap):
             self._refuse(out, "duplicate_t")
         else:
-            if not self.heap:
-                self.heap = []
-            heapq.heappush(self.heap, (t, u, y, seq, mode))
+            heap = self.heap
+            if not heap:
+                heap = self.heap = []
+            heapq.heappush(heap, (t, u, y, seq, mode))
 
     @staticmethod
     def _refuse(out: Admitted, reason: str) -> None:
         out.rejected[reason] = out.rejected.get(reason, 0) + 1
 
-    def _event(self, out: Admitted, event: str, t, detail: str) -> None:
+    def _event(self, out: Admitted, event: str, t: float, detail: str) -> None:
         out.events.append({"event": event, "t": t, "detail": detail})
 
-    def _set(self, out: Admitted, condition: str, on: bool, t, detail: str) -> None:
+    def _set(self, out: Admitted, condition: str, on: bool, t: float, detail: str) -> None:
         if self.flags[condition] != on:
             flags = {**self.flags, condition: on}
             self._flagged = any(flags.values())
@@ -245,7 +268,8 @@ class QualityGate:
             if condition != "warmup":   # implied by the gap or frozen event that started it
                 self._event(out, condition if on else f"{condition}_end", t, detail)
 
-    def _one(self, out: Admitted, t, u, y, seq, mode) -> None:
+    def _one(self, out: Admitted, t: float, u: float, y: float, seq: int | None,
+             mode: str | None) -> None:
         last_t = self.last_t
         if last_t is not None and t <= last_t:
             self._refuse(out, "duplicate_t" if t == last_t else "t_backwards")
@@ -294,7 +318,8 @@ class QualityGate:
         for c in reasons:
             out.untested[c] = out.untested.get(c, 0) + 1
         self.was_tested = tested
-        out.t.append(t)
-        out.u.append(u)
-        out.y.append(y)
-        out.tested.append(tested)
+        # the gate's own Admitted(), which this fills, holds lists
+        out.t.append(t)  # type: ignore[union-attr]
+        out.u.append(u)  # type: ignore[union-attr]
+        out.y.append(y)  # type: ignore[union-attr]
+        out.tested.append(tested)  # type: ignore[union-attr]

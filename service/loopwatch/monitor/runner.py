@@ -25,31 +25,52 @@ from __future__ import annotations
 import threading
 import time
 import types
-from collections.abc import Mapping
+from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
-from loopwatch.core.detector import Detector
+from loopwatch.core.arrays import Flags, Floats
+from loopwatch.core.detector import Detector, NotFittedError
+from loopwatch.core.kernel import Step
+from loopwatch.core.window import Thresholds
 from loopwatch.monitor.alarms import TESTS, Annunciator
 from loopwatch.monitor.commissioning import Commissioning, train
-from loopwatch.monitor.quality import Admitted, QualityGate
+from loopwatch.monitor.quality import Admitted, QualityGate, Samples
 from loopwatch.spec import LoopSpec
 from loopwatch.wire import SampleBlock, StatsEncoder, finite_or_none
+from loopwatch.wire.messages import (
+    AlarmMessage,
+    AlarmTransition,
+    Head,
+    HealthMessage,
+    LoopEventMessage,
+    LoopStatusMessage,
+    StatsMessage,
+)
 
 STATE_VERSION = 2
-_NONE_YET = types.MappingProxyType({})   # shared read-only empty counts: most loops count nothing
+# shared read-only empty counts: most loops count nothing
+_NONE_YET: Mapping[str, int] = types.MappingProxyType({})
+
+
+def _undecided(statistic: float, mean_statistic: float) -> tuple[bool, bool]:
+    raise NotFittedError("the loop has no baseline to decide with")
 
 
 @dataclass
 class Output:
     """What one call asks the daemon to publish or do."""
 
-    stats: dict | None = None
-    backlog: list = field(default_factory=list)  # stats of samples held back while fitting
-    alarms: list = field(default_factory=list)   # alarm events, already in the outbox
-    events: list = field(default_factory=list)   # loop events (registry, commissioning, ack, shelve)
-    health: list = field(default_factory=list)   # data-quality events
+    stats: StatsMessage | None = None
+    # stats of samples held back while fitting
+    backlog: list[StatsMessage] = field(default_factory=list)
+    # alarm events, already in the outbox
+    alarms: list[AlarmMessage] = field(default_factory=list)
+    # loop events (registry, commissioning, ack, shelve)
+    events: list[LoopEventMessage] = field(default_factory=list)
+    health: list[HealthMessage] = field(default_factory=list)   # data-quality events
     fit: bool = False       # training data are complete: run train() off the sample path
     persist: bool = False   # something durable changed (baseline, alarm state): save now
 
@@ -61,19 +82,22 @@ class LoopRunner:
     timers and fits may come from any thread.
     """
 
-    def __init__(self, spec: LoopSpec, daemon: str, saved: dict | None = None, *,
-                 wall=time.time, mono=time.monotonic):
+    def __init__(self, spec: LoopSpec, daemon: str, saved: Mapping[str, Any] | None = None, *,
+                 wall: Callable[[], float] = time.time, mono: Callable[[], float] = time.monotonic):
         self.spec = spec
-        self.loop = spec.id
+        # a runner's spec comes from the registry, which sets the id
+        self.loop: str = spec.id  # type: ignore[assignment]
         self.daemon = daemon
         self.wall, self.mono = wall, mono
         self.lock = threading.RLock()
         self.detector = Detector(spec)
         self.state = "training"
         self.reason: str | None = None
-        self.counters = {"samples": 0, "tested": 0, "lost": 0, "training_restarts": 0, "alarms_raised": 0,
+        # counts, and two maps of counts by reason and by condition
+        self.counters: dict[str, Any] = {"samples": 0, "tested": 0, "lost": 0, "training_restarts": 0, "alarms_raised": 0,
                          "rejected": _NONE_YET, "untested": _NONE_YET}   # made on the first count
-        self.last_t = self.last_statistic = None   # of the last sample, and of the last decision
+        self.last_t: float | None = None   # of the last sample
+        self.last_statistic: float | None = None   # of the last decision
         self.stale = False
         self.closed = False   # handed over to another daemon: input is no longer taken
         self._arrival, self._seen = mono(), 0
@@ -98,25 +122,35 @@ class LoopRunner:
         """The hot path's constants (the encoder packs the bands): remade whenever the baseline
         changes."""
         th = self.detector.thresholds
-        testing = th is not None and self.state in ("monitoring", "alarm")
-        self._encoder = StatsEncoder(self.loop, self.daemon, th.lower, th.upper, th.mean_lower,
-                                     th.mean_upper) if testing else None
-        self._rejects = th.rejects if testing else None
-        self._step = self.detector.step if testing else None
+        self._rejects: Callable[[float, float], tuple[bool, bool]]
+        if th is not None and self.state in ("monitoring", "alarm"):
+            self._encoder = StatsEncoder(self.loop, self.daemon, th.lower, th.upper, th.mean_lower,
+                                         th.mean_upper)
+            self._rejects = th.rejects
+        else:
+            self._encoder = None
+            self._rejects = _undecided
+        self._step: Step = self.detector.step   # called only while there is an encoder
         self._mean_alarms = self.spec.alarm.mean
 
     def _warmup(self) -> int:
         model = self.detector.model
-        lag = model.lag if model is not None else max(self.spec.model.na, self.spec.model.nk + self.spec.model.nb - 1)
+        if model is not None:
+            lag = model.lag
+        else:
+            m = self.spec.model
+            # the spec's validator sets the orders (from the coefficients, when they are given)
+            assert m.na is not None and m.nb is not None
+            lag = max(m.na, m.nk + m.nb - 1)
         return max(lag, self.spec.undermodelling.lags) + 1
 
     # -- persistence --------------------------------------------------------------------------
 
-    def _restore(self, saved: dict, dump: dict) -> None:
+    def _restore(self, saved: Mapping[str, Any], dump: Mapping[str, Any]) -> None:
         det = saved.get("detector")
         if det and "kernel" in det:
             self.detector = Detector.from_state(det, self.spec if det.get("spec") == dump else None)
-            self.state = saved.get("state") if saved.get("state") in ("monitoring", "alarm") else "monitoring"
+            self.state = saved["state"] if saved.get("state") in ("monitoring", "alarm") else "monitoring"
             self._commissioning = None
         elif saved.get("state") == "failed":
             self.state, self.reason = "failed", saved.get("reason")
@@ -132,9 +166,9 @@ class LoopRunner:
         last = saved.get("last", {})
         self.last_t, self.last_statistic = last.get("t"), last.get("statistic")
 
-    def to_state(self) -> dict:
+    def to_state(self) -> dict[str, Any]:
         with self.lock:
-            state = {"version": STATE_VERSION, "spec": self.spec.dump(),
+            state: dict[str, Any] = {"version": STATE_VERSION, "spec": self.spec.dump(),
                      "state": self.state, "reason": self.reason, "alarm": self.alarms.to_state(),
                      "lifecycle": {k: v.as_dict() for k, v in self.alarms.lifecycle.items()},
                      "outbox": list(self.alarms.outbox), "quality": self.gate.to_state(),
@@ -146,16 +180,16 @@ class LoopRunner:
             return state
 
     @property
-    def outbox(self) -> tuple[dict, ...]:
+    def outbox(self) -> tuple[AlarmMessage, ...]:
         """Alarm events persisted but not yet published (a crash may have come in between)."""
         return self.alarms.outbox
 
-    def published(self, event_ids) -> None:
+    def published(self, event_ids: Iterable[str]) -> None:
         """The daemon has published these outbox events."""
         with self.lock:
             self.alarms.published(event_ids)
 
-    def release(self) -> dict:
+    def release(self) -> dict[str, Any]:
         """Stop taking input (another daemon takes the loop over) and return the final state.
 
         Nothing is cleared: the alarm state goes with the loop to its next owner."""
@@ -184,6 +218,12 @@ class LoopRunner:
         with self.lock:
             self._count("rejected", reason, n)
 
+    def _training_set(self) -> Commissioning:
+        c = self._commissioning
+        if c is None:
+            raise RuntimeError(f"loop {self.loop}: no training set in state {self.state!r}")
+        return c
+
     def _count(self, kind: str, key: str, n: int) -> None:
         counts = self.counters[kind]
         if counts is _NONE_YET:
@@ -202,7 +242,7 @@ class LoopRunner:
             self.counters["samples"] += len(block.t)
             if self.state == "fitting":
                 # held back and tested once the fit is in: its stats come then
-                self._commissioning.hold(block)
+                self._training_set().hold(block)
                 return out
             admitted = self.gate.admit(block.t, block.u, block.y, block.seq, block.mode)
             self._account(out, admitted)
@@ -217,7 +257,7 @@ class LoopRunner:
                 out.stats = self._untested_stats(admitted.t, block.batch)
             return out
 
-    def fast_single(self, t: float, u: float, y: float):
+    def fast_single(self, t: float, u: float, y: float) -> bytes | Output | None:
         """The daemon's hot path: one automatic sample of finite floats, no ``seq``, no ``mode``.
 
         Returns the encoded stats when nothing else happened, an :class:`Output` when something
@@ -243,9 +283,11 @@ class LoopRunner:
             self._decided(out, t, (residual, variance, stat, mean), alarm, mean_alarm)
             return out
 
-    def _decided(self, out: Output, t, r: tuple, alarm: bool, mean_alarm: bool) -> None:
+    def _decided(self, out: Output, t: float, r: tuple[float, float, float, float], alarm: bool,
+                 mean_alarm: bool) -> None:
         """Decisions and stats of one tested sample (``r`` is what the detector's update gave)."""
-        th = self.detector.thresholds
+        # only while testing, so fitted: the thresholds are there (no check on the sample path)
+        th: Thresholds = self.detector.thresholds  # type: ignore[assignment]
         residual, variance, raw_stat, raw_mean = r
         stat, mean = finite_or_none(raw_stat), finite_or_none(raw_mean)
         self._decide(out, "variance", alarm, t, stat, th.lower, th.upper)
@@ -270,40 +312,46 @@ class LoopRunner:
             out.health.append(self._health("rejected", float(a.t[-1]) if len(a.t) else None,
                                            f"{n} sample(s) of one message refused", reason=reason))
 
-    def _head(self) -> dict:
+    def _head(self) -> Head:
         return {"loop": self.loop, "daemon": self.daemon}
 
-    def _health(self, event: str, t, detail: str, *, reason: str | None = None) -> dict:
-        return {**self._head(), "event": event, "reason": reason, "t": t, "detail": detail}
+    def _health(self, event: str, t: float | None, detail: str, *,
+                reason: str | None = None) -> HealthMessage:
+        return {"loop": self.loop, "daemon": self.daemon, "event": event, "reason": reason, "t": t,
+                "detail": detail}
 
-    def _untested_stats(self, t, batch: bool) -> dict:
-        n = len(t)
-        if batch:
-            none, false = np.full(n, np.nan), np.zeros(n, bool)
-            numbers = {"t": np.asarray(t, float), "residual": none, "variance": none, "statistic": none,
-                       "mean_statistic": none, "alarm": false, "mean_alarm": false}
-        else:
-            numbers = {"t": float(t[0]), "residual": None, "variance": None, "statistic": None, "mean_statistic": None,
-                       "alarm": False, "mean_alarm": False}
+    def _untested_stats(self, t: Samples, batch: bool) -> StatsMessage:
         th = self.detector.thresholds
-        band = ({"lower": th.lower, "upper": th.upper, "mean_lower": th.mean_lower, "mean_upper": th.mean_upper}
-                if th is not None else {"lower": None, "upper": None, "mean_lower": None, "mean_upper": None})
-        return {**self._head(), "state": self.state, **numbers, **band}
+        lower, upper, mean_lower, mean_upper = ((th.lower, th.upper, th.mean_lower, th.mean_upper)
+                                                if th is not None else (None, None, None, None))
+        if batch:
+            n = len(t)
+            none, false = np.full(n, np.nan), np.zeros(n, bool)
+            return {**self._head(), "state": self.state, "t": np.asarray(t, float), "residual": none,
+                    "variance": none, "statistic": none, "mean_statistic": none, "alarm": false,
+                    "mean_alarm": false, "lower": lower, "upper": upper, "mean_lower": mean_lower,
+                    "mean_upper": mean_upper}
+        return {**self._head(), "state": self.state, "t": float(t[0]), "residual": None,
+                "variance": None, "statistic": None, "mean_statistic": None, "alarm": False,
+                "mean_alarm": False, "lower": lower, "upper": upper, "mean_lower": mean_lower,
+                "mean_upper": mean_upper}
 
     def _collect(self, out: Output, a: Admitted, batch: bool) -> None:
         need = self.spec.training.samples
-        restarted, overflow = self._commissioning.collect(a, need)
+        training = self._training_set()
+        restarted, overflow = training.collect(a, need)
         if restarted:
             self.counters["training_restarts"] += 1
         out.stats = self._untested_stats(a.t, batch)
-        if self._commissioning.complete(need):
+        if training.complete(need):
             self.state = "fitting"
             if overflow is not None:
-                self._commissioning.hold(overflow)
+                training.hold(overflow)
             out.fit = True
 
     def _test(self, out: Output, a: Admitted, batch: bool) -> None:
-        det, th = self.detector, self.detector.thresholds
+        det = self.detector
+        th: Thresholds = det.thresholds  # type: ignore[assignment]  # testing, so fitted
         if not batch and a.tested is None:
             r = det.step(a.u[0], a.y[0])
             self.counters["tested"] += 1
@@ -312,39 +360,48 @@ class LoopRunner:
         n = len(a.t)
         u, y = a.arrays if a.arrays is not None else (np.asarray(a.u, float), np.asarray(a.y, float))
         res = det.process(u, y, tested=a.tested, resets=a.resets)
-        cat = {f: getattr(res, f) for f in
-               ("residual", "variance", "statistic", "mean_statistic", "alarm", "mean_alarm")}
         tested = np.ones(n, bool) if a.tested is None else np.array(a.tested)
-        stat, mean = cat["statistic"], cat["mean_statistic"]
+        stat, mean = res.statistic, res.mean_statistic
         decided = ~np.isnan(stat) if a.tested is None else tested & ~np.isnan(stat)
         self.counters["tested"] += n if a.tested is None else int(tested.sum())
         t = np.asarray(a.t, float)
-        self._decide_array(out, "variance", cat["alarm"], decided, t, stat, th.lower, th.upper)
+        self._decide_array(out, "variance", res.alarm, decided, t, stat, th.lower, th.upper)
         if self.spec.alarm.mean:
-            self._decide_array(out, "mean", cat["mean_alarm"], decided, t, mean, th.mean_lower, th.mean_upper)
+            self._decide_array(out, "mean", res.mean_alarm, decided, t, mean, th.mean_lower, th.mean_upper)
         if decided[-1] or decided.any():
             last = n - 1 if decided[-1] else int(np.flatnonzero(decided)[-1])
             self._note(float(t[last]), float(stat[last]))
         if not batch and n == 1:
             # one sample in (released by the reorder buffer, say): the scalar form, as always
-            t, cat = float(t[0]), {f: (bool(v[0]) if v.dtype == bool else finite_or_none(float(v[0])))
-                                   for f, v in cat.items()}
+            out.stats = {**self._head(), "state": self.state, "t": float(t[0]),
+                         "residual": finite_or_none(float(res.residual[0])),
+                         "variance": finite_or_none(float(res.variance[0])),
+                         "statistic": finite_or_none(float(stat[0])),
+                         "mean_statistic": finite_or_none(float(mean[0])),
+                         "alarm": bool(res.alarm[0]), "mean_alarm": bool(res.mean_alarm[0]),
+                         "lower": th.lower, "upper": th.upper, "mean_lower": th.mean_lower,
+                         "mean_upper": th.mean_upper}
+            return
         # a batch's numbers stay arrays (NaN where nothing was decided): wire.encode packs them
-        out.stats = {**self._head(), "state": self.state, "t": t, **cat, "lower": th.lower,
+        out.stats = {**self._head(), "state": self.state, "t": t, "residual": res.residual,
+                     "variance": res.variance, "statistic": stat, "mean_statistic": mean,
+                     "alarm": res.alarm, "mean_alarm": res.mean_alarm, "lower": th.lower,
                      "upper": th.upper, "mean_lower": th.mean_lower, "mean_upper": th.mean_upper}
 
     # -- alarms -------------------------------------------------------------------------------
 
-    def _decide(self, out: Output, test: str, rejected: bool, t, stat, lower, upper) -> None:
+    def _decide(self, out: Output, test: str, rejected: bool, t: float, stat: float | None,
+                lower: float, upper: float) -> None:
         event = self.alarms.observe(test, rejected, t=t, statistic=stat, lower=lower, upper=upper)
         if event is not None:
             self._transition(out, event)
 
-    def _decide_array(self, out, test, decisions, tested, t, stat, lower, upper) -> None:
+    def _decide_array(self, out: Output, test: str, decisions: Flags, tested: Flags, t: Floats,
+                      stat: Floats, lower: float, upper: float) -> None:
         for event in self.alarms.observe_many(test, decisions, tested, t, stat, lower=lower, upper=upper):
             self._transition(out, event)
 
-    def _transition(self, out: Output, event: dict) -> None:
+    def _transition(self, out: Output, event: AlarmTransition) -> None:
         """An alarm changed state: the loop's state follows, and operators hear it unless shelved."""
         out.persist = True
         if event["kind"] == "raised":
@@ -354,7 +411,7 @@ class LoopRunner:
         if shown is not None:
             out.alarms.append(shown)
 
-    def _note(self, t, stat: float) -> None:
+    def _note(self, t: float, stat: float) -> None:
         self.last_t = t
         if stat == stat:
             self.last_statistic = stat
@@ -368,7 +425,7 @@ class LoopRunner:
         return ((stat - th.upper) if stat > th.upper else (th.lower - stat) if stat < th.lower else
                 -min(stat - th.lower, th.upper - stat)) / width
 
-    def command(self, name: str, params: dict) -> tuple[Output, dict]:
+    def command(self, name: str, params: Mapping[str, Any]) -> tuple[Output, dict[str, Any]]:
         """``ack``, ``shelve`` (``minutes``, at most 24 h; ``test``), ``unshelve`` or ``retrain``.
 
         Returns what to publish and the reply; raises ValueError with a reason for the caller.
@@ -489,7 +546,8 @@ class LoopRunner:
                     self._account(step, admitted)
                 if len(admitted.t):
                     self._test(step, admitted, batch)
-                    out.backlog.append(step.stats)
+                    if step.stats is not None:   # _test always sets them
+                        out.backlog.append(step.stats)
                 out.alarms.extend(step.alarms)
                 out.health.extend(step.health)
             return out
@@ -524,11 +582,11 @@ class LoopRunner:
 
     # -- status -------------------------------------------------------------------------------
 
-    def status(self) -> dict:
+    def status(self) -> LoopStatusMessage:
         with self.lock:
             alarm_detail = self.alarms.detail()
             quality = {**self.gate.flags, "stale": self.stale, "gap_tolerance": self.gate.gap}
-            return {**self._head(), "state": self.state, "reason": self.reason,
+            return {"loop": self.loop, "daemon": self.daemon, "state": self.state, "reason": self.reason,
                     "t": self.last_t, "statistic": self.last_statistic,
                     "severity": self.severity(), "params": self.detector.params(),
                     "alarms": self.alarms.active, "alarm_detail": alarm_detail, "quality": quality,

@@ -1,10 +1,15 @@
 """The message schemas: every message is a msgpack map described by one of these models
-(``docs/protocol.md`` describes the same, and ``tests/test_protocol.py`` checks that it does)."""
+(``docs/protocol.md`` describes the same, and ``tests/test_protocol.py`` checks that it does).
+
+The pydantic models validate what comes in; the TypedDicts at the end type the plain dicts that
+the runner builds and the daemon packs (their keys are the models' fields: a test checks it)."""
 
 from __future__ import annotations
 
-from typing import Literal
+from typing import Any, Literal, TypedDict
 
+import numpy as np
+import numpy.typing as npt
 from pydantic import BaseModel, ConfigDict, Field
 
 
@@ -111,11 +116,11 @@ class LoopStatus(_Message):
     severity: float | None = None
     statistic: float | None = None
     t: float | None = None
-    params: dict = {}
-    alarms: dict = {}
-    alarm_detail: dict = {}
-    quality: dict = {}
-    counters: dict = {}
+    params: dict[str, Any] = {}
+    alarms: dict[str, bool] = {}
+    alarm_detail: dict[str, dict[str, Any]] = {}
+    quality: dict[str, Any] = {}
+    counters: dict[str, Any] = {}
     reason: str | None = None
 
 
@@ -129,3 +134,91 @@ class StateMeta(_Message):
     generation: int = Field(description="one more than the copy its holder started from")
     seq: int = Field(description="counts this holder's copies within the generation")
     held: bool = Field(description="true while the daemon processes the loop; false once it released it")
+
+
+# -- what the runner builds: the same messages as plain dicts, before msgpack -----------------
+
+_Floats = npt.NDArray[np.float64]   # a batch's numbers, one per sample (NaN packs as nil)
+_Flags = npt.NDArray[np.bool_]
+
+
+class Head(TypedDict):
+    """The keys that every message of a loop starts with."""
+
+    loop: str
+    daemon: str
+
+
+class StatsMessage(Head):
+    """:class:`Stats` as the runner returns it: numbers, or numpy arrays for a batch."""
+
+    state: str
+    t: float | _Floats
+    residual: float | _Floats | None
+    variance: float | _Floats | None
+    statistic: float | _Floats | None
+    lower: float | None
+    upper: float | None
+    alarm: bool | _Flags
+    mean_statistic: float | _Floats | None
+    mean_lower: float | None
+    mean_upper: float | None
+    mean_alarm: bool | _Flags
+
+
+class AlarmTransition(TypedDict):
+    """An alarm transition as the tracker makes it: :class:`Alarm` before its ``daemon``."""
+
+    loop: str
+    event_id: str
+    kind: str   # raised, cleared
+    test: str   # variance, mean
+    t: float | None
+    statistic: float | None
+    lower: float | None
+    upper: float | None
+
+
+class AlarmMessage(AlarmTransition):
+    """:class:`Alarm`: a transition annunciated, with the daemon that saw it."""
+
+    daemon: str
+
+
+class LoopEventMessage(Head):
+    """:class:`LoopEvent`."""
+
+    event: str
+    reason: str | None
+
+
+class _HealthEvent(Head):
+    event: str
+    reason: str | None
+    t: float | None
+    detail: str
+
+
+class HealthMessage(_HealthEvent, total=False):
+    """:class:`Health`: ``suppressed`` is added by the daemon's rate limit."""
+
+    suppressed: int
+
+
+class _LoopStatusFields(Head):
+    state: str
+    severity: float | None
+    statistic: float | None
+    t: float | None
+    params: dict[str, Any]
+    alarms: dict[str, bool]
+    alarm_detail: dict[str, dict[str, Any]]
+    quality: dict[str, Any]
+    counters: dict[str, Any]
+    reason: str | None
+
+
+class LoopStatusMessage(_LoopStatusFields, total=False):
+    """:class:`LoopStatus`: ``rank`` is added by the daemon's status query."""
+
+    rank: int
