@@ -61,6 +61,7 @@ from _common import (  # noqa: E402
     stop_process,
     wait_until,
 )
+
 from loopwatch.sim.plants import PAPER_MODEL  # noqa: E402
 
 TARGETS = {"single_msgs_per_s": 100_000.0, "batched_samples_per_s": 2_000_000.0,
@@ -598,6 +599,7 @@ def breakdown(quick: bool) -> dict:
     disturbed repeat on a shared machine, ``median`` the typical one."""
     import msgpack
     import numpy as np
+
     from loopwatch import wire
     from loopwatch.monitor.runner import LoopRunner
     from loopwatch.spec import LoopSpec
@@ -755,7 +757,7 @@ def main(argv=None) -> int:
                      ("daemon single", lambda: single.append(bench.run_daemon([0], m_single))),
                      (f"daemon {LOOPS} loops", lambda: multi.append(bench.run_daemon(list(range(LOOPS)), m_single))),
                      ("daemon batched", lambda: batched.append(bench.run_daemon([1], m_batch, batch)))]
-            for name, step in steps[r % len(steps):] + steps[:r % len(steps)]:
+            for _name, step in steps[r % len(steps):] + steps[:r % len(steps)]:
                 step()
             log(f"repeat {r + 1}/{repeats}: raw {raw[-1]['messages_per_s']:.0f} msg/s, "
                 f"echo {echo[-1]['messages_per_s']:.0f} msg/s, daemon {single[-1]['messages_per_s']:.0f} msg/s, "

@@ -32,6 +32,7 @@ import time
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
 from _common import emit, environment, load_average, log, median, package_version, ratio  # noqa: E402
+
 from loopwatch.sim.plants import PAPER_MODEL  # noqa: E402
 
 UPDATE_TARGET_NS = 2000.0
@@ -64,7 +65,7 @@ def time_loop(fn, pairs, first_only: bool) -> float:
     try:
         if first_only:
             t0 = time.perf_counter_ns()
-            for a, b in pairs:
+            for a, _b in pairs:
                 fn(a)
             t1 = time.perf_counter_ns()
         else:
@@ -80,7 +81,7 @@ def time_loop(fn, pairs, first_only: bool) -> float:
 
 def time_empty(pairs) -> float:
     t0 = time.perf_counter_ns()
-    for a, b in pairs:
+    for _a, _b in pairs:
         pass
     return (time.perf_counter_ns() - t0) / len(pairs)
 

@@ -50,6 +50,7 @@ from _common import (  # noqa: E402
     stop_process,
     wait_until,
 )
+
 from loopwatch.sim.plants import PAPER_MODEL  # noqa: E402
 
 MODEL = PAPER_MODEL   # the paper's model (13)
@@ -83,6 +84,7 @@ def write_baselines(root: Path, loops: int, window: int) -> Path:
     trace from START on, the same for every loop) continue its trajectory without a jump."""
     import msgpack
     import yaml
+
     from loopwatch.core.detector import Detector
     from loopwatch.monitor.runner import LoopRunner
     from loopwatch.spec import LoopSpec
@@ -101,7 +103,7 @@ def write_baselines(root: Path, loops: int, window: int) -> Path:
     runner.gate.last_t = T0 - 1.0   # the load continues the trajectory at T0, 1 s later
     template = runner.to_state()
     (root / "loops").mkdir(parents=True, exist_ok=True)
-    for i, e in enumerate(entries):
+    for _i, e in enumerate(entries):
         dump = LoopSpec.model_validate(e).model_dump(mode="json")
         state = {**template, "spec": dump, "detector": {**template["detector"], "spec": dump}}
         # plain writes: this is set-up, not the daemon's atomic store

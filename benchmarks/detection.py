@@ -19,6 +19,7 @@ import json
 import sys
 
 import numpy as np
+
 from loopwatch import Detector, LoopSpec
 from loopwatch.monitor.alarms import AlarmTracker
 from loopwatch.sim import plants

@@ -25,6 +25,15 @@ import threading
 import time
 
 import zenoh
+
+from clients.common import (
+    command,
+    level,
+    non_negative_int,
+    positive,
+    stop_on_signals,
+    usage_error,
+)
 from loopwatch import wire
 from loopwatch.commands.args import add_zenoh_arguments, make_config
 from loopwatch.sim import plants
@@ -40,15 +49,6 @@ from loopwatch.sim.catalog import (
     parse_manual,
     registry_entries,
     registry_yaml,
-)
-
-from clients.common import (
-    command,
-    level,
-    non_negative_int,
-    positive,
-    stop_on_signals,
-    usage_error,
 )
 
 PROG = "loopwatch-plant"

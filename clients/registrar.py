@@ -22,12 +22,12 @@ import time
 
 import yaml
 import zenoh
+
+from clients.common import command, positive, usage_error
 from loopwatch import wire
 from loopwatch.commands.args import add_zenoh_arguments, make_config
 from loopwatch.spec import LoopSpec, is_loop_id
 from loopwatch.spec.registry import RegistryError, parse_text
-
-from clients.common import command, positive, usage_error
 
 PROG = "loopwatch-registrar"
 

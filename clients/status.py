@@ -21,11 +21,11 @@ import sys
 from datetime import datetime, timezone
 
 import zenoh
+
+from clients.common import command, positive, usage_error
 from loopwatch import wire
 from loopwatch.commands.args import add_zenoh_arguments, make_config
 from loopwatch.spec import is_loop_id
-
-from clients.common import command, positive, usage_error
 
 PROG = "loopwatch-status"
 COLUMNS = ("RANK", "LOOP", "STATE", "SEVERITY", "STATISTIC", "BAND", "ALARMS", "SAMPLES", "REJECTED")

@@ -23,10 +23,10 @@ from collections import OrderedDict
 from datetime import datetime, timezone
 
 import zenoh
-from loopwatch import wire
-from loopwatch.commands.args import add_zenoh_arguments, make_config
 
 from clients.common import command, positive, stop_on_signals, usage_error
+from loopwatch import wire
+from loopwatch.commands.args import add_zenoh_arguments, make_config
 
 PROG = "loopwatch-watch"
 ALL_HEALTH = wire.health_key("**")

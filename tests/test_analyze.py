@@ -8,6 +8,7 @@ import sys
 
 import numpy as np
 import pytest
+
 from loopwatch import Detector, LoopSpec
 from loopwatch.commands.analyze import OUTPUT_COLUMNS
 from loopwatch.commands.cli import main

@@ -21,6 +21,7 @@ import pytest
 import yaml
 import zenoh
 from conftest import free_port, wait_for
+
 from loopwatch import wire
 from loopwatch.daemon import Daemon
 from loopwatch.sim import catalog

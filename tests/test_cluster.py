@@ -20,14 +20,15 @@ import msgpack
 import zenoh
 from conftest import Collector, free_port, wait_for, zconf
 from conftest import StatsLog as Stats
-from loopwatch import wire
-from loopwatch.daemon import Daemon
-from loopwatch.daemon.logs import EventLog
-from loopwatch.daemon.ownership import assign
 from test_faults import entry, fault_trace, put_batches, write_registry
 from test_security import LOOP as SECURE_LOOP
 from test_security import REGISTRY as SECURE_REGISTRY
 from test_security import pki, site  # noqa: F401 (the secured site's fixtures)
+
+from loopwatch import wire
+from loopwatch.daemon import Daemon
+from loopwatch.daemon.logs import EventLog
+from loopwatch.daemon.ownership import assign
 
 TRAIN, WINDOW = 300, 50          # the DC motor trains in a moment with these
 BLOCK = zenoh.CongestionControl.BLOCK

@@ -9,14 +9,15 @@ import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
+from scipy.signal import lfilter
+from scipy.stats import chi2, multivariate_normal, norm
+
 from loopwatch import Detector, LoopSpec, NotFittedError
 from loopwatch.core import kernel
 from loopwatch.core.estimation import estimate, marginal_nll
 from loopwatch.core.model import ArxModel, identify
 from loopwatch.core.undermodelling import lag_matrix, lagged_energy
 from loopwatch.core.window import chi2_thresholds, scaled_thresholds, window_sums
-from scipy.signal import lfilter
-from scipy.stats import chi2, multivariate_normal, norm
 
 
 def arx_data(n=4000, seed=0, a=(-0.7, 0.1), b=(0.5, 0.25), nk=2, noise=0.05):

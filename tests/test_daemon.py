@@ -15,6 +15,7 @@ import msgpack
 import pytest
 import zenoh
 from conftest import Collector, free_port, wait_for, zconf
+
 from loopwatch import wire
 from loopwatch.daemon import Daemon
 from loopwatch.sim import plants

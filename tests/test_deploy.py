@@ -32,6 +32,7 @@ import pytest
 import yaml
 import zenoh
 from conftest import free_port, wait_for
+
 from loopwatch.commands import cli
 from loopwatch.commands.router import router_config
 from loopwatch.sim import catalog

@@ -23,6 +23,7 @@ import msgpack
 import yaml
 import zenoh
 from conftest import Collector, free_port, stop, wait_for, zconf
+
 from loopwatch import wire
 from loopwatch.daemon import Daemon
 from loopwatch.daemon.logs import EventLog

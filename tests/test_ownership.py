@@ -6,6 +6,7 @@ import subprocess
 import sys
 
 import pytest
+
 from loopwatch.daemon.ownership import Membership, assign, check_shard, in_shard, owner
 
 LOOPS = [f"site/area{i % 13}/fic{i}" for i in range(6000)]

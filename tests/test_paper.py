@@ -9,6 +9,7 @@ import sys
 
 import numpy as np
 import pytest
+
 from loopwatch.commands import paper
 from loopwatch.commands.cli import main
 

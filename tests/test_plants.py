@@ -8,6 +8,8 @@ import time
 
 import numpy as np
 import pytest
+from scipy import signal
+
 from loopwatch.sim import plants
 from loopwatch.sim.plants import (
     FAULT_KINDS,
@@ -26,7 +28,6 @@ from loopwatch.sim.plants import (
     sopdt,
     square_wave,
 )
-from scipy import signal
 
 # Paper, eq. (12) and (14), typed in again rather than imported.
 B12 = [0.0, 0.0, 0.059, -0.0272]

@@ -13,12 +13,13 @@ import numpy as np
 import pytest
 from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
+from pydantic import ValidationError
+
 from loopwatch import wire
 from loopwatch.monitor.runner import LoopRunner
 from loopwatch.sim import plants
 from loopwatch.spec import LoopSpec
 from loopwatch.wire import SampleBlock
-from pydantic import ValidationError
 
 # -- the wire decoder against the pydantic schema ----------------------------------------------------
 
@@ -155,7 +156,7 @@ def _spec(reorder: int) -> LoopSpec:
         "quality": {"reorder": reorder}})
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _trained(reorder: int):
     """A commissioned runner's state and the rest of its trace (poles fault FAULT_AT samples after
     the training), trained on one sample per message, so that the message completing the
@@ -201,7 +202,7 @@ def _displace(rows, reorder: int, rnd: random.Random):
     return [rows[i] for i in sorted(range(len(rows)), key=keys.__getitem__)]
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _clean(reorder: int):
     _, rows = _trained(reorder)
     alarms, runner = _run(reorder, rows, [1])

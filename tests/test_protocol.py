@@ -10,6 +10,7 @@ from pathlib import Path
 import msgpack
 import numpy as np
 import pytest
+
 from loopwatch import wire
 
 DOC = (Path(__file__).resolve().parents[1] / "docs" / "protocol.md").read_text()

@@ -8,6 +8,7 @@ import math
 import msgpack
 import numpy as np
 import pytest
+
 from loopwatch import wire
 from loopwatch.monitor.alarms import AlarmTracker
 from loopwatch.monitor.quality import QualityGate

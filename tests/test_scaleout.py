@@ -17,9 +17,10 @@ import msgpack
 import zenoh
 from conftest import StatsLog as Stats
 from conftest import free_port, stop, wait_for, zconf
+from test_faults import alarm_sequence_is_consistent, distinct_events, log_events, serve
+
 from loopwatch import wire
 from loopwatch.daemon.ownership import assign
-from test_faults import alarm_sequence_is_consistent, distinct_events, log_events, serve
 
 ROOT = Path(__file__).resolve().parents[1]
 LEASE_S = 10.0       # zenoh's default transport/link/tx/lease

@@ -35,6 +35,7 @@ import msgpack
 import pytest
 import zenoh
 from conftest import Collector, free_port, wait_for
+
 from loopwatch import wire
 from loopwatch.commands.serve import add_arguments, daemon_config
 from loopwatch.daemon import Daemon

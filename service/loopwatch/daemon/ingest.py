@@ -11,7 +11,8 @@ from __future__ import annotations
 import functools
 import queue
 import threading
-from typing import TYPE_CHECKING, Any, Callable
+from collections.abc import Callable
+from typing import TYPE_CHECKING, Any
 
 import zenoh
 

@@ -8,7 +8,8 @@ loop and kind, and every put is BLOCK, so that nothing computed is silently lost
 from __future__ import annotations
 
 import time
-from typing import TYPE_CHECKING, Any, Callable
+from collections.abc import Callable
+from typing import TYPE_CHECKING, Any
 
 import zenoh
 

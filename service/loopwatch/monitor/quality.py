@@ -163,10 +163,9 @@ class QualityGate:
             if sa[0] != first or (n > 1 and not (np.diff(sa) == 1).all()):
                 return False
         ua = np.asarray(u, float)
-        if spec.u_min is not None or spec.u_max is not None:
-            if (spec.u_min is not None and (ua <= spec.u_min).any()) or \
-                    (spec.u_max is not None and (ua >= spec.u_max).any()):
-                return False
+        if (spec.u_min is not None and (ua <= spec.u_min).any()) or \
+                (spec.u_max is not None and (ua >= spec.u_max).any()):
+            return False
         ya = np.asarray(y, float)
         if spec.frozen:
             repeats = ya[1:] == ya[:-1]

@@ -54,8 +54,8 @@ from __future__ import annotations
 import bisect
 import math
 import operator
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, replace
-from typing import Callable, Iterable, Sequence
 
 import numpy as np
 
@@ -271,7 +271,7 @@ class Fault:
             object.__setattr__(self, "jump", j)
 
     @classmethod
-    def parse(cls, text: str, *, at: int = 0) -> "Fault":
+    def parse(cls, text: str, *, at: int = 0) -> Fault:
         """Parse ``kind[:magnitude[:jump]][@at]``, e.g. ``"gain:1.5@3000"``.
 
         ``jump`` is accepted for ``stiction`` only.  ``at`` in the text wins
