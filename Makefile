@@ -1,5 +1,6 @@
 # The two commands of the README: `make demo` and `make test`. Both create the virtual
 # environment and install everything on first use, so a fresh machine needs only Python 3.10+.
+# `make lint` checks style and types (ruff, mypy; configured in pyproject.toml).
 VENV ?= .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed-stamp
@@ -7,10 +8,10 @@ STAMP := $(VENV)/.installed-stamp
 $(STAMP): pyproject.toml
 	python3 -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip
-	$(PY) -m pip install --quiet -e '.[test,plots]'
+	$(PY) -m pip install --quiet -e '.[test,plots,lint]'
 	touch $(STAMP)
 
-.PHONY: demo test bench install
+.PHONY: demo test lint bench install
 install: $(STAMP)
 
 demo: $(STAMP)
@@ -18,6 +19,11 @@ demo: $(STAMP)
 
 test: $(STAMP)
 	$(PY) -m pytest -q
+
+lint: $(STAMP)
+	$(VENV)/bin/ruff check .
+	$(VENV)/bin/ruff format --check .
+	$(VENV)/bin/mypy
 
 bench: $(STAMP)
 	$(PY) -m pip install --quiet -e '.[bench]'
