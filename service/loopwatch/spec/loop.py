@@ -18,7 +18,7 @@ model
 from __future__ import annotations
 
 import re
-from typing import Literal
+from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
@@ -58,8 +58,7 @@ class ModelSpec(_Section):
 
     @model_validator(mode="after")
     def _coefficients_or_orders(self) -> ModelSpec:
-        given = self.a is not None, self.b is not None
-        if given == (True, True):
+        if self.a is not None and self.b is not None:
             if not self.b:
                 raise ValueError("'b' needs at least one coefficient")
             for name, order, coef in (("na", self.na, self.a), ("nb", self.nb, self.b)):
@@ -67,7 +66,7 @@ class ModelSpec(_Section):
                     raise ValueError(f"'{name}' is {order} but {len(coef)} coefficients were given")
             object.__setattr__(self, "na", len(self.a))
             object.__setattr__(self, "nb", len(self.b))
-        elif given == (False, False):
+        elif self.a is None and self.b is None:
             if self.na is None or self.nb is None:
                 raise ValueError(
                     "give either the coefficients 'a' and 'b', or the orders 'na' and 'nb' "
@@ -205,7 +204,9 @@ class LoopSpec(_Section):
     @model_validator(mode="after")
     def _enough_training(self) -> LoopSpec:
         m = self.model
-        needed = max(m.na, m.nk + m.nb - 1, self.undermodelling.lags) + 10 * (m.na + m.nb + 3)
+        na, nb = m.na, m.nb
+        assert na is not None and nb is not None   # ModelSpec's validator sets both
+        needed = max(na, m.nk + nb - 1, self.undermodelling.lags) + 10 * (na + nb + 3)
         if self.training.samples < needed:
             raise ValueError(
                 f"training.samples is {self.training.samples}, but this model and "
@@ -224,9 +225,9 @@ class LoopSpec(_Section):
         object.__setattr__(self, "__pydantic_fields_set__", _FIELDS_SETS.setdefault(frozenset(given), given))
         return self
 
-    def dump(self) -> dict:
+    def dump(self) -> dict[str, Any]:
         """``model_dump(mode="json")``, with the sections' dicts shared between specs: read-only."""
-        out = {"id": self.id, "samples": self.samples, "noise_variance": self.noise_variance}
+        out: dict[str, Any] = {"id": self.id, "samples": self.samples, "noise_variance": self.noise_variance}
         for name in SECTIONS:
             section = getattr(self, name)
             known = _DUMPS.get(id(section))

@@ -96,9 +96,11 @@ def load_text(text: str, where: str) -> dict[str, LoopSpec]:
     for i, obj in enumerate(loops):
         label = f"loops[{i}]" + (f" ({obj['id']})" if isinstance(obj, dict) and "id" in obj else "")
         spec = parse_entry(obj, f"{where}: {label}")
-        if spec.id in out:
-            raise RegistryError(f"{where}: {label}: id: duplicate loop id {spec.id!r}")
-        out[spec.id] = spec
+        loop_id = spec.id
+        assert loop_id is not None   # parse_entry requires it
+        if loop_id in out:
+            raise RegistryError(f"{where}: {label}: id: duplicate loop id {loop_id!r}")
+        out[loop_id] = spec
     return out
 
 

@@ -10,6 +10,7 @@ from __future__ import annotations
 import functools
 import math
 import struct
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import msgpack
@@ -245,6 +246,8 @@ class StatsEncoder:
     # one per loop: only the heads (they hold the loop id) are the loop's own; the band's parts
     # and the packers are shared by the loops with equal bands and ids as long
     __slots__ = ("_monitoring", "_alarm", "_parts")
+    _monitoring: tuple[Callable[..., bytes], bytes]   # (pack, head) for each state
+    _alarm: tuple[Callable[..., bytes], bytes]
 
     def __init__(self, loop: str, daemon: str, lower: float, upper: float, mean_lower: float, mean_upper: float):
         self._parts = parts = _band_parts(float(lower), float(upper), float(mean_lower), float(mean_upper))
