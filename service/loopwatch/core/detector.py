@@ -42,6 +42,7 @@ from loopwatch.core import kernel
 from loopwatch.core.arrays import Flags, Floats
 from loopwatch.core.estimation import NoiseEstimate, estimate
 from loopwatch.core.model import ArxModel, equation_error, identify
+from loopwatch.core.structure import select
 from loopwatch.core.undermodelling import lagged_energy
 from loopwatch.core.window import (
     Thresholds,
@@ -178,7 +179,9 @@ class Detector:
     @property
     def training(self) -> Mapping[str, float]:
         """What the fit saw: ``samples``, ``residual_std``, ``z_mean``, ``z_var``,
-        ``z_lag1_autocorrelation`` and (from a daemon) ``period``; read-only (assign a new dict)."""
+        ``z_lag1_autocorrelation``, ``structure`` (the orders chosen for a model with ``auto``
+        orders, and the criterion values of every candidate) and (from a daemon) ``period``;
+        read-only (assign a new dict)."""
         return MappingProxyType(dict(zip(self._training_keys, self._training_values)))
 
     @training.setter
@@ -242,12 +245,20 @@ class Detector:
         u, y = _as_arrays(u, y, "training data")
         spec, lags = self.spec, self.spec.undermodelling.lags
         m = spec.model
-        if m.a is not None and m.b is not None:   # the coefficients given
-            model = ArxModel(tuple(m.a), tuple(m.b), m.nk, m.u0 or 0.0, m.y0 or 0.0)
-        else:
-            # the spec's validator requires the orders when the coefficients are not given
-            assert m.na is not None and m.nb is not None
+        structure = None
+        if m.selected:
+            # 'auto' orders: chosen on the training record, the choice kept for params
+            fixed = {k: (None if v == "auto" else v) for k, v in (("na", m.na), ("nb", m.nb),
+                                                                 ("nk", m.nk))}
+            structure = select(u, y, **fixed)
+            model = identify(u, y, na=structure.na, nb=structure.nb, nk=structure.nk,
+                             u0=m.u0, y0=m.y0)
+        elif m.a is None or m.b is None:   # identified: the validator gives both or neither
+            # and the orders, none of them 'auto' here
+            assert isinstance(m.na, int) and isinstance(m.nb, int) and isinstance(m.nk, int)
             model = identify(u, y, na=m.na, nb=m.nb, nk=m.nk, u0=m.u0, y0=m.y0)
+        else:
+            model = ArxModel(tuple(m.a), tuple(m.b), m.nk, m.u0 or 0.0, m.y0 or 0.0)
         start = max(model.lag, lags)
         if len(y) < start + 10 * (lags + 3):
             raise ValueError(f"training data: {len(y)} samples are too few for this model and L={lags}")
@@ -270,6 +281,8 @@ class Detector:
             "z_var": float(z.var()),
             "z_lag1_autocorrelation": float(np.corrcoef(z[:-1], z[1:])[0, 1]),
         }
+        if structure is not None:
+            self.training = {**self.training, "structure": structure.as_dict()}
         state = kernel.empty_state(model, lags, window)
         state.update(y_hist=_tail(yd, len(model.a))[::-1], u_hist=_tail(ud, model.u_lags)[::-1],
                      u2=_tail(ud * ud, lags))

@@ -85,7 +85,8 @@ class LoopEvent(_Message):
 
     loop: str
     daemon: str
-    event: str  # registered, replaced, unchanged, rejected, unregistered, trained, training_failed, retraining
+    event: str  # registered, replaced, unchanged, rejected, unregistered, trained, training_failed, retraining,
+    #             oscillating, oscillation_ended, stiction_suspected, stiction_cleared (assessments)
     reason: str | None = None
 
 
@@ -122,6 +123,8 @@ class LoopStatus(_Message):
     quality: dict[str, Any] = {}
     counters: dict[str, Any] = {}
     reason: str | None = None
+    assessments: dict | None = Field(None, description="the latest loop assessments "
+                                     "(docs/assessments.md); null until the first refresh")
 
 
 class StateMeta(_Message):

@@ -1,0 +1,203 @@
+"""One loop's online assessments, without I/O: a rolling horizon of samples, refreshed every
+``assess.every`` samples, and the verdict changes announced as events.
+
+The runner keeps an :class:`Assessor` per loop with ``assess.enabled`` and feeds it every
+admitted sample (:meth:`Assessor.add`, :meth:`Assessor.extend`: a copy into a ring, no
+computation). When :attr:`Assessor.due`, the daemon takes a :meth:`Assessor.snapshot` (a copy of
+the horizon), computes :func:`compute` off the sample path, and hands the result back to
+:meth:`Assessor.apply`, which keeps it for the status map and returns the events of the verdicts
+that changed: ``oscillating``, ``oscillation_ended``, ``stiction_suspected``,
+``stiction_cleared``.
+
+The ring holds ``u`` and ``y`` as 32-bit floats and the mode as a byte: 9 bytes a sample, 32 KB
+for the default horizon of 3,600. The set point does not reach the runner, so the error is ``y``
+less its trend; the sample time is the mean step of ``t`` since the previous refresh.
+
+>>> from loopwatch.spec import AssessSpec
+>>> a = Assessor(AssessSpec(enabled=True, horizon=600, every=600), dead_time=2)
+>>> k = np.arange(600)
+>>> y = np.sin(2 * np.pi * k / 50.0) + 0.05 * np.random.default_rng(0).standard_normal(600)
+>>> a.extend(k * 2.0, -y, y)
+>>> a.due
+True
+>>> [e["event"] for e in a.apply(compute(a.snapshot()))]
+['oscillating']
+>>> a.status()["oscillating"], round(a.status()["period_s"])
+(True, 100)
+"""
+
+from __future__ import annotations
+
+from array import array
+from dataclasses import dataclass
+
+import numpy as np
+
+from loopwatch.assess import assess, score
+from loopwatch.spec import AssessSpec
+
+
+@dataclass(frozen=True)
+class Snapshot:
+    """A copy of the horizon, and what the assessments need besides."""
+
+    u: np.ndarray
+    y: np.ndarray
+    manual: np.ndarray
+    sample_time: float | None
+    t: float
+    dead_time: int | None
+    u_limits: tuple[float, float] | None
+
+
+def compute(snap: Snapshot) -> dict | None:
+    """The assessments of a snapshot (pure; the slow part, to run off the sample path).
+
+    ``None`` when the sample time cannot be told (fewer than two samples, or ``t`` not moving).
+    """
+    if snap.sample_time is None or not snap.sample_time > 0:
+        return None
+    out = assess(snap.u, snap.y, None, snap.manual, sample_time=snap.sample_time,
+                 dead_time=snap.dead_time, u_limits=snap.u_limits)
+    out["t"] = snap.t
+    return out
+
+
+class Assessor:
+    """The rolling horizon and latest assessments of one loop."""
+
+    # slots: add() runs on the sample path, and slot access is the cheaper
+    __slots__ = ("section", "dead_time", "u_limits", "_u", "_y", "_manual", "_views", "_size",
+                 "_next", "_count", "_since", "_t_first", "_t_last", "_sample_time", "_latest",
+                 "_verdicts")
+
+    def __init__(self, section: AssessSpec, *, dead_time: int | None = None,
+                 u_limits: tuple[float, float] | None = None) -> None:
+        self.section = section
+        self.dead_time = section.dead_time if section.dead_time is not None else dead_time
+        self.u_limits = u_limits
+        n = section.horizon
+        # array rings: a scalar store costs a sample far less than numpy's; numpy views over the
+        # same memory take blocks and make the snapshot
+        self._u, self._y, self._manual = array("f", bytes(4 * n)), array("f", bytes(4 * n)), \
+            array("b", bytes(n))
+        self._views = (np.frombuffer(self._u, np.float32), np.frombuffer(self._y, np.float32),
+                       np.frombuffer(self._manual, np.int8))
+        self._size = n
+        self._next = 0           # the ring's next slot
+        self._count = 0          # samples ever added
+        self._since = 0          # samples added since the last snapshot
+        self._t_first = self._t_last = 0.0   # of the samples since the last snapshot
+        self._sample_time: float | None = None
+        self._latest: dict | None = None
+        self._verdicts = {"oscillating": False, "stiction": False}
+
+    # -- the sample path: copies only ------------------------------------------------------
+
+    def add(self, t: float, u: float, y: float, manual: bool = False) -> None:
+        """One sample into the ring."""
+        i = self._next
+        self._u[i] = u
+        self._y[i] = y
+        self._manual[i] = manual
+        if not self._since:
+            self._t_first = t
+        self._t_last = t
+        self._next = i + 1 if i + 1 < self._size else 0
+        self._count += 1
+        self._since += 1
+
+    def extend(self, t, u, y, manual=None) -> None:
+        """A block of samples into the ring (sequences of one length)."""
+        n, size = len(t), self.section.horizon
+        if n == 0:
+            return
+        keep = slice(max(0, n - size), n)
+        cols = (np.asarray(u, np.float32), np.asarray(y, np.float32),
+                np.zeros(n, np.int8) if manual is None else np.asarray(manual, np.int8))
+        idx = (self._count + np.arange(n)[keep]) % size
+        for view, col in zip(self._views, cols):
+            view[idx] = col[keep]
+        if not self._since:
+            self._t_first = float(t[0])
+        self._t_last = float(t[-1])
+        self._count += n
+        self._since += n
+        self._next = self._count % size
+
+    @property
+    def due(self) -> bool:
+        """Whether a refresh is due: enabled, ``every`` new samples, and a full horizon."""
+        return (self.section.enabled and self._since >= self.section.every
+                and self._count >= self.section.horizon)
+
+    def snapshot(self) -> Snapshot:
+        """A copy of the horizon in time order; restarts the count to the next refresh."""
+        size = self.section.horizon
+        n = min(self._count, size)
+        order = np.arange(self._count - n, self._count) % size
+        u, y, manual = (view[order] for view in self._views)
+        if self._since >= 2 and self._t_last > self._t_first:
+            self._sample_time = (self._t_last - self._t_first) / (self._since - 1)
+        self._since = 0
+        return Snapshot(u.astype(np.float64), y.astype(np.float64), manual.astype(bool),
+                        self._sample_time, self._t_last, self.dead_time, self.u_limits)
+
+    # -- the result ----------------------------------------------------------------------------
+
+    def apply(self, result: dict | None) -> list[dict]:
+        """Keep ``result`` (of :func:`compute`) and return the events of the changed verdicts.
+
+        An assessment that came out ``null`` keeps the previous verdict: no data, no news.
+        """
+        if result is None:
+            return []
+        self._latest = result
+        events = []
+        osc, st = result["oscillation"], result["stiction"]
+        if osc is not None and osc["detected"] != self._verdicts["oscillating"]:
+            self._verdicts["oscillating"] = osc["detected"]
+            if osc["detected"]:
+                events.append(_event("oscillating", result["t"],
+                                     f"period {osc['period_s']:.4g} s, amplitude "
+                                     f"{osc['amplitude']:.4g}, regularity {osc['regularity']:.3g}"))
+            else:
+                events.append(_event("oscillation_ended", result["t"], "no regular oscillation"))
+        if st is not None and st["detected"] != self._verdicts["stiction"]:
+            self._verdicts["stiction"] = st["detected"]
+            said = [m for m, v in st["methods"].items() if v["verdict"]]
+            if st["detected"]:
+                events.append(_event("stiction_suspected", result["t"],
+                                     f"index {st['index']}, confidence {st['confidence']} "
+                                     f"({', '.join(said)})"))
+            else:
+                events.append(_event("stiction_cleared", result["t"],
+                                     f"index {st['index']}, confidence {st['confidence']}"))
+        return events
+
+    def status(self) -> dict | None:
+        """The status map's ``assessments`` field: the latest verdicts and figures, or ``None``."""
+        a = self._latest
+        if a is None:
+            return None
+        osc, st = a["oscillation"], a["stiction"]
+        return {
+            "t": a["t"], "samples": a["samples"],
+            "service_factor": a["service_factor"], "saturation": a["saturation"],
+            "oscillating": self._verdicts["oscillating"],
+            "period_s": osc["period_s"] if osc else None,
+            "amplitude": osc["amplitude"] if osc else None,
+            "regularity": osc["regularity"] if osc else None,
+            "stiction": self._verdicts["stiction"],
+            "stiction_index": st["index"] if st else None,
+            "stiction_confidence": st["confidence"] if st else None,
+            "harris_index": a["harris_index"], "score": score(a),
+        }
+
+    def score(self) -> float:
+        """The assessments' share of the bad-actor score (:func:`loopwatch.assess.score`)."""
+        return 0.0 if self._latest is None else score(self._latest)
+
+
+def _event(name: str, t: float, reason: str) -> dict:
+    return {"event": name, "t": t, "reason": reason}
