@@ -140,10 +140,9 @@ class LoopRunner:
         if model is not None:
             lag = model.lag
         else:
-            m = self.spec.model
-            # the spec's validator sets the orders (from the coefficients, when they are given)
-            assert m.na is not None and m.nb is not None
-            lag = max(m.na, m.nk + m.nb - 1)
+            # before the fit ('auto' orders not yet chosen): the most the model may need
+            na, nb, nk = self.spec.model.largest_orders()
+            lag = max(na, nk + nb - 1)
         return max(lag, self.spec.undermodelling.lags) + 1
 
     # -- persistence --------------------------------------------------------------------------

@@ -95,6 +95,13 @@ class ModelSpec(_Section):
         """True when some order is ``auto``, to be chosen on the training data."""
         return "auto" in (self.na, self.nb, self.nk)
 
+    def largest_orders(self) -> tuple[int, int, int]:
+        """``(na, nb, nk)``, an ``auto`` order at its search's largest value: what the history
+        and the training set must allow for before the orders are chosen."""
+        na, nb, nk = self.na, self.nb, self.nk   # the validator has set na and nb
+        return (na if isinstance(na, int) else 3, nb if isinstance(nb, int) else 3,
+                nk if isinstance(nk, int) else MAX_DELAY)
+
 
 class UndermodellingSpec(_Section):
     """The stochastic-embedding description of the unmodelled dynamics.
@@ -234,9 +241,7 @@ class LoopSpec(_Section):
     @model_validator(mode="after")
     def _enough_training(self) -> LoopSpec:
         m = self.model
-        # an 'auto' order counts at its search's largest value
-        na, nb = (3 if o == "auto" else o for o in (m.na, m.nb))
-        nk = MAX_DELAY if m.nk == "auto" else m.nk
+        na, nb, nk = m.largest_orders()
         needed = max(na, nk + nb - 1, self.undermodelling.lags) + 10 * (na + nb + 3)
         if self.training.samples < needed:
             raise ValueError(
