@@ -7,6 +7,7 @@ from __future__ import annotations
 import msgpack
 import zenoh
 from conftest import Collector, wait_for, zconf
+
 from loopwatch import wire
 from loopwatch.daemon import Daemon
 from loopwatch.daemon.queryables import rank

@@ -4,8 +4,14 @@ import numpy as np
 import pytest
 from scipy.signal import lfilter
 
-from loopwatch.core.noise import (ArarxModel, fit_ar, identify_ararx, noise_poles,
-                                  select_noise_order, whiten)
+from loopwatch.core.noise import (
+    ArarxModel,
+    fit_ar,
+    identify_ararx,
+    noise_poles,
+    select_noise_order,
+    whiten,
+)
 from loopwatch.core.undermodelling import lagged_energy, weights
 
 

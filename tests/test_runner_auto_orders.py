@@ -26,3 +26,15 @@ def test_a_runner_with_auto_orders_commissions():
     model = runner.detector.model
     assert model is not None
     assert runner.gate.warmup == max(model.lag, 10) + 1
+
+
+def test_online_assessments_of_a_loop_with_an_auto_dead_time_take_none():
+    # the model's nk is 'auto' until the fit: no dead time for the Harris index (it was 'auto')
+    spec = LoopSpec.model_validate({
+        "id": "a/auto", "samples": "a/auto/samples",
+        "model": {"na": 1, "nb": 1, "nk": "auto"}, "training": {"samples": 3000},
+        "assess": {"enabled": True}})
+    runner = LoopRunner(spec, "d1")
+    assert runner.assessor is not None and runner.assessor.dead_time is None
+    fixed = spec.model_copy(update={"model": spec.model.model_copy(update={"nk": 2})})
+    assert LoopRunner(fixed, "d1").assessor.dead_time == 2

@@ -6,8 +6,14 @@ import numpy as np
 import pytest
 
 from loopwatch.core import sequential
-from loopwatch.core.sequential import (alarms, cusum_path, design, run_lengths, siegmund_arl,
-                                       siegmund_threshold)
+from loopwatch.core.sequential import (
+    alarms,
+    cusum_path,
+    design,
+    run_lengths,
+    siegmund_arl,
+    siegmund_threshold,
+)
 
 
 def _loop_cusum(s, h):

@@ -44,7 +44,6 @@ import argparse
 import csv
 import math
 import sys
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np

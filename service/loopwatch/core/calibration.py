@@ -31,11 +31,13 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 from scipy.optimize import brentq
 
 from loopwatch.core import sequential
+from loopwatch.core.arrays import Floats
 
 #: the bootstrap measures the ARL at the target divided by this (enough alarms to count)
 MC_FACTOR = 100.0
@@ -68,7 +70,8 @@ def block_bootstrap(x: np.ndarray, n: int, block: int, rng: np.random.Generator)
         raise ValueError(f"block length must be in [1, {len(x)}], got {block}")
     starts = rng.integers(0, len(x) - block + 1, size=-(-n // block))
     idx = (starts[:, None] + np.arange(block)[None, :]).ravel()[:n]
-    return x[idx]
+    out: Floats = x[idx]
+    return out
 
 
 @dataclass(frozen=True)
@@ -81,7 +84,7 @@ class Calibration:
     supported: bool
     reason: str = ""
     worst_arl: float = math.inf
-    params: dict = field(default_factory=dict)
+    params: dict[str, Any] = field(default_factory=dict)
 
 
 def calibrate(z: np.ndarray, arl0: float, *, shift: float = 0.5, ratio: float = 2.0,
@@ -144,7 +147,9 @@ def moments_at(t: sequential.Cusum, factor: float) -> tuple[float, float, float]
     if drift >= 0:
         return drift, t.spread * factor, math.nan
     # E exp(w (a + c z^2)) = exp(w a) (1 - 2 w c f)^(-1/2) = 1, z ~ N(0, f), w != 0
-    g = lambda w: w * a - 0.5 * math.log(1.0 - 2.0 * w * c * factor)  # noqa: E731
+    def g(w: float) -> float:
+        return w * a - 0.5 * math.log(1.0 - 2.0 * w * c * factor)
+
     edge = 1.0 / (2.0 * c * factor) if c > 0 else math.inf
     lo, hi = 1e-6, min(edge * (1 - 1e-12), 1e3)
     omega = float(brentq(g, lo, hi)) if g(lo) * g(hi) < 0 else -2.0 * drift / (t.spread ** 2)

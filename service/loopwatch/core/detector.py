@@ -177,7 +177,7 @@ class Detector:
         self._last = _NOTHING_YET
 
     @property
-    def training(self) -> Mapping[str, float]:
+    def training(self) -> Mapping[str, Any]:
         """What the fit saw: ``samples``, ``residual_std``, ``z_mean``, ``z_var``,
         ``z_lag1_autocorrelation``, ``structure`` (the orders chosen for a model with ``auto``
         orders, and the criterion values of every candidate) and (from a daemon) ``period``;
@@ -185,7 +185,7 @@ class Detector:
         return MappingProxyType(dict(zip(self._training_keys, self._training_values)))
 
     @training.setter
-    def training(self, summary: Mapping[str, float]) -> None:
+    def training(self, summary: Mapping[str, Any]) -> None:
         # the values, and a tuple of keys shared by every detector with the same keys: a daemon
         # holds thousands of these summaries
         keys = tuple(summary)
@@ -248,9 +248,9 @@ class Detector:
         structure = None
         if m.selected:
             # 'auto' orders: chosen on the training record, the choice kept for params
-            fixed = {k: (None if v == "auto" else v) for k, v in (("na", m.na), ("nb", m.nb),
-                                                                 ("nk", m.nk))}
-            structure = select(u, y, **fixed)
+            structure = select(u, y, na=m.na if isinstance(m.na, int) else None,
+                               nb=m.nb if isinstance(m.nb, int) else None,
+                               nk=m.nk if isinstance(m.nk, int) else None)
             model = identify(u, y, na=structure.na, nb=structure.nb, nk=structure.nk,
                              u0=m.u0, y0=m.y0)
         elif m.a is None or m.b is None:   # identified: the validator gives both or neither
@@ -258,6 +258,7 @@ class Detector:
             assert isinstance(m.na, int) and isinstance(m.nb, int) and isinstance(m.nk, int)
             model = identify(u, y, na=m.na, nb=m.nb, nk=m.nk, u0=m.u0, y0=m.y0)
         else:
+            assert isinstance(m.nk, int)   # 'auto' orders are refused with coefficients
             model = ArxModel(tuple(m.a), tuple(m.b), m.nk, m.u0 or 0.0, m.y0 or 0.0)
         start = max(model.lag, lags)
         if len(y) < start + 10 * (lags + 3):

@@ -24,18 +24,23 @@ the whitened signals (``docs/method.md``, "The undermodelling term under the noi
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
+import numpy.typing as npt
 
 from loopwatch.core import calibration as cal
 from loopwatch.core import sequential
+from loopwatch.core.arrays import Floats
 from loopwatch.core.estimation import NoiseEstimate, estimate
 from loopwatch.core.local import ScoreTest, filtered_directions
 from loopwatch.core.model import equation_error
 from loopwatch.core.noise import ArarxModel, identify_ararx, whiten
-from loopwatch.core.structure import MAX_DELAY, Structure, select
+from loopwatch.core.structure import Structure, select
 from loopwatch.core.undermodelling import lagged_energy
+from loopwatch.spec.loop import MAX_DELAY
 
 #: the tests that share the ARL0 of the combined monitor
 N_TESTS = len(sequential.TESTS) + 1
@@ -54,7 +59,8 @@ class InnovationMonitor:
     arl0: float
 
     @classmethod
-    def fit(cls, u, y, *, arl0: float, structure: Structure | dict | None = None,
+    def fit(cls, u: npt.ArrayLike, y: npt.ArrayLike, *, arl0: float,
+            structure: Structure | dict[str, Any] | None = None,
             lags: int = 20, block: int = 500, max_delay: int = MAX_DELAY,
             seed: int = 0) -> InnovationMonitor:
         """Identify, estimate and calibrate on a training record.
@@ -82,7 +88,7 @@ class InnovationMonitor:
         score = ScoreTest.fit(model, u, y, block=block, arl0=share)
         return cls(s, model, noise, lags, calib, score, float(arl0))
 
-    def _filtered(self, u, y) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def _filtered(self, u: npt.ArrayLike, y: npt.ArrayLike) -> tuple[Floats, Floats, Floats]:
         """``u_f``, ``y_f`` and the innovations: ``e = A(q) y_f - B(q) u_f``, since ``D``
         commutes with ``A`` and ``B`` (one filtering of each signal serves everything)."""
         arx = self.model.arx
@@ -90,10 +96,11 @@ class InnovationMonitor:
         yf = whiten(self.model.d, np.asarray(y, float) - arx.y0)
         return uf, yf, equation_error(arx, uf, yf, arx.lag)
 
-    def _z(self, uf: np.ndarray, e: np.ndarray) -> np.ndarray:
-        return e / np.sqrt(_variance(self.noise, uf, self.lags, self.model))
+    def _z(self, uf: Floats, e: Floats) -> Floats:
+        z: Floats = e / np.sqrt(_variance(self.noise, uf, self.lags, self.model))
+        return z
 
-    def normalised(self, u, y) -> np.ndarray:
+    def normalised(self, u: npt.ArrayLike, y: npt.ArrayLike) -> Floats:
         """``z(k)`` for the samples ``k = model.lag ..`` of a record."""
         uf, _, e = self._filtered(u, y)
         return self._z(uf, e)
@@ -101,7 +108,7 @@ class InnovationMonitor:
     def _score(self, uf: np.ndarray, yf: np.ndarray, e: np.ndarray) -> np.ndarray:
         return self.score.block_statistics(filtered_directions(self.model, uf, yf), e)
 
-    def alarms(self, u, y) -> dict[str, list[int]]:
+    def alarms(self, u: npt.ArrayLike, y: npt.ArrayLike) -> dict[str, list[int]]:
         """Sample indices of each test's alarms over a record (a CUSUM restarts after each)."""
         uf, yf, e = self._filtered(u, y)
         z = self._z(uf, e)
@@ -113,7 +120,7 @@ class InnovationMonitor:
         out["score"] = [int((i + 1) * b - 1 + lag) for i in rejected]
         return out
 
-    def flags(self, u, y) -> dict[str, np.ndarray]:
+    def flags(self, u: npt.ArrayLike, y: Sequence[float] | Floats) -> dict[str, np.ndarray]:
         """Per sample, whether each test is in alarm: a CUSUM while above its threshold (no
         restart), the score test over the block after a rejecting block."""
         n = len(y)
@@ -133,7 +140,7 @@ class InnovationMonitor:
         out["score"] = f
         return out
 
-    def params(self) -> dict:
+    def params(self) -> dict[str, Any]:
         return {"structure": self.structure.as_dict(), "model": self.model.as_dict(),
                 "noise": self.noise.as_dict(), "inflation": self.calibration.inflation,
                 "thresholds": {t.name: t.h for t in self.calibration.tests},

@@ -32,9 +32,13 @@ from __future__ import annotations
 
 import functools
 import math
-from typing import Callable
+from collections.abc import Callable
+from typing import Any
 
 from loopwatch.core.innovation import InnovationMonitor
+
+#: ``update(u, y) -> (innovation, variance, z, alarm)``, ``alarm`` a bit per test in alarm.
+InnovationStep = Callable[[float, float], tuple[float, float, float, int]]
 
 
 def _source(monitor: InnovationMonitor) -> str:
@@ -131,12 +135,13 @@ def factory():
 
 
 @functools.lru_cache(maxsize=256)
-def _factory(source: str) -> Callable:
-    namespace = {"sqrt": math.sqrt, "nan": math.nan}
+def _factory(source: str) -> Callable[[], InnovationStep]:
+    namespace: dict[str, Any] = {"sqrt": math.sqrt, "nan": math.nan}
     exec(compile(source, "<innovation kernel>", "exec"), namespace)
-    return namespace["factory"]
+    factory: Callable[[], InnovationStep] = namespace["factory"]
+    return factory
 
 
-def build(monitor: InnovationMonitor) -> Callable[[float, float], tuple]:
+def build(monitor: InnovationMonitor) -> InnovationStep:
     """``update(u, y)`` for a fitted monitor, from empty histories."""
     return _factory(_source(monitor))()

@@ -48,6 +48,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.stats import chi2
 
+from loopwatch.core.arrays import Floats
 from loopwatch.core.noise import ArarxModel, whiten
 
 
@@ -71,7 +72,7 @@ def long_run_covariance(h: np.ndarray, max_lag: int) -> np.ndarray:
     """Bartlett-weighted ``sum_j (1 - |j|/m) Gamma(j)`` of the rows of ``h`` (mean removed)."""
     h = h - h.mean(axis=0)
     n = len(h)
-    s = h.T @ h / n
+    s: Floats = h.T @ h / n
     for j in range(1, max_lag):
         g = h[j:].T @ h[:-j] / n
         s += (1.0 - j / max_lag) * (g + g.T)
@@ -92,7 +93,8 @@ def held_out_scale(model: ArarxModel, u: np.ndarray, y: np.ndarray, cov: np.ndar
         ej = ej + pj @ np.linalg.solve(gram - pj.T @ pj, pj.T @ ej)
         zeta = pj.T @ ej / np.sqrt(block * model.sigma2)
         stats.append(float(zeta @ inv @ zeta))
-    return float(np.mean(stats)) / cov.shape[0]
+    d: int = cov.shape[0]
+    return float(np.mean(stats)) / d
 
 
 @dataclass(frozen=True)
@@ -107,7 +109,8 @@ class ScoreTest:
 
     @property
     def dof(self) -> int:
-        return self.whitener.shape[0]
+        d: int = self.whitener.shape[0]
+        return d
 
     @classmethod
     def fit(cls, model: ArarxModel, u: np.ndarray, y: np.ndarray, *, block: int, arl0: float,
@@ -147,4 +150,5 @@ class ScoreTest:
         m = nb * self.block
         h = psi[:m] * (e[:m] / self.sigma)[:, None]
         sums = h.reshape(nb, self.block, -1).sum(axis=1) / np.sqrt(self.block)
-        return np.sum((sums @ self.whitener.T) ** 2, axis=1)
+        out: Floats = np.sum((sums @ self.whitener.T) ** 2, axis=1)
+        return out

@@ -28,9 +28,11 @@ The noise order ``nd`` is chosen by BIC on the equation error (:func:`select_noi
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
+from loopwatch.core.arrays import Floats
 from loopwatch.core.model import ArxModel, equation_error, identify
 
 #: the largest pole modulus of 1/D(q) accepted: beyond it the noise model is not stationary
@@ -54,15 +56,15 @@ class ArarxModel:
         """``e(k) = D(q) eps(k)`` for ``k = lag, ..., len(y) - 1``."""
         return whiten(self.d, self.arx.residuals(u, y))
 
-    def as_dict(self) -> dict:
+    def as_dict(self) -> dict[str, Any]:
         return {**self.arx.as_dict(), "d": list(self.d), "sigma2": self.sigma2}
 
 
-def whiten(d: tuple[float, ...] | np.ndarray, x: np.ndarray) -> np.ndarray:
+def whiten(d: tuple[float, ...] | Floats, x: Floats) -> Floats:
     """``D(q) x`` for the samples that have ``len(d)`` predecessors (``len(x) - len(d)`` values);
     ``x`` may be a matrix, filtered along its rows (the regressors of a GLS step)."""
     p = len(d)
-    out = x[p:].copy()
+    out: Floats = x[p:].copy()
     for i, di in enumerate(d, start=1):
         out += di * x[p - i:len(x) - i]
     return out
@@ -98,7 +100,7 @@ def select_noise_order(eps: np.ndarray, max_order: int = 10) -> tuple[int, dict[
     for p in range(max_order + 1):
         _, s2 = fit_ar(eps, p, start=max_order)
         bic[p] = float(n * np.log(s2) + p * np.log(n))
-    return min(bic, key=bic.get), bic
+    return min(bic, key=bic.__getitem__), bic
 
 
 def noise_poles(d: tuple[float, ...] | np.ndarray) -> np.ndarray:

@@ -37,6 +37,8 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.optimize import brentq
 
+from loopwatch.core.arrays import Floats
+
 #: Siegmund's overshoot correction for a Gaussian random walk (-zeta(1/2) / sqrt(2 pi) * 2)
 OVERSHOOT = 1.166
 
@@ -75,7 +77,9 @@ def siegmund_threshold(arl0: float, drift: float, spread: float,
         raise ValueError(f"a CUSUM needs a negative drift under no change, got {drift}")
     if not arl0 > 1:
         raise ValueError(f"arl0 must be > 1 sample, got {arl0}")
-    f = lambda h: math.log(siegmund_arl(drift, spread, h, omega)) - math.log(arl0)  # noqa: E731
+    def f(h: float) -> float:
+        return math.log(siegmund_arl(drift, spread, h, omega)) - math.log(arl0)
+
     hi = spread
     while f(hi) < 0:
         hi *= 2.0
@@ -95,7 +99,7 @@ class Cusum:
     spread: float      # the (long-run) standard deviation of s
     omega: float       # the adjustment coefficient used for h
 
-    def increments(self, z: np.ndarray) -> np.ndarray:
+    def increments(self, z: Floats) -> Floats:
         """The log-likelihood-ratio increments ``s(k)`` (up to a positive factor)."""
         if self.kind == "mean":
             return self.sign * z - 0.5 * self.design

@@ -29,7 +29,9 @@ longer). All candidates' criterion values are returned, for the status and ``ana
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
@@ -46,9 +48,9 @@ class Structure:
     nb: int
     nk: int
     nd: int
-    criteria: dict = field(default_factory=dict)
+    criteria: dict[str, Any] = field(default_factory=dict)
 
-    def as_dict(self) -> dict:
+    def as_dict(self) -> dict[str, Any]:
         return {"na": self.na, "nb": self.nb, "nk": self.nk, "nd": self.nd,
                 "criteria": self.criteria}
 
@@ -106,12 +108,13 @@ def select(u: np.ndarray, y: np.ndarray, *, na: int | None = None, nb: int | Non
     ud, yd = u - u.mean(), y - y.mean()
     nd = SEARCH_NOISE_ORDER
     delays: dict[int, float] = {}
+    nks: Sequence[int]
     if nk is None:
         # the search's own orders, whatever is given: a first-order search in closed loop
         # cannot tell the dead time from the feedback
         delays = {k: validation_criterion(ud, yd, 2, 2, k, nd, split, start)
                   for k in range(1, max_delay + 1)}
-        nk = min(delays, key=delays.get)
+        nk = min(delays, key=delays.__getitem__)
         if nk == max_delay:
             raise ValueError(f"the dead time came out at the bound of its search ({max_delay} "
                              "samples): raise the bound or give nk")
@@ -123,7 +126,7 @@ def select(u: np.ndarray, y: np.ndarray, *, na: int | None = None, nb: int | Non
     nbs = range(1, max_order + 1) if nb is None else (nb,)
     orders = {(a, b, k): validation_criterion(ud, yd, a, b, k, nd, split, start)
               for k in nks for a in nas for b in nbs}
-    na, nb, nk = min(orders, key=orders.get)
+    na, nb, nk = min(orders, key=orders.__getitem__)
     phi = _columns(ud, yd, na, nb, nk, start)
     theta, *_ = np.linalg.lstsq(phi, yd[start:], rcond=None)
     nd, bic = select_noise_order(yd[start:] - phi @ theta, max_noise_order)

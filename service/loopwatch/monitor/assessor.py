@@ -29,12 +29,24 @@ True
 from __future__ import annotations
 
 from array import array
+from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import Any, TypedDict
 
 import numpy as np
+import numpy.typing as npt
 
 from loopwatch.assess import assess, score
+from loopwatch.core.arrays import Floats
 from loopwatch.spec import AssessSpec
+
+
+class AssessmentEvent(TypedDict):
+    """A verdict that changed: a loop event's ``event`` and ``reason``, at sample time ``t``."""
+
+    event: str
+    t: float
+    reason: str
 
 
 @dataclass(frozen=True)
@@ -50,7 +62,7 @@ class Snapshot:
     u_limits: tuple[float, float] | None
 
 
-def compute(snap: Snapshot) -> dict | None:
+def compute(snap: Snapshot) -> dict[str, Any] | None:
     """The assessments of a snapshot (pure; the slow part, to run off the sample path).
 
     ``None`` when the sample time cannot be told (fewer than two samples, or ``t`` not moving).
@@ -81,7 +93,8 @@ class Assessor:
         # same memory take blocks and make the snapshot
         self._u, self._y, self._manual = array("f", bytes(4 * n)), array("f", bytes(4 * n)), \
             array("b", bytes(n))
-        self._views = (np.frombuffer(self._u, np.float32), np.frombuffer(self._y, np.float32),
+        # u, y (float32) and manual (int8)
+        self._views: tuple[npt.NDArray[Any], ...] = (np.frombuffer(self._u, np.float32), np.frombuffer(self._y, np.float32),
                        np.frombuffer(self._manual, np.int8))
         self._size = n
         self._next = 0           # the ring's next slot
@@ -89,7 +102,7 @@ class Assessor:
         self._since = 0          # samples added since the last snapshot
         self._t_first = self._t_last = 0.0   # of the samples since the last snapshot
         self._sample_time: float | None = None
-        self._latest: dict | None = None
+        self._latest: dict[str, Any] | None = None
         self._verdicts = {"oscillating": False, "stiction": False}
 
     # -- the sample path: copies only ------------------------------------------------------
@@ -107,13 +120,14 @@ class Assessor:
         self._count += 1
         self._since += 1
 
-    def extend(self, t, u, y, manual=None) -> None:
+    def extend(self, t: Sequence[float] | Floats, u: Sequence[float] | Floats,
+               y: Sequence[float] | Floats, manual: Sequence[bool] | None = None) -> None:
         """A block of samples into the ring (sequences of one length)."""
         n, size = len(t), self.section.horizon
         if n == 0:
             return
         keep = slice(max(0, n - size), n)
-        cols = (np.asarray(u, np.float32), np.asarray(y, np.float32),
+        cols: tuple[npt.NDArray[Any], ...] = (np.asarray(u, np.float32), np.asarray(y, np.float32),
                 np.zeros(n, np.int8) if manual is None else np.asarray(manual, np.int8))
         idx = (self._count + np.arange(n)[keep]) % size
         for view, col in zip(self._views, cols):
@@ -145,7 +159,7 @@ class Assessor:
 
     # -- the result ----------------------------------------------------------------------------
 
-    def apply(self, result: dict | None) -> list[dict]:
+    def apply(self, result: dict[str, Any] | None) -> list[AssessmentEvent]:
         """Keep ``result`` (of :func:`compute`) and return the events of the changed verdicts.
 
         An assessment that came out ``null`` keeps the previous verdict: no data, no news.
@@ -153,7 +167,7 @@ class Assessor:
         if result is None:
             return []
         self._latest = result
-        events = []
+        events: list[AssessmentEvent] = []
         osc, st = result["oscillation"], result["stiction"]
         if osc is not None and osc["detected"] != self._verdicts["oscillating"]:
             self._verdicts["oscillating"] = osc["detected"]
@@ -175,7 +189,7 @@ class Assessor:
                                      f"index {st['index']}, confidence {st['confidence']}"))
         return events
 
-    def status(self) -> dict | None:
+    def status(self) -> dict[str, Any] | None:
         """The status map's ``assessments`` field: the latest verdicts and figures, or ``None``."""
         a = self._latest
         if a is None:
@@ -199,5 +213,5 @@ class Assessor:
         return 0.0 if self._latest is None else score(self._latest)
 
 
-def _event(name: str, t: float, reason: str) -> dict:
+def _event(name: str, t: float, reason: str) -> AssessmentEvent:
     return {"event": name, "t": t, "reason": reason}

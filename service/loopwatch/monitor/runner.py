@@ -25,7 +25,7 @@ from __future__ import annotations
 import threading
 import time
 import types
-from collections.abc import Callable, Iterable, Mapping
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -590,7 +590,7 @@ class LoopRunner:
     # -- assessments (docs/assessments.md): the snapshot and the result under the lock, the
     #    computation between them off the sample path ------------------------------------------
 
-    def _assess_later(self, admitted: Admitted, mode: list | None) -> None:
+    def _assess_later(self, admitted: Admitted, mode: Sequence[str] | None) -> None:
         """Copy admitted samples into the assessments' horizon."""
         if self.assessor is not None and len(admitted.t):
             # the modes line up with the admitted samples unless the gate refused some
@@ -604,7 +604,7 @@ class LoopRunner:
             a = self.assessor
             return a.snapshot() if a is not None and not self.closed and a.due else None
 
-    def assessed(self, result: dict | None) -> Output:
+    def assessed(self, result: dict[str, Any] | None) -> Output:
         """Keep the assessments computed from a snapshot; the changed verdicts are loop events."""
         with self.lock:
             out = Output()
@@ -635,4 +635,6 @@ def _assessor(spec: LoopSpec) -> Assessor | None:
         return None
     q = spec.quality
     limits = (q.u_min, q.u_max) if q.u_min is not None and q.u_max is not None else None
-    return Assessor(spec.assess, dead_time=spec.model.nk or None, u_limits=limits)
+    nk = spec.model.nk   # 'auto' before the fit: the dead time is not known
+    return Assessor(spec.assess, dead_time=nk if isinstance(nk, int) and nk else None,
+                    u_limits=limits)

@@ -123,7 +123,7 @@ class LoopStatus(_Message):
     quality: dict[str, Any] = {}
     counters: dict[str, Any] = {}
     reason: str | None = None
-    assessments: dict | None = Field(None, description="the latest loop assessments "
+    assessments: dict[str, Any] | None = Field(None, description="the latest loop assessments "
                                      "(docs/assessments.md); null until the first refresh")
 
 
@@ -219,6 +219,7 @@ class _LoopStatusFields(Head):
     quality: dict[str, Any]
     counters: dict[str, Any]
     reason: str | None
+    assessments: dict[str, Any] | None
 
 
 class LoopStatusMessage(_LoopStatusFields, total=False):
