@@ -18,7 +18,8 @@ model
 from __future__ import annotations
 
 import re
-from typing import Annotated, Literal
+from collections.abc import Mapping
+from typing import Annotated, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
@@ -64,8 +65,7 @@ class ModelSpec(_Section):
 
     @model_validator(mode="after")
     def _coefficients_or_orders(self) -> ModelSpec:
-        given = self.a is not None, self.b is not None
-        if given == (True, True):
+        if self.a is not None and self.b is not None:
             if self.selected:
                 raise ValueError("'auto' orders are for an identified model: give them without "
                                  "the coefficients 'a' and 'b'")
@@ -76,7 +76,7 @@ class ModelSpec(_Section):
                     raise ValueError(f"'{name}' is {order} but {len(coef)} coefficients were given")
             object.__setattr__(self, "na", len(self.a))
             object.__setattr__(self, "nb", len(self.b))
-        elif given == (False, False):
+        elif self.a is None and self.b is None:
             if self.na is None or self.nb is None:
                 raise ValueError(
                     "give either the coefficients 'a' and 'b', or the orders 'na' and 'nb' "
@@ -95,6 +95,13 @@ class ModelSpec(_Section):
     def selected(self) -> bool:
         """True when some order is ``auto``, to be chosen on the training data."""
         return "auto" in (self.na, self.nb, self.nk)
+
+    def largest_orders(self) -> tuple[int, int, int]:
+        """``(na, nb, nk)``, an ``auto`` order at its search's largest value: what the history
+        and the training set must allow for before the orders are chosen."""
+        na, nb, nk = self.na, self.nb, self.nk   # the validator has set na and nb
+        return (na if isinstance(na, int) else 3, nb if isinstance(nb, int) else 3,
+                nk if isinstance(nk, int) else MAX_DELAY)
 
 
 class UndermodellingSpec(_Section):
@@ -235,9 +242,7 @@ class LoopSpec(_Section):
     @model_validator(mode="after")
     def _enough_training(self) -> LoopSpec:
         m = self.model
-        # an 'auto' order counts at its search's largest value
-        na, nb = (3 if o == "auto" else o for o in (m.na, m.nb))
-        nk = MAX_DELAY if m.nk == "auto" else m.nk
+        na, nb, nk = m.largest_orders()
         needed = max(na, nk + nb - 1, self.undermodelling.lags) + 10 * (na + nb + 3)
         if self.training.samples < needed:
             raise ValueError(
@@ -257,7 +262,7 @@ class LoopSpec(_Section):
         object.__setattr__(self, "__pydantic_fields_set__", _FIELDS_SETS.setdefault(frozenset(given), given))
         return self
 
-    def describes(self, dumped: dict | None) -> bool:
+    def describes(self, dumped: Mapping[str, Any] | None) -> bool:
         """Whether ``dumped`` (a saved :meth:`dump`) is this spec: the same dump, or one made
         before a section was added that, filled with the new section's defaults, is this spec
         (so that a state saved by an older version is not thrown away on an upgrade)."""
@@ -270,9 +275,9 @@ class LoopSpec(_Section):
         except ValueError:   # pydantic's ValidationError is one
             return False
 
-    def dump(self) -> dict:
+    def dump(self) -> dict[str, Any]:
         """``model_dump(mode="json")``, with the sections' dicts shared between specs: read-only."""
-        out = {"id": self.id, "samples": self.samples, "noise_variance": self.noise_variance}
+        out: dict[str, Any] = {"id": self.id, "samples": self.samples, "noise_variance": self.noise_variance}
         for name in SECTIONS:
             section = getattr(self, name)
             known = _DUMPS.get(id(section))
