@@ -11,6 +11,7 @@ from pathlib import Path
 
 import pytest
 import zenoh
+
 from loopwatch.daemon import Daemon
 from loopwatch.daemon.logs import EventLog
 from loopwatch.testing import Collector, client_config, free_port, router_config

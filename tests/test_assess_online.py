@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import pytest
 import zenoh
+
 from loopwatch import wire
 from loopwatch.daemon.queryables import rank
 from loopwatch.sim.assess_cases import simulate_case

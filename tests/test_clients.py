@@ -18,6 +18,7 @@ from pathlib import Path
 import msgpack
 import pytest
 import yaml
+
 from loopwatch import wire
 from loopwatch.sim import catalog
 from loopwatch.spec.registry import load_text

@@ -19,6 +19,7 @@ from pathlib import Path
 import msgpack
 import pytest
 import zenoh
+
 from loopwatch import wire
 from loopwatch.daemon import Daemon
 from loopwatch.daemon.logs import EventLog

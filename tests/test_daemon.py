@@ -13,6 +13,7 @@ import time
 import msgpack
 import pytest
 import zenoh
+
 from loopwatch import wire
 from loopwatch.testing import (
     client_config,

@@ -31,6 +31,7 @@ from pathlib import Path
 import pytest
 import yaml
 import zenoh
+
 from loopwatch.commands import cli
 from loopwatch.commands.router import router_config
 from loopwatch.sim import catalog

@@ -20,6 +20,7 @@ from pathlib import Path
 
 import pytest
 import zenoh
+
 from loopwatch import wire
 from loopwatch.daemon.logs import EventLog
 from loopwatch.daemon.store import StateStore

@@ -7,8 +7,9 @@ import subprocess
 import sys
 from pathlib import Path
 
-import loopwatch
 import pytest
+
+import loopwatch
 
 PACKAGE = Path(loopwatch.__file__).parent
 COMMANDS = PACKAGE / "commands"

@@ -8,6 +8,7 @@ import math
 import msgpack
 import numpy as np
 import pytest
+
 from loopwatch import wire
 from loopwatch.monitor.alarms import AlarmTracker
 from loopwatch.monitor.quality import QualityGate
@@ -284,8 +285,8 @@ def test_a_state_saved_before_a_spec_section_was_added_is_restored_not_retrained
     # an upgrade adds a section to the spec (assess:, say): the states saved by the older
     # version must go on, not be thrown away with their baselines and alarm states
     from loopwatch.monitor.runner import LoopRunner
-    from loopwatch.spec import LoopSpec
     from loopwatch.sim import plants
+    from loopwatch.spec import LoopSpec
 
     spec = LoopSpec.model_validate({"id": "a/b", "samples": "plant/a/b", "model": plants.PAPER_MODEL,
                                     "training": {"samples": 600}, "test": {"window": 50}})

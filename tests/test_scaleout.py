@@ -15,6 +15,7 @@ from pathlib import Path
 import msgpack
 import pytest
 import zenoh
+
 from loopwatch import wire
 from loopwatch.daemon.ownership import assign
 from loopwatch.testing import StatsLog as Stats

@@ -30,6 +30,7 @@ from pathlib import Path
 import msgpack
 import pytest
 import zenoh
+
 from loopwatch import wire
 from loopwatch.commands.serve import add_arguments, daemon_config
 from loopwatch.daemon import Daemon
