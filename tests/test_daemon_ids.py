@@ -3,56 +3,36 @@ already alive refuses to start (exit status 2, naming the id and ``--daemon-id``
 
 from __future__ import annotations
 
-import json
 import socket
 import subprocess
-import sys
-import time
 from pathlib import Path
 
 import pytest
 
+from loopwatch.testing import free_port
+from loopwatch.testing.processes import serve as serve_logged
+from loopwatch.testing.processes import stop_process, wait_log
+
 pytestmark = [pytest.mark.zenoh, pytest.mark.slow]
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def serve(tmp_path: Path, name: str, *args: str) -> tuple[subprocess.Popen, Path]:
     log = tmp_path / f"{name}.log"
-    with open(log, "w") as err:
-        proc = subprocess.Popen([sys.executable, "-m", "loopwatch.commands.cli", "serve",
-                                 "--state-dir", str(tmp_path / f"state-{name}"), "--settle", "0.2",
-                                 *args], stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
-                                stderr=err)
+    proc = serve_logged(log, "--state-dir", tmp_path / f"state-{name}", "--settle", "0.2", *args)
     return proc, log
 
 
 def started(log: Path, proc: subprocess.Popen, timeout: float = 60.0) -> dict:
     """The daemon's ``daemon_started`` log line, waited for (bounded; the process must live)."""
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        for line in log.read_text().splitlines():
-            if '"daemon_started"' in line:
-                return json.loads(line)
-        assert proc.poll() is None, f"exited {proc.returncode} before starting:\n{log.read_text()}"
-        time.sleep(0.05)
-    raise AssertionError(f"not started within {timeout} s:\n{log.read_text()}")
+    return wait_log(log, "daemon_started", proc, timeout=timeout)
 
 
 def stop_all(procs: list[subprocess.Popen]) -> None:
-    for p in procs:
+    for p in procs:   # all told first, so that they stop side by side
         if p.poll() is None:
             p.terminate()
     for p in procs:
-        try:
-            p.wait(timeout=10)
-        except subprocess.TimeoutExpired:
-            p.kill()
-            p.wait(timeout=10)
+        stop_process(p)
 
 
 def test_daemons_on_one_host_get_distinct_ids_by_default(tmp_path):
