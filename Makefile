@@ -11,7 +11,7 @@ $(STAMP): pyproject.toml
 	$(PY) -m pip install --quiet -e '.[test,plots,lint]'
 	touch $(STAMP)
 
-.PHONY: demo test lint bench install
+.PHONY: demo test test-fast lint bench install
 install: $(STAMP)
 
 demo: $(STAMP)
@@ -19,6 +19,10 @@ demo: $(STAMP)
 
 test: $(STAMP)
 	$(PY) -m pytest -q
+
+# the pure tests only: no Zenoh session, no process of its own, none over about 5 s
+test-fast: $(STAMP)
+	$(PY) -m pytest -q -m "not zenoh and not slow"
 
 lint: $(STAMP)
 	$(VENV)/bin/ruff check .
