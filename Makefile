@@ -1,5 +1,6 @@
 # The two commands of the README: `make demo` and `make test`. Both create the virtual
 # environment and install everything on first use, so a fresh machine needs only Python 3.10+.
+# `make lint` checks style and types (ruff, mypy; configured in pyproject.toml).
 VENV ?= .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed-stamp
@@ -7,10 +8,10 @@ STAMP := $(VENV)/.installed-stamp
 $(STAMP): pyproject.toml
 	python3 -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip
-	$(PY) -m pip install --quiet -e '.[test,plots,opcua,parquet]'
+	$(PY) -m pip install --quiet -e '.[test,plots,lint,opcua,parquet]'
 	touch $(STAMP)
 
-.PHONY: demo test bench install
+.PHONY: demo test test-fast lint bench install
 install: $(STAMP)
 
 demo: $(STAMP)
@@ -18,6 +19,15 @@ demo: $(STAMP)
 
 test: $(STAMP)
 	$(PY) -m pytest -q
+
+# the pure tests only: no Zenoh session, no process of its own, none over about 5 s
+test-fast: $(STAMP)
+	$(PY) -m pytest -q -m "not zenoh and not slow"
+
+lint: $(STAMP)
+	$(VENV)/bin/ruff check .
+	$(VENV)/bin/ruff format --check .
+	$(VENV)/bin/mypy
 
 bench: $(STAMP)
 	$(PY) -m pip install --quiet -e '.[bench]'

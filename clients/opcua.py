@@ -70,7 +70,7 @@ def severity_of(status: int) -> int:
 def epoch(ts: datetime | None) -> float | None:
     if ts is None:
         return None
-    if ts.tzinfo is None:   # OPC UA's DateTime is UTC
+    if ts.tzinfo is None:  # OPC UA's DateTime is UTC
         ts = ts.replace(tzinfo=timezone.utc)
     return ts.timestamp()
 
@@ -81,6 +81,7 @@ class BridgeError(RuntimeError):
 
 
 # -- one loop: latest values in, one sample per period out -------------------------------------------
+
 
 @dataclass
 class Latest:
@@ -111,9 +112,11 @@ class LoopSampler:
     config: Loop
     latest: dict[str, Latest] = field(default_factory=dict)
     last_t: float | None = None
-    arrived: float | None = None   # time.monotonic() of the latest update of y or u
+    arrived: float | None = None  # time.monotonic() of the latest update of y or u
     seq: int = 0
-    counts: dict[str, int] = field(default_factory=lambda: {"published": 0, "bad": 0, "uncertain": 0})
+    counts: dict[str, int] = field(
+        default_factory=lambda: {"published": 0, "bad": 0, "uncertain": 0}
+    )
 
     def __post_init__(self) -> None:
         self.latest = {role: Latest() for role in self.config.nodes.roles()}
@@ -149,7 +152,11 @@ class LoopSampler:
             msg["r"] = _number(r.value)
         mode = self.latest.get("mode")
         if mode is not None and mode.value is not None:
-            msg["mode"] = "auto" if mode.value in self._auto or _as_text(mode.value) in self._auto else "manual"
+            msg["mode"] = (
+                "auto"
+                if mode.value in self._auto or _as_text(mode.value) in self._auto
+                else "manual"
+            )
         if severity:
             msg["quality"] = QUALITY[severity]
             self.counts[QUALITY[severity]] += 1
@@ -194,6 +201,7 @@ def _as_text(v):
 
 # -- the bridge -------------------------------------------------------------------------------------
 
+
 class _Handler:
     """asyncua's subscription handler: routes each notification to the loops that read the node."""
 
@@ -231,16 +239,34 @@ class Bridge:
         self.config = config
         self.session = session
         self.samplers = {loop.id: LoopSampler(loop) for loop in config.loops}
-        self.publishers = {loop.id: session.declare_publisher(
-            loop.samples, congestion_control=zenoh.CongestionControl.BLOCK) for loop in config.loops}
+        self.publishers = {
+            loop.id: session.declare_publisher(
+                loop.samples, congestion_control=zenoh.CongestionControl.BLOCK
+            )
+            for loop in config.loops
+        }
         self.tokens: list = []
         self.client = None
         self.status_key = wire.bridge_status_key(config.name)
-        self.health = {"bridge": config.name, "endpoint": config.endpoint, "state": "starting",
-                       "loops": len(config.loops), "connects": 0, "disconnects": 0, "last_error": None,
-                       "connected_since": None, "gaps": 0, "last_gap": None, "published": 0, "bad": 0,
-                       "uncertain": 0, "writes": 0, "write_errors": 0, "started": time.time()}
-        self._lock = threading.Lock()   # the queryable answers from zenoh's thread
+        self.health = {
+            "bridge": config.name,
+            "endpoint": config.endpoint,
+            "state": "starting",
+            "loops": len(config.loops),
+            "connects": 0,
+            "disconnects": 0,
+            "last_error": None,
+            "connected_since": None,
+            "gaps": 0,
+            "last_gap": None,
+            "published": 0,
+            "bad": 0,
+            "uncertain": 0,
+            "writes": 0,
+            "write_errors": 0,
+            "started": time.time(),
+        }
+        self._lock = threading.Lock()  # the queryable answers from zenoh's thread
         self._status_pub = session.declare_publisher(self.status_key)
         self._queryable = session.declare_queryable(self.status_key, self._on_query)
         self._down_since: float | None = None
@@ -249,7 +275,10 @@ class Bridge:
     # -- health --
     def status(self) -> dict:
         with self._lock:
-            counts = {k: sum(s.counts[k] for s in self.samplers.values()) for k in ("published", "bad", "uncertain")}
+            counts = {
+                k: sum(s.counts[k] for s in self.samplers.values())
+                for k in ("published", "bad", "uncertain")
+            }
             self.health.update(counts)
             return {**self.health, "t": time.time()}
 
@@ -273,8 +302,10 @@ class Bridge:
     # -- liveliness --
     def _declare_tokens(self) -> None:
         if not self.tokens:
-            self.tokens = [self.session.liveliness().declare_token(liveliness_key(loop.samples))
-                           for loop in self.config.loops]
+            self.tokens = [
+                self.session.liveliness().declare_token(liveliness_key(loop.samples))
+                for loop in self.config.loops
+            ]
 
     def _undeclare_tokens(self) -> None:
         for token in self.tokens:
@@ -285,16 +316,23 @@ class Bridge:
     # -- OPC UA --
     async def _connect(self):
         cfg = self.config
-        client = Client(cfg.endpoint, timeout=self.REQUEST_TIMEOUT, watchdog_intervall=self.WATCHDOG)
+        client = Client(
+            cfg.endpoint, timeout=self.REQUEST_TIMEOUT, watchdog_intervall=self.WATCHDOG
+        )
         client.name = client.description = f"loopwatch-opcua {cfg.name}"
         client.application_uri = f"urn:loopwatch:opcua:{cfg.name}"
         if cfg.security is not None:
             sec = cfg.security
             policy = getattr(security_policies, f"SecurityPolicy{sec.policy}")
-            await client.set_security(policy, str(sec.certificate), str(sec.private_key),
-                                      server_certificate=None if sec.server_certificate is None
-                                      else str(sec.server_certificate),
-                                      mode=getattr(ua.MessageSecurityMode, sec.mode))
+            await client.set_security(
+                policy,
+                str(sec.certificate),
+                str(sec.private_key),
+                server_certificate=None
+                if sec.server_certificate is None
+                else str(sec.server_certificate),
+                mode=getattr(ua.MessageSecurityMode, sec.mode),
+            )
         if cfg.user is not None:
             client.set_user(cfg.user.name)
             client.set_password(cfg.user.password())
@@ -303,6 +341,7 @@ class Bridge:
         async def on_lost(exc):
             self.health["last_error"] = f"connection lost: {exc!r}"
             lost.set()
+
         client.connection_lost_callback = on_lost
         try:
             await client.connect()
@@ -310,8 +349,10 @@ class Bridge:
             with contextlib.suppress(Exception):
                 await client.disconnect()
             who = cfg.user.name if cfg.user else "anonymous"
-            raise BridgeError(f"{cfg.endpoint} refused the user {who!r}: {type(exc).__name__}"
-                              + (f" (is ${cfg.user.password_env} right?)" if cfg.user else "")) from None
+            raise BridgeError(
+                f"{cfg.endpoint} refused the user {who!r}: {type(exc).__name__}"
+                + (f" (is ${cfg.user.password_env} right?)" if cfg.user else "")
+            ) from None
         except BaseException:
             with contextlib.suppress(Exception):
                 await client.disconnect()
@@ -334,14 +375,20 @@ class Bridge:
                     routes[nid].append((self.samplers[loop.id], role))
             # published four times a period: a change waits at most a quarter period in the server, and
             # a server's 1 Hz writes never fall twice into one publishing interval (one update lost)
-            sub = await client.create_subscription(period * 1000.0 / self.PUBLISHES, _Handler(routes, lost))
+            sub = await client.create_subscription(
+                period * 1000.0 / self.PUBLISHES, _Handler(routes, lost)
+            )
             for i in range(0, len(nodes), self.CHUNK):
-                chunk = nodes[i:i + self.CHUNK]
-                results = await sub.subscribe_data_change(chunk, queuesize=1, sampling_interval=period * 1000.0)
+                chunk = nodes[i : i + self.CHUNK]
+                results = await sub.subscribe_data_change(
+                    chunk, queuesize=1, sampling_interval=period * 1000.0
+                )
                 for node, result in zip(chunk, results):
                     if isinstance(result, ua.StatusCode):
-                        raise BridgeError(f"node {node.nodeid.to_string()}: {result.name} (is it in the "
-                                          "server's address space?)")
+                        raise BridgeError(
+                            f"node {node.nodeid.to_string()}: {result.name} (is it in the "
+                            "server's address space?)"
+                        )
 
     #: ticks between two placements of the tick half a period after the updates
     ALIGN_EVERY = 5
@@ -356,7 +403,7 @@ class Bridge:
             if delay > 0:
                 await asyncio.sleep(delay)
             next_at += period
-            if next_at < time.monotonic():   # fell behind (a busy core): skip, do not burst
+            if next_at < time.monotonic():  # fell behind (a busy core): skip, do not burst
                 next_at = time.monotonic() + period
             for sampler, pub in samplers:
                 msg = sampler.sample()
@@ -371,7 +418,9 @@ class Bridge:
         """The next tick moved to half a period after the updates (:func:`tick_phase`): only
         ever earlier, since a shortened interval holds at most one update and loses none."""
         now = time.monotonic()
-        arrivals = np.array([s.arrived for s in samplers if s.arrived is not None and now - s.arrived < 2 * period])
+        arrivals = np.array(
+            [s.arrived for s in samplers if s.arrived is not None and now - s.arrived < 2 * period]
+        )
         phase = tick_phase(arrivals, period) if len(arrivals) else None
         if phase is None:
             return next_at
@@ -397,13 +446,19 @@ class Bridge:
             self._declare_tokens()
             self._set(state="connected", connected_since=now)
             if gap is not None:
-                log.warning("reconnected to %s after %.1f s without data", self.config.endpoint, gap["seconds"])
+                log.warning(
+                    "reconnected to %s after %.1f s without data",
+                    self.config.endpoint,
+                    gap["seconds"],
+                )
             else:
                 log.info("connected to %s: %d loops", self.config.endpoint, len(self.config.loops))
             by_period: dict[float, list[Loop]] = {}
             for loop in self.config.loops:
                 by_period.setdefault(loop.period, []).append(loop)
-            tasks = [asyncio.create_task(self._tick(p, loops, stop)) for p, loops in by_period.items()]
+            tasks = [
+                asyncio.create_task(self._tick(p, loops, stop)) for p, loops in by_period.items()
+            ]
             if self.writeback is not None:
                 tasks.append(asyncio.create_task(self.writeback.run(client, stop)))
             waiters = [asyncio.create_task(lost.wait()), asyncio.create_task(stop.wait())]
@@ -444,9 +499,9 @@ class Bridge:
                     self._down_since = time.time()
                     with self._lock:
                         self.health["disconnects"] += self.health["state"] == "connected"
-                self._undeclare_tokens()   # no data: the daemon marks the loops stale at once
+                self._undeclare_tokens()  # no data: the daemon marks the loops stale at once
                 if time.monotonic() - started > self.config.reconnect.max:
-                    delay = self.config.reconnect.initial   # it had been up a while: start over
+                    delay = self.config.reconnect.initial  # it had been up a while: start over
                 self._set(state="reconnecting", connected_since=None)
                 with contextlib.suppress(asyncio.TimeoutError):
                     await asyncio.wait_for(stop.wait(), delay)
@@ -477,11 +532,16 @@ class Bridge:
 
 _IDENTITY_ERRORS: tuple = ()
 if uaerrors is not None:
-    _IDENTITY_ERRORS = (uaerrors.BadUserAccessDenied, uaerrors.BadIdentityTokenInvalid,
-                        uaerrors.BadIdentityTokenRejected)
+    _IDENTITY_ERRORS = (
+        uaerrors.BadUserAccessDenied,
+        uaerrors.BadIdentityTokenInvalid,
+        uaerrors.BadIdentityTokenRejected,
+    )
 
 
-async def serve(config: BridgeConfig, conf: zenoh.Config, stop: asyncio.Event | None = None) -> None:
+async def serve(
+    config: BridgeConfig, conf: zenoh.Config, stop: asyncio.Event | None = None
+) -> None:
     """Run a bridge until ``stop`` (or a :class:`BridgeError`)."""
     stop = stop or asyncio.Event()
     session = zenoh.open(conf)
@@ -499,9 +559,12 @@ async def serve(config: BridgeConfig, conf: zenoh.Config, stop: asyncio.Event | 
 
 # -- command line -------------------------------------------------------------------------------------
 
+
 def make_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog=PROG, description=__doc__.splitlines()[0].partition(": ")[2])
-    p.add_argument("--config", required=True, metavar="FILE", help="the bridge's YAML configuration")
+    p.add_argument(
+        "--config", required=True, metavar="FILE", help="the bridge's YAML configuration"
+    )
     p.add_argument("--log-level", default="info", choices=("debug", "info", "warning", "error"))
     add_zenoh_arguments(p)
     return p
@@ -517,11 +580,13 @@ def cli(argv: list[str] | None = None) -> int:
         return 2
     logging.basicConfig(level=args.log_level.upper(), format=f"{PROG}: %(levelname)s %(message)s")
     # asyncua logs every lost connection with a traceback: the bridge reports them itself
-    logging.getLogger("asyncua").setLevel(logging.DEBUG if args.log_level == "debug" else logging.CRITICAL)
+    logging.getLogger("asyncua").setLevel(
+        logging.DEBUG if args.log_level == "debug" else logging.CRITICAL
+    )
     try:
         config = load_config(args.config)
         if config.user is not None:
-            config.user.password()   # a missing variable is a start-up error, not a retry loop
+            config.user.password()  # a missing variable is a start-up error, not a retry loop
         conf = make_config(args)
     except ConfigError as exc:
         return usage_error(parser, str(exc))
@@ -538,7 +603,7 @@ def cli(argv: list[str] | None = None) -> int:
 
     try:
         asyncio.run(main())
-    except BridgeError as exc:   # a refused identity or an unknown node: fix the configuration
+    except BridgeError as exc:  # a refused identity or an unknown node: fix the configuration
         print(f"{PROG}: {exc}", file=sys.stderr)
         return 2
     except zenoh.ZError as exc:

@@ -27,8 +27,8 @@ from typing import Literal
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
-from loopwatch.spec.registry import SAFE_LOADER, format_validation
 from loopwatch.spec import is_loop_id
+from loopwatch.spec.registry import SAFE_LOADER, format_validation
 
 # the security policies that asyncua's client implements with a certificate
 POLICIES = ("Basic256Sha256", "Aes128Sha256RsaOaep", "Aes256Sha256RsaPss")
@@ -54,7 +54,9 @@ def _chunks(value: str, what: str) -> str:
 
 def _node_id(value: str) -> str:
     if not _NODE_ID.fullmatch(value):
-        raise ValueError(f"{value!r} is not an OPC UA node id such as 'ns=2;s=FIC101.PV' or 'i=2258'")
+        raise ValueError(
+            f"{value!r} is not an OPC UA node id such as 'ns=2;s=FIC101.PV' or 'i=2258'"
+        )
     return value
 
 
@@ -65,8 +67,9 @@ class Security(_Strict):
     mode: Literal["Sign", "SignAndEncrypt"]
     certificate: Path
     private_key: Path
-    server_certificate: Path | None = Field(None, description="pin the server's certificate; "
-                                            "default: the one its endpoint presents")
+    server_certificate: Path | None = Field(
+        None, description="pin the server's certificate; default: the one its endpoint presents"
+    )
 
 
 class User(_Strict):
@@ -85,7 +88,9 @@ class User(_Strict):
     def password(self) -> str:
         value = os.environ.get(self.password_env)
         if value is None:
-            raise ConfigError(f"user.password_env: the environment variable {self.password_env} is not set")
+            raise ConfigError(
+                f"user.password_env: the environment variable {self.password_env} is not set"
+            )
         return value
 
 
@@ -95,11 +100,17 @@ class Nodes(_Strict):
     r: str | None = None
     mode: str | None = None
 
-    _check = field_validator("y", "u", "r", "mode")(classmethod(lambda cls, v: v if v is None else _node_id(v)))
+    _check = field_validator("y", "u", "r", "mode")(
+        classmethod(lambda cls, v: v if v is None else _node_id(v))
+    )
 
     def roles(self) -> dict[str, str]:
         """role -> node id, for the roles that are configured."""
-        return {role: node for role in ("y", "u", "r", "mode") if (node := getattr(self, role)) is not None}
+        return {
+            role: node
+            for role in ("y", "u", "r", "mode")
+            if (node := getattr(self, role)) is not None
+        }
 
 
 class Loop(_Strict):
@@ -114,8 +125,15 @@ class Loop(_Strict):
     @field_validator("samples")
     @classmethod
     def _key(cls, value: str) -> str:
-        if not value or value.startswith("/") or value.endswith("/") or "//" in value or " " in value \
-                or "*" in value or "$" in value:
+        if (
+            not value
+            or value.startswith("/")
+            or value.endswith("/")
+            or "//" in value
+            or " " in value
+            or "*" in value
+            or "$" in value
+        ):
             raise ValueError(f"{value!r} is not a key expression to publish on")
         return value
 
@@ -129,7 +147,9 @@ class Loop(_Strict):
     @model_validator(mode="after")
     def _auto_with_mode(self) -> Loop:
         if self.nodes.mode is not None and not self.auto:
-            raise ValueError("auto: required when nodes.mode is given (the mode values that mean automatic)")
+            raise ValueError(
+                "auto: required when nodes.mode is given (the mode values that mean automatic)"
+            )
         if self.nodes.mode is None and self.auto:
             raise ValueError("auto: given, but nodes.mode is not")
         return self
@@ -143,7 +163,8 @@ class WritebackNodes(_Strict):
     alarms: str | None = None
 
     _check = field_validator("state", "severity", "alarms")(
-        classmethod(lambda cls, v: v if v is None else _node_id(v)))
+        classmethod(lambda cls, v: v if v is None else _node_id(v))
+    )
 
     @model_validator(mode="after")
     def _some(self) -> WritebackNodes:
@@ -204,9 +225,14 @@ def parse_config(obj, where: str, base: Path | None = None) -> BridgeConfig:
         raise ConfigError(f"{where}: {format_validation(exc)}") from None
     if config.security is not None and base is not None:
         sec = config.security
-        paths = {name: (p if p is None or p.is_absolute() else base / p)
-                 for name, p in (("certificate", sec.certificate), ("private_key", sec.private_key),
-                                 ("server_certificate", sec.server_certificate))}
+        paths = {
+            name: (p if p is None or p.is_absolute() else base / p)
+            for name, p in (
+                ("certificate", sec.certificate),
+                ("private_key", sec.private_key),
+                ("server_certificate", sec.server_certificate),
+            )
+        }
         for name, path in paths.items():
             if path is not None and not path.is_file():
                 raise ConfigError(f"{where}: security.{name}: no such file {str(path)!r}")

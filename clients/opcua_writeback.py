@@ -38,6 +38,7 @@ log = logging.getLogger("loopwatch-opcua")
 class WritebackError(RuntimeError):
     """A write-back node that the server does not have: the configuration is wrong."""
 
+
 _INTEGERS = {"SByte", "Byte", "Int16", "UInt16", "Int32", "UInt32", "Int64", "UInt64"}
 _FLOATS = {"Float", "Double"}
 
@@ -67,19 +68,22 @@ class Writeback:
         self.session = session
         self.bridge = bridge
         self.active: dict[str, dict[str, bool]] = {loop: {} for loop in config.loops}
-        self.known: dict[str, dict] = {loop: {} for loop in config.loops}   # what was last read
+        self.known: dict[str, dict] = {loop: {} for loop in config.loops}  # what was last read
         self.written: dict[tuple[str, str], object] = {}
         self._lock = threading.Lock()
         self._wake: asyncio.Event | None = None
         self._loop: asyncio.AbstractEventLoop | None = None
-        self._subs = [session.declare_subscriber(wire.alarms_key(loop), self._on_alarm) for loop in config.loops]
+        self._subs = [
+            session.declare_subscriber(wire.alarms_key(loop), self._on_alarm)
+            for loop in config.loops
+        ]
 
     def _on_alarm(self, sample: zenoh.Sample) -> None:
         """zenoh's thread: note the transition, wake the writer."""
         try:
             msg = msgpack.unpackb(sample.payload.to_bytes())
             loop, test, on = msg["loop"], msg["test"], msg["kind"] == "raised"
-        except Exception:   # not ours to judge: the daemon's alarms are schema-checked there
+        except Exception:  # not ours to judge: the daemon's alarms are schema-checked there
             return
         with self._lock:
             if loop in self.active:
@@ -96,8 +100,13 @@ class Writeback:
                     continue
                 status = msgpack.unpackb(reply.ok.payload.to_bytes())
                 with self._lock:
-                    self.known[loop] = {"state": status.get("state"), "severity": status.get("severity")}
-                    self.active[loop] = {k: bool(v) for k, v in (status.get("alarms") or {}).items()}
+                    self.known[loop] = {
+                        "state": status.get("state"),
+                        "severity": status.get("severity"),
+                    }
+                    self.active[loop] = {
+                        k: bool(v) for k, v in (status.get("alarms") or {}).items()
+                    }
 
     def _values(self, loop: str) -> dict:
         with self._lock:
@@ -109,7 +118,7 @@ class Writeback:
         """Write changes until ``stop``; the nodes' data types are read first."""
         self._loop = asyncio.get_running_loop()
         self._wake = asyncio.Event()
-        self.written.clear()   # a restarted server has lost what we wrote
+        self.written.clear()  # a restarted server has lost what we wrote
         nodes: dict[tuple[str, str], tuple] = {}
         for loop, targets in self.config.loops.items():
             for what in ("state", "severity", "alarms"):
@@ -118,15 +127,16 @@ class Writeback:
                     node = client.get_node(ua.NodeId.from_string(text))
                     try:
                         vtype = await node.read_data_type_as_variant_type()
-                    except ua.UaStatusCodeError as exc:   # not the server's: fix the file
-                        raise WritebackError(f"writeback.loops.{loop}.{what}: node {text}: "
-                                             f"{type(exc).__name__}") from None
+                    except ua.UaStatusCodeError as exc:  # not the server's: fix the file
+                        raise WritebackError(
+                            f"writeback.loops.{loop}.{what}: node {text}: {type(exc).__name__}"
+                        ) from None
                     nodes[(loop, what)] = (node, vtype)
         next_query = 0.0
         while not stop.is_set():
             now = self._loop.time()
             if now >= next_query:
-                with contextlib.suppress(Exception):   # no daemon yet: try again next period
+                with contextlib.suppress(Exception):  # no daemon yet: try again next period
                     await asyncio.to_thread(self._query_status)
                 next_query = now + self.config.period
             await self._write_changes(nodes)
@@ -137,7 +147,7 @@ class Writeback:
     async def _write_changes(self, nodes: dict) -> None:
         for (loop, what), (node, vtype) in nodes.items():
             value = self._values(loop).get(what)
-            if value is None:   # no state or severity yet
+            if value is None:  # no state or severity yet
                 continue
             encoded = encode_for(what, value, vtype.name)
             if self.written.get((loop, what)) == encoded:

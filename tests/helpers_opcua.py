@@ -31,7 +31,13 @@ def make_certificate(directory: Path, name: str, *, server: bool) -> tuple[Path,
     uri = f"urn:loopwatch:{name}"
     usage = [ExtendedKeyUsageOID.SERVER_AUTH if server else ExtendedKeyUsageOID.CLIENT_AUTH]
     cert = cert_gen.generate_self_signed_app_certificate(
-        key, name, {}, [x509.UniformResourceIdentifier(uri), x509.DNSName("localhost")], usage, days=2)
+        key,
+        name,
+        {},
+        [x509.UniformResourceIdentifier(uri), x509.DNSName("localhost")],
+        usage,
+        days=2,
+    )
     cert_path, key_path = directory / f"{name}.der", directory / f"{name}.pem"
     cert_path.write_bytes(cert.public_bytes(serialization.Encoding.DER))
     key_path.write_bytes(cert_gen.dump_private_key_as_pem(key))
@@ -53,8 +59,15 @@ class Passwords:
 class SimulatedDcs:
     """``start()``, ``stop()`` (a server restart is both), fault and status injection."""
 
-    def __init__(self, port: int, loops: dict[str, plants.ClosedLoop], *, dt: float,
-                 security: tuple[Path, Path] | None = None, user: tuple[str, str] | None = None):
+    def __init__(
+        self,
+        port: int,
+        loops: dict[str, plants.ClosedLoop],
+        *,
+        dt: float,
+        security: tuple[Path, Path] | None = None,
+        user: tuple[str, str] | None = None,
+    ):
         self.port, self.loops, self.dt = port, loops, dt
         self.security, self.user = security, user
         self.endpoint = f"opc.tcp://127.0.0.1:{port}/loopwatch/"
@@ -133,9 +146,18 @@ class SimulatedDcs:
         self._nodes = {}
         for tag in self.loops:
             folder = await objects.add_object(ua.NodeId(tag, idx), tag)
-            for name, value in (("PV", 0.0), ("OP", 0.0), ("SP", 0.0), ("MODE", "AUTO"),
-                                ("LW_STATE", ""), ("LW_SEVERITY", 0.0), ("LW_ALARMS", "")):
-                var = await folder.add_variable(ua.NodeId(f"{tag}.{name}", idx), f"{tag}.{name}", value)
+            for name, value in (
+                ("PV", 0.0),
+                ("OP", 0.0),
+                ("SP", 0.0),
+                ("MODE", "AUTO"),
+                ("LW_STATE", ""),
+                ("LW_SEVERITY", 0.0),
+                ("LW_ALARMS", ""),
+            ):
+                var = await folder.add_variable(
+                    ua.NodeId(f"{tag}.{name}", idx), f"{tag}.{name}", value
+                )
                 if name.startswith("LW_"):
                     await var.set_writable()
                 self._nodes[(tag, name)] = var
@@ -158,8 +180,12 @@ class SimulatedDcs:
                 _, u, y, r = plant.step()
                 code = ua.StatusCode(self.status[tag])
                 for name, value in (("PV", y), ("OP", u), ("SP", r)):
-                    dv = ua.DataValue(ua.Variant(value, ua.VariantType.Double), StatusCode=code,
-                                      SourceTimestamp=now, ServerTimestamp=now)
+                    dv = ua.DataValue(
+                        ua.Variant(value, ua.VariantType.Double),
+                        StatusCode=code,
+                        SourceTimestamp=now,
+                        ServerTimestamp=now,
+                    )
                     await server.write_attribute_value(self._nodes[(tag, name)].nodeid, dv)
                 for name in ("LW_STATE", "LW_SEVERITY", "LW_ALARMS"):
                     self.written[tag][name] = await self._nodes[(tag, name)].read_value()

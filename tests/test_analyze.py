@@ -8,6 +8,7 @@ import sys
 
 import numpy as np
 import pytest
+
 from loopwatch import Detector, LoopSpec
 from loopwatch.commands.analyze import OUTPUT_COLUMNS
 from loopwatch.commands.cli import main
@@ -282,6 +283,7 @@ def test_unwritable_output(motor, tmp_path, capsys):
     assert "out.csv: cannot write" in capsys.readouterr().err
 
 
+@pytest.mark.slow
 def test_exit_codes_of_the_real_command(motor, tmp_path):
     _, spec, _ = motor
     bad = tmp_path / "bad.csv"

@@ -9,6 +9,7 @@ import sys
 import numpy as np
 import pytest
 import yaml
+
 from loopwatch.sim import plants
 
 N, TRAIN, WINDOW = 3000, 1000, 200
@@ -22,9 +23,16 @@ def export(tmp_path, faulty=(1,), loops=4, blank=None):
             p.schedule(plants.Fault("poles", at=2000))
         tr = p.run(N)
         cols[f"FIC{i}.OP"], cols[f"FIC{i}.PV"] = tr.u, tr.y
-        entries.append({"id": f"area1/fic{i}", "samples": f"plant/area1/fic{i}/samples", "model": {"a": [-0.893], "b": [0.1067], "nk": 1},
-                        "training": {"samples": TRAIN}, "test": {"window": WINDOW},
-                        "columns": {"u": f"FIC{i}.OP", "y": f"FIC{i}.PV"}})
+        entries.append(
+            {
+                "id": f"area1/fic{i}",
+                "samples": f"plant/area1/fic{i}/samples",
+                "model": {"a": [-0.893], "b": [0.1067], "nk": 1},
+                "training": {"samples": TRAIN},
+                "test": {"window": WINDOW},
+                "columns": {"u": f"FIC{i}.OP", "y": f"FIC{i}.PV"},
+            }
+        )
     path = tmp_path / "export.csv"
     with open(path, "w", newline="") as fh:
         w = csv.writer(fh)
@@ -40,8 +48,12 @@ def export(tmp_path, faulty=(1,), loops=4, blank=None):
 
 
 def analyze(*args):
-    return subprocess.run([sys.executable, "-m", "loopwatch.commands.cli", "analyze", *map(str, args)],
-                          capture_output=True, text=True, timeout=300)
+    return subprocess.run(
+        [sys.executable, "-m", "loopwatch.commands.cli", "analyze", *map(str, args)],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
 
 
 def test_every_loop_is_analysed_and_the_faulty_one_ranks_first(tmp_path):
@@ -70,7 +82,9 @@ def test_every_loop_is_analysed_and_the_faulty_one_ranks_first(tmp_path):
 def test_each_loop_gives_what_analyze_spec_gives_for_it(tmp_path):
     registry, path, t = export(tmp_path, loops=2)
     out = tmp_path / "out"
-    assert analyze("--registry", registry, "--csv", path, "--out", out, "--no-plots").returncode == 0
+    assert (
+        analyze("--registry", registry, "--csv", path, "--out", out, "--no-plots").returncode == 0
+    )
     entry = yaml.safe_load(registry.read_text())["loops"][1]
     with open(path) as fh:
         rows = list(csv.DictReader(fh))
@@ -81,7 +95,9 @@ def test_each_loop_gives_what_analyze_spec_gives_for_it(tmp_path):
         for r in rows:
             w.writerow([r["time"], r["FIC1.OP"], r["FIC1.PV"]])
     spec = tmp_path / "loop.yaml"
-    spec.write_text(yaml.safe_dump({k: v for k, v in entry.items() if k not in ("columns", "samples", "id")}))
+    spec.write_text(
+        yaml.safe_dump({k: v for k, v in entry.items() if k not in ("columns", "samples", "id")})
+    )
     assert analyze("--spec", spec, "--csv", single, "--out", tmp_path / "one.csv").returncode == 0
     assert (tmp_path / "one.csv").read_text() == (out / "loops" / "area1" / "fic1.csv").read_text()
 
@@ -89,22 +105,47 @@ def test_each_loop_gives_what_analyze_spec_gives_for_it(tmp_path):
 def test_parquet_gives_the_same_summary(tmp_path):
     pa = pytest.importorskip("pyarrow")
     import pyarrow.parquet as pq
+
     registry, path, t = export(tmp_path, loops=2)
     with open(path) as fh:
         rows = list(csv.DictReader(fh))
-    pq.write_table(pa.table({c: np.array([float(r[c]) for r in rows]) for c in rows[0]}), tmp_path / "e.parquet")
-    assert analyze("--registry", registry, "--csv", path, "--out", tmp_path / "a", "--no-plots").returncode == 0
-    assert analyze("--registry", registry, "--parquet", tmp_path / "e.parquet", "--out", tmp_path / "b",
-                   "--no-plots").returncode == 0
-    assert (tmp_path / "a" / "summary.csv").read_text() == (tmp_path / "b" / "summary.csv").read_text()
+    pq.write_table(
+        pa.table({c: np.array([float(r[c]) for r in rows]) for c in rows[0]}),
+        tmp_path / "e.parquet",
+    )
+    assert (
+        analyze(
+            "--registry", registry, "--csv", path, "--out", tmp_path / "a", "--no-plots"
+        ).returncode
+        == 0
+    )
+    assert (
+        analyze(
+            "--registry",
+            registry,
+            "--parquet",
+            tmp_path / "e.parquet",
+            "--out",
+            tmp_path / "b",
+            "--no-plots",
+        ).returncode
+        == 0
+    )
+    assert (tmp_path / "a" / "summary.csv").read_text() == (
+        tmp_path / "b" / "summary.csv"
+    ).read_text()
 
 
 def test_bad_input_names_the_entry_or_the_cell(tmp_path):
     registry, path, t = export(tmp_path, loops=2, blank=(16, 3))
     done = analyze("--registry", registry, "--csv", path, "--out", tmp_path / "out")
-    assert done.returncode == 2 and "row 17, column 'FIC1.OP': the value is empty" in done.stderr, done.stderr
+    assert done.returncode == 2 and "row 17, column 'FIC1.OP': the value is empty" in done.stderr, (
+        done.stderr
+    )
     doc = yaml.safe_load(registry.read_text())
     del doc["loops"][1]["columns"]
     registry.write_text(yaml.safe_dump(doc))
     done = analyze("--registry", registry, "--csv", path, "--out", tmp_path / "out")
-    assert done.returncode == 2 and "loops[1] (area1/fic1): columns: required" in done.stderr, done.stderr
+    assert done.returncode == 2 and "loops[1] (area1/fic1): columns: required" in done.stderr, (
+        done.stderr
+    )

@@ -158,6 +158,7 @@ def _loopwatch(*args) -> subprocess.CompletedProcess:
                           capture_output=True, text=True, timeout=120)
 
 
+@pytest.mark.slow
 def test_the_command_prints_the_json_object(tmp_path):
     csv = _write_csv(tmp_path / "loop.csv", simulate_case("stiction_S3_J1", 0))
     spec = tmp_path / "loop.yaml"
@@ -184,6 +185,7 @@ def test_the_summary_and_the_plot(tmp_path, capsys):
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
+@pytest.mark.slow
 def test_a_directory_gives_one_row_per_loop_ranked(tmp_path):
     for name in ("healthy_coloured", "stiction_S3_J1", "external_60"):
         _write_csv(tmp_path / f"{name}.csv", simulate_case(name, 0))
@@ -196,6 +198,7 @@ def test_a_directory_gives_one_row_per_loop_ranked(tmp_path):
     assert table.stdout.splitlines()[1].split()[:2] == ["1", "stiction_S3_J1"]
 
 
+@pytest.mark.slow
 def test_bad_input_exits_2_naming_the_problem(tmp_path):
     bad = tmp_path / "bad.csv"
     bad.write_text("t,u,y\n0,1,2\n1,abc,2\n")
@@ -210,6 +213,7 @@ def test_bad_input_exits_2_naming_the_problem(tmp_path):
     assert "--sample-time" in _loopwatch("--csv", str(bad), "--sample-time", "0").stderr
 
 
+@pytest.mark.slow
 def test_a_manual_record_is_assessed_as_null(tmp_path):
     csv = _write_csv(tmp_path / "loop.csv", simulate_case("healthy_white", 0), mode="manual")
     done = _loopwatch("--csv", str(csv), "--json")
@@ -232,6 +236,7 @@ def test_the_sticking_tep_valve_oscillates_and_the_normal_run_does_not():
     assert verdicts["d14_te"]["period_s"] < 3 * 180.0   # a fast limit cycle of ~2 samples
 
 
+@pytest.mark.slow
 def test_the_dead_time_option_gives_the_harris_index(tmp_path):
     csv_path = _write_csv(tmp_path / "loop.csv", simulate_case("healthy_coloured", 0))
     one = json.loads(_loopwatch("--csv", str(csv_path), "--json", "--dead-time", "1").stdout)

@@ -7,6 +7,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 import loopwatch
 
 PACKAGE = Path(loopwatch.__file__).parent
@@ -28,6 +30,7 @@ def imports(path: Path) -> set[str]:
     return names
 
 
+@pytest.mark.slow
 def test_core_and_monitor_leave_zenoh_out():
     code = ("import sys, loopwatch.core, loopwatch.monitor.runner, loopwatch.monitor.commissioning, "
             "loopwatch.monitor.assessor, loopwatch.assess, loopwatch.spec, loopwatch.wire; "

@@ -61,9 +61,9 @@ from pathlib import Path
 
 import numpy as np
 
+from loopwatch.assess import assess, score
 from loopwatch.commands.args import HelpFormatter
 from loopwatch.commands.figures import pyplot
-from loopwatch.assess import assess, score
 from loopwatch.commands.inputs import (
     InputError,
     Samples,

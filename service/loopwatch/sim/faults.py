@@ -84,7 +84,7 @@ class Fault:
             object.__setattr__(self, "jump", j)
 
     @classmethod
-    def parse(cls, text: str, *, at: int = 0) -> "Fault":
+    def parse(cls, text: str, *, at: int = 0) -> Fault:
         """Parse ``kind[:magnitude[:jump]][@at]``, e.g. ``"gain:1.5@3000"``.
 
         ``jump`` is accepted for ``stiction`` only.  ``at`` in the text wins
