@@ -16,12 +16,13 @@ import yaml
 pytest.importorskip("asyncua")
 
 from asyncua import ua  # noqa: E402
-from conftest import Collector, free_port, stop, wait_for, zconf  # noqa: E402
 from helpers_opcua import SimulatedDcs, make_certificate  # noqa: E402
 
 from loopwatch import wire  # noqa: E402
 from loopwatch.daemon import Daemon  # noqa: E402
 from loopwatch.sim import plants  # noqa: E402
+from loopwatch.testing import Collector, free_port, router_config, wait_for  # noqa: E402
+from loopwatch.testing.processes import stop_process  # noqa: E402
 
 pytestmark = [pytest.mark.zenoh, pytest.mark.slow]
 
@@ -91,13 +92,15 @@ def bridge(config: Path, port: int, env: dict | None = None):
     try:
         yield proc
     finally:
-        stop(proc)
+        stop_process(proc)
+        proc.stdout.close()
+        proc.stderr.close()
 
 
 @contextlib.contextmanager
 def daemon(tmp_path: Path, port: int):
     d = Daemon(
-        zconf("router", listen=port),
+        router_config(port),
         registry=registry(tmp_path / "plant.yaml"),
         state_dir=tmp_path / "state",
         daemon_id="t1",
@@ -391,4 +394,4 @@ def test_a_writeback_node_the_server_lacks_is_refused_naming_it(tmp_path, port):
 def zenoh_router(port: int):
     import zenoh
 
-    return zenoh.open(zconf("router", listen=port))
+    return zenoh.open(router_config(port))
