@@ -49,7 +49,7 @@ from pathlib import Path
 import numpy as np
 
 from loopwatch.commands.args import HelpFormatter
-from loopwatch.commands.figures import pyplot
+from loopwatch.commands.figures import pyplot, save
 from loopwatch.commands.inputs import InputError, Samples, load_spec, read_samples, reason
 from loopwatch.core.detector import Detector
 from loopwatch.core.estimation import EstimationError
@@ -213,9 +213,7 @@ def plot(path: str | Path, t: np.ndarray, fields: dict[str, np.ndarray], window:
     ax2.plot(t, fields["residual"], lw=0.6)
     ax2.set_ylabel("residual")
     ax2.set_xlabel("t")
-    fig.tight_layout()
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
+    save(fig, path)
 
 
 # -- command line ------------------------------------------------------------------------------

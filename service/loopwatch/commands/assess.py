@@ -21,7 +21,7 @@ import numpy as np
 
 from loopwatch.assess import assess, score
 from loopwatch.commands.args import HelpFormatter
-from loopwatch.commands.figures import pyplot
+from loopwatch.commands.figures import pyplot, save
 from loopwatch.commands.inputs import InputError, load_spec, read_samples, reason
 
 EPILOG = """\
@@ -135,9 +135,7 @@ def plot(path: str | Path, signals: dict, a: dict) -> None:
         ax2.legend(fontsize="small")
     ax2.set_xlabel("frequency (Hz)")
     ax2.set_ylabel("power of the error")
-    fig.tight_layout()
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
+    save(fig, path)
 
 
 def run(args: argparse.Namespace) -> int:

@@ -24,7 +24,7 @@ import yaml
 import zenoh
 
 from loopwatch import wire
-from loopwatch.commands.figures import pyplot
+from loopwatch.commands.figures import pyplot, save
 from loopwatch.sim.catalog import parse_loop, registry_entries
 from loopwatch.testing import free_port
 
@@ -241,6 +241,4 @@ def _plot(faulty: dict, fault_at: float, raised: list[dict], path: Path) -> None
     ax.set_ylabel("S(N)")
     ax.set_title(f"loopwatch demo: {FAULTY}")
     ax.legend(loc="upper left")
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    save(fig, path, dpi=110)

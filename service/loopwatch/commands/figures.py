@@ -21,3 +21,10 @@ def pyplot() -> Any:
     matplotlib.use("Agg")  # no display: the figures only go to files
     import matplotlib.pyplot as plt
     return plt
+
+
+def save(fig: Any, path: Any, dpi: int = 100) -> None:
+    """Lay the figure out, write it to ``path`` and free it (pyplot keeps every open figure)."""
+    fig.tight_layout()
+    fig.savefig(path, dpi=dpi)
+    pyplot().close(fig)

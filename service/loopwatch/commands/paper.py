@@ -41,6 +41,7 @@ from pathlib import Path
 import numpy as np
 from pydantic import ValidationError
 
+from loopwatch.commands import figures
 from loopwatch.commands.args import HelpFormatter, int_at_least
 from loopwatch.commands.args import level as test_level
 from loopwatch.commands.figures import pyplot
@@ -428,11 +429,8 @@ def write_figures(rep: Reproduction, directory: str | Path) -> list[Path]:
     paths = []
 
     def save(fig, name):
-        fig.tight_layout()
-        path = out / name
-        fig.savefig(path, dpi=100)
-        plt.close(fig)
-        paths.append(path)
+        figures.save(fig, out / name)
+        paths.append(out / name)
 
     def fault_line(ax):
         ax.axvline(fault_at, color="grey", lw=0.8, ls=":", label="fault")
