@@ -80,7 +80,9 @@ class LoopRunner:
     """The detector, quality gate, alarm state and counters of one loop.
 
     Thread-safe: every public method takes the runner's lock, so the sample path, queries,
-    timers and fits may come from any thread.
+    timers and fits may come from any thread. ``lock`` is public for one use: a caller that
+    publishes what a call returned holds it across the call and the publishing, so that one
+    loop's outputs go out in the order they were made (re-entrant: the call takes it again).
     """
 
     def __init__(self, spec: LoopSpec, daemon: str, saved: Mapping[str, Any] | None = None, *,
