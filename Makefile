@@ -8,7 +8,7 @@ STAMP := $(VENV)/.installed-stamp
 $(STAMP): pyproject.toml
 	python3 -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip
-	$(PY) -m pip install --quiet -e '.[test,plots,lint]'
+	$(PY) -m pip install --quiet -e '.[test,plots,lint,opcua,parquet]'
 	touch $(STAMP)
 
 .PHONY: demo test test-fast lint bench install

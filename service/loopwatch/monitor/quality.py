@@ -8,8 +8,11 @@ gaps), and marks samples that must not be tested:
 * ``saturated``: ``u`` sits at an actuator limit, so the loop is open;
 * ``frozen``: ``y`` has not changed for ``frozen`` samples, a sensor fault that is evidence
   neither for nor against a process change;
-* ``warmup``: the first samples after a gap in time or a frozen stretch, while the model's lags
-  refill with real data.
+* ``bad_quality``: the source marks the value bad (``quality: bad``, an OPC UA Bad status);
+* ``warmup``: the first samples after a gap in time, a frozen or a bad stretch, while the model's
+  lags refill with real data.
+
+A sample whose source marks it ``uncertain`` is tested, counted (``flagged``) and reported.
 
 The window restarts whenever testing resumes after untested samples, so that no untested
 residual is ever part of a decision. Every change of condition becomes an event.
@@ -37,14 +40,17 @@ import numpy as np
 from loopwatch.core.arrays import Floats
 from loopwatch.spec import QualitySpec
 
-CONDITIONS = ("manual", "saturated", "frozen", "warmup")
-# shared by every gate with no condition on (most of them): a dict of its own is made when one goes on
-_ALL_OFF = types.MappingProxyType(dict.fromkeys(CONDITIONS, False))
+CONDITIONS = ("manual", "saturated", "frozen", "bad_quality", "warmup")
+# the flags: the conditions that stop testing, and one that only marks the samples
+FLAGS = (*CONDITIONS, "uncertain")
+# shared by every gate with no flag on (most of them): a dict of its own is made when one goes on
+_ALL_OFF = types.MappingProxyType(dict.fromkeys(FLAGS, False))
 
 #: A message's samples: lists, or numpy arrays as a batch was decoded.
 Samples = list[float] | Floats
-#: A sample held for reordering: ``(t, u, y, seq, mode)``.
-Held = tuple[float, float, float, "int | None", "str | None"]
+#: A sample held for reordering: ``(t, u, y, seq, mode, quality)`` (five, without the quality,
+#: in a state saved before samples had one: ``_one`` takes both).
+Held = tuple[float, float, float, "int | None", "str | None", "str | None"]
 
 
 class QualityEvent(TypedDict):
@@ -65,6 +71,7 @@ class Admitted:
     tested: list[bool] | None = field(default_factory=list)  # None: every sample may be tested
     resets: list[int] = field(default_factory=list)    # indices before which the window restarts
     untested: dict[str, int] = field(default_factory=dict)  # condition -> samples not tested for it
+    flagged: dict[str, int] = field(default_factory=dict)   # "uncertain" -> samples tested though so
     events: list[QualityEvent] = field(default_factory=list)
     rejected: dict[str, int] = field(default_factory=dict)  # reason -> samples refused
     lost: int = 0                                  # samples missing by seq
@@ -88,7 +95,7 @@ class QualityGate:
         self.last_y: float | None = s.get("last_y")
         self.same = int(s.get("same", 0))        # consecutive samples equal to last_y
         self.warm = int(s.get("warm", 0))        # warm-up samples still to go
-        flags = {c: bool(s.get("flags", {}).get(c, False)) for c in CONDITIONS}
+        flags = {c: bool(s.get("flags", {}).get(c, False)) for c in FLAGS}
         self._flagged = any(flags.values())   # kept in step by _set: read on every sample
         self.flags = flags if self._flagged else _ALL_OFF
         self.was_tested = bool(s.get("was_tested", True))
@@ -111,9 +118,9 @@ class QualityGate:
                 "bridge": self.bridge}
 
     def admit(self, t: Samples, u: Samples, y: Samples, seq: Sequence[int] | None = None,
-              mode: Sequence[str] | None = None) -> Admitted:
-        """Account one message's samples (lists of equal length)."""
-        if not self.spec.reorder and self._clean(t, u, y, seq, mode):
+              mode: Sequence[str] | None = None, quality: Sequence[str] | None = None) -> Admitted:
+        """Account one message's samples (lists of equal length; ``quality`` None: all good)."""
+        if quality is None and not self.spec.reorder and self._clean(t, u, y, seq, mode):
             arrays, self._arrays = self._arrays, None   # not kept past the batch: a loop's largest object
             return Admitted(t, u, y, None, arrays=arrays)
         if isinstance(t, np.ndarray) and isinstance(u, np.ndarray) and isinstance(y, np.ndarray):
@@ -123,14 +130,15 @@ class QualityGate:
         n = len(t)
         seqs: Sequence[int | None] = seq if seq is not None else [None] * n
         modes: Sequence[str | None] = mode if mode is not None else [None] * n
+        qualities: Sequence[str | None] = quality if quality is not None else [None] * n
         if self.spec.reorder:
             for i in range(n):
-                self._push(out, t[i], u[i], y[i], seqs[i], modes[i])
+                self._push(out, t[i], u[i], y[i], seqs[i], modes[i], qualities[i])
             while len(self.heap) > self.spec.reorder:
                 self._one(out, *heapq.heappop(self.heap))  # type: ignore[arg-type]  # held: a list
         else:
             for i in range(n):
-                self._one(out, t[i], u[i], y[i], seqs[i], modes[i])
+                self._one(out, t[i], u[i], y[i], seqs[i], modes[i], qualities[i])
         return out
 
     def _clean(self, t: Samples, u: Samples, y: Samples, seq: Sequence[int] | None,
@@ -241,7 +249,7 @@ class QualityGate:
         return out
 
     def _push(self, out: Admitted, t: float, u: float, y: float, seq: int | None,
-              mode: str | None) -> None:
+              mode: str | None, quality: str | None = None) -> None:
         if self.last_t is not None and t <= self.last_t:
             self._refuse(out, "late" if t < self.last_t else "duplicate_t")
         elif any(h[0] == t for h in self.heap):
@@ -250,7 +258,7 @@ class QualityGate:
             heap = self.heap
             if not heap:
                 heap = self.heap = []
-            heapq.heappush(heap, (t, u, y, seq, mode))
+            heapq.heappush(heap, (t, u, y, seq, mode, quality))
 
     @staticmethod
     def _refuse(out: Admitted, reason: str) -> None:
@@ -268,7 +276,7 @@ class QualityGate:
                 self._event(out, condition if on else f"{condition}_end", t, detail)
 
     def _one(self, out: Admitted, t: float, u: float, y: float, seq: int | None,
-             mode: str | None) -> None:
+             mode: str | None, quality: str | None = None) -> None:
         last_t = self.last_t
         if last_t is not None and t <= last_t:
             self._refuse(out, "duplicate_t" if t == last_t else "t_backwards")
@@ -303,6 +311,17 @@ class QualityGate:
         lo, hi = self.spec.u_min, self.spec.u_max
         saturated = (lo is not None and u <= lo) or (hi is not None and u >= hi)
         self._set(out, "saturated", saturated, t, f"u = {u!r} at its limit" if saturated else "u off its limits")
+        bad = quality == "bad"
+        if bad != self.flags["bad_quality"]:
+            self._set(out, "bad_quality", bad, t, "the source marks the value bad" if bad else
+                      "the source's value is good again")
+            if not bad:
+                self.warm = self.warmup   # the model's lags hold the bad stretch's values
+        uncertain = quality == "uncertain"
+        self._set(out, "uncertain", uncertain, t, "the source marks the value uncertain" if uncertain else
+                  "the source's value is no longer uncertain")
+        if uncertain:
+            out.flagged["uncertain"] = out.flagged.get("uncertain", 0) + 1
         self._set(out, "warmup", self.warm > 0, t, f"{self.warm} samples refill the model's lags" if self.warm else
                   "model history valid again")
         reasons = [c for c in CONDITIONS if self.flags[c]]

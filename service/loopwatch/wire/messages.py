@@ -27,6 +27,8 @@ class Sample(_Message):
     seq: int | None = Field(None, description="publisher's sequence number")
     r: float | None = Field(None, allow_inf_nan=False, description="setpoint")
     mode: Literal["auto", "manual"] | None = None
+    quality: Literal["good", "uncertain", "bad"] | None = Field(
+        None, description="the source's quality (OPC UA status): bad is not tested, uncertain is counted")
 
 
 class SampleBatch(_Message):
@@ -39,6 +41,7 @@ class SampleBatch(_Message):
     seq: list[int] | None = None
     r: list[float] | None = None
     mode: list[Literal["auto", "manual"]] | Literal["auto", "manual"] | None = None
+    quality: list[Literal["good", "uncertain", "bad"]] | Literal["good", "uncertain", "bad"] | None = None
 
 
 class Stats(_Message):
@@ -226,3 +229,26 @@ class LoopStatusMessage(_LoopStatusFields, total=False):
     """:class:`LoopStatus`: ``rank`` is added by the daemon's status query."""
 
     rank: int
+
+
+class BridgeStatus(_Message):
+    """``loopwatch/bridges/<bridge>/status``: a bridge's own health, put at every change and
+    periodically, and the reply to a query on the same key."""
+
+    bridge: str
+    endpoint: str = Field(description="the OPC UA server it reads")
+    state: Literal["starting", "connecting", "connected", "reconnecting", "stopped"]
+    loops: int
+    connects: int = Field(description="successful connections, the first included")
+    disconnects: int = Field(description="connections lost")
+    connected_since: float | None = Field(description="epoch seconds, nil while not connected")
+    last_error: str | None
+    gaps: int = Field(description="stretches without data that a reconnection ended")
+    last_gap: dict[str, float] | None = Field(description="{start, end, seconds} of the latest")
+    published: int = Field(description="samples published")
+    bad: int = Field(description="of them with quality bad")
+    uncertain: int = Field(description="of them with quality uncertain")
+    writes: int = Field(description="write-back values written")
+    write_errors: int
+    started: float
+    t: float = Field(description="when this status was made, epoch seconds")
