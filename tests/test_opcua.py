@@ -16,12 +16,12 @@ import yaml
 pytest.importorskip("asyncua")
 
 from asyncua import ua  # noqa: E402
-from helpers_opcua import SimulatedDcs, make_certificate  # noqa: E402
 
 from loopwatch import wire  # noqa: E402
 from loopwatch.daemon import Daemon  # noqa: E402
 from loopwatch.sim import plants  # noqa: E402
 from loopwatch.testing import Collector, free_port, router_config, wait_for  # noqa: E402
+from loopwatch.testing.opcua import SimulatedDcs, make_certificate  # noqa: E402
 from loopwatch.testing.processes import stop_process  # noqa: E402
 
 pytestmark = [pytest.mark.zenoh, pytest.mark.slow]

@@ -10,6 +10,8 @@
 - :mod:`~loopwatch.testing.processes`: ``loopwatch serve`` and a router as processes, their logs,
   and ending them.
 - :mod:`~loopwatch.testing.secure`: the secured site of ``deploy/security`` with a throw-away PKI.
+- :mod:`~loopwatch.testing.opcua`: a real OPC UA server (asyncua, the ``opcua`` extra) whose nodes
+  follow simulated loops; imported only by its tests.
 
 zenoh is imported where a session is made, not by importing this package.
 """

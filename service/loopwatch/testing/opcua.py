@@ -1,5 +1,5 @@
 """A real OPC UA server (asyncua) in a thread of the test process, whose nodes follow simulated
-loops (``loopwatch.plants``) stepped in real time, ``dt`` seconds a sample.
+loops (``loopwatch.sim.plants``) stepped in real time, ``dt`` seconds a sample.
 
 Each loop ``<tag>`` has the variables ``ns=2;s=<tag>.PV``, ``.OP``, ``.SP`` (doubles), ``.MODE``
 (a string, ``AUTO``) and, for the bridge's write-back, ``.LW_STATE`` (string), ``.LW_SEVERITY``
