@@ -29,8 +29,9 @@ True
 
 from __future__ import annotations
 
+import functools
 import math
-from collections.abc import Iterable, Mapping
+from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass
 from types import MappingProxyType
 from typing import Any
@@ -55,6 +56,8 @@ from loopwatch.spec import LoopSpec
 STATE_VERSION = 1
 _TRAINING_KEYS: dict[tuple[str, ...], tuple[str, ...]] = {}
 _NOTHING_YET = (math.nan, math.nan, math.nan, math.nan)   # what update() gave, before any
+# shared by the detectors whose update() was never made (the daemon's): never written to
+_NOT_YET: list[tuple[float, float, float, float]] = [_NOTHING_YET]
 
 
 class NotFittedError(RuntimeError):
@@ -174,7 +177,7 @@ class Detector:
         self.thresholds: Thresholds | None = None
         self.training = {}
         self.step = _not_fitted
-        self._last = _NOTHING_YET
+        self._last = _NOT_YET   # update()'s result: its own list once update() exists
 
     @property
     def training(self) -> Mapping[str, Any]:
@@ -201,34 +204,34 @@ class Detector:
     @property
     def residual(self) -> float:
         """The residual (7) of the last sample: ``A(q) y - B(q) u`` on the deviations."""
-        return self._last[0]
+        return self._last[0][0]
 
     @property
     def variance(self) -> float:
         """Its variance under "no change" (10): the noise plus the undermodelling term."""
-        return self._last[1]
+        return self._last[0][1]
 
     @property
     def statistic(self) -> float:
         """The window statistic (8), NaN until the window is full."""
-        return self._last[2]
+        return self._last[0][2]
 
     @property
     def mean_statistic(self) -> float:
         """The sum of the window's normalised residuals, NaN until the window is full."""
-        return self._last[3]
+        return self._last[0][3]
 
     @property
     def alarm(self) -> bool:
         """Whether the variance test (11) rejects "no change" (False until the window is full)."""
         th = self.thresholds   # set exactly when fitted
-        return th is not None and bool(th.rejects(self._last[2], self._last[3])[0])
+        return th is not None and bool(th.rejects(self._last[0][2], self._last[0][3])[0])
 
     @property
     def mean_alarm(self) -> bool:
         """Whether the mean test rejects (False until the window is full)."""
         th = self.thresholds
-        return th is not None and bool(th.rejects(self._last[2], self._last[3])[1])
+        return th is not None and bool(th.rejects(self._last[0][2], self._last[0][3])[1])
 
     # -- training -----------------------------------------------------------------------------
 
@@ -292,19 +295,36 @@ class Detector:
 
     # -- testing ------------------------------------------------------------------------------
 
-    def update(self, u: float, y: float) -> Detector:
-        """Test one sample; returns the detector, whose attributes (``residual``, ``variance``,
-        ``statistic``, ``mean_statistic``, ``alarm``, ``mean_alarm``) now describe it.
+    @functools.cached_property
+    def update(self) -> Callable[[float, float], Detector]:
+        """``update(u, y)``: test one sample; returns the detector, whose attributes
+        (``residual``, ``variance``, ``statistic``, ``mean_statistic``, ``alarm``,
+        ``mean_alarm``) now describe it.
 
-        Raises
-        ------
-        NotFittedError
-            Before :meth:`fit`.
-        ValueError
-            On a sample that is not finite (the state is then unchanged).
+        Raises NotFittedError before :meth:`fit`, and ValueError on a sample that is not finite
+        (the state is then unchanged).
+
+        It is the kernel itself, made with :attr:`step` on the same state the first time it is
+        asked for (a detector that is never updated so, as in the daemon, costs nothing more):
+        one call a sample, as fast as :attr:`step`.
         """
-        self._last = self.step(u, y)
-        return self
+        if not self.fitted:
+            return self._update_unfitted
+        model, noise, _ = self._baseline()
+        self._own_result()
+        step, update = kernel.build(model, noise.sigma_w2, noise.alpha, noise.lam,
+                                    self.spec.undermodelling.lags, self.spec.test.window,
+                                    self._export(), owner=self)
+        self.step = step
+        return update  # type: ignore[no-any-return]
+
+    def _own_result(self) -> None:
+        """A result list of this detector's own, which its update() writes (item 0)."""
+        if self._last is _NOT_YET:
+            self._last = [_NOTHING_YET]
+
+    def _update_unfitted(self, u: float, y: float) -> Detector:
+        raise NotFittedError("the detector has no trained baseline: call fit() first")
 
     def process(self, u: npt.ArrayLike, y: npt.ArrayLike, *, tested: npt.ArrayLike | None = None,
                 resets: Iterable[int] = ()) -> Batch:
@@ -389,8 +409,13 @@ class Detector:
 
     def _restore(self, state: Mapping[str, Any]) -> None:
         model, noise, _ = self._baseline()
-        self.step = kernel.build(model, noise.sigma_w2, noise.alpha, noise.lam,
-                                 self.spec.undermodelling.lags, self.spec.test.window, state)
+        args = (model, noise.sigma_w2, noise.alpha, noise.lam, self.spec.undermodelling.lags,
+                self.spec.test.window, state)
+        if "update" in self.__dict__:   # update() was asked for: it goes on with the new state
+            self._own_result()
+            self.step, self.__dict__["update"] = kernel.build(*args, owner=self)
+        else:
+            self.step = kernel.build(*args)
 
     def _export(self) -> kernel.KernelState:
         return kernel.export(self.step, self._baseline()[0], self.spec.undermodelling.lags)

@@ -64,8 +64,30 @@ def empty_state(model: ArxModel, lags: int, window: int) -> KernelState:
             "u2": [0.0] * lags, "z": [0.0] * window, "filled": 0}
 
 
-def _source(model: ArxModel, lags: int, window: int) -> str:
-    """The Python source of the kernel factory for this model's orders."""
+def _source(model: ArxModel, lags: int, window: int, owner: bool = False) -> str:
+    """The Python source of the kernel factory for this model's orders: a factory of ``step``,
+    or (``owner``) of ``step`` and ``update``, the same body on the same cells, which keeps its
+    result in ``det._last[0]`` and returns ``det`` (one call a sample, not two; a list item is
+    the cheapest place to keep it)."""
+    template = _template(model, lags, window)
+    head, rest = template.split("    def {name}(u, y):\n", 1)
+    body, _ = rest.split("    {returns}\n", 1)
+    body = "    def {name}(u, y):\n" + body
+
+    def function(name: str, full: str, empty: str) -> str:
+        return body.replace("{name}", name).replace("{full}", full).replace("{empty}", empty)
+
+    step = function("step", "return e, var, S, M", "return e, var, nan, nan")
+    if not owner:
+        return head + step + "    return step\n"
+    update = function("update", "last[0] = (e, var, S, M)\n            return det",
+                      "last[0] = (e, var, nan, nan)\n        return det")
+    return head + "    last = det._last\n" + step + update + "    return step, update\n"
+
+
+def _template(model: ArxModel, lags: int, window: int) -> str:
+    """The factory's source with the kernel's name and returns left as ``{name}``, ``{full}``,
+    ``{empty}`` (and the factory's return as ``{returns}``)."""
     na, nu = len(model.a), model.u_lags
     ys = [f"y_{i}" for i in range(1, na + 1)]
     us = [f"u_{i}" for i in range(1, nu + 1)]
@@ -99,7 +121,7 @@ def _source(model: ArxModel, lags: int, window: int) -> str:
              f"            M = float(v.sum())" if window >= 64 else
              f"S = sum(map(mul, rv[{lags}:], rv[{lags}:]))\n            M = sum(rv[{lags}:])")
     return f"""
-def factory(sw, al, lam, lam_tail, w_rev, y_hist, u_hist, u2, zs, filled, pu, pz, sums):
+def factory(sw, al, lam, lam_tail, w_rev, y_hist, u_hist, u2, zs, filled, pu, pz, sums, det):
     {', '.join(ys + ['_'])} = y_hist + [None]
     {', '.join(us + ['_'])} = u_hist + [None]
     if sums is None:
@@ -118,7 +140,7 @@ def factory(sw, al, lam, lam_tail, w_rev, y_hist, u_hist, u2, zs, filled, pu, pz
     for uu in ring[:pu]:
         h = lam * (h + uu)
 
-    def update(u, y):
+    def {{name}}(u, y):
         nonlocal {', '.join(cells)}
         if (u + y) * 0.0 != 0.0:
             raise ValueError(f"non-finite sample u={{u!r}}, y={{y!r}}")
@@ -135,25 +157,25 @@ def factory(sw, al, lam, lam_tail, w_rev, y_hist, u_hist, u2, zs, filled, pu, pz
             pz = {lags}
             {resum}
         if filled == {window}:
-            return e, var, S, M
+            {{full}}
         filled += 1
         if filled == {window}:
-            return e, var, S, M
-        return e, var, nan, nan
+            {{full}}
+        {{empty}}
 
-    return update
+    {{returns}}
 """
 
 
 @functools.lru_cache(maxsize=512)
-def _factory(model: ArxModel, lags: int, window: int) -> Callable[..., Step]:
+def _factory(model: ArxModel, lags: int, window: int, owner: bool = False) -> Callable[..., Any]:
     """The compiled kernel factory for a model's orders and coefficients (cached: compiling
     costs far more than building a kernel from it)."""
     # globals of the kernel, not cells: a cell is memory in every loop
     namespace: dict[str, Any] = {"mul": mul, "array": array, "frombuffer": np.frombuffer, "sqrt": math.sqrt, "nan": math.nan}
-    exec(compile(_source(model, lags, window),
+    exec(compile(_source(model, lags, window, owner),
                  f"<loopwatch kernel na={len(model.a)} nb={len(model.b)} nk={model.nk}>", "exec"), namespace)
-    factory: Callable[..., Step] = namespace["factory"]
+    factory: Callable[..., Any] = namespace["factory"]
     return factory
 
 
@@ -184,7 +206,7 @@ def _weights(lam: float, lags: int) -> tuple[float, ...]:
 
 
 def build(model: ArxModel, sigma_w2: float, alpha: float, lam: float, lags: int, window: int,
-          state: Mapping[str, Any]) -> Step:
+          state: Mapping[str, Any], owner: Any = None) -> Any:
     """Make ``update`` for a trained detector, continuing from ``state`` (:func:`export` gives
     the state back).
 
@@ -195,11 +217,14 @@ def build(model: ArxModel, sigma_w2: float, alpha: float, lam: float, lags: int,
     :func:`double_bytes`). ``phase`` (the ring positions) and ``sums`` (the
     running sums) are optional: with them a restored kernel continues bit for bit, without them
     the sums are recomputed exactly from the rings.
+
+    With an ``owner`` (a detector), the pair ``(step, update)`` on one state, where
+    ``update(u, y)`` keeps the tuple in ``owner._last[0]`` and returns ``owner``.
     """
-    return _factory(model, lags, window)(
+    return _factory(model, lags, window, owner is not None)(
         float(sigma_w2), float(alpha), float(lam), float(lam) ** (lags + 1), _weights(float(lam), lags),
         list(state["y_hist"]), list(state["u_hist"]), list(state["u2"]), doubles(state["z"]),
-        int(state["filled"]), *state.get("phase", (0, 0)), state.get("sums"))
+        int(state["filled"]), *state.get("phase", (0, 0)), state.get("sums"), owner)
 
 
 def export(update: Step, model: ArxModel, lags: int) -> KernelState:
