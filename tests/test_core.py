@@ -305,7 +305,6 @@ def test_update_returns_the_detector_with_read_only_results():
         Detector(spec()).step(1.0, 2.0)
     twin = Detector.from_state(det.to_state())   # never updated: its results are its own
     assert math.isnan(twin.residual) and twin.update(float(u[3]), float(y[3])) is twin
-    assert twin.residual != det.residual or math.isnan(Detector.from_state(det.to_state()).residual)
 
 
 def test_process_with_a_tested_mask_restarts_the_window_after_untested_runs():
