@@ -81,7 +81,8 @@ def run(args: argparse.Namespace) -> int:
         conf = daemon_config(args)
         zid = json.loads(conf.get_json("id"))   # a config file's own id stands
         if zid is None:
-            zid = secrets.token_hex(8)
+            # zenoh refuses an id with a leading 0, 1 in 16 of random ones: pick the first digit
+            zid = secrets.choice("123456789abcdef") + secrets.token_hex(8)[1:]
             conf.insert_json5("id", json.dumps(zid))
     except Exception as exc:
         print(f"loopwatch serve: bad zenoh configuration: {exc}", file=sys.stderr)
