@@ -1,0 +1,110 @@
+"""``loopwatch web``: the operator's view in a browser, and ``/metrics`` for Prometheus.
+
+``loopwatch web [--connect tcp/HOST:7447] [--listen 127.0.0.1:8080] [--zenoh-config F]`` joins
+the plant's Zenoh routers as a client, subscribes to loopwatch's keys and serves the pages
+(``loopwatch.web.app``). ``--listen`` is the HTTP address; the Zenoh identity of
+``--zenoh-config`` decides whether the pages may acknowledge and shelve (``engineering``) or
+only read (``hmi``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import os
+import sys
+
+DEFAULT_LISTEN = "127.0.0.1:8080"
+
+
+def http_address(text: str) -> tuple[str, int]:
+    """``HOST:PORT`` (``[::1]:8080`` for IPv6), or ValueError naming what is wrong.
+
+    >>> http_address("127.0.0.1:8080"), http_address("[::1]:0")
+    (('127.0.0.1', 8080), ('::1', 0))
+    >>> http_address("localhost")
+    Traceback (most recent call last):
+    ...
+    ValueError: --listen 'localhost' is not HOST:PORT
+    """
+    host, sep, port = text.rpartition(":")
+    if not sep or not host or not port.isdigit() or not 0 <= int(port) <= 65535:
+        raise ValueError(f"--listen {text!r} is not HOST:PORT")
+    return host.strip("[]"), int(port)
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    env = os.environ.get
+    p.add_argument("--connect", "-e", action="append", default=None, metavar="ENDPOINT",
+                   help="Zenoh endpoint of a router, repeatable (default tcp/127.0.0.1:7447) "
+                        "[env LOOPWATCH_ZENOH_CONNECT]")
+    p.add_argument("--listen", default=env("LOOPWATCH_WEB_LISTEN", DEFAULT_LISTEN), metavar="HOST:PORT",
+                   help="HTTP address to serve the pages on (port 0: a free one) [env LOOPWATCH_WEB_LISTEN]")
+    p.add_argument("--zenoh-config", "-c", default=env("LOOPWATCH_ZENOH_CONFIG"), metavar="FILE",
+                   help="Zenoh JSON5 configuration (its usrpwd user is the server's role) "
+                        "[env LOOPWATCH_ZENOH_CONFIG]")
+    p.add_argument("--refresh", type=float, default=float(env("LOOPWATCH_WEB_REFRESH", "5")), metavar="SECONDS",
+                   help="seconds between status queries of every loop [env LOOPWATCH_WEB_REFRESH]")
+    p.add_argument("--history-bucket", type=float, default=60.0, metavar="SECONDS",
+                   help="sample-time seconds per point of the loop chart (240 points are kept)")
+    p.add_argument("--read-only", action="store_true",
+                   help="refuse commands whatever the Zenoh identity allows")
+
+
+def zenoh_config(args: argparse.Namespace):
+    from ..zconfig import make_config
+
+    zargs = argparse.Namespace(mode=None if args.zenoh_config else "client", connect=args.connect, listen=[],
+                               zenoh_config=args.zenoh_config)
+    conf = make_config(zargs)
+    if not args.zenoh_config:
+        # like the daemon: wait for a router that is not up yet, and reconnect once connected
+        conf.insert_json5("connect/timeout_ms", "30000")
+        conf.insert_json5("connect/exit_on_failure", "false")
+    return conf
+
+
+def run(args: argparse.Namespace) -> int:
+    try:
+        host, port = http_address(args.listen)
+        if not args.refresh > 0 or not args.history_bucket > 0:
+            raise ValueError("--refresh and --history-bucket must be > 0")
+    except ValueError as exc:
+        print(f"loopwatch web: {exc}", file=sys.stderr)
+        return 2
+    try:
+        import uvicorn
+
+        from ..web.app import create_app, zenoh_identity
+        from ..web.plant_view import PlantView
+    except ImportError as exc:
+        print(f"loopwatch web: {exc.name} is missing: pip install 'loopwatch[web]'", file=sys.stderr)
+        return 2
+    try:
+        conf = zenoh_config(args)
+    except Exception as exc:
+        print(f"loopwatch web: bad zenoh configuration: {exc}", file=sys.stderr)
+        return 2
+    role = zenoh_identity(conf)
+    view = PlantView(conf, refresh=args.refresh, history_bucket=args.history_bucket)
+    app = create_app(view, role=role, read_only=True if args.read_only else None)
+    server = uvicorn.Server(uvicorn.Config(app, host=host, port=port, log_level="warning",
+                                           timeout_graceful_shutdown=2))
+
+    async def serve() -> None:
+        task = asyncio.create_task(server.serve())
+        while not server.started and not task.done():
+            await asyncio.sleep(0.05)
+        if server.started:
+            bound = server.servers[0].sockets[0].getsockname()
+            mode = "read-only" if app.state.info["read_only"] else "may acknowledge and shelve"
+            print(f"loopwatch web: serving http://{host if ':' not in host else f'[{host}]'}:{bound[1]}/ "
+                  f"(Zenoh identity {role or 'none'}: {mode})", flush=True)
+        await task
+
+    try:
+        asyncio.run(serve())
+    except Exception as exc:
+        print(f"loopwatch web: {type(exc).__name__}: {exc}", file=sys.stderr)
+        return 1
+    return 0 if server.started else 1
