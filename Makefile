@@ -5,10 +5,13 @@ VENV ?= .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed-stamp
 
+# The browser tests (extra browser-test) drive Debian's chromium: Playwright's own browser
+# download needs the internet, which a plant's machines and CI do not have.
 $(STAMP): pyproject.toml
 	python3 -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip
-	$(PY) -m pip install --quiet -e '.[test,plots,lint,opcua,parquet]'
+	$(PY) -m pip install --quiet -e '.[test,plots,lint,opcua,parquet,web,browser-test]'
+	command -v chromium >/dev/null || (apt-get update && DEBIAN_FRONTEND=noninteractive apt-get install -y chromium)
 	touch $(STAMP)
 
 .PHONY: demo test test-fast lint bench install

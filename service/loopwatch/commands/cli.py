@@ -17,6 +17,7 @@ COMMANDS = {
     "serve": ("loopwatch.commands.serve", "run the monitoring daemon over Zenoh"),
     "demo": ("loopwatch.commands.demo", "run daemon, simulated plant and alarm watcher on an embedded router"),
     "assess": ("loopwatch.commands.assess", "assess a recorded CSV (t,u,y): oscillation, stiction, Harris index"),
+    "web": ("loopwatch.commands.web", "serve the operator's pages and Prometheus metrics over HTTP"),
     "router": ("loopwatch.commands.router", "run an embedded Zenoh router (for sites without zenohd)"),
 }
 

@@ -52,7 +52,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def zenoh_config(args: argparse.Namespace):
-    from ..zconfig import make_config
+    from loopwatch.daemon.zconfig import make_config
 
     zargs = argparse.Namespace(mode=None if args.zenoh_config else "client", connect=args.connect, listen=[],
                                zenoh_config=args.zenoh_config)
@@ -75,8 +75,8 @@ def run(args: argparse.Namespace) -> int:
     try:
         import uvicorn
 
-        from ..web.app import create_app, zenoh_identity
-        from ..web.plant_view import PlantView
+        from loopwatch.web.app import create_app, zenoh_identity
+        from loopwatch.web.plant_view import PlantView
     except ImportError as exc:
         print(f"loopwatch web: {exc.name} is missing: pip install 'loopwatch[web]'", file=sys.stderr)
         return 2

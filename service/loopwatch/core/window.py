@@ -81,6 +81,18 @@ class Thresholds:
                 (mean_statistic < self.mean_lower) | (mean_statistic > self.mean_upper))
 
 
+def band_severity(statistic: float, lower: float, upper: float) -> float:
+    """How far ``statistic`` is outside its band ``[lower, upper]``, in band widths; inside, minus
+    the distance to the nearer edge (so that the loops nearest their thresholds rank first).
+
+    >>> band_severity(700.0, 400.0, 600.0), band_severity(450.0, 400.0, 600.0)
+    (0.5, -0.25)
+    """
+    width = upper - lower
+    return ((statistic - upper) if statistic > upper else (lower - statistic) if statistic < lower else
+            -min(statistic - lower, upper - statistic)) / width
+
+
 def chi2_band(window: int, level: float) -> tuple[float, float]:
     """``(c_{level/2}, c_{1-level/2})`` of chi2(window), the decision (11)."""
     return float(chi2.ppf(level / 2.0, window)), float(chi2.ppf(1.0 - level / 2.0, window))

@@ -34,7 +34,7 @@ import numpy as np
 from loopwatch.core.arrays import Flags, Floats
 from loopwatch.core.detector import Detector, NotFittedError
 from loopwatch.core.kernel import Step
-from loopwatch.core.window import Thresholds
+from loopwatch.core.window import Thresholds, band_severity
 from loopwatch.monitor.alarms import TESTS, Annunciator
 from loopwatch.monitor.assessor import Assessor, Snapshot
 from loopwatch.monitor.commissioning import Commissioning, train
@@ -428,9 +428,7 @@ class LoopRunner:
         stat, th = self.last_statistic, self.detector.thresholds
         if stat is None or th is None:
             return None
-        width = th.upper - th.lower
-        return ((stat - th.upper) if stat > th.upper else (th.lower - stat) if stat < th.lower else
-                -min(stat - th.lower, th.upper - stat)) / width
+        return band_severity(stat, th.lower, th.upper)
 
     def command(self, name: str, params: Mapping[str, Any]) -> tuple[Output, dict[str, Any]]:
         """``ack``, ``shelve`` (``minutes``, at most 24 h; ``test``), ``unshelve`` or ``retrain``.

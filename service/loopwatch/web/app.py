@@ -34,10 +34,10 @@ from starlette.responses import FileResponse, JSONResponse, Response, StreamingR
 from starlette.routing import Mount, Route
 from starlette.staticfiles import StaticFiles
 
-from ..spec import is_loop_id
-from .hub import CLOSE, Hub
-from .metrics import CONTENT_TYPE, exposition, make_registry
-from .plant_view import COMMANDS, SORTS, CommandFailed, PlantView
+from loopwatch.spec import is_loop_id
+from loopwatch.web.hub import CLOSE, Hub
+from loopwatch.web.metrics import CONTENT_TYPE, exposition, make_registry
+from loopwatch.web.plant_view import COMMANDS, SORTS, CommandFailed, PlantView
 
 STATIC = Path(__file__).resolve().parent / "static"
 #: the roles that may acknowledge and shelve (None: a site without identities)

@@ -17,8 +17,8 @@ from prometheus_client import CollectorRegistry, ProcessCollector, generate_late
 from prometheus_client.core import CounterMetricFamily, GaugeMetricFamily
 from prometheus_client.registry import Collector
 
-from .hub import Hub
-from .plant_view import PlantView
+from loopwatch.web.hub import Hub
+from loopwatch.web.plant_view import PlantView
 
 STATES = ("training", "fitting", "monitoring", "alarm", "failed")
 CONTENT_TYPE = "text/plain; version=0.0.4; charset=utf-8"

@@ -23,21 +23,15 @@ from urllib.parse import urlencode
 
 import zenoh
 
-from .. import wire
-from .alarm_list import isa_state, rate_per_10_minutes
+from loopwatch import wire
+from loopwatch.core.window import band_severity
+from loopwatch.web.alarm_list import isa_state, rate_per_10_minutes
 
 TESTS = ("variance", "mean")
 #: state order of the "state" sort: what needs an operator first
 STATE_ORDER = {"alarm": 0, "failed": 1, "fitting": 2, "training": 3, "monitoring": 4}
 SORTS = ("rank", "severity", "state")
 COMMANDS = ("ack", "shelve", "unshelve")
-
-
-def band_severity(statistic: float, lower: float, upper: float) -> float:
-    # TODO(after the rebase): one function with the runner's severity, in core/window.py
-    width = upper - lower
-    return ((statistic - upper) if statistic > upper else (lower - statistic) if statistic < lower else
-            -min(statistic - lower, upper - statistic)) / width
 
 
 class CommandFailed(RuntimeError):
