@@ -45,7 +45,11 @@ function lwChart(canvas, series, options) {
   g.stroke();
   const yTicks = [];
   if (log) {
-    for (let e = Math.floor(a); e <= Math.ceil(b); e++) if (e >= a && e <= b) yTicks.push(Math.pow(10, e));
+    // 1, 2, 5 in each decade while there are few decades, else the decades alone
+    const steps = b - a < 3 ? [1, 2, 5] : [1];
+    for (let e = Math.floor(a); e <= Math.ceil(b); e++) {
+      for (const m of steps) { const v = m * Math.pow(10, e); if (f(v) >= a && f(v) <= b) yTicks.push(v); }
+    }
   } else {
     const step = niceStep((b - a) / 5);
     for (let v = Math.ceil(a / step) * step; v <= b; v += step) yTicks.push(v);
