@@ -46,6 +46,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--samples", type=int, default=8000, help="samples per loop (1 s apart)")
     p.add_argument("--fault-at", type=int, default=5000, help="sample time (s) of the fault")
     p.add_argument("--timeout", type=float, default=90.0, help="give up after this many seconds")
+    p.add_argument("--web", nargs="?", const="127.0.0.1:8080", default=None, metavar="HOST:PORT",
+                   help="also serve the operator's pages (loopwatch web) during the demo, on HOST:PORT "
+                        "(default 127.0.0.1:8080; port 0: a free one)")
+    p.add_argument("--linger", type=float, default=0.0, metavar="SECONDS",
+                   help="with --web: keep everything running this long after the demo, to look around")
 
 
 def _client(endpoint: str) -> zenoh.Session:
@@ -91,6 +96,10 @@ def run(args: argparse.Namespace) -> int:
                 stdout=log, stderr=log, env=env)
         procs.append(daemon)
         session = _wait_for_daemon(endpoint, daemon, deadline)
+        if args.web:
+            web, address = _start_web(endpoint, args.web, out, env, deadline)
+            procs.append(web)
+            _say(f"[demo] the operator's pages: {address} (also {address}alarms and {address}metrics)")
         faulty: dict[str, list] = {"t": [], "statistic": [], "lower": [], "upper": []}
         alarms: list[dict] = []
         trained: list[str] = []
@@ -151,9 +160,15 @@ def run(args: argparse.Namespace) -> int:
         if raised:
             _say(f"[demo] the fault at t={args.fault_at} s was detected at t={raised[0]['t']:g} s "
                  f"({raised[0]['t'] - args.fault_at:g} samples later)")
-            return 0
-        _say("[demo] the fault was NOT detected")
-        return 1
+        else:
+            _say("[demo] the fault was NOT detected")
+        if args.web and args.linger > 0:
+            _say(f"[demo] the pages stay up for {args.linger:g} s (Ctrl-C ends the demo)")
+            try:
+                time.sleep(args.linger)
+            except KeyboardInterrupt:
+                pass
+        return 0 if raised else 1
     except subprocess.TimeoutExpired:
         _say("[demo] timed out")
         return 1
@@ -188,6 +203,25 @@ def _wait_for_daemon(endpoint: str, daemon: subprocess.Popen, deadline: float) -
             return session
         session.close()
     raise RuntimeError("the daemon did not come up in time")
+
+
+def _start_web(endpoint: str, listen: str, out: Path, env: dict, deadline: float) -> tuple[subprocess.Popen, str]:
+    """``loopwatch web`` on ``listen``, its log in ``out``; returns it and the address it serves."""
+    log = open(out / "web.log", "w")
+    web = subprocess.Popen([sys.executable, "-m", "loopwatch.commands.cli", "web", "--connect", endpoint,
+                            "--listen", listen, "--refresh", "2"],
+                           stdout=subprocess.PIPE, stderr=log, text=True, env=env)
+    log.close()
+    first: list[str] = []
+    reader = threading.Thread(target=lambda: first.append(web.stdout.readline()), daemon=True)
+    reader.start()
+    reader.join(max(1.0, min(30.0, deadline - time.monotonic())))
+    line = first[0] if first else ""
+    if "serving " not in line:
+        _stop(web)
+        raise RuntimeError(f"loopwatch web did not start (see {out / 'web.log'})")
+    threading.Thread(target=_relay, args=(web, "[web] "), daemon=True).start()
+    return web, line.split("serving ", 1)[1].split()[0]
 
 
 def _relay(proc: subprocess.Popen, prefix: str) -> None:
