@@ -8,7 +8,10 @@ port; the tests talk HTTP to it. The browser tests are in test_web_browser.py.
 from __future__ import annotations
 
 import contextlib
+import json
+import re
 import time
+from pathlib import Path
 
 import pytest
 
@@ -25,6 +28,7 @@ from web_helpers import EventStream, get, get_json, post_json, serving  # noqa: 
 
 pytestmark = pytest.mark.zenoh
 LOOPS = ("area1/good", "area1/bad", "area2/other")
+DASHBOARD = Path(__file__).resolve().parent.parent / "deploy" / "grafana" / "loopwatch-dashboard.json"
 FAULT_AT = TRAIN + 1500
 
 
@@ -201,6 +205,13 @@ def test_metrics_parse_and_agree_with_the_status(tmp_path, port, client_session)
         assert [x.value for x in loops] == [3.0]
         assert families["loopwatch_loop_samples"].type == "counter"
         assert families["loopwatch_loop_statistic"].type == "gauge"
+        # every loopwatch series the Grafana dashboard asks for is exposed
+        exposed = {x.name for f in families.values() for x in f.samples}
+        dashboard = json.loads(DASHBOARD.read_text())
+        exprs = [t["expr"] for panel in dashboard["panels"] for t in panel["targets"]]
+        exprs += [v["definition"] for v in dashboard["templating"]["list"] if "definition" in v]
+        asked = {m for e in exprs for m in re.findall(r"\b(loopwatch_[a-z_]+|process_[a-z_]+)", e)}
+        assert asked and asked <= exposed, asked - exposed
 
 
 def test_bad_input_and_the_identity(tmp_path):
