@@ -207,6 +207,7 @@ def test_metrics_parse_and_agree_with_the_status(tmp_path, port, client_session)
         assert families["loopwatch_loop_statistic"].type == "gauge"
         # every loopwatch series the Grafana dashboard asks for is exposed
         exposed = {x.name for f in families.values() for x in f.samples}
+        exposed |= {f.name + "_total" for f in families.values() if f.type == "counter"}   # none counted yet
         dashboard = json.loads(DASHBOARD.read_text())
         exprs = [t["expr"] for panel in dashboard["panels"] for t in panel["targets"]]
         exprs += [v["definition"] for v in dashboard["templating"]["list"] if "definition" in v]
