@@ -142,28 +142,32 @@ def area_matches(area: str | None, loop: str) -> bool:
 
 
 def _sort_key(sort: str):
-    def severity(v: dict) -> float:
-        s = v.get("severity")
+    """The key of a loop in ``sort`` order: a tuple of plain values ending with the loop id."""
+    def severity(h: _Loop) -> float:
+        s = h.severity()
         return -s if isinstance(s, (int, float)) and math.isfinite(s) else math.inf
 
     if sort == "severity":
-        return lambda v: (severity(v), v["loop"])
+        return lambda h: (severity(h), h.loop)
     if sort == "state":
-        return lambda v: (STATE_ORDER.get(v.get("state"), 9), severity(v), v["loop"])
+        return lambda h: (STATE_ORDER.get(h.state or (h.status or {}).get("state"), 9), severity(h), h.loop)
     # the protocol's order with several daemons: each daemon's rank, then severity
-    return lambda v: (v.get("rank") or 1 << 30, severity(v), v["loop"])
+    return lambda h: ((h.status or {}).get("rank") or 1 << 30, severity(h), h.loop)
 
 
 class PlantView:
     """The plant as the pages and ``/metrics`` see it; ``start`` opens the Zenoh session,
     ``stop`` closes it. Public methods are safe from any thread."""
 
+    APPLY_CHUNK = 500
+
     def __init__(self, conf: zenoh.Config, *, refresh: float = 5.0, history_points: int = 240,
-                 history_bucket: float = 60.0, query_timeout: float = 5.0, alarm_times: int = 10_000):
+                 history_bucket: float = 60.0, query_timeout: float = 5.0, alarm_times: int = 10_000,
+                 rank_every: float = 0.25):
         if refresh <= 0 or history_points < 2 or history_bucket <= 0 or query_timeout <= 0:
             raise ValueError("refresh, history_bucket and query_timeout must be > 0 and history_points >= 2")
         self.conf = conf
-        self.refresh, self.query_timeout = refresh, query_timeout
+        self.refresh, self.query_timeout, self.rank_every = refresh, query_timeout, rank_every
         self.history_points, self.history_bucket = history_points, history_bucket
         self._lock = threading.Lock()
         self._loops: dict[str, _Loop] = {}
@@ -175,7 +179,7 @@ class PlantView:
         self._session: zenoh.Session | None = None
         self._subs: list = []
         self._thread: threading.Thread | None = None
-        self._sorted: dict[str, tuple[int, list[dict]]] = {}
+        self._sorted: dict[str, tuple[int, float, list[str]]] = {}
         self.version = 0
         self.polled_at: float | None = None
         self.counters = {"stats": 0, "alarms": 0, "events": 0, "health": 0, "status_replies": 0,
@@ -232,23 +236,29 @@ class PlantView:
             raise ValueError(f"sort={sort!r}: use one of {', '.join(SORTS)}")
         if offset < 0 or limit < 1:
             raise ValueError(f"offset={offset} must be >= 0 and limit={limit} >= 1")
-        rows = self._sorted_views(sort)
+        order = self._order(sort)
         if area:
-            rows = [v for v in rows if area_matches(area, v["loop"])]
-        return len(rows), rows[offset:offset + limit]
+            order = [loop for loop in order if area_matches(area, loop)]
+        with self._lock:
+            rows = [h.view() for loop in order[offset:offset + limit] if (h := self._loops.get(loop))]
+        return len(order), rows
 
-    def _sorted_views(self, sort: str) -> list[dict]:
-        """The views of every loop in ``sort`` order, made once per change of the plant."""
+    def _order(self, sort: str) -> list[str]:
+        """Every loop id in ``sort`` order: made again when the plant changed, at most every
+        ``rank_every`` seconds (at 10,000 loops the stats change it 10,000 times a second)."""
+        now = time.monotonic()
         with self._lock:
             version = self.version
             cached = self._sorted.get(sort)
-            if cached is not None and cached[0] == version:
-                return cached[1]
-            views = [h.view() for h in self._loops.values()]
-        views.sort(key=_sort_key(sort))
+            if cached is not None and (cached[0] == version or now - cached[1] < self.rank_every):
+                return cached[2]
+            key = _sort_key(sort)
+            keys = [key(h) for h in self._loops.values()]
+        keys.sort()   # outside the lock: the callbacks go on meanwhile
+        order = [k[-1] for k in keys]
         with self._lock:
-            self._sorted[sort] = (version, views)
-        return views
+            self._sorted[sort] = (version, now, order)
+        return order
 
     def areas(self) -> list[dict]:
         """Per first chunk of the loop ids: how many loops, in alarm, per state."""
@@ -277,9 +287,14 @@ class PlantView:
         return view
 
     def views(self) -> list[dict]:
-        """Every loop's view, unordered (for ``/metrics``)."""
+        """Every loop's view, unordered (for ``/metrics``), made in chunks under the lock."""
         with self._lock:
-            return [h.view() for h in self._loops.values()]
+            handles = list(self._loops.values())
+        out = []
+        for start in range(0, len(handles), self.APPLY_CHUNK):
+            with self._lock:
+                out += [h.view() for h in handles[start:start + self.APPLY_CHUNK]]
+        return out
 
     def alarms(self) -> dict:
         """The alarm list (ISA-18.2 states) and the plant's alarm rate per 10 minutes."""
@@ -469,22 +484,14 @@ class PlantView:
             self.counters["status_errors"] += 1
             return
         now = time.time()
+        # applied in chunks, so that an alarm's callback never waits for 10,000 status maps
+        for start in range(0, len(got), self.APPLY_CHUNK):
+            with self._lock:
+                for status in got[start:start + self.APPLY_CHUNK]:
+                    self._apply_status(status, now)
+                self.version += 1
         with self._lock:
             self.counters["status_replies"] += len(got)
-            for status in got:
-                h = self._handle(status["loop"])
-                h.status, h.seen = status, now
-                h.daemon = status.get("daemon", h.daemon)
-                if h.t is None or (status.get("t") is not None and status["t"] >= h.t):
-                    h.state = status.get("state")
-                for test, d in (status.get("alarm_detail") or {}).items():
-                    if test in h.alarms:
-                        h.alarms[test].update(active=bool(d.get("active")),
-                                              acknowledged=bool(d.get("acknowledged")),
-                                              shelved_until=d.get("shelved_until"))
-                th = (status.get("params") or {}).get("thresholds") or {}
-                if h.lower is None and "lower" in th:
-                    h.lower, h.upper = th["lower"], th["upper"]
             if full:
                 # a loop no daemon answered for and with no stats lately is gone
                 answered = {s["loop"] for s in got}
@@ -493,3 +500,17 @@ class PlantView:
                     del self._loops[loop]
                 self.polled_at = now
             self.version += 1
+
+    def _apply_status(self, status: dict, now: float) -> None:
+        h = self._handle(status["loop"])
+        h.status, h.seen = status, now
+        h.daemon = status.get("daemon", h.daemon)
+        if h.t is None or (status.get("t") is not None and status["t"] >= h.t):
+            h.state = status.get("state")
+        for test, d in (status.get("alarm_detail") or {}).items():
+            if test in h.alarms:
+                h.alarms[test].update(active=bool(d.get("active")), acknowledged=bool(d.get("acknowledged")),
+                                      shelved_until=d.get("shelved_until"))
+        th = (status.get("params") or {}).get("thresholds") or {}
+        if h.lower is None and "lower" in th:
+            h.lower, h.upper = th["lower"], th["upper"]
