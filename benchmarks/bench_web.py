@@ -87,6 +87,7 @@ def sse_main(args) -> int:
     stop = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
     latencies: list[float] = []
+    to_web: list[float] = []   # the put to the web server's Zenoh callback (its "received")
     zenoh_latencies: list[float] = []
     lock = threading.Lock()
     connected = threading.Semaphore(0)
@@ -105,10 +106,11 @@ def sse_main(args) -> int:
                     event = line[7:].strip()
                 elif line.startswith("data: ") and event == "alarm":
                     now = time.time()
-                    sent = json.loads(line[6:]).get("sent")
-                    if sent is not None:
+                    data = json.loads(line[6:])
+                    if data.get("sent") is not None:
                         with lock:
-                            latencies.append(now - sent)
+                            latencies.append(now - data["sent"])
+                            to_web.append(data["received"] - data["sent"])
                 if stop.is_set():
                     return
         except (OSError, http.client.HTTPException, AttributeError):
@@ -137,7 +139,7 @@ def sse_main(args) -> int:
     sub.undeclare()
     session.close()
     with lock:
-        print(json.dumps({"sse": latencies, "zenoh": zenoh_latencies}), flush=True)
+        print(json.dumps({"sse": latencies, "to_web": to_web, "zenoh": zenoh_latencies}), flush=True)
     return 0
 
 
@@ -268,6 +270,8 @@ def alarm_latency(base: str, port: int, tmp: Path, clients: int, alarms: int, lo
     return {"clients": clients, "alarms": alarms, "received": len(s), "expected": clients * alarms,
             "p50_ms": rounded(percentile(s, 50) * 1e3), "p99_ms": rounded(percentile(s, 99) * 1e3),
             "max_ms": rounded(max(s) * 1e3), "target_p99_ms": 500,
+            "put_to_web_callback": {"p50_ms": rounded(percentile(got["to_web"], 50) * 1e3),
+                                    "p99_ms": rounded(percentile(got["to_web"], 99) * 1e3)},
             "meets_target": percentile(s, 99) < 0.5,
             "zenoh_baseline": {"p50_ms": rounded(percentile(z, 50) * 1e3), "p99_ms": rounded(percentile(z, 99) * 1e3),
                                "received": len(z)},
