@@ -50,6 +50,9 @@ def plant_and_web(tmp_path, port, client_session, *, role=None, read_only=None, 
                     wait_for(lambda: alarms.messages(loop="area1/bad", kind="raised"), what="the raised alarm")
                 wait_for(lambda: all(s["counters"]["samples"] == len(fault_trace(1)) for s in status(c))
                          and len(status(c)) == 3, what="every sample counted")
+                last_t = float(fault_trace(1).t[-1])
+                wait_for(lambda: len(view.views()) == 3 and all(v.get("t") == last_t for v in view.views()),
+                         what="the web server's view has every loop's last stats")
                 yield base, c, alarms, events, view
         finally:
             alarms.close()

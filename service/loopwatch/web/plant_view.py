@@ -177,6 +177,7 @@ class PlantView:
         self._wake = threading.Event()
         self._stopping = threading.Event()
         self._session: zenoh.Session | None = None
+        self._bulk: zenoh.Session | None = None
         self._subs: list = []
         self._thread: threading.Thread | None = None
         self._sorted: dict[str, tuple[int, float, list[str]]] = {}
@@ -188,9 +189,17 @@ class PlantView:
     # -- life ------------------------------------------------------------------------------------
 
     def start(self) -> None:
-        self._session = zenoh.open(self.conf)
+        # two sessions, two links: the bulk (every loop's stats, the status replies of the whole
+        # plant) can fill its link's queues without delaying an alarm, an event or a command
+        self._bulk = zenoh.open(self.conf)
+        try:
+            self._session = zenoh.open(self.conf)
+        except Exception:
+            self._bulk.close()
+            self._bulk = None
+            raise
         s = self._session
-        self._subs = [s.declare_subscriber(f"{wire.PREFIX}/loops/**/stats", self._guard(self._on_stats)),
+        self._subs = [self._bulk.declare_subscriber(f"{wire.PREFIX}/loops/**/stats", self._guard(self._on_stats)),
                       s.declare_subscriber(wire.ALL_ALARMS, self._guard(self._on_alarm)),
                       s.declare_subscriber(wire.ALL_EVENTS, self._guard(self._on_event)),
                       s.declare_subscriber(wire.ALL_HEALTH, self._guard(self._on_health))]
@@ -205,9 +214,10 @@ class PlantView:
         for sub in self._subs:
             sub.undeclare()
         self._subs = []
-        if self._session is not None:
-            self._session.close()
-            self._session = None
+        for session in (self._session, self._bulk):
+            if session is not None:
+                session.close()
+        self._session = self._bulk = None
 
     def listen(self, callback: Callable[[str, dict], None]) -> Callable[[], None]:
         """Call ``callback(kind, data)`` on each alarm transition (``alarm``) and command or
@@ -467,12 +477,14 @@ class PlantView:
                     self._query(wire.status_key(loop), full=False)
 
     def _query(self, selector: str, *, full: bool) -> None:
-        session = self._session
+        session = self._bulk
         if session is None:
             return
         got: list[dict] = []
+        # a channel that holds the whole plant's replies: the link's receiver never waits for us
+        channel = zenoh.handlers.FifoChannel(max(1024, 2 * len(self._loops)))
         try:
-            for reply in session.get(selector, timeout=self.query_timeout):
+            for reply in session.get(selector, channel, timeout=self.query_timeout):
                 if reply.ok is None:
                     self.counters["status_errors"] += 1
                     continue
