@@ -11,8 +11,9 @@ from __future__ import annotations
 
 import argparse
 import asyncio
-import os
 import sys
+
+from loopwatch.commands.args import DEFAULT_ENDPOINT, EnvDefault, EnvList, make_config
 
 DEFAULT_LISTEN = "127.0.0.1:8080"
 
@@ -33,27 +34,29 @@ def http_address(text: str) -> tuple[str, int]:
     return host.strip("[]"), int(port)
 
 
+def positive_float(text: str) -> float:
+    """An argparse type: a number greater than 0."""
+    value = float(text)
+    if not value > 0:
+        raise argparse.ArgumentTypeError(f"must be > 0, got {text}")
+    return value
+
+
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    env = os.environ.get
-    p.add_argument("--connect", "-e", action="append", default=None, metavar="ENDPOINT",
-                   help="Zenoh endpoint of a router, repeatable (default tcp/127.0.0.1:7447) "
-                        "[env LOOPWATCH_ZENOH_CONNECT]")
-    p.add_argument("--listen", default=env("LOOPWATCH_WEB_LISTEN", DEFAULT_LISTEN), metavar="HOST:PORT",
-                   help="HTTP address to serve the pages on (port 0: a free one) [env LOOPWATCH_WEB_LISTEN]")
-    p.add_argument("--zenoh-config", "-c", default=env("LOOPWATCH_ZENOH_CONFIG"), metavar="FILE",
-                   help="Zenoh JSON5 configuration (its usrpwd user is the server's role) "
-                        "[env LOOPWATCH_ZENOH_CONFIG]")
-    p.add_argument("--refresh", type=float, default=float(env("LOOPWATCH_WEB_REFRESH", "5")), metavar="SECONDS",
-                   help="seconds between status queries of every loop [env LOOPWATCH_WEB_REFRESH]")
-    p.add_argument("--history-bucket", type=float, default=60.0, metavar="SECONDS",
+    p.add_argument("--connect", "-e", action=EnvList, envvar="LOOPWATCH_ZENOH_CONNECT", metavar="ENDPOINT",
+                   help=f"Zenoh endpoint of a router, repeatable (default {DEFAULT_ENDPOINT})")
+    p.add_argument("--listen", action=EnvDefault, envvar="LOOPWATCH_WEB_LISTEN", default=DEFAULT_LISTEN,
+                   metavar="HOST:PORT", help="HTTP address to serve the pages on (port 0: a free one)")
+    p.add_argument("--zenoh-config", "-c", action=EnvDefault, envvar="LOOPWATCH_ZENOH_CONFIG", metavar="FILE",
+                   help="Zenoh JSON5 configuration; its usrpwd user is the server's role")
+    p.add_argument("--refresh", type=positive_float, action=EnvDefault, envvar="LOOPWATCH_WEB_REFRESH", default=5.0,
+                   metavar="SECONDS", help="seconds between status queries of every loop")
+    p.add_argument("--history-bucket", type=positive_float, default=60.0, metavar="SECONDS",
                    help="sample-time seconds per point of the loop chart (240 points are kept)")
-    p.add_argument("--read-only", action="store_true",
-                   help="refuse commands whatever the Zenoh identity allows")
+    p.add_argument("--read-only", action="store_true", help="refuse commands whatever the Zenoh identity allows")
 
 
 def zenoh_config(args: argparse.Namespace):
-    from loopwatch.daemon.zconfig import make_config
-
     zargs = argparse.Namespace(mode=None if args.zenoh_config else "client", connect=args.connect, listen=[],
                                zenoh_config=args.zenoh_config)
     conf = make_config(zargs)
@@ -67,8 +70,6 @@ def zenoh_config(args: argparse.Namespace):
 def run(args: argparse.Namespace) -> int:
     try:
         host, port = http_address(args.listen)
-        if not args.refresh > 0 or not args.history_bucket > 0:
-            raise ValueError("--refresh and --history-bucket must be > 0")
     except ValueError as exc:
         print(f"loopwatch web: {exc}", file=sys.stderr)
         return 2
