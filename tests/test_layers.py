@@ -77,3 +77,9 @@ def test_nothing_in_the_package_imports_the_clients():
                and any(name.startswith("clients") for name in
                        ([n.module or ""] if isinstance(n, ast.ImportFrom) else [a.name for a in n.names]))]
         assert not bad, f"{path.relative_to(PACKAGE)} imports the clients package"
+
+
+def test_the_web_package_does_not_import_the_daemon_or_the_commands():
+    for path in (PACKAGE / "web").glob("*.py"):
+        bad = {m for m in imports(path) if m.startswith(("loopwatch.daemon", "loopwatch.commands"))}
+        assert not bad, f"web/{path.name} imports {sorted(bad)}"
