@@ -86,6 +86,9 @@ def run(args: argparse.Namespace) -> int:
     except Exception as exc:
         print(f"loopwatch web: bad zenoh configuration: {exc}", file=sys.stderr)
         return 2
+    # the GIL changes hands every 1 ms instead of 5: an alarm's callback thread waits less
+    # behind the stats of 10,000 loops (benchmarks/README.md, bench_web)
+    sys.setswitchinterval(0.001)
     role = zenoh_identity(conf)
     view = PlantView(conf, refresh=args.refresh, history_bucket=args.history_bucket)
     app = create_app(view, role=role, read_only=True if args.read_only else None)

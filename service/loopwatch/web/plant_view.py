@@ -159,7 +159,7 @@ class PlantView:
     """The plant as the pages and ``/metrics`` see it; ``start`` opens the Zenoh session,
     ``stop`` closes it. Public methods are safe from any thread."""
 
-    APPLY_CHUNK = 500
+    APPLY_CHUNK = 200
 
     def __init__(self, conf: zenoh.Config, *, refresh: float = 5.0, history_points: int = 240,
                  history_bucket: float = 60.0, query_timeout: float = 5.0, alarm_times: int = 10_000,
@@ -480,33 +480,39 @@ class PlantView:
         session = self._bulk
         if session is None:
             return
-        got: list[dict] = []
+        raw: list[bytes] = []
         # a channel that holds the whole plant's replies: the link's receiver never waits for us
         channel = zenoh.handlers.FifoChannel(max(1024, 2 * len(self._loops)))
         try:
             for reply in session.get(selector, channel, timeout=self.query_timeout):
                 if reply.ok is None:
                     self.counters["status_errors"] += 1
-                    continue
-                try:
-                    got.append(wire.decode(reply.ok.payload.to_bytes()))
-                except wire.WireError:
-                    self.counters["undecodable"] += 1
+                else:
+                    raw.append(reply.ok.payload.to_bytes())
         except zenoh.ZError:
             self.counters["status_errors"] += 1
             return
         now = time.time()
-        # applied in chunks, so that an alarm's callback never waits for 10,000 status maps
-        for start in range(0, len(got), self.APPLY_CHUNK):
+        answered: set[str] = set()
+        # decoded and applied in chunks, the GIL handed on between them: an alarm's callback
+        # waits for one chunk at most, never for the whole plant's status
+        for start in range(0, len(raw), self.APPLY_CHUNK):
+            got = []
+            for payload in raw[start:start + self.APPLY_CHUNK]:
+                try:
+                    got.append(wire.decode(payload))
+                except wire.WireError:
+                    self.counters["undecodable"] += 1
             with self._lock:
-                for status in got[start:start + self.APPLY_CHUNK]:
+                for status in got:
                     self._apply_status(status, now)
+                    answered.add(status["loop"])
                 self.version += 1
+            time.sleep(0)
         with self._lock:
-            self.counters["status_replies"] += len(got)
+            self.counters["status_replies"] += len(answered)
             if full:
                 # a loop no daemon answered for and with no stats lately is gone
-                answered = {s["loop"] for s in got}
                 for loop in [k for k, h in self._loops.items()
                              if k not in answered and now - h.seen > 3 * self.refresh]:
                     del self._loops[loop]
