@@ -137,6 +137,11 @@ def test_an_alarm_reaches_an_event_stream_client(tmp_path, port, client_session)
 
 def test_acknowledge_and_shelve_go_through_the_command_keys(tmp_path, port, client_session):
     with plant_and_web(tmp_path, port, client_session) as (base, c, alarms, events, view):
+        # without the pages' header (another site's form or fetch) a command is refused
+        code, reply = post_json(f"{base}/api/command/ack/area1/bad?test=variance", headers={})
+        assert code == 403 and "X-Loopwatch-Command" in reply["error"]
+        time.sleep(0.3)
+        assert not events.messages(event="acknowledged")
         code, reply = post_json(f"{base}/api/command/ack/area1/bad?test=variance")
         assert code == 200, reply
         assert reply["acknowledged"] == ["variance"] and reply["daemon"] == "t1"

@@ -49,8 +49,10 @@ def get_json(url: str, timeout: float = 10.0) -> tuple[int, dict]:
     return status, json.loads(body)
 
 
-def post_json(url: str, timeout: float = 10.0) -> tuple[int, dict]:
-    req = urllib.request.Request(url, method="POST", data=b"")
+def post_json(url: str, timeout: float = 10.0, *, headers: dict | None = None) -> tuple[int, dict]:
+    """POST as the pages do (with the command header) unless ``headers`` says otherwise."""
+    req = urllib.request.Request(url, method="POST", data=b"",
+                                 headers={"X-Loopwatch-Command": "loopwatch"} if headers is None else headers)
     try:
         with urllib.request.urlopen(req, timeout=timeout) as r:
             return r.status, json.loads(r.read())

@@ -8,7 +8,7 @@
 | ``/api/loops`` | the status maps in rank order (``area``, ``sort``, ``offset``, ``limit``) |
 | ``/api/areas``, ``/api/loop/<id>``, ``/api/alarms``, ``/api/info`` | what the pages read |
 | ``/api/events`` | server-sent events: ``alarm`` and ``event`` as they come, ``tick`` every second |
-| ``POST /api/command/<ack, shelve or unshelve>/<loop id>`` | a command, through the command keys |
+| ``POST /api/command/<ack, shelve or unshelve>/<loop id>`` | a command, through the command keys (with the header ``X-Loopwatch-Command: loopwatch``) |
 | ``/metrics`` | Prometheus exposition |
 
 The Zenoh identity decides the role: the user name of the configuration's
@@ -40,6 +40,8 @@ from loopwatch.web.metrics import CONTENT_TYPE, exposition, make_registry
 from loopwatch.web.plant_view import COMMANDS, SORTS, CommandFailed, PlantView
 
 STATIC = Path(__file__).resolve().parent / "static"
+#: the header a command must carry (what a cross-site form or fetch cannot send)
+COMMAND_HEADER = "X-Loopwatch-Command"
 #: the roles that may acknowledge and shelve (None: a site without identities)
 COMMAND_ROLES = (None, "engineering")
 
@@ -174,6 +176,10 @@ def create_app(view: PlantView, *, role: str | None = None, read_only: bool | No
             return _error(404, f"unknown command {command!r}: use one of {', '.join(COMMANDS)}")
         if not is_loop_id(loop):
             return _error(400, f"{loop!r} is not a loop id")
+        if request.headers.get(COMMAND_HEADER) != "loopwatch":
+            # a custom header needs a CORS preflight, which this server never grants: another
+            # site's page in the operator's browser cannot acknowledge or shelve through it
+            return _error(403, f"a command needs the header {COMMAND_HEADER}: loopwatch (the pages send it)")
         if read_only:
             return _error(403, f"this server is read-only: its Zenoh identity ({role or 'none'}) may not "
                                f"{command}; commands need the engineering role")

@@ -28,7 +28,8 @@ const lw = {
   },
 
   async post(url) {
-    const r = await fetch(url, {method: "POST"});
+    // the header a cross-site page cannot send without a preflight the server never grants
+    const r = await fetch(url, {method: "POST", headers: {"X-Loopwatch-Command": "loopwatch"}});
     const body = await r.json();
     if (!r.ok) throw new Error(body.error || r.statusText);
     return body;
