@@ -21,6 +21,7 @@ from prometheus_client.parser import text_string_to_metric_families  # noqa: E40
 
 from conftest import Collector, wait_for, zconf  # noqa: E402
 from loopwatch import wire  # noqa: E402
+from loopwatch.commands import cli  # noqa: E402
 from loopwatch.web.app import create_app, zenoh_identity  # noqa: E402
 from loopwatch.web.plant_view import PlantView  # noqa: E402
 from test_daemon import TRAIN, daemon, fault_trace, publish, registry_text, status  # noqa: E402
@@ -117,22 +118,32 @@ def test_an_alarm_reaches_an_event_stream_client(tmp_path, port, client_session)
         view = PlantView(zconf("client", connect=port), refresh=0.5)
         try:
             with serving(create_app(view, tick=0.2)) as base:
-                stream = EventStream(base)
+                streams = [EventStream(base) for _ in range(20)]   # 20 pages at once
                 try:
+                    wait_for(lambda: app_clients(base) == 20, what="20 event-stream clients connected")
                     time.sleep(0.3)
                     publish(c, "area1/bad", fault_trace(2, at=FAULT_AT))
                     wait_for(lambda: alarms.messages(kind="raised"), what="the daemon's alarm")
-                    got = wait_for(lambda: stream.of("alarm", loop="area1/bad", kind="raised"),
-                                   what="the alarm on the event stream", timeout=5.0)
-                    data = got[0][1]
-                    assert data["event_id"] == alarms.messages(kind="raised")[0]["event_id"]
-                    assert data["state"] == "unacknowledged"
-                    ticks = wait_for(lambda: stream.of("tick"), what="a tick")
+                    for stream in streams:
+                        got = wait_for(lambda: stream.of("alarm", loop="area1/bad", kind="raised"),
+                                       what="the alarm on every event stream", timeout=5.0)
+                        data = got[0][1]
+                        assert data["event_id"] == alarms.messages(kind="raised")[0]["event_id"]
+                        assert data["state"] == "unacknowledged"
+                    ticks = wait_for(lambda: streams[0].of("tick"), what="a tick")
                     assert ticks[-1][1]["loops"] == 1
                 finally:
-                    stream.close()
+                    for stream in streams:
+                        stream.close()
+                wait_for(lambda: app_clients(base) == 0, what="the closed streams detached")
         finally:
             alarms.close()
+
+
+def app_clients(base: str) -> int:
+    """The event-stream clients the server counts, from its own /metrics."""
+    text = get(f"{base}/metrics")[1].decode()
+    return int(next(float(x.split()[1]) for x in text.splitlines() if x.startswith("loopwatch_web_event_clients ")))
 
 
 def test_acknowledge_and_shelve_go_through_the_command_keys(tmp_path, port, client_session):
@@ -221,6 +232,14 @@ def test_metrics_parse_and_agree_with_the_status(tmp_path, port, client_session)
         exprs += [v["definition"] for v in dashboard["templating"]["list"] if "definition" in v]
         asked = {m for e in exprs for m in re.findall(r"\b(loopwatch_[a-z_]+|process_[a-z_]+)", e)}
         assert asked and asked <= exposed, asked - exposed
+
+
+def test_the_command_line_names_bad_input(capsys):
+    assert cli.main(["web", "--listen", "localhost"]) == 2
+    assert "--listen 'localhost' is not HOST:PORT" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        cli.main(["web", "--refresh", "0"])
+    assert "--refresh: must be > 0" in capsys.readouterr().err
 
 
 def test_bad_input_and_the_identity(tmp_path):
