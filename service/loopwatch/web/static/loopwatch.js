@@ -35,6 +35,19 @@ const lw = {
     return body;
   },
 
+  // fn (async) run one at a time: a call while one is under way makes one more run after it,
+  // so that no update is lost and none piles up
+  serialized(fn) {
+    let running = false, again = false;
+    const run = async () => {
+      if (running) { again = true; return; }
+      running = true;
+      again = false;
+      try { await fn(); } finally { running = false; if (again) run(); }
+    };
+    return run;
+  },
+
   num(v, digits = 2) {
     return typeof v === "number" && isFinite(v) ? v.toFixed(digits) : "-";
   },
