@@ -23,6 +23,7 @@ from pathlib import Path
 
 import msgpack
 import pytest
+import yaml
 
 pytest.importorskip("playwright", reason="the browser-test extra is not installed")
 pytest.importorskip("starlette", reason="the web extra is not installed")
@@ -48,6 +49,7 @@ FLAGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-background-ne
 LOOPS = ["area1/dcmotor1=dc_motor", "area1/dcmotor2=dc_motor:gain=1.2,noise_std=0.015",
          "area2/fic101=fopdt", "area2/tic201=sopdt"]
 FAULTY = "area1/dcmotor1"
+ASSESSED = "area1/dcmotor2"
 RATE, SPEED = 10, 25          # 10 samples per plant second, 25x real time: 250 samples/s per loop
 TRAIN, WINDOW = 1000, 100     # trained 4 s after the start
 FAULT_AT, DURATION = 300, 900  # plant seconds: the fault 12 s after the start, the end at 36 s
@@ -102,9 +104,13 @@ def plant(tmp_path_factory):
     port = free_port()
     endpoint = f"tcp/127.0.0.1:{port}"
     registry = tmp / "registry.yaml"
-    registry.write_text(subprocess.run(_plant_args("--print-registry", "--training-samples", str(TRAIN),
-                                                   "--window", str(WINDOW)),
-                                       check=True, capture_output=True, text=True, env=ENV).stdout)
+    entries = yaml.safe_load(subprocess.run(_plant_args("--print-registry", "--training-samples", str(TRAIN),
+                                                        "--window", str(WINDOW)),
+                                            check=True, capture_output=True, text=True, env=ENV).stdout)
+    for e in entries["loops"]:
+        if e["id"] == ASSESSED:   # the loop page shows assessments where the status has them
+            e["assess"] = {"enabled": True, "horizon": 1000, "every": 200}
+    registry.write_text(yaml.safe_dump(entries, sort_keys=False))
     procs: list[subprocess.Popen] = []
     daemon = subprocess.Popen([sys.executable, "-m", "loopwatch.commands.cli", "serve", "--registry", str(registry),
                                "--state-dir", str(tmp / "state"), "--listen", endpoint, "--daemon-id", "web1"],
@@ -193,6 +199,11 @@ def test_the_pages_list_the_loops_show_the_alarm_in_time_and_acknowledge_it(plan
                  what="the acknowledged event from the daemon")
         assert events.messages(loop=FAULTY, event="acknowledged")[0]["reason"] == "variance"
         page.wait_for_selector('#alarms tr[data-test="variance"][data-state="acknowledged"]', timeout=10_000)
+        # a loop with online assessments shows them
+        page.goto(f"{base}/loop/{ASSESSED}")
+        page.wait_for_selector('#assessments dd[data-key="service_factor"]', timeout=20_000)
+        assert page.locator('#assessments dd[data-key="service_factor"]').inner_text() == "1"
+        assert page.locator('#assessments dd[data-key="samples"]').inner_text() == "1000"
         # the alarm list says so too, in ISA-18.2 terms
         page.goto(base + "/alarms")
         page.wait_for_selector(f'#alarm-list tr[data-alarm="{FAULTY}|variance"][data-state="acknowledged"]',
