@@ -55,8 +55,13 @@ from _common import (  # noqa: E402
 from bench_scale import T0, Proc, generator, loop_id, serve, started, write_baselines  # noqa: E402
 
 CHROMIUM = "/usr/bin/chromium"
-FLAGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking",
-         "--disable-component-update"]
+FLAGS = [
+    "--headless",
+    "--no-sandbox",
+    "--disable-gpu",
+    "--disable-background-networking",
+    "--disable-component-update",
+]
 
 
 def _get(base: str, path: str, timeout: float = 60.0) -> tuple[float, int, bytes]:
@@ -74,6 +79,7 @@ def _get(base: str, path: str, timeout: float = 60.0) -> tuple[float, int, bytes
 
 # == the event-stream clients (--sse) ====================================================================
 
+
 def sse_main(args) -> int:
     """``--clients`` event-stream clients of ``--url`` and one bare Zenoh subscriber to the alarms;
     prints ``ready`` once all are connected, then, at SIGTERM or after ``--alarms`` alarms reached
@@ -87,7 +93,7 @@ def sse_main(args) -> int:
     stop = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
     latencies: list[float] = []
-    to_web: list[float] = []   # the put to the web server's Zenoh callback (its "received")
+    to_web: list[float] = []  # the put to the web server's Zenoh callback (its "received")
     zenoh_latencies: list[float] = []
     lock = threading.Lock()
     connected = threading.Semaphore(0)
@@ -129,7 +135,7 @@ def sse_main(args) -> int:
         t.start()
     for _ in threads:
         connected.acquire(timeout=30)
-    time.sleep(0.5)   # the subscriber's declaration reaches the router
+    time.sleep(0.5)  # the subscriber's declaration reaches the router
     print("ready", flush=True)
     want = args.clients * args.alarms
     while not stop.wait(0.2):
@@ -139,11 +145,14 @@ def sse_main(args) -> int:
     sub.undeclare()
     session.close()
     with lock:
-        print(json.dumps({"sse": latencies, "to_web": to_web, "zenoh": zenoh_latencies}), flush=True)
+        print(
+            json.dumps({"sse": latencies, "to_web": to_web, "zenoh": zenoh_latencies}), flush=True
+        )
     return 0
 
 
 # == the baseline subscriber (--raw-stats) =================================================================
+
 
 def raw_stats_main(args) -> int:
     """A bare Zenoh client on ``loopwatch/loops/**/stats`` that decodes every message and keeps
@@ -178,9 +187,24 @@ def raw_stats_main(args) -> int:
 
 # == the measurements ==================================================================================
 
+
 def start_web(tmp: Path, port: int, refresh: float) -> tuple[Proc, str]:
-    web = Proc([sys.executable, "-m", "loopwatch.commands.cli", "web", "--connect", f"tcp/127.0.0.1:{port}",
-                "--listen", "127.0.0.1:0", "--refresh", str(refresh)], tmp / "web.log", stdout=subprocess.PIPE)
+    web = Proc(
+        [
+            sys.executable,
+            "-m",
+            "loopwatch.commands.cli",
+            "web",
+            "--connect",
+            f"tcp/127.0.0.1:{port}",
+            "--listen",
+            "127.0.0.1:0",
+            "--refresh",
+            str(refresh),
+        ],
+        tmp / "web.log",
+        stdout=subprocess.PIPE,
+    )
     line = web.proc.stdout.readline().decode()
     if "serving " not in line:
         raise RuntimeError("loopwatch web did not start:\n" + web.log_path.read_text()[-2000:])
@@ -193,34 +217,46 @@ def page_loads(base: str, tmp: Path, repeats: int, query: str, rows: int) -> dic
 
     times, dom = [], None
     with sync_playwright() as p:
-        context = p.chromium.launch_persistent_context(str(tmp / f"profile-{len(query)}-{time.time_ns()}"),
-                                                       executable_path=CHROMIUM, headless=True, args=FLAGS)
+        context = p.chromium.launch_persistent_context(
+            str(tmp / f"profile-{len(query)}-{time.time_ns()}"),
+            executable_path=CHROMIUM,
+            headless=True,
+            args=FLAGS,
+        )
         try:
             for _ in range(repeats):
                 page = context.new_page()
                 t0 = time.perf_counter()
                 page.goto(base + "/" + query)
-                page.wait_for_function(f"document.querySelectorAll('#loops tbody tr').length === {rows}",
-                                       timeout=30_000)
+                page.wait_for_function(
+                    f"document.querySelectorAll('#loops tbody tr').length === {rows}",
+                    timeout=30_000,
+                )
                 times.append(time.perf_counter() - t0)
                 dom = page.evaluate("document.getElementsByTagName('*').length")
                 page.close()
         finally:
             context.close()
-    return {"median_s": rounded(median(times)), "first_s": rounded(times[0]), "all_s": [rounded(t) for t in times],
-            "dom_elements": dom}
+    return {
+        "median_s": rounded(median(times)),
+        "first_s": rounded(times[0]),
+        "all_s": [rounded(t) for t in times],
+        "dom_elements": dom,
+    }
 
 
 def api_timings(base: str, repeats: int) -> dict:
     page = [_get(base, "/api/loops?limit=50")[0] for _ in range(repeats)]
     full = [_get(base, "/api/loops") for _ in range(3)]
     metrics = [_get(base, "/metrics") for _ in range(3)]
-    return {"loops_page_50_median_s": rounded(median(page)),
-            "loops_all_median_s": rounded(median([t for t, _, _ in full])),
-            "loops_all_mb": rounded(len(full[0][2]) / 1e6),
-            "metrics_median_s": rounded(median([t for t, _, _ in metrics])),
-            "metrics_mb": rounded(len(metrics[0][2]) / 1e6),
-            "metrics_lines": metrics[0][2].count(b"\n")}
+    return {
+        "loops_page_50_median_s": rounded(median(page)),
+        "loops_all_median_s": rounded(median([t for t, _, _ in full])),
+        "loops_all_mb": rounded(len(full[0][2]) / 1e6),
+        "metrics_median_s": rounded(median([t for t, _, _ in metrics])),
+        "metrics_mb": rounded(len(metrics[0][2]) / 1e6),
+        "metrics_lines": metrics[0][2].count(b"\n"),
+    }
 
 
 def cpu_slices(procs: dict[str, Proc], seconds: float, stop_early=None) -> dict[str, list[float]]:
@@ -243,9 +279,25 @@ def alarm_latency(base: str, port: int, tmp: Path, clients: int, alarms: int, lo
     import zenoh
     from _common import client_config
 
-    sse = subprocess.Popen([sys.executable, __file__, "--sse", "--url", base, "--port", str(port),
-                            "--clients", str(clients), "--alarms", str(alarms)],
-                           stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, text=True, preexec_fn=die_with_parent)
+    sse = subprocess.Popen(
+        [
+            sys.executable,
+            __file__,
+            "--sse",
+            "--url",
+            base,
+            "--port",
+            str(port),
+            "--clients",
+            str(clients),
+            "--alarms",
+            str(alarms),
+        ],
+        stdin=subprocess.DEVNULL,
+        stdout=subprocess.PIPE,
+        text=True,
+        preexec_fn=die_with_parent,
+    )
     try:
         if sse.stdout.readline().strip() != "ready":
             raise RuntimeError("the event-stream clients did not connect")
@@ -254,11 +306,23 @@ def alarm_latency(base: str, port: int, tmp: Path, clients: int, alarms: int, lo
             time.sleep(0.5)
             for k in range(alarms):
                 loop = loop_id((k * 7919) % loops)
-                message = {"loop": loop, "event_id": f"{loop}#{k + 1}", "kind": "raised", "test": "variance",
-                           "t": T0 + k, "statistic": 900.0, "lower": 440.0, "upper": 565.0, "daemon": "one",
-                           "sent": time.time()}
-                session.put(f"loopwatch/loops/{loop}/alarms", msgpack.packb(message),
-                            congestion_control=zenoh.CongestionControl.BLOCK)
+                message = {
+                    "loop": loop,
+                    "event_id": f"{loop}#{k + 1}",
+                    "kind": "raised",
+                    "test": "variance",
+                    "t": T0 + k,
+                    "statistic": 900.0,
+                    "lower": 440.0,
+                    "upper": 565.0,
+                    "daemon": "one",
+                    "sent": time.time(),
+                }
+                session.put(
+                    f"loopwatch/loops/{loop}/alarms",
+                    msgpack.packb(message),
+                    congestion_control=zenoh.CongestionControl.BLOCK,
+                )
                 time.sleep(0.1)
         finally:
             session.close()
@@ -267,18 +331,32 @@ def alarm_latency(base: str, port: int, tmp: Path, clients: int, alarms: int, lo
         stop_process(sse)
     got = json.loads(out.strip().splitlines()[-1])
     s, z = got["sse"], got["zenoh"]
-    return {"clients": clients, "alarms": alarms, "received": len(s), "expected": clients * alarms,
-            "p50_ms": rounded(percentile(s, 50) * 1e3), "p99_ms": rounded(percentile(s, 99) * 1e3),
-            "max_ms": rounded(max(s) * 1e3), "target_p99_ms": 500,
-            "put_to_web_callback": {"p50_ms": rounded(percentile(got["to_web"], 50) * 1e3),
-                                    "p99_ms": rounded(percentile(got["to_web"], 99) * 1e3)},
-            "meets_target": percentile(s, 99) < 0.5,
-            "zenoh_baseline": {"p50_ms": rounded(percentile(z, 50) * 1e3), "p99_ms": rounded(percentile(z, 99) * 1e3),
-                               "received": len(z)},
-            "p99_ratio_to_zenoh": rounded(ratio(percentile(s, 99), percentile(z, 99)))}
+    return {
+        "clients": clients,
+        "alarms": alarms,
+        "received": len(s),
+        "expected": clients * alarms,
+        "p50_ms": rounded(percentile(s, 50) * 1e3),
+        "p99_ms": rounded(percentile(s, 99) * 1e3),
+        "max_ms": rounded(max(s) * 1e3),
+        "target_p99_ms": 500,
+        "put_to_web_callback": {
+            "p50_ms": rounded(percentile(got["to_web"], 50) * 1e3),
+            "p99_ms": rounded(percentile(got["to_web"], 99) * 1e3),
+        },
+        "meets_target": percentile(s, 99) < 0.5,
+        "zenoh_baseline": {
+            "p50_ms": rounded(percentile(z, 50) * 1e3),
+            "p99_ms": rounded(percentile(z, 99) * 1e3),
+            "received": len(z),
+        },
+        "p99_ratio_to_zenoh": rounded(ratio(percentile(s, 99), percentile(z, 99))),
+    }
 
 
-def run(tmp: Path, loops: int, seconds: float, clients: int, alarms: int, repeats: int, refresh: float) -> dict:
+def run(
+    tmp: Path, loops: int, seconds: float, clients: int, alarms: int, repeats: int, refresh: float
+) -> dict:
     log(f"writing {loops} baselines")
     registry = write_baselines(tmp / "plant", loops, 500)
     port = free_port()
@@ -288,16 +366,24 @@ def run(tmp: Path, loops: int, seconds: float, clients: int, alarms: int, repeat
         started(d, 600)
         log("daemon up; starting loopwatch web")
         web, base = start_web(tmp, port, refresh)
-        if not wait_until(lambda: json.loads(_get(base, "/api/info")[2])["summary"]["loops"] >= loops, timeout=120,
-                          interval=0.5):
+        if not wait_until(
+            lambda: json.loads(_get(base, "/api/info")[2])["summary"]["loops"] >= loops,
+            timeout=120,
+            interval=0.5,
+        ):
             raise RuntimeError("loopwatch web did not learn every loop")
         rss_idle = web.rss_kb()
         log("idle: page loads and the API")
-        idle = {"page": page_loads(base, tmp, repeats, "", 50),
-                "baseline_one_loop_page": page_loads(base, tmp, repeats, f"?area={loop_id(0)}", 1),
-                "api": api_timings(base, 10)}
-        raw = Proc([sys.executable, __file__, "--raw-stats", "--port", str(port)], tmp / "raw.log",
-                   stdout=subprocess.PIPE)
+        idle = {
+            "page": page_loads(base, tmp, repeats, "", 50),
+            "baseline_one_loop_page": page_loads(base, tmp, repeats, f"?area={loop_id(0)}", 1),
+            "api": api_timings(base, 10),
+        }
+        raw = Proc(
+            [sys.executable, __file__, "--raw-stats", "--port", str(port)],
+            tmp / "raw.log",
+            stdout=subprocess.PIPE,
+        )
         if raw.proc.stdout.readline().strip() != b"ready":
             raise RuntimeError("the baseline subscriber did not start")
         log(f"load: {loops} loops at 1 sample/s for {seconds:.0f} s")
@@ -308,7 +394,9 @@ def run(tmp: Path, loops: int, seconds: float, clients: int, alarms: int, repeat
         loaded_page = page_loads(base, tmp, repeats, "", 50)
         log(f"load: {clients} event-stream clients, {alarms} alarms")
         latency = alarm_latency(base, port, tmp, clients, alarms, loops)
-        cpu_sse = cpu_slices({"web": web, "raw": raw}, 5.0, stop_early=lambda: gen.poll() is not None)
+        cpu_sse = cpu_slices(
+            {"web": web, "raw": raw}, 5.0, stop_early=lambda: gen.poll() is not None
+        )
         rss_load = web.rss_kb()
         gen.wait(timeout=seconds * 3 + 60)
         stats_seen = json.loads(_get(base, "/api/info")[2])["summary"]
@@ -320,18 +408,35 @@ def run(tmp: Path, loops: int, seconds: float, clients: int, alarms: int, repeat
             if p is not None:
                 p.stop()
     web_cpu, raw_cpu = median(cpu["web"]), median(cpu["raw"])
-    return {"loops": loops, "seconds": seconds, "refresh_s": refresh,
-            "page": {"idle": idle["page"], "under_load": loaded_page,
-                     "baseline_one_loop_page_idle": idle["baseline_one_loop_page"],
-                     "ratio_to_one_loop_page": rounded(ratio(idle["page"]["median_s"],
-                                                             idle["baseline_one_loop_page"]["median_s"])),
-                     "target_s": 1.0, "meets_target": max(idle["page"]["median_s"], loaded_page["median_s"]) < 1.0},
-            "api_idle": idle["api"],
-            "cpu": {"web_share": rounded(web_cpu), "web_slices": [rounded(x) for x in cpu["web"]],
-                    "web_share_with_event_clients": rounded(median(cpu_sse["web"])) if cpu_sse["web"] else None,
-                    "raw_subscriber_share": rounded(raw_cpu), "ratio_to_raw_subscriber": rounded(ratio(web_cpu, raw_cpu)),
-                    "rss_idle_mb": rounded(rss_idle / 1024), "rss_load_mb": rounded(rss_load / 1024)},
-            "alarm_latency": latency, "summary_at_end": stats_seen}
+    return {
+        "loops": loops,
+        "seconds": seconds,
+        "refresh_s": refresh,
+        "page": {
+            "idle": idle["page"],
+            "under_load": loaded_page,
+            "baseline_one_loop_page_idle": idle["baseline_one_loop_page"],
+            "ratio_to_one_loop_page": rounded(
+                ratio(idle["page"]["median_s"], idle["baseline_one_loop_page"]["median_s"])
+            ),
+            "target_s": 1.0,
+            "meets_target": max(idle["page"]["median_s"], loaded_page["median_s"]) < 1.0,
+        },
+        "api_idle": idle["api"],
+        "cpu": {
+            "web_share": rounded(web_cpu),
+            "web_slices": [rounded(x) for x in cpu["web"]],
+            "web_share_with_event_clients": rounded(median(cpu_sse["web"]))
+            if cpu_sse["web"]
+            else None,
+            "raw_subscriber_share": rounded(raw_cpu),
+            "ratio_to_raw_subscriber": rounded(ratio(web_cpu, raw_cpu)),
+            "rss_idle_mb": rounded(rss_idle / 1024),
+            "rss_load_mb": rounded(rss_load / 1024),
+        },
+        "alarm_latency": latency,
+        "summary_at_end": stats_seen,
+    }
 
 
 def main(argv=None) -> int:
@@ -356,8 +461,15 @@ def main(argv=None) -> int:
     args.alarms = args.alarms or (30 if q else 200)
     result = {"benchmark": "web", "quick": q, "environment": environment()}
     with tempfile.TemporaryDirectory(prefix="loopwatch-web-") as d:
-        result["web"] = run(Path(d), args.loops or (300 if q else 10_000), args.seconds or (25.0 if q else 60.0),
-                            args.clients, args.alarms, args.repeats or (2 if q else 5), args.refresh)
+        result["web"] = run(
+            Path(d),
+            args.loops or (300 if q else 10_000),
+            args.seconds or (25.0 if q else 60.0),
+            args.clients,
+            args.alarms,
+            args.repeats or (2 if q else 5),
+            args.refresh,
+        )
     result["environment"]["loadavg_end"] = load_average()
     emit(result)
     return 0

@@ -17,8 +17,24 @@ SCRIPT = Path(__file__).resolve().parent.parent / "benchmarks" / "bench_web.py"
 
 
 def test_bench_web_quick_reports_every_figure():
-    proc = subprocess.run([sys.executable, str(SCRIPT), "--quick", "--loops", "200", "--seconds", "15",
-                           "--alarms", "10", "--clients", "5"], capture_output=True, text=True, timeout=300)
+    proc = subprocess.run(
+        [
+            sys.executable,
+            str(SCRIPT),
+            "--quick",
+            "--loops",
+            "200",
+            "--seconds",
+            "15",
+            "--alarms",
+            "10",
+            "--clients",
+            "5",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert proc.returncode == 0, proc.stderr[-3000:]
     web = json.loads(proc.stdout)["web"]
     assert web["summary_at_end"]["loops"] == 200

@@ -8,7 +8,6 @@ import threading
 import urllib.request
 
 import pytest
-
 from conftest import stop, wait_for
 
 import pytest

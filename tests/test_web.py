@@ -17,19 +17,21 @@ import pytest
 
 pytest.importorskip("starlette", reason="the web extra is not installed: pip install -e '.[web]'")
 
-from prometheus_client.parser import text_string_to_metric_families  # noqa: E402
-
 from conftest import Collector, wait_for, zconf  # noqa: E402
+from prometheus_client.parser import text_string_to_metric_families  # noqa: E402
+from test_daemon import TRAIN, daemon, fault_trace, publish, registry_text, status  # noqa: E402
+from web_helpers import EventStream, get, get_json, post_json, serving  # noqa: E402
+
 from loopwatch import wire  # noqa: E402
 from loopwatch.commands import cli  # noqa: E402
 from loopwatch.web.app import create_app, zenoh_identity  # noqa: E402
 from loopwatch.web.plant_view import PlantView  # noqa: E402
-from test_daemon import TRAIN, daemon, fault_trace, publish, registry_text, status  # noqa: E402
-from web_helpers import EventStream, get, get_json, post_json, serving  # noqa: E402
 
 pytestmark = pytest.mark.zenoh
 LOOPS = ("area1/good", "area1/bad", "area2/other")
-DASHBOARD = Path(__file__).resolve().parent.parent / "deploy" / "grafana" / "loopwatch-dashboard.json"
+DASHBOARD = (
+    Path(__file__).resolve().parent.parent / "deploy" / "grafana" / "loopwatch-dashboard.json"
+)
 FAULT_AT = TRAIN + 1500
 
 
@@ -43,17 +45,29 @@ def plant_and_web(tmp_path, port, client_session, *, role=None, read_only=None, 
         view = PlantView(zconf("client", connect=port), refresh=0.5)
         try:
             with serving(create_app(view, role=role, read_only=read_only)) as base:
-                time.sleep(0.3)   # the subscriptions reach the router
+                time.sleep(0.3)  # the subscriptions reach the router
                 publish(c, "area1/good", fault_trace(1))
                 publish(c, "area2/other", fault_trace(3))
                 publish(c, "area1/bad", fault_trace(2, at=FAULT_AT if fault else None))
                 if fault:
-                    wait_for(lambda: alarms.messages(loop="area1/bad", kind="raised"), what="the raised alarm")
-                wait_for(lambda: all(s["counters"]["samples"] == len(fault_trace(1)) for s in status(c))
-                         and len(status(c)) == 3, what="every sample counted")
+                    wait_for(
+                        lambda: alarms.messages(loop="area1/bad", kind="raised"),
+                        what="the raised alarm",
+                    )
+                wait_for(
+                    lambda: (
+                        all(s["counters"]["samples"] == len(fault_trace(1)) for s in status(c))
+                        and len(status(c)) == 3
+                    ),
+                    what="every sample counted",
+                )
                 last_t = float(fault_trace(1).t[-1])
-                wait_for(lambda: len(view.views()) == 3 and all(v.get("t") == last_t for v in view.views()),
-                         what="the web server's view has every loop's last stats")
+                wait_for(
+                    lambda: (
+                        len(view.views()) == 3 and all(v.get("t") == last_t for v in view.views())
+                    ),
+                    what="the web server's view has every loop's last stats",
+                )
                 yield base, c, alarms, events, view
         finally:
             alarms.close()
@@ -76,7 +90,11 @@ def test_the_api_lists_the_loops_in_rank_order_paged_and_by_area(tmp_path, port,
             assert s["params"]["sigma_w2"] == daemon_status[s["loop"]]["params"]["sigma_w2"]
             assert s["counters"]["samples"] == daemon_status[s["loop"]]["counters"]["samples"]
         code, body = get_json(f"{base}/api/loops?area=area2")
-        assert (code, body["total"], [s["loop"] for s in body["loops"]]) == (200, 1, ["area2/other"])
+        assert (code, body["total"], [s["loop"] for s in body["loops"]]) == (
+            200,
+            1,
+            ["area2/other"],
+        )
         code, body = get_json(f"{base}/api/loops?area=*/bad")
         assert [s["loop"] for s in body["loops"]] == ["area1/bad"]
         code, body = get_json(f"{base}/api/loops?sort=severity&offset=1&limit=1")
@@ -84,7 +102,10 @@ def test_the_api_lists_the_loops_in_rank_order_paged_and_by_area(tmp_path, port,
         code, body = get_json(f"{base}/api/loops?sort=state")
         assert body["loops"][0]["loop"] == "area1/bad", "a loop in alarm comes first by state"
         code, body = get_json(f"{base}/api/areas")
-        assert {a["area"]: (a["loops"], a["alarms"]) for a in body["areas"]} == {"area1": (2, 1), "area2": (1, 0)}
+        assert {a["area"]: (a["loops"], a["alarms"]) for a in body["areas"]} == {
+            "area1": (2, 1),
+            "area2": (1, 0),
+        }
         # bad input is named
         for query, word in (("sort=worst", "sort"), ("limit=x", "limit"), ("offset=-1", "offset")):
             code, body = get_json(f"{base}/api/loops?{query}")
@@ -105,7 +126,9 @@ def test_the_loop_view_has_history_band_baseline_and_the_alarm(tmp_path, port, c
         assert all(u == upper for u in h["upper"])
         raised = alarms.messages(loop="area1/bad", kind="raised")[0]
         assert v["alarm_detail"]["variance"]["event_id"] == raised["event_id"]
-        assert [(a["test"], a["state"]) for a in v["alarm_list"]] == [("variance", "unacknowledged")]
+        assert [(a["test"], a["state"]) for a in v["alarm_list"]] == [
+            ("variance", "unacknowledged")
+        ]
         for page in ("/", "/alarms", "/loop/area1/bad", "/static/chart.js"):
             code, body, kind = get(base + page)
             assert code == 200 and body, page
@@ -118,15 +141,20 @@ def test_an_alarm_reaches_an_event_stream_client(tmp_path, port, client_session)
         view = PlantView(zconf("client", connect=port), refresh=0.5)
         try:
             with serving(create_app(view, tick=0.2)) as base:
-                streams = [EventStream(base) for _ in range(20)]   # 20 pages at once
+                streams = [EventStream(base) for _ in range(20)]  # 20 pages at once
                 try:
-                    wait_for(lambda: app_clients(base) == 20, what="20 event-stream clients connected")
+                    wait_for(
+                        lambda: app_clients(base) == 20, what="20 event-stream clients connected"
+                    )
                     time.sleep(0.3)
                     publish(c, "area1/bad", fault_trace(2, at=FAULT_AT))
                     wait_for(lambda: alarms.messages(kind="raised"), what="the daemon's alarm")
                     for stream in streams:
-                        got = wait_for(lambda: stream.of("alarm", loop="area1/bad", kind="raised"),
-                                       what="the alarm on every event stream", timeout=5.0)
+                        got = wait_for(
+                            lambda: stream.of("alarm", loop="area1/bad", kind="raised"),
+                            what="the alarm on every event stream",
+                            timeout=5.0,
+                        )
                         data = got[0][1]
                         assert data["event_id"] == alarms.messages(kind="raised")[0]["event_id"]
                         assert data["state"] == "unacknowledged"
@@ -143,7 +171,13 @@ def test_an_alarm_reaches_an_event_stream_client(tmp_path, port, client_session)
 def app_clients(base: str) -> int:
     """The event-stream clients the server counts, from its own /metrics."""
     text = get(f"{base}/metrics")[1].decode()
-    return int(next(float(x.split()[1]) for x in text.splitlines() if x.startswith("loopwatch_web_event_clients ")))
+    return int(
+        next(
+            float(x.split()[1])
+            for x in text.splitlines()
+            if x.startswith("loopwatch_web_event_clients ")
+        )
+    )
 
 
 def test_acknowledge_and_shelve_go_through_the_command_keys(tmp_path, port, client_session):
@@ -156,15 +190,27 @@ def test_acknowledge_and_shelve_go_through_the_command_keys(tmp_path, port, clie
         code, reply = post_json(f"{base}/api/command/ack/area1/bad?test=variance")
         assert code == 200, reply
         assert reply["acknowledged"] == ["variance"] and reply["daemon"] == "t1"
-        wait_for(lambda: events.messages(loop="area1/bad", event="acknowledged"), what="the acknowledged event")
-        wait_for(lambda: [a["state"] for a in get_json(f"{base}/api/alarms")[1]["alarms"]] == ["acknowledged"],
-                 what="the alarm listed as acknowledged")
+        wait_for(
+            lambda: events.messages(loop="area1/bad", event="acknowledged"),
+            what="the acknowledged event",
+        )
+        wait_for(
+            lambda: (
+                [a["state"] for a in get_json(f"{base}/api/alarms")[1]["alarms"]]
+                == ["acknowledged"]
+            ),
+            what="the alarm listed as acknowledged",
+        )
         code, reply = post_json(f"{base}/api/command/shelve/area1/bad?test=variance&minutes=30")
         assert code == 200 and reply["shelved"] == ["variance"]
         assert abs(reply["until"] - (time.time() + 1800)) < 60
-        wait_for(lambda: events.messages(loop="area1/bad", event="shelved"), what="the shelved event")
-        body = wait_for(lambda: (b := get_json(f"{base}/api/alarms")[1])["counts"]["shelved"] == 1 and b,
-                        what="the alarm listed as shelved")
+        wait_for(
+            lambda: events.messages(loop="area1/bad", event="shelved"), what="the shelved event"
+        )
+        body = wait_for(
+            lambda: (b := get_json(f"{base}/api/alarms")[1])["counts"]["shelved"] == 1 and b,
+            what="the alarm listed as shelved",
+        )
         assert body["counts"] == {"unacknowledged": 0, "acknowledged": 0, "shelved": 1}
         assert body["rate"][-1] == 1, "one alarm raised in the last 10 minutes"
         code, reply = post_json(f"{base}/api/command/unshelve/area1/bad")
@@ -179,7 +225,13 @@ def test_acknowledge_and_shelve_go_through_the_command_keys(tmp_path, port, clie
 
 
 def test_a_read_only_server_refuses_commands_and_sends_none(tmp_path, port, client_session):
-    with plant_and_web(tmp_path, port, client_session, role="hmi") as (base, c, alarms, events, view):
+    with plant_and_web(tmp_path, port, client_session, role="hmi") as (
+        base,
+        c,
+        alarms,
+        events,
+        view,
+    ):
         assert get_json(f"{base}/api/info")[1]["read_only"] is True
         code, reply = post_json(f"{base}/api/command/ack/area1/bad")
         assert code == 403 and "hmi" in reply["error"]
@@ -189,7 +241,9 @@ def test_a_read_only_server_refuses_commands_and_sends_none(tmp_path, port, clie
         assert not events.messages(event="acknowledged")
         reply = list(c.get(wire.command_key("area1/bad", "ack"), timeout=5.0))
         assert reply and reply[0].ok is not None
-        wait_for(lambda: events.messages(event="acknowledged"), what="the control's acknowledgement")
+        wait_for(
+            lambda: events.messages(event="acknowledged"), what="the control's acknowledgement"
+        )
         assert len(events.messages(event="acknowledged")) == 1
 
 
@@ -197,17 +251,28 @@ def test_metrics_parse_and_agree_with_the_status(tmp_path, port, client_session)
     with plant_and_web(tmp_path, port, client_session) as (base, c, alarms, events, view):
         daemon_status = {s["loop"]: s for s in status(c)}
         view.poll_now()
-        wait_for(lambda: view.polled_at and all(
-            v["counters"].get("samples") == daemon_status[v["loop"]]["counters"]["samples"] for v in view.views()),
-            what="the view's counters caught up")
+        wait_for(
+            lambda: (
+                view.polled_at
+                and all(
+                    v["counters"].get("samples") == daemon_status[v["loop"]]["counters"]["samples"]
+                    for v in view.views()
+                )
+            ),
+            what="the view's counters caught up",
+        )
         code, body, kind = get(f"{base}/metrics")
         assert code == 200 and kind.startswith("text/plain")
         families = {f.name: f for f in text_string_to_metric_families(body.decode())}
 
         def value(name, loop, **labels):
-            found = [s.value for s in families[name].samples
-                     if s.labels.get("loop") == loop and all(s.labels.get(k) == v for k, v in labels.items())
-                     and s.name == (name + "_total" if families[name].type == "counter" else name)]
+            found = [
+                s.value
+                for s in families[name].samples
+                if s.labels.get("loop") == loop
+                and all(s.labels.get(k) == v for k, v in labels.items())
+                and s.name == (name + "_total" if families[name].type == "counter" else name)
+            ]
             assert len(found) == 1, (name, loop, labels, found)
             return found[0]
 
@@ -220,13 +285,17 @@ def test_metrics_parse_and_agree_with_the_status(tmp_path, port, client_session)
             assert value("loopwatch_loop_statistic", loop) == pytest.approx(s["statistic"])
             assert value("loopwatch_loop_severity", loop) == pytest.approx(s["severity"])
         assert daemon_status["area1/bad"]["counters"]["alarms_raised"] >= 1
-        loops = [x for x in families["loopwatch_daemon_loops"].samples if x.labels == {"daemon": "t1"}]
+        loops = [
+            x for x in families["loopwatch_daemon_loops"].samples if x.labels == {"daemon": "t1"}
+        ]
         assert [x.value for x in loops] == [3.0]
         assert families["loopwatch_loop_samples"].type == "counter"
         assert families["loopwatch_loop_statistic"].type == "gauge"
         # every loopwatch series the Grafana dashboard asks for is exposed
         exposed = {x.name for f in families.values() for x in f.samples}
-        exposed |= {f.name + "_total" for f in families.values() if f.type == "counter"}   # none counted yet
+        exposed |= {
+            f.name + "_total" for f in families.values() if f.type == "counter"
+        }  # none counted yet
         dashboard = json.loads(DASHBOARD.read_text())
         exprs = [t["expr"] for panel in dashboard["panels"] for t in panel["targets"]]
         exprs += [v["definition"] for v in dashboard["templating"]["list"] if "definition" in v]

@@ -28,47 +28,71 @@ import yaml
 pytest.importorskip("playwright", reason="the browser-test extra is not installed")
 pytest.importorskip("starlette", reason="the web extra is not installed")
 
+from conftest import Collector, free_port, stop, wait_for, zconf  # noqa: E402
 from playwright.sync_api import sync_playwright  # noqa: E402
 from prometheus_client.parser import text_string_to_metric_families  # noqa: E402
+from test_security import LOOP as SECURE_LOOP
+from test_security import REGISTRY as SECURE_REGISTRY  # noqa: E402
+from test_security import SAMPLES as SECURE_SAMPLES  # noqa: E402
+from test_security import TOKEN as SECURE_TOKEN
+from test_security import batch, pki, site  # noqa: E402,F401 (the secured site's fixtures)
+from web_helpers import get, post_json, serving  # noqa: E402
 
-from conftest import Collector, free_port, stop, wait_for, zconf  # noqa: E402
 from loopwatch import wire  # noqa: E402
 from loopwatch.daemon import Daemon  # noqa: E402
 from loopwatch.sim import plants  # noqa: E402
 from loopwatch.web.app import create_app  # noqa: E402
 from loopwatch.web.plant_view import PlantView  # noqa: E402
-from test_security import REGISTRY as SECURE_REGISTRY, LOOP as SECURE_LOOP  # noqa: E402
-from test_security import SAMPLES as SECURE_SAMPLES, TOKEN as SECURE_TOKEN  # noqa: E402
-from test_security import batch, pki, site  # noqa: E402,F401 (the secured site's fixtures)
-from web_helpers import get, post_json, serving  # noqa: E402
 
 pytestmark = [pytest.mark.zenoh, pytest.mark.slow]
 CHROMIUM = "/usr/bin/chromium"
-FLAGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking",
-         "--disable-component-update"]
-LOOPS = ["area1/dcmotor1=dc_motor", "area1/dcmotor2=dc_motor:gain=1.2,noise_std=0.015",
-         "area2/fic101=fopdt", "area2/tic201=sopdt"]
+FLAGS = [
+    "--headless",
+    "--no-sandbox",
+    "--disable-gpu",
+    "--disable-background-networking",
+    "--disable-component-update",
+]
+LOOPS = [
+    "area1/dcmotor1=dc_motor",
+    "area1/dcmotor2=dc_motor:gain=1.2,noise_std=0.015",
+    "area2/fic101=fopdt",
+    "area2/tic201=sopdt",
+]
 FAULTY = "area1/dcmotor1"
 ASSESSED = "area1/dcmotor2"
-RATE, SPEED = 10, 25          # 10 samples per plant second, 25x real time: 250 samples/s per loop
-TRAIN, WINDOW = 1000, 100     # trained 4 s after the start
+RATE, SPEED = 10, 25  # 10 samples per plant second, 25x real time: 250 samples/s per loop
+TRAIN, WINDOW = 1000, 100  # trained 4 s after the start
 FAULT_AT, DURATION = 300, 900  # plant seconds: the fault 12 s after the start, the end at 36 s
 ENV = {**os.environ, "PYTHONUNBUFFERED": "1"}
 
 
 def _plant_args(*extra: str) -> list[str]:
-    return [sys.executable, "-m", "clients.plant", *[a for s in LOOPS for a in ("--loops", s)],
-            "--rate", str(RATE), *extra]
+    return [
+        sys.executable,
+        "-m",
+        "clients.plant",
+        *[a for s in LOOPS for a in ("--loops", s)],
+        "--rate",
+        str(RATE),
+        *extra,
+    ]
 
 
 @contextlib.contextmanager
 def browser(tmp_path: Path):
     if not Path(CHROMIUM).exists():
-        pytest.fail(f"{CHROMIUM} is missing: apt-get install -y chromium (the Makefile's install step does)")
+        pytest.fail(
+            f"{CHROMIUM} is missing: apt-get install -y chromium (the Makefile's install step does)"
+        )
     with sync_playwright() as p:
-        context = p.chromium.launch_persistent_context(str(tmp_path / "chromium-profile"), executable_path=CHROMIUM,
-                                                       headless=True, args=FLAGS,
-                                                       viewport={"width": 1280, "height": 900})
+        context = p.chromium.launch_persistent_context(
+            str(tmp_path / "chromium-profile"),
+            executable_path=CHROMIUM,
+            headless=True,
+            args=FLAGS,
+            viewport={"width": 1280, "height": 900},
+        )
         try:
             yield context
         finally:
@@ -77,8 +101,13 @@ def browser(tmp_path: Path):
 
 def web_process(*args: str) -> tuple[subprocess.Popen, str]:
     """``loopwatch web`` as a process; returns it and the address it printed."""
-    proc = subprocess.Popen([sys.executable, "-m", "loopwatch.commands.cli", "web", "--listen", "127.0.0.1:0",
-                             *args], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=ENV)
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "loopwatch.commands.cli", "web", "--listen", "127.0.0.1:0", *args],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+        env=ENV,
+    )
     lines: list[str] = []
 
     def read() -> None:
@@ -87,8 +116,16 @@ def web_process(*args: str) -> tuple[subprocess.Popen, str]:
 
     threading.Thread(target=read, daemon=True).start()
     try:
-        found = wait_for(lambda: next((m for line in lines if (m := re.search(r"serving (http://\S+)/", line))),
-                                      None) or proc.poll() is not None, timeout=30, what="loopwatch web's address")
+        found = wait_for(
+            lambda: (
+                next(
+                    (m for line in lines if (m := re.search(r"serving (http://\S+)/", line))), None
+                )
+                or proc.poll() is not None
+            ),
+            timeout=30,
+            what="loopwatch web's address",
+        )
     except AssertionError:
         stop(proc)
         raise
@@ -104,30 +141,65 @@ def plant(tmp_path_factory):
     port = free_port()
     endpoint = f"tcp/127.0.0.1:{port}"
     registry = tmp / "registry.yaml"
-    entries = yaml.safe_load(subprocess.run(_plant_args("--print-registry", "--training-samples", str(TRAIN),
-                                                        "--window", str(WINDOW)),
-                                            check=True, capture_output=True, text=True, env=ENV).stdout)
+    entries = yaml.safe_load(
+        subprocess.run(
+            _plant_args(
+                "--print-registry", "--training-samples", str(TRAIN), "--window", str(WINDOW)
+            ),
+            check=True,
+            capture_output=True,
+            text=True,
+            env=ENV,
+        ).stdout
+    )
     for e in entries["loops"]:
-        if e["id"] == ASSESSED:   # the loop page shows assessments where the status has them
+        if e["id"] == ASSESSED:  # the loop page shows assessments where the status has them
             e["assess"] = {"enabled": True, "horizon": 1000, "every": 200}
     registry.write_text(yaml.safe_dump(entries, sort_keys=False))
     procs: list[subprocess.Popen] = []
-    daemon = subprocess.Popen([sys.executable, "-m", "loopwatch.commands.cli", "serve", "--registry", str(registry),
-                               "--state-dir", str(tmp / "state"), "--listen", endpoint, "--daemon-id", "web1"],
-                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=ENV)
+    daemon = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "loopwatch.commands.cli",
+            "serve",
+            "--registry",
+            str(registry),
+            "--state-dir",
+            str(tmp / "state"),
+            "--listen",
+            endpoint,
+            "--daemon-id",
+            "web1",
+        ],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+        env=ENV,
+    )
     procs.append(daemon)
     session = None
     alarms = events = None
     try:
-        session = wait_for(lambda: _try_open(zconf("client", connect=port)), timeout=30, what="the daemon's router")
+        session = wait_for(
+            lambda: _try_open(zconf("client", connect=port)), timeout=30, what="the daemon's router"
+        )
         alarms = Collector(session, wire.ALL_ALARMS)
         events = Collector(session, wire.ALL_EVENTS)
-        wait_for(lambda: len(list(session.get(wire.ALL_STATUS, timeout=1.0))) == len(LOOPS), timeout=30,
-                 what="the daemon's loops")
+        wait_for(
+            lambda: len(list(session.get(wire.ALL_STATUS, timeout=1.0))) == len(LOOPS),
+            timeout=30,
+            what="the daemon's loops",
+        )
         web, base = web_process("--connect", endpoint, "--refresh", "1")
         procs.append(web)
-        yield {"endpoint": endpoint, "session": session, "alarms": alarms, "events": events, "base": base,
-               "procs": procs}
+        yield {
+            "endpoint": endpoint,
+            "session": session,
+            "alarms": alarms,
+            "events": events,
+            "base": base,
+            "procs": procs,
+        }
     finally:
         for c in (alarms, events):
             if c is not None:
@@ -148,10 +220,25 @@ def _try_open(conf):
 
 
 def _start_plant(plant: dict) -> subprocess.Popen:
-    proc = subprocess.Popen(_plant_args("--connect", plant["endpoint"], "--mode", "client", "--speed", str(SPEED),
-                                        "--batch", "10", "--duration", str(DURATION),
-                                        "--fault", f"{FAULTY}@{FAULT_AT}s:poles"),
-                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=ENV)
+    proc = subprocess.Popen(
+        _plant_args(
+            "--connect",
+            plant["endpoint"],
+            "--mode",
+            "client",
+            "--speed",
+            str(SPEED),
+            "--batch",
+            "10",
+            "--duration",
+            str(DURATION),
+            "--fault",
+            f"{FAULTY}@{FAULT_AT}s:poles",
+        ),
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+        env=ENV,
+    )
     plant["procs"].append(proc)
     plant["publisher"] = proc
     return proc
@@ -169,24 +256,36 @@ def test_the_pages_list_the_loops_show_the_alarm_in_time_and_acknowledge_it(plan
         page.wait_for_selector("#conn:text('live')", timeout=10_000)
         _start_plant(plant)
         # trained: the rows say monitoring
-        page.wait_for_function("document.querySelectorAll('#loops tbody .badge.monitoring').length >= 3",
-                               timeout=30_000)
+        page.wait_for_function(
+            "document.querySelectorAll('#loops tbody .badge.monitoring').length >= 3",
+            timeout=30_000,
+        )
         page.screenshot(path=str(tmp_path / "bad-actors-before.png"))
         # the injected fault: the alarm is in the page within 2 s of the daemon's event
-        wait_for(lambda: alarms.messages(loop=FAULTY, kind="raised"), timeout=60, what="the daemon's alarm")
+        wait_for(
+            lambda: alarms.messages(loop=FAULTY, kind="raised"),
+            timeout=60,
+            what="the daemon's alarm",
+        )
         seen = time.monotonic()
         raised = alarms.messages(loop=FAULTY, kind="raised")[0]
-        page.wait_for_selector(f'#alarm-panel tr[data-alarm="{FAULTY}|variance"][data-state="unacknowledged"]',
-                               timeout=max(1.0, 2.0 - (time.monotonic() - seen)) * 1000)
+        page.wait_for_selector(
+            f'#alarm-panel tr[data-alarm="{FAULTY}|variance"][data-state="unacknowledged"]',
+            timeout=max(1.0, 2.0 - (time.monotonic() - seen)) * 1000,
+        )
         page.wait_for_selector(f'#loops tr.alarm[data-loop="{FAULTY}"]', timeout=5_000)
         assert raised["event_id"] == f"{FAULTY}#1"
-        shots = os.environ.get("LOOPWATCH_SCREENSHOTS")   # the README's pictures: LOOPWATCH_SCREENSHOTS=docs
+        shots = os.environ.get(
+            "LOOPWATCH_SCREENSHOTS"
+        )  # the README's pictures: LOOPWATCH_SCREENSHOTS=docs
         if shots:
             time.sleep(3)
             page.screenshot(path=f"{shots}/web-bad-actors.png", full_page=True)
         # the loop's page: chart drawn, baseline shown, acknowledge from the page reaches the daemon
         page.click(f'#loops a[href="/loop/{FAULTY}"]')
-        page.wait_for_selector('#alarms tr[data-test="variance"][data-state="unacknowledged"]', timeout=10_000)
+        page.wait_for_selector(
+            '#alarms tr[data-test="variance"][data-state="unacknowledged"]', timeout=10_000
+        )
         page.wait_for_selector('#baseline dd[data-key="sigma_w2"]', timeout=10_000)
         assert page.locator('#baseline dd[data-key="thresholds.upper"]').inner_text() != "-"
         if shots:
@@ -195,10 +294,15 @@ def test_the_pages_list_the_loops_show_the_alarm_in_time_and_acknowledge_it(plan
         assert button.is_enabled()
         assert not events.messages(loop=FAULTY, event="acknowledged")
         button.click()
-        wait_for(lambda: events.messages(loop=FAULTY, event="acknowledged"), timeout=10,
-                 what="the acknowledged event from the daemon")
+        wait_for(
+            lambda: events.messages(loop=FAULTY, event="acknowledged"),
+            timeout=10,
+            what="the acknowledged event from the daemon",
+        )
         assert events.messages(loop=FAULTY, event="acknowledged")[0]["reason"] == "variance"
-        page.wait_for_selector('#alarms tr[data-test="variance"][data-state="acknowledged"]', timeout=10_000)
+        page.wait_for_selector(
+            '#alarms tr[data-test="variance"][data-state="acknowledged"]', timeout=10_000
+        )
         # a loop with online assessments shows them
         page.goto(f"{base}/loop/{ASSESSED}")
         page.wait_for_selector('#assessments dd[data-key="service_factor"]', timeout=20_000)
@@ -206,8 +310,10 @@ def test_the_pages_list_the_loops_show_the_alarm_in_time_and_acknowledge_it(plan
         assert page.locator('#assessments dd[data-key="samples"]').inner_text() == "1000"
         # the alarm list says so too, in ISA-18.2 terms
         page.goto(base + "/alarms")
-        page.wait_for_selector(f'#alarm-list tr[data-alarm="{FAULTY}|variance"][data-state="acknowledged"]',
-                               timeout=10_000)
+        page.wait_for_selector(
+            f'#alarm-list tr[data-alarm="{FAULTY}|variance"][data-state="acknowledged"]',
+            timeout=10_000,
+        )
         assert page.locator("#n-acknowledged").inner_text() == "1"
         assert int(page.locator("#rate-now").inner_text()) >= 1
 
@@ -215,28 +321,55 @@ def test_the_pages_list_the_loops_show_the_alarm_in_time_and_acknowledge_it(plan
 def test_metrics_parse_and_agree_with_the_status(plant):
     session, base = plant["session"], plant["base"]
     publisher = plant.get("publisher") or _start_plant(plant)
-    publisher.wait(timeout=120)   # the counters stop moving once the publisher is done
+    publisher.wait(timeout=120)  # the counters stop moving once the publisher is done
 
     def statuses() -> dict:
-        return {m["loop"]: m for m in (msgpack.unpackb(r.ok.payload.to_bytes())
-                                       for r in session.get(wire.ALL_STATUS, timeout=5.0) if r.ok is not None)}
+        return {
+            m["loop"]: m
+            for m in (
+                msgpack.unpackb(r.ok.payload.to_bytes())
+                for r in session.get(wire.ALL_STATUS, timeout=5.0)
+                if r.ok is not None
+            )
+        }
 
     def samples_in_metrics() -> dict:
         text = get(base + "/metrics")[1].decode()
         fams = {f.name: f for f in text_string_to_metric_families(text)}
-        return fams, {s.labels["loop"]: s.value for s in fams["loopwatch_loop_samples"].samples
-                      if s.name == "loopwatch_loop_samples_total"}
+        return fams, {
+            s.labels["loop"]: s.value
+            for s in fams["loopwatch_loop_samples"].samples
+            if s.name == "loopwatch_loop_samples_total"
+        }
 
-    settled = wait_for(lambda: (s := statuses()) and all(
-        v["counters"]["samples"] == DURATION * RATE for v in s.values()) and s, timeout=30, what="every sample counted")
-    fams, samples = wait_for(lambda: (r := samples_in_metrics())[1] == {k: v["counters"]["samples"]
-                                                                       for k, v in settled.items()} and r,
-                             timeout=15, what="/metrics to catch up with the status")
+    settled = wait_for(
+        lambda: (
+            (s := statuses())
+            and all(v["counters"]["samples"] == DURATION * RATE for v in s.values())
+            and s
+        ),
+        timeout=30,
+        what="every sample counted",
+    )
+    fams, samples = wait_for(
+        lambda: (
+            (r := samples_in_metrics())[1]
+            == {k: v["counters"]["samples"] for k, v in settled.items()}
+            and r
+        ),
+        timeout=15,
+        what="/metrics to catch up with the status",
+    )
     assert set(samples) == {s.split("=")[0] for s in LOOPS}
 
     def one(name: str, loop: str, **labels) -> float:
-        vals = [s.value for s in fams[name].samples if s.labels.get("loop") == loop
-                and all(s.labels.get(k) == v for k, v in labels.items()) and not s.name.endswith("_created")]
+        vals = [
+            s.value
+            for s in fams[name].samples
+            if s.labels.get("loop") == loop
+            and all(s.labels.get(k) == v for k, v in labels.items())
+            and not s.name.endswith("_created")
+        ]
         assert len(vals) == 1, (name, loop, vals)
         return vals[0]
 
@@ -248,29 +381,39 @@ def test_metrics_parse_and_agree_with_the_status(plant):
         if s["statistic"] is not None:
             assert one("loopwatch_loop_statistic", loop) == pytest.approx(s["statistic"])
     assert settled[FAULTY]["counters"]["alarms_raised"] >= 1
-    assert [x.value for x in fams["loopwatch_daemon_loops"].samples if x.labels == {"daemon": "web1"}] == [len(LOOPS)]
+    assert [
+        x.value for x in fams["loopwatch_daemon_loops"].samples if x.labels == {"daemon": "web1"}
+    ] == [len(LOOPS)]
 
 
 # -- the role, with the real access control --------------------------------------------------------------
 
-def test_the_hmi_server_cannot_acknowledge_and_the_engineering_one_can(site, tmp_path):
+
+def test_the_hmi_server_cannot_acknowledge_and_the_engineering_one_can(site, tmp_path):  # noqa: F811
     """A secured site: the hmi web server shows the alarm with disabled buttons and refuses the
     command; the same command forced through its Zenoh session is dropped by the router; the
     engineering web server acknowledges (the positive control)."""
     registry = tmp_path / "registry.yaml"
     registry.write_text(SECURE_REGISTRY)
-    d = Daemon(site.config("daemon"), registry=registry, state_dir=tmp_path / "state", daemon_id="sec1",
-               watch_interval=0.1)
+    d = Daemon(
+        site.config("daemon"),
+        registry=registry,
+        state_dir=tmp_path / "state",
+        daemon_id="sec1",
+        watch_interval=0.1,
+    )
     d.start()
     procs: list[subprocess.Popen] = []
     eng = site.open("engineering")
     events = Collector(eng, wire.ALL_EVENTS)
     alarms = Collector(eng, wire.ALL_ALARMS)
-    forced = PlantView(site.config("hmi"), refresh=1.0)   # hmi's identity, its buttons not disabled
+    forced = PlantView(site.config("hmi"), refresh=1.0)  # hmi's identity, its buttons not disabled
     try:
         hmi_proc, hmi = web_process("--zenoh-config", str(site.file("hmi")), "--refresh", "1")
         procs.append(hmi_proc)
-        eng_proc, engineering = web_process("--zenoh-config", str(site.file("engineering")), "--refresh", "1")
+        eng_proc, engineering = web_process(
+            "--zenoh-config", str(site.file("engineering")), "--refresh", "1"
+        )
         procs.append(eng_proc)
         publisher = site.open("plant-publisher")
         liveliness = publisher.liveliness().declare_token(SECURE_TOKEN)
@@ -280,11 +423,15 @@ def test_the_hmi_server_cannot_acknowledge_and_the_engineering_one_can(site, tmp
         trace = loop.run(2000)
         for k in range(0, 2000, 100):
             publisher.put(SECURE_SAMPLES, batch(trace, k, k + 100))
-        wait_for(lambda: alarms.messages(loop=SECURE_LOOP, kind="raised"), timeout=30, what="the alarm")
+        wait_for(
+            lambda: alarms.messages(loop=SECURE_LOOP, kind="raised"), timeout=30, what="the alarm"
+        )
         with browser(tmp_path) as context:
             page = context.new_page()
             page.goto(f"{hmi}/loop/{SECURE_LOOP}")
-            page.wait_for_selector('#alarms tr[data-test="variance"][data-state="unacknowledged"]', timeout=15_000)
+            page.wait_for_selector(
+                '#alarms tr[data-test="variance"][data-state="unacknowledged"]', timeout=15_000
+            )
             assert page.locator("#role").inner_text().endswith("(read-only)")
             assert page.locator('#alarms tr[data-test="variance"] button.ack').is_disabled()
             assert page.locator('#alarms tr[data-test="variance"] button.shelve').is_disabled()
@@ -300,12 +447,19 @@ def test_the_hmi_server_cannot_acknowledge_and_the_engineering_one_can(site, tmp
             # the positive control: the engineering server's page acknowledges
             page.goto(f"{engineering}/loop/{SECURE_LOOP}")
             button = page.locator('#alarms tr[data-test="variance"] button.ack')
-            page.wait_for_selector('#alarms tr[data-test="variance"][data-state="unacknowledged"]', timeout=15_000)
+            page.wait_for_selector(
+                '#alarms tr[data-test="variance"][data-state="unacknowledged"]', timeout=15_000
+            )
             assert button.is_enabled()
             button.click()
-            wait_for(lambda: events.messages(loop=SECURE_LOOP, event="acknowledged"), timeout=10,
-                     what="engineering's acknowledgement")
-            page.wait_for_selector('#alarms tr[data-test="variance"][data-state="acknowledged"]', timeout=10_000)
+            wait_for(
+                lambda: events.messages(loop=SECURE_LOOP, event="acknowledged"),
+                timeout=10,
+                what="engineering's acknowledgement",
+            )
+            page.wait_for_selector(
+                '#alarms tr[data-test="variance"][data-state="acknowledged"]', timeout=10_000
+            )
         liveliness.undeclare()
     finally:
         events.close()

@@ -17,8 +17,11 @@ def serving(app, *, timeout: float = 20.0):
     """Serve ``app`` with uvicorn on 127.0.0.1 at a free port; yields its base URL."""
     import uvicorn
 
-    server = uvicorn.Server(uvicorn.Config(app, host="127.0.0.1", port=0, log_level="warning",
-                                           timeout_graceful_shutdown=2))
+    server = uvicorn.Server(
+        uvicorn.Config(
+            app, host="127.0.0.1", port=0, log_level="warning", timeout_graceful_shutdown=2
+        )
+    )
     thread = threading.Thread(target=server.run, name="uvicorn", daemon=True)
     thread.start()
     deadline = time.monotonic() + timeout
@@ -51,8 +54,12 @@ def get_json(url: str, timeout: float = 10.0) -> tuple[int, dict]:
 
 def post_json(url: str, timeout: float = 10.0, *, headers: dict | None = None) -> tuple[int, dict]:
     """POST as the pages do (with the command header) unless ``headers`` says otherwise."""
-    req = urllib.request.Request(url, method="POST", data=b"",
-                                 headers={"X-Loopwatch-Command": "loopwatch"} if headers is None else headers)
+    req = urllib.request.Request(
+        url,
+        method="POST",
+        data=b"",
+        headers={"X-Loopwatch-Command": "loopwatch"} if headers is None else headers,
+    )
     try:
         with urllib.request.urlopen(req, timeout=timeout) as r:
             return r.status, json.loads(r.read())
@@ -88,15 +95,18 @@ class EventStream:
                     with self.lock:
                         self.items.append((time.monotonic(), event, json.loads("\n".join(data))))
                     event, data = None, []
-        except (OSError, ValueError, AttributeError, http.client.HTTPException):   # closed under it
+        except (OSError, ValueError, AttributeError, http.client.HTTPException):  # closed under it
             pass
         finally:
             self.closed.set()
 
     def of(self, event: str, **match) -> list[tuple[float, dict]]:
         with self.lock:
-            return [(t, d) for t, e, d in self.items
-                    if e == event and all(d.get(k) == v for k, v in match.items())]
+            return [
+                (t, d)
+                for t, e, d in self.items
+                if e == event and all(d.get(k) == v for k, v in match.items())
+            ]
 
     def close(self) -> None:
         with contextlib.suppress(OSError):

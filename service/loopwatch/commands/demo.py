@@ -207,11 +207,10 @@ def _wait_for_daemon(endpoint: str, daemon: subprocess.Popen, deadline: float) -
 
 def _start_web(endpoint: str, listen: str, out: Path, env: dict, deadline: float) -> tuple[subprocess.Popen, str]:
     """``loopwatch web`` on ``listen``, its log in ``out``; returns it and the address it serves."""
-    log = open(out / "web.log", "w")
-    web = subprocess.Popen([sys.executable, "-m", "loopwatch.commands.cli", "web", "--connect", endpoint,
-                            "--listen", listen, "--refresh", "2"],
-                           stdout=subprocess.PIPE, stderr=log, text=True, env=env)
-    log.close()
+    with open(out / "web.log", "w") as log:   # the child keeps its own descriptor
+        web = subprocess.Popen([sys.executable, "-m", "loopwatch.commands.cli", "web", "--connect", endpoint,
+                                "--listen", listen, "--refresh", "2"],
+                               stdout=subprocess.PIPE, stderr=log, text=True, env=env)
     first: list[str] = []
     reader = threading.Thread(target=lambda: first.append(web.stdout.readline()), daemon=True)
     reader.start()

@@ -43,22 +43,60 @@ def positive_float(text: str) -> float:
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--connect", "-e", action=EnvList, envvar="LOOPWATCH_ZENOH_CONNECT", metavar="ENDPOINT",
-                   help=f"Zenoh endpoint of a router, repeatable (default {DEFAULT_ENDPOINT})")
-    p.add_argument("--listen", action=EnvDefault, envvar="LOOPWATCH_WEB_LISTEN", default=DEFAULT_LISTEN,
-                   metavar="HOST:PORT", help="HTTP address to serve the pages on (port 0: a free one)")
-    p.add_argument("--zenoh-config", "-c", action=EnvDefault, envvar="LOOPWATCH_ZENOH_CONFIG", metavar="FILE",
-                   help="Zenoh JSON5 configuration; its usrpwd user is the server's role")
-    p.add_argument("--refresh", type=positive_float, action=EnvDefault, envvar="LOOPWATCH_WEB_REFRESH", default=5.0,
-                   metavar="SECONDS", help="seconds between status queries of every loop")
-    p.add_argument("--history-bucket", type=positive_float, default=60.0, metavar="SECONDS",
-                   help="sample-time seconds per point of the loop chart (240 points are kept)")
-    p.add_argument("--read-only", action="store_true", help="refuse commands whatever the Zenoh identity allows")
+    p.add_argument(
+        "--connect",
+        "-e",
+        action=EnvList,
+        envvar="LOOPWATCH_ZENOH_CONNECT",
+        metavar="ENDPOINT",
+        help=f"Zenoh endpoint of a router, repeatable (default {DEFAULT_ENDPOINT})",
+    )
+    p.add_argument(
+        "--listen",
+        action=EnvDefault,
+        envvar="LOOPWATCH_WEB_LISTEN",
+        default=DEFAULT_LISTEN,
+        metavar="HOST:PORT",
+        help="HTTP address to serve the pages on (port 0: a free one)",
+    )
+    p.add_argument(
+        "--zenoh-config",
+        "-c",
+        action=EnvDefault,
+        envvar="LOOPWATCH_ZENOH_CONFIG",
+        metavar="FILE",
+        help="Zenoh JSON5 configuration; its usrpwd user is the server's role",
+    )
+    p.add_argument(
+        "--refresh",
+        type=positive_float,
+        action=EnvDefault,
+        envvar="LOOPWATCH_WEB_REFRESH",
+        default=5.0,
+        metavar="SECONDS",
+        help="seconds between status queries of every loop",
+    )
+    p.add_argument(
+        "--history-bucket",
+        type=positive_float,
+        default=60.0,
+        metavar="SECONDS",
+        help="sample-time seconds per point of the loop chart (240 points are kept)",
+    )
+    p.add_argument(
+        "--read-only",
+        action="store_true",
+        help="refuse commands whatever the Zenoh identity allows",
+    )
 
 
 def zenoh_config(args: argparse.Namespace):
-    zargs = argparse.Namespace(mode=None if args.zenoh_config else "client", connect=args.connect, listen=[],
-                               zenoh_config=args.zenoh_config)
+    zargs = argparse.Namespace(
+        mode=None if args.zenoh_config else "client",
+        connect=args.connect,
+        listen=[],
+        zenoh_config=args.zenoh_config,
+    )
     conf = make_config(zargs)
     if not args.zenoh_config:
         # like the daemon: wait for a router that is not up yet, and reconnect once connected
@@ -79,7 +117,9 @@ def run(args: argparse.Namespace) -> int:
         from loopwatch.web.app import create_app, zenoh_identity
         from loopwatch.web.plant_view import PlantView
     except ImportError as exc:
-        print(f"loopwatch web: {exc.name} is missing: pip install 'loopwatch[web]'", file=sys.stderr)
+        print(
+            f"loopwatch web: {exc.name} is missing: pip install 'loopwatch[web]'", file=sys.stderr
+        )
         return 2
     try:
         conf = zenoh_config(args)
@@ -92,8 +132,9 @@ def run(args: argparse.Namespace) -> int:
     role = zenoh_identity(conf)
     view = PlantView(conf, refresh=args.refresh, history_bucket=args.history_bucket)
     app = create_app(view, role=role, read_only=True if args.read_only else None)
-    server = uvicorn.Server(uvicorn.Config(app, host=host, port=port, log_level="warning",
-                                           timeout_graceful_shutdown=2))
+    server = uvicorn.Server(
+        uvicorn.Config(app, host=host, port=port, log_level="warning", timeout_graceful_shutdown=2)
+    )
 
     async def serve() -> None:
         task = asyncio.create_task(server.serve())
@@ -102,8 +143,11 @@ def run(args: argparse.Namespace) -> int:
         if server.started:
             bound = server.servers[0].sockets[0].getsockname()
             mode = "read-only" if app.state.info["read_only"] else "may acknowledge and shelve"
-            print(f"loopwatch web: serving http://{host if ':' not in host else f'[{host}]'}:{bound[1]}/ "
-                  f"(Zenoh identity {role or 'none'}: {mode})", flush=True)
+            print(
+                f"loopwatch web: serving http://{host if ':' not in host else f'[{host}]'}:{bound[1]}/ "
+                f"(Zenoh identity {role or 'none'}: {mode})",
+                flush=True,
+            )
         await task
 
     try:

@@ -50,7 +50,7 @@ def zenoh_identity(conf: zenoh.Config) -> str | None:
     """The user name this configuration authenticates as, or None."""
     try:
         user = json.loads(conf.get_json("transport/auth/usrpwd/user"))
-    except Exception:   # the key is absent: zenoh raises, its type is not part of the API
+    except Exception:  # the key is absent: zenoh raises, its type is not part of the API
         return None
     return user or None
 
@@ -88,8 +88,14 @@ def _int(request: Request, name: str, default: int | None) -> int | None:
         raise ValueError(f"{name}={text!r} is not an integer") from None
 
 
-def create_app(view: PlantView, *, role: str | None = None, read_only: bool | None = None,
-               tick: float = 1.0, manage_view: bool = True) -> Starlette:
+def create_app(
+    view: PlantView,
+    *,
+    role: str | None = None,
+    read_only: bool | None = None,
+    tick: float = 1.0,
+    manage_view: bool = True,
+) -> Starlette:
     """The app over ``view``. ``read_only`` defaults to what ``role`` allows; with
     ``manage_view`` the app starts and stops the view with itself."""
     read_only = role not in COMMAND_ROLES if read_only is None else read_only
@@ -122,6 +128,7 @@ def create_app(view: PlantView, *, role: str | None = None, read_only: bool | No
     def page(name: str):
         async def endpoint(request: Request) -> Response:
             return FileResponse(STATIC / name, headers={"Cache-Control": "no-cache"})
+
         return endpoint
 
     async def api_info(request: Request) -> Response:
@@ -134,7 +141,7 @@ def create_app(view: PlantView, *, role: str | None = None, read_only: bool | No
             sort = request.query_params.get("sort", "rank")
             area = request.query_params.get("area") or None
             if area and "*" in area:
-                zenoh.KeyExpr(area.strip("/"))   # a bad key expression is the caller's 400
+                zenoh.KeyExpr(area.strip("/"))  # a bad key expression is the caller's 400
             total, rows = view.ranking(area=area, sort=sort, offset=offset, limit=limit or 1 << 62)
         except (ValueError, zenoh.ZError) as exc:
             return _error(400, str(exc))
@@ -167,8 +174,11 @@ def create_app(view: PlantView, *, role: str | None = None, read_only: bool | No
             finally:
                 hub.detach(q)
 
-        return StreamingResponse(stream(), media_type="text/event-stream",
-                                 headers={"Cache-Control": "no-cache", "X-Accel-Buffering": "no"})
+        return StreamingResponse(
+            stream(),
+            media_type="text/event-stream",
+            headers={"Cache-Control": "no-cache", "X-Accel-Buffering": "no"},
+        )
 
     async def api_command(request: Request) -> Response:
         command, loop = request.path_params["command"], request.path_params["loop"]
@@ -179,10 +189,15 @@ def create_app(view: PlantView, *, role: str | None = None, read_only: bool | No
         if request.headers.get(COMMAND_HEADER) != "loopwatch":
             # a custom header needs a CORS preflight, which this server never grants: another
             # site's page in the operator's browser cannot acknowledge or shelve through it
-            return _error(403, f"a command needs the header {COMMAND_HEADER}: loopwatch (the pages send it)")
+            return _error(
+                403, f"a command needs the header {COMMAND_HEADER}: loopwatch (the pages send it)"
+            )
         if read_only:
-            return _error(403, f"this server is read-only: its Zenoh identity ({role or 'none'}) may not "
-                               f"{command}; commands need the engineering role")
+            return _error(
+                403,
+                f"this server is read-only: its Zenoh identity ({role or 'none'}) may not "
+                f"{command}; commands need the engineering role",
+            )
         form = dict(request.query_params)
         params = {k: form[k] for k in ("test", "minutes") if form.get(k)}
         try:

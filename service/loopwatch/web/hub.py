@@ -66,7 +66,7 @@ class Hub:
         message = sse_message(kind, data)
         try:
             loop.call_soon_threadsafe(self._deliver, message)
-        except RuntimeError:   # the loop closed meanwhile: the server is stopping
+        except RuntimeError:  # the loop closed meanwhile: the server is stopping
             pass
 
     def close(self) -> None:

@@ -69,7 +69,7 @@ class History:
                 self._s[last] = statistic
             return
         if self._n and bucket < self._t[last]:
-            return   # a sample older than the newest bucket (replay after a handover): drawn already
+            return  # a sample older than the newest bucket (replay after a handover): drawn already
         i = self._head
         self._t[i], self._s[i] = bucket, statistic
         self._lo[i] = math.nan if lower is None else lower
@@ -84,13 +84,30 @@ class History:
         def col(a: array) -> list:
             return [None if math.isnan(a[i]) else a[i] for i in idx]
 
-        return {"t": col(self._t), "statistic": col(self._s), "lower": col(self._lo),
-                "upper": col(self._hi)}
+        return {
+            "t": col(self._t),
+            "statistic": col(self._s),
+            "lower": col(self._lo),
+            "upper": col(self._hi),
+        }
 
 
 class _Loop:
-    __slots__ = ("loop", "status", "daemon", "state", "t", "statistic", "lower", "upper",
-                 "alarms", "history", "health", "events", "seen")
+    __slots__ = (
+        "loop",
+        "status",
+        "daemon",
+        "state",
+        "t",
+        "statistic",
+        "lower",
+        "upper",
+        "alarms",
+        "history",
+        "health",
+        "events",
+        "seen",
+    )
 
     def __init__(self, loop: str, points: int, bucket_s: float):
         self.loop = loop
@@ -98,8 +115,9 @@ class _Loop:
         self.daemon: str | None = None
         self.state: str | None = None
         self.t = self.statistic = self.lower = self.upper = None
-        self.alarms: dict[str, dict] = {t: {"active": False, "acknowledged": False, "shelved_until": None}
-                                        for t in TESTS}
+        self.alarms: dict[str, dict] = {
+            t: {"active": False, "acknowledged": False, "shelved_until": None} for t in TESTS
+        }
         self.history = History(points, bucket_s)
         self.health: deque = deque(maxlen=20)
         self.events: deque = deque(maxlen=20)
@@ -112,11 +130,17 @@ class _Loop:
 
     def view(self) -> dict:
         """The status map with the live fields over it."""
-        out = dict(self.status) if self.status else {"loop": self.loop, "params": {}, "counters": {}}
-        out.update(loop=self.loop, daemon=self.daemon or out.get("daemon"),
-                   state=self.state or out.get("state"), severity=self.severity(),
-                   alarms={t: d["active"] for t, d in self.alarms.items()},
-                   alarm_detail={t: dict(d) for t, d in self.alarms.items()})
+        out = (
+            dict(self.status) if self.status else {"loop": self.loop, "params": {}, "counters": {}}
+        )
+        out.update(
+            loop=self.loop,
+            daemon=self.daemon or out.get("daemon"),
+            state=self.state or out.get("state"),
+            severity=self.severity(),
+            alarms={t: d["active"] for t, d in self.alarms.items()},
+            alarm_detail={t: dict(d) for t, d in self.alarms.items()},
+        )
         if self.t is not None:
             out["t"], out["statistic"] = self.t, self.statistic
         if self.lower is not None:
@@ -143,6 +167,7 @@ def area_matches(area: str | None, loop: str) -> bool:
 
 def _sort_key(sort: str):
     """The key of a loop in ``sort`` order: a tuple of plain values ending with the loop id."""
+
     def severity(h: _Loop) -> float:
         s = h.severity()
         return -s if isinstance(s, (int, float)) and math.isfinite(s) else math.inf
@@ -150,7 +175,11 @@ def _sort_key(sort: str):
     if sort == "severity":
         return lambda h: (severity(h), h.loop)
     if sort == "state":
-        return lambda h: (STATE_ORDER.get(h.state or (h.status or {}).get("state"), 9), severity(h), h.loop)
+        return lambda h: (
+            STATE_ORDER.get(h.state or (h.status or {}).get("state"), 9),
+            severity(h),
+            h.loop,
+        )
     # the protocol's order with several daemons: each daemon's rank, then severity
     return lambda h: ((h.status or {}).get("rank") or 1 << 30, severity(h), h.loop)
 
@@ -161,11 +190,21 @@ class PlantView:
 
     APPLY_CHUNK = 200
 
-    def __init__(self, conf: zenoh.Config, *, refresh: float = 5.0, history_points: int = 240,
-                 history_bucket: float = 60.0, query_timeout: float = 5.0, alarm_times: int = 10_000,
-                 rank_every: float = 0.25):
+    def __init__(
+        self,
+        conf: zenoh.Config,
+        *,
+        refresh: float = 5.0,
+        history_points: int = 240,
+        history_bucket: float = 60.0,
+        query_timeout: float = 5.0,
+        alarm_times: int = 10_000,
+        rank_every: float = 0.25,
+    ):
         if refresh <= 0 or history_points < 2 or history_bucket <= 0 or query_timeout <= 0:
-            raise ValueError("refresh, history_bucket and query_timeout must be > 0 and history_points >= 2")
+            raise ValueError(
+                "refresh, history_bucket and query_timeout must be > 0 and history_points >= 2"
+            )
         self.conf = conf
         self.refresh, self.query_timeout, self.rank_every = refresh, query_timeout, rank_every
         self.history_points, self.history_bucket = history_points, history_bucket
@@ -183,8 +222,15 @@ class PlantView:
         self._sorted: dict[str, tuple[int, float, list[str]]] = {}
         self.version = 0
         self.polled_at: float | None = None
-        self.counters = {"stats": 0, "alarms": 0, "events": 0, "health": 0, "status_replies": 0,
-                         "undecodable": 0, "status_errors": 0}
+        self.counters = {
+            "stats": 0,
+            "alarms": 0,
+            "events": 0,
+            "health": 0,
+            "status_replies": 0,
+            "undecodable": 0,
+            "status_errors": 0,
+        }
 
     # -- life ------------------------------------------------------------------------------------
 
@@ -199,11 +245,17 @@ class PlantView:
             self._bulk = None
             raise
         s = self._session
-        self._subs = [self._bulk.declare_subscriber(f"{wire.PREFIX}/loops/**/stats", self._guard(self._on_stats)),
-                      s.declare_subscriber(wire.ALL_ALARMS, self._guard(self._on_alarm)),
-                      s.declare_subscriber(wire.ALL_EVENTS, self._guard(self._on_event)),
-                      s.declare_subscriber(wire.ALL_HEALTH, self._guard(self._on_health))]
-        self._thread = threading.Thread(target=self._poller, name="loopwatch-web-status", daemon=True)
+        self._subs = [
+            self._bulk.declare_subscriber(
+                f"{wire.PREFIX}/loops/**/stats", self._guard(self._on_stats)
+            ),
+            s.declare_subscriber(wire.ALL_ALARMS, self._guard(self._on_alarm)),
+            s.declare_subscriber(wire.ALL_EVENTS, self._guard(self._on_event)),
+            s.declare_subscriber(wire.ALL_HEALTH, self._guard(self._on_health)),
+        ]
+        self._thread = threading.Thread(
+            target=self._poller, name="loopwatch-web-status", daemon=True
+        )
         self._thread.start()
 
     def stop(self) -> None:
@@ -229,6 +281,7 @@ class PlantView:
             with self._lock:
                 if callback in self._listeners:
                     self._listeners.remove(callback)
+
         return remove
 
     def poll_now(self) -> None:
@@ -239,8 +292,9 @@ class PlantView:
 
     # -- what the pages read ---------------------------------------------------------------------
 
-    def ranking(self, *, area: str | None = None, sort: str = "rank", offset: int = 0,
-                limit: int = 50) -> tuple[int, list[dict]]:
+    def ranking(
+        self, *, area: str | None = None, sort: str = "rank", offset: int = 0, limit: int = 50
+    ) -> tuple[int, list[dict]]:
         """(how many loops match, the page of their status maps in ``sort`` order)."""
         if sort not in SORTS:
             raise ValueError(f"sort={sort!r}: use one of {', '.join(SORTS)}")
@@ -250,7 +304,9 @@ class PlantView:
         if area:
             order = [loop for loop in order if area_matches(area, loop)]
         with self._lock:
-            rows = [h.view() for loop in order[offset:offset + limit] if (h := self._loops.get(loop))]
+            rows = [
+                h.view() for loop in order[offset : offset + limit] if (h := self._loops.get(loop))
+            ]
         return len(order), rows
 
     def _order(self, sort: str) -> list[str]:
@@ -264,7 +320,7 @@ class PlantView:
                 return cached[2]
             key = _sort_key(sort)
             keys = [key(h) for h in self._loops.values()]
-        keys.sort()   # outside the lock: the callbacks go on meanwhile
+        keys.sort()  # outside the lock: the callbacks go on meanwhile
         order = [k[-1] for k in keys]
         with self._lock:
             self._sorted[sort] = (version, now, order)
@@ -303,20 +359,30 @@ class PlantView:
         out = []
         for start in range(0, len(handles), self.APPLY_CHUNK):
             with self._lock:
-                out += [h.view() for h in handles[start:start + self.APPLY_CHUNK]]
+                out += [h.view() for h in handles[start : start + self.APPLY_CHUNK]]
         return out
 
     def alarms(self) -> dict:
         """The alarm list (ISA-18.2 states) and the plant's alarm rate per 10 minutes."""
         now = time.time()
         with self._lock:
-            views = [h.view() for h in self._loops.values()
-                     if any(d["active"] or d["shelved_until"] for d in h.alarms.values())]
+            views = [
+                h.view()
+                for h in self._loops.values()
+                if any(d["active"] or d["shelved_until"] for d in h.alarms.values())
+            ]
             raised = list(self._raised_at)
         rows = self._alarm_rows(views, now)
-        counts = {s: sum(1 for r in rows if r["state"] == s) for s in ("unacknowledged", "acknowledged", "shelved")}
-        return {"alarms": rows, "counts": counts, "rate": rate_per_10_minutes(raised, now),
-                "now": now}
+        counts = {
+            s: sum(1 for r in rows if r["state"] == s)
+            for s in ("unacknowledged", "acknowledged", "shelved")
+        }
+        return {
+            "alarms": rows,
+            "counts": counts,
+            "rate": rate_per_10_minutes(raised, now),
+            "now": now,
+        }
 
     @staticmethod
     def _alarm_rows(views: list[dict], now: float) -> list[dict]:
@@ -325,11 +391,22 @@ class PlantView:
             for test, d in v["alarm_detail"].items():
                 state = isa_state(d, now)
                 if state is not None:
-                    rows.append({"loop": v["loop"], "test": test, "state": state, "daemon": v.get("daemon"),
-                                 "active": d["active"], "acknowledged": d["acknowledged"],
-                                 "shelved_until": d["shelved_until"], "raised_t": d.get("raised_t"),
-                                 "raised_at": d.get("raised_at"), "event_id": d.get("event_id"),
-                                 "statistic": d.get("statistic"), "upper": d.get("upper")})
+                    rows.append(
+                        {
+                            "loop": v["loop"],
+                            "test": test,
+                            "state": state,
+                            "daemon": v.get("daemon"),
+                            "active": d["active"],
+                            "acknowledged": d["acknowledged"],
+                            "shelved_until": d["shelved_until"],
+                            "raised_t": d.get("raised_t"),
+                            "raised_at": d.get("raised_at"),
+                            "event_id": d.get("event_id"),
+                            "statistic": d.get("statistic"),
+                            "upper": d.get("upper"),
+                        }
+                    )
         order = {"unacknowledged": 0, "acknowledged": 1, "shelved": 2}
         rows.sort(key=lambda r: (order[r["state"]], -(r["raised_at"] or 0.0), r["loop"], r["test"]))
         return rows
@@ -343,8 +420,13 @@ class PlantView:
                 st = h.state or "unknown"
                 states[st] = states.get(st, 0) + 1
                 active += sum(d["active"] for d in h.alarms.values())
-            return {"version": self.version, "loops": len(self._loops), "states": states,
-                    "active_alarms": active, "polled_at": self.polled_at}
+            return {
+                "version": self.version,
+                "loops": len(self._loops),
+                "states": states,
+                "active_alarms": active,
+                "polled_at": self.polled_at,
+            }
 
     # -- commands ----------------------------------------------------------------------------------
 
@@ -365,8 +447,11 @@ class PlantView:
                 self._refresh(loop)
                 return out
             raise CommandFailed(reply.err.payload.to_string(), answered=True)
-        raise CommandFailed(f"no daemon answered {command} on {loop!r} within {self.query_timeout:g} s "
-                            "(no daemon runs it, or access control refused the query)", answered=False)
+        raise CommandFailed(
+            f"no daemon answered {command} on {loop!r} within {self.query_timeout:g} s "
+            "(no daemon runs it, or access control refused the query)",
+            answered=False,
+        )
 
     # -- zenoh callbacks ---------------------------------------------------------------------------
 
@@ -376,6 +461,7 @@ class PlantView:
                 fn(wire.decode(sample.payload.to_bytes()))
             except (wire.WireError, KeyError, TypeError, ValueError):
                 self.counters["undecodable"] += 1
+
         return callback
 
     def _handle(self, loop: str) -> _Loop:
@@ -390,7 +476,13 @@ class PlantView:
         with self._lock:
             self.counters["stats"] += 1
             h = self._handle(m["loop"])
-            h.daemon, h.state, h.lower, h.upper, h.seen = m["daemon"], m["state"], lower, upper, time.time()
+            h.daemon, h.state, h.lower, h.upper, h.seen = (
+                m["daemon"],
+                m["state"],
+                lower,
+                upper,
+                time.time(),
+            )
             if isinstance(t, list):
                 for tk, sk in zip(t, stat):
                     if sk is not None:
@@ -408,8 +500,15 @@ class PlantView:
             h = self._handle(m["loop"])
             d = h.alarms[m["test"]]
             if m["kind"] == "raised":
-                d.update(active=True, acknowledged=False, raised_t=m["t"], raised_at=now,
-                         event_id=m["event_id"], statistic=m.get("statistic"), upper=m.get("upper"))
+                d.update(
+                    active=True,
+                    acknowledged=False,
+                    raised_t=m["t"],
+                    raised_at=now,
+                    event_id=m["event_id"],
+                    statistic=m.get("statistic"),
+                    upper=m.get("upper"),
+                )
                 self._raised_at.append(now)
             else:
                 d.update(active=False, acknowledged=False, cleared_at=now)
@@ -498,7 +597,7 @@ class PlantView:
         # waits for one chunk at most, never for the whole plant's status
         for start in range(0, len(raw), self.APPLY_CHUNK):
             got = []
-            for payload in raw[start:start + self.APPLY_CHUNK]:
+            for payload in raw[start : start + self.APPLY_CHUNK]:
                 try:
                     got.append(wire.decode(payload))
                 except wire.WireError:
@@ -513,8 +612,11 @@ class PlantView:
             self.counters["status_replies"] += len(answered)
             if full:
                 # a loop no daemon answered for and with no stats lately is gone
-                for loop in [k for k, h in self._loops.items()
-                             if k not in answered and now - h.seen > 3 * self.refresh]:
+                for loop in [
+                    k
+                    for k, h in self._loops.items()
+                    if k not in answered and now - h.seen > 3 * self.refresh
+                ]:
                     del self._loops[loop]
                 self.polled_at = now
             self.version += 1
@@ -527,8 +629,11 @@ class PlantView:
             h.state = status.get("state")
         for test, d in (status.get("alarm_detail") or {}).items():
             if test in h.alarms:
-                h.alarms[test].update(active=bool(d.get("active")), acknowledged=bool(d.get("acknowledged")),
-                                      shelved_until=d.get("shelved_until"))
+                h.alarms[test].update(
+                    active=bool(d.get("active")),
+                    acknowledged=bool(d.get("acknowledged")),
+                    shelved_until=d.get("shelved_until"),
+                )
         th = (status.get("params") or {}).get("thresholds") or {}
         if h.lower is None and "lower" in th:
             h.lower, h.upper = th["lower"], th["upper"]
