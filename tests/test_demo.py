@@ -8,9 +8,9 @@ import threading
 import urllib.request
 
 import pytest
-from conftest import stop, wait_for
 
-import pytest
+from loopwatch.testing import wait_for
+from loopwatch.testing.processes import stop_process as stop
 
 
 @pytest.mark.zenoh
@@ -29,20 +29,56 @@ def test_demo_detects_the_injected_fault_and_writes_its_png(tmp_path):
     assert png.startswith(b"\x89PNG\r\n\x1a\n") and len(png) > 10_000
 
 
+@pytest.mark.zenoh
+@pytest.mark.slow
 def test_demo_web_serves_the_pages_during_the_demo(tmp_path):
     pytest.importorskip("starlette", reason="the web extra is not installed")
-    proc = subprocess.Popen([sys.executable, "-m", "loopwatch.commands.cli", "demo", "--out", str(tmp_path / "demo"),
-                             "--speed", "800", "--samples", "6000", "--fault-at", "4500", "--timeout", "80",
-                             "--web", "127.0.0.1:0"], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    proc = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "loopwatch.commands.cli",
+            "demo",
+            "--out",
+            str(tmp_path / "demo"),
+            "--speed",
+            "800",
+            "--samples",
+            "6000",
+            "--fault-at",
+            "4500",
+            "--timeout",
+            "80",
+            "--web",
+            "127.0.0.1:0",
+        ],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
     lines: list[str] = []
     threading.Thread(target=lambda: lines.extend(proc.stdout), daemon=True).start()
     try:
-        line = wait_for(lambda: next((x for x in lines if "the operator's pages: " in x), None), timeout=60,
-                        what="the address of the pages")
+        line = wait_for(
+            lambda: next((x for x in lines if "the operator's pages: " in x), None),
+            timeout=60,
+            what="the address of the pages",
+        )
         address = line.split("the operator's pages: ", 1)[1].split()[0]
         assert re.fullmatch(r"http://127\.0\.0\.1:\d+/", address), address
-        loops = wait_for(lambda: (body := json.loads(urllib.request.urlopen(address + "api/loops", timeout=5).read()))
-                         ["total"] == 5 and body, timeout=30, what="the demo's five loops on the page's API")
+        loops = wait_for(
+            lambda: (
+                (
+                    body := json.loads(
+                        urllib.request.urlopen(address + "api/loops", timeout=5).read()
+                    )
+                )["total"]
+                == 5
+                and body
+            ),
+            timeout=30,
+            what="the demo's five loops on the page's API",
+        )
         assert {s["loop"] for s in loops["loops"]} >= {"area1/dcmotor1", "area2/fic101"}
         assert proc.wait(timeout=120) == 0, "".join(lines)
     finally:

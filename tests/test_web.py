@@ -17,65 +17,83 @@ import pytest
 
 pytest.importorskip("starlette", reason="the web extra is not installed: pip install -e '.[web]'")
 
-from conftest import Collector, wait_for, zconf  # noqa: E402
 from prometheus_client.parser import text_string_to_metric_families  # noqa: E402
-from test_daemon import TRAIN, daemon, fault_trace, publish, registry_text, status  # noqa: E402
 from web_helpers import EventStream, get, get_json, post_json, serving  # noqa: E402
 
 from loopwatch import wire  # noqa: E402
 from loopwatch.commands import cli  # noqa: E402
+from loopwatch.testing import Collector, client_config, fault_trace, publish, query, wait_for  # noqa: E402
 from loopwatch.web.app import create_app, zenoh_identity  # noqa: E402
 from loopwatch.web.plant_view import PlantView  # noqa: E402
 
 pytestmark = pytest.mark.zenoh
+TRAIN, WINDOW = 3000, 500
+N = TRAIN + 4000  # the samples of a trace
 LOOPS = ("area1/good", "area1/bad", "area2/other")
+ENTRY = """
+  - id: {id}
+    samples: plant/{id}/samples
+    model: {{a: [-0.8930], b: [0.1067], nk: 1}}
+    undermodelling: {{lags: 20}}
+    training: {{samples: {train}}}
+    test: {{window: {window}, level: 0.001}}
+"""
 DASHBOARD = (
     Path(__file__).resolve().parent.parent / "deploy" / "grafana" / "loopwatch-dashboard.json"
 )
 FAULT_AT = TRAIN + 1500
 
 
+def registry_text(*ids: str) -> str:
+    return "loops:\n" + "".join(ENTRY.format(id=i, train=TRAIN, window=WINDOW) for i in ids)
+
+
+def status(session) -> list[dict]:
+    return query(session, wire.ALL_STATUS)
+
+
+def trace(seed: int, at: int | None = None):
+    return fault_trace(seed, N, at=at)
+
+
 @contextlib.contextmanager
-def plant_and_web(tmp_path, port, client_session, *, role=None, read_only=None, fault=True):
+def plant_and_web(make_daemon, port, client_session, *, role=None, read_only=None, fault=True):
     """A daemon with LOOPS, trained; the web server; the faulty loop's alarm raised."""
-    with daemon(tmp_path, port, registry_text(*LOOPS)):
-        c = client_session(port)
-        alarms = Collector(c, wire.ALL_ALARMS)
-        events = Collector(c, wire.ALL_EVENTS)
-        view = PlantView(zconf("client", connect=port), refresh=0.5)
-        try:
-            with serving(create_app(view, role=role, read_only=read_only)) as base:
-                time.sleep(0.3)  # the subscriptions reach the router
-                publish(c, "area1/good", fault_trace(1))
-                publish(c, "area2/other", fault_trace(3))
-                publish(c, "area1/bad", fault_trace(2, at=FAULT_AT if fault else None))
-                if fault:
-                    wait_for(
-                        lambda: alarms.messages(loop="area1/bad", kind="raised"),
-                        what="the raised alarm",
-                    )
+    make_daemon(registry_text(*LOOPS), watch_interval=0.1)
+    c = client_session(port)
+    alarms = Collector(c, wire.ALL_ALARMS)
+    events = Collector(c, wire.ALL_EVENTS)
+    view = PlantView(client_config(port), refresh=0.5)
+    try:
+        with serving(create_app(view, role=role, read_only=read_only)) as base:
+            time.sleep(0.3)  # the subscriptions reach the router
+            publish(c, "area1/good", trace(1))
+            publish(c, "area2/other", trace(3))
+            publish(c, "area1/bad", trace(2, at=FAULT_AT if fault else None))
+            if fault:
                 wait_for(
-                    lambda: (
-                        all(s["counters"]["samples"] == len(fault_trace(1)) for s in status(c))
-                        and len(status(c)) == 3
-                    ),
-                    what="every sample counted",
+                    lambda: alarms.messages(loop="area1/bad", kind="raised"),
+                    what="the raised alarm",
                 )
-                last_t = float(fault_trace(1).t[-1])
-                wait_for(
-                    lambda: (
-                        len(view.views()) == 3 and all(v.get("t") == last_t for v in view.views())
-                    ),
-                    what="the web server's view has every loop's last stats",
-                )
-                yield base, c, alarms, events, view
-        finally:
-            alarms.close()
-            events.close()
+            wait_for(
+                lambda: (
+                    all(s["counters"]["samples"] == N for s in status(c)) and len(status(c)) == 3
+                ),
+                what="every sample counted",
+            )
+            last_t = float(trace(1).t[-1])
+            wait_for(
+                lambda: len(view.views()) == 3 and all(v.get("t") == last_t for v in view.views()),
+                what="the web server's view has every loop's last stats",
+            )
+            yield base, c, alarms, events, view
+    finally:
+        alarms.close()
+        events.close()
 
 
-def test_the_api_lists_the_loops_in_rank_order_paged_and_by_area(tmp_path, port, client_session):
-    with plant_and_web(tmp_path, port, client_session) as (base, c, alarms, events, view):
+def test_the_api_lists_the_loops_in_rank_order_paged_and_by_area(make_daemon, port, client_session):
+    with plant_and_web(make_daemon, port, client_session) as (base, c, alarms, events, view):
         wait_for(lambda: get_json(f"{base}/api/loops")[1]["total"] == 3, what="three loops listed")
         code, body = get_json(f"{base}/api/loops?sort=severity")
         assert code == 200
@@ -107,15 +125,15 @@ def test_the_api_lists_the_loops_in_rank_order_paged_and_by_area(tmp_path, port,
             "area2": (1, 0),
         }
         # bad input is named
-        for query, word in (("sort=worst", "sort"), ("limit=x", "limit"), ("offset=-1", "offset")):
-            code, body = get_json(f"{base}/api/loops?{query}")
-            assert code == 400 and word in body["error"], (query, body)
+        for params, word in (("sort=worst", "sort"), ("limit=x", "limit"), ("offset=-1", "offset")):
+            code, body = get_json(f"{base}/api/loops?{params}")
+            assert code == 400 and word in body["error"], (params, body)
         code, body = get_json(f"{base}/api/loop/area9/none")
         assert code == 404 and "area9/none" in body["error"]
 
 
-def test_the_loop_view_has_history_band_baseline_and_the_alarm(tmp_path, port, client_session):
-    with plant_and_web(tmp_path, port, client_session) as (base, c, alarms, events, view):
+def test_the_loop_view_has_history_band_baseline_and_the_alarm(make_daemon, port, client_session):
+    with plant_and_web(make_daemon, port, client_session) as (base, c, alarms, events, view):
         code, v = get_json(f"{base}/api/loop/area1/bad")
         assert code == 200
         h = v["history"]
@@ -134,38 +152,36 @@ def test_the_loop_view_has_history_band_baseline_and_the_alarm(tmp_path, port, c
             assert code == 200 and body, page
 
 
-def test_an_alarm_reaches_an_event_stream_client(tmp_path, port, client_session):
-    with daemon(tmp_path, port, registry_text("area1/bad")):
-        c = client_session(port)
-        alarms = Collector(c, wire.ALL_ALARMS)
-        view = PlantView(zconf("client", connect=port), refresh=0.5)
-        try:
-            with serving(create_app(view, tick=0.2)) as base:
-                streams = [EventStream(base) for _ in range(20)]  # 20 pages at once
-                try:
-                    wait_for(
-                        lambda: app_clients(base) == 20, what="20 event-stream clients connected"
+def test_an_alarm_reaches_an_event_stream_client(make_daemon, port, client_session):
+    make_daemon(registry_text("area1/bad"), watch_interval=0.1)
+    c = client_session(port)
+    alarms = Collector(c, wire.ALL_ALARMS)
+    view = PlantView(client_config(port), refresh=0.5)
+    try:
+        with serving(create_app(view, tick=0.2)) as base:
+            streams = [EventStream(base) for _ in range(20)]  # 20 pages at once
+            try:
+                wait_for(lambda: app_clients(base) == 20, what="20 event-stream clients connected")
+                time.sleep(0.3)
+                publish(c, "area1/bad", trace(2, at=FAULT_AT))
+                wait_for(lambda: alarms.messages(kind="raised"), what="the daemon's alarm")
+                for stream in streams:
+                    got = wait_for(
+                        lambda: stream.of("alarm", loop="area1/bad", kind="raised"),
+                        what="the alarm on every event stream",
+                        timeout=5.0,
                     )
-                    time.sleep(0.3)
-                    publish(c, "area1/bad", fault_trace(2, at=FAULT_AT))
-                    wait_for(lambda: alarms.messages(kind="raised"), what="the daemon's alarm")
-                    for stream in streams:
-                        got = wait_for(
-                            lambda: stream.of("alarm", loop="area1/bad", kind="raised"),
-                            what="the alarm on every event stream",
-                            timeout=5.0,
-                        )
-                        data = got[0][1]
-                        assert data["event_id"] == alarms.messages(kind="raised")[0]["event_id"]
-                        assert data["state"] == "unacknowledged"
-                    ticks = wait_for(lambda: streams[0].of("tick"), what="a tick")
-                    assert ticks[-1][1]["loops"] == 1
-                finally:
-                    for stream in streams:
-                        stream.close()
-                wait_for(lambda: app_clients(base) == 0, what="the closed streams detached")
-        finally:
-            alarms.close()
+                    data = got[0][1]
+                    assert data["event_id"] == alarms.messages(kind="raised")[0]["event_id"]
+                    assert data["state"] == "unacknowledged"
+                ticks = wait_for(lambda: streams[0].of("tick"), what="a tick")
+                assert ticks[-1][1]["loops"] == 1
+            finally:
+                for stream in streams:
+                    stream.close()
+            wait_for(lambda: app_clients(base) == 0, what="the closed streams detached")
+    finally:
+        alarms.close()
 
 
 def app_clients(base: str) -> int:
@@ -180,8 +196,8 @@ def app_clients(base: str) -> int:
     )
 
 
-def test_acknowledge_and_shelve_go_through_the_command_keys(tmp_path, port, client_session):
-    with plant_and_web(tmp_path, port, client_session) as (base, c, alarms, events, view):
+def test_acknowledge_and_shelve_go_through_the_command_keys(make_daemon, port, client_session):
+    with plant_and_web(make_daemon, port, client_session) as (base, c, alarms, events, view):
         # without the pages' header (another site's form or fetch) a command is refused
         code, reply = post_json(f"{base}/api/command/ack/area1/bad?test=variance", headers={})
         assert code == 403 and "X-Loopwatch-Command" in reply["error"]
@@ -224,8 +240,8 @@ def test_acknowledge_and_shelve_go_through_the_command_keys(tmp_path, port, clie
         assert code == 404 and "reboot" in reply["error"]
 
 
-def test_a_read_only_server_refuses_commands_and_sends_none(tmp_path, port, client_session):
-    with plant_and_web(tmp_path, port, client_session, role="hmi") as (
+def test_a_read_only_server_refuses_commands_and_sends_none(make_daemon, port, client_session):
+    with plant_and_web(make_daemon, port, client_session, role="hmi") as (
         base,
         c,
         alarms,
@@ -247,8 +263,8 @@ def test_a_read_only_server_refuses_commands_and_sends_none(tmp_path, port, clie
         assert len(events.messages(event="acknowledged")) == 1
 
 
-def test_metrics_parse_and_agree_with_the_status(tmp_path, port, client_session):
-    with plant_and_web(tmp_path, port, client_session) as (base, c, alarms, events, view):
+def test_metrics_parse_and_agree_with_the_status(make_daemon, port, client_session):
+    with plant_and_web(make_daemon, port, client_session) as (base, c, alarms, events, view):
         daemon_status = {s["loop"]: s for s in status(c)}
         view.poll_now()
         wait_for(
@@ -312,7 +328,7 @@ def test_the_command_line_names_bad_input(capsys):
 
 
 def test_bad_input_and_the_identity(tmp_path):
-    conf = zconf("client", connect=1)
+    conf = client_config(1)
     assert zenoh_identity(conf) is None
     conf.insert_json5("transport/auth/usrpwd/user", '"hmi"')
     assert zenoh_identity(conf) == "hmi"

@@ -28,19 +28,16 @@ import yaml
 pytest.importorskip("playwright", reason="the browser-test extra is not installed")
 pytest.importorskip("starlette", reason="the web extra is not installed")
 
-from conftest import Collector, free_port, stop, wait_for, zconf  # noqa: E402
 from playwright.sync_api import sync_playwright  # noqa: E402
 from prometheus_client.parser import text_string_to_metric_families  # noqa: E402
-from test_security import LOOP as SECURE_LOOP
-from test_security import REGISTRY as SECURE_REGISTRY  # noqa: E402
-from test_security import SAMPLES as SECURE_SAMPLES  # noqa: E402
-from test_security import TOKEN as SECURE_TOKEN
-from test_security import batch, pki, site  # noqa: E402,F401 (the secured site's fixtures)
 from web_helpers import get, post_json, serving  # noqa: E402
 
 from loopwatch import wire  # noqa: E402
 from loopwatch.daemon import Daemon  # noqa: E402
 from loopwatch.sim import plants  # noqa: E402
+from loopwatch.testing import Collector, batch, client_config, free_port, wait_for  # noqa: E402
+from loopwatch.testing.processes import stop_process as stop  # noqa: E402
+from loopwatch.testing.secure import SECURE_LOOP, SECURE_REGISTRY, SECURE_SAMPLES, SECURE_TOKEN  # noqa: E402
 from loopwatch.web.app import create_app  # noqa: E402
 from loopwatch.web.plant_view import PlantView  # noqa: E402
 
@@ -181,7 +178,7 @@ def plant(tmp_path_factory):
     alarms = events = None
     try:
         session = wait_for(
-            lambda: _try_open(zconf("client", connect=port)), timeout=30, what="the daemon's router"
+            lambda: _try_open(client_config(port)), timeout=30, what="the daemon's router"
         )
         alarms = Collector(session, wire.ALL_ALARMS)
         events = Collector(session, wire.ALL_EVENTS)
@@ -389,7 +386,7 @@ def test_metrics_parse_and_agree_with_the_status(plant):
 # -- the role, with the real access control --------------------------------------------------------------
 
 
-def test_the_hmi_server_cannot_acknowledge_and_the_engineering_one_can(site, tmp_path):  # noqa: F811
+def test_the_hmi_server_cannot_acknowledge_and_the_engineering_one_can(site, tmp_path):
     """A secured site: the hmi web server shows the alarm with disabled buttons and refuses the
     command; the same command forced through its Zenoh session is dropped by the router; the
     engineering web server acknowledges (the positive control)."""
