@@ -170,7 +170,7 @@ def plant(tmp_path_factory):
             "web1",
         ],
         stdout=subprocess.DEVNULL,
-        stderr=subprocess.DEVNULL,
+        stderr=open(tmp / "daemon.log", "w"),
         env=ENV,
     )
     procs.append(daemon)
@@ -178,8 +178,15 @@ def plant(tmp_path_factory):
     alarms = events = None
     try:
         session = wait_for(
-            lambda: _try_open(client_config(port)), timeout=30, what="the daemon's router"
+            lambda: daemon.poll() is not None or _try_open(client_config(port)),
+            timeout=30,
+            what="the daemon's router",
         )
+        if daemon.poll() is not None:  # say why, rather than time out on a daemon that is gone
+            raise AssertionError(
+                f"loopwatch serve exited {daemon.returncode}: "
+                + (tmp / "daemon.log").read_text()[-2000:]
+            )
         alarms = Collector(session, wire.ALL_ALARMS)
         events = Collector(session, wire.ALL_EVENTS)
         wait_for(
