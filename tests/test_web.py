@@ -18,11 +18,11 @@ import pytest
 pytest.importorskip("starlette", reason="the web extra is not installed: pip install -e '.[web]'")
 
 from prometheus_client.parser import text_string_to_metric_families  # noqa: E402
-from web_helpers import EventStream, get, get_json, post_json, serving  # noqa: E402
 
 from loopwatch import wire  # noqa: E402
 from loopwatch.commands import cli  # noqa: E402
 from loopwatch.testing import Collector, client_config, fault_trace, publish, query, wait_for  # noqa: E402
+from loopwatch.testing.web import EventStream, get, get_json, post_json, serving  # noqa: E402
 from loopwatch.web.app import create_app, zenoh_identity  # noqa: E402
 from loopwatch.web.plant_view import PlantView  # noqa: E402
 

@@ -30,7 +30,6 @@ pytest.importorskip("starlette", reason="the web extra is not installed")
 
 from playwright.sync_api import sync_playwright  # noqa: E402
 from prometheus_client.parser import text_string_to_metric_families  # noqa: E402
-from web_helpers import get, post_json, serving  # noqa: E402
 
 from loopwatch import wire  # noqa: E402
 from loopwatch.daemon import Daemon  # noqa: E402
@@ -38,6 +37,7 @@ from loopwatch.sim import plants  # noqa: E402
 from loopwatch.testing import Collector, batch, client_config, free_port, wait_for  # noqa: E402
 from loopwatch.testing.processes import stop_process as stop  # noqa: E402
 from loopwatch.testing.secure import SECURE_LOOP, SECURE_REGISTRY, SECURE_SAMPLES, SECURE_TOKEN  # noqa: E402
+from loopwatch.testing.web import get, post_json, serving  # noqa: E402
 from loopwatch.web.app import create_app  # noqa: E402
 from loopwatch.web.plant_view import PlantView  # noqa: E402
 

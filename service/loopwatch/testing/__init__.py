@@ -12,6 +12,8 @@
 - :mod:`~loopwatch.testing.secure`: the secured site of ``deploy/security`` with a throw-away PKI.
 - :mod:`~loopwatch.testing.opcua`: a real OPC UA server (asyncua, the ``opcua`` extra) whose nodes
   follow simulated loops; imported only by its tests.
+- :mod:`~loopwatch.testing.web`: a web app served on a free port, a small HTTP client and a
+  server-sent-event reader (the ``web`` extra).
 
 zenoh is imported where a session is made, not by importing this package.
 """
