@@ -29,6 +29,7 @@ _T0 = time.perf_counter()
 
 # -- statistics ------------------------------------------------------------------------------------
 
+
 def median(xs):
     xs = sorted(x for x in xs if x is not None and x == x)
     if not xs:
@@ -113,6 +114,7 @@ def package_version(name: str):
 
 # -- processes ---------------------------------------------------------------------------------------
 
+
 def die_with_parent() -> None:
     """A ``preexec_fn``: the child gets SIGTERM when the benchmark dies, even by SIGKILL, so that
     no daemon or router is left behind (Linux only; elsewhere a no-op)."""
@@ -120,7 +122,7 @@ def die_with_parent() -> None:
         import ctypes
         import signal
 
-        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGTERM)   # PR_SET_PDEATHSIG
+        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
     except Exception:
         pass
 

@@ -30,8 +30,14 @@ def evaluate(name: str, seeds: int) -> dict:
     for seed in range(seeds):
         case = simulate_case(name, seed)
         truth = case.truth
-        out = assess(case.u, case.y, case.r, sample_time=case.sample_time,
-                     dead_time=case.dead_time, u_limits=(0.0, 100.0))
+        out = assess(
+            case.u,
+            case.y,
+            case.r,
+            sample_time=case.sample_time,
+            dead_time=case.dead_time,
+            u_limits=(0.0, 100.0),
+        )
         osc = out["oscillation"]
         if osc["detected"]:
             oscillating += 1
@@ -44,8 +50,12 @@ def evaluate(name: str, seeds: int) -> dict:
             votes[m]["stiction" if v else "none" if v is False else "no_verdict"] += 1
         harris.append(out["harris_index"])
     return {
-        "description": CASES[name], "truth": truth, "runs": seeds,
-        "oscillating": oscillating, "stiction": stiction, "methods": votes,
+        "description": CASES[name],
+        "truth": truth,
+        "runs": seeds,
+        "oscillating": oscillating,
+        "stiction": stiction,
+        "methods": votes,
         "true_period_s": simulate_case(name, 0).period_s,
         "period_error_max": max(period_errors) if period_errors else None,
         "harris_median": float(np.median(harris)),

@@ -40,11 +40,18 @@ def main() -> int:
         for loop, (ui, yi) in LOOPS.items():
             a = assess(x[:, ui], x[:, yi], sample_time=SAMPLE_TIME)
             osc, st = a["oscillation"], a["stiction"]
-            rows.append({"run": run, "loop": loop, "samples": len(x),
-                         "oscillating": osc["detected"], "period_s": osc["period_s"],
-                         "regularity": osc["regularity"], "stiction": st["detected"],
-                         "methods": {m: [v["verdict"], v["figure"]]
-                                     for m, v in st["methods"].items()}})
+            rows.append(
+                {
+                    "run": run,
+                    "loop": loop,
+                    "samples": len(x),
+                    "oscillating": osc["detected"],
+                    "period_s": osc["period_s"],
+                    "regularity": osc["regularity"],
+                    "stiction": st["detected"],
+                    "methods": {m: [v["verdict"], v["figure"]] for m, v in st["methods"].items()},
+                }
+            )
     json.dump({"rows": rows}, sys.stdout, indent=1)
     print()
     return 0

@@ -48,8 +48,12 @@ def timings(fn, repeats: int) -> tuple[list[float], list[float]]:
 def stats(ms: tuple[list[float], list[float]]) -> dict:
     wall, cpu = ms
     q1, med, q3 = np.percentile(wall, [25, 50, 75])
-    return {"median_ms": float(med), "q1_ms": float(q1), "q3_ms": float(q3),
-            "cpu_median_ms": float(np.median(cpu))}
+    return {
+        "median_ms": float(med),
+        "q1_ms": float(q1),
+        "q3_ms": float(q3),
+        "cpu_median_ms": float(np.median(cpu)),
+    }
 
 
 def main(argv=None) -> int:
@@ -58,14 +62,30 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
     x = np.random.default_rng(0).standard_normal(SAMPLES)
     fft = stats(timings(lambda: np.fft.rfft(x), args.repeats * 10))
-    result = {"samples": SAMPLES, "repeats": args.repeats, "target_ms": TARGET_MS,
-              "python": platform.python_version(), "numpy": np.__version__,
-              "baseline_rfft": fft, "cases": {}}
+    result = {
+        "samples": SAMPLES,
+        "repeats": args.repeats,
+        "target_ms": TARGET_MS,
+        "python": platform.python_version(),
+        "numpy": np.__version__,
+        "baseline_rfft": fft,
+        "cases": {},
+    }
     for name in CASES:
         c = simulate_case(name, 0)
-        s = stats(timings(lambda: assess(c.u, c.y, c.r, sample_time=c.sample_time,
-                                         dead_time=c.dead_time, u_limits=(0.0, 100.0)),
-                          args.repeats))
+        s = stats(
+            timings(
+                lambda: assess(
+                    c.u,
+                    c.y,
+                    c.r,
+                    sample_time=c.sample_time,
+                    dead_time=c.dead_time,
+                    u_limits=(0.0, 100.0),
+                ),
+                args.repeats,
+            )
+        )
         s["ratio_to_rfft"] = s["median_ms"] / fft["median_ms"]
         s["within_target"] = s["median_ms"] <= TARGET_MS
         result["cases"][name] = s

@@ -64,13 +64,22 @@ from _common import (  # noqa: E402
 
 from loopwatch.sim.plants import PAPER_MODEL  # noqa: E402
 
-TARGETS = {"single_msgs_per_s": 100_000.0, "batched_samples_per_s": 2_000_000.0,
-           "latency_p99_ms": 2.0, "hot_registration_s": 2.0}
-MODEL = PAPER_MODEL   # the paper's model (13)
+TARGETS = {
+    "single_msgs_per_s": 100_000.0,
+    "batched_samples_per_s": 2_000_000.0,
+    "latency_p99_ms": 2.0,
+    "hot_registration_s": 2.0,
+}
+MODEL = PAPER_MODEL  # the paper's model (13)
 TRAINING = 3000
 LOOPS = 4
 DAEMON_ID = "bench"
-RAW_IN, ECHO_IN, ECHO_OUT, RAW_STATS = "bench/raw/in", "bench/echo/in", "bench/echo/out", "bench/raw/stats"
+RAW_IN, ECHO_IN, ECHO_OUT, RAW_STATS = (
+    "bench/raw/in",
+    "bench/echo/in",
+    "bench/echo/out",
+    "bench/raw/stats",
+)
 
 
 def loop_id(i: int) -> str:
@@ -82,11 +91,17 @@ def samples_key(i: int) -> str:
 
 
 def loop_entry(samples: str) -> dict:
-    return {"samples": samples, "model": MODEL, "undermodelling": {"lags": 20},
-            "training": {"samples": TRAINING}, "test": {"window": 500, "level": 0.001}}
+    return {
+        "samples": samples,
+        "model": MODEL,
+        "undermodelling": {"lags": 20},
+        "training": {"samples": TRAINING},
+        "test": {"window": 500, "level": 0.001},
+    }
 
 
 # == the load generator (--worker) ====================================================================
+
 
 class SyntheticPlant:
     """Stationary data of the DC motor's process (12) under a square-wave input with dither,
@@ -111,7 +126,11 @@ class SyntheticPlant:
 
         np = self.np
         k = np.arange(self.k, self.k + n)
-        u = 0.75 + 0.25 * np.sign(np.sin(2 * np.pi * (k + 0.5) / 400)) + self.rng.normal(0.0, 0.05, n)
+        u = (
+            0.75
+            + 0.25 * np.sign(np.sin(2 * np.pi * (k + 0.5) / 400))
+            + self.rng.normal(0.0, 0.05, n)
+        )
         x, self.zi = lfilter(self.B, self.A, u, zi=self.zi)
         y = x + self.rng.normal(0.0, 0.01, n)
         self.k += n
@@ -136,14 +155,22 @@ def worker_main() -> int:
     def publisher(port: int, key: str):
         if (port, key) not in publishers:
             publishers[port, key] = session(port).declare_publisher(
-                key, congestion_control=zenoh.CongestionControl.BLOCK)
+                key, congestion_control=zenoh.CongestionControl.BLOCK
+            )
         return publishers[port, key]
 
     def publish(cmd: dict) -> dict:
-        port, keys, n, batch = cmd["port"], cmd["keys"], int(cmd["messages"]), int(cmd.get("batch", 1))
+        port, keys, n, batch = (
+            cmd["port"],
+            cmd["keys"],
+            int(cmd["messages"]),
+            int(cmd.get("batch", 1)),
+        )
         rate = cmd.get("rate")
         pubs = [publisher(port, k) for k in keys]
-        if not wait_until(lambda: all(p.matching_status.matching for p in pubs), timeout=10.0, interval=0.02):
+        if not wait_until(
+            lambda: all(p.matching_status.matching for p in pubs), timeout=10.0, interval=0.02
+        ):
             return {"ok": False, "error": f"no subscriber matched {keys} within 10 s"}
         prep = time.perf_counter()
         # message i of the run goes to keys[i % len(keys)]; t is the plant's own sample time, which
@@ -163,7 +190,7 @@ def worker_main() -> int:
             if batch == 1:
                 msg = {"t": t[a], "u": u[a], "y": y[a]}
             else:
-                msg = {"t": t[a:a + batch], "u": u[a:a + batch], "y": y[a:a + batch]}
+                msg = {"t": t[a : a + batch], "u": u[a : a + batch], "y": y[a : a + batch]}
             puts.append(pubs[i % len(keys)].put)
             payloads.append(packb(msg))
         prep = time.perf_counter() - prep
@@ -176,7 +203,9 @@ def worker_main() -> int:
             for i in range(n):
                 due = start + int(i * period)
                 now = clock()
-                if due > now:   # sleep, never spin: a spinning publisher would take a core from the daemon
+                if (
+                    due > now
+                ):  # sleep, never spin: a spinning publisher would take a core from the daemon
                     sleep((due - now) * 1e-9)
                 send_ns[i] = clock()
                 puts[i](payloads[i])
@@ -186,9 +215,17 @@ def worker_main() -> int:
             for put, p in zip(puts, payloads):
                 put(p)
             t_last = time.perf_counter_ns()
-        return {"ok": True, "t_first_ns": t_first, "t_last_ns": t_last, "messages": n, "samples": n * batch,
-                "sample_t_first": data[keys[0]][0][0],
-                "payload_bytes": len(payloads[0]), "prepare_s": prep, "send_ns": send_ns}
+        return {
+            "ok": True,
+            "t_first_ns": t_first,
+            "t_last_ns": t_last,
+            "messages": n,
+            "samples": n * batch,
+            "sample_t_first": data[keys[0]][0][0],
+            "payload_bytes": len(payloads[0]),
+            "prepare_s": prep,
+            "send_ns": send_ns,
+        }
 
     try:
         for line in sys.stdin:
@@ -197,7 +234,7 @@ def worker_main() -> int:
                 break
             try:
                 res = publish(cmd)
-            except Exception as exc:   # answer, so that the parent never waits for nothing
+            except Exception as exc:  # answer, so that the parent never waits for nothing
                 res = {"ok": False, "error": f"{type(exc).__name__}: {exc}"}
             sys.stdout.write(json.dumps(res) + "\n")
             sys.stdout.flush()
@@ -211,6 +248,7 @@ def worker_main() -> int:
 
 # == the baseline router (--raw-router) ==================================================================
 
+
 def raw_router_main(port: int) -> int:
     """A plain zenoh router: counts RAW_IN, republishes ECHO_IN on ECHO_OUT, reports counts."""
     import zenoh
@@ -219,7 +257,7 @@ def raw_router_main(port: int) -> int:
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
     s = zenoh.open(router_config(port))
-    counts = [0, 0]   # messages, perf_counter_ns of the last one
+    counts = [0, 0]  # messages, perf_counter_ns of the last one
     clock = time.perf_counter_ns
 
     def on_raw(sample):
@@ -236,8 +274,12 @@ def raw_router_main(port: int) -> int:
     def on_query(query):
         query.reply(RAW_STATS, json.dumps({"messages": counts[0], "last_ns": counts[1]}))
 
-    entities = [s.declare_subscriber(RAW_IN, on_raw), s.declare_subscriber(ECHO_IN, on_echo),
-                s.declare_queryable(RAW_STATS, on_query), echo]
+    entities = [
+        s.declare_subscriber(RAW_IN, on_raw),
+        s.declare_subscriber(ECHO_IN, on_echo),
+        s.declare_queryable(RAW_STATS, on_query),
+        echo,
+    ]
     try:
         stop.wait()
     finally:
@@ -248,6 +290,7 @@ def raw_router_main(port: int) -> int:
 
 
 # == the measuring process =====================================================================================
+
 
 class Tap:
     """A subscriber callback that counts messages and, when asked, keeps them with their arrival
@@ -271,9 +314,15 @@ class Worker:
     """The load generator process, driven by JSON lines."""
 
     def __init__(self, stderr):
-        self.proc = subprocess.Popen([sys.executable, os.path.abspath(__file__), "--worker"],
-                                     stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=stderr,
-                                     text=True, bufsize=1, preexec_fn=die_with_parent)
+        self.proc = subprocess.Popen(
+            [sys.executable, os.path.abspath(__file__), "--worker"],
+            stdin=subprocess.PIPE,
+            stdout=subprocess.PIPE,
+            stderr=stderr,
+            text=True,
+            bufsize=1,
+            preexec_fn=die_with_parent,
+        )
         self.lines: queue.Queue = queue.Queue()
         threading.Thread(target=self._read, daemon=True).start()
 
@@ -342,19 +391,43 @@ class Bench:
         self.zenoh = zenoh
         self.dport, self.rport = free_port(), free_port()
         registry = os.path.join(self.tmp, "registry.yaml")
-        with open(registry, "w") as f:   # JSON is YAML
-            json.dump({"loops": [{"id": loop_id(i), **loop_entry(samples_key(i))} for i in range(LOOPS)]}, f)
+        with open(registry, "w") as f:  # JSON is YAML
+            json.dump(
+                {"loops": [{"id": loop_id(i), **loop_entry(samples_key(i))} for i in range(LOOPS)]},
+                f,
+            )
         daemon_err = self.daemon_err = open(self.daemon_log, "w")
-        log(f"starting the daemon on tcp/127.0.0.1:{self.dport} and the baseline router on {self.rport}")
+        log(
+            f"starting the daemon on tcp/127.0.0.1:{self.dport} and the baseline router on {self.rport}"
+        )
         self.daemon = subprocess.Popen(
-            [sys.executable, "-m", "loopwatch.commands.cli", "serve", "--registry", registry,
-             "--state-dir", os.path.join(self.tmp, "state"), "--listen", f"tcp/127.0.0.1:{self.dport}",
-             "--daemon-id", DAEMON_ID], stdout=daemon_err, stderr=daemon_err, stdin=subprocess.DEVNULL,
-            preexec_fn=die_with_parent)
+            [
+                sys.executable,
+                "-m",
+                "loopwatch.commands.cli",
+                "serve",
+                "--registry",
+                registry,
+                "--state-dir",
+                os.path.join(self.tmp, "state"),
+                "--listen",
+                f"tcp/127.0.0.1:{self.dport}",
+                "--daemon-id",
+                DAEMON_ID,
+            ],
+            stdout=daemon_err,
+            stderr=daemon_err,
+            stdin=subprocess.DEVNULL,
+            preexec_fn=die_with_parent,
+        )
         self.procs.append(self.daemon)
-        self.raw = subprocess.Popen([sys.executable, os.path.abspath(__file__), "--raw-router", "--port",
-                                     str(self.rport)], stdout=self.logs, stderr=self.logs, stdin=subprocess.DEVNULL,
-                                    preexec_fn=die_with_parent)
+        self.raw = subprocess.Popen(
+            [sys.executable, os.path.abspath(__file__), "--raw-router", "--port", str(self.rport)],
+            stdout=self.logs,
+            stderr=self.logs,
+            stdin=subprocess.DEVNULL,
+            preexec_fn=die_with_parent,
+        )
         self.procs.append(self.raw)
         self.worker = Worker(self.logs)
         self.procs.append(self.worker.proc)
@@ -362,15 +435,21 @@ class Bench:
         self.ds = self.open_client(self.dport)
         self.rs = self.open_client(self.rport)
         if not wait_until(lambda: self._daemon_up(), timeout=60, interval=0.2):
-            raise RuntimeError("the daemon did not answer its status query within 60 s:\n" + self.daemon_tail())
+            raise RuntimeError(
+                "the daemon did not answer its status query within 60 s:\n" + self.daemon_tail()
+            )
         if not wait_until(lambda: self.raw_stats() is not None, timeout=30, interval=0.2):
             raise RuntimeError("the baseline router did not come up within 30 s")
         self.stats = [Tap() for _ in range(LOOPS)]
         self.alarms = Tap()
         self.echo = Tap()
         for i, tap in enumerate(self.stats):
-            self.entities.append(self.ds.declare_subscriber(f"loopwatch/loops/{loop_id(i)}/stats", tap))
-        self.entities.append(self.ds.declare_subscriber("loopwatch/loops/bench/**/alarms", self.alarms))
+            self.entities.append(
+                self.ds.declare_subscriber(f"loopwatch/loops/{loop_id(i)}/stats", tap)
+            )
+        self.entities.append(
+            self.ds.declare_subscriber("loopwatch/loops/bench/**/alarms", self.alarms)
+        )
         self.entities.append(self.rs.declare_subscriber(ECHO_OUT, self.echo))
 
     def open_client(self, port: int):
@@ -382,7 +461,9 @@ class Bench:
 
     def _daemon_up(self) -> bool:
         if self.daemon.poll() is not None:
-            raise RuntimeError(f"the daemon exited with code {self.daemon.returncode}:\n" + self.daemon_tail())
+            raise RuntimeError(
+                f"the daemon exited with code {self.daemon.returncode}:\n" + self.daemon_tail()
+            )
         return bool(self.query(self.ds, f"loopwatch/daemons/{DAEMON_ID}/status", timeout=1.0))
 
     def daemon_tail(self, n: int = 20) -> str:
@@ -444,17 +525,28 @@ class Bench:
         batch = 500
         per_loop = TRAINING // batch + 1
         log(f"training {LOOPS} loops ({TRAINING} samples each, in batches of {batch})")
-        self.worker.call({"op": "publish", "port": self.dport, "keys": [samples_key(i) for i in range(LOOPS)],
-                          "messages": per_loop * LOOPS, "batch": batch})
+        self.worker.call(
+            {
+                "op": "publish",
+                "port": self.dport,
+                "keys": [samples_key(i) for i in range(LOOPS)],
+                "messages": per_loop * LOOPS,
+                "batch": batch,
+            }
+        )
 
         def all_monitoring():
             states = [self.status(i)["state"] for i in range(LOOPS)]
             if "failed" in states:
-                raise RuntimeError(f"training failed: {[self.status(i).get('reason') for i in range(LOOPS)]}")
+                raise RuntimeError(
+                    f"training failed: {[self.status(i).get('reason') for i in range(LOOPS)]}"
+                )
             return all(s in ("monitoring", "alarm") for s in states)
 
         if not wait_until(all_monitoring, timeout=60, interval=0.1):
-            raise RuntimeError("the loops did not reach monitoring within 60 s:\n" + self.daemon_tail())
+            raise RuntimeError(
+                "the loops did not reach monitoring within 60 s:\n" + self.daemon_tail()
+            )
 
     def run_daemon(self, loops: list[int], messages: int, batch: int = 1) -> dict:
         """Publish to the loops (round robin), count their stats, check the tested counters."""
@@ -462,8 +554,15 @@ class Bench:
         for t in taps:
             t.reset()
         before = self.tested(loops)
-        res = self.worker.call({"op": "publish", "port": self.dport, "keys": [samples_key(i) for i in loops],
-                                "messages": messages, "batch": batch})
+        res = self.worker.call(
+            {
+                "op": "publish",
+                "port": self.dport,
+                "keys": [samples_key(i) for i in loops],
+                "messages": messages,
+                "batch": batch,
+            }
+        )
         # done when every stats message is in and the daemon's own counter has every sample, or
         # when neither has moved for a second: a stats publisher with congestion control DROP
         # (zenoh's default, which the daemon once used) can lose some, and a daemon may send one
@@ -484,31 +583,55 @@ class Bench:
             time.sleep(0.005)
         last = max(t.last for t in taps)
         seconds = (last - res["t_first_ns"]) * 1e-9
-        return {"messages": messages, "samples": res["samples"], "seconds": seconds,
-                "messages_per_s": messages / seconds, "samples_per_s": res["samples"] / seconds,
-                "publisher_messages_per_s": messages / max((res["t_last_ns"] - res["t_first_ns"]) * 1e-9, 1e-9),
-                "stats_received": got, "tested": tested - before,
-                "complete": tested - before == res["samples"],
-                "payload_bytes": res["payload_bytes"]}
+        return {
+            "messages": messages,
+            "samples": res["samples"],
+            "seconds": seconds,
+            "messages_per_s": messages / seconds,
+            "samples_per_s": res["samples"] / seconds,
+            "publisher_messages_per_s": messages
+            / max((res["t_last_ns"] - res["t_first_ns"]) * 1e-9, 1e-9),
+            "stats_received": got,
+            "tested": tested - before,
+            "complete": tested - before == res["samples"],
+            "payload_bytes": res["payload_bytes"],
+        }
 
     def run_raw(self, messages: int) -> dict:
         before = self.raw_stats()["messages"]
-        res = self.worker.call({"op": "publish", "port": self.rport, "keys": [RAW_IN], "messages": messages})
+        res = self.worker.call(
+            {"op": "publish", "port": self.rport, "keys": [RAW_IN], "messages": messages}
+        )
         deadline = time.monotonic() + 60.0
-        while (st := self.raw_stats())["messages"] - before < messages and time.monotonic() < deadline:
+        while (st := self.raw_stats())[
+            "messages"
+        ] - before < messages and time.monotonic() < deadline:
             time.sleep(0.01)
         seconds = (st["last_ns"] - res["t_first_ns"]) * 1e-9
         got = st["messages"] - before
-        return {"messages": messages, "received": got, "complete": got == messages, "seconds": seconds,
-                "messages_per_s": got / seconds, "payload_bytes": res["payload_bytes"]}
+        return {
+            "messages": messages,
+            "received": got,
+            "complete": got == messages,
+            "seconds": seconds,
+            "messages_per_s": got / seconds,
+            "payload_bytes": res["payload_bytes"],
+        }
 
     def run_echo(self, messages: int) -> dict:
         self.echo.reset()
-        res = self.worker.call({"op": "publish", "port": self.rport, "keys": [ECHO_IN], "messages": messages})
+        res = self.worker.call(
+            {"op": "publish", "port": self.rport, "keys": [ECHO_IN], "messages": messages}
+        )
         got = wait_count(lambda: self.echo.n, messages, timeout=60, idle=1.0)
         seconds = (self.echo.last - res["t_first_ns"]) * 1e-9
-        return {"messages": messages, "received": got, "complete": got == messages, "seconds": seconds,
-                "messages_per_s": got / seconds}
+        return {
+            "messages": messages,
+            "received": got,
+            "complete": got == messages,
+            "seconds": seconds,
+            "messages_per_s": got / seconds,
+        }
 
     def run_latency(self, which: str, rate: float, seconds: float) -> dict:
         import msgpack
@@ -520,8 +643,16 @@ class Bench:
             tap, port, key = self.echo, self.rport, ECHO_IN
         tap.reset(record=True)
         alarms_before = self.alarms.n
-        res = self.worker.call({"op": "publish", "port": port, "keys": [key], "messages": n, "rate": rate,
-                                }, timeout=seconds * 3 + 60)
+        res = self.worker.call(
+            {
+                "op": "publish",
+                "port": port,
+                "keys": [key],
+                "messages": n,
+                "rate": rate,
+            },
+            timeout=seconds * 3 + 60,
+        )
         wait_count(lambda: tap.n, n, timeout=30, idle=1.0)
         items, tap.items, tap.record = tap.items, [], False
         send, t0 = res["send_ns"], res["sample_t_first"]
@@ -529,15 +660,23 @@ class Bench:
         for payload, at in items:
             t = msgpack.unpackb(payload, raw=False)["t"]
             # one stats message per sample, or one for several (t is then an array)
-            for tk in (t if isinstance(t, list) else [t]):
+            for tk in t if isinstance(t, list) else [t]:
                 seq = round((tk - t0) / SyntheticPlant.DT)
                 if 0 <= seq < n:
                     lat.append((at - send[seq]) * 1e-3)
         achieved = n / max((res["t_last_ns"] - res["t_first_ns"]) * 1e-9, 1e-9)
-        return {"messages": n, "received": len(lat), "rate_achieved": achieved,
-                "p50_us": percentile(lat, 50), "p90_us": percentile(lat, 90), "p99_us": percentile(lat, 99),
-                "p999_us": percentile(lat, 99.9), "max_us": max(lat) if lat else None,
-                "alarms_during": self.alarms.n - alarms_before, "_lat": lat}
+        return {
+            "messages": n,
+            "received": len(lat),
+            "rate_achieved": achieved,
+            "p50_us": percentile(lat, 50),
+            "p90_us": percentile(lat, 90),
+            "p99_us": percentile(lat, 99),
+            "p999_us": percentile(lat, 99.9),
+            "max_us": max(lat) if lat else None,
+            "alarms_during": self.alarms.n - alarms_before,
+            "_lat": lat,
+        }
 
     def hot_registration(self, n: int, timeout: float) -> dict:
         import msgpack
@@ -558,9 +697,14 @@ class Bench:
                     seen["first_other"] = seen["first_other"] or ev
 
         sub = self.ds.declare_subscriber("loopwatch/loops/bench/hot/**/events", on_event)
-        time.sleep(0.3)   # let the subscription reach the router
-        entries = [(f"loopwatch/registry/bench/hot/h{i:04d}",
-                    json.dumps(loop_entry(f"bench/plant/hot/h{i:04d}"))) for i in range(n)]
+        time.sleep(0.3)  # let the subscription reach the router
+        entries = [
+            (
+                f"loopwatch/registry/bench/hot/h{i:04d}",
+                json.dumps(loop_entry(f"bench/plant/hot/h{i:04d}")),
+            )
+            for i in range(n)
+        ]
         block = self.zenoh.CongestionControl.BLOCK
         put = self.ds.put
         log(f"hot registration of {n} loops")
@@ -576,11 +720,17 @@ class Bench:
         replies = self.query(self.ds, "loopwatch/status/bench/hot/**", timeout=20.0)
         q1 = time.perf_counter()
         times = sorted(seen["times"])
-        out = {"loops": n, "registered_events": seen["registered"], "other_events": seen["other"],
-               "first_other_event": seen["first_other"], "puts_seconds": (t_puts - t0) * 1e-9,
-               "seconds": (t_events - t0) * 1e-9 if got >= n and seen["registered"] == n else None,
-               "seconds_to_last_event_seen": (t_events - t0) * 1e-9 if t_events else None,
-               "status_replies": len(replies), "status_query_seconds": q1 - q0}
+        out = {
+            "loops": n,
+            "registered_events": seen["registered"],
+            "other_events": seen["other"],
+            "first_other_event": seen["first_other"],
+            "puts_seconds": (t_puts - t0) * 1e-9,
+            "seconds": (t_events - t0) * 1e-9 if got >= n and seen["registered"] == n else None,
+            "seconds_to_last_event_seen": (t_events - t0) * 1e-9 if t_events else None,
+            "status_replies": len(replies),
+            "status_query_seconds": q1 - q0,
+        }
         for frac in (0.1, 0.5, 0.9):
             k = int(frac * n) - 1
             if 0 <= k < len(times):
@@ -613,7 +763,7 @@ def breakdown(quick: bool) -> dict:
         raise RuntimeError("the runner did not ask for a fit after its training samples")
     if hasattr(runner, "commission"):
         runner.commission(runner.train())
-    else:   # the runner's older API
+    else:  # the runner's older API
         runner.fit()
     if runner.state not in ("monitoring", "alarm"):
         raise RuntimeError(f"runner is {runner.state} after training")
@@ -621,9 +771,18 @@ def breakdown(quick: bool) -> dict:
     repeats = 3 if quick else 7
     packb = msgpack.Packer(use_bin_type=True).pack
     unpackb, decode, feed, encode = msgpack.unpackb, wire.decode_samples, runner.feed, wire.encode
-    update = runner.detector.step   # the kernel the hot path runs
-    single: dict[str, list] = {k: [] for k in ("hot_path", "msgpack_unpackb", "decode_samples", "runner_feed",
-                                               "detector_update", "encode_stats")}
+    update = runner.detector.step  # the kernel the hot path runs
+    single: dict[str, list] = {
+        k: []
+        for k in (
+            "hot_path",
+            "msgpack_unpackb",
+            "decode_samples",
+            "runner_feed",
+            "detector_update",
+            "encode_stats",
+        )
+    }
     # the daemon's hot path for a single sample, as the daemon's ingest runs it
     fast, unpack34 = runner.fast_single, wire.SINGLE.unpack
     _T, _U, _Y = wire.SINGLE_HEADS
@@ -635,8 +794,16 @@ def breakdown(quick: bool) -> dict:
         return None
 
     hot_share = []
-    batched: dict[str, list] = {k: [] for k in ("msgpack_unpackb", "decode_samples", "runner_feed",
-                                                "detector_process", "encode_stats")}
+    batched: dict[str, list] = {
+        k: []
+        for k in (
+            "msgpack_unpackb",
+            "decode_samples",
+            "runner_feed",
+            "detector_process",
+            "encode_stats",
+        )
+    }
 
     def timed(fn, items, into, per):
         t0 = time.perf_counter_ns()
@@ -659,11 +826,13 @@ def breakdown(quick: bool) -> dict:
         t, u, y = plant.run(n)
         payloads = [packb({"t": a, "u": b, "y": c}) for a, b, c in zip(t, u, y)]
         got = timed(hot, payloads, single["hot_path"], n * 1e3)
-        hot_share.append(sum(type(g) is bytes for g in got) / n)   # samples the hot path finished
+        hot_share.append(sum(type(g) is bytes for g in got) / n)  # samples the hot path finished
 
         t, u, y = plant.run(n)
-        payloads = [packb({"t": t[j:j + batch], "u": u[j:j + batch], "y": y[j:j + batch]})
-                    for j in range(0, n, batch)]
+        payloads = [
+            packb({"t": t[j : j + batch], "u": u[j : j + batch], "y": y[j : j + batch]})
+            for j in range(0, n, batch)
+        ]
         timed(unpackb, payloads, batched["msgpack_unpackb"], n)
         blocks = timed(decode, payloads, batched["decode_samples"], n)
         outs = timed(feed, blocks, batched["runner_feed"], n)
@@ -675,33 +844,55 @@ def breakdown(quick: bool) -> dict:
         out = {k: {"min": min(v), "median": median(v)} for k, v in stages.items()}
         # the general path is decode + feed + encode (unpackb and the detector are parts)
         for stat in ("min", "median"):
-            out.setdefault(key, {})[stat] = sum(out[k][stat] for k in ("decode_samples", "runner_feed",
-                                                                       "encode_stats"))
+            out.setdefault(key, {})[stat] = sum(
+                out[k][stat] for k in ("decode_samples", "runner_feed", "encode_stats")
+            )
         out["unit"] = unit
         return out
 
-    s, b = summary(single, "us per message", "general_total"), summary(batched, "ns per sample", "total")
+    s, b = (
+        summary(single, "us per message", "general_total"),
+        summary(batched, "ns per sample", "total"),
+    )
     # a single sample takes the hot path (struct read, runner.fast_single, pre-packed stats);
     # the general path is what any other message takes
     s["total"] = s["hot_path"]
     s["hot_path_share"] = min(hot_share)
     s["implied_max_messages_per_s"] = 1e6 / s["total"]["min"]
     b["implied_max_samples_per_s"] = 1e9 / b["total"]["min"]
-    return {"single": s, f"batch{batch}": b, "repeats": repeats, "samples_per_repeat": n,
-            "note": "Python work only; zenoh's receive and put come on top (see raw_echo)"}
+    return {
+        "single": s,
+        f"batch{batch}": b,
+        "repeats": repeats,
+        "samples_per_repeat": n,
+        "note": "Python work only; zenoh's receive and put come on top (see raw_echo)",
+    }
 
 
 def summarize(runs: list[dict], key: str) -> dict:
-    return {"median": median([r[key] for r in runs]), "repeats": [r[key] for r in runs],
-            "complete": all(r.get("complete", True) for r in runs)}
+    return {
+        "median": median([r[key] for r in runs]),
+        "repeats": [r[key] for r in runs],
+        "complete": all(r.get("complete", True) for r in runs),
+    }
 
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--quick", action="store_true", help="a ~20 s smoke run with fewer, smaller repeats")
-    p.add_argument("--repeats", type=int, help="repeats of each throughput measurement (default 5, quick 2)")
-    p.add_argument("--messages", type=int, help="single-sample messages per repeat (default 100000, quick 20000)")
-    p.add_argument("--hot-loops", type=int, help="loops registered over Zenoh (default 1000, quick 200)")
+    p.add_argument(
+        "--quick", action="store_true", help="a ~20 s smoke run with fewer, smaller repeats"
+    )
+    p.add_argument(
+        "--repeats", type=int, help="repeats of each throughput measurement (default 5, quick 2)"
+    )
+    p.add_argument(
+        "--messages",
+        type=int,
+        help="single-sample messages per repeat (default 100000, quick 20000)",
+    )
+    p.add_argument(
+        "--hot-loops", type=int, help="loops registered over Zenoh (default 1000, quick 200)"
+    )
     p.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
     p.add_argument("--raw-router", action="store_true", help=argparse.SUPPRESS)
     p.add_argument("--port", type=int, help=argparse.SUPPRESS)
@@ -728,16 +919,24 @@ def main(argv=None) -> int:
     signal.signal(signal.SIGTERM, on_term)
     started = time.perf_counter()
     env = environment()
-    env.update(zenoh=package_version("eclipse-zenoh"), msgpack=package_version("msgpack"),
-               loopwatch=package_version("loopwatch"))
-    result: dict = {"benchmark": "daemon", "quick": quick, "repeats": repeats, "environment": env,
-                    "targets": TARGETS}
+    env.update(
+        zenoh=package_version("eclipse-zenoh"),
+        msgpack=package_version("msgpack"),
+        loopwatch=package_version("loopwatch"),
+    )
+    result: dict = {
+        "benchmark": "daemon",
+        "quick": quick,
+        "repeats": repeats,
+        "environment": env,
+        "targets": TARGETS,
+    }
     errors = []
 
     log("in-process breakdown of the per-message work (no zenoh)")
     try:
         result["breakdown"] = breakdown(quick)
-    except Exception as exc:   # an API change must not stop the Zenoh measurements
+    except Exception as exc:  # an API change must not stop the Zenoh measurements
         result["breakdown"] = {"error": f"{type(exc).__name__}: {exc}"}
         errors.append(f"breakdown: {exc}")
 
@@ -752,73 +951,122 @@ def main(argv=None) -> int:
         bench.run_daemon([0], m_single // 4)
         raw, echo, single, multi, batched = [], [], [], [], []
         for r in range(repeats):
-            steps = [("raw", lambda: raw.append(bench.run_raw(m_raw))),
-                     ("echo", lambda: echo.append(bench.run_echo(m_single))),
-                     ("daemon single", lambda: single.append(bench.run_daemon([0], m_single))),
-                     (f"daemon {LOOPS} loops", lambda: multi.append(bench.run_daemon(list(range(LOOPS)), m_single))),
-                     ("daemon batched", lambda: batched.append(bench.run_daemon([1], m_batch, batch)))]
-            for _name, step in steps[r % len(steps):] + steps[:r % len(steps)]:
+            steps = [
+                ("raw", lambda: raw.append(bench.run_raw(m_raw))),
+                ("echo", lambda: echo.append(bench.run_echo(m_single))),
+                ("daemon single", lambda: single.append(bench.run_daemon([0], m_single))),
+                (
+                    f"daemon {LOOPS} loops",
+                    lambda: multi.append(bench.run_daemon(list(range(LOOPS)), m_single)),
+                ),
+                ("daemon batched", lambda: batched.append(bench.run_daemon([1], m_batch, batch))),
+            ]
+            for _name, step in steps[r % len(steps) :] + steps[: r % len(steps)]:
                 step()
-            log(f"repeat {r + 1}/{repeats}: raw {raw[-1]['messages_per_s']:.0f} msg/s, "
+            log(
+                f"repeat {r + 1}/{repeats}: raw {raw[-1]['messages_per_s']:.0f} msg/s, "
                 f"echo {echo[-1]['messages_per_s']:.0f} msg/s, daemon {single[-1]['messages_per_s']:.0f} msg/s, "
                 f"{LOOPS} loops {multi[-1]['messages_per_s']:.0f} msg/s, "
-                f"batched {batched[-1]['samples_per_s']:.0f} samples/s")
+                f"batched {batched[-1]['samples_per_s']:.0f} samples/s"
+            )
         lat_d, lat_r = [], []
         for r in range(lat_repeats):
             lat_r.append(bench.run_latency("echo", lat_rate, lat_seconds))
             lat_d.append(bench.run_latency("daemon", lat_rate, lat_seconds))
-            log(f"latency {r + 1}/{lat_repeats}: daemon p50 {lat_d[-1]['p50_us']:.0f} us p99 "
-                f"{lat_d[-1]['p99_us']:.0f} us; raw echo p50 {lat_r[-1]['p50_us']:.0f} us p99 {lat_r[-1]['p99_us']:.0f} us")
+            log(
+                f"latency {r + 1}/{lat_repeats}: daemon p50 {lat_d[-1]['p50_us']:.0f} us p99 "
+                f"{lat_d[-1]['p99_us']:.0f} us; raw echo p50 {lat_r[-1]['p50_us']:.0f} us p99 {lat_r[-1]['p99_us']:.0f} us"
+            )
         hot = bench.hot_registration(hot_n, timeout=30 if quick else 90)
         log(f"hot registration: {hot}")
 
         raw_s, echo_s = summarize(raw, "messages_per_s"), summarize(echo, "messages_per_s")
         single_s = summarize(single, "messages_per_s")
-        single_s.update(target=TARGETS["single_msgs_per_s"],
-                        meets_target=single_s["median"] >= TARGETS["single_msgs_per_s"],
-                        ratio_to_raw=ratio(single_s["median"], raw_s["median"]),
-                        ratio_to_echo=ratio(single_s["median"], echo_s["median"]),
-                        paired_ratio_to_raw=median([ratio(a["messages_per_s"], b["messages_per_s"])
-                                                    for a, b in zip(single, raw)]),
-                        publisher_messages_per_s=median([x["publisher_messages_per_s"] for x in single]),
-                        stats_received=[x["stats_received"] for x in single], tested=[x["tested"] for x in single],
-                        messages=m_single, payload_bytes=single[0]["payload_bytes"])
+        single_s.update(
+            target=TARGETS["single_msgs_per_s"],
+            meets_target=single_s["median"] >= TARGETS["single_msgs_per_s"],
+            ratio_to_raw=ratio(single_s["median"], raw_s["median"]),
+            ratio_to_echo=ratio(single_s["median"], echo_s["median"]),
+            paired_ratio_to_raw=median(
+                [ratio(a["messages_per_s"], b["messages_per_s"]) for a, b in zip(single, raw)]
+            ),
+            publisher_messages_per_s=median([x["publisher_messages_per_s"] for x in single]),
+            stats_received=[x["stats_received"] for x in single],
+            tested=[x["tested"] for x in single],
+            messages=m_single,
+            payload_bytes=single[0]["payload_bytes"],
+        )
         multi_s = summarize(multi, "messages_per_s")
-        multi_s.update(loops=LOOPS, ratio_to_single_loop=ratio(multi_s["median"], single_s["median"]),
-                       stats_received=[x["stats_received"] for x in multi], tested=[x["tested"] for x in multi],
-                       note="messages/s summed over the loops, each loop on its own subscriber")
+        multi_s.update(
+            loops=LOOPS,
+            ratio_to_single_loop=ratio(multi_s["median"], single_s["median"]),
+            stats_received=[x["stats_received"] for x in multi],
+            tested=[x["tested"] for x in multi],
+            note="messages/s summed over the loops, each loop on its own subscriber",
+        )
         batch_s = summarize(batched, "samples_per_s")
-        batch_s.update(target=TARGETS["batched_samples_per_s"],
-                       meets_target=batch_s["median"] >= TARGETS["batched_samples_per_s"],
-                       batch=batch, messages=m_batch, payload_bytes=batched[0]["payload_bytes"],
-                       messages_per_s=median([x["messages_per_s"] for x in batched]),
-                       tested=[x["tested"] for x in batched])
+        batch_s.update(
+            target=TARGETS["batched_samples_per_s"],
+            meets_target=batch_s["median"] >= TARGETS["batched_samples_per_s"],
+            batch=batch,
+            messages=m_batch,
+            payload_bytes=batched[0]["payload_bytes"],
+            messages_per_s=median([x["messages_per_s"] for x in batched]),
+            tested=[x["tested"] for x in batched],
+        )
         all_d = [v for x in lat_d for v in x.pop("_lat")]
         all_r = [v for x in lat_r for v in x.pop("_lat")]
         p99_ms = median([x["p99_us"] for x in lat_d]) / 1e3
-        latency = {"rate": lat_rate, "seconds_per_repeat": lat_seconds, "repeats": lat_repeats,
-                   "p50_ms": median([x["p50_us"] for x in lat_d]) / 1e3, "p99_ms": p99_ms,
-                   "pooled_p99_ms": percentile(all_d, 99) / 1e3, "pooled_max_ms": max(all_d) / 1e3,
-                   "target_p99_ms": TARGETS["latency_p99_ms"], "meets_target": p99_ms <= TARGETS["latency_p99_ms"],
-                   "raw_echo_p50_ms": median([x["p50_us"] for x in lat_r]) / 1e3,
-                   "raw_echo_p99_ms": median([x["p99_us"] for x in lat_r]) / 1e3,
-                   "raw_echo_pooled_p99_ms": percentile(all_r, 99) / 1e3,
-                   "ratio_p99_to_raw": ratio(p99_ms * 1e3, median([x["p99_us"] for x in lat_r])),
-                   "daemon_runs": lat_d, "raw_echo_runs": lat_r}
+        latency = {
+            "rate": lat_rate,
+            "seconds_per_repeat": lat_seconds,
+            "repeats": lat_repeats,
+            "p50_ms": median([x["p50_us"] for x in lat_d]) / 1e3,
+            "p99_ms": p99_ms,
+            "pooled_p99_ms": percentile(all_d, 99) / 1e3,
+            "pooled_max_ms": max(all_d) / 1e3,
+            "target_p99_ms": TARGETS["latency_p99_ms"],
+            "meets_target": p99_ms <= TARGETS["latency_p99_ms"],
+            "raw_echo_p50_ms": median([x["p50_us"] for x in lat_r]) / 1e3,
+            "raw_echo_p99_ms": median([x["p99_us"] for x in lat_r]) / 1e3,
+            "raw_echo_pooled_p99_ms": percentile(all_r, 99) / 1e3,
+            "ratio_p99_to_raw": ratio(p99_ms * 1e3, median([x["p99_us"] for x in lat_r])),
+            "daemon_runs": lat_d,
+            "raw_echo_runs": lat_r,
+        }
         hot_ok = hot["seconds"] is not None and hot["seconds"] <= TARGETS["hot_registration_s"]
-        hot.update(target_s=TARGETS["hot_registration_s"], target_loops=1000,
-                   meets_target=hot_ok if hot_n >= 1000 else (False if not hot_ok else None))
-        result.update({
-            "raw_zenoh": {**raw_s, "messages": m_raw, "payload_bytes": raw[0]["payload_bytes"],
-                          "what": "publisher client -> router subscriber that counts"},
-            "raw_echo": {**echo_s, "messages": m_single,
-                         "what": "publisher client -> router subscriber that republishes -> client subscriber"},
-            "ingest_single": single_s, "ingest_parallel_loops": multi_s, "ingest_batched": batch_s,
-            "latency": latency, "hot_registration": hot,
-            "alarms_seen": bench.alarms.n,
-        })
-        result["meets_targets"] = {"single": single_s["meets_target"], "batched": batch_s["meets_target"],
-                                   "latency": latency["meets_target"], "hot_registration": hot["meets_target"]}
+        hot.update(
+            target_s=TARGETS["hot_registration_s"],
+            target_loops=1000,
+            meets_target=hot_ok if hot_n >= 1000 else (False if not hot_ok else None),
+        )
+        result.update(
+            {
+                "raw_zenoh": {
+                    **raw_s,
+                    "messages": m_raw,
+                    "payload_bytes": raw[0]["payload_bytes"],
+                    "what": "publisher client -> router subscriber that counts",
+                },
+                "raw_echo": {
+                    **echo_s,
+                    "messages": m_single,
+                    "what": "publisher client -> router subscriber that republishes -> client subscriber",
+                },
+                "ingest_single": single_s,
+                "ingest_parallel_loops": multi_s,
+                "ingest_batched": batch_s,
+                "latency": latency,
+                "hot_registration": hot,
+                "alarms_seen": bench.alarms.n,
+            }
+        )
+        result["meets_targets"] = {
+            "single": single_s["meets_target"],
+            "batched": batch_s["meets_target"],
+            "latency": latency["meets_target"],
+            "hot_registration": hot["meets_target"],
+        }
         result["all_targets_met"] = all(v is True for v in result["meets_targets"].values())
         result["complete"] = all(x["complete"] for x in (raw_s, echo_s, single_s, multi_s, batch_s))
     except Exception as exc:
@@ -827,7 +1075,9 @@ def main(argv=None) -> int:
     finally:
         log("stopping processes")
         bench.stop()
-        result["daemon_log_tail"] = [ln for ln in bench.daemon_tail(5).splitlines()] if errors else None
+        result["daemon_log_tail"] = (
+            [ln for ln in bench.daemon_tail(5).splitlines()] if errors else None
+        )
         shutil.rmtree(tmp, ignore_errors=True)
     env["loadavg_end"] = load_average()
     result["errors"] = errors

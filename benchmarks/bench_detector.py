@@ -38,16 +38,21 @@ from loopwatch.sim.plants import PAPER_MODEL  # noqa: E402
 UPDATE_TARGET_NS = 2000.0
 PROCESS_TARGET_NS = 100.0
 FIT_TARGET_MS = 100.0
-MODEL = PAPER_MODEL   # the paper's model (13)
+MODEL = PAPER_MODEL  # the paper's model (13)
 WINDOW = 500
 
 
 def make_spec(lags: int, estimator: str = "diagonal", training: int = 5000):
     from loopwatch import LoopSpec
 
-    return LoopSpec.model_validate({
-        "model": MODEL, "undermodelling": {"lags": lags, "estimator": estimator},
-        "training": {"samples": training}, "test": {"window": WINDOW, "level": 0.001}})
+    return LoopSpec.model_validate(
+        {
+            "model": MODEL,
+            "undermodelling": {"lags": lags, "estimator": estimator},
+            "training": {"samples": training},
+            "test": {"window": WINDOW, "level": 0.001},
+        }
+    )
 
 
 def fitted_detector(lags: int, seed: int):
@@ -97,8 +102,8 @@ def pagehinkley():
 
 def bench_update(lags: int, pairs, repeats: int) -> dict:
     det = fitted_detector(lags, seed=1)
-    update = det.update          # the public API: a method that returns the detector
-    step = det.step              # the bare kernel closure
+    update = det.update  # the public API: a method that returns the detector
+    step = det.step  # the bare kernel closure
     ph = pagehinkley()
     if ph is None:
         log("river is not installed: update() is measured without its baseline")
@@ -123,14 +128,23 @@ def bench_update(lags: int, pairs, repeats: int) -> dict:
         paired.append(a / b)
         step_paired.append(c / b)
         empty.append(time_empty(pairs))
-        log(f"update L={lags} repeat {r + 1}/{repeats}: update {a:.0f} ns, step {c:.0f} ns, "
-            f"PageHinkley {b:.0f} ns")
+        log(
+            f"update L={lags} repeat {r + 1}/{repeats}: update {a:.0f} ns, step {c:.0f} ns, "
+            f"PageHinkley {b:.0f} ns"
+        )
     med, ph_med = median(ours), median(theirs)
     ratio_med = median(paired)
     if pagehinkley() is None:
-        return {"ns_per_sample": med, "target_ns": UPDATE_TARGET_NS, "meets_absolute": med <= UPDATE_TARGET_NS,
-                "meets_baseline": None, "meets_target": None, "pagehinkley_ns_per_sample": None,
-                "error": "river is not installed (pip install -e .[bench])", "repeats_ns": ours}
+        return {
+            "ns_per_sample": med,
+            "target_ns": UPDATE_TARGET_NS,
+            "meets_absolute": med <= UPDATE_TARGET_NS,
+            "meets_baseline": None,
+            "meets_target": None,
+            "pagehinkley_ns_per_sample": None,
+            "error": "river is not installed (pip install -e .[bench])",
+            "repeats_ns": ours,
+        }
     return {
         "ns_per_sample": med,
         "step_ns_per_sample": median(steps),
@@ -158,7 +172,7 @@ def bench_process(n: int, repeats: int) -> dict:
     log(f"process: simulating {n} samples")
     trace = plants.dc_motor(seed=3).run(n)
     u, y = trace.u, trace.y
-    det.process(u[:10000], y[:10000])   # warm
+    det.process(u[:10000], y[:10000])  # warm
     times = []
     for r in range(repeats):
         t0 = time.perf_counter_ns()
@@ -166,8 +180,15 @@ def bench_process(n: int, repeats: int) -> dict:
         times.append((time.perf_counter_ns() - t0) / n)
         log(f"process repeat {r + 1}/{repeats}: {times[-1]:.1f} ns/sample")
     med = median(times)
-    return {"ns_per_sample": med, "target_ns": PROCESS_TARGET_NS, "meets_target": med <= PROCESS_TARGET_NS,
-            "samples": n, "lags": 20, "window": WINDOW, "repeats_ns": times}
+    return {
+        "ns_per_sample": med,
+        "target_ns": PROCESS_TARGET_NS,
+        "meets_target": med <= PROCESS_TARGET_NS,
+        "samples": n,
+        "lags": 20,
+        "window": WINDOW,
+        "repeats_ns": times,
+    }
 
 
 def bench_fit(estimator: str, repeats: int, target: bool) -> dict:
@@ -181,12 +202,22 @@ def bench_fit(estimator: str, repeats: int, target: bool) -> dict:
         t0 = time.perf_counter()
         Detector(spec).fit(tr.u, tr.y)
         times.append((time.perf_counter() - t0) * 1e3)
-        log(f"fit {estimator} {'(first, not counted) ' if r == 0 else ''}{r}/{repeats}: {times[-1]:.1f} ms")
+        log(
+            f"fit {estimator} {'(first, not counted) ' if r == 0 else ''}{r}/{repeats}: {times[-1]:.1f} ms"
+        )
     first, warm = times[0], times[1:]
     med = median(warm)
     # the first fit of a series is slower (OpenBLAS's threads wake up, caches fill): reported apart
-    out = {"ms": med, "first_ms": first, "min_ms": min(warm), "max_ms": max(warm), "repeats_ms": warm,
-           "samples": 5000, "lags": 30, "estimator": estimator}
+    out = {
+        "ms": med,
+        "first_ms": first,
+        "min_ms": min(warm),
+        "max_ms": max(warm),
+        "repeats_ms": warm,
+        "samples": 5000,
+        "lags": 30,
+        "estimator": estimator,
+    }
     if target:
         out.update(target_ms=FIT_TARGET_MS, meets_target=med < FIT_TARGET_MS)
     else:
@@ -213,11 +244,21 @@ def fit_single_thread_blas(repeats: int) -> dict:
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--quick", action="store_true", help="a ~10 s smoke run with fewer, smaller repeats")
-    p.add_argument("--repeats", type=int, help="interleaved repeats of update() (default 15, quick 7); "
-                                              "process() and fit() take 7 (quick 3)")
-    p.add_argument("--samples", type=int, help="samples per update() repeat (default 100000, quick 30000)")
-    p.add_argument("--process-samples", type=int, help="samples per process() call (default 1e6, quick 2e5)")
+    p.add_argument(
+        "--quick", action="store_true", help="a ~10 s smoke run with fewer, smaller repeats"
+    )
+    p.add_argument(
+        "--repeats",
+        type=int,
+        help="interleaved repeats of update() (default 15, quick 7); "
+        "process() and fit() take 7 (quick 3)",
+    )
+    p.add_argument(
+        "--samples", type=int, help="samples per update() repeat (default 100000, quick 30000)"
+    )
+    p.add_argument(
+        "--process-samples", type=int, help="samples per process() call (default 1e6, quick 2e5)"
+    )
     p.add_argument("--fit-only", action="store_true", help=argparse.SUPPRESS)
     args = p.parse_args(argv)
     repeats = args.repeats or (7 if args.quick else 15)
@@ -237,19 +278,29 @@ def main(argv=None) -> int:
     trace = plants.dc_motor(seed=2).run(n_update)
     pairs = list(zip(trace.u.tolist(), trace.y.tolist()))
 
-    result: dict = {"benchmark": "detector", "quick": args.quick, "update_repeats": repeats,
-                    "update_samples_per_repeat": n_update, "model": MODEL, "window": WINDOW,
-                    "environment": env}
+    result: dict = {
+        "benchmark": "detector",
+        "quick": args.quick,
+        "update_repeats": repeats,
+        "update_samples_per_repeat": n_update,
+        "model": MODEL,
+        "window": WINDOW,
+        "environment": env,
+    }
     result["update"] = {f"L{lags}": bench_update(lags, pairs, repeats) for lags in (20, 30)}
     result["process"] = bench_process(n_process, fits)
-    result["fit"] = {"diagonal": bench_fit("diagonal", fits, target=True),
-                     "marginal": bench_fit("marginal", max(1, fits // 2), target=False)}
+    result["fit"] = {
+        "diagonal": bench_fit("diagonal", fits, target=True),
+        "marginal": bench_fit("marginal", max(1, fits // 2), target=False),
+    }
     log("fit again with one OpenBLAS thread, in a child process")
     result["fit"]["diagonal_one_blas_thread"] = fit_single_thread_blas(fits)
-    checks = {"update_L20": result["update"]["L20"]["meets_target"],
-              "update_L30": result["update"]["L30"]["meets_target"],
-              "process": result["process"]["meets_target"],
-              "fit_diagonal": result["fit"]["diagonal"]["meets_target"]}
+    checks = {
+        "update_L20": result["update"]["L20"]["meets_target"],
+        "update_L30": result["update"]["L30"]["meets_target"],
+        "process": result["process"]["meets_target"],
+        "fit_diagonal": result["fit"]["diagonal"]["meets_target"],
+    }
     result["meets_targets"] = checks
     result["all_targets_met"] = all(v is True for v in checks.values())
     env["loadavg_end"] = load_average()

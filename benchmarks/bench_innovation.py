@@ -68,16 +68,24 @@ def bench_update(structure, n: int, repeats: int) -> dict:
         theirs.append(b)
         paired.append(a / b)
         empty.append(time_empty(pairs))
-        log(f"update {structure or 'auto'} {r + 1}/{repeats}: ours {a:.0f} ns, "
-            f"PageHinkley {b:.0f} ns")
+        log(
+            f"update {structure or 'auto'} {r + 1}/{repeats}: ours {a:.0f} ns, "
+            f"PageHinkley {b:.0f} ns"
+        )
     s = mon.structure
     med, ratio_med = median(ours), median(paired)
-    return {"structure": {"na": s.na, "nb": s.nb, "nk": s.nk, "nd": s.nd},
-            "ns_per_sample": med, "target_ns": UPDATE_TARGET_NS,
-            "pagehinkley_ns_per_sample": median(theirs), "ratio_ours_to_pagehinkley": ratio_med,
-            "ratio_target": UPDATE_RATIO_TARGET, "loop_overhead_ns": median(empty),
-            "meets_target": med <= UPDATE_TARGET_NS and ratio_med <= UPDATE_RATIO_TARGET,
-            "repeats_ns": ours, "repeats_pagehinkley_ns": theirs}
+    return {
+        "structure": {"na": s.na, "nb": s.nb, "nk": s.nk, "nd": s.nd},
+        "ns_per_sample": med,
+        "target_ns": UPDATE_TARGET_NS,
+        "pagehinkley_ns_per_sample": median(theirs),
+        "ratio_ours_to_pagehinkley": ratio_med,
+        "ratio_target": UPDATE_RATIO_TARGET,
+        "loop_overhead_ns": median(empty),
+        "meets_target": med <= UPDATE_TARGET_NS and ratio_med <= UPDATE_RATIO_TARGET,
+        "repeats_ns": ours,
+        "repeats_pagehinkley_ns": theirs,
+    }
 
 
 def bench_process(n: int, repeats: int) -> dict:
@@ -89,8 +97,13 @@ def bench_process(n: int, repeats: int) -> dict:
         mon.alarms(test.u, test.y)
         times.append((time.perf_counter_ns() - t0) / n)
     med = median(times)
-    return {"samples": n, "ns_per_sample": med, "target_ns": PROCESS_TARGET_NS,
-            "meets_target": med <= PROCESS_TARGET_NS, "repeats_ns": times}
+    return {
+        "samples": n,
+        "ns_per_sample": med,
+        "target_ns": PROCESS_TARGET_NS,
+        "meets_target": med <= PROCESS_TARGET_NS,
+        "repeats_ns": times,
+    }
 
 
 def bench_fit(repeats: int) -> dict:
@@ -105,8 +118,14 @@ def bench_fit(repeats: int) -> dict:
         times.append((time.perf_counter() - t0) * 1e3)
         log(f"fit {len(times)}/{repeats}: {times[-1]:.0f} ms")
     med = median(times)
-    return {"training_samples": 5000, "ms": med, "max_ms": max(times), "target_ms": FIT_TARGET_MS,
-            "meets_target": med <= FIT_TARGET_MS, "repeats_ms": times}
+    return {
+        "training_samples": 5000,
+        "ms": med,
+        "max_ms": max(times),
+        "target_ms": FIT_TARGET_MS,
+        "meets_target": med <= FIT_TARGET_MS,
+        "repeats_ms": times,
+    }
 
 
 def main(argv=None) -> int:
@@ -117,11 +136,16 @@ def main(argv=None) -> int:
     n_up, r_up = (20_000, 3) if args.quick else (100_000, 9)
     n_pr, r_pr = (100_000, 2) if args.quick else (1_000_000, 5)
     r_fit = 3 if args.quick else 9
-    result = {"environment": environment(), "load_average_start": load_average(),
-              "update": {"auto": bench_update(None, n_up, r_up),
-                         "dead_time_40": bench_update({"na": 1, "nb": 2, "nk": 40, "nd": 4},
-                                                      n_up, r_up)},
-              "process": bench_process(n_pr, r_pr), "fit": bench_fit(r_fit)}
+    result = {
+        "environment": environment(),
+        "load_average_start": load_average(),
+        "update": {
+            "auto": bench_update(None, n_up, r_up),
+            "dead_time_40": bench_update({"na": 1, "nb": 2, "nk": 40, "nd": 4}, n_up, r_up),
+        },
+        "process": bench_process(n_pr, r_pr),
+        "fit": bench_fit(r_fit),
+    }
     result["load_average_end"] = load_average()
     result["seconds"] = time.perf_counter() - started
     emit(result)

@@ -53,10 +53,10 @@ from _common import (  # noqa: E402
 
 from loopwatch.sim.plants import PAPER_MODEL  # noqa: E402
 
-MODEL = PAPER_MODEL   # the paper's model (13)
-TRACE = 50_000   # samples of the DC motor trace
-START = 4_000    # every loop's baseline ends at this sample of the trace, and its load continues it
-T0 = 10_000.0    # the sample time of the load's first sample
+MODEL = PAPER_MODEL  # the paper's model (13)
+TRACE = 50_000  # samples of the DC motor trace
+START = 4_000  # every loop's baseline ends at this sample of the trace, and its load continues it
+T0 = 10_000.0  # the sample time of the load's first sample
 
 
 def loop_id(i: int) -> str:
@@ -68,12 +68,19 @@ def samples_key(i: int) -> str:
 
 
 def entry(i: int, window: int) -> dict:
-    return {"id": loop_id(i), "samples": samples_key(i), "model": MODEL, "undermodelling": {"lags": 20},
-            "training": {"samples": 3000}, "test": {"window": window, "level": 0.001}}
+    return {
+        "id": loop_id(i),
+        "samples": samples_key(i),
+        "model": MODEL,
+        "undermodelling": {"lags": 20},
+        "training": {"samples": 3000},
+        "test": {"window": window, "level": 0.001},
+    }
 
 
 def trace():
     from loopwatch.sim import plants
+
     return plants.dc_motor(seed=11).run(TRACE)
 
 
@@ -93,27 +100,33 @@ def write_baselines(root: Path, loops: int, window: int) -> Path:
     entries = [entry(i, window) for i in range(loops)]
     spec0 = LoopSpec.model_validate(entries[0])
     det = Detector(spec0).fit(tr.u[:3000], tr.y[:3000])
-    det.training = {**det.training, "period": 1.0}   # the load is 1 sample/s: the gap tolerance becomes 5 s
+    det.training = {
+        **det.training,
+        "period": 1.0,
+    }  # the load is 1 sample/s: the gap tolerance becomes 5 s
     # a full window of real values, as a loop has after N samples (zeros would all be one object,
     # and the memory per loop would be measured too low)
     det.process(tr.u[3000:START], tr.y[3000:START])
     runner = LoopRunner(spec0, "bench")
     runner.detector, runner.state = det, "monitoring"
     runner.gate.gap = 5.0
-    runner.gate.last_t = T0 - 1.0   # the load continues the trajectory at T0, 1 s later
+    runner.gate.last_t = T0 - 1.0  # the load continues the trajectory at T0, 1 s later
     template = runner.to_state()
     (root / "loops").mkdir(parents=True, exist_ok=True)
     for _i, e in enumerate(entries):
         dump = LoopSpec.model_validate(e).model_dump(mode="json")
         state = {**template, "spec": dump, "detector": {**template["detector"], "spec": dump}}
         # plain writes: this is set-up, not the daemon's atomic store
-        (root / "loops" / (e["id"].replace("/", ".") + ".msgpack")).write_bytes(msgpack.packb(state))
+        (root / "loops" / (e["id"].replace("/", ".") + ".msgpack")).write_bytes(
+            msgpack.packb(state)
+        )
     registry = root / "registry.yaml"
     registry.write_text(yaml.safe_dump({"loops": entries}, sort_keys=False))
     return registry
 
 
 # == the load generator (--generate) ====================================================================
+
 
 def generate_main(args) -> int:
     """Paced: ``--rate`` samples/s per loop, for ``--seconds``; or batched as fast as possible."""
@@ -138,11 +151,14 @@ def generate_main(args) -> int:
                 for i in range(n):
                     due = start + s * period + i * period / n
                     ahead = due - time.monotonic()
-                    if ahead > 0.002:   # sleep in slices, never spin: the daemon needs the core
+                    if ahead > 0.002:  # sleep in slices, never spin: the daemon needs the core
                         time.sleep(ahead)
                     k = START + s
-                    put(keys[i], packb({"t": float(args.t0 + s), "u": u_all[k], "y": y_all[k]}),
-                        congestion_control=block)
+                    put(
+                        keys[i],
+                        packb({"t": float(args.t0 + s), "u": u_all[k], "y": y_all[k]}),
+                        congestion_control=block,
+                    )
                     sent += 1
         else:
             b = args.batch
@@ -151,21 +167,32 @@ def generate_main(args) -> int:
                 for i in range(args.loops):
                     k = START + m * b
                     t0 = args.t0 + m * b
-                    payloads.append((keys[i], packb({"t": [float(t0 + j) for j in range(b)],
-                                                     "u": u_all[k:k + b], "y": y_all[k:k + b]})))
+                    payloads.append(
+                        (
+                            keys[i],
+                            packb(
+                                {
+                                    "t": [float(t0 + j) for j in range(b)],
+                                    "u": u_all[k : k + b],
+                                    "y": y_all[k : k + b],
+                                }
+                            ),
+                        )
+                    )
             first = time.time()
             for key, p in payloads:
                 put(key, p, congestion_control=block)
             sent = len(payloads) * b
             print(json.dumps({"first": first, "last": time.time()}), flush=True)
         print(json.dumps({"sent": sent}), flush=True)
-        time.sleep(2.0)   # closing at once can drop what is still queued for the router
+        time.sleep(2.0)  # closing at once can drop what is still queued for the router
     finally:
         session.close()
     return 0
 
 
 # == the baseline (--raw-subscribers) ====================================================================
+
 
 def raw_main(args) -> int:
     """A plain zenoh router with one no-op subscriber per loop (callback on zenoh's thread, as the
@@ -184,8 +211,13 @@ def raw_main(args) -> int:
     def on_sample(sample) -> None:
         sample.payload.to_bytes()
         count[0] += 1
-    subs = [session.declare_subscriber(samples_key(i), zenoh.handlers.Callback(on_sample, indirect=False))
-            for i in range(args.loops)]
+
+    subs = [
+        session.declare_subscriber(
+            samples_key(i), zenoh.handlers.Callback(on_sample, indirect=False)
+        )
+        for i in range(args.loops)
+    ]
     print("ready", flush=True)
     try:
         while not stop.wait(0.2):
@@ -200,14 +232,20 @@ def raw_main(args) -> int:
 
 # == the measurements ==================================================================================
 
+
 class Proc:
     """A child process whose stderr (JSON log lines) goes to a file."""
 
     def __init__(self, argv: list[str], log_path: Path, stdout=subprocess.DEVNULL):
         self.log_path = log_path
         self.err = open(log_path, "w")
-        self.proc = subprocess.Popen(argv, stdin=subprocess.DEVNULL, stdout=stdout, stderr=self.err,
-                                     preexec_fn=die_with_parent)
+        self.proc = subprocess.Popen(
+            argv,
+            stdin=subprocess.DEVNULL,
+            stdout=stdout,
+            stderr=self.err,
+            preexec_fn=die_with_parent,
+        )
 
     def events(self, name: str) -> list[dict]:
         out = []
@@ -234,19 +272,38 @@ class Proc:
         self.err.close()
 
 
-def serve(tmp: Path, name: str, registry: Path | None, state: Path, *zargs: str, workers: int) -> Proc:
-    argv = [sys.executable, "-m", "loopwatch.commands.cli", "serve", "--state-dir", str(state), "--daemon-id", name,
-            "--ingest-workers", str(workers), "--flush-interval", "30", *zargs]
+def serve(
+    tmp: Path, name: str, registry: Path | None, state: Path, *zargs: str, workers: int
+) -> Proc:
+    argv = [
+        sys.executable,
+        "-m",
+        "loopwatch.commands.cli",
+        "serve",
+        "--state-dir",
+        str(state),
+        "--daemon-id",
+        name,
+        "--ingest-workers",
+        str(workers),
+        "--flush-interval",
+        "30",
+        *zargs,
+    ]
     if registry is not None:
         argv += ["--registry", str(registry)]
     return Proc(argv, tmp / f"{name}.log")
 
 
 def started(p: Proc, timeout: float) -> dict:
-    ok = wait_until(lambda: p.proc.poll() is not None or p.events("daemon_started"), timeout=timeout)
+    ok = wait_until(
+        lambda: p.proc.poll() is not None or p.events("daemon_started"), timeout=timeout
+    )
     if not ok or p.proc.poll() is not None:
-        raise RuntimeError(f"{p.log_path.name}: no daemon_started within {timeout} s:\n"
-                           + p.log_path.read_text()[-2000:])
+        raise RuntimeError(
+            f"{p.log_path.name}: no daemon_started within {timeout} s:\n"
+            + p.log_path.read_text()[-2000:]
+        )
     return p.events("daemon_started")[0]
 
 
@@ -264,12 +321,41 @@ def daemon_status(port: int, names: list[str]) -> list[dict]:
         return out
 
 
-def generator(port: int, loops: int, *, seconds: float = 0, rate: float = 1.0, batch: int = 1,
-              messages: int = 0, t0: float = 0.0) -> subprocess.Popen:
-    return subprocess.Popen([sys.executable, __file__, "--generate", "--port", str(port), "--loops", str(loops),
-                             "--seconds", str(seconds), "--rate", str(rate), "--batch", str(batch),
-                             "--messages", str(messages), "--t0", str(t0)],
-                            stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, text=True, preexec_fn=die_with_parent)
+def generator(
+    port: int,
+    loops: int,
+    *,
+    seconds: float = 0,
+    rate: float = 1.0,
+    batch: int = 1,
+    messages: int = 0,
+    t0: float = 0.0,
+) -> subprocess.Popen:
+    return subprocess.Popen(
+        [
+            sys.executable,
+            __file__,
+            "--generate",
+            "--port",
+            str(port),
+            "--loops",
+            str(loops),
+            "--seconds",
+            str(seconds),
+            "--rate",
+            str(rate),
+            "--batch",
+            str(batch),
+            "--messages",
+            str(messages),
+            "--t0",
+            str(t0),
+        ],
+        stdin=subprocess.DEVNULL,
+        stdout=subprocess.PIPE,
+        text=True,
+        preexec_fn=die_with_parent,
+    )
 
 
 def cpu_under_load(p: Proc, gen: subprocess.Popen, warmup: float) -> tuple[list[float], list[dict]]:
@@ -291,13 +377,19 @@ def cpu_under_load(p: Proc, gen: subprocess.Popen, warmup: float) -> tuple[list[
 
 def raw_baseline(tmp: Path, loops: int, seconds: float) -> dict:
     port = free_port()
-    raw = Proc([sys.executable, __file__, "--raw-subscribers", "--port", str(port), "--loops", str(loops)],
-               tmp / "raw.log", stdout=subprocess.PIPE)
+    raw = Proc(
+        [sys.executable, __file__, "--raw-subscribers", "--port", str(port), "--loops", str(loops)],
+        tmp / "raw.log",
+        stdout=subprocess.PIPE,
+    )
     try:
         if raw.proc.stdout.readline().strip() != b"ready":
-            raise RuntimeError("the raw baseline router did not start:\n" + raw.log_path.read_text()[-2000:])
-        slices, _ = cpu_under_load(raw, generator(port, loops, seconds=seconds, rate=1.0, t0=T0),
-                                   min(5.0, seconds / 4))
+            raise RuntimeError(
+                "the raw baseline router did not start:\n" + raw.log_path.read_text()[-2000:]
+            )
+        slices, _ = cpu_under_load(
+            raw, generator(port, loops, seconds=seconds, rate=1.0, t0=T0), min(5.0, seconds / 4)
+        )
         return {"cpu_share": rounded(median(slices)), "rss_mb": rounded(raw.rss_kb() / 1024)}
     finally:
         raw.stop()
@@ -325,55 +417,93 @@ def one_daemon(tmp: Path, loops: int, seconds: float, window: int, workers: int)
             raise RuntimeError(f"{info['loops']} loops running, not {loops}")
         rss_idle = d.rss_kb()
         log(f"one daemon: up in {startup:.1f} s; {loops} loops at 1 sample/s for {seconds:.0f} s")
-        slices, out = cpu_under_load(d, generator(port, loops, seconds=seconds, rate=1.0, t0=T0),
-                                     min(5.0, seconds / 4))
+        slices, out = cpu_under_load(
+            d, generator(port, loops, seconds=seconds, rate=1.0, t0=T0), min(5.0, seconds / 4)
+        )
         sent = next(o["sent"] for o in out if "sent" in o)
         rss_load = d.rss_kb()
 
         def tested():
             st = daemon_status(port, ["one"])
             return st[0]["tested"] if st else -1
+
         wait_until(lambda: tested() >= sent, timeout=30, interval=0.5)
         done = tested()
     finally:
         d.stop()
     log("one daemon: the raw zenoh baseline under the same load")
     raw = raw_baseline(tmp, loops, seconds)
-    return {"loops": loops, "window": window, "ingest_workers": workers, "seconds": seconds,
-            "startup_s": rounded(startup), "sent": sent, "tested": done, "complete": done >= sent,
-            "cpu_share": rounded(median(slices)), "cpu_share_slices": [rounded(x) for x in slices],
-            "rss_empty_mb": rounded(rss_empty / 1024), "rss_idle_mb": rounded(rss_idle / 1024),
-            "rss_load_mb": rounded(rss_load / 1024),
-            "rss_per_loop_kb": rounded((rss_load - rss_empty) / loops),
-            "rss_per_loop_target_kb": 20, "meets_target": (rss_load - rss_empty) / loops <= 20,
-            "raw_zenoh_baseline": raw,
-            "cpu_ratio_to_raw_zenoh": rounded(ratio(median(slices), raw["cpu_share"]))}
+    return {
+        "loops": loops,
+        "window": window,
+        "ingest_workers": workers,
+        "seconds": seconds,
+        "startup_s": rounded(startup),
+        "sent": sent,
+        "tested": done,
+        "complete": done >= sent,
+        "cpu_share": rounded(median(slices)),
+        "cpu_share_slices": [rounded(x) for x in slices],
+        "rss_empty_mb": rounded(rss_empty / 1024),
+        "rss_idle_mb": rounded(rss_idle / 1024),
+        "rss_load_mb": rounded(rss_load / 1024),
+        "rss_per_loop_kb": rounded((rss_load - rss_empty) / loops),
+        "rss_per_loop_target_kb": 20,
+        "meets_target": (rss_load - rss_empty) / loops <= 20,
+        "raw_zenoh_baseline": raw,
+        "cpu_ratio_to_raw_zenoh": rounded(ratio(median(slices), raw["cpu_share"])),
+    }
 
 
-def two_daemons(tmp: Path, loops: int, batch: int, messages: int, repeats: int, workers: int) -> dict:
+def two_daemons(
+    tmp: Path, loops: int, batch: int, messages: int, repeats: int, workers: int
+) -> dict:
     log(f"two daemons: writing {loops} baselines")
     base = tmp / "two"
     registry = write_baselines(base, loops, 500)
     port = free_port()
-    router = Proc([sys.executable, "-m", "loopwatch.commands.cli", "router", "--listen", f"tcp/127.0.0.1:{port}"],
-                  tmp / "router.log")
+    router = Proc(
+        [
+            sys.executable,
+            "-m",
+            "loopwatch.commands.cli",
+            "router",
+            "--listen",
+            f"tcp/127.0.0.1:{port}",
+        ],
+        tmp / "router.log",
+    )
     runs = {1: [], 2: []}
     try:
         time.sleep(1.0)
         for r in range(repeats):
-            for n in ((1, 2) if r % 2 == 0 else (2, 1)):
+            for n in (1, 2) if r % 2 == 0 else (2, 1):
                 names = [f"b{r}x{k}" for k in range(n)]
                 daemons = []
                 try:
                     for name in names:
                         state = tmp / f"state-{name}"
                         shutil.copytree(base / "loops", state / "loops")
-                        daemons.append(serve(tmp, name, registry, state, "--mode", "client", "--connect",
-                                             f"tcp/127.0.0.1:{port}", workers=workers))
+                        daemons.append(
+                            serve(
+                                tmp,
+                                name,
+                                registry,
+                                state,
+                                "--mode",
+                                "client",
+                                "--connect",
+                                f"tcp/127.0.0.1:{port}",
+                                workers=workers,
+                            )
+                        )
                     for d in daemons:
                         started(d, 300)
-                    if not wait_until(lambda: sum(s["loops"] for s in daemon_status(port, names)) == loops,
-                                      timeout=60, interval=0.5):
+                    if not wait_until(
+                        lambda: sum(s["loops"] for s in daemon_status(port, names)) == loops,
+                        timeout=60,
+                        interval=0.5,
+                    ):
                         raise RuntimeError(f"{names} do not run the {loops} loops between them")
                     before = sum(s["tested"] for s in daemon_status(port, names))
                     # fresh daemons from the same baselines: the same samples each time
@@ -391,13 +521,20 @@ def two_daemons(tmp: Path, loops: int, batch: int, messages: int, repeats: int, 
 
                     def tested():
                         return sum(s["tested"] for s in daemon_status(port, names)) - before
+
                     wait_until(lambda: tested() >= total, timeout=300, interval=0.05)
                     end = time.time()
                     done = tested()
                     gen.wait(timeout=30)
                     rate = done / (end - first)
-                    runs[n].append({"samples": done, "complete": done >= total, "seconds": rounded(end - first),
-                                    "samples_per_s": round(rate)})
+                    runs[n].append(
+                        {
+                            "samples": done,
+                            "complete": done >= total,
+                            "seconds": rounded(end - first),
+                            "samples_per_s": round(rate),
+                        }
+                    )
                     log(f"two daemons: {n} daemon(s): {rate:,.0f} samples/s")
                 finally:
                     for d in daemons:
@@ -408,10 +545,17 @@ def two_daemons(tmp: Path, loops: int, batch: int, messages: int, repeats: int, 
         router.stop()
     one = median([x["samples_per_s"] for x in runs[1]])
     two = median([x["samples_per_s"] for x in runs[2]])
-    return {"loops": loops, "batch": batch, "messages_per_loop": messages, "ingest_workers": workers,
-            "one_daemon_samples_per_s": round(one), "two_daemons_samples_per_s": round(two),
-            "ratio_two_to_one": rounded(ratio(two, one)), "runs": runs,
-            "complete": all(x["complete"] for v in runs.values() for x in v)}
+    return {
+        "loops": loops,
+        "batch": batch,
+        "messages_per_loop": messages,
+        "ingest_workers": workers,
+        "one_daemon_samples_per_s": round(one),
+        "two_daemons_samples_per_s": round(two),
+        "ratio_two_to_one": rounded(ratio(two, one)),
+        "runs": runs,
+        "complete": all(x["complete"] for v in runs.values() for x in v),
+    }
 
 
 def main(argv=None) -> int:
@@ -420,12 +564,22 @@ def main(argv=None) -> int:
     p.add_argument("--loops", type=int, help="loops on one daemon (default 10000, quick 500)")
     p.add_argument("--seconds", type=float, help="seconds of 1 Hz load (default 40, quick 10)")
     p.add_argument("--window", type=int, default=500, help="test window N (default 500)")
-    p.add_argument("--ingest-workers", type=int, default=2, help="the daemons' --ingest-workers (default 2)")
-    p.add_argument("--batch-loops", type=int, help="loops of the two-daemon run (default 1000, quick 100)")
-    p.add_argument("--batch", type=int, default=100, help="samples per message of the two-daemon run")
-    p.add_argument("--messages", type=int, help="messages per loop of the two-daemon run (default 20, quick 5)")
+    p.add_argument(
+        "--ingest-workers", type=int, default=2, help="the daemons' --ingest-workers (default 2)"
+    )
+    p.add_argument(
+        "--batch-loops", type=int, help="loops of the two-daemon run (default 1000, quick 100)"
+    )
+    p.add_argument(
+        "--batch", type=int, default=100, help="samples per message of the two-daemon run"
+    )
+    p.add_argument(
+        "--messages", type=int, help="messages per loop of the two-daemon run (default 20, quick 5)"
+    )
     p.add_argument("--repeats", type=int, help="repeats of each configuration (default 3, quick 1)")
-    p.add_argument("--skip", choices=("one", "two"), action="append", default=[], help=argparse.SUPPRESS)
+    p.add_argument(
+        "--skip", choices=("one", "two"), action="append", default=[], help=argparse.SUPPRESS
+    )
     p.add_argument("--generate", action="store_true", help=argparse.SUPPRESS)
     p.add_argument("--raw-subscribers", action="store_true", help=argparse.SUPPRESS)
     p.add_argument("--port", type=int, help=argparse.SUPPRESS)
@@ -445,9 +599,14 @@ def main(argv=None) -> int:
         if "one" not in args.skip:
             result["one_daemon"] = one_daemon(tmp, loops, seconds, args.window, args.ingest_workers)
         if "two" not in args.skip:
-            result["two_daemons"] = two_daemons(tmp, args.batch_loops or (100 if q else 1000), args.batch,
-                                                args.messages or (5 if q else 20), args.repeats or (1 if q else 3),
-                                                args.ingest_workers)
+            result["two_daemons"] = two_daemons(
+                tmp,
+                args.batch_loops or (100 if q else 1000),
+                args.batch,
+                args.messages or (5 if q else 20),
+                args.repeats or (1 if q else 3),
+                args.ingest_workers,
+            )
     result["environment"]["loadavg_end"] = load_average()
     emit(result)
     return 0

@@ -37,19 +37,33 @@ MODELS = {
 FAULTS = ("poles", "gain", "bias", "drift", "noise", "stiction", "deadband")
 
 
-def spec(kind: str, window: int, level: float, calibration: str, train: int, on_delay: int) -> LoopSpec:
-    return LoopSpec.model_validate({
-        "model": MODELS[kind], "undermodelling": {"lags": 20}, "training": {"samples": train},
-        "test": {"window": window, "level": level, "calibration": calibration},
-        "alarm": {"on_delay": on_delay}})
+def spec(
+    kind: str, window: int, level: float, calibration: str, train: int, on_delay: int
+) -> LoopSpec:
+    return LoopSpec.model_validate(
+        {
+            "model": MODELS[kind],
+            "undermodelling": {"lags": 20},
+            "training": {"samples": train},
+            "test": {"window": window, "level": level, "calibration": calibration},
+            "alarm": {"on_delay": on_delay},
+        }
+    )
 
 
 def episodes(det: Detector, out, on_delay: int, off_delay: int) -> list[int]:
     """Sample indices of the ``raised`` events of the variance test over a processed record."""
     tracker = AlarmTracker("x", on_delay=on_delay, off_delay=off_delay)
     tested = ~np.isnan(out.statistic)
-    events = tracker.observe_many("variance", out.alarm, tested, np.arange(len(out.alarm)), out.statistic,
-                                  lower=det.thresholds.lower, upper=det.thresholds.upper)
+    events = tracker.observe_many(
+        "variance",
+        out.alarm,
+        tested,
+        np.arange(len(out.alarm)),
+        out.statistic,
+        lower=det.thresholds.lower,
+        upper=det.thresholds.upper,
+    )
     return [int(e["t"]) for e in events if e["kind"] == "raised"]
 
 
@@ -76,10 +90,16 @@ def experiment(kind, window, level, calibration, seeds, n, train, on_delay, faul
             after = [k - at for k in episodes(det_f, out_f, on_delay, off_delay) if k >= at]
             # a raise already standing at the fault counts as no detection of it
             delays[f].append(after[0] if after else None)
-    return {"plant": kind, "calibration": calibration, "window": window, "level": level, "on_delay": on_delay,
-            "h0_window_rejection": {"median": float(np.median(rej)), "min": min(rej), "max": max(rej)},
-            "episodes_per_1e5": {"median": float(np.median(eps)), "min": min(eps), "max": max(eps)},
-            "delay": {f: d for f, d in delays.items()}}
+    return {
+        "plant": kind,
+        "calibration": calibration,
+        "window": window,
+        "level": level,
+        "on_delay": on_delay,
+        "h0_window_rejection": {"median": float(np.median(rej)), "min": min(rej), "max": max(rej)},
+        "episodes_per_1e5": {"median": float(np.median(eps)), "min": min(eps), "max": max(eps)},
+        "delay": {f: d for f, d in delays.items()},
+    }
 
 
 def main(argv=None) -> int:
@@ -91,17 +111,36 @@ def main(argv=None) -> int:
     args = p.parse_args(argv)
     seeds = range(1 if args.quick else args.seeds)
     n = 20_000 if args.quick else args.samples
-    grid = [(k, w, lv, c, d) for k in MODELS for c in ("chi2", "scaled") for (w, lv, d) in
-            ((500, 0.05, 1), (500, 0.001, 1), (500, 0.001, 100), (500, 1e-4, 100))]
+    grid = [
+        (k, w, lv, c, d)
+        for k in MODELS
+        for c in ("chi2", "scaled")
+        for (w, lv, d) in ((500, 0.05, 1), (500, 0.001, 1), (500, 0.001, 100), (500, 1e-4, 100))
+    ]
     if args.quick:
         grid = grid[:2]
     results = []
     for k, w, lv, c, d in grid:
         print(f"{k} {c} N={w} level={lv} on_delay={d}", file=sys.stderr, flush=True)
-        with_faults = (lv, d) in ((0.001, 1), (1e-4, 100))   # the paper-like setting and the defaults
-        results.append(experiment(k, w, lv, c, seeds, n, args.train, d, FAULTS if with_faults else ()))
-    print(json.dumps({"seeds": len(seeds), "samples_per_seed": n, "train": args.train, "lags": 20,
-                      "results": results}, indent=1))
+        with_faults = (lv, d) in (
+            (0.001, 1),
+            (1e-4, 100),
+        )  # the paper-like setting and the defaults
+        results.append(
+            experiment(k, w, lv, c, seeds, n, args.train, d, FAULTS if with_faults else ())
+        )
+    print(
+        json.dumps(
+            {
+                "seeds": len(seeds),
+                "samples_per_seed": n,
+                "train": args.train,
+                "lags": 20,
+                "results": results,
+            },
+            indent=1,
+        )
+    )
     return 0
 
 

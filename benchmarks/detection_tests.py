@@ -51,50 +51,74 @@ WEEK_S = 7 * 24 * 3600
 TRAIN = 5000
 PLANTS = {
     # name: (constructor, the window test's model entry as a user would give it)
-    "dc_motor": (lambda seed: plants.dc_motor(seed=seed),
-                 {"a": [-0.8930], "b": [0.1067], "nk": 1}),
+    "dc_motor": (lambda seed: plants.dc_motor(seed=seed), {"a": [-0.8930], "b": [0.1067], "nk": 1}),
     "fopdt_regulation": (lambda seed: regulating_fopdt(seed=seed), {"na": 1, "nb": 1, "nk": 6}),
     "sopdt": (lambda seed: plants.sopdt(seed=seed), {"na": 1, "nb": 1, "nk": 4}),
 }
 # (label, fault kind, magnitude: None is the plant's default)
-FAULTS = (("poles", "poles", None), ("gain_x1.3", "gain", 1.3), ("noise_x2", "noise", 2.0),
-          ("bias", "bias", None), ("drift", "drift", None), ("stiction", "stiction", None))
+FAULTS = (
+    ("poles", "poles", None),
+    ("gain_x1.3", "gain", 1.3),
+    ("noise_x2", "noise", 2.0),
+    ("bias", "bias", None),
+    ("drift", "drift", None),
+    ("stiction", "stiction", None),
+)
 METHODS = ("window", "cusum", "score", "combined")
 TEP_DIR = Path(__file__).parent / "data" / "tep"
 # XMV(k) -> XMEAS(j), from the data README (0-based columns: XMEAS(j) is j-1, XMV(k) is 40+k)
-TEP_LOOPS = {"loop5": (5, 5), "loop7": (7, 12), "loop8": (8, 15), "loop10": (10, 21),
-             "loop11": (11, 17), "loop18": (10, 9)}
+TEP_LOOPS = {
+    "loop5": (5, 5),
+    "loop7": (7, 12),
+    "loop8": (8, 15),
+    "loop10": (10, 21),
+    "loop11": (11, 17),
+    "loop18": (10, 9),
+}
 
 
 def monitors(u, y, arl0: float, **kw) -> dict[str, InnovationMonitor]:
     """The three new methods, each with its share of the target ARL0 (see the module doc)."""
     n_cusum = 4
-    return {"cusum": InnovationMonitor.fit(u, y, arl0=arl0 * n_cusum / 5, **kw),
-            "score": InnovationMonitor.fit(u, y, arl0=arl0 / 5, **kw),
-            "combined": InnovationMonitor.fit(u, y, arl0=arl0, **kw)}
+    return {
+        "cusum": InnovationMonitor.fit(u, y, arl0=arl0 * n_cusum / 5, **kw),
+        "score": InnovationMonitor.fit(u, y, arl0=arl0 / 5, **kw),
+        "combined": InnovationMonitor.fit(u, y, arl0=arl0, **kw),
+    }
 
 
 def alarm_times(method: str, mon: InnovationMonitor, u, y) -> list[int]:
     a = mon.alarms(u, y)
-    keys = {"cusum": ("mean_up", "mean_down", "variance_up", "variance_down"),
-            "score": ("score",), "combined": tuple(a)}[method]
+    keys = {
+        "cusum": ("mean_up", "mean_down", "variance_up", "variance_down"),
+        "score": ("score",),
+        "combined": tuple(a),
+    }[method]
     return sorted(k for key in keys for k in a[key])
 
 
 def window_spec(entry: dict) -> LoopSpec:
-    return LoopSpec.model_validate({"model": entry, "undermodelling": {"lags": 20},
-                                    "training": {"samples": TRAIN}})
+    return LoopSpec.model_validate(
+        {"model": entry, "undermodelling": {"lags": 20}, "training": {"samples": TRAIN}}
+    )
 
 
 def window_raised(det: Detector, u, y) -> list[int]:
     out = det.process(u, y)
     s = det.spec
-    tracker = AlarmTracker("x", on_delay=s.alarm.on_delay,
-                           off_delay=s.alarm.off_delay or s.test.window)
+    tracker = AlarmTracker(
+        "x", on_delay=s.alarm.on_delay, off_delay=s.alarm.off_delay or s.test.window
+    )
     tested = ~np.isnan(out.statistic)
-    events = tracker.observe_many("variance", out.alarm, tested, np.arange(len(out.alarm)),
-                                  out.statistic, lower=det.thresholds.lower,
-                                  upper=det.thresholds.upper)
+    events = tracker.observe_many(
+        "variance",
+        out.alarm,
+        tested,
+        np.arange(len(out.alarm)),
+        out.statistic,
+        lower=det.thresholds.lower,
+        upper=det.thresholds.upper,
+    )
     return [int(e["t"]) for e in events if e["kind"] == "raised"]
 
 
@@ -135,12 +159,19 @@ def plant_experiment(name: str, seeds, n: int, at: int, after: int, lags: int = 
                 delays[label][m].append(later[0] if later else None)
         print(f"  {name} seed {seed}: false so far {false}", file=sys.stderr, flush=True)
     s = mons["combined"].structure
-    return {"plant": name, "samples": total, "train": TRAIN, "arl0": arl0,
-            "false_per_1e6": {m: false[m] * 1e6 / total for m in METHODS},
-            "false_count": false, "false_count_per_seed": per_seed, "delay": delays,
-            "fit_seconds_median": float(np.median(fits)),
-            "structure_last_seed": {"na": s.na, "nb": s.nb, "nk": s.nk, "nd": s.nd},
-            "unsupported": unsupported}
+    return {
+        "plant": name,
+        "samples": total,
+        "train": TRAIN,
+        "arl0": arl0,
+        "false_per_1e6": {m: false[m] * 1e6 / total for m in METHODS},
+        "false_count": false,
+        "false_count_per_seed": per_seed,
+        "delay": delays,
+        "fit_seconds_median": float(np.median(fits)),
+        "structure_last_seed": {"na": s.na, "nb": s.nb, "nk": s.nk, "nd": s.nd},
+        "unsupported": unsupported,
+    }
 
 
 def _tep(name: str) -> np.ndarray:
@@ -152,22 +183,30 @@ def _tep(name: str) -> np.ndarray:
 def tep_experiment() -> dict:
     arl0 = WEEK_S / 180.0
     train = _tep("d00.dat.gz")
-    runs = {"d00_te": _tep("d00_te.dat.gz"), "d01_te": _tep("d01_te.dat.gz"),
-            "d04_te": _tep("d04_te.dat.gz"), "d14_te": _tep("d14_te.dat.gz")}
+    runs = {
+        "d00_te": _tep("d00_te.dat.gz"),
+        "d01_te": _tep("d01_te.dat.gz"),
+        "d04_te": _tep("d04_te.dat.gz"),
+        "d14_te": _tep("d14_te.dat.gz"),
+    }
     flags = {m: {r: np.zeros(960, bool) for r in runs} for m in METHODS}
     per_loop = {}
     for loop, (k, j) in TEP_LOOPS.items():
         cu, cy = 40 + k, j - 1
         u, y = train[:, cu], train[:, cy]
-        spec = LoopSpec.model_validate({"model": {"na": 2, "nb": 2, "nk": 1},
-                                        "undermodelling": {"lags": 20},
-                                        "training": {"samples": 480},
-                                        "test": {"window": 50}})
+        spec = LoopSpec.model_validate(
+            {
+                "model": {"na": 2, "nb": 2, "nk": 1},
+                "undermodelling": {"lags": 20},
+                "training": {"samples": 480},
+                "test": {"window": 50},
+            }
+        )
         det = Detector(spec).fit(u[:480], y[:480])
         state = det.to_state()
         try:
             mons = monitors(u, y, arl0, block=50, max_delay=20)
-        except ValueError as exc:          # training_failed, reported with its reason
+        except ValueError as exc:  # training_failed, reported with its reason
             per_loop[loop] = {"training_failed": str(exc)}
             mons = None
         info = {}
@@ -179,40 +218,69 @@ def tep_experiment() -> dict:
             if mons is not None:
                 for m in METHODS[1:]:
                     f = mons[m].flags(d[:, cu], d[:, cy])
-                    keys = {"cusum": [x for x in f if x != "score"], "score": ["score"],
-                            "combined": list(f)}[m]
+                    keys = {
+                        "cusum": [x for x in f if x != "score"],
+                        "score": ["score"],
+                        "combined": list(f),
+                    }[m]
                     fm = np.any([f[x] for x in keys], axis=0)
                     flags[m][r] |= fm
                     info[r][m] = float(fm.mean())
         if mons is not None:
             s = mons["combined"].structure
-            per_loop[loop] = {"structure": {"na": s.na, "nb": s.nb, "nk": s.nk, "nd": s.nd},
-                              "supported": mons["combined"].calibration.supported,
-                              "reason": mons["combined"].calibration.reason, "flagged": info}
-    summary = {m: {"d00_te_flagged_any_loop": float(flags[m]["d00_te"].mean()),
-                   **{f"{r}_detection_rate": float(flags[m][r][160:].mean())
-                      for r in ("d01_te", "d04_te", "d14_te")}} for m in METHODS}
-    return {"arl0": arl0, "train": len(train), "loops": per_loop, "summary": summary,
-            "pca_reference": {"far_d00_te": {"T2": 0.014, "Q": 0.016},
-                              "detection": {"d01_te": {"T2": 0.992, "Q": 0.997},
-                                            "d04_te": {"T2": 0.044, "Q": 0.962},
-                                            "d14_te": {"T2": 0.842, "Q": 1.0}},
-                              "source": "Russell, Chiang and Braatz 2000, Tables 3-4"}}
+            per_loop[loop] = {
+                "structure": {"na": s.na, "nb": s.nb, "nk": s.nk, "nd": s.nd},
+                "supported": mons["combined"].calibration.supported,
+                "reason": mons["combined"].calibration.reason,
+                "flagged": info,
+            }
+    summary = {
+        m: {
+            "d00_te_flagged_any_loop": float(flags[m]["d00_te"].mean()),
+            **{
+                f"{r}_detection_rate": float(flags[m][r][160:].mean())
+                for r in ("d01_te", "d04_te", "d14_te")
+            },
+        }
+        for m in METHODS
+    }
+    return {
+        "arl0": arl0,
+        "train": len(train),
+        "loops": per_loop,
+        "summary": summary,
+        "pca_reference": {
+            "far_d00_te": {"T2": 0.014, "Q": 0.016},
+            "detection": {
+                "d01_te": {"T2": 0.992, "Q": 0.997},
+                "d04_te": {"T2": 0.044, "Q": 0.962},
+                "d14_te": {"T2": 0.842, "Q": 1.0},
+            },
+            "source": "Russell, Chiang and Braatz 2000, Tables 3-4",
+        },
+    }
 
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--quick", action="store_true", help="one seed, short records")
     p.add_argument("--seeds", type=int, default=5)
-    p.add_argument("--samples", type=int, default=200_000,
-                   help="fault-free test samples per seed")
-    p.add_argument("--at", type=int, default=2150,
-                   help="fault onset (2150: on no square-wave edge, no multiple of 200 or 300)")
+    p.add_argument("--samples", type=int, default=200_000, help="fault-free test samples per seed")
+    p.add_argument(
+        "--at",
+        type=int,
+        default=2150,
+        help="fault onset (2150: on no square-wave edge, no multiple of 200 or 300)",
+    )
     p.add_argument("--after", type=int, default=6000, help="samples simulated after the fault")
     p.add_argument("--plants", default=",".join(PLANTS))
     p.add_argument("--no-tep", action="store_true")
-    p.add_argument("--lags", type=int, default=20,
-                   help="L of the new tests' normalisation (0: innovation variance only)")
+    p.add_argument(
+        "--lags",
+        type=int,
+        default=20,
+        help="L of the new tests' normalisation (0: innovation variance only)",
+    )
     args = p.parse_args(argv)
     seeds = range(1 if args.quick else args.seeds)
     n = 20_000 if args.quick else args.samples

@@ -71,7 +71,7 @@ def rss_kib(pid: int) -> int | None:
 def cpu_seconds(pid: int) -> float | None:
     try:
         fields = Path(f"/proc/{pid}/stat").read_text().rpartition(")")[2].split()
-        return (int(fields[11]) + int(fields[12])) / CLK_TCK   # utime, stime
+        return (int(fields[11]) + int(fields[12])) / CLK_TCK  # utime, stime
     except (OSError, ValueError, IndexError):
         return None
 
@@ -93,7 +93,15 @@ def status_counters(session) -> dict | None:
     """Summed counters of every loop, and the count per state, or None if the query failed."""
     import msgpack
 
-    total = {"loops": 0, "samples": 0, "tested": 0, "alarms_raised": 0, "rejected": 0, "lost": 0, "states": {}}
+    total = {
+        "loops": 0,
+        "samples": 0,
+        "tested": 0,
+        "alarms_raised": 0,
+        "rejected": 0,
+        "lost": 0,
+        "states": {},
+    }
     try:
         for reply in session.get("loopwatch/status/**", timeout=10.0):
             if reply.ok is None:
@@ -124,16 +132,36 @@ def daemon_status(session) -> dict | None:
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--minutes", type=float, default=10.0, help="length of the run (default %(default)s)")
+    p.add_argument(
+        "--minutes", type=float, default=10.0, help="length of the run (default %(default)s)"
+    )
     p.add_argument("--quick", action="store_true", help="a 1-minute run (overrides --minutes)")
     p.add_argument("--loops", type=int, default=50, help="number of loops (default %(default)s)")
-    p.add_argument("--rate", type=float, default=10.0, help="plant samples per simulated second (default %(default)s)")
-    p.add_argument("--speed", type=float, default=20.0, help="simulated time / wall time (default %(default)s)")
+    p.add_argument(
+        "--rate",
+        type=float,
+        default=10.0,
+        help="plant samples per simulated second (default %(default)s)",
+    )
+    p.add_argument(
+        "--speed", type=float, default=20.0, help="simulated time / wall time (default %(default)s)"
+    )
     p.add_argument("--as-fast-as-possible", action="store_true", help="do not pace the plant")
-    p.add_argument("--batch", type=int, default=1, help="samples per plant message (default %(default)s)")
-    p.add_argument("--training", type=int, default=1000, help="training samples per loop (default %(default)s)")
-    p.add_argument("--window", type=int, default=500, help="test window per loop (default %(default)s)")
-    p.add_argument("--interval", type=float, default=None, help="seconds between RSS samples (default 5, quick 2)")
+    p.add_argument(
+        "--batch", type=int, default=1, help="samples per plant message (default %(default)s)"
+    )
+    p.add_argument(
+        "--training", type=int, default=1000, help="training samples per loop (default %(default)s)"
+    )
+    p.add_argument(
+        "--window", type=int, default=500, help="test window per loop (default %(default)s)"
+    )
+    p.add_argument(
+        "--interval",
+        type=float,
+        default=None,
+        help="seconds between RSS samples (default 5, quick 2)",
+    )
     p.add_argument("--keep", action="store_true", help="keep the temporary directory (logs, state)")
     args = p.parse_args(argv)
     minutes = 1.0 if args.quick else args.minutes
@@ -147,40 +175,107 @@ def main(argv=None) -> int:
     loops = [f"soak/m{i:03d}=dc_motor:seed={i}" for i in range(args.loops)]
     ids = [spec.partition("=")[0] for spec in loops]
     loop_args = [a for spec in loops for a in ("--loops", spec)]
-    fault_at = f"{duration / 3 * args.speed:.0f}s"   # simulated seconds
+    fault_at = f"{duration / 3 * args.speed:.0f}s"  # simulated seconds
     fault_args = [a for lid in ids[::10] for a in ("--fault", f"{lid}@{fault_at}:poles")]
     errors: list[str] = []
-    result: dict = {"benchmark": "soak", "environment": environment(),
-                    "config": {"minutes": minutes, "loops": args.loops, "rate": args.rate,
-                               "speed": None if args.as_fast_as_possible else args.speed,
-                               "batch": args.batch, "training": args.training, "window": args.window,
-                               "interval_s": interval, "warmup_s": warmup, "faulty_loops": len(ids[::10])}}
+    result: dict = {
+        "benchmark": "soak",
+        "environment": environment(),
+        "config": {
+            "minutes": minutes,
+            "loops": args.loops,
+            "rate": args.rate,
+            "speed": None if args.as_fast_as_possible else args.speed,
+            "batch": args.batch,
+            "training": args.training,
+            "window": args.window,
+            "interval_s": interval,
+            "warmup_s": warmup,
+            "faulty_loops": len(ids[::10]),
+        },
+    }
     daemon = plant = session = None
     samples: list[dict] = []
     try:
         reg = tmp / "registry.yaml"
-        text = subprocess.run([sys.executable, str(PLANT), *loop_args, "--print-registry",
-                               "--training-samples", str(args.training), "--window", str(args.window)],
-                              check=True, capture_output=True, text=True).stdout
+        text = subprocess.run(
+            [
+                sys.executable,
+                str(PLANT),
+                *loop_args,
+                "--print-registry",
+                "--training-samples",
+                str(args.training),
+                "--window",
+                str(args.window),
+            ],
+            check=True,
+            capture_output=True,
+            text=True,
+        ).stdout
         reg.write_text(text)
         port = free_port()
         daemon_log = open(tmp / "daemon.log", "w")
-        daemon = subprocess.Popen([sys.executable, "-m", "loopwatch.commands.cli", "serve", "--registry", str(reg),
-                                   "--state-dir", str(tmp / "state"), "--listen", f"tcp/127.0.0.1:{port}",
-                                   "--daemon-id", DAEMON_ID],
-                                  stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=daemon_log,
-                                  preexec_fn=die_with_parent)
-        if not wait_until(lambda: "daemon_started" in (tmp / "daemon.log").read_text() or daemon.poll() is not None,
-                          timeout=60) or daemon.poll() is not None:
-            raise RuntimeError(f"the daemon did not start: {(tmp / 'daemon.log').read_text()[-2000:]}")
+        daemon = subprocess.Popen(
+            [
+                sys.executable,
+                "-m",
+                "loopwatch.commands.cli",
+                "serve",
+                "--registry",
+                str(reg),
+                "--state-dir",
+                str(tmp / "state"),
+                "--listen",
+                f"tcp/127.0.0.1:{port}",
+                "--daemon-id",
+                DAEMON_ID,
+            ],
+            stdin=subprocess.DEVNULL,
+            stdout=subprocess.DEVNULL,
+            stderr=daemon_log,
+            preexec_fn=die_with_parent,
+        )
+        if (
+            not wait_until(
+                lambda: (
+                    "daemon_started" in (tmp / "daemon.log").read_text()
+                    or daemon.poll() is not None
+                ),
+                timeout=60,
+            )
+            or daemon.poll() is not None
+        ):
+            raise RuntimeError(
+                f"the daemon did not start: {(tmp / 'daemon.log').read_text()[-2000:]}"
+            )
         session = zenoh.open(client_config(port))
-        log(f"daemon pid {daemon.pid} up on port {port}, {args.loops} loops; RSS {rss_kib(daemon.pid)} KiB")
-        pace = ["--as-fast-as-possible"] if args.as_fast_as_possible else ["--speed", str(args.speed)]
+        log(
+            f"daemon pid {daemon.pid} up on port {port}, {args.loops} loops; RSS {rss_kib(daemon.pid)} KiB"
+        )
+        pace = (
+            ["--as-fast-as-possible"] if args.as_fast_as_possible else ["--speed", str(args.speed)]
+        )
         plant_log = open(tmp / "plant.log", "w")
-        plant = subprocess.Popen([sys.executable, str(PLANT), *loop_args, *fault_args, "--rate", str(args.rate),
-                                  *pace, "--batch", str(args.batch), "--connect", f"tcp/127.0.0.1:{port}"],
-                                 stdin=subprocess.DEVNULL, stdout=plant_log, stderr=subprocess.STDOUT,
-                                 preexec_fn=die_with_parent)
+        plant = subprocess.Popen(
+            [
+                sys.executable,
+                str(PLANT),
+                *loop_args,
+                *fault_args,
+                "--rate",
+                str(args.rate),
+                *pace,
+                "--batch",
+                str(args.batch),
+                "--connect",
+                f"tcp/127.0.0.1:{port}",
+            ],
+            stdin=subprocess.DEVNULL,
+            stdout=plant_log,
+            stderr=subprocess.STDOUT,
+            preexec_fn=die_with_parent,
+        )
         started = time.monotonic()
         next_sample = started
         while True:
@@ -191,23 +286,39 @@ def main(argv=None) -> int:
                 errors.append(f"the daemon exited with {daemon.returncode}")
                 break
             if plant.poll() is not None:
-                errors.append(f"the plant exited with {plant.returncode}: {(tmp / 'plant.log').read_text()[-500:]}")
+                errors.append(
+                    f"the plant exited with {plant.returncode}: {(tmp / 'plant.log').read_text()[-500:]}"
+                )
                 break
             if now >= next_sample:
-                point = {"s": round(now - started, 2), "rss_kib": rss_kib(daemon.pid),
-                         "cpu_s": cpu_seconds(daemon.pid), "plant_rss_kib": rss_kib(plant.pid)}
+                point = {
+                    "s": round(now - started, 2),
+                    "rss_kib": rss_kib(daemon.pid),
+                    "cpu_s": cpu_seconds(daemon.pid),
+                    "plant_rss_kib": rss_kib(plant.pid),
+                }
                 counters = status_counters(session)
                 if counters is not None:
-                    point.update(samples=counters["samples"], tested=counters["tested"], states=counters["states"])
+                    point.update(
+                        samples=counters["samples"],
+                        tested=counters["tested"],
+                        states=counters["states"],
+                    )
                 samples.append(point)
-                log(f"t={point['s']:6.1f}s RSS {point['rss_kib']} KiB, cpu {point['cpu_s']} s, "
-                    f"samples {point.get('samples')}, states {point.get('states')}")
+                log(
+                    f"t={point['s']:6.1f}s RSS {point['rss_kib']} KiB, cpu {point['cpu_s']} s, "
+                    f"samples {point.get('samples')}, states {point.get('states')}"
+                )
                 next_sample += interval
             time.sleep(max(0.0, min(0.2, next_sample - time.monotonic())))
         elapsed = time.monotonic() - started
         final = status_counters(session)
         dstat = daemon_status(session)
-        end_point = {"s": round(elapsed, 2), "rss_kib": rss_kib(daemon.pid), "cpu_s": cpu_seconds(daemon.pid)}
+        end_point = {
+            "s": round(elapsed, 2),
+            "rss_kib": rss_kib(daemon.pid),
+            "cpu_s": cpu_seconds(daemon.pid),
+        }
         if end_point["rss_kib"] is not None:
             samples.append(end_point)
 
@@ -218,24 +329,36 @@ def main(argv=None) -> int:
             rss_warm, rss_end = after[0]["rss_kib"], after[-1]["rss_kib"]
             growth = 100.0 * (rss_end - rss_warm) / rss_warm
             result["rss"] = {
-                "start_kib": samples[0]["rss_kib"], "after_warmup_kib": rss_warm, "end_kib": rss_end,
+                "start_kib": samples[0]["rss_kib"],
+                "after_warmup_kib": rss_warm,
+                "end_kib": rss_end,
                 "max_kib": max(pt["rss_kib"] for pt in samples if pt["rss_kib"] is not None),
                 "growth_after_warmup_pct": growth,
-                "slope_after_warmup_kib_per_min": slope_per_minute([(pt["s"], pt["rss_kib"]) for pt in after]),
-                "target_growth_pct": TARGET_GROWTH_PCT, "meets_target": growth < TARGET_GROWTH_PCT,
+                "slope_after_warmup_kib_per_min": slope_per_minute(
+                    [(pt["s"], pt["rss_kib"]) for pt in after]
+                ),
+                "target_growth_pct": TARGET_GROWTH_PCT,
+                "meets_target": growth < TARGET_GROWTH_PCT,
             }
         warm_counts = next((pt for pt in after if "samples" in pt), None)
         if final is None:
             errors.append("the final status query failed")
         else:
             result["processed"] = {
-                "messages": final["samples"] // max(1, args.batch), "samples": final["samples"],
-                "tested": final["tested"], "alarms_raised": final["alarms_raised"],
-                "rejected": final["rejected"], "lost": final["lost"], "states": final["states"],
+                "messages": final["samples"] // max(1, args.batch),
+                "samples": final["samples"],
+                "tested": final["tested"],
+                "alarms_raised": final["alarms_raised"],
+                "rejected": final["rejected"],
+                "lost": final["lost"],
+                "states": final["states"],
                 "loops_answering": final["loops"],
                 "samples_per_s": final["samples"] / elapsed,
-                "samples_per_s_after_warmup": ((final["samples"] - warm_counts["samples"]) /
-                                               (elapsed - warm_counts["s"]) if warm_counts else None),
+                "samples_per_s_after_warmup": (
+                    (final["samples"] - warm_counts["samples"]) / (elapsed - warm_counts["s"])
+                    if warm_counts
+                    else None
+                ),
             }
             if final["loops"] != args.loops:
                 errors.append(f"{final['loops']} of {args.loops} loops answered the status query")

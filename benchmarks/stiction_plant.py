@@ -36,8 +36,13 @@ def read_record(path: Path) -> dict:
         lines = list(csv.reader(fh, delimiter="\t"))
     sample_time = float(lines[1][1])
     rows = np.array([[float(v) for v in line[1:5]] for line in lines[5:] if line and line[0]])
-    return {"u": rows[:, 0], "y": rows[:, 1], "r": rows[:, 2], "manual": rows[:, 3] != 1,
-            "sample_time": sample_time}
+    return {
+        "u": rows[:, 0],
+        "y": rows[:, 1],
+        "r": rows[:, 2],
+        "manual": rows[:, 3] != 1,
+        "sample_time": sample_time,
+    }
 
 
 def rates(pairs: list[tuple[bool, bool]]) -> dict:
@@ -46,8 +51,16 @@ def rates(pairs: list[tuple[bool, bool]]) -> dict:
     tn = sum(1 for truth, said in pairs if not truth and not said)
     fp = sum(1 for truth, said in pairs if not truth and said)
     sens, spec = tp / (tp + fn), tn / (tn + fp)
-    return {"tp": tp, "fn": fn, "tn": tn, "fp": fp, "accuracy": (tp + tn) / len(pairs),
-            "sensitivity": sens, "specificity": spec, "balanced_accuracy": (sens + spec) / 2}
+    return {
+        "tp": tp,
+        "fn": fn,
+        "tn": tn,
+        "fp": fp,
+        "accuracy": (tp + tn) / len(pairs),
+        "sensitivity": sens,
+        "specificity": spec,
+        "balanced_accuracy": (sens + spec) / 2,
+    }
 
 
 def main() -> int:
@@ -55,25 +68,37 @@ def main() -> int:
     for folder, label in LABELS.items():
         for path in sorted((DATA / folder).glob("*.txt.gz")):
             rec = read_record(path)
-            out = assess(rec["u"], rec["y"], rec["r"], rec["manual"],
-                         sample_time=rec["sample_time"], u_limits=(0.0, 100.0))
+            out = assess(
+                rec["u"],
+                rec["y"],
+                rec["r"],
+                rec["manual"],
+                sample_time=rec["sample_time"],
+                u_limits=(0.0, 100.0),
+            )
             st, osc = out["stiction"], out["oscillation"]
-            rows.append({
-                "file": f"{folder}/{path.name}", "stiction": label,
-                "detected": bool(st and st["detected"]),
-                "index": st and st["index"],
-                "methods": {m: st and st["methods"][m]["verdict"] for m in METHODS},
-                "figures": {m: st and st["methods"][m]["figure"] for m in METHODS},
-                "oscillating": bool(osc and osc["detected"]),
-                "period_s": osc and osc["period_s"],
-            })
+            rows.append(
+                {
+                    "file": f"{folder}/{path.name}",
+                    "stiction": label,
+                    "detected": bool(st and st["detected"]),
+                    "index": st and st["index"],
+                    "methods": {m: st and st["methods"][m]["verdict"] for m in METHODS},
+                    "figures": {m: st and st["methods"][m]["figure"] for m in METHODS},
+                    "oscillating": bool(osc and osc["detected"]),
+                    "period_s": osc and osc["period_s"],
+                }
+            )
     result = {
         "records": len(rows),
         "combined": rates([(r["stiction"], r["detected"]) for r in rows]),
-        "methods": {m: rates([(r["stiction"], bool(r["methods"][m])) for r in rows])
-                    for m in METHODS},
-        "oscillating": {"stiction": sum(r["oscillating"] for r in rows if r["stiction"]),
-                        "non_stiction": sum(r["oscillating"] for r in rows if not r["stiction"])},
+        "methods": {
+            m: rates([(r["stiction"], bool(r["methods"][m])) for r in rows]) for m in METHODS
+        },
+        "oscillating": {
+            "stiction": sum(r["oscillating"] for r in rows if r["stiction"]),
+            "non_stiction": sum(r["oscillating"] for r in rows if not r["stiction"]),
+        },
         "rows": rows,
     }
     json.dump(result, sys.stdout, indent=1)

@@ -16,16 +16,20 @@ def _parse(kind, text: str):
     try:
         return kind(text)
     except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not a{'n integer' if kind is int else ' number'}") from None
+        raise argparse.ArgumentTypeError(
+            f"{text!r} is not a{'n integer' if kind is int else ' number'}"
+        ) from None
 
 
 def positive(kind):
     """``kind`` (int or float) greater than 0 and finite."""
+
     def convert(text: str):
         value = _parse(kind, text)
         if not (value > 0 and math.isfinite(value)):
             raise argparse.ArgumentTypeError(f"must be > 0, got {text!r}")
         return value
+
     convert.__name__ = f"positive {kind.__name__}"
     return convert
 
@@ -56,13 +60,16 @@ def parse_args(parser: argparse.ArgumentParser, argv: list[str] | None):
 def command(make_parser):
     """A client's ``cli(argv=None) -> int`` from its body ``(parser, args) -> int``: the parser
     is made and the arguments parsed first, and ``--help`` or a usage error returns its code."""
+
     def wrap(body):
         @functools.wraps(body)
         def cli(argv: list[str] | None = None) -> int:
             parser = make_parser()
             args = parse_args(parser, argv)
             return args if isinstance(args, int) else body(parser, args)
+
         return cli
+
     return wrap
 
 
@@ -82,7 +89,7 @@ def stop_on_signals():
     for sig in (signal.SIGINT, signal.SIGTERM):
         try:
             previous[sig] = signal.signal(sig, lambda *_: stop.set())
-        except ValueError:   # not the main thread
+        except ValueError:  # not the main thread
             pass
     try:
         yield stop

@@ -68,7 +68,7 @@ def _already_registered(session: zenoh.Session, loop: str, text: str, timeout: f
     try:
         spec = parse_text(text, "entry", loop_id=loop)
     except (RegistryError, ValueError):
-        return False   # the daemon will say what is wrong with it
+        return False  # the daemon will say what is wrong with it
     oks, _ = _query(session, wire.registry_key(loop), timeout)
     if not oks:
         return False
@@ -91,12 +91,16 @@ def _describe(loop: str, event: dict) -> str:
     return line
 
 
-def _exchange(conf: zenoh.Config, items: list[tuple[str, str | None]], *, timeout: float, out) -> int:
+def _exchange(
+    conf: zenoh.Config, items: list[tuple[str, str | None]], *, timeout: float, out
+) -> int:
     """Put (text) or delete (None) each loop's registry key and wait for the outcomes."""
     outcomes: dict[str, dict] = {}
     lock = threading.Lock()
     done = threading.Condition(lock)
-    wanted = {loop: (UNREGISTER_OUTCOMES if text is None else REGISTER_OUTCOMES) for loop, text in items}
+    wanted = {
+        loop: (UNREGISTER_OUTCOMES if text is None else REGISTER_OUTCOMES) for loop, text in items
+    }
 
     def listener(loop: str):
         def on_event(sample: zenoh.Sample) -> None:
@@ -108,6 +112,7 @@ def _exchange(conf: zenoh.Config, items: list[tuple[str, str | None]], *, timeou
                 with done:
                     outcomes.setdefault(loop, event)
                     done.notify_all()
+
         return on_event
 
     session = zenoh.open(conf)
@@ -119,8 +124,12 @@ def _exchange(conf: zenoh.Config, items: list[tuple[str, str | None]], *, timeou
         started = time.monotonic()
         deadlines = {}
         for loop, text in items:
-            unchanged = text is not None and _already_registered(session, loop, text, min(timeout, 2.0))
-            deadlines[loop] = (time.monotonic() + min(timeout, UNCHANGED_GRACE)) if unchanged else None
+            unchanged = text is not None and _already_registered(
+                session, loop, text, min(timeout, 2.0)
+            )
+            deadlines[loop] = (
+                (time.monotonic() + min(timeout, UNCHANGED_GRACE)) if unchanged else None
+            )
             if text is None:
                 session.delete(wire.registry_key(loop))
             else:
@@ -129,8 +138,11 @@ def _exchange(conf: zenoh.Config, items: list[tuple[str, str | None]], *, timeou
         with done:
             while True:
                 now = time.monotonic()
-                pending = [loop for loop, _ in items if loop not in outcomes
-                           and (deadlines[loop] or final) > now]
+                pending = [
+                    loop
+                    for loop, _ in items
+                    if loop not in outcomes and (deadlines[loop] or final) > now
+                ]
                 if not pending:
                     break
                 done.wait(min((deadlines[loop] or final) for loop in pending) - now)
@@ -139,7 +151,7 @@ def _exchange(conf: zenoh.Config, items: list[tuple[str, str | None]], *, timeou
         for sub in subscribers:
             try:
                 sub.undeclare()
-            except Exception:   # closing anyway
+            except Exception:  # closing anyway
                 pass
         session.close()
     status = 0
@@ -149,7 +161,11 @@ def _exchange(conf: zenoh.Config, items: list[tuple[str, str | None]], *, timeou
         if event is None and deadlines[loop] is not None:
             print(f"{loop}: unchanged (this entry is already registered)", file=out, flush=True)
         elif event is None:
-            print(f"{PROG}: {loop}: no daemon answered within {timeout:g} s", file=sys.stderr, flush=True)
+            print(
+                f"{PROG}: {loop}: no daemon answered within {timeout:g} s",
+                file=sys.stderr,
+                flush=True,
+            )
             timed_out = True
         else:
             print(_describe(loop, event), file=out, flush=True)
@@ -158,8 +174,9 @@ def _exchange(conf: zenoh.Config, items: list[tuple[str, str | None]], *, timeou
     return 3 if timed_out else status
 
 
-def main_register(conf: zenoh.Config, entries: list[tuple[str, str]], *, timeout: float = 5.0,
-                  out=None) -> int:
+def main_register(
+    conf: zenoh.Config, entries: list[tuple[str, str]], *, timeout: float = 5.0, out=None
+) -> int:
     """Register each ``(loop, entry text)``; returns the exit status."""
     out = sys.stdout if out is None else out
     return _exchange(conf, list(entries), timeout=timeout, out=out)
@@ -176,8 +193,14 @@ def _model_summary(model: dict) -> str:
     return f"identified na={model.get('na')} nb={model.get('nb')} nk={model.get('nk', 1)}"
 
 
-def main_list(conf: zenoh.Config, selector: str | None = None, *, timeout: float = 5.0, as_json: bool = False,
-              out=None) -> int:
+def main_list(
+    conf: zenoh.Config,
+    selector: str | None = None,
+    *,
+    timeout: float = 5.0,
+    as_json: bool = False,
+    out=None,
+) -> int:
     out = sys.stdout if out is None else out
     session = zenoh.open(conf)
     try:
@@ -195,8 +218,15 @@ def main_list(conf: zenoh.Config, selector: str | None = None, *, timeout: float
         for e in entries:
             print(json.dumps(e), file=out)
     else:
-        rows = [(str(e.get("id")), str(e.get("source", "?")), str(e.get("samples", "?")),
-                 _model_summary(e.get("model") or {})) for e in entries]
+        rows = [
+            (
+                str(e.get("id")),
+                str(e.get("source", "?")),
+                str(e.get("samples", "?")),
+                _model_summary(e.get("model") or {}),
+            )
+            for e in entries
+        ]
         if rows:
             header = ("LOOP", "SOURCE", "SAMPLES", "MODEL")
             widths = [max(len(r[i]) for r in [header, *rows]) for i in range(3)]
@@ -212,6 +242,7 @@ def main_list(conf: zenoh.Config, selector: str | None = None, *, timeout: float
 
 # -- command line --------------------------------------------------------------------------------------
 
+
 def _read(path: str) -> str:
     if path == "-":
         return sys.stdin.read()
@@ -226,11 +257,15 @@ def _read(path: str) -> str:
 
 def _loop_arg(loop: str, where: str = "LOOP") -> str:
     if not is_loop_id(loop):
-        raise UsageError(f"{where} {loop!r} is not a loop id ('/'-separated chunks of [A-Za-z0-9_-])")
+        raise UsageError(
+            f"{where} {loop!r} is not a loop id ('/'-separated chunks of [A-Za-z0-9_-])"
+        )
     return loop
 
 
-def register_items(loop: str | None, entry: str | None, from_registry: str | None) -> list[tuple[str, str]]:
+def register_items(
+    loop: str | None, entry: str | None, from_registry: str | None
+) -> list[tuple[str, str]]:
     """The ``(loop, entry text)`` pairs that a register command sends."""
     if loop is not None:
         _loop_arg(loop)
@@ -263,8 +298,10 @@ def register_items(loop: str | None, entry: str | None, from_registry: str | Non
         if loop is None or ident == loop:
             items.append((ident, json.dumps(e)))
     if not items:
-        raise UsageError(f"--from-registry {from_registry}: " +
-                         (f"no entry with id {loop!r}" if loop else "no entries"))
+        raise UsageError(
+            f"--from-registry {from_registry}: "
+            + (f"no entry with id {loop!r}" if loop else "no entries")
+        )
     if len({ident for ident, _ in items}) != len(items):
         raise UsageError(f"--from-registry {from_registry}: duplicate loop ids")
     return items
@@ -272,21 +309,34 @@ def register_items(loop: str | None, entry: str | None, from_registry: str | Non
 
 def make_parser() -> argparse.ArgumentParser:
     common = argparse.ArgumentParser(add_help=False)
-    common.add_argument("--timeout", type=positive(float), default=5.0, metavar="SECONDS",
-                        help="how long to wait for the daemons (default %(default)s)")
+    common.add_argument(
+        "--timeout",
+        type=positive(float),
+        default=5.0,
+        metavar="SECONDS",
+        help="how long to wait for the daemons (default %(default)s)",
+    )
     add_zenoh_arguments(common)
     p = argparse.ArgumentParser(prog=PROG, description=__doc__.splitlines()[0].partition(": ")[2])
     sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
     r = sub.add_parser("register", parents=[common], help="register or replace loops")
-    r.add_argument("loop", nargs="?", metavar="LOOP", help="the loop id (optional if the entry names it)")
+    r.add_argument(
+        "loop", nargs="?", metavar="LOOP", help="the loop id (optional if the entry names it)"
+    )
     src = r.add_mutually_exclusive_group(required=True)
     src.add_argument("--entry", metavar="FILE", help="the entry, YAML or JSON; '-' reads stdin")
-    src.add_argument("--from-registry", metavar="REGISTRY", help="push the entries of a registry file")
+    src.add_argument(
+        "--from-registry", metavar="REGISTRY", help="push the entries of a registry file"
+    )
     u = sub.add_parser("unregister", parents=[common], help="unregister loops")
     u.add_argument("loops", nargs="+", metavar="LOOP")
     ls = sub.add_parser("list", parents=[common], help="list the registered loops")
-    ls.add_argument("selector", nargs="?", metavar="SELECTOR",
-                    help="loops to list, e.g. 'area1/**' (default all)")
+    ls.add_argument(
+        "selector",
+        nargs="?",
+        metavar="SELECTOR",
+        help="loops to list, e.g. 'area1/**' (default all)",
+    )
     ls.add_argument("--json", action="store_true", help="one JSON object per line")
     return p
 
@@ -303,7 +353,9 @@ def cli(parser: argparse.ArgumentParser, args: argparse.Namespace) -> int:
             try:
                 zenoh.Selector(selector)
             except Exception as exc:
-                raise UsageError(f"SELECTOR {args.selector!r} is not a valid key expression: {exc}") from None
+                raise UsageError(
+                    f"SELECTOR {args.selector!r} is not a valid key expression: {exc}"
+                ) from None
         conf = make_config(args)
     except UsageError as exc:
         return usage_error(parser, str(exc))

@@ -30,8 +30,18 @@ from loopwatch.commands.args import add_zenoh_arguments, make_config
 from loopwatch.spec import is_loop_id
 
 PROG = "loopwatch-status"
-COLUMNS = ("RANK", "LOOP", "STATE", "SEVERITY", "STATISTIC", "BAND", "ALARMS", "ASSESSED", "SAMPLES",
-           "REJECTED")
+COLUMNS = (
+    "RANK",
+    "LOOP",
+    "STATE",
+    "SEVERITY",
+    "STATISTIC",
+    "BAND",
+    "ALARMS",
+    "ASSESSED",
+    "SAMPLES",
+    "REJECTED",
+)
 
 
 def status_selector(selector: str | None) -> str:
@@ -87,17 +97,29 @@ def row(s: dict) -> tuple[str, ...]:
     elif state == "failed" and s.get("reason"):
         state += f" ({s['reason']})"
     band = f"[{_num(th['lower'])}, {_num(th['upper'])}]" if "lower" in th and "upper" in th else "-"
-    alarms = ",".join(test for test, active in sorted((s.get("alarms") or {}).items()) if active) or "-"
+    alarms = (
+        ",".join(test for test, active in sorted((s.get("alarms") or {}).items()) if active) or "-"
+    )
     rejected = counters.get("rejected") or {}
-    return (str(s.get("rank", "-")), str(s.get("loop", "?")), state, _num(s.get("severity")),
-            _num(s.get("statistic")), band, alarms, assessed(s.get("assessments")),
-            str(counters.get("samples", "-")),
-            str(sum(v for v in rejected.values() if isinstance(v, int))))
+    return (
+        str(s.get("rank", "-")),
+        str(s.get("loop", "?")),
+        state,
+        _num(s.get("severity")),
+        _num(s.get("statistic")),
+        band,
+        alarms,
+        assessed(s.get("assessments")),
+        str(counters.get("samples", "-")),
+        str(sum(v for v in rejected.values() if isinstance(v, int))),
+    )
 
 
 def table(rows: list[tuple[str, ...]], header=COLUMNS) -> str:
     widths = [max(len(r[i]) for r in [header, *rows]) for i in range(len(header))]
-    return "\n".join("  ".join(c.ljust(w) for c, w in zip(r, widths)).rstrip() for r in [header, *rows])
+    return "\n".join(
+        "  ".join(c.ljust(w) for c, w in zip(r, widths)).rstrip() for r in [header, *rows]
+    )
 
 
 def _get(session: zenoh.Session, selector: str, timeout: float) -> tuple[list, list[str]]:
@@ -114,7 +136,9 @@ def _get(session: zenoh.Session, selector: str, timeout: float) -> tuple[list, l
     return oks, errors
 
 
-def query_status(conf: zenoh.Config, selector: str | None = None, *, timeout: float = 5.0) -> tuple[list, list]:
+def query_status(
+    conf: zenoh.Config, selector: str | None = None, *, timeout: float = 5.0
+) -> tuple[list, list]:
     """The status maps, sorted by rank, and the error replies."""
     session = zenoh.open(conf)
     try:
@@ -124,8 +148,14 @@ def query_status(conf: zenoh.Config, selector: str | None = None, *, timeout: fl
     return sorted(oks, key=_sort_key), errors
 
 
-def main(conf: zenoh.Config, selector: str | None = None, *, timeout: float = 5.0, as_json: bool = False,
-         out=None) -> int:
+def main(
+    conf: zenoh.Config,
+    selector: str | None = None,
+    *,
+    timeout: float = 5.0,
+    as_json: bool = False,
+    out=None,
+) -> int:
     out = sys.stdout if out is None else out
     statuses, errors = query_status(conf, selector, timeout=timeout)
     if as_json:
@@ -149,12 +179,18 @@ def main_retrain(conf: zenoh.Config, loop: str, *, timeout: float = 5.0, out=Non
     finally:
         session.close()
     for reply in oks:
-        print(f"{reply.get('loop', loop)}: {reply.get('command', 'retrain')} {reply.get('result', '?')} "
-              f"(daemon {reply.get('daemon', '?')})", file=out, flush=True)
+        print(
+            f"{reply.get('loop', loop)}: {reply.get('command', 'retrain')} {reply.get('result', '?')} "
+            f"(daemon {reply.get('daemon', '?')})",
+            file=out,
+            flush=True,
+        )
     for err in errors:
         print(f"{PROG}: {loop}: retrain refused: {err}", file=sys.stderr, flush=True)
     if not oks and not errors:
-        print(f"{PROG}: {loop}: no daemon answered within {timeout:g} s", file=sys.stderr, flush=True)
+        print(
+            f"{PROG}: {loop}: no daemon answered within {timeout:g} s", file=sys.stderr, flush=True
+        )
         return 3
     return 1 if errors and not oks else 0
 
@@ -165,20 +201,28 @@ def _daemon_line(d: dict) -> str:
     started = d.get("started")
     if isinstance(started, (int, float)):
         started = datetime.fromtimestamp(started, timezone.utc).strftime("%Y-%m-%dT%H:%M:%SZ")
-    line = (f"{d.get('daemon', '?')}  loops={d.get('loops', '?')}  states={states}  {counters}  "
-            f"started={started}  registry={d.get('registry')}")
+    line = (
+        f"{d.get('daemon', '?')}  loops={d.get('loops', '?')}  states={states}  {counters}  "
+        f"started={started}  registry={d.get('registry')}"
+    )
     if d.get("registry_error"):
         line += f"  registry_error={d['registry_error']}"
     return line
 
 
-def main_daemons(conf: zenoh.Config, *, timeout: float = 5.0, as_json: bool = False, out=None) -> int:
+def main_daemons(
+    conf: zenoh.Config, *, timeout: float = 5.0, as_json: bool = False, out=None
+) -> int:
     out = sys.stdout if out is None else out
     session = zenoh.open(conf)
     try:
-        tokens = sorted({str(reply.ok.key_expr) for reply in session.liveliness().get(wire.ALL_DAEMONS,
-                                                                                        timeout=timeout)
-                         if reply.ok is not None})
+        tokens = sorted(
+            {
+                str(reply.ok.key_expr)
+                for reply in session.liveliness().get(wire.ALL_DAEMONS, timeout=timeout)
+                if reply.ok is not None
+            }
+        )
         answers, errors = [], []
         for key in tokens:
             oks, errs = _get(session, f"{key}/status", timeout)
@@ -199,13 +243,27 @@ def main_daemons(conf: zenoh.Config, *, timeout: float = 5.0, as_json: bool = Fa
 
 def make_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog=PROG, description=__doc__.splitlines()[0].partition(": ")[2])
-    p.add_argument("selector", nargs="?", metavar="SELECTOR", help="loops to show, e.g. 'area1/**' (default all)")
+    p.add_argument(
+        "selector",
+        nargs="?",
+        metavar="SELECTOR",
+        help="loops to show, e.g. 'area1/**' (default all)",
+    )
     what = p.add_mutually_exclusive_group()
-    what.add_argument("--retrain", metavar="LOOP", help="drop LOOP's baseline and commission it again")
-    what.add_argument("--daemons", action="store_true", help="list the live daemons and their status")
+    what.add_argument(
+        "--retrain", metavar="LOOP", help="drop LOOP's baseline and commission it again"
+    )
+    what.add_argument(
+        "--daemons", action="store_true", help="list the live daemons and their status"
+    )
     p.add_argument("--json", action="store_true", help="raw maps, one JSON object per line")
-    p.add_argument("--timeout", type=positive(float), default=5.0, metavar="SECONDS",
-                   help="how long to wait for replies (default %(default)s)")
+    p.add_argument(
+        "--timeout",
+        type=positive(float),
+        default=5.0,
+        metavar="SECONDS",
+        help="how long to wait for replies (default %(default)s)",
+    )
     add_zenoh_arguments(p)
     return p
 
@@ -220,7 +278,9 @@ def cli(parser: argparse.ArgumentParser, args: argparse.Namespace) -> int:
         try:
             zenoh.Selector(status_selector(args.selector))
         except Exception as exc:
-            return usage_error(parser, f"SELECTOR {args.selector!r} is not a valid key expression: {exc}")
+            return usage_error(
+                parser, f"SELECTOR {args.selector!r} is not a valid key expression: {exc}"
+            )
     try:
         conf = make_config(args)
     except Exception as exc:

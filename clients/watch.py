@@ -55,21 +55,33 @@ def format_line(key: str, msg: dict, received: str) -> str:
     """The human-readable line of one alarm, event or health message."""
     loop = msg.get("loop", "?")
     if key.endswith("/alarms"):
-        return (f"{received} {str(msg.get('kind', '?')).upper()} {msg.get('test', '?')} {loop} "
-                f"t={_t(msg.get('t'))} S={_num(msg.get('statistic'))} "
-                f"band=[{_num(msg.get('lower'))}, {_num(msg.get('upper'))}] id={msg.get('event_id', '?')}")
+        return (
+            f"{received} {str(msg.get('kind', '?')).upper()} {msg.get('test', '?')} {loop} "
+            f"t={_t(msg.get('t'))} S={_num(msg.get('statistic'))} "
+            f"band=[{_num(msg.get('lower'))}, {_num(msg.get('upper'))}] id={msg.get('event_id', '?')}"
+        )
     if key.endswith("/events"):
         line = f"{received} EVENT {msg.get('event', '?')} {loop} daemon={msg.get('daemon', '?')}"
         return line + (f" reason={msg['reason']}" if msg.get("reason") else "")
     if key.endswith("/health"):
-        line = (f"{received} HEALTH {msg.get('event', '?')} {loop} reason={msg.get('reason', '?')} "
-                f"count={msg.get('count', '?')}")
+        line = (
+            f"{received} HEALTH {msg.get('event', '?')} {loop} reason={msg.get('reason', '?')} "
+            f"count={msg.get('count', '?')}"
+        )
         return line + (f" detail={msg['detail']}" if msg.get("detail") else "")
     return f"{received} {key} {json.dumps(msg, default=str)}"
 
 
-def main(conf: zenoh.Config, keys: list[str], *, count: int | None = None, timeout: float | None = None,
-         as_json: bool = False, out=None, stop: threading.Event | None = None) -> int:
+def main(
+    conf: zenoh.Config,
+    keys: list[str],
+    *,
+    count: int | None = None,
+    timeout: float | None = None,
+    as_json: bool = False,
+    out=None,
+    stop: threading.Event | None = None,
+) -> int:
     """Print what arrives on ``keys`` until ``count`` lines, ``timeout`` seconds or ``stop``.
 
     Returns the number of lines printed.
@@ -123,7 +135,7 @@ def main(conf: zenoh.Config, keys: list[str], *, count: int | None = None, timeo
         for sub in subscribers:
             try:
                 sub.undeclare()
-            except Exception:   # closing anyway
+            except Exception:  # closing anyway
                 pass
         session.close()
     return printed
@@ -131,10 +143,15 @@ def main(conf: zenoh.Config, keys: list[str], *, count: int | None = None, timeo
 
 def make_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog=PROG, description=__doc__.splitlines()[0].partition(": ")[2])
-    p.add_argument("--key", action="append", metavar="KEYEXPR",
-                   help=f"key expression to watch, repeatable (default {wire.ALL_ALARMS})")
-    p.add_argument("--events", action="store_true",
-                   help=f"also watch {wire.ALL_EVENTS} and {ALL_HEALTH}")
+    p.add_argument(
+        "--key",
+        action="append",
+        metavar="KEYEXPR",
+        help=f"key expression to watch, repeatable (default {wire.ALL_ALARMS})",
+    )
+    p.add_argument(
+        "--events", action="store_true", help=f"also watch {wire.ALL_EVENTS} and {ALL_HEALTH}"
+    )
     p.add_argument("--json", action="store_true", help="one JSON object per line")
     p.add_argument("--count", type=positive(int), metavar="N", help="exit after N printed lines")
     p.add_argument("--timeout", type=positive(float), metavar="SECONDS", help="exit after SECONDS")
@@ -159,7 +176,9 @@ def cli(parser: argparse.ArgumentParser, args: argparse.Namespace) -> int:
     zenoh.init_log_from_env_or("error")
     with stop_on_signals() as stop:
         try:
-            printed = main(conf, keys, count=args.count, timeout=args.timeout, as_json=args.json, stop=stop)
+            printed = main(
+                conf, keys, count=args.count, timeout=args.timeout, as_json=args.json, stop=stop
+            )
         except zenoh.ZError as exc:
             print(f"{PROG}: zenoh: {exc}", file=sys.stderr)
             return 1

@@ -27,11 +27,14 @@ def write_csv(path, trace, *, mode=None, header=("t", "u", "y", "r"), extra=Fals
     """A CSV of a trace, optionally with a mode column and an unrelated extra column."""
     with open(path, "w", newline="") as fh:
         w = csv.writer(fh)
-        cols = list(header) + (["mode"] if mode is not None else []) + (["comment"] if extra else [])
+        cols = (
+            list(header) + (["mode"] if mode is not None else []) + (["comment"] if extra else [])
+        )
         w.writerow(cols)
-        for i, (t, u, y, r) in enumerate(zip(trace.t.tolist(), trace.u.tolist(), trace.y.tolist(),
-                                             trace.r.tolist())):
-            row = [repr(t), repr(u), repr(y), repr(r)][:len(header)]
+        for i, (t, u, y, r) in enumerate(
+            zip(trace.t.tolist(), trace.u.tolist(), trace.y.tolist(), trace.r.tolist())
+        ):
+            row = [repr(t), repr(u), repr(y), repr(r)][: len(header)]
             if mode is not None:
                 row.append(mode[i])
             if extra:
@@ -68,6 +71,7 @@ def run_analyze(spec, csv_path, out, *extra):
 
 # -- the replay --------------------------------------------------------------------------------
 
+
 def test_dc_motor_pole_fault_is_flagged_after_the_fault_and_rarely_before(motor, tmp_path, capsys):
     trace, spec, csv_path = motor
     out = tmp_path / "out.csv"
@@ -77,7 +81,7 @@ def test_dc_motor_pole_fault_is_flagged_after_the_fault_and_rarely_before(motor,
     assert len(rows) == ROWS - TRAIN
     assert [float(r["t"]) for r in rows] == trace.t[TRAIN:].tolist()
     alarm = alarms(rows)
-    before, after = alarm[:FAULT_AT - TRAIN], alarm[FAULT_AT - TRAIN:]
+    before, after = alarm[: FAULT_AT - TRAIN], alarm[FAULT_AT - TRAIN :]
     assert before.mean() < 0.05
     assert after.mean() > 0.8
     first = int(np.argmax(after))
@@ -91,21 +95,30 @@ def test_output_is_the_detectors_numbers_at_full_precision(motor, tmp_path):
     out = tmp_path / "out.csv"
     assert run_analyze(spec, csv_path, out) == 0
     _, rows = read_out(out)
-    det = Detector(LoopSpec.model_validate({
-        "model": {"a": [-0.8930], "b": [0.1067], "nk": 1}, "undermodelling": {"lags": 20},
-        "training": {"samples": TRAIN}, "test": {"window": N, "level": 0.01}}))
+    det = Detector(
+        LoopSpec.model_validate(
+            {
+                "model": {"a": [-0.8930], "b": [0.1067], "nk": 1},
+                "undermodelling": {"lags": 20},
+                "training": {"samples": TRAIN},
+                "test": {"window": N, "level": 0.01},
+            }
+        )
+    )
     batch = det.fit(trace.u[:TRAIN], trace.y[:TRAIN]).process(trace.u[TRAIN:], trace.y[TRAIN:])
     # repr round-trips: the file holds exactly the detector's floats
     assert [float(r["residual"]) for r in rows] == batch.residual.tolist()
     assert [float(r["variance"]) for r in rows] == batch.variance.tolist()
-    full = [float(r["statistic"]) for r in rows[N - 1:]]
-    assert full == batch.statistic[N - 1:].tolist()
-    assert [float(r["mean_statistic"]) for r in rows[N - 1:]] == batch.mean_statistic[N - 1:].tolist()
+    full = [float(r["statistic"]) for r in rows[N - 1 :]]
+    assert full == batch.statistic[N - 1 :].tolist()
+    assert [float(r["mean_statistic"]) for r in rows[N - 1 :]] == batch.mean_statistic[
+        N - 1 :
+    ].tolist()
     assert np.array_equal(alarms(rows), batch.alarm)
     assert np.array_equal([r["mean_alarm"] == "1" for r in rows], batch.mean_alarm)
     # empty until the window is full, and no alarm then
-    assert all(r["statistic"] == "" and r["mean_statistic"] == "" for r in rows[:N - 1])
-    assert all(r["alarm"] == "0" and r["mean_alarm"] == "0" for r in rows[:N - 1])
+    assert all(r["statistic"] == "" and r["mean_statistic"] == "" for r in rows[: N - 1])
+    assert all(r["alarm"] == "0" and r["mean_alarm"] == "0" for r in rows[: N - 1])
     assert {r["upper"] for r in rows} == {repr(float(batch.upper[0]))}
     assert {r["mode"] for r in rows} == {"auto"}
 
@@ -116,8 +129,10 @@ def test_fopdt_with_an_identified_model(tmp_path, capsys):
     loop.schedule(plants.Fault("poles", at=8000))
     trace = loop.run(11000)
     spec = tmp_path / "fopdt.yaml"
-    spec.write_text("model: {na: 1, nb: 1, nk: 6}\ntraining: {samples: 3000}\n"
-                    "test: {window: 500, level: 0.001}\n")
+    spec.write_text(
+        "model: {na: 1, nb: 1, nk: 6}\ntraining: {samples: 3000}\n"
+        "test: {window: 500, level: 0.001}\n"
+    )
     csv_path = write_csv(tmp_path / "fopdt.csv", trace, header=("t", "u", "y"))
     out = tmp_path / "out.csv"
     assert run_analyze(spec, csv_path, out) == 0
@@ -156,21 +171,35 @@ def test_manual_rows_are_left_out_of_training_and_test(motor, tmp_path):
     for r in rows[700:800]:
         assert r["t"] != "" and all(r[c] == "" for c in OUTPUT_COLUMNS[1:-1])
     # the window restarts after the manual stretch: N - 1 empty statistics, then full ones
-    assert all(r["statistic"] == "" for r in rows[800:800 + N - 1])
+    assert all(r["statistic"] == "" for r in rows[800 : 800 + N - 1])
     assert rows[800 + N - 1]["statistic"] != ""
     assert rows[699]["statistic"] != ""
     # the manual samples still fed the model's history: the residual and variance after the
     # stretch are those of a detector that saw every sample
-    det = Detector(LoopSpec.model_validate({
-        "model": {"a": [-0.8930], "b": [0.1067], "nk": 1}, "training": {"samples": TRAIN},
-        "test": {"window": N, "level": 0.01}}))
-    batch = det.fit(trace.u[50:50 + TRAIN], trace.y[50:50 + TRAIN]).process(
-        trace.u[50 + TRAIN:], trace.y[50 + TRAIN:])
+    det = Detector(
+        LoopSpec.model_validate(
+            {
+                "model": {"a": [-0.8930], "b": [0.1067], "nk": 1},
+                "training": {"samples": TRAIN},
+                "test": {"window": N, "level": 0.01},
+            }
+        )
+    )
+    batch = det.fit(trace.u[50 : 50 + TRAIN], trace.y[50 : 50 + TRAIN]).process(
+        trace.u[50 + TRAIN :], trace.y[50 + TRAIN :]
+    )
     tested = ~manual
-    assert np.allclose([float(r["residual"]) for r in rows if r["mode"] == "auto"],
-                       batch.residual[tested], rtol=1e-12, atol=1e-15)
-    assert np.allclose([float(r["variance"]) for r in rows if r["mode"] == "auto"],
-                       batch.variance[tested], rtol=1e-12)
+    assert np.allclose(
+        [float(r["residual"]) for r in rows if r["mode"] == "auto"],
+        batch.residual[tested],
+        rtol=1e-12,
+        atol=1e-15,
+    )
+    assert np.allclose(
+        [float(r["variance"]) for r in rows if r["mode"] == "auto"],
+        batch.variance[tested],
+        rtol=1e-12,
+    )
 
 
 def test_plot_writes_a_png(motor, tmp_path):
@@ -193,27 +222,58 @@ def test_plot_without_matplotlib_fails_before_writing(motor, tmp_path, monkeypat
 GOOD_ROWS = "".join(f"{k},{0.5 + 0.1 * (k % 7)},{0.3 * (k % 5)}\n" for k in range(1, 40))
 
 
-@pytest.mark.parametrize("name, text, expected", [
-    ("letters.csv", "t,u,y\n1,0.5,0.1\n2,abc,0.2\n",
-     "letters.csv: row 2, column 'u': 'abc' is not a number"),
-    ("nan.csv", "t,u,y\n1,0.5,0.1\n2,0.5,nan\n",
-     "nan.csv: row 2, column 'y': 'nan' is not a finite number"),
-    ("inf.csv", "t,u,y\n1,0.5,0.1\n2,0.5,0.2\n3,-inf,0.1\n",
-     "inf.csv: row 3, column 'u': '-inf' is not a finite number"),
-    ("empty_field.csv", "t,u,y\n1,0.5,0.1\n2,,0.2\n",
-     "empty_field.csv: row 2, column 'u': the value is empty"),
-    ("missing.csv", "t,y,mode\n1,0.5,auto\n",
-     "missing.csv: header: required column 'u' is missing"),
-    ("time.csv", "t,u,y\n1,0.5,0.1\n2,0.5,0.1\n2,0.5,0.1\n",
-     "time.csv: row 3, column 't': 2.0 does not come after the previous row's 2.0"),
-    ("fields.csv", "t,u,y\n1,0.5,0.1\n2,0.5\n", "fields.csv: row 2: 2 fields, but the header has 3"),
-    ("mode.csv", "t,u,y,mode\n1,0.5,0.1,auto\n2,0.5,0.1,cascade\n",
-     "mode.csv: row 2, column 'mode': 'cascade' is neither 'auto' nor 'manual'"),
-    ("short.csv", "t,u,y\n" + GOOD_ROWS,
-     "short.csv: 39 data rows, but training.samples is 3000"),
-    ("nothing.csv", "", "nothing.csv: the file is empty"),
-    ("header_only.csv", "t,u,y\n", "header_only.csv: no data rows after the header"),
-])
+@pytest.mark.parametrize(
+    "name, text, expected",
+    [
+        (
+            "letters.csv",
+            "t,u,y\n1,0.5,0.1\n2,abc,0.2\n",
+            "letters.csv: row 2, column 'u': 'abc' is not a number",
+        ),
+        (
+            "nan.csv",
+            "t,u,y\n1,0.5,0.1\n2,0.5,nan\n",
+            "nan.csv: row 2, column 'y': 'nan' is not a finite number",
+        ),
+        (
+            "inf.csv",
+            "t,u,y\n1,0.5,0.1\n2,0.5,0.2\n3,-inf,0.1\n",
+            "inf.csv: row 3, column 'u': '-inf' is not a finite number",
+        ),
+        (
+            "empty_field.csv",
+            "t,u,y\n1,0.5,0.1\n2,,0.2\n",
+            "empty_field.csv: row 2, column 'u': the value is empty",
+        ),
+        (
+            "missing.csv",
+            "t,y,mode\n1,0.5,auto\n",
+            "missing.csv: header: required column 'u' is missing",
+        ),
+        (
+            "time.csv",
+            "t,u,y\n1,0.5,0.1\n2,0.5,0.1\n2,0.5,0.1\n",
+            "time.csv: row 3, column 't': 2.0 does not come after the previous row's 2.0",
+        ),
+        (
+            "fields.csv",
+            "t,u,y\n1,0.5,0.1\n2,0.5\n",
+            "fields.csv: row 2: 2 fields, but the header has 3",
+        ),
+        (
+            "mode.csv",
+            "t,u,y,mode\n1,0.5,0.1,auto\n2,0.5,0.1,cascade\n",
+            "mode.csv: row 2, column 'mode': 'cascade' is neither 'auto' nor 'manual'",
+        ),
+        (
+            "short.csv",
+            "t,u,y\n" + GOOD_ROWS,
+            "short.csv: 39 data rows, but training.samples is 3000",
+        ),
+        ("nothing.csv", "", "nothing.csv: the file is empty"),
+        ("header_only.csv", "t,u,y\n", "header_only.csv: no data rows after the header"),
+    ],
+)
 def test_bad_csv_exits_2_naming_file_row_and_column(name, text, expected, motor, tmp_path, capsys):
     _, spec, _ = motor
     path = tmp_path / name
@@ -242,21 +302,39 @@ def test_manual_rows_inside_training_are_an_error(motor, tmp_path, capsys):
     assert "gap.csv: row 1234, column 'mode': a manual row among the training rows 1-3000" in err
 
 
-@pytest.mark.parametrize("name, text, expected", [
-    ("syntax.yaml", "model: {a: [-0.893], b: [0.1067]\n", "syntax.yaml: line 2, column 1: "),
-    ("indent.yaml", "model:\n  a: [1]\n b: [2]\n", "indent.yaml: line 3, column 2: "),
-    ("field.yaml", "model: {a: [-0.893], b: oops}\n",
-     "field.yaml: model.b: Input should be a valid list"),
-    ("typo.yaml", "model: {a: [-0.893], b: [0.1067]}\nundermodelling: {lamda: 0.5}\n",
-     "typo.yaml: undermodelling.lamda: Extra inputs are not permitted"),
-    ("orders.yaml", "model: {na: 1}\n",
-     "orders.yaml: model: give either the coefficients 'a' and 'b'"),
-    ("level.yaml", "model: {a: [-0.893], b: [0.1067]}\ntest: {level: 2}\n",
-     "level.yaml: test.level: Input should be less than 1"),
-    ("list.yaml", "- model: {}\n", "list.yaml: expected one loop entry"),
-    ("blank.yaml", "", "blank.yaml: expected one loop entry (a YAML mapping with 'model', ...), "
-                       "got nothing"),
-])
+@pytest.mark.parametrize(
+    "name, text, expected",
+    [
+        ("syntax.yaml", "model: {a: [-0.893], b: [0.1067]\n", "syntax.yaml: line 2, column 1: "),
+        ("indent.yaml", "model:\n  a: [1]\n b: [2]\n", "indent.yaml: line 3, column 2: "),
+        (
+            "field.yaml",
+            "model: {a: [-0.893], b: oops}\n",
+            "field.yaml: model.b: Input should be a valid list",
+        ),
+        (
+            "typo.yaml",
+            "model: {a: [-0.893], b: [0.1067]}\nundermodelling: {lamda: 0.5}\n",
+            "typo.yaml: undermodelling.lamda: Extra inputs are not permitted",
+        ),
+        (
+            "orders.yaml",
+            "model: {na: 1}\n",
+            "orders.yaml: model: give either the coefficients 'a' and 'b'",
+        ),
+        (
+            "level.yaml",
+            "model: {a: [-0.893], b: [0.1067]}\ntest: {level: 2}\n",
+            "level.yaml: test.level: Input should be less than 1",
+        ),
+        ("list.yaml", "- model: {}\n", "list.yaml: expected one loop entry"),
+        (
+            "blank.yaml",
+            "",
+            "blank.yaml: expected one loop entry (a YAML mapping with 'model', ...), got nothing",
+        ),
+    ],
+)
 def test_bad_spec_exits_2_naming_file_and_field(name, text, expected, motor, tmp_path, capsys):
     _, _, csv_path = motor
     spec = tmp_path / name
@@ -288,8 +366,18 @@ def test_exit_codes_of_the_real_command(motor, tmp_path):
     _, spec, _ = motor
     bad = tmp_path / "bad.csv"
     bad.write_text("t,u,y\n1,0.5,0.1\n2,0.5,x1\n")
-    cmd = [sys.executable, "-m", "loopwatch.commands.cli", "analyze", "--spec", str(spec), "--csv", str(bad),
-           "--out", str(tmp_path / "out.csv")]
+    cmd = [
+        sys.executable,
+        "-m",
+        "loopwatch.commands.cli",
+        "analyze",
+        "--spec",
+        str(spec),
+        "--csv",
+        str(bad),
+        "--out",
+        str(tmp_path / "out.csv"),
+    ]
     proc = subprocess.run(cmd, capture_output=True, text=True, timeout=60)
     assert proc.returncode == 2
     assert proc.stderr.strip() == f"{bad}: row 2, column 'y': 'x1' is not a number"

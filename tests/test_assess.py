@@ -22,11 +22,18 @@ KEYS = {"service_factor", "saturation", "oscillation", "stiction", "harris_index
 
 
 def _assess(case):
-    return assess(case.u, case.y, case.r, sample_time=case.sample_time,
-                  dead_time=case.dead_time, u_limits=(0.0, 100.0))
+    return assess(
+        case.u,
+        case.y,
+        case.r,
+        sample_time=case.sample_time,
+        dead_time=case.dead_time,
+        u_limits=(0.0, 100.0),
+    )
 
 
 # -- bad input ---------------------------------------------------------------------------------
+
 
 def test_a_short_record_gives_null_with_reasons():
     out = assess(np.arange(20.0), np.arange(20.0) ** 0.5, sample_time=1.0, dead_time=2)
@@ -47,8 +54,15 @@ def test_a_constant_record_gives_null_with_reasons():
 
 def test_manual_throughout_gives_null_and_a_zero_service_factor():
     case = simulate_case("healthy_coloured", 0)
-    out = assess(case.u, case.y, case.r, np.ones(len(case.u), bool), sample_time=1.0,
-                 dead_time=2, u_limits=(0.0, 100.0))
+    out = assess(
+        case.u,
+        case.y,
+        case.r,
+        np.ones(len(case.u), bool),
+        sample_time=1.0,
+        dead_time=2,
+        u_limits=(0.0, 100.0),
+    )
     assert out["service_factor"] == 0.0
     for key in ("saturation", "variability", "oscillation", "stiction", "harris_index"):
         assert out[key] is None
@@ -71,8 +85,10 @@ def test_a_short_automatic_stretch_is_named_in_the_reason():
     manual[1000:1050] = False
     out = assess(case.u, case.y, case.r, manual, sample_time=1.0, dead_time=2)
     assert out["oscillation"] is None
-    assert out["reasons"]["oscillation"] == ("the longest automatic stretch (samples 1001-1050): "
-                                             "50 samples of the control error, at least 100 needed")
+    assert out["reasons"]["oscillation"] == (
+        "the longest automatic stretch (samples 1001-1050): "
+        "50 samples of the control error, at least 100 needed"
+    )
     assert out["service_factor"] == pytest.approx(50 / 3600)
 
 
@@ -82,6 +98,7 @@ def test_mismatched_lengths_are_an_error_naming_them():
 
 
 # -- the simulated verdicts (the issue's targets) ----------------------------------------------
+
 
 @pytest.mark.parametrize("name", ["healthy_white", "healthy_coloured", "healthy_steps"])
 def test_healthy_loops_are_not_oscillating_nor_sticking(name):
@@ -112,10 +129,14 @@ def test_every_case_runs_and_its_json_is_finite():
     for name in CASES:
         text = json.dumps(_assess(simulate_case(name, 1)), allow_nan=False)
         assert json.loads(text)["stiction"]["methods"].keys() == {
-            "bicoherence", "cross_correlation", "curve_fit"}
+            "bicoherence",
+            "cross_correlation",
+            "curve_fit",
+        }
 
 
 # -- the real records --------------------------------------------------------------------------
+
 
 def _stiction_plant():
     sys.path.insert(0, str(ROOT / "benchmarks"))
@@ -146,16 +167,23 @@ def test_the_real_records_read_as_their_manifest_describes_them():
 
 # -- the command -------------------------------------------------------------------------------
 
+
 def _write_csv(path: Path, case, mode: str = "auto") -> Path:
-    rows = [f"{k * case.sample_time},{float(u)!r},{float(y)!r},{float(r)!r},{mode}"
-            for k, (u, y, r) in enumerate(zip(case.u, case.y, case.r))]
+    rows = [
+        f"{k * case.sample_time},{float(u)!r},{float(y)!r},{float(r)!r},{mode}"
+        for k, (u, y, r) in enumerate(zip(case.u, case.y, case.r))
+    ]
     path.write_text("t,u,y,r,mode\n" + "\n".join(rows) + "\n")
     return path
 
 
 def _loopwatch(*args) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "loopwatch.commands.cli", "assess", *args],
-                          capture_output=True, text=True, timeout=120)
+    return subprocess.run(
+        [sys.executable, "-m", "loopwatch.commands.cli", "assess", *args],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
 
 
 @pytest.mark.slow
@@ -233,7 +261,7 @@ def test_the_sticking_tep_valve_oscillates_and_the_normal_run_does_not():
         verdicts[run] = assess(x[:, 50], x[:, 20], sample_time=180.0)["oscillation"]
     assert not verdicts["d00_te"]["detected"]
     assert verdicts["d14_te"]["detected"]
-    assert verdicts["d14_te"]["period_s"] < 3 * 180.0   # a fast limit cycle of ~2 samples
+    assert verdicts["d14_te"]["period_s"] < 3 * 180.0  # a fast limit cycle of ~2 samples
 
 
 @pytest.mark.slow

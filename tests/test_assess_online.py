@@ -24,14 +24,22 @@ ENTRY = """
 
 
 def _publish(session: zenoh.Session, loop: str, case, batch: int = 100) -> None:
-    pub = session.declare_publisher(f"plant/{loop}/samples",
-                                    congestion_control=zenoh.CongestionControl.BLOCK)
+    pub = session.declare_publisher(
+        f"plant/{loop}/samples", congestion_control=zenoh.CongestionControl.BLOCK
+    )
     try:
         wait_for(lambda: pub.matching_status.matching, what=f"the daemon's subscriber of {loop}")
         for k in range(0, len(case.u), batch):
             s = slice(k, k + batch)
-            pub.put(wire.encode({"t": [float(v) for v in range(k, min(k + batch, len(case.u)))],
-                                 "u": case.u[s].tolist(), "y": case.y[s].tolist()}))
+            pub.put(
+                wire.encode(
+                    {
+                        "t": [float(v) for v in range(k, min(k + batch, len(case.u)))],
+                        "u": case.u[s].tolist(),
+                        "y": case.y[s].tolist(),
+                    }
+                )
+            )
     finally:
         pub.undeclare()
 
@@ -41,10 +49,15 @@ def _status(session: zenoh.Session) -> dict[str, dict]:
 
 
 @pytest.mark.zenoh
-def test_an_oscillating_loop_is_announced_and_shown_in_its_status(make_daemon, port, client_session,
-                                                                 collect):
-    d = make_daemon("loops:\n" + ENTRY.format(id="a/osc", enabled="true")
-                    + ENTRY.format(id="a/off", enabled="false"), watch_interval=0.1)
+def test_an_oscillating_loop_is_announced_and_shown_in_its_status(
+    make_daemon, port, client_session, collect
+):
+    d = make_daemon(
+        "loops:\n"
+        + ENTRY.format(id="a/osc", enabled="true")
+        + ENTRY.format(id="a/off", enabled="false"),
+        watch_interval=0.1,
+    )
     c = client_session(port)
     events = collect(c, "loopwatch/loops/**/events")
     wait_routed(client_session(port), wire.events_key("a/osc"))
@@ -52,12 +65,17 @@ def test_an_oscillating_loop_is_announced_and_shown_in_its_status(make_daemon, p
     case = simulate_case("external_60", 0)
     _publish(c, "a/osc", case)
     _publish(c, "a/off", case)
-    found = wait_for(lambda: events.messages(loop="a/osc", event="oscillating"),
-                     timeout=30.0, what="the oscillating event")
+    found = wait_for(
+        lambda: events.messages(loop="a/osc", event="oscillating"),
+        timeout=30.0,
+        what="the oscillating event",
+    )
     wire.LoopEvent.model_validate(found[0])
     assert found[0]["reason"].startswith("period ")
-    wait_for(lambda: all(s["counters"]["samples"] == 3600 for s in _status(c).values()),
-             what="every sample taken")
+    wait_for(
+        lambda: all(s["counters"]["samples"] == 3600 for s in _status(c).values()),
+        what="every sample taken",
+    )
     status = _status(c)
     for s in status.values():
         wire.LoopStatus.model_validate(s)
@@ -71,17 +89,40 @@ def test_an_oscillating_loop_is_announced_and_shown_in_its_status(make_daemon, p
 
 def test_the_ranking_puts_an_alarm_first_then_the_assessments():
     def s(loop, severity, score=None):
-        return {"loop": loop, "severity": severity,
-                "assessments": None if score is None else {"score": score}}
-    ranked = rank([s("quiet", -0.5), s("sticky", -0.4, 1.667), s("alarm", 0.2, 0.0),
-                   s("new", None), s("edge", -0.1, 0.0), s("osc", -0.9, 1.0)])
+        return {
+            "loop": loop,
+            "severity": severity,
+            "assessments": None if score is None else {"score": score},
+        }
+
+    ranked = rank(
+        [
+            s("quiet", -0.5),
+            s("sticky", -0.4, 1.667),
+            s("alarm", 0.2, 0.0),
+            s("new", None),
+            s("edge", -0.1, 0.0),
+            s("osc", -0.9, 1.0),
+        ]
+    )
     assert [r["loop"] for r in ranked] == ["alarm", "sticky", "osc", "edge", "quiet", "new"]
     assert [r["rank"] for r in ranked] == [1, 2, 3, 4, 5, 6]
 
 
 def test_the_status_client_shows_the_findings_in_one_cell():
     from clients.status import assessed
+
     assert assessed(None) == "-"
     assert assessed({"oscillating": False, "stiction": False, "harris_index": None}) == "ok"
-    assert assessed({"oscillating": True, "period_s": 59.7, "stiction": True,
-                     "stiction_index": 0.667, "harris_index": 0.05}) == "osc:60s,stiction:0.67,harris:0.05"
+    assert (
+        assessed(
+            {
+                "oscillating": True,
+                "period_s": 59.7,
+                "stiction": True,
+                "stiction_index": 0.667,
+                "harris_index": 0.05,
+            }
+        )
+        == "osc:60s,stiction:0.67,harris:0.05"
+    )

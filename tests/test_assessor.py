@@ -41,7 +41,7 @@ def test_verdict_changes_are_events_and_repeats_are_not():
     assert _refresh(a) == ["oscillating"]
     assert a.status()["period_s"] == pytest.approx(60.0, rel=0.1)
     t = _feed(a, "external_60", seed=1, start=t)
-    assert _refresh(a) == []                        # still oscillating: no news
+    assert _refresh(a) == []  # still oscillating: no news
     t = _feed(a, "stiction_S3_J1", start=t)
     assert _refresh(a) == ["stiction_suspected"]
     assert a.status()["stiction"] and a.score() > 1.0
@@ -61,7 +61,7 @@ def test_due_needs_a_full_horizon_and_every_new_samples():
     assert not a.due
     a.add(1249.0, 0.0, 0.0)
     assert a.due
-    assert not Assessor(AssessSpec(horizon=256, every=1)).due       # not enabled
+    assert not Assessor(AssessSpec(horizon=256, every=1)).due  # not enabled
 
 
 def test_the_ring_keeps_the_last_horizon_in_time_order():
@@ -82,8 +82,15 @@ def test_the_ring_keeps_the_last_horizon_in_time_order():
 def test_the_runner_feeds_its_assessor_and_turns_changes_into_loop_events():
     from loopwatch.monitor.runner import LoopRunner
     from loopwatch.wire import SampleBlock
-    spec = LoopSpec.model_validate({"id": "a/b", "samples": "plant/a/b", "model": {
-        "na": 1, "nb": 1, "nk": 2}, "assess": {"enabled": True, "horizon": 1200, "every": 600}})
+
+    spec = LoopSpec.model_validate(
+        {
+            "id": "a/b",
+            "samples": "plant/a/b",
+            "model": {"na": 1, "nb": 1, "nk": 2},
+            "assess": {"enabled": True, "horizon": 1200, "every": 600},
+        }
+    )
     runner = LoopRunner(spec, "d1")
     assert runner.assessment_due() is None and runner.status()["assessments"] is None
     c = simulate_case("external_60", 0)
@@ -94,9 +101,11 @@ def test_the_runner_feeds_its_assessor_and_turns_changes_into_loop_events():
     out = runner.assessed(compute(snap))
     assert [(e["loop"], e["event"]) for e in out.events] == [("a/b", "oscillating")]
     assert runner.status()["assessments"]["period_s"] == pytest.approx(60.0, rel=0.1)
-    assert runner.assessment_due() is None                     # counted from the snapshot on
-    off = LoopRunner(LoopSpec.model_validate({"id": "a/c", "samples": "plant/a/c", "model": {
-        "na": 1, "nb": 1}}), "d1")
+    assert runner.assessment_due() is None  # counted from the snapshot on
+    off = LoopRunner(
+        LoopSpec.model_validate({"id": "a/c", "samples": "plant/a/c", "model": {"na": 1, "nb": 1}}),
+        "d1",
+    )
     assert off.assessor is None and off.status()["assessments"] is None
 
 
@@ -105,6 +114,6 @@ def test_a_null_assessment_keeps_the_verdict_and_bad_input_gives_none():
     _feed(a, "external_60")
     assert _refresh(a) == ["oscillating"]
     a.extend(np.arange(4000.0, 7600.0), np.full(3600, 5.0), np.full(3600, 5.0))
-    assert _refresh(a) == []                         # constant: oscillation null, not "ended"
+    assert _refresh(a) == []  # constant: oscillation null, not "ended"
     assert a.status()["oscillating"] is True
     assert compute(Assessor(AssessSpec(enabled=True, horizon=256)).snapshot()) is None

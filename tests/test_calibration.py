@@ -19,7 +19,7 @@ def _combined_arl(tests, z):
 
 def test_long_run_variance_and_bootstrap():
     x = _ma1(200_000, 0.8, 0)
-    assert cal.long_run_variance(x) == pytest.approx((1.8 ** 2) / 1.64, rel=0.05)
+    assert cal.long_run_variance(x) == pytest.approx((1.8**2) / 1.64, rel=0.05)
     b = cal.block_bootstrap(np.arange(100.0), 1000, 10, np.random.default_rng(0))
     assert len(b) == 1000 and np.all(np.diff(b.reshape(100, 10), axis=1) == 1.0)
     with pytest.raises(ValueError, match="block length"):
@@ -28,14 +28,14 @@ def test_long_run_variance_and_bootstrap():
 
 def test_calibration_holds_the_arl_where_the_white_design_does_not():
     target = 2000.0
-    train = _ma1(8000, 0.6, 1)                      # correlated training innovations
-    fresh = _ma1(1_000_000, 0.6, 2)                 # the same process, unseen
+    train = _ma1(8000, 0.6, 1)  # correlated training innovations
+    fresh = _ma1(1_000_000, 0.6, 2)  # the same process, unseen
     calibrated = cal.calibrate(train, target, seed=0)
     white = sequential.design(target)
     arl_cal = _combined_arl(calibrated.tests, fresh)
     arl_white = _combined_arl(white, fresh)
-    assert arl_white < 0.6 * target                 # the white design is liberal here
-    assert arl_cal > 0.7 * target                   # the calibrated one holds (or is above)
+    assert arl_white < 0.6 * target  # the white design is liberal here
+    assert arl_cal > 0.7 * target  # the calibrated one holds (or is above)
     assert all(c.h >= w.h for c, w in zip(calibrated.tests, white))
     assert calibrated.supported and calibrated.inflation["mean_up"] > 1.3
 

@@ -42,11 +42,18 @@ from loopwatch.testing.secure import SECURE_LOOP, SECURE_REGISTRY
 
 pytestmark = pytest.mark.zenoh
 
-TRAIN, WINDOW = 300, 50          # the DC motor trains in a moment with these
+TRAIN, WINDOW = 300, 50  # the DC motor trains in a moment with these
 BLOCK = zenoh.CongestionControl.BLOCK
-QUIET = 0.5                      # seconds a "nothing more comes" check waits, after the positive one
-BAD_LOG_EVENTS = ("loop_held_twice", "callback_failed", "sample_callback_failed", "reconcile_failed",
-                  "state_write_failed", "fit_failed", "tick_failed")
+QUIET = 0.5  # seconds a "nothing more comes" check waits, after the positive one
+BAD_LOG_EVENTS = (
+    "loop_held_twice",
+    "callback_failed",
+    "sample_callback_failed",
+    "reconcile_failed",
+    "state_write_failed",
+    "fit_failed",
+    "tick_failed",
+)
 
 
 class Cluster:
@@ -65,8 +72,14 @@ class Cluster:
         kw.setdefault("settle", 0.2)
         kw.setdefault("watch_interval", 0.1)
         self.logs[name] = io.StringIO()
-        d = Daemon(client_config(self.port), registry=registry, state_dir=self.tmp / f"state-{name}",
-                   daemon_id=name, log=EventLog(name, stream=self.logs[name]), **kw)
+        d = Daemon(
+            client_config(self.port),
+            registry=registry,
+            state_dir=self.tmp / f"state-{name}",
+            daemon_id=name,
+            log=EventLog(name, stream=self.logs[name]),
+            **kw,
+        )
         self.daemons[name] = d
         d.start()
         return d
@@ -77,7 +90,11 @@ class Cluster:
         return s
 
     def log(self, name: str) -> list[dict]:
-        return [json.loads(line) for line in self.logs[name].getvalue().splitlines() if line.startswith("{")]
+        return [
+            json.loads(line)
+            for line in self.logs[name].getvalue().splitlines()
+            if line.startswith("{")
+        ]
 
     def no_trouble_logged(self) -> None:
         for name in self.logs:
@@ -122,7 +139,9 @@ def placed_as(daemons, expected: dict[str, str]) -> bool:
 
 
 def registry_of(tmp_path: Path, loops) -> Path:
-    return write_registry(tmp_path / "registry.yaml", *(entry(loop, train=TRAIN, window=WINDOW) for loop in loops))
+    return write_registry(
+        tmp_path / "registry.yaml", *(entry(loop, train=TRAIN, window=WINDOW) for loop in loops)
+    )
 
 
 def train(session, loops, traces, stop: int = TRAIN + 100) -> None:
@@ -130,7 +149,11 @@ def train(session, loops, traces, stop: int = TRAIN + 100) -> None:
     for loop in loops:
         pub = session.declare_publisher(f"plant/{loop}/samples", congestion_control=BLOCK)
         try:
-            wait_for(lambda pub=pub: pub.matching_status.matching, timeout=5, what=f"a subscriber of {loop}")
+            wait_for(
+                lambda pub=pub: pub.matching_status.matching,
+                timeout=5,
+                what=f"a subscriber of {loop}",
+            )
             put_batches(pub, traces[loop], 0, stop)
         finally:
             pub.undeclare()
@@ -153,7 +176,9 @@ AREA2 = [f"area2/m{i}" for i in range(6)]
 def test_a_shard_pins_its_area_and_its_loops_fall_back_when_its_daemon_stops(tmp_path, cluster):
     split = assign(AREA2, ["B", "C"])
     fallback = assign(AREA1, ["B", "C"])
-    assert set(split.values()) == {"B", "C"} and set(fallback.values()) == {"B", "C"}, "names that split"
+    assert set(split.values()) == {"B", "C"} and set(fallback.values()) == {"B", "C"}, (
+        "names that split"
+    )
     reg = registry_of(tmp_path, AREA1 + AREA2)
     cl = cluster
     a = cl.daemon("A", reg, shard="area1/**")
@@ -179,31 +204,45 @@ def test_a_shard_pins_its_area_and_its_loops_fall_back_when_its_daemon_stops(tmp
     assert all(d.members.shards == {"B": None, "C": None} for d in (b, c))
     # from A's final (released) states, not from scratch (the counter moves just after the
     # loop is in ``loops``: waited for, not read at once)
-    wait_for(lambda: b.counters["taken_over"] + c.counters["taken_over"] - taken == len(AREA1), timeout=2,
-             what="area1 taken over from A's copies")
-    holds(lambda: placed_as((b, c), after), QUIET, "the fallback placement",
-          explain=lambda: running((b, c)))
+    wait_for(
+        lambda: b.counters["taken_over"] + c.counters["taken_over"] - taken == len(AREA1),
+        timeout=2,
+        what="area1 taken over from A's copies",
+    )
+    holds(
+        lambda: placed_as((b, c), after),
+        QUIET,
+        "the fallback placement",
+        explain=lambda: running((b, c)),
+    )
     cl.no_trouble_logged()
     print({"fell_back_s": round(fell_back, 3)})
 
 
 # -- 2. registrations over Zenoh with two daemons ---------------------------------------------------------
 
+
 def registration(loop: str, **test) -> str:
     e = entry(loop, train=TRAIN, window=WINDOW)
-    del e["id"]   # taken from the key
+    del e["id"]  # taken from the key
     e["test"].update(test)
     return json.dumps(e)
 
 
 def registry_replies(session) -> list[tuple[str, dict]]:
     # consolidation NONE: a loop listed by two daemons must show up twice, not be merged
-    return [(str(r.ok.key_expr), json.loads(r.ok.payload.to_string()))
-            for r in session.get(wire.ALL_REGISTRY, timeout=5.0, consolidation=zenoh.ConsolidationMode.NONE)
-            if r.ok is not None]
+    return [
+        (str(r.ok.key_expr), json.loads(r.ok.payload.to_string()))
+        for r in session.get(
+            wire.ALL_REGISTRY, timeout=5.0, consolidation=zenoh.ConsolidationMode.NONE
+        )
+        if r.ok is not None
+    ]
 
 
-def test_a_registration_is_applied_by_every_daemon_run_by_its_owner_and_announced_once(tmp_path, cluster):
+def test_a_registration_is_applied_by_every_daemon_run_by_its_owner_and_announced_once(
+    tmp_path, cluster
+):
     loops = [f"area{i % 3}/z{i}" for i in range(6)]
     owners = assign(loops, ["A", "B"])
     assert set(owners.values()) == {"A", "B"}
@@ -212,52 +251,85 @@ def test_a_registration_is_applied_by_every_daemon_run_by_its_owner_and_announce
     a = cl.daemon("A")
     b = cl.daemon("B")
     ds = (a, b)
-    wait_for(lambda: all(set(d.members.shards) == {"A", "B"} for d in ds), timeout=5, what="each sees the other")
+    wait_for(
+        lambda: all(set(d.members.shards) == {"A", "B"} for d in ds),
+        timeout=5,
+        what="each sees the other",
+    )
     tool = cl.client()
     events = Collector(tool, wire.ALL_EVENTS)
     cl.closers.append(events.close)
     wait_routed(cl.router, wire.events_key(loops[0]))
     for loop in loops:
         tool.put(wire.registry_key(loop), registration(loop))
-    wait_for(lambda: all(set(d.applied) == set(loops) for d in ds), timeout=5, what="applied by both")
+    wait_for(
+        lambda: all(set(d.applied) == set(loops) for d in ds), timeout=5, what="applied by both"
+    )
     wait_for(lambda: placed_as(ds, owners), timeout=5, what="each loop run by its owner only")
-    wait_for(lambda: len(events.messages(event="registered")) >= len(loops), timeout=5, what="registered events")
-    holds(lambda: len(events.messages(event="registered")) == len(loops), QUIET,
-          "one registered event per loop")
+    wait_for(
+        lambda: len(events.messages(event="registered")) >= len(loops),
+        timeout=5,
+        what="registered events",
+    )
+    holds(
+        lambda: len(events.messages(event="registered")) == len(loops),
+        QUIET,
+        "one registered event per loop",
+    )
     registered = events.messages(event="registered")
     assert sorted(e["loop"] for e in registered) == sorted(loops), "one registered event per loop"
     assert all(e["daemon"] == owners[e["loop"]] for e in registered), "announced by the owner"
     assert all(d.applied[loop][1] == "zenoh" for d in ds for loop in loops)
 
     listed = registry_replies(tool)
-    assert sorted(k for k, _ in listed) == sorted(wire.registry_key(loop) for loop in loops), "each entry once"
+    assert sorted(k for k, _ in listed) == sorted(wire.registry_key(loop) for loop in loops), (
+        "each entry once"
+    )
     assert all(v["source"] == "zenoh" and v["test"]["window"] == WINDOW for _, v in listed)
 
     # an invalid entry: rejected by both, announced once, applied by neither
     tool.put(wire.registry_key(bad), registration(bad, window=0))
     wait_for(lambda: events.messages(loop=bad, event="rejected"), timeout=5, what="the rejection")
-    wait_for(lambda: all(d.counters["registrations_rejected"] == 1 for d in ds), timeout=5,
-             what="both daemons refused it")
+    wait_for(
+        lambda: all(d.counters["registrations_rejected"] == 1 for d in ds),
+        timeout=5,
+        what="both daemons refused it",
+    )
     holds(lambda: len(events.messages(loop=bad)) == 1, QUIET, "one event of the bad entry")
     rejected = events.messages(loop=bad)
     assert len(rejected) == 1 and rejected[0]["event"] == "rejected", rejected
-    assert rejected[0]["daemon"] == assign([bad], ["A", "B"])[bad] and "test.window" in rejected[0]["reason"]
+    assert (
+        rejected[0]["daemon"] == assign([bad], ["A", "B"])[bad]
+        and "test.window" in rejected[0]["reason"]
+    )
     assert all(bad not in d.applied and bad not in d.loops for d in ds)
 
     # delete: unregistered on both, announced once
     gone = loops[:2]
     for loop in gone:
         tool.delete(wire.registry_key(loop))
-    wait_for(lambda: all(not set(gone) & set(d.applied) for d in ds), timeout=5, what="unregistered on both")
-    wait_for(lambda: len(events.messages(event="unregistered")) >= len(gone), timeout=5,
-             what="unregistered events")
-    holds(lambda: len(events.messages(event="unregistered")) == len(gone), QUIET,
-          "one unregistered event per loop")
+    wait_for(
+        lambda: all(not set(gone) & set(d.applied) for d in ds),
+        timeout=5,
+        what="unregistered on both",
+    )
+    wait_for(
+        lambda: len(events.messages(event="unregistered")) >= len(gone),
+        timeout=5,
+        what="unregistered events",
+    )
+    holds(
+        lambda: len(events.messages(event="unregistered")) == len(gone),
+        QUIET,
+        "one unregistered event per loop",
+    )
     unregistered = events.messages(event="unregistered")
     assert sorted(e["loop"] for e in unregistered) == sorted(gone)
     assert all(e["daemon"] == owners[e["loop"]] for e in unregistered)
     assert placed_as(ds, {loop: owners[loop] for loop in loops[2:]}), running(ds)
-    assert sorted(k for k, _ in registry_replies(tool)) == sorted(wire.registry_key(loop) for loop in loops[2:])
+    assert sorted(k for k, _ in registry_replies(tool)) == sorted(
+        wire.registry_key(loop) for loop in loops[2:]
+    )
     cl.no_trouble_logged()
 
 
@@ -276,16 +348,25 @@ def test_a_daemon_joining_after_a_zenoh_registration_leaves_no_loop_unrun(tmp_pa
         tool.put(wire.registry_key(loop), registration(loop))
     wait_for(lambda: set(a.loops) == set(loops), timeout=5, what="A runs every registered loop")
     b = cl.daemon("B")
-    wait_for(lambda: "B" in a.members.shards and "A" in b.members.shards, timeout=3, what="A and B see each other")
+    wait_for(
+        lambda: "B" in a.members.shards and "A" in b.members.shards,
+        timeout=3,
+        what="A and B see each other",
+    )
     # A acts upon B's arrival: B takes the loops that hash to it
     wait_for(lambda: placed_as((a, b), owners), timeout=5, what="each loop on its owner")
     # whoever runs them: each registered loop on exactly one daemon, and listed once
-    wait_for(lambda: set(running((a, b))) == set(loops), timeout=3, what="every registered loop running")
+    wait_for(
+        lambda: set(running((a, b))) == set(loops), timeout=3, what="every registered loop running"
+    )
     assert all(len(ds) == 1 for ds in running((a, b)).values()), running((a, b))
-    assert sorted(k for k, _ in registry_replies(tool)) == sorted(wire.registry_key(loop) for loop in loops)
+    assert sorted(k for k, _ in registry_replies(tool)) == sorted(
+        wire.registry_key(loop) for loop in loops
+    )
 
 
 # -- 3. a late joiner learns the states, then takes everything over at a graceful stop ----------------------
+
 
 def test_a_late_joiner_learns_the_states_and_takes_over_without_retraining(tmp_path, cluster):
     loops = [f"lj/m{i}" for i in range(4)]
@@ -305,9 +386,15 @@ def test_a_late_joiner_learns_the_states_and_takes_over_without_retraining(tmp_p
     assert set(a.loops) == set(loops)
     wait_routed(cl.router, wire.stats_key(loops[0]))
     train(tool, loops, traces)
-    wait_for(lambda: all(a.loops[loop].runner.state == "monitoring"
-                         and a.loops[loop].runner.counters["samples"] == TRAIN + 100 for loop in loops),
-             timeout=10, what="every loop monitoring on A")
+    wait_for(
+        lambda: all(
+            a.loops[loop].runner.state == "monitoring"
+            and a.loops[loop].runner.counters["samples"] == TRAIN + 100
+            for loop in loops
+        ),
+        timeout=10,
+        what="every loop monitoring on A",
+    )
     thresholds = {loop: a.loops[loop].runner.detector.thresholds for loop in loops}
 
     b = cl.daemon("B", reg, flush_interval=60.0)
@@ -322,21 +409,39 @@ def test_a_late_joiner_learns_the_states_and_takes_over_without_retraining(tmp_p
         assert state["state"] == "monitoring" and state["counters"]["samples"] == TRAIN + 100
         assert state["detector"] is not None
     wait_for(lambda: placed_as((a, b), owners), timeout=5, what="B takes its share")
-    wait_for(lambda: b.counters["taken_over"] == len(moved) and a.counters["handed_over"] == len(moved),
-             timeout=2, what="handed over by A, taken over by B")
+    wait_for(
+        lambda: b.counters["taken_over"] == len(moved) and a.counters["handed_over"] == len(moved),
+        timeout=2,
+        what="handed over by A, taken over by B",
+    )
     assert all(loop in b.replicas for loop in kept), "the copies of A's loops stay"
 
     # more samples while both run: each loop on its owner
     for loop in loops:
-        tool.put(f"plant/{loop}/samples", wire.encode({"t": traces[loop].t[400:450].tolist(),
-                                                      "u": traces[loop].u[400:450].tolist(),
-                                                      "y": traces[loop].y[400:450].tolist()}))
-    wait_for(lambda: all(runner_of((a, b), loop) and runner_of((a, b), loop).counters["samples"] == 450
-                         for loop in loops), timeout=5, what="450 samples counted on every loop")
+        tool.put(
+            f"plant/{loop}/samples",
+            wire.encode(
+                {
+                    "t": traces[loop].t[400:450].tolist(),
+                    "u": traces[loop].u[400:450].tolist(),
+                    "y": traces[loop].y[400:450].tolist(),
+                }
+            ),
+        )
+    wait_for(
+        lambda: all(
+            runner_of((a, b), loop) and runner_of((a, b), loop).counters["samples"] == 450
+            for loop in loops
+        ),
+        timeout=5,
+        what="450 samples counted on every loop",
+    )
     counted = {loop: dict(runner_of((a, b), loop).counters) for loop in loops}
 
-    a.stop()   # graceful: the final states, released, then the token goes
-    wait_for(lambda: placed_as((b,), {loop: "B" for loop in loops}), timeout=5, what="B runs every loop")
+    a.stop()  # graceful: the final states, released, then the token goes
+    wait_for(
+        lambda: placed_as((b,), {loop: "B" for loop in loops}), timeout=5, what="B runs every loop"
+    )
     for loop in loops:
         r = b.loops[loop].runner
         assert r.state == "monitoring" and r.detector.fitted, (loop, r.state)
@@ -346,16 +451,31 @@ def test_a_late_joiner_learns_the_states_and_takes_over_without_retraining(tmp_p
         assert r.counters["training_restarts"] == 0
 
     for loop in loops:
-        tool.put(f"plant/{loop}/samples", wire.encode({"t": traces[loop].t[450:500].tolist(),
-                                                      "u": traces[loop].u[450:500].tolist(),
-                                                      "y": traces[loop].y[450:500].tolist()}))
-    wait_for(lambda: all(b.loops[loop].runner.counters["samples"] == 500 for loop in loops), timeout=5,
-             what="B counts on from A's 450")
-    wait_for(lambda: all(450.0 in [t for r in stats.of(loop, "B") for t in r[3]] for loop in loops),
-             timeout=5, what="B's stats of the last batch")
+        tool.put(
+            f"plant/{loop}/samples",
+            wire.encode(
+                {
+                    "t": traces[loop].t[450:500].tolist(),
+                    "u": traces[loop].u[450:500].tolist(),
+                    "y": traces[loop].y[450:500].tolist(),
+                }
+            ),
+        )
+    wait_for(
+        lambda: all(b.loops[loop].runner.counters["samples"] == 500 for loop in loops),
+        timeout=5,
+        what="B counts on from A's 450",
+    )
+    wait_for(
+        lambda: all(450.0 in [t for r in stats.of(loop, "B") for t in r[3]] for loop in loops),
+        timeout=5,
+        what="B's stats of the last batch",
+    )
     for loop in loops:
         mine = stats.of(loop, "B")
-        assert {r[4] for r in mine} == {"monitoring"}, f"{loop}: B's stats states {({r[4] for r in mine})}"
+        assert {r[4] for r in mine} == {"monitoring"}, (
+            f"{loop}: B's stats states { ({r[4] for r in mine}) }"
+        )
         theirs = stats.of(loop, "A")
         assert {r[4] for r in theirs} <= {"training", "monitoring"} and theirs
         # each sample once, from whichever daemon ran the loop when it came
@@ -366,7 +486,7 @@ def test_a_late_joiner_learns_the_states_and_takes_over_without_retraining(tmp_p
 
 # -- 4. no sample processed twice, none lost, when a daemon joins while data flows -----------------------
 
-RATE = 200.0   # single samples per second, per loop
+RATE = 200.0  # single samples per second, per loop
 
 
 class Streamer(threading.Thread):
@@ -377,10 +497,12 @@ class Streamer(threading.Thread):
     def __init__(self, session: zenoh.Session, traces: dict):
         super().__init__(name="streamer", daemon=True)
         self.traces = traces
-        self.pubs = {loop: session.declare_publisher(f"plant/{loop}/samples", congestion_control=BLOCK)
-                     for loop in traces}
+        self.pubs = {
+            loop: session.declare_publisher(f"plant/{loop}/samples", congestion_control=BLOCK)
+            for loop in traces
+        }
         self.halt = threading.Event()
-        self.sent: list[tuple[float, int]] = []   # (when, k): sample k sent to every loop
+        self.sent: list[tuple[float, int]] = []  # (when, k): sample k sent to every loop
         self.error: BaseException | None = None
 
     def run(self) -> None:
@@ -388,14 +510,15 @@ class Streamer(threading.Thread):
             k, began = self.START, time.monotonic()
             while not self.halt.is_set() and k < len(next(iter(self.traces.values())).t):
                 for loop, tr in self.traces.items():
-                    self.pubs[loop].put(wire.encode({"t": float(tr.t[k]), "u": float(tr.u[k]),
-                                                     "y": float(tr.y[k])}))
+                    self.pubs[loop].put(
+                        wire.encode({"t": float(tr.t[k]), "u": float(tr.u[k]), "y": float(tr.y[k])})
+                    )
                 self.sent.append((time.monotonic(), k))
                 k += 1
                 delay = began + (k - self.START) / RATE - time.monotonic()
                 if delay > 0:
-                    time.sleep(delay)   # paced: RATE samples a second
-        except Exception as exc:   # reported by the test
+                    time.sleep(delay)  # paced: RATE samples a second
+        except Exception as exc:  # reported by the test
             self.error = exc
 
     def close(self) -> None:
@@ -406,7 +529,9 @@ class Streamer(threading.Thread):
 
 
 @pytest.mark.slow
-def test_a_daemon_joining_while_data_flows_makes_no_sample_processed_twice_nor_lost(tmp_path, cluster):
+def test_a_daemon_joining_while_data_flows_makes_no_sample_processed_twice_nor_lost(
+    tmp_path, cluster
+):
     loops = [f"flow/m{i}" for i in range(9)]
     two = assign(loops, ["A", "B"])
     three = assign(loops, ["A", "B", "C"])
@@ -423,20 +548,26 @@ def test_a_daemon_joining_while_data_flows_makes_no_sample_processed_twice_nor_l
     cl.closers.append(stats.close)
     wait_routed(cl.router, wire.stats_key(loops[0]))
     train(tool, loops, traces)
-    wait_for(lambda: all(runner_of((a, b), loop).state == "monitoring" for loop in loops), timeout=10,
-             what="every loop monitoring")
+    wait_for(
+        lambda: all(runner_of((a, b), loop).state == "monitoring" for loop in loops),
+        timeout=10,
+        what="every loop monitoring",
+    )
     streamer = Streamer(tool, traces)
     cl.closers.append(streamer.close)
     streamer.start()
     wait_for(lambda: len(streamer.sent) >= RATE, timeout=10, what="a second's samples streamed")
-    handed = a.counters["handed_over"] + b.counters["handed_over"]   # B's share, when B started
+    handed = a.counters["handed_over"] + b.counters["handed_over"]  # B's share, when B started
     joined = time.monotonic()
     c = cl.daemon("C", reg, flush_interval=1.0)
     wait_for(lambda: placed_as((a, b, c), three), timeout=5, what="C takes its share")
     placed = time.monotonic()
     moved_by = placed - joined
-    wait_for(lambda: sum(when >= placed for when, _ in streamer.sent) >= 1.5 * RATE, timeout=10,
-             what="1.5 s of samples streamed after the handover")
+    wait_for(
+        lambda: sum(when >= placed for when, _ in streamer.sent) >= 1.5 * RATE,
+        timeout=10,
+        what="1.5 s of samples streamed after the handover",
+    )
     streamer.close()
     assert streamer.error is None, repr(streamer.error)
     sent = [k for _, k in streamer.sent]
@@ -446,12 +577,17 @@ def test_a_daemon_joining_while_data_flows_makes_no_sample_processed_twice_nor_l
 
     def complete():
         return all(len(stats.times(loop)) >= len(expected) for loop in loops)
+
     with contextlib.suppress(AssertionError):
         wait_for(complete, timeout=10, what="every sample's stats")
     holds(lambda: not stats.twice(), 0.3, "each sample's stats once", explain=stats.twice)
 
-    report = {"sent_per_loop": len(sent), "after_join": len(after_join), "moved": to_c,
-              "handover_s": round(moved_by, 3)}
+    report = {
+        "sent_per_loop": len(sent),
+        "after_join": len(after_join),
+        "moved": to_c,
+        "handover_s": round(moved_by, 3),
+    }
     twice, missing = {}, {}
     for loop in loops:
         times = stats.times(loop)
@@ -465,10 +601,13 @@ def test_a_daemon_joining_while_data_flows_makes_no_sample_processed_twice_nor_l
     assert not any(twice.values()), {loop: ts[:10] for loop, ts in twice.items() if ts}
     # nothing lost on the loops that moved to C, after C's start (the planned handover)
     lost_after = {loop: [t for t in missing[loop] if t >= float(after_join[0])] for loop in to_c}
-    assert not any(lost_after.values()), \
-        {loop: (len(ts), ts[:10]) for loop, ts in lost_after.items() if ts} | report
+    assert not any(lost_after.values()), {
+        loop: (len(ts), ts[:10]) for loop, ts in lost_after.items() if ts
+    } | report
     # nor anywhere else: the loops that stayed lose nothing either
-    assert not any(missing.values()), {loop: (len(ts), ts[:10]) for loop, ts in missing.items() if ts}
+    assert not any(missing.values()), {
+        loop: (len(ts), ts[:10]) for loop, ts in missing.items() if ts
+    }
     # and they did move: C's stats for its loops, none from C for the others
     for loop in loops:
         by = {r[2] for r in stats.of(loop) if r[3][0] >= float(after_join[-1]) - 50}
@@ -488,8 +627,15 @@ def test_a_daemon_joining_while_data_flows_makes_no_sample_processed_twice_nor_l
 def secured_daemon(site, tmp_path: Path, name: str) -> Daemon:
     registry = tmp_path / "registry.yaml"
     registry.write_text(SECURE_REGISTRY)
-    return Daemon(site.config("daemon"), registry=registry, state_dir=tmp_path / f"state-{name}", daemon_id=name,
-                  watch_interval=0.1, settle=0.2, log=EventLog(name, stream=io.StringIO()))
+    return Daemon(
+        site.config("daemon"),
+        registry=registry,
+        state_dir=tmp_path / f"state-{name}",
+        daemon_id=name,
+        watch_interval=0.1,
+        settle=0.2,
+        log=EventLog(name, stream=io.StringIO()),
+    )
 
 
 def test_only_a_daemon_identity_may_publish_a_loops_state(site, tmp_path):
@@ -505,15 +651,25 @@ def test_only_a_daemon_identity_may_publish_a_loops_state(site, tmp_path):
         def forge(session, who: str) -> None:
             loop = f"area1/{who}"
             meta = {"loop": loop, "daemon": who, "generation": 99, "seq": 1, "held": False}
-            session.put(wire.state_key(loop), msgpack.packb({"state": "monitoring"}),
-                        attachment=msgpack.packb(meta))
+            session.put(
+                wire.state_key(loop),
+                msgpack.packb({"state": "monitoring"}),
+                attachment=msgpack.packb(meta),
+            )
 
         forge(hmi, "hmi")
         forge(plant, "plant")
         forge(probe, "probe")
-        wait_for(lambda: "area1/probe" in d.replicas, timeout=3, what="the daemon identity's state at the daemon")
-        holds(lambda: not {"area1/hmi", "area1/plant"} & set(d.replicas), QUIET,
-              "no state put by the HMI or the plant at the daemon")
+        wait_for(
+            lambda: "area1/probe" in d.replicas,
+            timeout=3,
+            what="the daemon identity's state at the daemon",
+        )
+        holds(
+            lambda: not {"area1/hmi", "area1/plant"} & set(d.replicas),
+            QUIET,
+            "no state put by the HMI or the plant at the daemon",
+        )
         assert set(d.replicas) == {"area1/probe"} and set(d.loops) == {SECURE_LOOP}
     finally:
         d.stop()
@@ -525,10 +681,17 @@ def test_two_daemons_on_the_secured_site_share_the_loop(site, tmp_path):
     try:
         for d in ds:
             d.start()
-        wait_for(lambda: all(set(d.members.shards) == {"sec1", "sec2"} for d in ds), timeout=3,
-                 what="each daemon sees the other")
+        wait_for(
+            lambda: all(set(d.members.shards) == {"sec1", "sec2"} for d in ds),
+            timeout=3,
+            what="each daemon sees the other",
+        )
         owner = assign([SECURE_LOOP], ["sec1", "sec2"])[SECURE_LOOP]
-        wait_for(lambda: placed_as(ds, {SECURE_LOOP: owner}), timeout=3, what="the loop on its owner only")
+        wait_for(
+            lambda: placed_as(ds, {SECURE_LOOP: owner}),
+            timeout=3,
+            what="the loop on its owner only",
+        )
     finally:
         for d in reversed(ds):
             d.stop()

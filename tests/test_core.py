@@ -30,14 +30,19 @@ def arx_data(n=4000, seed=0, a=(-0.7, 0.1), b=(0.5, 0.25), nk=2, noise=0.05):
 
 
 def spec(**kw):
-    base = {"model": {"a": [-0.893], "b": [0.1067], "nk": 1}, "undermodelling": {"lags": 20},
-            "training": {"samples": 3000}, "test": {"window": 500, "level": 0.05}}
+    base = {
+        "model": {"a": [-0.893], "b": [0.1067], "nk": 1},
+        "undermodelling": {"lags": 20},
+        "training": {"samples": 3000},
+        "test": {"window": 500, "level": 0.05},
+    }
     for key, value in kw.items():
         base[key] = {**base.get(key, {}), **value} if isinstance(value, dict) else value
     return LoopSpec.model_validate(base)
 
 
 # -- model -------------------------------------------------------------------------------------
+
 
 def test_identify_recovers_arx_coefficients_and_operating_point():
     u, y, e = arx_data()
@@ -46,7 +51,7 @@ def test_identify_recovers_arx_coefficients_and_operating_point():
     assert np.allclose(m.b, (0.5, 0.25), atol=0.02)
     # the residual of the true model is the innovation itself
     true = ArxModel((-0.7, 0.1), (0.5, 0.25), 2, 2.0, 5.0)
-    assert np.allclose(true.residuals(u, y), e[true.lag:], atol=1e-9)
+    assert np.allclose(true.residuals(u, y), e[true.lag :], atol=1e-9)
 
 
 def test_identify_rejects_an_input_that_excites_nothing():
@@ -61,11 +66,12 @@ def test_residual_uses_current_input_when_nk_is_zero():
 
 # -- undermodelling ----------------------------------------------------------------------------
 
+
 def test_lagged_energy_is_the_direct_sum():
     rng = np.random.default_rng(3)
     u2 = rng.exponential(size=300)
     lam, lags = 0.83, 7
-    direct = [sum(lam ** i * u2[k - i] for i in range(1, lags + 1) if k - i >= 0) for k in range(300)]
+    direct = [sum(lam**i * u2[k - i] for i in range(1, lags + 1) if k - i >= 0) for k in range(300)]
     assert np.allclose(lagged_energy(u2, lam, lags), direct, rtol=1e-13, atol=0)
 
 
@@ -78,15 +84,16 @@ def test_streaming_variance_recursion_matches_direct_sum_over_a_wide_dynamic_ran
     u = np.where((np.arange(6000) // 700) % 2 == 0, 1e2, 1e-1) * rng.normal(size=6000)
     y = rng.normal(size=6000)
     model = ArxModel((-0.9,), (0.1,), 1)
-    state = {**kernel.empty_state(model, 30, 50), "u2": (u_hist ** 2).tolist()}
+    state = {**kernel.empty_state(model, 30, 50), "u2": (u_hist**2).tolist()}
     update = kernel.build(model, 1e-4, 1e-3, lam, 30, 50, state)
     got = np.array([update(float(a), float(b))[1] for a, b in zip(u, y)])
-    energy = lagged_energy(np.concatenate((u_hist ** 2, u ** 2)), lam, 30)[30:]
+    energy = lagged_energy(np.concatenate((u_hist**2, u**2)), lam, 30)[30:]
     want = 1e-4 + 1e-3 * energy
     assert np.max(np.abs(got - want) / want) < 1e-9
 
 
 # -- estimation --------------------------------------------------------------------------------
+
 
 def test_woodbury_marginal_likelihood_equals_the_dense_formula():
     rng = np.random.default_rng(5)
@@ -132,6 +139,7 @@ def test_estimation_rejects_bad_training_data():
 
 # -- the test ------------------------------------------------------------------------------------
 
+
 @pytest.mark.parametrize("window,level", [(1, 0.05), (500, 0.05), (50, 0.001)])
 def test_chi2_thresholds_are_scipys_quantiles(window, level):
     th = chi2_thresholds(window, level)
@@ -143,7 +151,7 @@ def test_window_sums_equal_a_sliding_sum():
     rng = np.random.default_rng(8)
     hist, x = rng.normal(size=7), rng.normal(size=100)
     ext = np.concatenate((hist, x))
-    want = [ext[k + 1:k + 8].sum() for k in range(100)]
+    want = [ext[k + 1 : k + 8].sum() for k in range(100)]
     assert np.allclose(window_sums(hist, x, 7, block=13), want, rtol=1e-12)
 
 
@@ -167,12 +175,17 @@ def test_scaled_calibration_matches_correlated_residuals():
     train, test = z[:20000], z[20000:]
     sums = window_sums(np.zeros(window), test * test, window)[window::window]
     for calibration, band in (("chi2", (0.06, 0.13)), ("scaled", (0.025, 0.08))):
-        th = chi2_thresholds(window, level) if calibration == "chi2" else scaled_thresholds(train, window, level)
+        th = (
+            chi2_thresholds(window, level)
+            if calibration == "chi2"
+            else scaled_thresholds(train, window, level)
+        )
         rate = np.mean((sums < th.lower) | (sums > th.upper))
         assert band[0] <= rate <= band[1], (calibration, rate)
 
 
 # -- the detector ------------------------------------------------------------------------------
+
 
 def fitted(seed=0, **kw):
     u, y, _ = arx_data(seed=seed)
@@ -200,13 +213,19 @@ def test_non_finite_samples_are_rejected_without_touching_the_state():
 
 
 @settings(max_examples=25, deadline=None)
-@given(cuts=st.lists(st.integers(0, 900), min_size=1, max_size=6), window=st.sampled_from([1, 7, 200]),
-       lags=st.sampled_from([0, 3, 20]))
+@given(
+    cuts=st.lists(st.integers(0, 900), min_size=1, max_size=6),
+    window=st.sampled_from([1, 7, 200]),
+    lags=st.sampled_from([0, 3, 20]),
+)
 def test_streaming_equals_batch(cuts, window, lags):
     """Any interleaving of update() and process() gives the numbers of one process()."""
     u, y, _ = arx_data(n=4000, seed=11)
-    s = spec(model={"a": [-0.7, 0.1], "b": [0.5, 0.25], "nk": 2, "u0": 2.0, "y0": 5.0},
-             undermodelling={"lags": lags}, test={"window": window})
+    s = spec(
+        model={"a": [-0.7, 0.1], "b": [0.5, 0.25], "nk": 2, "u0": 2.0, "y0": 5.0},
+        undermodelling={"lags": lags},
+        test={"window": window},
+    )
     ref = Detector(s).fit(u[:3000], y[:3000])
     mixed = Detector.from_state(ref.to_state())
     want = ref.process(u[3000:], y[3000:])
@@ -261,8 +280,10 @@ def test_statistic_is_nan_until_the_window_is_full_then_reset_empties_it():
 def test_window_of_one_is_the_squared_normalised_residual():
     det, u, y = fitted(test={"window": 1})
     residual, variance, statistic, _ = det.step(float(u[0]), float(y[0]))
-    assert statistic == pytest.approx(residual ** 2 / variance, rel=1e-12)
-    assert (det.thresholds.lower, det.thresholds.upper) == pytest.approx(tuple(chi2.ppf([0.025, 0.975], 1)))
+    assert statistic == pytest.approx(residual**2 / variance, rel=1e-12)
+    assert (det.thresholds.lower, det.thresholds.upper) == pytest.approx(
+        tuple(chi2.ppf([0.025, 0.975], 1))
+    )
 
 
 def test_marginal_likelihood_inflates_alpha_under_feedback_on_the_papers_loop():
@@ -284,13 +305,13 @@ def test_marginal_likelihood_inflates_alpha_under_feedback_on_the_papers_loop():
     test = plants.dc_motor(seed=1).run(5000)
     for est, det in fits.items():
         out = det.process(test.u, test.y)
-        ratio = float(np.mean(out.residual ** 2 / out.variance))
+        ratio = float(np.mean(out.residual**2 / out.variance))
         assert (0.3 < ratio < 3.0) if est == "diagonal" else ratio < 0.05, (est, ratio)
 
 
 def test_update_returns_the_detector_with_read_only_results():
     det, u, y = fitted(test={"window": 5})
-    r = det.step(float(u[0]), float(y[0]))   # the bare kernel: the attributes stay as they were
+    r = det.step(float(u[0]), float(y[0]))  # the bare kernel: the attributes stay as they were
     assert math.isnan(det.residual) and det.alarm is False
     assert det.update(float(u[1]), float(y[1])) is det
     assert math.isfinite(det.residual) and det.variance > 0 and math.isnan(r[2])
@@ -303,7 +324,7 @@ def test_update_returns_the_detector_with_read_only_results():
             setattr(det, name, 0.0)
     with pytest.raises(NotFittedError):
         Detector(spec()).step(1.0, 2.0)
-    twin = Detector.from_state(det.to_state())   # never updated: its results are its own
+    twin = Detector.from_state(det.to_state())  # never updated: its results are its own
     assert math.isnan(twin.residual) and twin.update(float(u[3]), float(y[3])) is twin
 
 

@@ -28,7 +28,7 @@ from loopwatch.testing import (
 pytestmark = pytest.mark.zenoh
 
 TRAIN, WINDOW = 3000, 500
-N = TRAIN + 4000   # the samples of a trace, unless a test says otherwise
+N = TRAIN + 4000  # the samples of a trace, unless a test says otherwise
 
 ENTRY = """
   - id: {id}
@@ -57,10 +57,11 @@ def routed(client_session, port):
     probes: list[zenoh.Session] = []
 
     def wait(*keys: str) -> None:
-        if not probes:   # opened at the first call, when the daemon's router runs
+        if not probes:  # opened at the first call, when the daemon's router runs
             probes.append(client_session(port))
         for key in keys:
             wait_routed(probes[0], key)
+
     return wait
 
 
@@ -69,6 +70,7 @@ def in_alarm(daemon, port, client_session, collect, routed):
     """``in_alarm(loop, seed, key)``: ``loop`` alone on a daemon, a collector of ``key`` at the test,
     and a seeded DC motor with a poles fault published until the loop is in alarm; returns the
     client session and the collector."""
+
     def start(loop: str, seed: int, key: str):
         daemon(registry_text(loop))
         c = client_session(port)
@@ -77,6 +79,7 @@ def in_alarm(daemon, port, client_session, collect, routed):
         publish(c, loop, fault_trace(seed, TRAIN + 1500, at=TRAIN + 500))
         wait_for(lambda: state_of(c, loop) == "alarm", what="alarm")
         return c, got
+
     return start
 
 
@@ -93,8 +96,9 @@ INGEST = pytest.mark.parametrize("ingest_workers", [0, 2], ids=["thread-per-loop
 
 
 @INGEST
-def test_samples_in_stats_and_alarms_out_only_the_faulty_loop_raises(daemon, port, client_session, collect, routed,
-                                                                     ingest_workers):
+def test_samples_in_stats_and_alarms_out_only_the_faulty_loop_raises(
+    daemon, port, client_session, collect, routed, ingest_workers
+):
     daemon(registry_text("area1/good", "area1/bad"), ingest_workers=ingest_workers)
     c = client_session(port)
     alarms = collect(c, wire.ALL_ALARMS)
@@ -103,8 +107,10 @@ def test_samples_in_stats_and_alarms_out_only_the_faulty_loop_raises(daemon, por
     publish(c, "area1/good", fault_trace(1, N))
     publish(c, "area1/bad", fault_trace(2, N, at=TRAIN + 2000))
     wait_for(lambda: alarms.messages(loop="area1/bad", kind="raised"), what="a raised alarm")
-    wait_for(lambda: sum(len(m["t"]) for m in stats.messages(loop="area1/good")) == N,
-             what="every stats of the good loop")
+    wait_for(
+        lambda: sum(len(m["t"]) for m in stats.messages(loop="area1/good")) == N,
+        what="every stats of the good loop",
+    )
     raised = alarms.messages(kind="raised")
     assert [a["loop"] for a in raised] == ["area1/bad"]
     a = raised[0]
@@ -121,7 +127,9 @@ def test_samples_in_stats_and_alarms_out_only_the_faulty_loop_raises(daemon, por
 
 
 @INGEST
-def test_single_sample_messages_get_scalar_stats(daemon, port, client_session, collect, routed, ingest_workers):
+def test_single_sample_messages_get_scalar_stats(
+    daemon, port, client_session, collect, routed, ingest_workers
+):
     daemon(registry_text("u1"), ingest_workers=ingest_workers)
     c = client_session(port)
     stats = collect(c, wire.stats_key("u1"))
@@ -132,17 +140,21 @@ def test_single_sample_messages_get_scalar_stats(daemon, port, client_session, c
     pub = c.declare_publisher("plant/u1/samples", congestion_control=zenoh.CongestionControl.BLOCK)
     wait_for(lambda: pub.matching_status.matching, what="the daemon's sample subscriber")
     for k in range(TRAIN, TRAIN + 150):
-        pub.put(wire.encode({"t": float(trace.t[k]), "u": float(trace.u[k]), "y": float(trace.y[k])}))
+        pub.put(
+            wire.encode({"t": float(trace.t[k]), "u": float(trace.u[k]), "y": float(trace.y[k])})
+        )
     pub.undeclare()
     wait_for(lambda: len(stats.messages()) >= TRAIN // 100 + 150, what="150 single stats")
     singles = [m for m in stats.messages() if not isinstance(m["t"], list)]
     assert len(singles) == 150
-    assert all(m["statistic"] is None for m in singles[:WINDOW - 1])
-    assert all(isinstance(m["statistic"], float) for m in singles[WINDOW - 1:])
-    assert [m["t"] for m in singles] == [float(v) for v in trace.t[TRAIN:TRAIN + 150]]
+    assert all(m["statistic"] is None for m in singles[: WINDOW - 1])
+    assert all(isinstance(m["statistic"], float) for m in singles[WINDOW - 1 :])
+    assert [m["t"] for m in singles] == [float(v) for v in trace.t[TRAIN : TRAIN + 150]]
 
 
-def test_hot_registration_through_the_file_and_through_zenoh(daemon, tmp_path, port, client_session, collect, routed):
+def test_hot_registration_through_the_file_and_through_zenoh(
+    daemon, tmp_path, port, client_session, collect, routed
+):
     d = daemon(registry_text("f1"))
     c = client_session(port)
     events = collect(c, wire.ALL_EVENTS)
@@ -154,21 +166,31 @@ def test_hot_registration_through_the_file_and_through_zenoh(daemon, tmp_path, p
     assert d.loops["f1"].runner is before
     # through zenoh: YAML text, id taken from the key
     entry = ENTRY.format(id="z1", train=TRAIN, window=WINDOW).replace("  - id: z1\n", "")
-    c.put(wire.registry_key("area9/z1"), textwrap.dedent(entry).replace("plant/z1", "plant/area9/z1"))
+    c.put(
+        wire.registry_key("area9/z1"), textwrap.dedent(entry).replace("plant/z1", "plant/area9/z1")
+    )
     wait_for(lambda: events.messages(loop="area9/z1", event="registered"), what="z1 registered")
     # it works: training data in, monitoring out
     publish(c, "area9/z1", fault_trace(4, TRAIN))
     wait_for(lambda: state_of(c, "area9/z1") == "monitoring", what="z1 monitoring")
     # listed by a registry query, with its source
-    listed = {r.ok.key_expr.__str__(): json.loads(r.ok.payload.to_string())
-              for r in c.get("loopwatch/registry/**", timeout=5.0)}
+    listed = {
+        r.ok.key_expr.__str__(): json.loads(r.ok.payload.to_string())
+        for r in c.get("loopwatch/registry/**", timeout=5.0)
+    }
     assert set(listed) == {wire.registry_key(i) for i in ("f1", "f2", "area9/z1")}
     assert listed[wire.registry_key("area9/z1")]["source"] == "zenoh"
     assert listed[wire.registry_key("f1")]["source"] == "file"
     # a bad entry is rejected with a reason naming the field, and nothing changes
-    c.put(wire.registry_key("area9/z1"), json.dumps({"samples": "plant/x", "model": {"a": [-0.9], "b": [0.1]},
-                                                   "test": {"window": 0}}))
-    rejected = wait_for(lambda: events.messages(loop="area9/z1", event="rejected"), what="rejection")
+    c.put(
+        wire.registry_key("area9/z1"),
+        json.dumps(
+            {"samples": "plant/x", "model": {"a": [-0.9], "b": [0.1]}, "test": {"window": 0}}
+        ),
+    )
+    rejected = wait_for(
+        lambda: events.messages(loop="area9/z1", event="rejected"), what="rejection"
+    )
     assert "test.window" in rejected[0]["reason"]
     assert state_of(c, "area9/z1") == "monitoring"
     # a file-defined loop cannot be replaced over zenoh
@@ -181,9 +203,15 @@ def test_hot_registration_through_the_file_and_through_zenoh(daemon, tmp_path, p
     assert state_of(c, "area9/z1") is None
 
 
-def test_zenoh_registration_persists_across_a_restart(daemon, port, client_session, collect, routed):
-    entry = {"samples": "plant/p1/samples", "model": {"a": [-0.893], "b": [0.1067], "nk": 1},
-             "training": {"samples": TRAIN}, "test": {"window": WINDOW}}
+def test_zenoh_registration_persists_across_a_restart(
+    daemon, port, client_session, collect, routed
+):
+    entry = {
+        "samples": "plant/p1/samples",
+        "model": {"a": [-0.893], "b": [0.1067], "nk": 1},
+        "training": {"samples": TRAIN},
+        "test": {"window": WINDOW},
+    }
     first = daemon(None)
     c = client_session(port)
     events = collect(c, wire.events_key("p1"))
@@ -195,7 +223,9 @@ def test_zenoh_registration_persists_across_a_restart(daemon, port, client_sessi
     assert set(again.loops) == {"p1"}
 
 
-def test_restart_keeps_the_trained_baseline_and_does_not_retrain(daemon, port, client_session, collect):
+def test_restart_keeps_the_trained_baseline_and_does_not_retrain(
+    daemon, port, client_session, collect
+):
     trace = fault_trace(5, TRAIN + 800)
     first = daemon(registry_text("r1"))
     c = client_session(port)
@@ -224,10 +254,15 @@ def test_status_ranks_the_loop_furthest_outside_its_band_first(daemon, port, cli
     publish(c, "s/a", fault_trace(6, N))
     publish(c, "s/b", fault_trace(7, N, at=TRAIN + 1000, kind="noise"))
     publish(c, "s/c", fault_trace(8, N))
-    wait_for(lambda: [s["counters"]["tested"] for s in status(c)] == [4000] * 3, what="all samples tested")
+    wait_for(
+        lambda: [s["counters"]["tested"] for s in status(c)] == [4000] * 3,
+        what="all samples tested",
+    )
     ranked = sorted(status(c), key=lambda s: s["rank"])
     assert [s["rank"] for s in ranked] == [1, 2, 3]
-    assert ranked[0]["loop"] == "s/b" and ranked[0]["severity"] > 0 and ranked[0]["state"] == "alarm"
+    assert (
+        ranked[0]["loop"] == "s/b" and ranked[0]["severity"] > 0 and ranked[0]["state"] == "alarm"
+    )
     assert all(s["severity"] < 0 for s in ranked[1:])
     p = ranked[0]["params"]
     assert {"model", "sigma_w2", "alpha", "lambda", "thresholds"} <= set(p)
@@ -248,15 +283,23 @@ def test_retrain_command_recommissions_and_clears_the_alarm(in_alarm):
     assert "unknown command" in bad[0].err.payload.to_string()
 
 
-def test_a_bad_registry_file_at_hot_reload_keeps_the_running_loops(daemon, tmp_path, port, client_session):
+def test_a_bad_registry_file_at_hot_reload_keeps_the_running_loops(
+    daemon, tmp_path, port, client_session
+):
     d = daemon(registry_text("h1"))
     c = client_session(port)
     runner = d.loops["h1"].runner
-    (tmp_path / "registry.yaml").write_text(registry_text("h1", "h2").replace("window: 500", "window: -5", 1))
-    reply = wait_for(lambda: [msgpack.unpackb(r.ok.payload.to_bytes())
-                              for r in c.get("loopwatch/daemons/t1/status", timeout=5.0)
-                              if msgpack.unpackb(r.ok.payload.to_bytes())["registry_error"]],
-                     what="registry error reported")
+    (tmp_path / "registry.yaml").write_text(
+        registry_text("h1", "h2").replace("window: 500", "window: -5", 1)
+    )
+    reply = wait_for(
+        lambda: [
+            msgpack.unpackb(r.ok.payload.to_bytes())
+            for r in c.get("loopwatch/daemons/t1/status", timeout=5.0)
+            if msgpack.unpackb(r.ok.payload.to_bytes())["registry_error"]
+        ],
+        what="registry error reported",
+    )
     assert "loops[0] (h1): test.window" in reply[0]["registry_error"]
     assert set(d.loops) == {"h1"} and d.loops["h1"].runner is runner
 
@@ -272,19 +315,44 @@ def test_a_bad_message_is_rejected_alone_and_counted(daemon, port, client_sessio
     c.put("plant/b1/samples", wire.encode({"t": 1.0, "u": 1.0}))
     c.put("plant/b1/samples", wire.encode({"t": 1.0, "u": float("nan"), "y": 1.0}))
     publish(c, "b1", fault_trace(10, 300))
-    got = wait_for(lambda: status(c)[0]["counters"]["samples"] == 300 and status(c)[0], what="counts")
-    assert got["counters"]["rejected"] == {"undecodable": 1, "wrong_type": 1, "unequal_length": 1,
-                                            "missing_field": 1, "non_finite": 1}
-    reasons = wait_for(lambda: {m["reason"] for m in health.messages()} if len(health.messages()) == 5 else None,
-                       what="health reports")
+    got = wait_for(
+        lambda: status(c)[0]["counters"]["samples"] == 300 and status(c)[0], what="counts"
+    )
+    assert got["counters"]["rejected"] == {
+        "undecodable": 1,
+        "wrong_type": 1,
+        "unequal_length": 1,
+        "missing_field": 1,
+        "non_finite": 1,
+    }
+    reasons = wait_for(
+        lambda: {m["reason"] for m in health.messages()} if len(health.messages()) == 5 else None,
+        what="health reports",
+    )
     assert reasons == {"undecodable", "wrong_type", "unequal_length", "missing_field", "non_finite"}
 
 
 def run_serve(tmp_path, registry, port, *extra):
     return subprocess.Popen(
-        [sys.executable, "-m", "loopwatch.commands.cli", "serve", "--registry", str(registry), "--state-dir",
-         str(tmp_path / "state"), "--listen", f"tcp/127.0.0.1:{port}", "--daemon-id", "proc", *extra],
-        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        [
+            sys.executable,
+            "-m",
+            "loopwatch.commands.cli",
+            "serve",
+            "--registry",
+            str(registry),
+            "--state-dir",
+            str(tmp_path / "state"),
+            "--listen",
+            f"tcp/127.0.0.1:{port}",
+            "--daemon-id",
+            "proc",
+            *extra,
+        ],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
 
 
 @pytest.mark.slow
@@ -303,9 +371,16 @@ def test_serve_stops_cleanly_on_sigterm_within_5_s(tmp_path, port):
     reg.write_text(registry_text("sig1"))
     proc = run_serve(tmp_path, reg, port)
     try:
-        wait_for(lambda: "daemon_started" in (proc.stderr.readline() or "exited"), timeout=20, what="daemon start")
+        wait_for(
+            lambda: "daemon_started" in (proc.stderr.readline() or "exited"),
+            timeout=20,
+            what="daemon start",
+        )
         with zenoh.open(client_config(port)) as s:
-            wait_for(lambda: list(s.liveliness().get("loopwatch/daemons/*", timeout=1.0)), what="daemon token")
+            wait_for(
+                lambda: list(s.liveliness().get("loopwatch/daemons/*", timeout=1.0)),
+                what="daemon token",
+            )
         started = time.monotonic()
         proc.send_signal(signal.SIGTERM)
         out, err = proc.communicate(timeout=10)
@@ -337,12 +412,33 @@ def test_acknowledge_and_shelve_over_zenoh(in_alarm):
     assert detail["acknowledged"] and detail["shelved_until"] == ok["until"]
     bad = command("shelve", "?minutes=forever")
     assert bad.err is not None and "not a number" in bad.err.payload.to_string()
-    assert msgpack.unpackb(command("unshelve").ok.payload.to_bytes())["unshelved"] == ["variance", "mean"]
+    assert msgpack.unpackb(command("unshelve").ok.payload.to_bytes())["unshelved"] == [
+        "variance",
+        "mean",
+    ]
     assert status(c)[0]["alarm_detail"]["variance"]["shelved_until"] is None
-    kinds = wait_for(lambda: [e["event"] for e in events.messages()
-                              if e["event"] in ("acknowledged", "shelved", "unshelved")] or None,
-                     what="command events")
-    wait_for(lambda: len([e for e in events.messages() if e["event"] in ("acknowledged", "shelved",
-                                                                         "unshelved")]) == 3,
-             what="three command events")
+    kinds = wait_for(
+        lambda: (
+            [
+                e["event"]
+                for e in events.messages()
+                if e["event"] in ("acknowledged", "shelved", "unshelved")
+            ]
+            or None
+        ),
+        what="command events",
+    )
+    wait_for(
+        lambda: (
+            len(
+                [
+                    e
+                    for e in events.messages()
+                    if e["event"] in ("acknowledged", "shelved", "unshelved")
+                ]
+            )
+            == 3
+        ),
+        what="three command events",
+    )
     assert kinds[0] == "acknowledged"

@@ -28,7 +28,7 @@ def started(log: Path, proc: subprocess.Popen, timeout: float = 60.0) -> dict:
 
 
 def stop_all(procs: list[subprocess.Popen]) -> None:
-    for p in procs:   # all told first, so that they stop side by side
+    for p in procs:  # all told first, so that they stop side by side
         if p.poll() is None:
             p.terminate()
     for p in procs:
@@ -43,13 +43,17 @@ def test_daemons_on_one_host_get_distinct_ids_by_default(tmp_path):
         procs.append(first)
         ids = [started(log, first)["daemon"]]
         for name in ("b", "c"):
-            proc, log = serve(tmp_path, name, "--mode", "client", "--connect", f"tcp/127.0.0.1:{port}")
+            proc, log = serve(
+                tmp_path, name, "--mode", "client", "--connect", f"tcp/127.0.0.1:{port}"
+            )
             procs.append(proc)
             ids.append(started(log, proc)["daemon"])
         host = socket.gethostname()
         assert len(set(ids)) == 3, ids
-        assert all(i.rsplit("-", 1)[0] == host.replace(".", "-") and len(i.rsplit("-", 1)[1]) == 6
-                   for i in ids), ids
+        assert all(
+            i.rsplit("-", 1)[0] == host.replace(".", "-") and len(i.rsplit("-", 1)[1]) == 6
+            for i in ids
+        ), ids
     finally:
         stop_all(procs)
 
@@ -58,11 +62,21 @@ def test_a_daemon_whose_id_is_alive_refuses_to_start(tmp_path):
     port = free_port()
     procs: list[subprocess.Popen] = []
     try:
-        first, log = serve(tmp_path, "a", "--listen", f"tcp/127.0.0.1:{port}", "--daemon-id", "twin")
+        first, log = serve(
+            tmp_path, "a", "--listen", f"tcp/127.0.0.1:{port}", "--daemon-id", "twin"
+        )
         procs.append(first)
         started(log, first)
-        second, log2 = serve(tmp_path, "b", "--mode", "client", "--connect",
-                             f"tcp/127.0.0.1:{port}", "--daemon-id", "twin")
+        second, log2 = serve(
+            tmp_path,
+            "b",
+            "--mode",
+            "client",
+            "--connect",
+            f"tcp/127.0.0.1:{port}",
+            "--daemon-id",
+            "twin",
+        )
         procs.append(second)
         assert second.wait(timeout=60) == 2
         err = log2.read_text()
@@ -71,8 +85,9 @@ def test_a_daemon_whose_id_is_alive_refuses_to_start(tmp_path):
         assert first.poll() is None, "the daemon that was there first goes on"
         # once the first is gone, the id is free again (a new port: the old one may linger)
         stop_all([first])
-        third, log3 = serve(tmp_path, "c", "--listen", f"tcp/127.0.0.1:{free_port()}",
-                            "--daemon-id", "twin")
+        third, log3 = serve(
+            tmp_path, "c", "--listen", f"tcp/127.0.0.1:{free_port()}", "--daemon-id", "twin"
+        )
         procs.append(third)
         assert started(log3, third)["daemon"] == "twin"
     finally:

@@ -44,9 +44,9 @@ ZENOH_DIR = DEPLOY / "zenoh"
 SECURITY_DIR = DEPLOY / "security"
 SYSTEMD_DIR = DEPLOY / "systemd"
 CONTAINER_DIR = DEPLOY / "container"
-ETC = "/etc/loopwatch/"            # where deploy/ files are installed on a host and in the image
+ETC = "/etc/loopwatch/"  # where deploy/ files are installed on a host and in the image
 
-TOPOLOGY = {   # file -> mode
+TOPOLOGY = {  # file -> mode
     "site-router.json5": "router",
     "area-router.json5": "router",
     "daemon-client.json5": "client",
@@ -80,12 +80,16 @@ def no_loopwatch_env(monkeypatch):
 
 # -- zenoh configuration files ------------------------------------------------------------------
 
+
 def test_the_topology_files_are_all_there():
     assert sorted(p.name for p in ZENOH_DIR.glob("*.json5")) == sorted(TOPOLOGY)
 
 
-@pytest.mark.parametrize("path", sorted(ZENOH_DIR.glob("*.json5")) + sorted(SECURITY_DIR.glob("*.json5")),
-                         ids=lambda p: f"{p.parent.name}/{p.name}")
+@pytest.mark.parametrize(
+    "path",
+    sorted(ZENOH_DIR.glob("*.json5")) + sorted(SECURITY_DIR.glob("*.json5")),
+    ids=lambda p: f"{p.parent.name}/{p.name}",
+)
 def test_every_json5_file_loads_with_zenohs_parser(path):
     conf = zenoh.Config.from_file(str(path))
     mode = conf_get(conf, "mode")
@@ -97,14 +101,18 @@ def test_every_json5_file_loads_with_zenohs_parser(path):
     if mode == "client":
         endpoints = conf_get(conf, "connect/endpoints")
         assert endpoints and all(e.count("/") == 1 and port_of(e) > 0 for e in endpoints), endpoints
-        assert not conf_get(conf, "listen/endpoints") or conf_get(conf, "listen/endpoints") == \
-            conf_get(zenoh.Config(), "listen/endpoints")   # clients listen on nothing of their own
+        assert not conf_get(conf, "listen/endpoints") or conf_get(
+            conf, "listen/endpoints"
+        ) == conf_get(zenoh.Config(), "listen/endpoints")  # clients listen on nothing of their own
     else:
         assert isinstance(conf_get(conf, "listen/endpoints"), list)
 
 
 def test_the_topology_files_agree_with_each_other():
-    site, area = (zenoh.Config.from_file(str(ZENOH_DIR / f)) for f in ("site-router.json5", "area-router.json5"))
+    site, area = (
+        zenoh.Config.from_file(str(ZENOH_DIR / f))
+        for f in ("site-router.json5", "area-router.json5")
+    )
     # the site router connects to nobody; the area router to the site router, at the port it listens on
     assert conf_get(site, "connect/endpoints") == []
     [site_listen] = conf_get(site, "listen/endpoints")
@@ -121,7 +129,7 @@ def test_the_topology_files_agree_with_each_other():
         [endpoint] = conf_get(client, "connect/endpoints")
         assert host_of(endpoint) == "area1-router.plant.example", name
         assert port_of(endpoint) == port_of(area_listen), name
-        assert conf_get(client, "connect/timeout_ms") > 0, name      # waits for its router at start
+        assert conf_get(client, "connect/timeout_ms") > 0, name  # waits for its router at start
     for name in ("daemon-client.json5", "publisher-client.json5"):
         client = zenoh.Config.from_file(str(ZENOH_DIR / name))
         assert conf_get(client, "connect/exit_on_failure") is False, name
@@ -134,9 +142,13 @@ def test_the_registry_example_is_a_valid_registry():
 
 # -- command lines, parsed by the real parsers ----------------------------------------------------
 
+
 def console_scripts() -> dict[str, str]:
-    return {ep.name: ep.value for ep in importlib.metadata.entry_points(group="console_scripts")
-            if ep.value.startswith(("loopwatch.", "clients."))}
+    return {
+        ep.name: ep.value
+        for ep in importlib.metadata.entry_points(group="console_scripts")
+        if ep.value.startswith(("loopwatch.", "clients."))
+    }
 
 
 def parse_invocation(argv: list[str], monkeypatch) -> tuple[str, object]:
@@ -166,7 +178,9 @@ def parse_invocation(argv: list[str], monkeypatch) -> tuple[str, object]:
         try:
             strict.parse_args(argv[2:])
         except SystemExit as exc:
-            pytest.fail(f"loopwatch {command} takes {shlex.join(argv)} only as an abbreviation (exit {exc.code})")
+            pytest.fail(
+                f"loopwatch {command} takes {shlex.join(argv)} only as an abbreviation (exit {exc.code})"
+            )
         return command, args
     module = importlib.import_module(module_name)
     parser = module.make_parser()
@@ -180,7 +194,7 @@ def parse_invocation(argv: list[str], monkeypatch) -> tuple[str, object]:
 def installed_file(path: str) -> Path:
     """The deploy/ file installed as ``path`` (/etc/loopwatch/...)."""
     assert path.startswith(ETC), path
-    rel = path[len(ETC):]
+    rel = path[len(ETC) :]
     candidate = DEPLOY / rel
     if rel in ("registry.yaml", "bridge.yaml"):
         candidate = DEPLOY / rel.replace(".yaml", ".example.yaml")
@@ -192,7 +206,9 @@ def test_the_invocation_checker_catches_a_renamed_option(monkeypatch, no_loopwat
     with pytest.raises(pytest.fail.Exception):
         parse_invocation(["loopwatch", "serve", "--registry-file", "x.yaml"], monkeypatch)
     with pytest.raises(pytest.fail.Exception):
-        parse_invocation(["loopwatch", "serve", "--state", "/var/lib/loopwatch"], monkeypatch)   # a prefix
+        parse_invocation(
+            ["loopwatch", "serve", "--state", "/var/lib/loopwatch"], monkeypatch
+        )  # a prefix
     with pytest.raises(pytest.fail.Exception):
         parse_invocation(["loopwatch-plant", "--fau", "area1/x@1s:poles"], monkeypatch)
     with pytest.raises(pytest.fail.Exception):
@@ -208,9 +224,10 @@ def test_the_invocation_checker_catches_a_renamed_option(monkeypatch, no_loopwat
 
 # -- systemd units --------------------------------------------------------------------------------
 
+
 def read_unit(name: str) -> configparser.ConfigParser:
     parser = configparser.ConfigParser(strict=False, interpolation=None)
-    parser.optionxform = str          # systemd keys are case-sensitive
+    parser.optionxform = str  # systemd keys are case-sensitive
     parser.read_string((SYSTEMD_DIR / name).read_text(), source=name)
     return parser
 
@@ -234,9 +251,9 @@ def test_each_unit_has_what_a_service_needs(name):
     assert s["EnvironmentFile"] == "-/etc/loopwatch/loopwatch.env"
     assert s["NoNewPrivileges"] == "yes"
     assert s["ProtectSystem"] == "strict"
-    assert s["RestartPreventExitStatus"] == "2"     # a bad configuration is not retried
-    assert u["StartLimitIntervalSec"] == "0"        # anything else is, for as long as it takes
-    assert "AF_NETLINK" in s["RestrictAddressFamilies"].split()   # zenoh enumerates interfaces
+    assert s["RestartPreventExitStatus"] == "2"  # a bad configuration is not retried
+    assert u["StartLimitIntervalSec"] == "0"  # anything else is, for as long as it takes
+    assert "AF_NETLINK" in s["RestrictAddressFamilies"].split()  # zenoh enumerates interfaces
     assert unit["Install"]["WantedBy"] == "multi-user.target"
 
 
@@ -244,12 +261,17 @@ def test_the_daemon_unit_owns_its_state_directory():
     s = read_unit("loopwatch-daemon.service")["Service"]
     assert s["StateDirectory"] == "loopwatch"
     assert "/var/lib/loopwatch" in s["ReadWritePaths"].split()
-    assert "loopwatch-router.service" in read_unit("loopwatch-daemon.service")["Unit"]["After"].split()
+    assert (
+        "loopwatch-router.service" in read_unit("loopwatch-daemon.service")["Unit"]["After"].split()
+    )
 
 
 def test_the_unit_commands_are_real_loopwatch_invocations(monkeypatch, no_loopwatch_env):
-    expected = {"loopwatch-router.service": "router", "loopwatch-daemon.service": "serve",
-                "loopwatch-opcua.service": "loopwatch-opcua"}
+    expected = {
+        "loopwatch-router.service": "router",
+        "loopwatch-daemon.service": "serve",
+        "loopwatch-opcua.service": "loopwatch-opcua",
+    }
     for name, command in expected.items():
         argv = shlex.split(read_unit(name)["Service"]["ExecStart"])
         assert argv[0].startswith("/"), "systemd wants an absolute path"
@@ -267,23 +289,33 @@ def test_the_unit_commands_are_real_loopwatch_invocations(monkeypatch, no_loopwa
             assert args.state_dir == "/var/lib/loopwatch"
 
 
-@pytest.mark.skipif(shutil.which("systemd-analyze") is None, reason="no systemd-analyze on this machine")
+@pytest.mark.skipif(
+    shutil.which("systemd-analyze") is None, reason="no systemd-analyze on this machine"
+)
 @pytest.mark.slow
 def test_systemd_analyze_verify_accepts_the_units(tmp_path):
     """With ExecStart pointed at this venv's loopwatch (the units name /opt/loopwatch/venv), it
     must pass without a single warning: an unknown or misspelt key is only a warning."""
-    exe = shutil.which("loopwatch", path=str(Path(sys.executable).parent)) or shutil.which("loopwatch")
+    exe = shutil.which("loopwatch", path=str(Path(sys.executable).parent)) or shutil.which(
+        "loopwatch"
+    )
     assert exe, "the loopwatch console script is not installed"
     for name in UNITS:
         text = (SYSTEMD_DIR / name).read_text()
         assert "/opt/loopwatch/venv/bin/loopwatch" in text
         (tmp_path / name).write_text(text.replace("/opt/loopwatch/venv/bin/loopwatch", exe))
-    out = subprocess.run(["systemd-analyze", "verify", *(str(tmp_path / n) for n in UNITS)],
-                         capture_output=True, text=True, timeout=30, check=False)
+    out = subprocess.run(
+        ["systemd-analyze", "verify", *(str(tmp_path / n) for n in UNITS)],
+        capture_output=True,
+        text=True,
+        timeout=30,
+        check=False,
+    )
     assert out.returncode == 0 and not out.stderr.strip(), out.stderr
 
 
 # -- container ------------------------------------------------------------------------------------
+
 
 def containerfile_instructions() -> list[tuple[str, str]]:
     lines, current = [], ""
@@ -307,11 +339,15 @@ def test_the_containerfile_builds_a_non_root_loopwatch_image():
     assert entry == [["loopwatch"]]
     users = [rest for word, rest in ins if word == "USER"]
     assert users and users[-1].split(":")[0] not in ("root", "0")
-    assert [i for i, (w, _) in enumerate(ins) if w == "USER"][-1] > \
-        max(i for i, (w, _) in enumerate(ins) if w == "RUN"), "a RUN after USER would run as the user"
+    assert [i for i, (w, _) in enumerate(ins) if w == "USER"][-1] > max(
+        i for i, (w, _) in enumerate(ins) if w == "RUN"
+    ), "a RUN after USER would run as the user"
     volumes = [json.loads(rest) for word, rest in ins if word == "VOLUME"]
     assert ["/var/lib/loopwatch"] in volumes
-    assert any(word == "RUN" and ("pip install ." in rest or "pip install '.[" in rest) for word, rest in ins)
+    assert any(
+        word == "RUN" and ("pip install ." in rest or "pip install '.[" in rest)
+        for word, rest in ins
+    )
     # every COPY source exists in the build context, the repository root
     for word, rest in ins:
         if word == "COPY":
@@ -334,8 +370,9 @@ def test_the_compose_file_runs_router_daemon_plant_and_watcher_on_a_private_netw
         assert svc["networks"] == (["plant", "dcs"] if name == "opcua" else ["plant"]), name
         assert "ports" not in svc, name
         build = svc["build"]
-        assert (CONTAINER_DIR / build["context"] / build["dockerfile"]).resolve() == \
-            (CONTAINER_DIR / "Containerfile").resolve(), name
+        assert (CONTAINER_DIR / build["context"] / build["dockerfile"]).resolve() == (
+            CONTAINER_DIR / "Containerfile"
+        ).resolve(), name
         if name != "router":
             assert svc["depends_on"]["router"]["condition"] == "service_healthy", name
     assert services["daemon"]["volumes"][0].split(":")[1] == "/var/lib/loopwatch"
@@ -345,14 +382,19 @@ def test_the_compose_file_runs_router_daemon_plant_and_watcher_on_a_private_netw
 
 
 def compose_argv(svc: dict) -> list[str]:
-    entry = svc.get("entrypoint") or ["loopwatch"]     # the image's ENTRYPOINT
+    entry = svc.get("entrypoint") or ["loopwatch"]  # the image's ENTRYPOINT
     return [*entry, *svc["command"]]
 
 
 def test_the_compose_commands_are_valid_invocations(monkeypatch, no_loopwatch_env):
     services = compose()["services"]
-    expected = {"router": "router", "daemon": "serve", "plant": "loopwatch-plant", "watch": "loopwatch-watch",
-                "opcua": "loopwatch-opcua"}
+    expected = {
+        "router": "router",
+        "daemon": "serve",
+        "plant": "loopwatch-plant",
+        "watch": "loopwatch-watch",
+        "opcua": "loopwatch-opcua",
+    }
     for name, what in expected.items():
         got, args = parse_invocation(compose_argv(services[name]), monkeypatch)
         assert got == what, name
@@ -366,11 +408,17 @@ def test_the_compose_commands_are_valid_invocations(monkeypatch, no_loopwatch_en
     assert installed_file(daemon.registry) == DEPLOY / "registry.example.yaml"
 
 
-def test_the_compose_plant_publishes_the_loops_of_the_registry_example(monkeypatch, no_loopwatch_env):
+def test_the_compose_plant_publishes_the_loops_of_the_registry_example(
+    monkeypatch, no_loopwatch_env
+):
 
     _, args = parse_invocation(compose_argv(compose()["services"]["plant"]), monkeypatch)
-    simulated = {e["id"]: e for e in catalog.registry_entries(args.loops, key_pattern=args.key_pattern)}
-    registered = {e["id"]: e for e in yaml.safe_load((DEPLOY / "registry.example.yaml").read_text())["loops"]}
+    simulated = {
+        e["id"]: e for e in catalog.registry_entries(args.loops, key_pattern=args.key_pattern)
+    }
+    registered = {
+        e["id"]: e for e in yaml.safe_load((DEPLOY / "registry.example.yaml").read_text())["loops"]
+    }
     assert set(simulated) == set(registered)
     for loop, entry in registered.items():
         assert entry["samples"] == simulated[loop]["samples"], loop
@@ -383,13 +431,15 @@ def test_the_compose_plant_publishes_the_loops_of_the_registry_example(monkeypat
 def test_the_bridge_example_is_a_valid_bridge_configuration_for_a_loop_of_the_registry_example():
     from clients.opcua_config import parse_config
 
-    bridge = parse_config(yaml.safe_load((DEPLOY / "bridge.example.yaml").read_text()), "bridge.example.yaml")
+    bridge = parse_config(
+        yaml.safe_load((DEPLOY / "bridge.example.yaml").read_text()), "bridge.example.yaml"
+    )
     assert compose()["services"]["opcua"]["profiles"] == ["opcua"]
     registered = load_file(DEPLOY / "registry.example.yaml")
     for loop in bridge.loops:
         entry = registered[loop.id]
         assert entry.samples == loop.samples
-        assert entry.quality.liveliness == f"{loop.samples}/alive"   # the bridge's token
+        assert entry.quality.liveliness == f"{loop.samples}/alive"  # the bridge's token
 
 
 def test_the_readme_describes_every_file():
@@ -401,6 +451,7 @@ def test_the_readme_describes_every_file():
 
 
 # -- loopwatch router -----------------------------------------------------------------------------
+
 
 def test_router_help_names_zenohd_and_the_loopback_default(capsys):
     with pytest.raises(SystemExit) as exc:
@@ -427,7 +478,9 @@ def test_router_listens_on_loopback_unless_told_otherwise(monkeypatch, no_loopwa
     conf = router_config(_router_args(monkeypatch, "--listen", "tcp/0.0.0.0:7450"))
     assert conf_get(conf, "listen/endpoints") == ["tcp/0.0.0.0:7450"]
     # a file's listen endpoints stand, and its mode does not
-    (tmp_path / "peer.json5").write_text('{ mode: "peer", listen: { endpoints: ["tcp/[::]:7447"] } }')
+    (tmp_path / "peer.json5").write_text(
+        '{ mode: "peer", listen: { endpoints: ["tcp/[::]:7447"] } }'
+    )
     conf = router_config(_router_args(monkeypatch, "--zenoh-config", str(tmp_path / "peer.json5")))
     assert conf_get(conf, "mode") == "router"
     assert conf_get(conf, "listen/endpoints") == ["tcp/[::]:7447"]
@@ -437,10 +490,19 @@ def test_router_listens_on_loopback_unless_told_otherwise(monkeypatch, no_loopwa
     assert conf_get(conf, "listen/endpoints") == ["tcp/127.0.0.1:7447"]
     # the environment, as zconfig reads it
     monkeypatch.setenv("LOOPWATCH_ZENOH_LISTEN", "tcp/0.0.0.0:7451")
-    assert conf_get(router_config(_router_args(monkeypatch)), "listen/endpoints") == ["tcp/0.0.0.0:7451"]
+    assert conf_get(router_config(_router_args(monkeypatch)), "listen/endpoints") == [
+        "tcp/0.0.0.0:7451"
+    ]
     # the area router file with a local site router, as the topology test below runs it
-    conf = router_config(_router_args(monkeypatch, "--zenoh-config", str(ZENOH_DIR / "area-router.json5"),
-                                      "--connect", "tcp/127.0.0.1:7448"))
+    conf = router_config(
+        _router_args(
+            monkeypatch,
+            "--zenoh-config",
+            str(ZENOH_DIR / "area-router.json5"),
+            "--connect",
+            "tcp/127.0.0.1:7448",
+        )
+    )
     assert conf_get(conf, "connect/endpoints") == ["tcp/127.0.0.1:7448"]
     assert conf_get(conf, "connect/exit_on_failure") is False
     assert conf_get(conf, "listen/endpoints") == ["tcp/0.0.0.0:7451"]
@@ -450,9 +512,14 @@ class Router:
     """``loopwatch router ARGS`` as a process of its own; its JSON log lines are collected."""
 
     def __init__(self, *args: str):
-        self.proc = subprocess.Popen([sys.executable, "-m", "loopwatch.commands.cli", "router", *args], env=clean_env(),
-                                     stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
-                                     text=True)
+        self.proc = subprocess.Popen(
+            [sys.executable, "-m", "loopwatch.commands.cli", "router", *args],
+            env=clean_env(),
+            stdin=subprocess.DEVNULL,
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.PIPE,
+            text=True,
+        )
         self.lines: list[str] = []
         self._reader = threading.Thread(target=self._read, daemon=True)
         self._reader.start()
@@ -473,9 +540,15 @@ class Router:
         return out
 
     def started(self, timeout: float = 20.0) -> dict:
-        wait_for(lambda: self.events("router_started") or self.proc.poll() is not None, timeout=timeout,
-                 interval=0.05, what="router_started")
-        assert self.proc.poll() is None, f"loopwatch router exited {self.proc.returncode}: {self.lines}"
+        wait_for(
+            lambda: self.events("router_started") or self.proc.poll() is not None,
+            timeout=timeout,
+            interval=0.05,
+            what="router_started",
+        )
+        assert self.proc.poll() is None, (
+            f"loopwatch router exited {self.proc.returncode}: {self.lines}"
+        )
         return self.events("router_started")[0]
 
     def terminate(self, timeout: float = 5.0) -> tuple[int, float]:
@@ -515,11 +588,19 @@ def test_loopwatch_router_routes_between_clients_and_stops_on_sigterm(tmp_path):
     port = free_port()
     conf_file = tmp_path / "router.json5"
     # no mode: zenoh's default is peer, so this also shows that the mode is forced to router
-    conf_file.write_text(json.dumps({"listen": {"endpoints": [f"tcp/127.0.0.1:{port}"]},
-                                     "scouting": {"multicast": {"enabled": False}}}))
+    conf_file.write_text(
+        json.dumps(
+            {
+                "listen": {"endpoints": [f"tcp/127.0.0.1:{port}"]},
+                "scouting": {"multicast": {"enabled": False}},
+            }
+        )
+    )
     opened: list = []
-    early = threading.Thread(target=lambda: opened.append(zenoh.open(client_conf("daemon-client.json5", port))),
-                             daemon=True)
+    early = threading.Thread(
+        target=lambda: opened.append(zenoh.open(client_conf("daemon-client.json5", port))),
+        daemon=True,
+    )
     early.start()
     router = pub = None
     try:
@@ -527,22 +608,31 @@ def test_loopwatch_router_routes_between_clients_and_stops_on_sigterm(tmp_path):
         time.sleep(0.3)
         router = Router("--zenoh-config", str(conf_file))
         started = router.started()
-        assert started["listen"] == [f"tcp/127.0.0.1:{port}"] and started["config"] == str(conf_file)
+        assert started["listen"] == [f"tcp/127.0.0.1:{port}"] and started["config"] == str(
+            conf_file
+        )
         early.join(timeout=20)
         assert opened, "the daemon client did not wait for its router"
         sub = opened[0]
-        assert started["zid"] in {str(z) for z in sub.info.routers_zid()}, "the process is not a router"
+        assert started["zid"] in {str(z) for z in sub.info.routers_zid()}, (
+            "the process is not a router"
+        )
         received = Collector(sub, "plant/area1/fic101/samples", decode=bytes)
         pub = zenoh.open(client_conf("publisher-client.json5", port))
-        publisher = pub.declare_publisher("plant/area1/fic101/samples",
-                                          congestion_control=zenoh.CongestionControl.BLOCK)
-        wait_for(lambda: publisher.matching_status.matching, timeout=5, what="the subscriber, seen by the publisher")
+        publisher = pub.declare_publisher(
+            "plant/area1/fic101/samples", congestion_control=zenoh.CongestionControl.BLOCK
+        )
+        wait_for(
+            lambda: publisher.matching_status.matching,
+            timeout=5,
+            what="the subscriber, seen by the publisher",
+        )
         publisher.put(b"sample-1")
         wait_for(received.payloads, timeout=5, what="the sample through the router")
         assert received.payloads() == [b"sample-1"]
         publisher.undeclare()
         received.close()
-        rc, took = router.terminate(timeout=5)   # clients still connected
+        rc, took = router.terminate(timeout=5)  # clients still connected
         assert rc == 0 and took < 5, (rc, took, router.lines)
         [stopped] = router.events("router_stopped")
         assert stopped["zid"] == started["zid"]
@@ -550,23 +640,31 @@ def test_loopwatch_router_routes_between_clients_and_stops_on_sigterm(tmp_path):
         _close(pub)
         if router is not None:
             router.cleanup()
-        early.join(timeout=35)   # bounded by the client file's connect/timeout_ms (30 s)
+        early.join(timeout=35)  # bounded by the client file's connect/timeout_ms (30 s)
         _close(*opened)
 
 
 @pytest.mark.slow
 def test_loopwatch_router_rejects_a_bad_config_file_with_exit_2(tmp_path, no_loopwatch_env, capsys):
     bad = tmp_path / "bad.json5"
-    bad.write_text('{ mode: "router", listen: { endpoint: ["tcp/127.0.0.1:7447"] } }')   # endpoints
-    out = subprocess.run([sys.executable, "-m", "loopwatch.commands.cli", "router", "--zenoh-config", str(bad)],
-                         env=clean_env(), capture_output=True, text=True, timeout=30, check=False)
+    bad.write_text('{ mode: "router", listen: { endpoint: ["tcp/127.0.0.1:7447"] } }')  # endpoints
+    out = subprocess.run(
+        [sys.executable, "-m", "loopwatch.commands.cli", "router", "--zenoh-config", str(bad)],
+        env=clean_env(),
+        capture_output=True,
+        text=True,
+        timeout=30,
+        check=False,
+    )
     assert out.returncode == 2, out.stderr
-    assert str(bad) in out.stderr and "endpoint" in out.stderr    # the file and zenoh's complaint
+    assert str(bad) in out.stderr and "endpoint" in out.stderr  # the file and zenoh's complaint
     # the same in-process, for a file that is not JSON5, a missing file and a bad endpoint
     (tmp_path / "broken.json5").write_text("{ mode: ")
-    for argv, needle in ((["--zenoh-config", str(tmp_path / "broken.json5")], str(tmp_path / "broken.json5")),
-                         (["--zenoh-config", str(tmp_path / "missing.json5")], str(tmp_path / "missing.json5")),
-                         (["--listen", "localhost-7447"], "Endpoints must be of the form")):
+    for argv, needle in (
+        (["--zenoh-config", str(tmp_path / "broken.json5")], str(tmp_path / "broken.json5")),
+        (["--zenoh-config", str(tmp_path / "missing.json5")], str(tmp_path / "missing.json5")),
+        (["--listen", "localhost-7447"], "Endpoints must be of the form"),
+    ):
         assert cli.main(["router", *argv]) == 2, argv
         assert needle in capsys.readouterr().err, argv
 
@@ -582,23 +680,38 @@ def test_the_site_and_area_topology_on_loopback():
     hmi = plant = None
     try:
         # the area router first: it must start without its site router and join it later
-        area = Router("--zenoh-config", str(ZENOH_DIR / "area-router.json5"),
-                      "--connect", f"tcp/127.0.0.1:{site_port}", "--listen", f"tcp/127.0.0.1:{area_port}")
-        site = Router("--zenoh-config", str(ZENOH_DIR / "site-router.json5"),
-                      "--listen", f"tcp/127.0.0.1:{site_port}")
+        area = Router(
+            "--zenoh-config",
+            str(ZENOH_DIR / "area-router.json5"),
+            "--connect",
+            f"tcp/127.0.0.1:{site_port}",
+            "--listen",
+            f"tcp/127.0.0.1:{area_port}",
+        )
+        site = Router(
+            "--zenoh-config",
+            str(ZENOH_DIR / "site-router.json5"),
+            "--listen",
+            f"tcp/127.0.0.1:{site_port}",
+        )
         area_started, site_started = area.started(), site.started()
         assert area_started["connect"] == [f"tcp/127.0.0.1:{site_port}"]
-        hmi = zenoh.open(client_conf("hmi-client.json5", site_port))          # a plant-wide HMI
+        hmi = zenoh.open(client_conf("hmi-client.json5", site_port))  # a plant-wide HMI
         plant = zenoh.open(client_conf("publisher-client.json5", area_port))  # an area-1 publisher
         assert {str(z) for z in hmi.info.routers_zid()} == {site_started["zid"]}
         assert {str(z) for z in plant.info.routers_zid()} == {area_started["zid"]}
 
         received = Collector(hmi, "plant/area1/**", decode=bytes)
-        publisher = plant.declare_publisher("plant/area1/fic101/samples",
-                                            congestion_control=zenoh.CongestionControl.BLOCK)
+        publisher = plant.declare_publisher(
+            "plant/area1/fic101/samples", congestion_control=zenoh.CongestionControl.BLOCK
+        )
         # matching means the HMI's subscription crossed site router -> area router
-        wait_for(lambda: publisher.matching_status.matching, timeout=15, interval=0.05,
-                 what="the site HMI's subscriber, seen on the area router")
+        wait_for(
+            lambda: publisher.matching_status.matching,
+            timeout=15,
+            interval=0.05,
+            what="the site HMI's subscriber, seen on the area router",
+        )
         # matching is the area router's view: the route on through the site router may still be
         # settling (seen once in CI: three samples put at once never arrived), so samples are put
         # until three have come; those that come must be in order, without a gap or a repeat
@@ -608,16 +721,25 @@ def test_the_site_and_area_topology_on_loopback():
             publisher.put(f"sample-{sent[0]}".encode())
             sent[0] += 1
             return len(received.payloads()) >= 3
+
         wait_for(three_arrived, timeout=15, interval=0.1, what="the samples across both routers")
         got = received.payloads()
         first = int(got[0].split(b"-")[1])
         assert got == [f"sample-{first + k}".encode() for k in range(len(got))]
 
-        queryable = plant.declare_queryable("loopwatch/status/area1/fic101",
-                                            lambda q: q.reply("loopwatch/status/area1/fic101", b"ok"))
+        queryable = plant.declare_queryable(
+            "loopwatch/status/area1/fic101",
+            lambda q: q.reply("loopwatch/status/area1/fic101", b"ok"),
+        )
+
         def ask():
-            return [r.ok.payload.to_bytes() for r in hmi.get("loopwatch/status/**", timeout=2.0) if r.ok]
-        assert wait_for(ask, timeout=10, interval=0.1, what="a reply across both routers") == [b"ok"]
+            return [
+                r.ok.payload.to_bytes() for r in hmi.get("loopwatch/status/**", timeout=2.0) if r.ok
+            ]
+
+        assert wait_for(ask, timeout=10, interval=0.1, what="a reply across both routers") == [
+            b"ok"
+        ]
         queryable.undeclare()
         publisher.undeclare()
         received.close()

@@ -16,8 +16,9 @@ def _stream(update, u, y):
     return np.array([o[2] for o in out]), [o[3] for o in out]
 
 
-@pytest.mark.parametrize("structure", [None, {"na": 1, "nb": 2, "nk": 23, "nd": 2},
-                                       {"na": 2, "nb": 1, "nk": 1, "nd": 0}])
+@pytest.mark.parametrize(
+    "structure", [None, {"na": 1, "nb": 2, "nk": 23, "nd": 2}, {"na": 2, "nb": 1, "nk": 1, "nd": 0}]
+)
 def test_stream_equals_record(structure):
     loop = regulating_fopdt(seed=21)
     tr = loop.run(5000)
@@ -31,7 +32,7 @@ def test_stream_equals_record(structure):
     batch = mon.alarms(test.u, test.y)
     for i, t in enumerate(mon.calibration.tests):
         assert [k for k, b in enumerate(bits) if b >> i & 1] == batch[t.name], t.name
-    assert any(bits)                       # the noise change is caught, so the check has teeth
+    assert any(bits)  # the noise change is caught, so the check has teeth
 
 
 def test_non_finite_sample_is_refused():

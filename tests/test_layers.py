@@ -32,19 +32,25 @@ def imports(path: Path) -> set[str]:
 
 @pytest.mark.slow
 def test_core_and_monitor_leave_zenoh_out():
-    code = ("import sys, loopwatch.core, loopwatch.monitor.runner, loopwatch.monitor.commissioning, "
-            "loopwatch.monitor.assessor, loopwatch.assess, loopwatch.spec, loopwatch.wire; "
-            "bad = sorted(m for m in sys.modules if m.split('.')[0] == 'zenoh' "
-            "or m.startswith(('loopwatch.daemon', 'loopwatch.commands'))); print(bad)")
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60,
-                         check=True)
+    code = (
+        "import sys, loopwatch.core, loopwatch.monitor.runner, loopwatch.monitor.commissioning, "
+        "loopwatch.monitor.assessor, loopwatch.assess, loopwatch.spec, loopwatch.wire; "
+        "bad = sorted(m for m in sys.modules if m.split('.')[0] == 'zenoh' "
+        "or m.startswith(('loopwatch.daemon', 'loopwatch.commands'))); print(bad)"
+    )
+    out = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, timeout=60, check=True
+    )
     assert out.stdout.strip() == "[]", out.stdout
 
 
 def test_core_imports_only_core_and_the_spec():
     for path in (PACKAGE / "core").glob("*.py"):
-        bad = {m for m in imports(path)
-               if not m.startswith(("loopwatch.core", "loopwatch.spec")) and m != "loopwatch"}
+        bad = {
+            m
+            for m in imports(path)
+            if not m.startswith(("loopwatch.core", "loopwatch.spec")) and m != "loopwatch"
+        }
         assert not bad, f"{path.name} imports {sorted(bad)}"
 
 
@@ -56,16 +62,22 @@ def test_the_assessments_import_no_other_layer():
 
 def test_monitor_does_not_import_the_daemon_or_the_commands():
     for path in (PACKAGE / "monitor").glob("*.py"):
-        bad = {m for m in imports(path) if m.startswith(("loopwatch.daemon", "loopwatch.commands",
-                                                          "loopwatch.sim"))}
+        bad = {
+            m
+            for m in imports(path)
+            if m.startswith(("loopwatch.daemon", "loopwatch.commands", "loopwatch.sim"))
+        }
         assert not bad, f"{path.name} imports {sorted(bad)}"
 
 
 def test_no_command_module_imports_another():
     commands = {p.stem for p in COMMANDS.glob("*.py")} - SHARED
     for path in COMMANDS.glob("*.py"):
-        others = {m.split(".")[2] for m in imports(path)
-                  if m.startswith("loopwatch.commands.") and len(m.split(".")) > 2}
+        others = {
+            m.split(".")[2]
+            for m in imports(path)
+            if m.startswith("loopwatch.commands.") and len(m.split(".")) > 2
+        }
         bad = (others & commands) - {path.stem}
         assert not bad, f"commands/{path.name} imports commands {sorted(bad)}"
 
@@ -73,9 +85,17 @@ def test_no_command_module_imports_another():
 def test_nothing_in_the_package_imports_the_clients():
     for path in PACKAGE.rglob("*.py"):
         tree = ast.parse(path.read_text())
-        bad = [n for n in ast.walk(tree) if isinstance(n, (ast.Import, ast.ImportFrom))
-               and any(name.startswith("clients") for name in
-                       ([n.module or ""] if isinstance(n, ast.ImportFrom) else [a.name for a in n.names]))]
+        bad = [
+            n
+            for n in ast.walk(tree)
+            if isinstance(n, (ast.Import, ast.ImportFrom))
+            and any(
+                name.startswith("clients")
+                for name in (
+                    [n.module or ""] if isinstance(n, ast.ImportFrom) else [a.name for a in n.names]
+                )
+            )
+        ]
         assert not bad, f"{path.relative_to(PACKAGE)} imports the clients package"
 
 

@@ -18,11 +18,11 @@ def _record(n, seed, gain=1.0):
 def test_level_on_blocks_of_a_correctly_modelled_loop():
     u, y = _record(10_000, 0)
     m = identify_ararx(u, y, na=1, nb=1, nk=1, nd=1)
-    test = ScoreTest.fit(m, u, y, block=200, arl0=200 / 0.05)     # level 0.05 per block
+    test = ScoreTest.fit(m, u, y, block=200, arl0=200 / 0.05)  # level 0.05 per block
     assert test.dof == 2 and test.level == pytest.approx(0.05)
     stats = test.statistics(m, *_record(200 * 600, 1))
     rejected = float(np.mean(stats > test.threshold))
-    assert 0.02 < rejected < 0.09                       # binomial s.e. about 0.009
+    assert 0.02 < rejected < 0.09  # binomial s.e. about 0.009
 
 
 def test_a_gain_change_moves_the_score_not_only_the_variance():
@@ -32,7 +32,7 @@ def test_a_gain_change_moves_the_score_not_only_the_variance():
     uf, yf = _record(5000, 3, gain=1.3)
     assert np.all(test.statistics(m, uf, yf) > test.threshold)
     e = m.innovations(uf, yf)
-    assert abs(e.var() / m.sigma2 - 1.0) < 0.25   # the variance has hardly moved
+    assert abs(e.var() / m.sigma2 - 1.0) < 0.25  # the variance has hardly moved
     assert score_directions(m, uf, yf).shape == (len(e), 2)
 
 

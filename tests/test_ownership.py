@@ -15,10 +15,15 @@ LOOPS = [f"site/area{i % 13}/fic{i}" for i in range(6000)]
 @pytest.mark.slow
 def test_the_assignment_is_the_same_in_another_process():
     # hash() is salted per process; the weight must not be
-    code = ("from loopwatch.daemon.ownership import assign; import json; "
-            f"print(json.dumps(assign({LOOPS[:200]!r}, ['a', 'b', 'c'])))")
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    code = (
+        "from loopwatch.daemon.ownership import assign; import json; "
+        f"print(json.dumps(assign({LOOPS[:200]!r}, ['a', 'b', 'c'])))"
+    )
+    out = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, check=True
+    ).stdout
     import json
+
     assert json.loads(out) == assign(LOOPS[:200], ["c", "b", "a"])
 
 
@@ -64,7 +69,9 @@ def test_loops_of_a_shard_are_hashed_over_that_shards_daemons_only():
     assert {m.owner(loop) for loop in AREA1} == {"s1", "s2"}
     assert {m.owner(loop) for loop in AREA2} == {"me", "u2"}
     assert not any(m.mine(loop) for loop in AREA1)
-    assert [loop for loop in AREA2 if m.mine(loop)] == [loop for loop in AREA2 if owner(loop, ["me", "u2"]) == "me"]
+    assert [loop for loop in AREA2 if m.mine(loop)] == [
+        loop for loop in AREA2 if owner(loop, ["me", "u2"]) == "me"
+    ]
 
 
 def test_a_sharded_daemon_owns_nothing_outside_its_shard_even_alone():
@@ -148,35 +155,64 @@ def test_a_daemon_rejoining_with_another_shard_is_hashed_by_its_new_shard():
 
 # -- shards as key expressions ------------------------------------------------------------------------
 
-@pytest.mark.parametrize("shard", ["area1/**", "site1/*/fic101", "**", "*", "a_b-C9/x", "**/fic101"])
+
+@pytest.mark.parametrize(
+    "shard", ["area1/**", "site1/*/fic101", "**", "*", "a_b-C9/x", "**/fic101"]
+)
 def test_good_shards_are_returned_unchanged(shard):
     assert check_shard(shard) == shard
 
 
-@pytest.mark.parametrize("shard, chunk", [
-    ("area1/", ""), ("/area1", ""), ("area1//x", ""), ("", ""),
-    ("area 1/**", "area 1"), ("area1/fic*", "fic*"), ("a/***", "***"), ("a/b.c", "b.c"),
-    ("site/$x", "$x"), ("area1/?", "?"),
-])
+@pytest.mark.parametrize(
+    "shard, chunk",
+    [
+        ("area1/", ""),
+        ("/area1", ""),
+        ("area1//x", ""),
+        ("", ""),
+        ("area 1/**", "area 1"),
+        ("area1/fic*", "fic*"),
+        ("a/***", "***"),
+        ("a/b.c", "b.c"),
+        ("site/$x", "$x"),
+        ("area1/?", "?"),
+    ],
+)
 def test_a_bad_chunk_raises_value_error_naming_it(shard, chunk):
     with pytest.raises(ValueError) as exc:
         check_shard(shard)
     assert f"chunk {chunk!r}" in str(exc.value) and repr(shard) in str(exc.value)
 
 
-@pytest.mark.parametrize("loop, shard, expected", [
-    ("area1", "area1/**", True),                   # ** matches zero chunks
-    ("area1/x", "area1/**", True),
-    ("area1/x/y/z", "area1/**", True),             # ... or several
-    ("area10/x", "area1/**", False),               # a chunk, not a prefix of characters
-    ("area2/x", "area1/**", False),
-    ("a/b", "**", True), ("a", "**", True),
-    ("a/x/b", "a/**/b", True), ("a/b", "a/**/b", True), ("a/x/y/b", "a/**/b", True), ("a/x/c", "a/**/b", False),
-    ("x/fic1", "**/fic1", True), ("fic1", "**/fic1", True), ("x/fic2", "**/fic1", False),
-    ("a/b", "*/b", True), ("b", "*/b", False), ("a/x/b", "*/b", False),   # * is exactly one chunk
-    ("a/b", "a/*", True), ("a/b/c", "a/*", False), ("a", "a/*", False),
-    ("a/b", "a/b", True), ("a/b", "a/b/c", False), ("a/b/c", "a/b", False),
-    ("s/area1/fic1", "*/area1/**", True), ("s/area2/fic1", "*/area1/**", False),
-])
+@pytest.mark.parametrize(
+    "loop, shard, expected",
+    [
+        ("area1", "area1/**", True),  # ** matches zero chunks
+        ("area1/x", "area1/**", True),
+        ("area1/x/y/z", "area1/**", True),  # ... or several
+        ("area10/x", "area1/**", False),  # a chunk, not a prefix of characters
+        ("area2/x", "area1/**", False),
+        ("a/b", "**", True),
+        ("a", "**", True),
+        ("a/x/b", "a/**/b", True),
+        ("a/b", "a/**/b", True),
+        ("a/x/y/b", "a/**/b", True),
+        ("a/x/c", "a/**/b", False),
+        ("x/fic1", "**/fic1", True),
+        ("fic1", "**/fic1", True),
+        ("x/fic2", "**/fic1", False),
+        ("a/b", "*/b", True),
+        ("b", "*/b", False),
+        ("a/x/b", "*/b", False),  # * is exactly one chunk
+        ("a/b", "a/*", True),
+        ("a/b/c", "a/*", False),
+        ("a", "a/*", False),
+        ("a/b", "a/b", True),
+        ("a/b", "a/b/c", False),
+        ("a/b/c", "a/b", False),
+        ("s/area1/fic1", "*/area1/**", True),
+        ("s/area2/fic1", "*/area1/**", False),
+    ],
+)
 def test_in_shard(loop, shard, expected):
     assert in_shard(loop, shard) is expected

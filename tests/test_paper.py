@@ -30,15 +30,30 @@ def test_json_is_one_object_with_the_documented_keys(full_run):
     rc, stdout, _ = full_run
     assert rc == 0
     result = json.loads(stdout)  # one object, nothing else on stdout
-    assert set(result["n1"]) >= {"false_alarm_rate_undermodelling", "false_alarm_rate_noise_only",
-                                 "two_sided_rejection_rate"}
-    assert set(result["n500"]) >= {"h0_rejection_rate", "detection_delay_samples",
-                                   "in_rejection_before_fault"}
+    assert set(result["n1"]) >= {
+        "false_alarm_rate_undermodelling",
+        "false_alarm_rate_noise_only",
+        "two_sided_rejection_rate",
+    }
+    assert set(result["n500"]) >= {
+        "h0_rejection_rate",
+        "detection_delay_samples",
+        "in_rejection_before_fault",
+    }
     assert set(result["estimates"]) >= {"sigma_w2", "alpha", "lambda", "on_bound"}
-    assert set(result["marginal"]) >= {"sigma_w2", "alpha", "lambda", "alpha_ratio",
-                                       "n1_false_alarm_rate_undermodelling"}
-    assert set(result["constant_variance"]) >= {"sigma2", "n1_false_alarm_rate",
-                                                "n500_h0_rejection_rate", "detection_delay_samples"}
+    assert set(result["marginal"]) >= {
+        "sigma_w2",
+        "alpha",
+        "lambda",
+        "alpha_ratio",
+        "n1_false_alarm_rate_undermodelling",
+    }
+    assert set(result["constant_variance"]) >= {
+        "sigma2",
+        "n1_false_alarm_rate",
+        "n500_h0_rejection_rate",
+        "detection_delay_samples",
+    }
     setup = result["setup"]
     assert setup["training"] == {"seed": 0, "samples": 3000}
     assert setup["test"]["seed"] == 1 and setup["test"]["samples"] == 20000
@@ -115,16 +130,19 @@ def test_the_three_records_and_the_shared_estimate():
     assert np.all(b["n1_noise_only", "clean"].variance == 1e-4)
     # with N = 1 the statistic is eps^2 / sigma2(k), present from the first sample
     n1 = b["n1", "clean"]
-    assert np.allclose(n1.statistic, n1.residual ** 2 / n1.variance, rtol=1e-12)
+    assert np.allclose(n1.statistic, n1.residual**2 / n1.variance, rtol=1e-12)
     # the JSON is strict: no NaN anywhere
     json.dumps(rep.summary, allow_nan=False)
 
 
-@pytest.mark.parametrize("argv, message", [
-    (["--samples", "2000", "--fault-at", "2000"], "--fault-at must be in [1, 1999]"),
-    (["--train", "60"], "training.samples: Input should be greater than or equal to 100"),
-    (["--train", "120", "--lags", "100"], "training.samples is 120, but"),
-])
+@pytest.mark.parametrize(
+    "argv, message",
+    [
+        (["--samples", "2000", "--fault-at", "2000"], "--fault-at must be in [1, 1999]"),
+        (["--train", "60"], "training.samples: Input should be greater than or equal to 100"),
+        (["--train", "120", "--lags", "100"], "training.samples is 120, but"),
+    ],
+)
 def test_inconsistent_settings_exit_2_with_one_message(argv, message, capsys):
     assert main(["paper", *argv]) == 2
     captured = capsys.readouterr()

@@ -41,6 +41,7 @@ def step_ref(before: float, after: float, at: int = 10):
 
 # ---- references ------------------------------------------------------------
 
+
 def test_square_wave_levels_and_period():
     r = square_wave()
     vals = np.array([r(k) for k in range(800)])
@@ -52,7 +53,10 @@ def test_square_wave_levels_and_period():
 
 def test_constant_and_random_steps():
     assert constant(0.3)(12345) == 0.3
-    r1, r2 = random_steps(0.2, 0.9, min_hold=50, max_hold=80, seed=5), random_steps(0.2, 0.9, min_hold=50, max_hold=80, seed=5)
+    r1, r2 = (
+        random_steps(0.2, 0.9, min_hold=50, max_hold=80, seed=5),
+        random_steps(0.2, 0.9, min_hold=50, max_hold=80, seed=5),
+    )
     # Random access in a different order must give the same signal.
     late_first = [r2(k) for k in range(2999, -1, -1)][::-1]
     vals = np.array([r1(k) for k in range(3000)])
@@ -67,6 +71,7 @@ def test_constant_and_random_steps():
 
 
 # ---- the DC motor loop -----------------------------------------------------
+
 
 def test_dc_motor_polynomials_and_controller():
     loop = dc_motor()
@@ -138,7 +143,9 @@ def test_time_scale_and_gain_variants():
     for ts, g in [(0.7, 1.0), (1.5, 2.0)]:
         loop = dc_motor(time_scale=ts, gain=g, noise_std=0.0)
         new_poles = np.roots(loop.process_a)
-        np.testing.assert_allclose(np.sort_complex(new_poles), np.sort_complex(base_poles ** (1 / ts)), atol=1e-10)
+        np.testing.assert_allclose(
+            np.sort_complex(new_poles), np.sort_complex(base_poles ** (1 / ts)), atol=1e-10
+        )
         assert loop.dc_gain == pytest.approx(g * DC_GAIN_12, rel=1e-10)
         assert loop.controller == (0.0308, -0.000621)
         loop.reference = step_ref(0.5, 0.8, 0)
@@ -157,6 +164,7 @@ def test_actuator_limits_with_anti_windup():
 
 
 # ---- faults ----------------------------------------------------------------
+
 
 @pytest.mark.parametrize("plant", sorted(PLANTS))
 @pytest.mark.parametrize("kind", FAULT_KINDS)
@@ -183,8 +191,12 @@ def test_dc_motor_poles_fault_keeps_state_continuous():
     u = tr.u
     for k in range(n):
         a1, a2 = (-1.7558, 0.7923) if k < at else (-1.70, 0.75)
-        x[k] = (-a1 * (x[k - 1] if k >= 1 else 0) - a2 * (x[k - 2] if k >= 2 else 0)
-                + 0.059 * (u[k - 3] if k >= 3 else 0) - 0.0272 * (u[k - 4] if k >= 4 else 0))
+        x[k] = (
+            -a1 * (x[k - 1] if k >= 1 else 0)
+            - a2 * (x[k - 2] if k >= 2 else 0)
+            + 0.059 * (u[k - 3] if k >= 3 else 0)
+            - 0.0272 * (u[k - 4] if k >= 4 else 0)
+        )
     np.testing.assert_allclose(tr.y, x, atol=1e-12)
     # The faulty loop is slower but still reaches each level.
     ends = [999, 1199, 1399, 1599]  # last sample of each half period after the fault
@@ -222,11 +234,13 @@ def test_gain_bias_drift_noise_semantics():
     np.testing.assert_allclose(lp.current_b, 1.3 * np.array(B12))
     # Up to the process delay the output only sees the sensor fault itself.
     lp, tr = faulty("bias")
-    np.testing.assert_allclose(tr.y[at:at + 3] - clean.y[at:at + 3], 0.05, atol=1e-12)
+    np.testing.assert_allclose(tr.y[at : at + 3] - clean.y[at : at + 3], 0.05, atol=1e-12)
     lp, tr = faulty("drift:0.002")
-    np.testing.assert_allclose(tr.y[at:at + 3] - clean.y[at:at + 3], [0.002, 0.004, 0.006], atol=1e-12)
+    np.testing.assert_allclose(
+        tr.y[at : at + 3] - clean.y[at : at + 3], [0.002, 0.004, 0.006], atol=1e-12
+    )
     lp, tr = faulty("noise")
-    np.testing.assert_allclose(tr.y[at:at + 3] - x[at:at + 3], 3.0 * w[at:at + 3], atol=1e-12)
+    np.testing.assert_allclose(tr.y[at : at + 3] - x[at : at + 3], 3.0 * w[at : at + 3], atol=1e-12)
 
 
 def test_default_magnitudes():
@@ -259,10 +273,20 @@ def test_fault_parse():
     assert Fault.parse("stiction:0.04:0.01") == Fault("stiction", 0, 0.04, 0.01)
 
 
-@pytest.mark.parametrize("text", [
-    "bogus", "gain:abc", "gain:1:2", "noise:-1", "poles:0", "bias@soon",
-    "stiction:0.01:0.02", "gain:nan", "",
-])
+@pytest.mark.parametrize(
+    "text",
+    [
+        "bogus",
+        "gain:abc",
+        "gain:1:2",
+        "noise:-1",
+        "poles:0",
+        "bias@soon",
+        "stiction:0.01:0.02",
+        "gain:nan",
+        "",
+    ],
+)
 def test_fault_parse_errors_name_the_text(text):
     with pytest.raises(ValueError) as exc:
         Fault.parse(text)
@@ -282,6 +306,7 @@ def test_fault_constructor_validation():
 
 
 # ---- actuator models -------------------------------------------------------
+
 
 def test_backlash_triangle():
     bl = Backlash(0.2, 0.0)
@@ -330,11 +355,14 @@ def test_stiction_makes_controller_hunt():
 
 # ---- the other plants ------------------------------------------------------
 
+
 def test_fopdt_discretisation_and_tuning():
     loop = fopdt()
     num, den, _ = signal.cont2discrete(([2.0], [20.0, 1.0]), 1.0, method="zoh")
     np.testing.assert_allclose(loop.process_a, den, rtol=1e-12)
-    np.testing.assert_allclose(loop.process_b, np.r_[np.zeros(5), num.ravel()[1:]], rtol=1e-12, atol=1e-15)
+    np.testing.assert_allclose(
+        loop.process_b, np.r_[np.zeros(5), num.ravel()[1:]], rtol=1e-12, atol=1e-15
+    )
     assert loop.dc_gain == pytest.approx(2.0)
     theta = 5.5  # five samples plus half a sample for the hold
     kc, ti = 20.0 / (2.0 * 2 * theta), min(20.0, 8 * theta)
@@ -347,7 +375,9 @@ def test_sopdt_discretisation(tau1, tau2):
     loop = sopdt(gain=1.5, tau1=tau1, tau2=tau2, delay=3, dt=2.0)
     num, den, _ = signal.cont2discrete(([1.5], np.polymul([tau1, 1], [tau2, 1])), 2.0, method="zoh")
     np.testing.assert_allclose(loop.process_a, den, rtol=1e-9)
-    np.testing.assert_allclose(loop.process_b, np.r_[np.zeros(3), num.ravel()[1:]], rtol=1e-7, atol=1e-12)
+    np.testing.assert_allclose(
+        loop.process_b, np.r_[np.zeros(3), num.ravel()[1:]], rtol=1e-7, atol=1e-12
+    )
     assert loop.dc_gain == pytest.approx(1.5)
 
 

@@ -23,9 +23,9 @@ from loopwatch.wire import SampleBlock
 
 # -- the wire decoder against the pydantic schema ----------------------------------------------------
 
-INT64 = st.integers(min_value=-2**63, max_value=2**64 - 1)   # what msgpack can carry
+INT64 = st.integers(min_value=-(2**63), max_value=2**64 - 1)  # what msgpack can carry
 SCALARS = st.one_of(
-    st.floats(),                      # includes NaN, +-inf, -0.0, subnormals
+    st.floats(),  # includes NaN, +-inf, -0.0, subnormals
     INT64,
     st.booleans(),
     st.none(),
@@ -33,7 +33,11 @@ SCALARS = st.one_of(
     st.sampled_from(["auto", "manual", "AUTO", ""]),
     st.binary(max_size=4),
 )
-VALUES = st.one_of(SCALARS, st.lists(SCALARS, max_size=4), st.dictionaries(st.text(max_size=3), SCALARS, max_size=2))
+VALUES = st.one_of(
+    SCALARS,
+    st.lists(SCALARS, max_size=4),
+    st.dictionaries(st.text(max_size=3), SCALARS, max_size=2),
+)
 FIELDS = ("t", "u", "y", "seq", "r", "mode")
 
 
@@ -48,7 +52,7 @@ def sample_maps(draw, fields=FIELDS):
     for name in fields:
         choice = draw(st.integers(min_value=0, max_value=9))
         if choice == 0:
-            continue                                            # missing
+            continue  # missing
         if name == "mode":
             good = st.sampled_from(["auto", "manual"])
         elif name == "seq":
@@ -57,13 +61,20 @@ def sample_maps(draw, fields=FIELDS):
             good = numbers
         if batch and choice <= 6:
             length = n if choice <= 5 else draw(st.integers(min_value=0, max_value=5))
-            d[name] = draw(st.lists(st.one_of(good, SCALARS) if choice == 5 else good,
-                                    min_size=length, max_size=length))
+            d[name] = draw(
+                st.lists(
+                    st.one_of(good, SCALARS) if choice == 5 else good,
+                    min_size=length,
+                    max_size=length,
+                )
+            )
         elif choice <= 7:
             d[name] = draw(good)
         else:
             d[name] = draw(VALUES)
-    extra = draw(st.dictionaries(st.text(max_size=5).filter(lambda k: k not in FIELDS), SCALARS, max_size=2))
+    extra = draw(
+        st.dictionaries(st.text(max_size=5).filter(lambda k: k not in FIELDS), SCALARS, max_size=2)
+    )
     d.update(extra)
     return d
 
@@ -101,7 +112,7 @@ def decoder_accepts(d: dict) -> bool:
         wire.decode_samples(wire.encode(d))
     except wire.WireError:
         return False
-    return True     # anything else propagates and fails the test
+    return True  # anything else propagates and fails the test
 
 
 @settings(max_examples=400, deadline=None)
@@ -120,24 +131,39 @@ def test_the_decoder_accepts_exactly_what_the_schema_accepts(d):
 
 MSGPACK_OBJECTS = st.recursive(
     st.one_of(SCALARS, st.builds(msgpack.ExtType, st.integers(0, 127), st.binary(max_size=4))),
-    lambda children: st.one_of(st.lists(children, max_size=4),
-                               st.dictionaries(st.one_of(st.text(max_size=3), INT64, st.sampled_from(FIELDS)),
-                                               children, max_size=5)),
-    max_leaves=12)
+    lambda children: st.one_of(
+        st.lists(children, max_size=4),
+        st.dictionaries(
+            st.one_of(st.text(max_size=3), INT64, st.sampled_from(FIELDS)), children, max_size=5
+        ),
+    ),
+    max_leaves=12,
+)
 
 
 @settings(max_examples=300, deadline=None)
-@given(st.one_of(st.binary(max_size=64),
-                 MSGPACK_OBJECTS.map(lambda o: msgpack.packb(o, use_bin_type=True)),
-                 # valid sample messages cut short or with a byte changed
-                 st.tuples(sample_maps(), st.integers(0, 200), st.integers(0, 255)).map(
-                     lambda x: bytearray(wire.encode(x[0]))[:x[1]] + bytes([x[2]]))))
+@given(
+    st.one_of(
+        st.binary(max_size=64),
+        MSGPACK_OBJECTS.map(lambda o: msgpack.packb(o, use_bin_type=True)),
+        # valid sample messages cut short or with a byte changed
+        st.tuples(sample_maps(), st.integers(0, 200), st.integers(0, 255)).map(
+            lambda x: bytearray(wire.encode(x[0]))[: x[1]] + bytes([x[2]])
+        ),
+    )
+)
 def test_the_decoder_raises_only_wire_errors_on_any_bytes(payload):
     try:
         block = wire.decode_samples(bytes(payload))
     except wire.WireError as exc:
-        assert exc.reason in {"undecodable", "wrong_type", "missing_field", "non_finite", "unequal_length",
-                              "empty_batch"}
+        assert exc.reason in {
+            "undecodable",
+            "wrong_type",
+            "missing_field",
+            "non_finite",
+            "unequal_length",
+            "empty_batch",
+        }
     else:
         assert len(block.t) == len(block.u) == len(block.y) >= 1
         assert all(type(v) is float and math.isfinite(v) for v in block.t + block.u + block.y)
@@ -149,11 +175,17 @@ TRAIN, WINDOW, FAULT_AT, AFTER = 1000, 200, 400, 1000
 
 
 def _spec(reorder: int) -> LoopSpec:
-    return LoopSpec.model_validate({
-        "id": "prop/m1", "samples": "plant/prop/m1/samples",
-        "model": {"a": [-0.8930], "b": [0.1067], "nk": 1}, "undermodelling": {"lags": 20},
-        "training": {"samples": TRAIN}, "test": {"window": WINDOW, "level": 0.001},
-        "quality": {"reorder": reorder}})
+    return LoopSpec.model_validate(
+        {
+            "id": "prop/m1",
+            "samples": "plant/prop/m1/samples",
+            "model": {"a": [-0.8930], "b": [0.1067], "nk": 1},
+            "undermodelling": {"lags": 20},
+            "training": {"samples": TRAIN},
+            "test": {"window": WINDOW, "level": 0.001},
+            "quality": {"reorder": reorder},
+        }
+    )
 
 
 @functools.cache
@@ -168,11 +200,17 @@ def _trained(reorder: int):
     runner = LoopRunner(spec, "prop")
     k = 0
     while runner.state == "training":
-        runner.feed(SampleBlock([float(trace.t[k])], [float(trace.u[k])], [float(trace.y[k])], [k], None, False))
+        runner.feed(
+            SampleBlock(
+                [float(trace.t[k])], [float(trace.u[k])], [float(trace.y[k])], [k], None, False
+            )
+        )
         k += 1
     out = runner.commission(runner.train())
     assert runner.state == "monitoring" and not out.alarms and not runner.counters["rejected"]
-    rows = [(float(trace.t[i]), float(trace.u[i]), float(trace.y[i]), i) for i in range(k, len(trace))]
+    rows = [
+        (float(trace.t[i]), float(trace.u[i]), float(trace.y[i]), i) for i in range(k, len(trace))
+    ]
     return runner.to_state(), rows
 
 
@@ -181,15 +219,25 @@ def _run(reorder: int, rows, sizes):
     say the publisher is gone (which releases what the reorder buffer still holds). Returns the
     alarm events and the runner."""
     state, _ = _trained(reorder)
-    runner = LoopRunner(_spec(reorder), "prop", copy.deepcopy(state))   # the runner keeps nested dicts
+    runner = LoopRunner(
+        _spec(reorder), "prop", copy.deepcopy(state)
+    )  # the runner keeps nested dicts
     alarms, i, s = [], 0, 0
     while i < len(rows):
         n = sizes[s % len(sizes)]
         s += 1
-        part = rows[i:i + n]
+        part = rows[i : i + n]
         i += n
-        out = runner.feed(SampleBlock([r[0] for r in part], [r[1] for r in part], [r[2] for r in part],
-                                      [r[3] for r in part], None, n > 1))
+        out = runner.feed(
+            SampleBlock(
+                [r[0] for r in part],
+                [r[1] for r in part],
+                [r[2] for r in part],
+                [r[3] for r in part],
+                None,
+                n > 1,
+            )
+        )
         alarms += out.alarms
     alarms += runner.publisher_gone().alarms
     return alarms, runner
@@ -210,9 +258,15 @@ def _clean(reorder: int):
 
 
 @settings(max_examples=20, deadline=None, suppress_health_check=[HealthCheck.too_slow])
-@given(reorder=st.sampled_from([0, 1, 3, 8]), seed=st.integers(0, 2**32 - 1),
-       sizes=st.lists(st.integers(1, 40), min_size=1, max_size=8), duplicates=st.integers(0, 30))
-def test_bounded_reordering_and_duplicates_give_the_alarms_of_the_clean_stream(reorder, seed, sizes, duplicates):
+@given(
+    reorder=st.sampled_from([0, 1, 3, 8]),
+    seed=st.integers(0, 2**32 - 1),
+    sizes=st.lists(st.integers(1, 40), min_size=1, max_size=8),
+    duplicates=st.integers(0, 30),
+)
+def test_bounded_reordering_and_duplicates_give_the_alarms_of_the_clean_stream(
+    reorder, seed, sizes, duplicates
+):
     """Each sample moved at most R = quality.reorder places, plus re-sent copies of random samples
     (each after its original), in messages of random sizes, give the alarm events of the clean
     stream fed one sample per message: the same kinds, tests, times and ids, statistics to
@@ -228,15 +282,21 @@ def test_bounded_reordering_and_duplicates_give_the_alarms_of_the_clean_stream(r
     expected, clean_counters = _clean(reorder)
     alarms, runner = _run(reorder, stream, sizes)
     assert expected, "the fault raises an alarm in the clean stream"
-    assert [(a["event_id"], a["kind"], a["test"], a["t"]) for a in alarms] == \
-           [(a["event_id"], a["kind"], a["test"], a["t"]) for a in expected]
+    assert [(a["event_id"], a["kind"], a["test"], a["t"]) for a in alarms] == [
+        (a["event_id"], a["kind"], a["test"], a["t"]) for a in expected
+    ]
     for got, want in zip(alarms, expected):
         assert got["statistic"] == pytest.approx(want["statistic"], rel=1e-9)
     rejected = runner.counters["rejected"]
     assert sum(rejected.values()) == duplicates
     assert set(rejected) <= {"duplicate_t", "late", "t_backwards"}
-    assert runner.counters["lost"] == 0 and runner.counters["tested"] == clean_counters["tested"] == len(rows) + reorder
-    assert runner.counters["samples"] == TRAIN + reorder + len(rows) + duplicates   # the training's count too
+    assert (
+        runner.counters["lost"] == 0
+        and runner.counters["tested"] == clean_counters["tested"] == len(rows) + reorder
+    )
+    assert (
+        runner.counters["samples"] == TRAIN + reorder + len(rows) + duplicates
+    )  # the training's count too
 
 
 @pytest.mark.parametrize("reorder,batch", [(0, 70), (5, 100)])
@@ -252,14 +312,24 @@ def test_samples_beyond_the_training_set_are_tested(reorder, batch):
     runner = LoopRunner(spec, "prop")
     for k in range(0, len(trace), batch):
         e = min(k + batch, len(trace))
-        out = runner.feed(SampleBlock(trace.t[k:e].tolist(), trace.u[k:e].tolist(), trace.y[k:e].tolist(),
-                                      list(range(k, e)), None, True))
+        out = runner.feed(
+            SampleBlock(
+                trace.t[k:e].tolist(),
+                trace.u[k:e].tolist(),
+                trace.y[k:e].tolist(),
+                list(range(k, e)),
+                None,
+                True,
+            )
+        )
         if out.fit:
             runner.commission(runner.train())
-    runner.publisher_gone()   # release what a reorder buffer holds
+    runner.publisher_gone()  # release what a reorder buffer holds
     assert runner.counters["rejected"] == {}
     assert runner.counters["tested"] == len(trace) - TRAIN
-    assert not any(runner.alarms.active.values()) and runner.alarms.events == 0, "no fault, no alarm"
+    assert not any(runner.alarms.active.values()) and runner.alarms.events == 0, (
+        "no fault, no alarm"
+    )
 
 
 def test_the_reorder_fixture_is_sound():

@@ -19,7 +19,7 @@ DOC = (Path(__file__).resolve().parents[1] / "docs" / "protocol.md").read_text()
 def section(title: str) -> str:
     start = DOC.index(title)
     end = DOC.find("\n#", start + len(title))
-    return DOC[start:end if end != -1 else None]
+    return DOC[start : end if end != -1 else None]
 
 
 def documented_fields(title: str) -> set[str]:
@@ -35,28 +35,39 @@ def documented_fields(title: str) -> set[str]:
     return names
 
 
-@pytest.mark.parametrize("title, model", [
-    ("## Samples in", wire.Sample),
-    ("## Statistics out", wire.Stats),
-    ("## Alarms out", wire.Alarm),
-    ("### Health", wire.Health),
-    ("## Registry", wire.LoopEvent),
-    ("## Status", wire.LoopStatus),
-    ("### Replicated state", wire.StateMeta),
-    ("## Bridges", wire.BridgeStatus),
-])
+@pytest.mark.parametrize(
+    "title, model",
+    [
+        ("## Samples in", wire.Sample),
+        ("## Statistics out", wire.Stats),
+        ("## Alarms out", wire.Alarm),
+        ("### Health", wire.Health),
+        ("## Registry", wire.LoopEvent),
+        ("## Status", wire.LoopStatus),
+        ("### Replicated state", wire.StateMeta),
+        ("## Bridges", wire.BridgeStatus),
+    ],
+)
 def test_each_documented_message_lists_the_fields_of_its_schema(title, model):
     doc = documented_fields(title)
     fields = set(model.model_fields)
-    assert doc == fields, f"{title}: only in the doc {sorted(doc - fields)}, only in wire.py {sorted(fields - doc)}"
+    assert doc == fields, (
+        f"{title}: only in the doc {sorted(doc - fields)}, only in wire.py {sorted(fields - doc)}"
+    )
 
 
 def test_the_key_expressions_of_the_page_are_those_of_wire():
-    keys = {"loopwatch/loops/<loop>/stats": wire.stats_key, "loopwatch/loops/<loop>/alarms": wire.alarms_key,
-            "loopwatch/loops/<loop>/events": wire.events_key, "loopwatch/loops/<loop>/health": wire.health_key,
-            "loopwatch/registry/<loop>": wire.registry_key, "loopwatch/status/<loop>": wire.status_key,
-            "loopwatch/daemons/<daemon>": wire.daemon_key, "loopwatch/state/<loop>": wire.state_key,
-            "loopwatch/bridges/<bridge>/status": wire.bridge_status_key}
+    keys = {
+        "loopwatch/loops/<loop>/stats": wire.stats_key,
+        "loopwatch/loops/<loop>/alarms": wire.alarms_key,
+        "loopwatch/loops/<loop>/events": wire.events_key,
+        "loopwatch/loops/<loop>/health": wire.health_key,
+        "loopwatch/registry/<loop>": wire.registry_key,
+        "loopwatch/status/<loop>": wire.status_key,
+        "loopwatch/daemons/<daemon>": wire.daemon_key,
+        "loopwatch/state/<loop>": wire.state_key,
+        "loopwatch/bridges/<bridge>/status": wire.bridge_status_key,
+    }
     for documented, make in keys.items():
         assert f"`{documented}`" in DOC
         name = next(n for n in ("<loop>", "<daemon>", "<bridge>") if n in documented)
@@ -77,27 +88,46 @@ def test_numpy_batches_go_on_the_wire_as_their_lists_would(n):
     # the batch codec packs and reads float arrays with numpy: the bytes must be msgpack's own
     rng = np.random.default_rng(n)
     stat = rng.normal(size=n)
-    stat[::7] = np.nan   # not decided: nil
-    message = {"loop": "a/b", "t": np.arange(n) * 0.01, "statistic": stat, "alarm": stat > 0.5,
-               "residual": rng.normal(size=n), "lower": 1.0}
-    as_lists = {k: ([None if x != x else x for x in v.tolist()] if type(v) is np.ndarray else v)
-                for k, v in message.items()}
+    stat[::7] = np.nan  # not decided: nil
+    message = {
+        "loop": "a/b",
+        "t": np.arange(n) * 0.01,
+        "statistic": stat,
+        "alarm": stat > 0.5,
+        "residual": rng.normal(size=n),
+        "lower": 1.0,
+    }
+    as_lists = {
+        k: ([None if x != x else x for x in v.tolist()] if type(v) is np.ndarray else v)
+        for k, v in message.items()
+    }
     assert wire.encode(message) == msgpack.packb(as_lists)
-    payload = msgpack.packb({"t": message["t"].tolist(), "u": message["residual"].tolist(),
-                             "y": (message["residual"] * 2).tolist()})
+    payload = msgpack.packb(
+        {
+            "t": message["t"].tolist(),
+            "u": message["residual"].tolist(),
+            "y": (message["residual"] * 2).tolist(),
+        }
+    )
     block = wire.decode_samples(payload)
     assert type(block.t) is np.ndarray and block.batch
-    assert block.t.tolist() == message["t"].tolist() and block.y.tolist() == (message["residual"] * 2).tolist()
+    assert (
+        block.t.tolist() == message["t"].tolist()
+        and block.y.tolist() == (message["residual"] * 2).tolist()
+    )
 
 
-@pytest.mark.parametrize("payload, reason", [
-    ({"t": [1, 2], "u": [0.5, 0.5], "y": [1.0, 2.0]}, None),            # integers: the general way
-    ({"t": [1.0, 2.0], "u": [0.5], "y": [1.0, 2.0]}, "unequal_length"),
-    ({"t": [1.0, 2.0], "u": [0.5, math.nan], "y": [1.0, 2.0]}, "non_finite"),
-    ({"t": [1.0, 2.0], "u": [0.5, 0.5], "y": [1.0, "x"]}, "wrong_type"),
-    ({"t": [1.0, 2.0], "u": [0.5, 0.5]}, "missing_field"),
-    ({"t": [1.0, 2.0], "u": [0.5, 0.5], "y": [1.0, 2.0], "seq": [1, 2]}, None),
-])
+@pytest.mark.parametrize(
+    "payload, reason",
+    [
+        ({"t": [1, 2], "u": [0.5, 0.5], "y": [1.0, 2.0]}, None),  # integers: the general way
+        ({"t": [1.0, 2.0], "u": [0.5], "y": [1.0, 2.0]}, "unequal_length"),
+        ({"t": [1.0, 2.0], "u": [0.5, math.nan], "y": [1.0, 2.0]}, "non_finite"),
+        ({"t": [1.0, 2.0], "u": [0.5, 0.5], "y": [1.0, "x"]}, "wrong_type"),
+        ({"t": [1.0, 2.0], "u": [0.5, 0.5]}, "missing_field"),
+        ({"t": [1.0, 2.0], "u": [0.5, 0.5], "y": [1.0, 2.0], "seq": [1, 2]}, None),
+    ],
+)
 def test_batches_off_the_fast_path_are_decoded_or_refused_as_before(payload, reason):
     data = msgpack.packb(payload)
     if reason is None:
@@ -107,7 +137,7 @@ def test_batches_off_the_fast_path_are_decoded_or_refused_as_before(payload, rea
         with pytest.raises(wire.WireError) as err:
             wire.decode_samples(data)
         assert err.value.reason == reason
-    for cut in (1, len(data) // 2, len(data) - 1):   # truncated: never a crash, always a WireError
+    for cut in (1, len(data) // 2, len(data) - 1):  # truncated: never a crash, always a WireError
         with pytest.raises(wire.WireError):
             wire.decode_samples(data[:cut])
 
@@ -124,14 +154,26 @@ def test_the_daemons_single_sample_layout_is_what_msgpack_writes():
 def test_quality_is_read_in_both_forms_and_refused_when_unknown():
     one = wire.decode_samples(wire.encode({"t": 1.0, "u": 0.5, "y": 0.4, "quality": "bad"}))
     assert one.quality == ["bad"]
-    assert wire.decode_samples(wire.encode({"t": 1.0, "u": 0.5, "y": 0.4, "quality": "good"})).quality is None
-    batch = wire.decode_samples(wire.encode({"t": [1.0, 2.0], "u": [0.5, 0.5], "y": [0.4, 0.4],
-                                             "quality": ["good", "uncertain"]}))
+    assert (
+        wire.decode_samples(wire.encode({"t": 1.0, "u": 0.5, "y": 0.4, "quality": "good"})).quality
+        is None
+    )
+    batch = wire.decode_samples(
+        wire.encode(
+            {"t": [1.0, 2.0], "u": [0.5, 0.5], "y": [0.4, 0.4], "quality": ["good", "uncertain"]}
+        )
+    )
     assert batch.quality == ["good", "uncertain"]
-    assert wire.decode_samples(wire.encode({"t": [1.0, 2.0], "u": [0.5, 0.5], "y": [0.4, 0.4],
-                                            "quality": "bad"})).quality == ["bad", "bad"]
-    for bad, reason in (({"t": 1.0, "u": 0.5, "y": 0.4, "quality": "Bad"}, "wrong_type"),
-                        ({"t": [1.0, 2.0], "u": [0.5, 0.5], "y": [0.4, 0.4], "quality": ["good"]}, "unequal_length")):
+    assert wire.decode_samples(
+        wire.encode({"t": [1.0, 2.0], "u": [0.5, 0.5], "y": [0.4, 0.4], "quality": "bad"})
+    ).quality == ["bad", "bad"]
+    for bad, reason in (
+        ({"t": 1.0, "u": 0.5, "y": 0.4, "quality": "Bad"}, "wrong_type"),
+        (
+            {"t": [1.0, 2.0], "u": [0.5, 0.5], "y": [0.4, 0.4], "quality": ["good"]},
+            "unequal_length",
+        ),
+    ):
         with pytest.raises(wire.WireError) as exc:
             wire.decode_samples(wire.encode(bad))
         assert exc.value.reason == reason
@@ -142,11 +184,30 @@ def test_bad_samples_are_not_tested_and_uncertain_ones_are_tested_and_counted():
     # what the page's quality-gate table says of `quality`, through the gate itself
     from loopwatch.monitor.quality import QualityGate
     from loopwatch.spec import QualitySpec
+
     gate = QualityGate(QualitySpec(gap=5.0, frozen=0), warmup=2)
     n = 10
-    quality = ["good", "bad", "bad", "good", "good", "good", "uncertain", "uncertain", "good", "good"]
-    a = gate.admit([float(k) for k in range(n)], [0.5] * n, [0.1 * k for k in range(n)], quality=quality)
+    quality = [
+        "good",
+        "bad",
+        "bad",
+        "good",
+        "good",
+        "good",
+        "uncertain",
+        "uncertain",
+        "good",
+        "good",
+    ]
+    a = gate.admit(
+        [float(k) for k in range(n)], [0.5] * n, [0.1 * k for k in range(n)], quality=quality
+    )
     assert a.tested == [True, False, False, False, False, True, True, True, True, True]
     assert a.untested == {"bad_quality": 2, "warmup": 2} and a.flagged == {"uncertain": 2}
-    assert [e["event"] for e in a.events] == ["bad_quality", "bad_quality_end", "uncertain", "uncertain_end"]
+    assert [e["event"] for e in a.events] == [
+        "bad_quality",
+        "bad_quality_end",
+        "uncertain",
+        "uncertain_end",
+    ]
     assert a.resets == [5]

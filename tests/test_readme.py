@@ -57,7 +57,9 @@ def test_the_readme_defaults_are_the_specs():
         cell = rows[key]
         if default is None:
             # no value of its own: the README says what stands in (required, estimated, ...)
-            assert not isinstance(as_value(cell), (float, bool)), f"{key}: README {cell!r}, code None"
+            assert not isinstance(as_value(cell), (float, bool)), (
+                f"{key}: README {cell!r}, code None"
+            )
         elif isinstance(default, bool):
             assert as_value(cell) is default, f"{key}: README {cell!r}, code {default!r}"
         elif isinstance(default, (int, float)):

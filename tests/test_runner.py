@@ -32,8 +32,14 @@ class Clock:
 
 
 def entry(**extra) -> dict:
-    return {"id": "a/l1", "samples": "plant/a/l1", "model": {"a": [-0.893], "b": [0.1067], "nk": 1},
-            "training": {"samples": TRAIN}, "test": {"window": WINDOW, "level": 0.001}, **extra}
+    return {
+        "id": "a/l1",
+        "samples": "plant/a/l1",
+        "model": {"a": [-0.893], "b": [0.1067], "nk": 1},
+        "training": {"samples": TRAIN},
+        "test": {"window": WINDOW, "level": 0.001},
+        **extra,
+    }
 
 
 def trained(trace, clock=None, **extra) -> LoopRunner:
@@ -48,8 +54,14 @@ def trained(trace, clock=None, **extra) -> LoopRunner:
 
 
 def block(trace, a, b, **kw) -> SampleBlock:
-    return SampleBlock(trace.t[a:b].tolist(), trace.u[a:b].tolist(), trace.y[a:b].tolist(),
-                       kw.get("seq"), kw.get("mode"), True)
+    return SampleBlock(
+        trace.t[a:b].tolist(),
+        trace.u[a:b].tolist(),
+        trace.y[a:b].tolist(),
+        kw.get("seq"),
+        kw.get("mode"),
+        True,
+    )
 
 
 def motor(seed=1, n=TRAIN + 6000, fault=None, at=None):
@@ -61,13 +73,29 @@ def motor(seed=1, n=TRAIN + 6000, fault=None, at=None):
 
 # -- fast path -------------------------------------------------------------------------------
 
+
 def test_stats_encoder_bytes_decode_to_the_same_map_as_msgpack():
     enc = wire.StatsEncoder("site/a/fic-1", "d_1", 402.5, 610.25, -73.5, 73.5)
     for state, alarm in (("monitoring", False), ("alarm", True)):
-        got = msgpack.unpackb(enc.single(state, 12.5, -0.01, 2.5e-4, 650.0, alarm, -12.0, not alarm))
-        want = {"loop": "site/a/fic-1", "daemon": "d_1", "state": state, "t": 12.5, "residual": -0.01,
-                "variance": 2.5e-4, "statistic": 650.0, "lower": 402.5, "upper": 610.25, "alarm": alarm,
-                "mean_statistic": -12.0, "mean_lower": -73.5, "mean_upper": 73.5, "mean_alarm": not alarm}
+        got = msgpack.unpackb(
+            enc.single(state, 12.5, -0.01, 2.5e-4, 650.0, alarm, -12.0, not alarm)
+        )
+        want = {
+            "loop": "site/a/fic-1",
+            "daemon": "d_1",
+            "state": state,
+            "t": 12.5,
+            "residual": -0.01,
+            "variance": 2.5e-4,
+            "statistic": 650.0,
+            "lower": 402.5,
+            "upper": 610.25,
+            "alarm": alarm,
+            "mean_statistic": -12.0,
+            "mean_lower": -73.5,
+            "mean_upper": 73.5,
+            "mean_alarm": not alarm,
+        }
         assert got == want and list(got) == list(want)
         assert wire.Stats.model_validate(got)
 
@@ -88,11 +116,12 @@ def test_fast_path_declines_samples_it_cannot_take_without_changing_anything():
     tr = motor()
     r = trained(tr)
     before = r.to_state()
-    assert r.fast_single(float(tr.t[TRAIN - 1]), 0.5, 0.5) is None   # time goes back
+    assert r.fast_single(float(tr.t[TRAIN - 1]), 0.5, 0.5) is None  # time goes back
     assert r.to_state() == before
 
 
 # -- data quality ------------------------------------------------------------------------------
+
 
 def test_manual_saturated_and_gap_samples_are_not_tested_and_the_window_restarts():
     tr = motor()
@@ -100,13 +129,13 @@ def test_manual_saturated_and_gap_samples_are_not_tested_and_the_window_restarts
     n = 2500
     mode = ["auto"] * n
     mode[100:200] = ["manual"] * 100
-    t = tr.t[TRAIN:TRAIN + n].copy()
-    t[1500:] += 50.0          # a gap of 50 s: 10 times the tolerance
-    u = tr.u[TRAIN:TRAIN + n].copy()
-    u[800:820] = 1.7          # saturated
-    b = SampleBlock(t.tolist(), u.tolist(), tr.y[TRAIN:TRAIN + n].tolist(), None, mode, True)
+    t = tr.t[TRAIN : TRAIN + n].copy()
+    t[1500:] += 50.0  # a gap of 50 s: 10 times the tolerance
+    u = tr.u[TRAIN : TRAIN + n].copy()
+    u[800:820] = 1.7  # saturated
+    b = SampleBlock(t.tolist(), u.tolist(), tr.y[TRAIN : TRAIN + n].tolist(), None, mode, True)
     out = r.feed(b)
-    stats = msgpack.unpackb(wire.encode(out.stats))   # as it goes out: nil where nothing was decided
+    stats = msgpack.unpackb(wire.encode(out.stats))  # as it goes out: nil where nothing was decided
     stat = stats["statistic"]
     events = [h["event"] for h in out.health]
     assert events == ["manual", "manual_end", "saturated", "saturated_end", "gap"]
@@ -114,9 +143,16 @@ def test_manual_saturated_and_gap_samples_are_not_tested_and_the_window_restarts
     warm = r.gate.warmup
     assert untested == {"manual": 100, "saturated": 20, "warmup": warm}
     # nothing is decided on an untested sample, and the window refills after each stretch
-    assert all(s is None for s in stat[100:200 + WINDOW - 1]) and stat[200 + WINDOW - 1] is not None
-    assert all(s is None for s in stat[800:820 + WINDOW - 1]) and stat[820 + WINDOW - 1] is not None
-    assert all(s is None for s in stat[1500:1500 + warm + WINDOW - 1]) and stat[1500 + warm + WINDOW - 1] is not None
+    assert (
+        all(s is None for s in stat[100 : 200 + WINDOW - 1]) and stat[200 + WINDOW - 1] is not None
+    )
+    assert (
+        all(s is None for s in stat[800 : 820 + WINDOW - 1]) and stat[820 + WINDOW - 1] is not None
+    )
+    assert (
+        all(s is None for s in stat[1500 : 1500 + warm + WINDOW - 1])
+        and stat[1500 + warm + WINDOW - 1] is not None
+    )
     assert r.counters["tested"] == n - 100 - 20 - warm
     assert stats["residual"][150] is None and stats["residual"][250] is not None
 
@@ -124,9 +160,16 @@ def test_manual_saturated_and_gap_samples_are_not_tested_and_the_window_restarts
 def test_frozen_sensor_is_neither_tested_nor_evidence():
     tr = motor()
     r = trained(tr, quality={"frozen": 20})
-    y = tr.y[TRAIN:TRAIN + 1000].copy()
+    y = tr.y[TRAIN : TRAIN + 1000].copy()
     y[300:400] = y[300]
-    b = SampleBlock(tr.t[TRAIN:TRAIN + 1000].tolist(), tr.u[TRAIN:TRAIN + 1000].tolist(), y.tolist(), None, None, True)
+    b = SampleBlock(
+        tr.t[TRAIN : TRAIN + 1000].tolist(),
+        tr.u[TRAIN : TRAIN + 1000].tolist(),
+        y.tolist(),
+        None,
+        None,
+        True,
+    )
     out = r.feed(b)
     assert [h["event"] for h in out.health] == ["frozen", "frozen_end"]
     assert r.counters["untested"]["frozen"] == 100 - 19
@@ -138,12 +181,23 @@ def test_duplicates_backwards_times_and_seq_losses_are_counted_and_refused():
     r = trained(tr)
     k = TRAIN
     seq = list(range(10))
-    b = SampleBlock(tr.t[k:k + 10].tolist(), tr.u[k:k + 10].tolist(), tr.y[k:k + 10].tolist(), seq, None, True)
+    b = SampleBlock(
+        tr.t[k : k + 10].tolist(),
+        tr.u[k : k + 10].tolist(),
+        tr.y[k : k + 10].tolist(),
+        seq,
+        None,
+        True,
+    )
     r.feed(b)
     # a repeat of sample 9, a sample from the past, then a jump in seq (3 missing)
     r.feed(SampleBlock([float(tr.t[k + 9])], [0.5], [0.5], [9], None, False))
     r.feed(SampleBlock([float(tr.t[k + 5]) + 0.5], [0.5], [0.5], [10], None, False))
-    out = r.feed(SampleBlock([float(tr.t[k + 10])], [float(tr.u[k + 10])], [float(tr.y[k + 10])], [14], None, False))
+    out = r.feed(
+        SampleBlock(
+            [float(tr.t[k + 10])], [float(tr.u[k + 10])], [float(tr.y[k + 10])], [14], None, False
+        )
+    )
     assert r.counters["rejected"] == {"duplicate_t": 1, "t_backwards": 1}
     # seq 10 came with a refused sample, so 10 to 13 are missing
     assert r.counters["lost"] == 4 and out.health[0]["event"] == "sample_loss"
@@ -160,7 +214,7 @@ def test_stale_keeps_an_active_alarm_and_resumes():
     clock.now += 11.0
     out = r.tick()
     assert [h["event"] for h in out.health] == ["stale"] and r.stale
-    assert r.alarms.active["variance"] and not out.alarms          # missing data clears nothing
+    assert r.alarms.active["variance"] and not out.alarms  # missing data clears nothing
     out = r.feed(block(tr, TRAIN + 2000, TRAIN + 2100))
     assert out.health[0]["event"] == "stale_end" and not r.stale
     gone = r.publisher_gone()
@@ -170,7 +224,10 @@ def test_stale_keeps_an_active_alarm_and_resumes():
 @pytest.mark.parametrize("reorder", [3, 8])
 def test_reorder_puts_samples_back_in_order(reorder):
     tr = motor()
-    clean, shuffled = trained(tr, quality={"reorder": reorder}), trained(tr, quality={"reorder": reorder})
+    clean, shuffled = (
+        trained(tr, quality={"reorder": reorder}),
+        trained(tr, quality={"reorder": reorder}),
+    )
     rng = np.random.default_rng(reorder)
     idx = np.arange(TRAIN, TRAIN + 800)
     # swap neighbours within the tolerance
@@ -181,15 +238,18 @@ def test_reorder_puts_samples_back_in_order(reorder):
     a = clean.feed(block(tr, TRAIN + reorder, TRAIN + 800))
     b_stats = []
     for k in perm[perm >= TRAIN + reorder]:
-        out = shuffled.feed(SampleBlock([float(tr.t[k])], [float(tr.u[k])], [float(tr.y[k])], None, None, False))
+        out = shuffled.feed(
+            SampleBlock([float(tr.t[k])], [float(tr.u[k])], [float(tr.y[k])], None, None, False)
+        )
         if out.stats is not None:
             released = out.stats["residual"]
             b_stats.extend(released if isinstance(released, list) else [released])
-    assert b_stats == a.stats["residual"][:len(b_stats)].tolist()
+    assert b_stats == a.stats["residual"][: len(b_stats)].tolist()
     assert shuffled.counters["rejected"] == {}
 
 
 # -- alarm life cycle -------------------------------------------------------------------------
+
 
 def test_a_statistic_hovering_at_the_threshold_raises_fewer_than_3_times_a_minute():
     # 10 samples/s, the statistic crossing the upper threshold every 2 s for 10 minutes
@@ -199,18 +259,25 @@ def test_a_statistic_hovering_at_the_threshold_raises_fewer_than_3_times_a_minut
     without = AlarmTracker("x", on_delay=1, off_delay=1)
     raises = {}
     for name, tracker in (("with", with_hysteresis), ("without", without)):
-        events = [tracker.observe("variance", bool(r), t=float(tt), statistic=0.0, lower=0.0, upper=1.0)
-                  for tt, r in zip(t, rejected)]
-        raises[name] = sum(1 for e in events if e and e["kind"] == "raised") / 10.0   # per minute
+        events = [
+            tracker.observe("variance", bool(r), t=float(tt), statistic=0.0, lower=0.0, upper=1.0)
+            for tt, r in zip(t, rejected)
+        ]
+        raises[name] = sum(1 for e in events if e and e["kind"] == "raised") / 10.0  # per minute
     assert raises["with"] < 3
-    assert raises["without"] > 3     # the test would fail without the off-delay
+    assert raises["without"] > 3  # the test would fail without the off-delay
 
 
 def test_on_delay_needs_consecutive_rejections():
     a = AlarmTracker("x", on_delay=3, off_delay=2)
     seq = [True, True, False, True, True, True, False, True, False, False]
-    kinds = [(e or {}).get("kind") for e in
-             (a.observe("variance", s, t=float(i), statistic=1.0, lower=0.0, upper=1.0) for i, s in enumerate(seq))]
+    kinds = [
+        (e or {}).get("kind")
+        for e in (
+            a.observe("variance", s, t=float(i), statistic=1.0, lower=0.0, upper=1.0)
+            for i, s in enumerate(seq)
+        )
+    ]
     assert kinds == [None, None, None, None, None, "raised", None, None, None, "cleared"]
 
 
@@ -221,7 +288,10 @@ def test_acknowledge_and_shelve_with_its_time_limit():
     out = r.feed(block(tr, TRAIN, TRAIN + 1500))
     assert [a["kind"] for a in out.alarms] == ["raised"]
     out, reply = r.command("ack", {})
-    assert reply["acknowledged"] == ["variance"] and r.status()["alarm_detail"]["variance"]["acknowledged"]
+    assert (
+        reply["acknowledged"] == ["variance"]
+        and r.status()["alarm_detail"]["variance"]["acknowledged"]
+    )
     out, reply = r.command("shelve", {"minutes": "10", "test": "variance"})
     assert reply["until"] == clock.now + 600
     with pytest.raises(ValueError, match="outside"):
@@ -232,7 +302,9 @@ def test_acknowledge_and_shelve_with_its_time_limit():
     assert r.feed(block(tr, TRAIN + 1500, TRAIN + 3000)).alarms == []
     clock.now += 601
     out = r.tick()
-    assert [e["event"] for e in out.events] == ["unshelved"] and out.alarms == []   # still raised, as annunciated
+    assert [e["event"] for e in out.events] == [
+        "unshelved"
+    ] and out.alarms == []  # still raised, as annunciated
 
 
 def test_a_clear_hidden_by_shelving_is_annunciated_when_the_shelving_ends():
@@ -244,8 +316,16 @@ def test_a_clear_hidden_by_shelving_is_annunciated_when_the_shelving_ends():
     r.command("shelve", {"minutes": "5"})
     # the fault goes away (a retrained baseline would do; here: the fault-free record)
     healthy = motor(seed=7, n=TRAIN + 3000)
-    hidden = r.feed(SampleBlock((healthy.t[TRAIN:TRAIN + 2000] + 10_000).tolist(), healthy.u[TRAIN:TRAIN + 2000].tolist(),
-                                healthy.y[TRAIN:TRAIN + 2000].tolist(), None, None, True))
+    hidden = r.feed(
+        SampleBlock(
+            (healthy.t[TRAIN : TRAIN + 2000] + 10_000).tolist(),
+            healthy.u[TRAIN : TRAIN + 2000].tolist(),
+            healthy.y[TRAIN : TRAIN + 2000].tolist(),
+            None,
+            None,
+            True,
+        )
+    )
     assert not r.alarms.active["variance"] and hidden.alarms == []
     clock.now += 301
     out = r.tick()
@@ -262,7 +342,11 @@ def test_alarm_state_outbox_and_event_ids_survive_a_restart():
     saved = msgpack.unpackb(msgpack.packb(r.to_state()))
     # the daemon crashed before publishing: the event is in the outbox
     again = LoopRunner(r.spec, "t", saved)
-    assert list(again.outbox) == [raised] and again.alarms.active["variance"] and again.state == "alarm"
+    assert (
+        list(again.outbox) == [raised]
+        and again.alarms.active["variance"]
+        and again.state == "alarm"
+    )
     again.published([raised["event_id"]])
     # the standing alarm is not raised again, and the next event id follows on
     out = again.feed(block(tr, TRAIN + 1500, TRAIN + 3000))
@@ -274,7 +358,11 @@ def test_alarm_state_outbox_and_event_ids_survive_a_restart():
 def test_quality_gate_state_round_trips():
     g = QualityGate(QualitySpec(reorder=2, frozen=5), warmup=3)
     g.admit([1.0, 3.0, 2.0, 4.0], [0.1] * 4, [0.2] * 4)
-    g2 = QualityGate(QualitySpec(reorder=2, frozen=5), warmup=3, state=msgpack.unpackb(msgpack.packb(g.to_state())))
+    g2 = QualityGate(
+        QualitySpec(reorder=2, frozen=5),
+        warmup=3,
+        state=msgpack.unpackb(msgpack.packb(g.to_state())),
+    )
     assert g2.to_state() == g.to_state()
     a, b = g.admit([5.0, 6.0], [0.1] * 2, [0.3] * 2), g2.admit([5.0, 6.0], [0.1] * 2, [0.3] * 2)
     assert (a.t, a.tested) == (b.t, b.tested)
@@ -288,20 +376,31 @@ def test_a_state_saved_before_a_spec_section_was_added_is_restored_not_retrained
     from loopwatch.sim import plants
     from loopwatch.spec import LoopSpec
 
-    spec = LoopSpec.model_validate({"id": "a/b", "samples": "plant/a/b", "model": plants.PAPER_MODEL,
-                                    "training": {"samples": 600}, "test": {"window": 50}})
+    spec = LoopSpec.model_validate(
+        {
+            "id": "a/b",
+            "samples": "plant/a/b",
+            "model": plants.PAPER_MODEL,
+            "training": {"samples": 600},
+            "test": {"window": 50},
+        }
+    )
     runner = LoopRunner(spec, "d1")
     trace = plants.dc_motor(seed=3).run(700)
     from loopwatch import wire
-    runner.feed(wire.decode_samples(wire.encode({"t": trace.t.tolist(), "u": trace.u.tolist(),
-                                                 "y": trace.y.tolist()})))
+
+    runner.feed(
+        wire.decode_samples(
+            wire.encode({"t": trace.t.tolist(), "u": trace.u.tolist(), "y": trace.y.tolist()})
+        )
+    )
     runner.commission(runner.train())
     assert runner.state == "monitoring"
     state = runner.to_state()
     for dumped in (state["spec"], state["detector"]["spec"]):
-        del dumped["assess"]   # as a version without that section saved it
+        del dumped["assess"]  # as a version without that section saved it
     again = LoopRunner(spec, "d1", state)
     assert again.state == "monitoring" and again.detector.fitted
     assert again.detector.thresholds == runner.detector.thresholds
     other = LoopSpec.model_validate({**spec.dump(), "test": {"window": 60}})
-    assert LoopRunner(other, "d1", state).state == "training"   # a different spec still retrains
+    assert LoopRunner(other, "d1", state).state == "training"  # a different spec still retrains

@@ -10,16 +10,24 @@ from loopwatch.wire import SampleBlock
 
 
 def test_a_runner_with_auto_orders_commissions():
-    spec = LoopSpec.model_validate({
-        "id": "a/auto", "samples": "a/auto/samples",
-        "model": {"na": "auto", "nb": "auto", "nk": "auto"},
-        "undermodelling": {"lags": 10}, "training": {"samples": 3000},
-        "test": {"window": 200, "level": 1e-3}})
+    spec = LoopSpec.model_validate(
+        {
+            "id": "a/auto",
+            "samples": "a/auto/samples",
+            "model": {"na": "auto", "nb": "auto", "nk": "auto"},
+            "undermodelling": {"lags": 10},
+            "training": {"samples": 3000},
+            "test": {"window": 200, "level": 1e-3},
+        }
+    )
     runner = LoopRunner(spec, "d1")
     assert runner.gate.warmup == max(3, MAX_DELAY + 3 - 1, 10) + 1
     trace = plants.dc_motor(seed=3).run(3000)
-    out = runner.feed(SampleBlock([float(k) for k in range(3000)], trace.u.tolist(),
-                                  trace.y.tolist(), None, None, True))
+    out = runner.feed(
+        SampleBlock(
+            [float(k) for k in range(3000)], trace.u.tolist(), trace.y.tolist(), None, None, True
+        )
+    )
     assert out.fit and runner.state == "fitting"
     runner.commission(runner.train())
     assert runner.state == "monitoring", runner.reason
@@ -30,10 +38,15 @@ def test_a_runner_with_auto_orders_commissions():
 
 def test_online_assessments_of_a_loop_with_an_auto_dead_time_take_none():
     # the model's nk is 'auto' until the fit: no dead time for the Harris index (it was 'auto')
-    spec = LoopSpec.model_validate({
-        "id": "a/auto", "samples": "a/auto/samples",
-        "model": {"na": 1, "nb": 1, "nk": "auto"}, "training": {"samples": 3000},
-        "assess": {"enabled": True}})
+    spec = LoopSpec.model_validate(
+        {
+            "id": "a/auto",
+            "samples": "a/auto/samples",
+            "model": {"na": 1, "nb": 1, "nk": "auto"},
+            "training": {"samples": 3000},
+            "assess": {"enabled": True},
+        }
+    )
     runner = LoopRunner(spec, "d1")
     assert runner.assessor is not None and runner.assessor.dead_time is None
     fixed = spec.model_copy(update={"model": spec.model.model_copy(update={"nk": 2})})

@@ -43,7 +43,7 @@ def test_vectorised_cusum_equals_the_recursion():
 @pytest.mark.parametrize("name", ["mean_up", "mean_down", "variance_up", "variance_down"])
 def test_siegmund_thresholds_hold_their_arl_on_white_data(name):
     # a target small enough to count many run lengths: 400 alarms expected per test
-    (t,) = [c for c in design(arl0=500.0) if c.name == name]   # each test gets 4 x 500
+    (t,) = [c for c in design(arl0=500.0) if c.name == name]  # each test gets 4 x 500
     z = np.random.default_rng(11).normal(size=800_000)
     rl = run_lengths(t.increments(z), t.h)
     measured = rl.mean()
@@ -56,7 +56,7 @@ def test_siegmund_thresholds_hold_their_arl_on_white_data(name):
 def test_gaussian_moments_are_wrong_for_the_variance_tests():
     """The adjustment coefficient matters: Gaussian moments give a much lower real ARL."""
     (t,) = [c for c in design(arl0=500.0) if c.name == "variance_up"]
-    h_gauss = siegmund_threshold(2000.0, t.drift, t.spread)          # omega = -2 mu / sigma^2
+    h_gauss = siegmund_threshold(2000.0, t.drift, t.spread)  # omega = -2 mu / sigma^2
     z = np.random.default_rng(2).normal(size=400_000)
     assert run_lengths(t.increments(z), h_gauss).mean() < 0.6 * 2000.0
 

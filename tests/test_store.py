@@ -24,6 +24,7 @@ def test_a_batch_that_fails_midway_leaves_every_old_state_as_it_was(tmp_path):
             if i == 3:
                 raise RuntimeError("the daemon failed to make a state")
             yield f"l{i}", msgpack.packb({"v": "new"})
+
     with pytest.raises(RuntimeError):
         store.save_loops(states())
     assert [store.load_loop(f"l{i}")["v"] for i in range(5)] == ["old"] * 5

@@ -21,15 +21,17 @@ def _plant(n, nk, seed=0, noise=0.05):
 def test_dead_time_and_noise_order_are_found(nk):
     s = select(*_plant(5000, nk))
     assert (s.na, s.nb, s.nk) == (1, 1, nk)
-    assert s.nd >= 1                                    # the AR(1) equation error is seen
+    assert s.nd >= 1  # the AR(1) equation error is seen
     assert len(s.criteria["delay"]) == 60 and set(s.criteria["noise_order_bic"]) >= {"0", "1"}
 
 
 def test_the_regulating_loop_gets_its_dead_time_when_the_set_point_moves():
     # 5 samples of dead time + the hold; seed 11's set point moves by 0.005 only in its
     # training record, and then the dead time is not identifiable in closed loop (nk = 3)
-    found = [select(*(lambda tr: (tr.u, tr.y))(regulating_fopdt(seed=s).run(5000))).nk
-             for s in range(11, 16)]
+    found = [
+        select(*(lambda tr: (tr.u, tr.y))(regulating_fopdt(seed=s).run(5000))).nk
+        for s in range(11, 16)
+    ]
     assert found.count(6) >= 4, found
 
 
@@ -48,8 +50,12 @@ def test_unidentifiable_training_is_refused_with_the_reason():
 def _auto_spec(**model):
     from loopwatch import LoopSpec
 
-    return LoopSpec.model_validate({"model": {"na": "auto", "nb": "auto", "nk": "auto", **model},
-                                    "training": {"samples": 5000}})
+    return LoopSpec.model_validate(
+        {
+            "model": {"na": "auto", "nb": "auto", "nk": "auto", **model},
+            "training": {"samples": 5000},
+        }
+    )
 
 
 @pytest.mark.slow
@@ -69,13 +75,13 @@ def test_detector_with_auto_orders_reports_its_choice_and_keeps_it_in_its_state(
     assert back.params()["training"]["structure"] == chosen
     # a given order is kept, the others searched
     fixed = Detector(_auto_spec(na=1)).fit(tr.u, tr.y)
-    assert len(fixed.model.a) == 1 and fixed.model.nk in (5, 6)   # first order: 5 fits best
+    assert len(fixed.model.a) == 1 and fixed.model.nk in (5, 6)  # first order: 5 fits best
 
 
 def test_auto_orders_that_cannot_be_identified_fail_the_training_with_the_reason():
     from loopwatch.monitor.commissioning import train
 
-    u, y = _plant(5000, 60)                        # the dead time is at the search's bound
+    u, y = _plant(5000, 60)  # the dead time is at the search's bound
     reason = train(_auto_spec(), np.arange(5000.0), u, y)
     assert isinstance(reason, str) and "at the bound of its search (60 samples)" in reason
     reason = train(_auto_spec(), np.arange(5000.0), np.ones(5000), y)

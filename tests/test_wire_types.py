@@ -32,8 +32,9 @@ def test_a_runner_message_validates_against_its_model():
     from loopwatch.monitor.runner import LoopRunner
     from loopwatch.wire import SampleBlock
 
-    spec = LoopSpec.model_validate({"id": "a/b", "model": {"a": [-0.9], "b": [0.1], "nk": 1},
-                                    "training": {"samples": 100}})
+    spec = LoopSpec.model_validate(
+        {"id": "a/b", "model": {"a": [-0.9], "b": [0.1], "nk": 1}, "training": {"samples": 100}}
+    )
     out = LoopRunner(spec, "d1").feed(SampleBlock([1.0], [0.5], [0.4], None, None, False))
     assert out.stats is not None
     assert set(out.stats) == set(messages.StatsMessage.__required_keys__)

@@ -11,6 +11,13 @@ from loopwatch.core.estimation import EstimationError, NoiseEstimate
 from loopwatch.core.model import ArxModel
 from loopwatch.spec import LoopSpec
 
-__all__ = ["ArxModel", "Batch", "Detector", "EstimationError", "LoopSpec", "NoiseEstimate",
-           "NotFittedError"]
+__all__ = [
+    "ArxModel",
+    "Batch",
+    "Detector",
+    "EstimationError",
+    "LoopSpec",
+    "NoiseEstimate",
+    "NotFittedError",
+]
 __version__ = "0.1.0"

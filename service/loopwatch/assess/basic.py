@@ -45,5 +45,8 @@ def variability(e: np.ndarray, sample_time: float) -> dict:
     >>> variability(np.array([1.0, -1.0, 1.0, -1.0]), 2.0)
     {'std': 1.0, 'mean': 0.0, 'iae': 8.0}
     """
-    return {"std": float(np.std(e)), "mean": float(np.mean(e)),
-            "iae": float(np.sum(np.abs(e)) * sample_time)}
+    return {
+        "std": float(np.std(e)),
+        "mean": float(np.mean(e)),
+        "iae": float(np.sum(np.abs(e)) * sample_time),
+    }

@@ -34,8 +34,10 @@ def harris_index(e: np.ndarray, dead_time: int, order: int = AR_ORDER) -> float:
         raise Unassessable(f"dead time {dead_time} samples: at least 1 needed")
     x = np.asarray(e, dtype=np.float64) - float(np.mean(e))
     if len(x) < SAMPLES_PER_COEFFICIENT * order:
-        raise Unassessable(f"{len(x)} samples, at least {SAMPLES_PER_COEFFICIENT * order} "
-                           f"needed for an AR({order}) fit")
+        raise Unassessable(
+            f"{len(x)} samples, at least {SAMPLES_PER_COEFFICIENT * order} "
+            f"needed for an AR({order}) fit"
+        )
     lagged = np.lib.stride_tricks.sliding_window_view(x, order + 1)[:, ::-1]
     target, past = lagged[:, 0], lagged[:, 1:]
     coef, *_ = np.linalg.lstsq(past, target, rcond=None)
@@ -44,6 +46,6 @@ def harris_index(e: np.ndarray, dead_time: int, order: int = AR_ORDER) -> float:
     psi[0] = 1.0
     for k in range(1, dead_time):
         m = min(k, order)
-        psi[k] = float(coef[:m] @ psi[k - 1::-1][:m])
+        psi[k] = float(coef[:m] @ psi[k - 1 :: -1][:m])
     variance = float(np.mean(x**2))
     return float(min(innovation * float(psi @ psi) / variance, 1.0))

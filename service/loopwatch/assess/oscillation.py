@@ -60,16 +60,24 @@ def oscillation(e: np.ndarray, sample_time: float) -> dict:
     rho = autocorrelation(x)
     z = significant_crossings(rho, len(x))
     if len(z) < MIN_CROSSINGS:
-        return {"detected": False, "period_s": None, "amplitude": None, "regularity": None,
-                "crossings": int(len(z))}
+        return {
+            "detected": False,
+            "period_s": None,
+            "amplitude": None,
+            "regularity": None,
+            "crossings": int(len(z)),
+        }
     periods = z[2:] - z[:-2]
     mean = float(np.mean(periods))
     spread = max(float(np.std(periods)), MIN_SPREAD * mean)
     regularity = mean / (3.0 * spread)
-    return {"detected": bool(regularity > REGULARITY_THRESHOLD),
-            "period_s": mean * sample_time,
-            "amplitude": fundamental_amplitude(x, 1.0 / mean),
-            "regularity": regularity, "crossings": int(len(z))}
+    return {
+        "detected": bool(regularity > REGULARITY_THRESHOLD),
+        "period_s": mean * sample_time,
+        "amplitude": fundamental_amplitude(x, 1.0 / mean),
+        "regularity": regularity,
+        "crossings": int(len(z)),
+    }
 
 
 def significant_crossings(rho: np.ndarray, n: int) -> np.ndarray:
@@ -78,10 +86,10 @@ def significant_crossings(rho: np.ndarray, n: int) -> np.ndarray:
     if len(z) < 2:
         return z
     first = int(np.floor(z[0]))
-    bound = SIGNIFICANCE * np.sqrt((1.0 + 2.0 * float(rho[1: first + 1] @ rho[1: first + 1])) / n)
+    bound = SIGNIFICANCE * np.sqrt((1.0 + 2.0 * float(rho[1 : first + 1] @ rho[1 : first + 1])) / n)
     cells = np.ceil(z).astype(int)
     for i in range(len(z) - 1):
-        if np.max(np.abs(rho[cells[i]: cells[i + 1]]), initial=0.0) <= bound:
+        if np.max(np.abs(rho[cells[i] : cells[i + 1]]), initial=0.0) <= bound:
             return z[: i + 1]
     return z[:CROSSINGS]
 

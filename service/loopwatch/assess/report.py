@@ -61,8 +61,12 @@ def assess(
     u, y = np.asarray(u, dtype=np.float64), np.asarray(y, dtype=np.float64)
     n = len(u)
     if len(y) != n or (r is not None and len(r) != n) or (manual is not None and len(manual) != n):
-        lengths = [n, len(y), None if r is None else len(r),
-                   None if manual is None else len(manual)]
+        lengths = [
+            n,
+            len(y),
+            None if r is None else len(r),
+            None if manual is None else len(manual),
+        ]
         raise ValueError(f"u, y, r and manual must have one length; got {lengths}")
     if not sample_time > 0:
         raise ValueError(f"sample_time must be > 0, got {sample_time}")
@@ -86,8 +90,7 @@ def assess(
     else:
         r = np.asarray(r, dtype=np.float64)
         out["setpoint_changes"] = basic.setpoint_changes(r[auto]) if auto.any() else None
-        out["variability"] = (basic.variability((r - y)[auto], sample_time)
-                              if auto.any() else None)
+        out["variability"] = basic.variability((r - y)[auto], sample_time) if auto.any() else None
         if not auto.any():
             reasons["variability"] = reasons["setpoint_changes"] = "no sample in automatic"
 
@@ -157,8 +160,11 @@ def _stiction(u, y, e, osc, sample_time, reasons, run, n) -> dict | None:
         methods["cross_correlation"] = stiction.cross_correlation_test(du, dy, period)
         methods["curve_fit"] = stiction.curve_fit_test(du, period)
     else:
-        absent = {"verdict": None, "figure": None,
-                  "reason": "needs an oscillation and none was detected"}
+        absent = {
+            "verdict": None,
+            "figure": None,
+            "reason": "needs an oscillation and none was detected",
+        }
         methods["cross_correlation"] = dict(absent)
         methods["curve_fit"] = dict(absent)
     return stiction.combine(methods)

@@ -58,7 +58,7 @@ def detrend(x: np.ndarray, name: str, minimum: int) -> np.ndarray:
 
 def autocorrelation(x: np.ndarray) -> np.ndarray:
     """Biased autocorrelation of a zero-mean ``x`` at lags ``0 .. n-1``, normalised to 1 at 0."""
-    return cross_correlation(x, x)[len(x) - 1:]
+    return cross_correlation(x, x)[len(x) - 1 :]
 
 
 def cross_correlation(x: np.ndarray, y: np.ndarray) -> np.ndarray:
@@ -67,7 +67,7 @@ def cross_correlation(x: np.ndarray, y: np.ndarray) -> np.ndarray:
     size = 1 << (2 * n - 1).bit_length()
     fx, fy = np.fft.rfft(x, size), np.fft.rfft(y, size)
     full = np.fft.irfft(np.conj(fx) * fy, size)
-    c = np.r_[full[size - n + 1:], full[:n]]
+    c = np.r_[full[size - n + 1 :], full[:n]]
     return c / np.sqrt(float(x @ x) * float(y @ y))
 
 

@@ -65,8 +65,10 @@ def bicoherence(x: np.ndarray, segment: int) -> tuple[np.ndarray, int]:
     step = segment // 2
     k = (len(x) - segment) // step + 1
     if k < MIN_SEGMENTS:
-        raise Unassessable(f"{len(x)} samples give {max(k, 0)} bicoherence segments of "
-                           f"{segment}, at least {MIN_SEGMENTS} needed")
+        raise Unassessable(
+            f"{len(x)} samples give {max(k, 0)} bicoherence segments of "
+            f"{segment}, at least {MIN_SEGMENTS} needed"
+        )
     idx = np.arange(segment)[None, :] + step * np.arange(k)[:, None]
     seg = x[idx]
     seg = (seg - seg.mean(axis=1, keepdims=True)) * np.hanning(segment)
@@ -90,8 +92,13 @@ def bicoherence_test(e: np.ndarray) -> dict:
     mean = float(np.mean(bic2))
     ngi = mean - critical
     nli = float(np.max(bic2)) - (mean + 2.0 * float(np.std(bic2)))
-    return {"verdict": bool(ngi > NGI_THRESHOLD and nli > NLI_THRESHOLD),
-            "figure": nli, "ngi": ngi, "nli": nli, "segments": k}
+    return {
+        "verdict": bool(ngi > NGI_THRESHOLD and nli > NLI_THRESHOLD),
+        "figure": nli,
+        "ngi": ngi,
+        "nli": nli,
+        "segments": k,
+    }
 
 
 # -- cross-correlation -------------------------------------------------------------------------
@@ -105,15 +112,21 @@ def cross_correlation_test(u: np.ndarray, y: np.ndarray, period: float) -> dict:
     n = len(u)
     c = cross_correlation(u, y)
     reach = min(int(np.ceil(period)), n - 2)
-    right = zero_crossings(c[n - 1: n + reach])
-    left = zero_crossings(c[n - 1 - reach: n][::-1])
+    right = zero_crossings(c[n - 1 : n + reach])
+    left = zero_crossings(c[n - 1 - reach : n][::-1])
     if not len(right) or not len(left):
-        return {"verdict": None, "figure": None,
-                "reason": "the cross-correlation has no zero crossing within a period of lag 0"}
+        return {
+            "verdict": None,
+            "figure": None,
+            "reason": "the cross-correlation has no zero crossing within a period of lag 0",
+        }
     tau_r, tau_l = float(right[0]), -float(left[0])
     asymmetry = abs(tau_r + tau_l) / (tau_r - tau_l)
-    return {"verdict": bool(asymmetry > ASYMMETRY_THRESHOLD), "figure": asymmetry,
-            "lags": [tau_l, tau_r]}
+    return {
+        "verdict": bool(asymmetry > ASYMMETRY_THRESHOLD),
+        "figure": asymmetry,
+        "lags": [tau_l, tau_r],
+    }
 
 
 # -- curve fitting -----------------------------------------------------------------------------
@@ -164,8 +177,11 @@ def curve_fit_test(u: np.ndarray, period: float) -> dict:
     full = (b - a) >= max(MIN_HALF_CYCLE * period / 2, 3)
     a, b = a[full], b[full]
     if len(a) < MIN_HALF_CYCLES:
-        return {"verdict": None, "figure": None,
-                "reason": f"{len(a)} complete half cycles, at least {MIN_HALF_CYCLES} needed"}
+        return {
+            "verdict": None,
+            "figure": None,
+            "reason": f"{len(a)} complete half cycles, at least {MIN_HALF_CYCLES} needed",
+        }
     err_sin = err_tri = 0.0
     lengths = b - a
     for n in np.unique(lengths):
@@ -203,6 +219,9 @@ def combine(methods: dict[str, dict]) -> dict:
     yes = sum(1 for v in decided if v)
     detected = yes >= VOTES_NEEDED
     agree = sum(1 for v in decided if v == detected)
-    return {"detected": detected, "index": round(yes / len(votes), 3),
-            "confidence": round(agree / len(decided), 3) if decided else None,
-            "methods": methods}
+    return {
+        "detected": detected,
+        "index": round(yes / len(votes), 3),
+        "confidence": round(agree / len(decided), 3) if decided else None,
+        "methods": methods,
+    }

@@ -79,11 +79,30 @@ from loopwatch.core.estimation import EstimationError
 from loopwatch.spec import LoopSpec
 from loopwatch.spec.registry import RegistryError, load_file
 
-FIELDS = ("residual", "variance", "statistic", "lower", "upper", "alarm", "mean_statistic",
-          "mean_lower", "mean_upper", "mean_alarm")
+FIELDS = (
+    "residual",
+    "variance",
+    "statistic",
+    "lower",
+    "upper",
+    "alarm",
+    "mean_statistic",
+    "mean_lower",
+    "mean_upper",
+    "mean_alarm",
+)
 OUTPUT_COLUMNS = ("t", *FIELDS, "mode")
 #: the summary of ``--registry``, before the assessments' columns
-SUMMARY_COLUMNS = ("rank", "loop", "state", "alarms", "first_alarm_t", "rejected_share", "tested", "error")
+SUMMARY_COLUMNS = (
+    "rank",
+    "loop",
+    "state",
+    "alarms",
+    "first_alarm_t",
+    "rejected_share",
+    "tested",
+    "error",
+)
 
 EPILOG = """\
 IN.csv: a header with t,u,y (required), r and mode (optional); other columns are ignored.
@@ -119,20 +138,27 @@ def training_rows(manual: np.ndarray, samples: int, name: str, spec_name: str) -
     stop = start + samples
     if stop >= len(manual):
         skipped = f" after {start} leading manual rows" if start else ""
-        raise InputError(f"{name}: {len(manual)} data rows{skipped}, but training.samples is "
-                         f"{samples} (in {spec_name}) and at least one row more is needed to test")
+        raise InputError(
+            f"{name}: {len(manual)} data rows{skipped}, but training.samples is "
+            f"{samples} (in {spec_name}) and at least one row more is needed to test"
+        )
     inside = np.flatnonzero(manual[start:stop])
     if inside.size:
         row = start + int(inside[0]) + 1
-        raise InputError(f"{name}: row {row}, column 'mode': a manual row among the training rows "
-                         f"{start + 1}-{stop}; training needs training.samples = {samples} "
-                         f"consecutive automatic rows (in {spec_name})")
+        raise InputError(
+            f"{name}: row {row}, column 'mode': a manual row among the training rows "
+            f"{start + 1}-{stop}; training needs training.samples = {samples} "
+            f"consecutive automatic rows (in {spec_name})"
+        )
     return start, stop
 
 
 # -- the replay --------------------------------------------------------------------------------
 
-def replay(det: Detector, u: np.ndarray, y: np.ndarray, manual: np.ndarray) -> dict[str, np.ndarray]:
+
+def replay(
+    det: Detector, u: np.ndarray, y: np.ndarray, manual: np.ndarray
+) -> dict[str, np.ndarray]:
     """Test the samples; one float array per field of :data:`FIELDS`, NaN on manual rows.
 
     The alarms are 0.0 or 1.0 (NaN on manual rows), so that every field has the same type.
@@ -160,8 +186,9 @@ def _cell(value: float) -> str:
     return "" if value != value else repr(value)
 
 
-def write_output(path: str | Path, t: np.ndarray, fields: dict[str, np.ndarray],
-                 manual: np.ndarray) -> None:
+def write_output(
+    path: str | Path, t: np.ndarray, fields: dict[str, np.ndarray], manual: np.ndarray
+) -> None:
     """Write OUT.csv (columns :data:`OUTPUT_COLUMNS`).
 
     The bytes are what ``csv.writer`` writes (no cell needs quoting: numbers and two words),
@@ -174,15 +201,18 @@ def write_output(path: str | Path, t: np.ndarray, fields: dict[str, np.ndarray],
             text = np.where(np.nan_to_num(fields[f]) > 0.5, "1", "0").tolist()
         else:
             text = [_cell(v) for v in fields[f].tolist()]
-        columns.append([("" if m else v) for v, m in zip(text, manual.tolist())] if manual.any() else text)
+        columns.append(
+            [("" if m else v) for v, m in zip(text, manual.tolist())] if manual.any() else text
+        )
     columns.append(np.where(manual, "manual", "auto").tolist())
     with open(path, "w", newline="", encoding="utf-8") as fh:
         fh.write(",".join(OUTPUT_COLUMNS) + "\r\n")
         fh.writelines(",".join(row) + "\r\n" for row in zip(*columns))
 
 
-def summary(det: Detector, samples: Samples, train: tuple[int, int], fields: dict,
-            names: tuple[str, str]) -> str:
+def summary(
+    det: Detector, samples: Samples, train: tuple[int, int], fields: dict, names: tuple[str, str]
+) -> str:
     """The short report printed on stderr."""
     p = det.params()
     m, th = p["model"], p["thresholds"]
@@ -207,16 +237,23 @@ def summary(det: Detector, samples: Samples, train: tuple[int, int], fields: dic
     chosen = p["training"].get("structure")
     if chosen is not None:
         # 'auto' orders: the choice and the best few candidates of each search
-        best = {k: sorted(v.items(), key=lambda kv: kv[1])[:3]
-                for k, v in chosen["criteria"].items()}
-        lines.insert(2, f"  structure chosen: na={chosen['na']} nb={chosen['nb']} "
-                        f"nk={chosen['nk']} (noise order {chosen['nd']}); best candidates: "
-                        + "; ".join(f"{k} " + ", ".join(f"{c}={v:.1f}" for c, v in b)
-                                    for k, b in best.items() if b))
+        best = {
+            k: sorted(v.items(), key=lambda kv: kv[1])[:3] for k, v in chosen["criteria"].items()
+        }
+        lines.insert(
+            2,
+            f"  structure chosen: na={chosen['na']} nb={chosen['nb']} "
+            f"nk={chosen['nk']} (noise order {chosen['nd']}); best candidates: "
+            + "; ".join(
+                f"{k} " + ", ".join(f"{c}={v:.1f}" for c, v in b) for k, b in best.items() if b
+            ),
+        )
     if full.any():
-        lines.append(f"  (11) rejects H0 in {np.mean(alarm[full] > 0.5):.2%} of the full windows "
-                     f"({episodes(alarm)} alarm episodes); the mean test in "
-                     f"{np.mean(fields['mean_alarm'][full] > 0.5):.2%}")
+        lines.append(
+            f"  (11) rejects H0 in {np.mean(alarm[full] > 0.5):.2%} of the full windows "
+            f"({episodes(alarm)} alarm episodes); the mean test in "
+            f"{np.mean(fields['mean_alarm'][full] > 0.5):.2%}"
+        )
     if first.size:
         i = stop + int(first[0])
         lines.append(f"  first alarm at t={float(samples.t[i])!r} (row {i + 1})")
@@ -234,8 +271,17 @@ def plot(path: str | Path, t: np.ndarray, fields: dict[str, np.ndarray], window:
     ax1.plot(t, fields["lower"], "k--", lw=1.0, label="lower")
     alarm = np.nan_to_num(fields["alarm"]) > 0.5
     if alarm.any():
-        ax1.fill_between(t, 0, 1, where=alarm, transform=ax1.get_xaxis_transform(),
-                         color="tab:red", alpha=0.15, lw=0, label="H0 rejected")
+        ax1.fill_between(
+            t,
+            0,
+            1,
+            where=alarm,
+            transform=ax1.get_xaxis_transform(),
+            color="tab:red",
+            alpha=0.15,
+            lw=0,
+            label="H0 rejected",
+        )
     stat = fields["statistic"]
     if np.isfinite(stat).any() and np.nanmax(stat) > 10 * np.nanmax(fields["upper"]):
         ax1.set_yscale("log")  # a fault can lift S by orders of magnitude
@@ -249,28 +295,49 @@ def plot(path: str | Path, t: np.ndarray, fields: dict[str, np.ndarray], window:
 
 # -- command line ------------------------------------------------------------------------------
 
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """The options of ``loopwatch analyze``."""
     parser.formatter_class = HelpFormatter
     parser.epilog = EPILOG
     which = parser.add_mutually_exclusive_group(required=True)
-    which.add_argument("--spec", metavar="LOOP.yaml",
-                       help="one loop entry (model, undermodelling, training, test)")
-    which.add_argument("--registry", metavar="PLANT.yaml",
-                       help="every loop of a registry file, from a historian's wide export: each entry "
-                            "names its tag columns under columns: {u, y, r, mode}")
+    which.add_argument(
+        "--spec", metavar="LOOP.yaml", help="one loop entry (model, undermodelling, training, test)"
+    )
+    which.add_argument(
+        "--registry",
+        metavar="PLANT.yaml",
+        help="every loop of a registry file, from a historian's wide export: each entry "
+        "names its tag columns under columns: {u, y, r, mode}",
+    )
     source = parser.add_mutually_exclusive_group(required=True)
-    source.add_argument("--csv", metavar="IN.csv", help="the recorded samples (with --registry: a wide CSV)")
-    source.add_argument("--parquet", metavar="IN.parquet",
-                        help="with --registry: a wide Parquet file (needs pyarrow, extra 'parquet')")
-    parser.add_argument("--out", required=True, metavar="OUT",
-                        help="the per-sample results: a CSV file with --spec, a directory with --registry")
-    parser.add_argument("--plot", metavar="OUT.png",
-                        help="draw the statistic with its band, and the residual (needs matplotlib)")
-    parser.add_argument("--time-column", metavar="NAME",
-                        help="with --registry: the time column (default: the first column)")
-    parser.add_argument("--no-plots", action="store_true",
-                        help="with --registry: no PNG per loop in the report")
+    source.add_argument(
+        "--csv", metavar="IN.csv", help="the recorded samples (with --registry: a wide CSV)"
+    )
+    source.add_argument(
+        "--parquet",
+        metavar="IN.parquet",
+        help="with --registry: a wide Parquet file (needs pyarrow, extra 'parquet')",
+    )
+    parser.add_argument(
+        "--out",
+        required=True,
+        metavar="OUT",
+        help="the per-sample results: a CSV file with --spec, a directory with --registry",
+    )
+    parser.add_argument(
+        "--plot",
+        metavar="OUT.png",
+        help="draw the statistic with its band, and the residual (needs matplotlib)",
+    )
+    parser.add_argument(
+        "--time-column",
+        metavar="NAME",
+        help="with --registry: the time column (default: the first column)",
+    )
+    parser.add_argument(
+        "--no-plots", action="store_true", help="with --registry: no PNG per loop in the report"
+    )
 
 
 def analyze(spec_path, csv_path, out_path, plot_path=None) -> str:
@@ -319,15 +386,24 @@ def run(args: argparse.Namespace) -> int:
     """Run ``loopwatch analyze``; 0 on success, 2 on bad input (one message on stderr)."""
     if args.registry is not None:
         try:
-            report = analyze_registry(args.registry, args.csv, args.parquet, args.out,
-                                      plots=not args.no_plots, time_column=args.time_column)
+            report = analyze_registry(
+                args.registry,
+                args.csv,
+                args.parquet,
+                args.out,
+                plots=not args.no_plots,
+                time_column=args.time_column,
+            )
         except InputError as exc:
             print(exc, file=sys.stderr)
             return 2
         print(report, file=sys.stderr)
         return 0
     if args.csv is None or args.parquet is not None:
-        print("loopwatch analyze: --spec reads --csv IN.csv (--parquet goes with --registry)", file=sys.stderr)
+        print(
+            "loopwatch analyze: --spec reads --csv IN.csv (--parquet goes with --registry)",
+            file=sys.stderr,
+        )
         return 2
     try:
         report = analyze(args.spec, args.csv, args.out, args.plot)
@@ -340,6 +416,7 @@ def run(args: argparse.Namespace) -> int:
 
 # -- every loop of a registry, from a historian's wide export (--registry) ---------------------
 
+
 def _entries(registry) -> dict[str, LoopSpec]:
     try:
         specs = load_file(registry)
@@ -349,17 +426,20 @@ def _entries(registry) -> dict[str, LoopSpec]:
         raise InputError(f"{registry}: no loops")
     for i, (loop, spec) in enumerate(specs.items()):
         if spec.columns is None:
-            raise InputError(f"{registry}: loops[{i}] ({loop}): columns: required by analyze --registry "
-                             "(the tag columns: {u: ..., y: ..., r: ..., mode: ...})")
+            raise InputError(
+                f"{registry}: loops[{i}] ({loop}): columns: required by analyze --registry "
+                "(the tag columns: {u: ..., y: ..., r: ..., mode: ...})"
+            )
     return specs
 
 
 def _file_of(loop: str) -> str:
-    return loop   # loop ids are '/'-separated safe chunks: they make nested paths as they are
+    return loop  # loop ids are '/'-separated safe chunks: they make nested paths as they are
 
 
-def analyze_registry(registry, csv_path, parquet_path, out_dir, *, plots: bool = True,
-                     time_column: str | None = None) -> str:
+def analyze_registry(
+    registry, csv_path, parquet_path, out_dir, *, plots: bool = True, time_column: str | None = None
+) -> str:
     """Do the whole of ``analyze --registry``; returns the printed summary."""
     started = time.perf_counter()
     specs = _entries(registry)
@@ -371,8 +451,10 @@ def analyze_registry(registry, csv_path, parquet_path, out_dir, *, plots: bool =
     t = numbers(table[tcol], name, tcol)
     back = np.flatnonzero(np.diff(t) <= 0)
     if back.size:
-        raise InputError(f"{name}: row {back[0] + 2}, column '{tcol}': {t[back[0] + 1]!r} does not come "
-                         f"after the previous row's {t[back[0]]!r} (time must increase)")
+        raise InputError(
+            f"{name}: row {back[0] + 2}, column '{tcol}': {t[back[0] + 1]!r} does not come "
+            f"after the previous row's {t[back[0]]!r} (time must increase)"
+        )
     read = time.perf_counter()
     sample_time = float(np.median(np.diff(t))) if len(t) > 1 else 1.0
     out = Path(out_dir)
@@ -381,7 +463,9 @@ def analyze_registry(registry, csv_path, parquet_path, out_dir, *, plots: bool =
         if plots:
             (out / "plots").mkdir(exist_ok=True)
     except OSError as exc:
-        raise InputError(f"{out}: cannot create the output directory: {exc.strerror or exc}") from None
+        raise InputError(
+            f"{out}: cannot create the output directory: {exc.strerror or exc}"
+        ) from None
     converted: dict[str, np.ndarray] = {}
 
     def column(col: str) -> np.ndarray:
@@ -394,11 +478,23 @@ def analyze_registry(registry, csv_path, parquet_path, out_dir, *, plots: bool =
         c = spec.columns
         manual = np.zeros(len(t), bool)
         if c.mode is not None:
-            manual = np.array([parse_mode("" if v is None else str(v), name, i + 1)
-                               for i, v in enumerate(table[c.mode])], bool)
+            manual = np.array(
+                [
+                    parse_mode("" if v is None else str(v), name, i + 1)
+                    for i, v in enumerate(table[c.mode])
+                ],
+                bool,
+            )
         samples = Samples(t, column(c.u), column(c.y), manual, None if c.r is None else column(c.r))
-        row = {"loop": loop, "state": "failed", "alarms": 0, "first_alarm_t": None, "rejected_share": None,
-               "tested": 0, "error": None}
+        row = {
+            "loop": loop,
+            "state": "failed",
+            "alarms": 0,
+            "first_alarm_t": None,
+            "rejected_share": None,
+            "tested": 0,
+            "error": None,
+        }
         try:
             det, (_, stop), fields = train_and_test(spec, samples, name, str(registry))
         except InputError as exc:
@@ -413,10 +509,13 @@ def analyze_registry(registry, csv_path, parquet_path, out_dir, *, plots: bool =
         alarm = fields["alarm"]
         full = ~np.isnan(fields["statistic"])
         first = np.flatnonzero(alarm > 0.5)
-        row.update(state="alarm" if alarm[-1] > 0.5 else "monitoring", alarms=episodes(alarm),
-                   first_alarm_t=float(t[stop + first[0]]) if first.size else None,
-                   rejected_share=float(np.mean(alarm[full] > 0.5)) if full.any() else None,
-                   tested=int((~manual[test]).sum()))
+        row.update(
+            state="alarm" if alarm[-1] > 0.5 else "monitoring",
+            alarms=episodes(alarm),
+            first_alarm_t=float(t[stop + first[0]]) if first.size else None,
+            rejected_share=float(np.mean(alarm[full] > 0.5)) if full.any() else None,
+            tested=int((~manual[test]).sum()),
+        )
         row.update(assessed(spec, samples, sample_time))
         if plots:
             png = out / "plots" / f"{_file_of(loop)}.png"
@@ -430,10 +529,12 @@ def analyze_registry(registry, csv_path, parquet_path, out_dir, *, plots: bool =
     done = time.perf_counter()
     alarmed = sum(r["alarms"] > 0 for r in ranked)
     failed = sum(r["state"] == "failed" for r in ranked)
-    return (f"loopwatch analyze: {len(ranked)} loops of {registry} from {name} ({len(t)} rows) -> {out}\n"
-            f"  {alarmed} with alarms, {failed} failed to train; read in {read - started:.1f} s, "
-            f"analysed in {done - read:.1f} s\n"
-            f"  summary: {out / 'summary.csv'}, report: {out / 'report.md'}")
+    return (
+        f"loopwatch analyze: {len(ranked)} loops of {registry} from {name} ({len(t)} rows) -> {out}\n"
+        f"  {alarmed} with alarms, {failed} failed to train; read in {read - started:.1f} s, "
+        f"analysed in {done - read:.1f} s\n"
+        f"  summary: {out / 'summary.csv'}, report: {out / 'report.md'}"
+    )
 
 
 def assessed(spec: LoopSpec, samples: Samples, sample_time: float) -> dict:
@@ -443,14 +544,25 @@ def assessed(spec: LoopSpec, samples: Samples, sample_time: float) -> dict:
     q = spec.quality
     limits = (q.u_min, q.u_max) if q.u_min is not None and q.u_max is not None else None
     dead = spec.assess.dead_time if spec.assess.dead_time is not None else spec.model.nk
-    a = assess(samples.u, samples.y, samples.r, samples.manual, sample_time=sample_time, dead_time=dead,
-               u_limits=limits)
+    a = assess(
+        samples.u,
+        samples.y,
+        samples.r,
+        samples.manual,
+        sample_time=sample_time,
+        dead_time=dead,
+        u_limits=limits,
+    )
     osc, sti = a["oscillation"], a["stiction"]
-    return {"assess_score": score(a), "service_factor": a["service_factor"],
-            "oscillating": None if osc is None else osc["detected"],
-            "period_s": None if osc is None or not osc["detected"] else osc["period_s"],
-            "stiction": None if sti is None else sti["detected"],
-            "stiction_index": None if sti is None else sti["index"], "harris_index": a["harris_index"]}
+    return {
+        "assess_score": score(a),
+        "service_factor": a["service_factor"],
+        "oscillating": None if osc is None else osc["detected"],
+        "period_s": None if osc is None or not osc["detected"] else osc["period_s"],
+        "stiction": None if sti is None else sti["detected"],
+        "stiction_index": None if sti is None else sti["index"],
+        "harris_index": a["harris_index"],
+    }
 
 
 def rank(rows: list[dict]) -> list[dict]:
@@ -465,9 +577,16 @@ def rank(rows: list[dict]) -> list[dict]:
     ...     {"loop": "e", "state": "monitoring", "alarms": 0, "assess_score": 0.1, "rejected_share": 0.0}])]
     ['b', 'd', 'a', 'e', 'c']
     """
+
     def key(r):
-        return (r["state"] == "failed", r["state"] != "alarm", -r["alarms"], -(r.get("assess_score") or 0.0),
-                -(r["rejected_share"] or 0.0))
+        return (
+            r["state"] == "failed",
+            r["state"] != "alarm",
+            -r["alarms"],
+            -(r.get("assess_score") or 0.0),
+            -(r["rejected_share"] or 0.0),
+        )
+
     ranked = sorted(rows, key=key)
     return [{"rank": i + 1, **r} for i, r in enumerate(ranked)]
 
@@ -496,13 +615,20 @@ def write_summary(path: Path, rows: list[dict]) -> None:
 
 def write_report(path: Path, rows: list[dict], source: str, registry: str) -> None:
     columns = [c for c in _columns(rows) if c != "error"]
-    lines = [f"# loopwatch: bad actors of {source}", "",
-             f"{len(rows)} loops of `{registry}`, worst first. Each loop was trained on its first "
-             "`training.samples` automatic rows and tested on the rest (`loops/<loop>.csv`).", "",
-             "| " + " | ".join(columns) + " |", "|" + "---|" * len(columns)]
+    lines = [
+        f"# loopwatch: bad actors of {source}",
+        "",
+        f"{len(rows)} loops of `{registry}`, worst first. Each loop was trained on its first "
+        "`training.samples` automatic rows and tested on the rest (`loops/<loop>.csv`).",
+        "",
+        "| " + " | ".join(columns) + " |",
+        "|" + "---|" * len(columns),
+    ]
     for r in rows:
-        cells = [_text(r.get(c)) if c != "rejected_share" or r.get(c) is None else f"{r[c]:.2%}"
-                 for c in columns]
+        cells = [
+            _text(r.get(c)) if c != "rejected_share" or r.get(c) is None else f"{r[c]:.2%}"
+            for c in columns
+        ]
         lines.append("| " + " | ".join(cells) + " |")
     failed = [r for r in rows if r.get("error")]
     if failed:
@@ -511,6 +637,10 @@ def write_report(path: Path, rows: list[dict], source: str, registry: str) -> No
     if plotted:
         lines += ["", "## Loops", ""]
         for r in plotted:
-            lines += [f"### {r['rank']}. {r['loop']} ({r['state']}, {r['alarms']} alarms)", "",
-                      f"![{r['loop']}]({r['plot']})", ""]
+            lines += [
+                f"### {r['rank']}. {r['loop']} ({r['state']}, {r['alarms']} alarms)",
+                "",
+                f"![{r['loop']}]({r['plot']})",
+                "",
+            ]
     path.write_text("\n".join(lines) + "\n", encoding="utf-8")

@@ -41,16 +41,34 @@ class EnvDefault(argparse.Action):
     """An option whose default is the environment variable ``envvar`` when it is set (converted
     by the option's ``type`` as a command-line value would be); ``--help`` names the variable."""
 
-    def __init__(self, option_strings: Sequence[str], dest: str, *, envvar: str,
-                 default: Any = None, help: str | None = None, **kwargs: Any):
+    def __init__(
+        self,
+        option_strings: Sequence[str],
+        dest: str,
+        *,
+        envvar: str,
+        default: Any = None,
+        help: str | None = None,
+        **kwargs: Any,
+    ):
         if envvar in os.environ:
             default = os.environ[envvar]
         self.envvar = envvar
-        super().__init__(option_strings, dest, default=default,
-                         help=f"{help} [env {envvar}]" if help else f"[env {envvar}]", **kwargs)
+        super().__init__(
+            option_strings,
+            dest,
+            default=default,
+            help=f"{help} [env {envvar}]" if help else f"[env {envvar}]",
+            **kwargs,
+        )
 
-    def __call__(self, parser: argparse.ArgumentParser, namespace: argparse.Namespace,
-                 values: Any, option_string: str | None = None) -> None:
+    def __call__(
+        self,
+        parser: argparse.ArgumentParser,
+        namespace: argparse.Namespace,
+        values: Any,
+        option_string: str | None = None,
+    ) -> None:
         setattr(namespace, self.dest, values)
 
 
@@ -58,16 +76,33 @@ class EnvList(argparse.Action):
     """A repeatable option whose default is the comma-separated environment variable ``envvar``;
     the command line, once given, replaces it rather than adds to it."""
 
-    def __init__(self, option_strings: Sequence[str], dest: str, *, envvar: str,
-                 help: str | None = None, **kwargs: Any):
+    def __init__(
+        self,
+        option_strings: Sequence[str],
+        dest: str,
+        *,
+        envvar: str,
+        help: str | None = None,
+        **kwargs: Any,
+    ):
         self.envvar = envvar
-        super().__init__(option_strings, dest, default=env_list(envvar) or None,
-                         help=f"{help} [env {envvar}]" if help else f"[env {envvar}]", **kwargs)
+        super().__init__(
+            option_strings,
+            dest,
+            default=env_list(envvar) or None,
+            help=f"{help} [env {envvar}]" if help else f"[env {envvar}]",
+            **kwargs,
+        )
 
-    def __call__(self, parser: argparse.ArgumentParser, namespace: argparse.Namespace,
-                 values: Any, option_string: str | None = None) -> None:
+    def __call__(
+        self,
+        parser: argparse.ArgumentParser,
+        namespace: argparse.Namespace,
+        values: Any,
+        option_string: str | None = None,
+    ) -> None:
         current = getattr(namespace, self.dest, None)
-        items = [] if current is self.default else list(current or [])   # the env's, replaced
+        items = [] if current is self.default else list(current or [])  # the env's, replaced
         setattr(namespace, self.dest, [*items, values])
 
 
@@ -82,11 +117,13 @@ class HelpFormatter(argparse.ArgumentDefaultsHelpFormatter, argparse.RawDescript
 
 def int_at_least(low: int) -> Any:
     """An argparse type: an integer of at least ``low``."""
+
     def parse(text: str) -> int:
         value = int(text)
         if value < low:
             raise argparse.ArgumentTypeError(f"must be an integer >= {low}, got {value}")
         return value
+
     parse.__name__ = "integer"  # argparse names the type in its error message
     return parse
 
@@ -101,25 +138,53 @@ def level(text: str) -> float:
 
 # -- Zenoh ----------------------------------------------------------------------------------------
 
-def add_zenoh_arguments(parser: argparse.ArgumentParser, *, default_mode: str | None = "client",
-                        title: str = "zenoh", listen_help: str = "endpoint to listen on, repeatable",
-                        connect_help: str = "endpoint to connect to, repeatable",
-                        mode: bool = True) -> None:
+
+def add_zenoh_arguments(
+    parser: argparse.ArgumentParser,
+    *,
+    default_mode: str | None = "client",
+    title: str = "zenoh",
+    listen_help: str = "endpoint to listen on, repeatable",
+    connect_help: str = "endpoint to connect to, repeatable",
+    mode: bool = True,
+) -> None:
     """``--mode``, ``--connect``, ``--listen`` and ``--zenoh-config``, with their environment
     defaults ``LOOPWATCH_ZENOH_MODE``, ``_CONNECT``, ``_LISTEN`` (comma separated) and ``_CONFIG``."""
     g = parser.add_argument_group(title)
     if mode:
-        g.add_argument("--mode", choices=("router", "peer", "client"), action=EnvDefault,
-                       envvar="LOOPWATCH_ZENOH_MODE",
-                       help=f"zenoh session mode; default: the --zenoh-config file's mode, else "
-                            f"{default_mode or 'router unless --connect is given'}")
+        g.add_argument(
+            "--mode",
+            choices=("router", "peer", "client"),
+            action=EnvDefault,
+            envvar="LOOPWATCH_ZENOH_MODE",
+            help=f"zenoh session mode; default: the --zenoh-config file's mode, else "
+            f"{default_mode or 'router unless --connect is given'}",
+        )
     parser.set_defaults(zenoh_default_mode=default_mode)
-    g.add_argument("--connect", "-e", action=EnvList, envvar="LOOPWATCH_ZENOH_CONNECT",
-                   metavar="ENDPOINT", help=connect_help)
-    g.add_argument("--listen", "-l", action=EnvList, envvar="LOOPWATCH_ZENOH_LISTEN",
-                   metavar="ENDPOINT", help=listen_help)
-    g.add_argument("--zenoh-config", "-c", action=EnvDefault, envvar="LOOPWATCH_ZENOH_CONFIG",
-                   metavar="FILE", help="zenoh JSON5 configuration file, applied first")
+    g.add_argument(
+        "--connect",
+        "-e",
+        action=EnvList,
+        envvar="LOOPWATCH_ZENOH_CONNECT",
+        metavar="ENDPOINT",
+        help=connect_help,
+    )
+    g.add_argument(
+        "--listen",
+        "-l",
+        action=EnvList,
+        envvar="LOOPWATCH_ZENOH_LISTEN",
+        metavar="ENDPOINT",
+        help=listen_help,
+    )
+    g.add_argument(
+        "--zenoh-config",
+        "-c",
+        action=EnvDefault,
+        envvar="LOOPWATCH_ZENOH_CONFIG",
+        metavar="FILE",
+        help="zenoh JSON5 configuration file, applied first",
+    )
 
 
 def make_config(args: argparse.Namespace, *, default_connect: bool = True) -> zenoh.Config:
@@ -132,7 +197,7 @@ def make_config(args: argparse.Namespace, *, default_connect: bool = True) -> ze
     conf = zenoh.Config.from_file(args.zenoh_config) if args.zenoh_config else zenoh.Config()
     if getattr(args, "mode", None) is None and not args.zenoh_config:
         args.mode = getattr(args, "zenoh_default_mode", None) or "client"
-    if getattr(args, "mode", None) is not None:   # else the file's own mode stands
+    if getattr(args, "mode", None) is not None:  # else the file's own mode stands
         conf.insert_json5("mode", json.dumps(args.mode))
     connect, listen = args.connect or [], args.listen or []
     if not connect and args.mode == "client" and default_connect and not args.zenoh_config:

@@ -40,20 +40,36 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     """The options of ``loopwatch assess``."""
     parser.formatter_class = HelpFormatter
     parser.epilog = EPILOG
-    parser.add_argument("--csv", required=True, metavar="IN.csv",
-                        help="the recorded samples, or a directory of such CSVs")
+    parser.add_argument(
+        "--csv",
+        required=True,
+        metavar="IN.csv",
+        help="the recorded samples, or a directory of such CSVs",
+    )
     parser.add_argument("--spec", metavar="LOOP.yaml", help="one loop entry (dead time, limits)")
-    parser.add_argument("--sample-time", type=float, metavar="S",
-                        help="seconds between samples (default: the median step of t)")
-    parser.add_argument("--dead-time", type=int, metavar="D",
-                        help="dead time in samples for the Harris index (overrides model.nk)")
+    parser.add_argument(
+        "--sample-time",
+        type=float,
+        metavar="S",
+        help="seconds between samples (default: the median step of t)",
+    )
+    parser.add_argument(
+        "--dead-time",
+        type=int,
+        metavar="D",
+        help="dead time in samples for the Harris index (overrides model.nk)",
+    )
     parser.add_argument("--json", action="store_true", help="print one JSON object")
-    parser.add_argument("--plot", metavar="OUT.png",
-                        help="draw PV against OP and the error's spectrum (one CSV only)")
+    parser.add_argument(
+        "--plot",
+        metavar="OUT.png",
+        help="draw PV against OP and the error's spectrum (one CSV only)",
+    )
 
 
-def assess_file(path: Path, *, spec=None, sample_time: float | None = None,
-                dead_time: int | None = None) -> tuple[dict, dict]:
+def assess_file(
+    path: Path, *, spec=None, sample_time: float | None = None, dead_time: int | None = None
+) -> tuple[dict, dict]:
     """The assessment of one CSV and its samples (as arrays, for the plot)."""
     samples = read_samples(path)
     if sample_time is None:
@@ -69,8 +85,15 @@ def assess_file(path: Path, *, spec=None, sample_time: float | None = None,
         q = spec.quality
         if q.u_min is not None and q.u_max is not None:
             limits = (q.u_min, q.u_max)
-    out = assess(samples.u, samples.y, samples.r, samples.manual, sample_time=sample_time,
-                 dead_time=dead_time, u_limits=limits)
+    out = assess(
+        samples.u,
+        samples.y,
+        samples.r,
+        samples.manual,
+        sample_time=sample_time,
+        dead_time=dead_time,
+        u_limits=limits,
+    )
     return out, {"u": samples.u, "y": samples.y, "r": samples.r}
 
 
@@ -82,22 +105,29 @@ def summary(name: str, a: dict) -> str:
     """A readable account of one assessment."""
     lines = [f"{name}: {a['samples']} samples at {a['sample_time']:g} s"]
     why = a["reasons"]
-    lines.append(f"  service factor {_num(a['service_factor'])}, saturation "
-                 f"{_num(a['saturation'])}" + (f" ({why['saturation']})" if "saturation" in why
-                                               else ""))
+    lines.append(
+        f"  service factor {_num(a['service_factor'])}, saturation "
+        f"{_num(a['saturation'])}" + (f" ({why['saturation']})" if "saturation" in why else "")
+    )
     v = a["variability"]
     if v is not None:
-        lines.append(f"  error std {_num(v['std'])}, IAE {_num(v['iae'])}, "
-                     f"set-point changes {a['setpoint_changes']}")
+        lines.append(
+            f"  error std {_num(v['std'])}, IAE {_num(v['iae'])}, "
+            f"set-point changes {a['setpoint_changes']}"
+        )
     o = a["oscillation"]
     if o is None:
         lines.append(f"  oscillation: not assessed ({why['oscillation']})")
     elif o["detected"]:
-        lines.append(f"  OSCILLATING: period {_num(o['period_s'])} s, amplitude "
-                     f"{_num(o['amplitude'])}, regularity {_num(o['regularity'])}")
+        lines.append(
+            f"  OSCILLATING: period {_num(o['period_s'])} s, amplitude "
+            f"{_num(o['amplitude'])}, regularity {_num(o['regularity'])}"
+        )
     else:
-        lines.append("  no regular oscillation" + (f" (regularity {_num(o['regularity'])})"
-                                                   if o["regularity"] is not None else ""))
+        lines.append(
+            "  no regular oscillation"
+            + (f" (regularity {_num(o['regularity'])})" if o["regularity"] is not None else "")
+        )
     s = a["stiction"]
     if s is None:
         lines.append(f"  stiction: not assessed ({why['stiction']})")
@@ -109,8 +139,10 @@ def summary(name: str, a: dict) -> str:
             extra = f" ({r['reason']})" if "reason" in r else ""
             lines.append(f"    {m}: {said}, figure {_num(r['figure'])}{extra}")
     h = a["harris_index"]
-    lines.append(f"  Harris index {_num(h)}" + (f" ({why['harris_index']})" if h is None else
-                                                 " (1 = minimum variance)"))
+    lines.append(
+        f"  Harris index {_num(h)}"
+        + (f" ({why['harris_index']})" if h is None else " (1 = minimum variance)")
+    )
     return "\n".join(lines)
 
 
@@ -130,8 +162,9 @@ def plot(path: str | Path, signals: dict, a: dict) -> None:
     ax2.loglog(f, np.maximum(power, np.finfo(float).tiny), lw=0.6)
     o = a["oscillation"]
     if o and o["period_s"]:
-        ax2.axvline(1.0 / o["period_s"], color="tab:red", lw=0.8,
-                    label=f"period {o['period_s']:.3g} s")
+        ax2.axvline(
+            1.0 / o["period_s"], color="tab:red", lw=0.8, label=f"period {o['period_s']:.3g} s"
+        )
         ax2.legend(fontsize="small")
     ax2.set_xlabel("frequency (Hz)")
     ax2.set_ylabel("power of the error")
@@ -175,9 +208,11 @@ def _run(args: argparse.Namespace) -> str:
             a = row["assessment"]
             osc = a["oscillation"] and a["oscillation"]["detected"]
             sti = a["stiction"] and a["stiction"]["detected"]
-            table.append(f"{i:>4}  {row['loop']:<24} {row['score']:5.2f}  "
-                         f"{'yes' if osc else 'no':<11}  {'yes' if sti else 'no':<8}  "
-                         f"{_num(a['harris_index'])}")
+            table.append(
+                f"{i:>4}  {row['loop']:<24} {row['score']:5.2f}  "
+                f"{'yes' if osc else 'no':<11}  {'yes' if sti else 'no':<8}  "
+                f"{_num(a['harris_index'])}"
+            )
         return "\n".join(table)
     if args.plot:
         try:

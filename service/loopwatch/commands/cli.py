@@ -12,13 +12,31 @@ import sys
 
 #: sub-command -> (module, one-line help)
 COMMANDS = {
-    "paper": ("loopwatch.commands.paper", "reproduce Section 5 of the paper on its simulated DC motor-generator"),
-    "analyze": ("loopwatch.commands.analyze", "replay a recorded CSV (t,u,y) through a loop's detector"),
+    "paper": (
+        "loopwatch.commands.paper",
+        "reproduce Section 5 of the paper on its simulated DC motor-generator",
+    ),
+    "analyze": (
+        "loopwatch.commands.analyze",
+        "replay a recorded CSV (t,u,y) through a loop's detector",
+    ),
     "serve": ("loopwatch.commands.serve", "run the monitoring daemon over Zenoh"),
-    "demo": ("loopwatch.commands.demo", "run daemon, simulated plant and alarm watcher on an embedded router"),
-    "assess": ("loopwatch.commands.assess", "assess a recorded CSV (t,u,y): oscillation, stiction, Harris index"),
-    "web": ("loopwatch.commands.web", "serve the operator's pages and Prometheus metrics over HTTP"),
-    "router": ("loopwatch.commands.router", "run an embedded Zenoh router (for sites without zenohd)"),
+    "demo": (
+        "loopwatch.commands.demo",
+        "run daemon, simulated plant and alarm watcher on an embedded router",
+    ),
+    "assess": (
+        "loopwatch.commands.assess",
+        "assess a recorded CSV (t,u,y): oscillation, stiction, Harris index",
+    ),
+    "web": (
+        "loopwatch.commands.web",
+        "serve the operator's pages and Prometheus metrics over HTTP",
+    ),
+    "router": (
+        "loopwatch.commands.router",
+        "run an embedded Zenoh router (for sites without zenohd)",
+    ),
 }
 
 
@@ -27,8 +45,12 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="loopwatch", description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     for name, (module, help_text) in COMMANDS.items():
-        p = sub.add_parser(name, help=help_text, description=help_text,
-                           formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+        p = sub.add_parser(
+            name,
+            help=help_text,
+            description=help_text,
+            formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+        )
         p.set_defaults(_module=module)
         # only the chosen command's module is imported, so that `loopwatch paper` does not load
         # zenoh and a broken optional dependency of one command cannot break the others

@@ -40,17 +40,32 @@ FAULTY = "area1/dcmotor1"
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--out", default="demo-out", help="directory for the PNG, the registry, logs and state")
+    p.add_argument(
+        "--out", default="demo-out", help="directory for the PNG, the registry, logs and state"
+    )
     p.add_argument("--port", type=int, default=0, help="router port on 127.0.0.1 (0: a free one)")
-    p.add_argument("--speed", type=float, default=400.0, help="simulated seconds per wall-clock second")
+    p.add_argument(
+        "--speed", type=float, default=400.0, help="simulated seconds per wall-clock second"
+    )
     p.add_argument("--samples", type=int, default=8000, help="samples per loop (1 s apart)")
     p.add_argument("--fault-at", type=int, default=5000, help="sample time (s) of the fault")
     p.add_argument("--timeout", type=float, default=90.0, help="give up after this many seconds")
-    p.add_argument("--web", nargs="?", const="127.0.0.1:8080", default=None, metavar="HOST:PORT",
-                   help="also serve the operator's pages (loopwatch web) during the demo, on HOST:PORT "
-                        "(default 127.0.0.1:8080; port 0: a free one)")
-    p.add_argument("--linger", type=float, default=0.0, metavar="SECONDS",
-                   help="with --web: keep everything running this long after the demo, to look around")
+    p.add_argument(
+        "--web",
+        nargs="?",
+        const="127.0.0.1:8080",
+        default=None,
+        metavar="HOST:PORT",
+        help="also serve the operator's pages (loopwatch web) during the demo, on HOST:PORT "
+        "(default 127.0.0.1:8080; port 0: a free one)",
+    )
+    p.add_argument(
+        "--linger",
+        type=float,
+        default=0.0,
+        metavar="SECONDS",
+        help="with --web: keep everything running this long after the demo, to look around",
+    )
 
 
 def _client(endpoint: str) -> zenoh.Session:
@@ -80,8 +95,9 @@ def run(args: argparse.Namespace) -> int:
     out.mkdir(parents=True, exist_ok=True)
     endpoint = f"tcp/127.0.0.1:{args.port or free_port()}"
     registry = out / "registry.yaml"
-    registry.write_text(yaml.safe_dump({"loops": registry_entries([parse_loop(s) for s in LOOPS])},
-                                       sort_keys=False))
+    registry.write_text(
+        yaml.safe_dump({"loops": registry_entries([parse_loop(s) for s in LOOPS])}, sort_keys=False)
+    )
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
     procs: list[subprocess.Popen] = []
     session = None
@@ -91,15 +107,32 @@ def run(args: argparse.Namespace) -> int:
         _say(f"loopwatch demo: daemon with an embedded router on {endpoint}; registry {registry}")
         with open(out / "daemon.log", "w") as log:
             daemon = subprocess.Popen(
-                [sys.executable, "-m", "loopwatch.commands.cli", "serve", "--registry", str(registry),
-                 "--state-dir", str(out / "state"), "--listen", endpoint, "--daemon-id", "demo"],
-                stdout=log, stderr=log, env=env)
+                [
+                    sys.executable,
+                    "-m",
+                    "loopwatch.commands.cli",
+                    "serve",
+                    "--registry",
+                    str(registry),
+                    "--state-dir",
+                    str(out / "state"),
+                    "--listen",
+                    endpoint,
+                    "--daemon-id",
+                    "demo",
+                ],
+                stdout=log,
+                stderr=log,
+                env=env,
+            )
         procs.append(daemon)
         session = _wait_for_daemon(endpoint, daemon, deadline)
         if args.web:
             web, address = _start_web(endpoint, args.web, out, env, deadline)
             procs.append(web)
-            _say(f"[demo] the operator's pages: {address} (also {address}alarms and {address}metrics)")
+            _say(
+                f"[demo] the operator's pages: {address} (also {address}alarms and {address}metrics)"
+            )
         faulty: dict[str, list] = {"t": [], "statistic": [], "lower": [], "upper": []}
         alarms: list[dict] = []
         trained: list[str] = []
@@ -128,24 +161,62 @@ def run(args: argparse.Namespace) -> int:
             elif m["event"] in ("training_failed", "rejected"):
                 _say(f"[demo] {m['loop']}: {m['event']}: {m['reason']}")
 
-        subs = [session.declare_subscriber(wire.stats_key(FAULTY), on_stats),
-                session.declare_subscriber(wire.ALL_ALARMS, on_alarm),
-                session.declare_subscriber(wire.ALL_EVENTS, on_event)]
-        watcher = subprocess.Popen([sys.executable, "-m", "clients.watch", "--connect", endpoint,
-                                    "--mode", "client", "--timeout", str(args.timeout)],
-                                   stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env)
+        subs = [
+            session.declare_subscriber(wire.stats_key(FAULTY), on_stats),
+            session.declare_subscriber(wire.ALL_ALARMS, on_alarm),
+            session.declare_subscriber(wire.ALL_EVENTS, on_event),
+        ]
+        watcher = subprocess.Popen(
+            [
+                sys.executable,
+                "-m",
+                "clients.watch",
+                "--connect",
+                endpoint,
+                "--mode",
+                "client",
+                "--timeout",
+                str(args.timeout),
+            ],
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,
+            text=True,
+            env=env,
+        )
         procs.append(watcher)
         threading.Thread(target=_relay, args=(watcher, "[watch] "), daemon=True).start()
-        time.sleep(0.5)   # let the watcher's subscription reach the router
+        time.sleep(0.5)  # let the watcher's subscription reach the router
         duration = args.samples
-        _say(f"[demo] plant: {len(LOOPS)} loops at {args.speed:g}x real time, {duration} s of plant time; "
-             f"the paper's pole change hits {FAULTY} at t={args.fault_at} s")
+        _say(
+            f"[demo] plant: {len(LOOPS)} loops at {args.speed:g}x real time, {duration} s of plant time; "
+            f"the paper's pole change hits {FAULTY} at t={args.fault_at} s"
+        )
         plant = subprocess.Popen(
-            [sys.executable, "-m", "clients.plant", "--connect", endpoint, "--mode", "client",
-             *[a for spec in LOOPS for a in ("--loops", spec)],
-             "--fault", f"{FAULTY}@{args.fault_at}s:poles", "--speed", str(args.speed),
-             "--rate", "1", "--batch", "20", "--duration", str(duration)],
-            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env)
+            [
+                sys.executable,
+                "-m",
+                "clients.plant",
+                "--connect",
+                endpoint,
+                "--mode",
+                "client",
+                *[a for spec in LOOPS for a in ("--loops", spec)],
+                "--fault",
+                f"{FAULTY}@{args.fault_at}s:poles",
+                "--speed",
+                str(args.speed),
+                "--rate",
+                "1",
+                "--batch",
+                "20",
+                "--duration",
+                str(duration),
+            ],
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,
+            text=True,
+            env=env,
+        )
         procs.append(plant)
         threading.Thread(target=_relay, args=(plant, "[plant] "), daemon=True).start()
         plant.wait(timeout=max(1.0, deadline - time.monotonic()))
@@ -153,13 +224,19 @@ def run(args: argparse.Namespace) -> int:
         _wait(lambda: len(faulty["t"]) >= duration, deadline, 5.0)
         statuses = _statuses(session)
         _summary(statuses, alarms)
-        raised = [a for a in alarms if a["loop"] == FAULTY and a["kind"] == "raised" and a["t"] >= args.fault_at]
+        raised = [
+            a
+            for a in alarms
+            if a["loop"] == FAULTY and a["kind"] == "raised" and a["t"] >= args.fault_at
+        ]
         png = out / "faulty-loop.png"
         _plot(faulty, args.fault_at, raised, png)
         _say(f"[demo] wrote {png}")
         if raised:
-            _say(f"[demo] the fault at t={args.fault_at} s was detected at t={raised[0]['t']:g} s "
-                 f"({raised[0]['t'] - args.fault_at:g} samples later)")
+            _say(
+                f"[demo] the fault at t={args.fault_at} s was detected at t={raised[0]['t']:g} s "
+                f"({raised[0]['t'] - args.fault_at:g} samples later)"
+            )
         else:
             _say("[demo] the fault was NOT detected")
         if args.web and args.linger > 0:
@@ -205,12 +282,29 @@ def _wait_for_daemon(endpoint: str, daemon: subprocess.Popen, deadline: float) -
     raise RuntimeError("the daemon did not come up in time")
 
 
-def _start_web(endpoint: str, listen: str, out: Path, env: dict, deadline: float) -> tuple[subprocess.Popen, str]:
+def _start_web(
+    endpoint: str, listen: str, out: Path, env: dict, deadline: float
+) -> tuple[subprocess.Popen, str]:
     """``loopwatch web`` on ``listen``, its log in ``out``; returns it and the address it serves."""
-    with open(out / "web.log", "w") as log:   # the child keeps its own descriptor
-        web = subprocess.Popen([sys.executable, "-m", "loopwatch.commands.cli", "web", "--connect", endpoint,
-                                "--listen", listen, "--refresh", "2"],
-                               stdout=subprocess.PIPE, stderr=log, text=True, env=env)
+    with open(out / "web.log", "w") as log:  # the child keeps its own descriptor
+        web = subprocess.Popen(
+            [
+                sys.executable,
+                "-m",
+                "loopwatch.commands.cli",
+                "web",
+                "--connect",
+                endpoint,
+                "--listen",
+                listen,
+                "--refresh",
+                "2",
+            ],
+            stdout=subprocess.PIPE,
+            stderr=log,
+            text=True,
+            env=env,
+        )
     first: list[str] = []
     reader = threading.Thread(target=lambda: first.append(web.stdout.readline()), daemon=True)
     reader.start()
@@ -238,17 +332,21 @@ def _statuses(session: zenoh.Session) -> list[dict]:
 
 def _summary(statuses: list[dict], alarms: list[dict]) -> None:
     _say("")
-    _say(f"{'rank':>4}  {'loop':<16} {'state':<11} {'samples':>7} {'tested':>7} {'raised':>6}  "
-         f"{'statistic':>10}  {'band':<18} {'sigma_w2':>9} {'alpha':>9} {'lambda':>7}")
+    _say(
+        f"{'rank':>4}  {'loop':<16} {'state':<11} {'samples':>7} {'tested':>7} {'raised':>6}  "
+        f"{'statistic':>10}  {'band':<18} {'sigma_w2':>9} {'alpha':>9} {'lambda':>7}"
+    )
     for s in statuses:
         p, th = s["params"], s["params"].get("thresholds", {})
         band = f"[{th['lower']:.0f}, {th['upper']:.0f}]" if th else "-"
         stat = f"{s['statistic']:.1f}" if s["statistic"] is not None else "-"
         raised = sum(1 for a in alarms if a["loop"] == s["loop"] and a["kind"] == "raised")
-        _say(f"{s['rank']:>4}  {s['loop']:<16} {s['state']:<11} {s['counters']['samples']:>7} "
-             f"{s['counters']['tested']:>7} {raised:>6}  {stat:>10}  {band:<18} "
-             f"{p.get('sigma_w2', float('nan')):>9.2e} {p.get('alpha', float('nan')):>9.2e} "
-             f"{p.get('lambda', float('nan')):>7.3f}")
+        _say(
+            f"{s['rank']:>4}  {s['loop']:<16} {s['state']:<11} {s['counters']['samples']:>7} "
+            f"{s['counters']['tested']:>7} {raised:>6}  {stat:>10}  {band:<18} "
+            f"{p.get('sigma_w2', float('nan')):>9.2e} {p.get('alpha', float('nan')):>9.2e} "
+            f"{p.get('lambda', float('nan')):>7.3f}"
+        )
     _say("")
 
 

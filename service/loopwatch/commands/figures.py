@@ -16,10 +16,13 @@ def pyplot() -> Any:
     try:
         import matplotlib
     except ImportError:
-        raise RuntimeError("plotting needs matplotlib, which is not installed; "
-                           "install it with: pip install 'loopwatch[plots]'") from None
+        raise RuntimeError(
+            "plotting needs matplotlib, which is not installed; "
+            "install it with: pip install 'loopwatch[plots]'"
+        ) from None
     matplotlib.use("Agg")  # no display: the figures only go to files
     import matplotlib.pyplot as plt
+
     return plt
 
 

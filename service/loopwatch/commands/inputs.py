@@ -31,6 +31,7 @@ class InputError(Exception):
 
 # -- the spec ----------------------------------------------------------------------------------
 
+
 def format_validation_error(name: str, exc: ValidationError) -> str:
     """``name: loc.of.field: message`` for each pydantic error, joined with ``"; "``.
 
@@ -66,8 +67,9 @@ def load_spec(path: str | Path) -> LoopSpec:
         raise InputError(f"{name}: not valid YAML: {exc}") from None
     if not isinstance(entry, dict):
         got = "nothing" if entry is None else f"a {type(entry).__name__}"
-        raise InputError(f"{name}: expected one loop entry (a YAML mapping with 'model', ...), "
-                         f"got {got}")
+        raise InputError(
+            f"{name}: expected one loop entry (a YAML mapping with 'model', ...), got {got}"
+        )
     try:
         return LoopSpec.model_validate(entry)
     except ValidationError as exc:
@@ -80,6 +82,7 @@ def reason(exc: Exception) -> str:
 
 
 # -- the CSV -----------------------------------------------------------------------------------
+
 
 @dataclass(frozen=True)
 class Samples:
@@ -112,9 +115,13 @@ def parse_number(text: str, name: str, row: int, column: str) -> float:
     try:
         value = float(stripped)
     except ValueError:
-        raise InputError(f"{name}: row {row}, column '{column}': {stripped!r} is not a number") from None
+        raise InputError(
+            f"{name}: row {row}, column '{column}': {stripped!r} is not a number"
+        ) from None
     if not math.isfinite(value):
-        raise InputError(f"{name}: row {row}, column '{column}': {stripped!r} is not a finite number")
+        raise InputError(
+            f"{name}: row {row}, column '{column}': {stripped!r} is not a finite number"
+        )
     return value
 
 
@@ -129,8 +136,10 @@ def parse_mode(text: str, name: str, row: int) -> bool:
     """
     key = text.strip().lower()
     if key not in MODES:
-        raise InputError(f"{name}: row {row}, column 'mode': {text.strip()!r} is neither "
-                         "'auto' nor 'manual' (nor empty, which means auto)")
+        raise InputError(
+            f"{name}: row {row}, column 'mode': {text.strip()!r} is neither "
+            "'auto' nor 'manual' (nor empty, which means auto)"
+        )
     return MODES[key]
 
 
@@ -171,8 +180,10 @@ def _parse(reader, name: str) -> Samples:
         if where:
             index[column] = where[0]
         elif column in REQUIRED:
-            raise InputError(f"{name}: header: required column '{column}' is missing "
-                             f"(found: {', '.join(h.strip() for h in header) or 'nothing'})")
+            raise InputError(
+                f"{name}: header: required column '{column}' is missing "
+                f"(found: {', '.join(h.strip() for h in header) or 'nothing'})"
+            )
     it, iu, iy, im, ir = index["t"], index["u"], index["y"], index.get("mode"), index.get("r")
     width = len(header)
     t, u, y, manual, r = [], [], [], [], []
@@ -185,8 +196,10 @@ def _parse(reader, name: str) -> Samples:
             raise InputError(f"{name}: row {row}: {len(fields)} fields, but the header has {width}")
         tk = parse_number(fields[it], name, row, "t")
         if t and not tk > t[-1]:
-            raise InputError(f"{name}: row {row}, column 't': {tk!r} does not come after the "
-                             f"previous row's {t[-1]!r} (t must increase)")
+            raise InputError(
+                f"{name}: row {row}, column 't': {tk!r} does not come after the "
+                f"previous row's {t[-1]!r} (t must increase)"
+            )
         t.append(tk)
         u.append(parse_number(fields[iu], name, row, "u"))
         y.append(parse_number(fields[iy], name, row, "y"))
@@ -195,11 +208,17 @@ def _parse(reader, name: str) -> Samples:
             r.append(parse_number(fields[ir], name, row, "r"))
     if not t:
         raise InputError(f"{name}: no data rows after the header")
-    return Samples(np.array(t), np.array(u), np.array(y), np.array(manual, bool),
-                   np.array(r) if ir is not None else None)
+    return Samples(
+        np.array(t),
+        np.array(u),
+        np.array(y),
+        np.array(manual, bool),
+        np.array(r) if ir is not None else None,
+    )
 
 
 # -- a historian's wide export ---------------------------------------------------------------
+
 
 def _pyarrow():
     try:
@@ -217,7 +236,9 @@ def read_wide(csv_path, parquet_path, wanted: set[str], time_column: str | None)
     pa = _pyarrow()
     if parquet_path is not None:
         if pa is None:
-            raise InputError("--parquet: reading Parquet needs pyarrow: pip install 'loopwatch[parquet]'")
+            raise InputError(
+                "--parquet: reading Parquet needs pyarrow: pip install 'loopwatch[parquet]'"
+            )
         name = str(parquet_path)
         try:
             schema = pa.parquet.read_schema(parquet_path)
@@ -227,7 +248,11 @@ def read_wide(csv_path, parquet_path, wanted: set[str], time_column: str | None)
         tcol = _time_column(header, time_column, name)
         _check_columns(header, wanted, name)
         table = pa.parquet.read_table(parquet_path, columns=[tcol, *sorted(wanted - {tcol})])
-        return name, tcol, {c: table.column(c).to_numpy(zero_copy_only=False) for c in table.column_names}
+        return (
+            name,
+            tcol,
+            {c: table.column(c).to_numpy(zero_copy_only=False) for c in table.column_names},
+        )
     name = str(csv_path)
     try:
         with open(csv_path, newline="", encoding="utf-8-sig") as fh:
@@ -235,19 +260,26 @@ def read_wide(csv_path, parquet_path, wanted: set[str], time_column: str | None)
     except OSError as exc:
         raise InputError(f"{name}: cannot read the file: {exc.strerror or exc}") from None
     if not header:
-        raise InputError(f"{name}: the file is empty; expected a header: a time column and one column per tag")
+        raise InputError(
+            f"{name}: the file is empty; expected a header: a time column and one column per tag"
+        )
     tcol = _time_column(header, time_column, name)
     _check_columns(header, wanted, name)
-    if pa is not None:   # about 20 times faster than the csv module on a plant's export
-        opts = pa.csv.ConvertOptions(include_columns=[tcol, *sorted(wanted - {tcol})],
-                                     column_types={c: pa.string() for c in [tcol, *wanted]},
-                                     strings_can_be_null=False)
+    if pa is not None:  # about 20 times faster than the csv module on a plant's export
+        opts = pa.csv.ConvertOptions(
+            include_columns=[tcol, *sorted(wanted - {tcol})],
+            column_types={c: pa.string() for c in [tcol, *wanted]},
+            strings_can_be_null=False,
+        )
         try:
-            table = pa.csv.read_csv(csv_path, read_options=pa.csv.ReadOptions(encoding="utf-8"),
-                                    convert_options=opts)
+            table = pa.csv.read_csv(
+                csv_path, read_options=pa.csv.ReadOptions(encoding="utf-8"), convert_options=opts
+            )
         except pa.ArrowException as exc:
             raise InputError(f"{name}: not a valid CSV file: {exc}") from None
-        text = {c.strip(): table.column(c).to_numpy(zero_copy_only=False) for c in table.column_names}
+        text = {
+            c.strip(): table.column(c).to_numpy(zero_copy_only=False) for c in table.column_names
+        }
     else:
         text = _read_csv_columns(csv_path, header, {tcol, *wanted}, name)
     return name, tcol, text
@@ -265,7 +297,9 @@ def _read_csv_columns(path, header: list[str], wanted: set[str], name: str) -> d
                 continue
             row += 1
             if len(fields) != len(header):
-                raise InputError(f"{name}: row {row}: {len(fields)} fields, but the header has {len(header)}")
+                raise InputError(
+                    f"{name}: row {row}: {len(fields)} fields, but the header has {len(header)}"
+                )
             for c, i in index.items():
                 cols[c].append(fields[i])
     return {c: np.array(v, dtype=object) for c, v in cols.items()}
@@ -285,8 +319,10 @@ def _check_columns(header: list[str], wanted: set[str], name: str) -> None:
         raise InputError(f"{name}: header: column {dup[0]!r} appears {header.count(dup[0])} times")
     missing = sorted(wanted - set(header))
     if missing:
-        raise InputError(f"{name}: header: column {missing[0]!r} (named in the registry) is missing"
-                         + (f", and {len(missing) - 1} more" if len(missing) > 1 else ""))
+        raise InputError(
+            f"{name}: header: column {missing[0]!r} (named in the registry) is missing"
+            + (f", and {len(missing) - 1} more" if len(missing) > 1 else "")
+        )
 
 
 def numbers(values: np.ndarray, name: str, column: str) -> np.ndarray:
@@ -307,10 +343,12 @@ def numbers(values: np.ndarray, name: str, column: str) -> np.ndarray:
         except (ValueError, TypeError):
             out = None
         if out is None:
-            for i, v in enumerate(values):   # the slow way, only to name the culprit
+            for i, v in enumerate(values):  # the slow way, only to name the culprit
                 parse_number(str(v), name, i + 1, column)
     bad = np.flatnonzero(~np.isfinite(out))
     if bad.size:
-        parse_number(str(values[bad[0]]) if values[bad[0]] is not None else "", name, int(bad[0]) + 1, column)
+        parse_number(
+            str(values[bad[0]]) if values[bad[0]] is not None else "", name, int(bad[0]) + 1, column
+        )
         raise InputError(f"{name}: row {bad[0] + 1}, column '{column}': not a finite number")
     return out

@@ -61,12 +61,25 @@ NOISE_STD = 0.01
 WINDOW = 500
 FAULT_KIND = "poles"
 
-DEFAULTS = {"seed": 0, "train": 3000, "samples": 20_000, "fault_at": 10_000, "lags": 20,
-            "level": 0.05}
+DEFAULTS = {
+    "seed": 0,
+    "train": 3000,
+    "samples": 20_000,
+    "fault_at": 10_000,
+    "lags": 20,
+    "level": 0.05,
+}
 
-FIGURES = ("fig2_bode.png", "fig3_input.png", "fig4_output.png", "fig5_residuals.png",
-           "fig6_squared_residuals_n1.png", "fig7_decision_n1.png", "fig8_statistic_n500.png",
-           "fig9_decision_n500.png")
+FIGURES = (
+    "fig2_bode.png",
+    "fig3_input.png",
+    "fig4_output.png",
+    "fig5_residuals.png",
+    "fig6_squared_residuals_n1.png",
+    "fig7_decision_n1.png",
+    "fig8_statistic_n500.png",
+    "fig9_decision_n500.png",
+)
 
 #: Samples shown either side of the fault in the per-sample Figures 3 to 7: the whole record
 #: of 20,000 samples of a 400-sample square wave would be a solid band.
@@ -74,6 +87,7 @@ ZOOM = 1500
 
 
 # -- small pure helpers ------------------------------------------------------------------------
+
 
 def rate(mask) -> float | None:
     """The fraction of True in ``mask``, or None when it is empty.
@@ -153,24 +167,40 @@ def _finite_or_none(x):
 
 # -- the experiment ----------------------------------------------------------------------------
 
+
 def make_loop(seed: int) -> plants.ClosedLoop:
     """The paper's loop: process (12) under PI (14), with the reference spelled out."""
-    return plants.dc_motor(seed=seed, noise_std=NOISE_STD,
-                           reference=plants.square_wave(REFERENCE["low"], REFERENCE["high"],
-                                                        REFERENCE["period"]))
+    return plants.dc_motor(
+        seed=seed,
+        noise_std=NOISE_STD,
+        reference=plants.square_wave(REFERENCE["low"], REFERENCE["high"], REFERENCE["period"]),
+    )
 
 
-def loop_spec(*, train: int, lags: int, level: float, window: int, estimator: str = "diagonal",
-              noise_variance: float | None = None) -> LoopSpec:
+def loop_spec(
+    *,
+    train: int,
+    lags: int,
+    level: float,
+    window: int,
+    estimator: str = "diagonal",
+    noise_variance: float | None = None,
+) -> LoopSpec:
     """A spec of model (13) with the given undermodelling, training and test settings."""
-    return LoopSpec.model_validate({
-        "model": MODEL, "undermodelling": {"lags": lags, "estimator": estimator},
-        "noise_variance": noise_variance, "training": {"samples": train},
-        "test": {"window": window, "level": level, "calibration": "chi2"}})
+    return LoopSpec.model_validate(
+        {
+            "model": MODEL,
+            "undermodelling": {"lags": lags, "estimator": estimator},
+            "noise_variance": noise_variance,
+            "training": {"samples": train},
+            "test": {"window": window, "level": level, "calibration": "chi2"},
+        }
+    )
 
 
-def fit_and_replay(spec: LoopSpec, train: plants.Trace, *records: plants.Trace
-                   ) -> tuple[Detector, list[Batch]]:
+def fit_and_replay(
+    spec: LoopSpec, train: plants.Trace, *records: plants.Trace
+) -> tuple[Detector, list[Batch]]:
     """Fit one detector and test each record from the same trained state.
 
     Each record gets its own copy of the trained detector (through its state), so that a record
@@ -200,9 +230,15 @@ class Reproduction:
     summary: dict = field(default_factory=dict)
 
 
-def reproduce(*, seed: int = DEFAULTS["seed"], train: int = DEFAULTS["train"],
-              samples: int = DEFAULTS["samples"], fault_at: int = DEFAULTS["fault_at"],
-              lags: int = DEFAULTS["lags"], level: float = DEFAULTS["level"]) -> Reproduction:
+def reproduce(
+    *,
+    seed: int = DEFAULTS["seed"],
+    train: int = DEFAULTS["train"],
+    samples: int = DEFAULTS["samples"],
+    fault_at: int = DEFAULTS["fault_at"],
+    lags: int = DEFAULTS["lags"],
+    level: float = DEFAULTS["level"],
+) -> Reproduction:
     """Simulate the three records, run the tests, and summarise them.
 
     Parameters
@@ -230,8 +266,9 @@ def reproduce(*, seed: int = DEFAULTS["seed"], train: int = DEFAULTS["train"],
     if samples <= WINDOW:
         raise ValueError(f"--samples must exceed the window N = {WINDOW}, got {samples}")
     if not 1 <= fault_at < samples:
-        raise ValueError(f"--fault-at must be in [1, {samples - 1}] for --samples {samples}, "
-                         f"got {fault_at}")
+        raise ValueError(
+            f"--fault-at must be in [1, {samples - 1}] for --samples {samples}, got {fault_at}"
+        )
     training = make_loop(seed).run(train)
     clean = make_loop(seed + 1).run(samples)
     loop = make_loop(seed + 1)
@@ -244,7 +281,7 @@ def reproduce(*, seed: int = DEFAULTS["seed"], train: int = DEFAULTS["train"],
     both, clean_only = ("clean", "faulty"), ("clean",)
     tests = {  # name: (spec, records it is run on)
         "n1": (spec(window=1), both),
-        "n1_noise_only": (spec(lags=0, window=1, noise_variance=NOISE_STD ** 2), both),
+        "n1_noise_only": (spec(lags=0, window=1, noise_variance=NOISE_STD**2), both),
         "n500": (spec(window=WINDOW), both),
         "marginal_n1": (spec(window=1, estimator="marginal"), clean_only),
         "marginal_n500": (spec(window=WINDOW, estimator="marginal"), clean_only),
@@ -261,23 +298,37 @@ def reproduce(*, seed: int = DEFAULTS["seed"], train: int = DEFAULTS["train"],
 
     setup = {
         "plant": "plants.dc_motor: process (12) under PI (14), output noise N(0, sigma_w^2)",
-        "process": {"b": loop.process_b.tolist(), "a": loop.process_a.tolist(),
-                    "note": "b lists the coefficients of u(t-1), u(t-2), ..."},
+        "process": {
+            "b": loop.process_b.tolist(),
+            "a": loop.process_a.tolist(),
+            "note": "b lists the coefficients of u(t-1), u(t-2), ...",
+        },
         "controller": list(loop.controller),
         "noise_std": NOISE_STD,
         # the model's is 14 % higher, which gives the residual its mean (see docs/paper.md)
-        "dc_gain": {"process": loop.dc_gain,
-                    "model": dc_gain([0.0] * MODEL["nk"] + MODEL["b"], [1.0, *MODEL["a"]])},
+        "dc_gain": {
+            "process": loop.dc_gain,
+            "model": dc_gain([0.0] * MODEL["nk"] + MODEL["b"], [1.0, *MODEL["a"]]),
+        },
         "reference": {"kind": "square_wave", **REFERENCE},
         "model": dict(MODEL),
-        "lags": lags, "window": WINDOW, "level": level, "estimator": "diagonal",
+        "lags": lags,
+        "window": WINDOW,
+        "level": level,
+        "estimator": "diagonal",
         "calibration": "chi2",
         "training": {"seed": seed, "samples": train},
-        "test": {"seed": seed + 1, "samples": samples,
-                 "note": "the faulty record has the same seed: it equals the fault-free record "
-                         "before the fault"},
-        "fault": {"kind": FAULT_KIND, "at": fault_at,
-                  "denominator": loop.faulty_denominator().tolist()},
+        "test": {
+            "seed": seed + 1,
+            "samples": samples,
+            "note": "the faulty record has the same seed: it equals the fault-free record "
+            "before the fault",
+        },
+        "fault": {
+            "kind": FAULT_KIND,
+            "at": fault_at,
+            "denominator": loop.faulty_denominator().tolist(),
+        },
     }
     rep = Reproduction(setup, training, clean, faulty, detectors, batches)
     rep.summary = summarise(rep)
@@ -286,9 +337,14 @@ def reproduce(*, seed: int = DEFAULTS["seed"], train: int = DEFAULTS["train"],
 
 def _estimates(det: Detector) -> dict:
     noise = det.noise
-    return {"estimator": noise.estimator, "sigma_w2": noise.sigma_w2,
-            "sigma_w": math.sqrt(noise.sigma_w2), "alpha": noise.alpha, "lambda": noise.lam,
-            "on_bound": list(noise.on_bound)}
+    return {
+        "estimator": noise.estimator,
+        "sigma_w2": noise.sigma_w2,
+        "sigma_w": math.sqrt(noise.sigma_w2),
+        "alpha": noise.alpha,
+        "lambda": noise.lam,
+        "on_bound": list(noise.on_bound),
+    }
 
 
 def summarise(rep: Reproduction) -> dict:
@@ -306,14 +362,15 @@ def summarise(rep: Reproduction) -> dict:
         "threshold_factor": float(b["n1", "clean"].upper[0]),
         "noise_only_threshold": float(noise_only.upper[0] * noise_only.variance[0]),
         "note": "the false-alarm rates count only eps^2(k) > c_{1-a/2} sigma2(k), the upper "
-                "threshold of Figures 6 and 7, on the fault-free record; two_sided_rejection_rate "
-                "is the whole of (11) with N = 1",
+        "threshold of Figures 6 and 7, on the fault-free record; two_sided_rejection_rate "
+        "is the whole of (11) with N = 1",
         "fault_free_samples": len(noise_only),
     }
     n500_summary = {
         "h0_rejection_rate": rate(n500.alarm[full]),
         "windows": int(full.sum()),
-        "lower": float(n500.lower[0]), "upper": float(n500.upper[0]),
+        "lower": float(n500.lower[0]),
+        "upper": float(n500.upper[0]),
         "detection_delay_samples": delay_from(n500_f.alarm, fault_at),
         "in_rejection_before_fault": bool(n500_f.alarm[fault_at - 1]),
         "mean_test_rejection_rate": rate(n500.mean_alarm[full]),
@@ -324,17 +381,19 @@ def summarise(rep: Reproduction) -> dict:
         "training_z_var": training["z_var"],
         "training_z_lag1_autocorrelation": training["z_lag1_autocorrelation"],
         "note": "h0_rejection_rate and the detection delay use the variance test (11) only; the "
-                "mean test is reported separately",
+        "mean test is reported separately",
     }
     diag, marg = detectors["n500"].noise, detectors["marginal_n500"].noise
     marginal = _estimates(detectors["marginal_n500"])
     m500 = b["marginal_n500", "clean"]
-    marginal.update({
-        "alpha_ratio": marg.alpha / diag.alpha if diag.alpha > 0 else None,
-        "n1_false_alarm_rate_undermodelling": rate(upper_exceedance(b["marginal_n1", "clean"])),
-        "n1_two_sided_rejection_rate": rate(b["marginal_n1", "clean"].alarm),
-        "n500_h0_rejection_rate": rate(m500.alarm[full_windows(m500)]),
-    })
+    marginal.update(
+        {
+            "alpha_ratio": marg.alpha / diag.alpha if diag.alpha > 0 else None,
+            "n1_false_alarm_rate_undermodelling": rate(upper_exceedance(b["marginal_n1", "clean"])),
+            "n1_two_sided_rejection_rate": rate(b["marginal_n1", "clean"].alarm),
+            "n500_h0_rejection_rate": rate(m500.alarm[full_windows(m500)]),
+        }
+    )
     c500 = b["constant_n500", "clean"]
     constant = {
         "sigma2": detectors["constant_n500"].noise.sigma_w2,
@@ -344,14 +403,22 @@ def summarise(rep: Reproduction) -> dict:
         "detection_delay_samples": delay_from(b["constant_n500", "faulty"].alarm, fault_at),
         "in_rejection_before_fault": bool(b["constant_n500", "faulty"].alarm[fault_at - 1]),
         "note": "L = 0 with sigma2 estimated from the training residuals: the threshold that "
-                "neither models undermodelling nor assumes the noise variance known",
+        "neither models undermodelling nor assumes the noise variance known",
     }
-    return _finite_or_none({"setup": rep.setup, "n1": n1, "n500": n500_summary,
-                            "estimates": _estimates(detectors["n500"]), "marginal": marginal,
-                            "constant_variance": constant})
+    return _finite_or_none(
+        {
+            "setup": rep.setup,
+            "n1": n1,
+            "n500": n500_summary,
+            "estimates": _estimates(detectors["n500"]),
+            "marginal": marginal,
+            "constant_variance": constant,
+        }
+    )
 
 
 # -- output ------------------------------------------------------------------------------------
+
 
 def _num(x, fmt: str = ".4f") -> str:
     return "n/a" if x is None else format(x, fmt)
@@ -362,12 +429,17 @@ def format_table(summary: dict) -> str:
     s, n1, n500 = summary["setup"], summary["n1"], summary["n500"]
     est, marg = summary["estimates"], summary["marginal"]
     fault = s["fault"]
-    den = " ".join(f"{'-' if c < 0 else '+'} {abs(c):.2f} q^-{i}"
-                   for i, c in enumerate(fault["denominator"][1:], start=1))
+    den = " ".join(
+        f"{'-' if c < 0 else '+'} {abs(c):.2f} q^-{i}"
+        for i, c in enumerate(fault["denominator"][1:], start=1)
+    )
     delay = n500["detection_delay_samples"]
     delay_text = "never detected" if delay is None else f"{delay} samples"
-    before = ("already in rejection just before the fault" if n500["in_rejection_before_fault"]
-              else "not in rejection just before the fault")
+    before = (
+        "already in rejection just before the fault"
+        if n500["in_rejection_before_fault"]
+        else "not in rejection just before the fault"
+    )
     ref = s["reference"]
     rows = [
         "Section 5 of the paper: DC motor-generator (12) under PI (14), model (13)",
@@ -464,23 +536,54 @@ def write_figures(rep: Reproduction, directory: str | Path) -> list[Path]:
         ax.legend(loc="upper right", fontsize="small")
         save(fig, name)
 
-    per_sample(FIGURES[1], "Figure 3: input before and after the fault",
-               [(rep.faulty.u, {"lw": 0.8, "label": "u"})], "u")
-    per_sample(FIGURES[2], "Figure 4: output before and after the fault",
-               [(rep.faulty.y, {"lw": 0.8, "label": "y"}),
-                (rep.faulty.r, {"lw": 1.0, "ls": "--", "label": "r"})], "y, r")
-    per_sample(FIGURES[3], "Figure 5: residuals of model (13)",
-               [(n1.residual, {"lw": 0.6, "label": "eps"})], "eps")
-    per_sample(FIGURES[4], "Figure 6: squared residuals and the N = 1 thresholds",
-               [(n1.residual ** 2, {"lw": 0.6, "color": "tab:blue", "label": "eps^2"}),
-                (n1.upper * n1.variance,
-                 {"lw": 1.2, "color": "k", "label": "c sigma2(k), undermodelling"}),
-                (noise_only.upper * noise_only.variance,
-                 {"lw": 1.2, "color": "k", "ls": "--", "label": "c sigma_w^2, noise only"})],
-               "eps^2")
-    per_sample(FIGURES[5], "Figure 7: H0 (0) or H1 (1) for N = 1, upper threshold",
-               [(upper_exceedance(n1).astype(float),
-                 {"lw": 0.6, "drawstyle": "steps-post", "label": "decision"})], "H0 / H1")
+    per_sample(
+        FIGURES[1],
+        "Figure 3: input before and after the fault",
+        [(rep.faulty.u, {"lw": 0.8, "label": "u"})],
+        "u",
+    )
+    per_sample(
+        FIGURES[2],
+        "Figure 4: output before and after the fault",
+        [
+            (rep.faulty.y, {"lw": 0.8, "label": "y"}),
+            (rep.faulty.r, {"lw": 1.0, "ls": "--", "label": "r"}),
+        ],
+        "y, r",
+    )
+    per_sample(
+        FIGURES[3],
+        "Figure 5: residuals of model (13)",
+        [(n1.residual, {"lw": 0.6, "label": "eps"})],
+        "eps",
+    )
+    per_sample(
+        FIGURES[4],
+        "Figure 6: squared residuals and the N = 1 thresholds",
+        [
+            (n1.residual**2, {"lw": 0.6, "color": "tab:blue", "label": "eps^2"}),
+            (
+                n1.upper * n1.variance,
+                {"lw": 1.2, "color": "k", "label": "c sigma2(k), undermodelling"},
+            ),
+            (
+                noise_only.upper * noise_only.variance,
+                {"lw": 1.2, "color": "k", "ls": "--", "label": "c sigma_w^2, noise only"},
+            ),
+        ],
+        "eps^2",
+    )
+    per_sample(
+        FIGURES[5],
+        "Figure 7: H0 (0) or H1 (1) for N = 1, upper threshold",
+        [
+            (
+                upper_exceedance(n1).astype(float),
+                {"lw": 0.6, "drawstyle": "steps-post", "label": "decision"},
+            )
+        ],
+        "H0 / H1",
+    )
 
     fig, ax = plt.subplots(figsize=(8, 3.5))
     ax.plot(k, n500.statistic, lw=0.8, label="S(N)")
@@ -509,6 +612,7 @@ def write_figures(rep: Reproduction, directory: str | Path) -> list[Path]:
 
 # -- command line ------------------------------------------------------------------------------
 
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """The options of ``loopwatch paper``."""
     parser.formatter_class = HelpFormatter
@@ -519,22 +623,47 @@ Training uses SEED, the fault-free and the faulty test record SEED+1 (so they ar
 the fault). The N = 1 false-alarm rates count only the upper threshold, as Figures 6 and 7 do;
 the two-sided rate is reported too. Exit status 2 on inconsistent settings.
 """
-    parser.add_argument("--json", action="store_true",
-                        help="print one JSON object instead of the table")
-    parser.add_argument("--plots", metavar="DIR",
-                        help="write the PNGs of Figures 2 to 9 into DIR (needs matplotlib)")
-    parser.add_argument("--seed", type=int, default=DEFAULTS["seed"],
-                        help="noise seed of the training record; the test records use SEED+1")
-    parser.add_argument("--train", type=int_at_least(1), default=DEFAULTS["train"],
-                        help="training samples")
-    parser.add_argument("--samples", type=int_at_least(WINDOW + 1), default=DEFAULTS["samples"],
-                        help="length of the fault-free and of the faulty test record")
-    parser.add_argument("--fault-at", type=int_at_least(1), default=DEFAULTS["fault_at"],
-                        help="first sample of the faulty record with the pole fault")
-    parser.add_argument("--lags", type=int_at_least(0), default=DEFAULTS["lags"],
-                        help="FIR length L of the undermodelling")
-    parser.add_argument("--level", type=test_level, default=DEFAULTS["level"],
-                        help="level of the two-sided test (11)")
+    parser.add_argument(
+        "--json", action="store_true", help="print one JSON object instead of the table"
+    )
+    parser.add_argument(
+        "--plots",
+        metavar="DIR",
+        help="write the PNGs of Figures 2 to 9 into DIR (needs matplotlib)",
+    )
+    parser.add_argument(
+        "--seed",
+        type=int,
+        default=DEFAULTS["seed"],
+        help="noise seed of the training record; the test records use SEED+1",
+    )
+    parser.add_argument(
+        "--train", type=int_at_least(1), default=DEFAULTS["train"], help="training samples"
+    )
+    parser.add_argument(
+        "--samples",
+        type=int_at_least(WINDOW + 1),
+        default=DEFAULTS["samples"],
+        help="length of the fault-free and of the faulty test record",
+    )
+    parser.add_argument(
+        "--fault-at",
+        type=int_at_least(1),
+        default=DEFAULTS["fault_at"],
+        help="first sample of the faulty record with the pole fault",
+    )
+    parser.add_argument(
+        "--lags",
+        type=int_at_least(0),
+        default=DEFAULTS["lags"],
+        help="FIR length L of the undermodelling",
+    )
+    parser.add_argument(
+        "--level",
+        type=test_level,
+        default=DEFAULTS["level"],
+        help="level of the two-sided test (11)",
+    )
 
 
 def run(args: argparse.Namespace) -> int:
@@ -546,8 +675,14 @@ def run(args: argparse.Namespace) -> int:
             print(f"loopwatch paper: --plots: {exc}", file=sys.stderr)
             return 2
     try:
-        rep = reproduce(seed=args.seed, train=args.train, samples=args.samples,
-                        fault_at=args.fault_at, lags=args.lags, level=args.level)
+        rep = reproduce(
+            seed=args.seed,
+            train=args.train,
+            samples=args.samples,
+            fault_at=args.fault_at,
+            lags=args.lags,
+            level=args.level,
+        )
     except ValidationError as exc:
         print(f"loopwatch paper: {format_validation(exc)}", file=sys.stderr)
         return 2

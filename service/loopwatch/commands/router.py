@@ -44,16 +44,20 @@ EPILOG = (
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.description = (f"{p.description}. " if p.description else "") + \
-        "The official zenohd is the production router wherever it is available; see below."
+    p.description = (
+        f"{p.description}. " if p.description else ""
+    ) + "The official zenohd is the production router wherever it is available; see below."
     p.epilog = EPILOG
     add_zenoh_arguments(
-        p, title="zenoh (the mode is always router)", mode=False,
+        p,
+        title="zenoh (the mode is always router)",
+        mode=False,
         listen_help="endpoint to listen on, repeatable; without it, the file's listen endpoints, "
-                    f"else {DEFAULT_ENDPOINT} (loopback only: give e.g. tcp/0.0.0.0:7447 to accept "
-                    "other hosts)",
+        f"else {DEFAULT_ENDPOINT} (loopback only: give e.g. tcp/0.0.0.0:7447 to accept "
+        "other hosts)",
         connect_help="endpoint of another router to connect to (an area router to its site "
-                     "router), repeatable")
+        "router), repeatable",
+    )
 
 
 def _mode_values(value) -> list[str]:
@@ -64,7 +68,9 @@ def _mode_values(value) -> list[str]:
 
 
 def _file_sets_listen(conf: zenoh.Config) -> bool:
-    return json.loads(conf.get_json("listen/endpoints")) != json.loads(zenoh.Config().get_json("listen/endpoints"))
+    return json.loads(conf.get_json("listen/endpoints")) != json.loads(
+        zenoh.Config().get_json("listen/endpoints")
+    )
 
 
 def router_config(args: argparse.Namespace) -> zenoh.Config:
@@ -87,7 +93,7 @@ def _locators(session: zenoh.Session, conf: zenoh.Config) -> list[str] | None:
         for reply in session.get(f"@/{session.zid()}/router", timeout=2.0):
             if reply.ok is not None:
                 return list(json.loads(reply.ok.payload.to_string()).get("locators") or [])
-    except Exception:   # informative only: never a reason not to route
+    except Exception:  # informative only: never a reason not to route
         return None
     return None
 
@@ -97,13 +103,17 @@ def run(args: argparse.Namespace) -> int:
         try:
             zenoh.Config.from_file(args.zenoh_config)
         except Exception as exc:
-            print(f"{PROG}: bad zenoh configuration file {args.zenoh_config}: {exc}", file=sys.stderr)
+            print(
+                f"{PROG}: bad zenoh configuration file {args.zenoh_config}: {exc}", file=sys.stderr
+            )
             return 2
     try:
         conf = router_config(args)
     except Exception as exc:
-        print(f"{PROG}: bad zenoh configuration (--listen/--connect or their environment variables): {exc}",
-              file=sys.stderr)
+        print(
+            f"{PROG}: bad zenoh configuration (--listen/--connect or their environment variables): {exc}",
+            file=sys.stderr,
+        )
         return 2
     zenoh.init_log_from_env_or("error")
     log = EventLog("router")
@@ -117,9 +127,13 @@ def run(args: argparse.Namespace) -> int:
         return 1
     started = time.monotonic()
     zid = str(session.zid())
-    fields = {"zid": zid, "mode": "router", "config": args.zenoh_config,
-              "listen": _mode_values(json.loads(conf.get_json("listen/endpoints"))),
-              "connect": _mode_values(json.loads(conf.get_json("connect/endpoints")))}
+    fields = {
+        "zid": zid,
+        "mode": "router",
+        "config": args.zenoh_config,
+        "listen": _mode_values(json.loads(conf.get_json("listen/endpoints"))),
+        "connect": _mode_values(json.loads(conf.get_json("connect/endpoints"))),
+    }
     locators = _locators(session, conf)
     if locators is not None:
         fields["locators"] = locators

@@ -28,31 +28,70 @@ from loopwatch.spec.registry import RegistryError
 def add_arguments(p: argparse.ArgumentParser) -> None:
     def opt(flag: str, envvar: str, **kw) -> None:
         p.add_argument(flag, action=EnvDefault, envvar=envvar, **kw)
-    opt("--registry", "LOOPWATCH_REGISTRY", metavar="FILE",
-        help="YAML registry of loops, watched for changes")
-    opt("--state-dir", "LOOPWATCH_STATE_DIR", default="./loopwatch-state", metavar="DIR",
-        help="where trained baselines and Zenoh registrations persist")
-    opt("--daemon-id", "LOOPWATCH_DAEMON_ID",
+
+    opt(
+        "--registry",
+        "LOOPWATCH_REGISTRY",
+        metavar="FILE",
+        help="YAML registry of loops, watched for changes",
+    )
+    opt(
+        "--state-dir",
+        "LOOPWATCH_STATE_DIR",
+        default="./loopwatch-state",
+        metavar="DIR",
+        help="where trained baselines and Zenoh registrations persist",
+    )
+    opt(
+        "--daemon-id",
+        "LOOPWATCH_DAEMON_ID",
         help="this daemon's id, [A-Za-z0-9_-]; default the host name and six hex digits of the "
-             "Zenoh session id, unique per process")
-    opt("--watch-interval", "LOOPWATCH_WATCH_INTERVAL", type=float, default=1.0,
-        help="seconds between checks of the registry file")
-    opt("--flush-interval", "LOOPWATCH_FLUSH_INTERVAL", type=float, default=5.0,
-        help="seconds between flushes of every loop's state")
-    opt("--shard", "LOOPWATCH_SHARD", metavar="KEYEXPR",
+        "Zenoh session id, unique per process",
+    )
+    opt(
+        "--watch-interval",
+        "LOOPWATCH_WATCH_INTERVAL",
+        type=float,
+        default=1.0,
+        help="seconds between checks of the registry file",
+    )
+    opt(
+        "--flush-interval",
+        "LOOPWATCH_FLUSH_INTERVAL",
+        type=float,
+        default=5.0,
+        help="seconds between flushes of every loop's state",
+    )
+    opt(
+        "--shard",
+        "LOOPWATCH_SHARD",
+        metavar="KEYEXPR",
         help="run only loops whose ids match this key expression (area1/**); they then run only "
-             "on daemons of this shard while one is live")
-    opt("--settle", "LOOPWATCH_SETTLE", type=float, default=0.5, metavar="SECONDS",
-        help="how long a starting daemon lets the others see it before it takes unheld loops")
-    opt("--ingest-workers", "LOOPWATCH_INGEST_WORKERS", type=int, default=0, metavar="N",
+        "on daemons of this shard while one is live",
+    )
+    opt(
+        "--settle",
+        "LOOPWATCH_SETTLE",
+        type=float,
+        default=0.5,
+        metavar="SECONDS",
+        help="how long a starting daemon lets the others see it before it takes unheld loops",
+    )
+    opt(
+        "--ingest-workers",
+        "LOOPWATCH_INGEST_WORKERS",
+        type=int,
+        default=0,
+        metavar="N",
         help="0: a callback thread per loop (fastest for a few hundred loops); N > 0: N worker "
-             "threads for all loops (thousands of loops)")
+        "threads for all loops (thousands of loops)",
+    )
     add_zenoh_arguments(p, default_mode=None)
 
 
 def daemon_config(args: argparse.Namespace) -> zenoh.Config:
     """The daemon embeds a router on :data:`DEFAULT_ENDPOINT` unless told to join others."""
-    if args.mode is None and not args.zenoh_config:   # a config file's own mode stands
+    if args.mode is None and not args.zenoh_config:  # a config file's own mode stands
         args.mode = "client" if args.connect else "router"
     if args.mode != "client" and not args.listen and not args.zenoh_config:
         args.listen = [DEFAULT_ENDPOINT]
@@ -67,7 +106,10 @@ def daemon_config(args: argparse.Namespace) -> zenoh.Config:
 
 def run(args: argparse.Namespace) -> int:
     if args.daemon_id is not None and not re.fullmatch(r"[A-Za-z0-9_-]+", args.daemon_id):
-        print(f"loopwatch serve: --daemon-id {args.daemon_id!r} must be [A-Za-z0-9_-]+", file=sys.stderr)
+        print(
+            f"loopwatch serve: --daemon-id {args.daemon_id!r} must be [A-Za-z0-9_-]+",
+            file=sys.stderr,
+        )
         return 2
     try:
         if args.shard:
@@ -79,7 +121,7 @@ def run(args: argparse.Namespace) -> int:
         return 2
     try:
         conf = daemon_config(args)
-        zid = json.loads(conf.get_json("id"))   # a config file's own id stands
+        zid = json.loads(conf.get_json("id"))  # a config file's own id stands
         if zid is None:
             # zenoh refuses an id with a leading 0, 1 in 16 of random ones: pick the first digit
             zid = secrets.choice("123456789abcdef") + secrets.token_hex(8)[1:]
@@ -90,10 +132,18 @@ def run(args: argparse.Namespace) -> int:
     if args.daemon_id is None:
         args.daemon_id = default_daemon_id(str(zid))
     log = EventLog(args.daemon_id)
-    daemon = Daemon(conf, registry=Path(args.registry) if args.registry else None, state_dir=Path(args.state_dir),
-                    daemon_id=args.daemon_id, log=log, watch_interval=args.watch_interval,
-                    flush_interval=args.flush_interval, shard=args.shard, settle=args.settle,
-                    ingest_workers=args.ingest_workers)
+    daemon = Daemon(
+        conf,
+        registry=Path(args.registry) if args.registry else None,
+        state_dir=Path(args.state_dir),
+        daemon_id=args.daemon_id,
+        log=log,
+        watch_interval=args.watch_interval,
+        flush_interval=args.flush_interval,
+        shard=args.shard,
+        settle=args.settle,
+        ingest_workers=args.ingest_workers,
+    )
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())

@@ -80,15 +80,22 @@ class Calibration:
 
     tests: tuple[sequential.Cusum, ...]
     inflation: dict[str, float]
-    mc_arl: dict[str, float]          # bootstrap ARL at the reduced threshold, per test
+    mc_arl: dict[str, float]  # bootstrap ARL at the reduced threshold, per test
     supported: bool
     reason: str = ""
     worst_arl: float = math.inf
     params: dict[str, Any] = field(default_factory=dict)
 
 
-def calibrate(z: np.ndarray, arl0: float, *, shift: float = 0.5, ratio: float = 2.0,
-              block: int | None = None, seed: int = 0) -> Calibration:
+def calibrate(
+    z: np.ndarray,
+    arl0: float,
+    *,
+    shift: float = 0.5,
+    ratio: float = 2.0,
+    block: int | None = None,
+    seed: int = 0,
+) -> Calibration:
     """Thresholds for a combined ARL0 of ``arl0`` from normalised training innovations ``z``.
 
     Each threshold is the largest of: Siegmund's with the long-run variance, the bootstrap's
@@ -128,11 +135,23 @@ def calibrate(z: np.ndarray, arl0: float, *, shift: float = 0.5, ratio: float = 
     tests = tuple(out)
     worst = 1.0 / sum(1.0 / _arl_at(t, 1.0 + 2.0 * se) for t in tests)
     supported = worst >= arl0 / SUPPORT_FACTOR
-    reason = "" if supported else (
-        f"{n} training samples cannot support arl0={arl0:g}: the innovation variance is known to "
-        f"+-{100 * se:.1f} % (1 s.e.), and 2 s.e. too low would give an ARL of {worst:.0f} samples")
-    return Calibration(tests, inflation, mc, supported, reason, worst,
-                       {"block": block, "bootstrap_samples": m, "variance_se": se})
+    reason = (
+        ""
+        if supported
+        else (
+            f"{n} training samples cannot support arl0={arl0:g}: the innovation variance is known to "
+            f"+-{100 * se:.1f} % (1 s.e.), and 2 s.e. too low would give an ARL of {worst:.0f} samples"
+        )
+    )
+    return Calibration(
+        tests,
+        inflation,
+        mc,
+        supported,
+        reason,
+        worst,
+        {"block": block, "bootstrap_samples": m, "variance_se": se},
+    )
 
 
 def moments_at(t: sequential.Cusum, factor: float) -> tuple[float, float, float]:
@@ -146,13 +165,14 @@ def moments_at(t: sequential.Cusum, factor: float) -> tuple[float, float, float]
     drift = a + c * factor
     if drift >= 0:
         return drift, t.spread * factor, math.nan
+
     # E exp(w (a + c z^2)) = exp(w a) (1 - 2 w c f)^(-1/2) = 1, z ~ N(0, f), w != 0
     def g(w: float) -> float:
         return w * a - 0.5 * math.log(1.0 - 2.0 * w * c * factor)
 
     edge = 1.0 / (2.0 * c * factor) if c > 0 else math.inf
     lo, hi = 1e-6, min(edge * (1 - 1e-12), 1e3)
-    omega = float(brentq(g, lo, hi)) if g(lo) * g(hi) < 0 else -2.0 * drift / (t.spread ** 2)
+    omega = float(brentq(g, lo, hi)) if g(lo) * g(hi) < 0 else -2.0 * drift / (t.spread**2)
     return drift, t.spread * factor, omega / f_corr
 
 

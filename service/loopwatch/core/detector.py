@@ -55,7 +55,7 @@ from loopwatch.spec import LoopSpec
 
 STATE_VERSION = 1
 _TRAINING_KEYS: dict[tuple[str, ...], tuple[str, ...]] = {}
-_NOTHING_YET = (math.nan, math.nan, math.nan, math.nan)   # what update() gave, before any
+_NOTHING_YET = (math.nan, math.nan, math.nan, math.nan)  # what update() gave, before any
 # shared by the detectors whose update() was never made (the daemon's): never written to
 _NOT_YET: list[tuple[float, float, float, float]] = [_NOTHING_YET]
 
@@ -89,8 +89,9 @@ class Batch:
     @staticmethod
     def concatenate(parts: list[Batch], thresholds: Thresholds) -> Batch:
         fields = ("residual", "variance", "statistic", "alarm", "mean_statistic", "mean_alarm")
-        eps, var, stat, alarm, mean, mean_alarm = (np.concatenate([getattr(p, f) for p in parts])
-                                                   for f in fields)
+        eps, var, stat, alarm, mean, mean_alarm = (
+            np.concatenate([getattr(p, f) for p in parts]) for f in fields
+        )
         return Batch(eps, var, stat, alarm, mean, mean_alarm, thresholds)
 
     lower = property(lambda self: np.broadcast_to(self.thresholds.lower, len(self)))
@@ -106,27 +107,30 @@ def _as_arrays(u: npt.ArrayLike, y: npt.ArrayLike, what: str) -> tuple[Floats, F
     except (TypeError, ValueError) as exc:
         raise ValueError(f"{what}: u and y must be numbers ({exc})") from None
     if u.ndim != 1 or y.ndim != 1 or len(u) != len(y):
-        raise ValueError(f"{what}: u and y must be 1-D arrays of equal length, got shapes "
-                         f"{u.shape} and {y.shape}")
-    if np.isfinite(u.sum() + y.sum()):   # one check for the lot (a huge sum may overflow: then each)
+        raise ValueError(
+            f"{what}: u and y must be 1-D arrays of equal length, got shapes "
+            f"{u.shape} and {y.shape}"
+        )
+    if np.isfinite(u.sum() + y.sum()):  # one check for the lot (a huge sum may overflow: then each)
         return u, y
     bad = ~(np.isfinite(u) & np.isfinite(y))
     if bad.any():
-        raise ValueError(f"{what}: sample {int(np.argmax(bad))} is not finite "
-                         f"(u={u[bad][0]!r}, y={y[bad][0]!r})")
+        raise ValueError(
+            f"{what}: sample {int(np.argmax(bad))} is not finite (u={u[bad][0]!r}, y={y[bad][0]!r})"
+        )
     return u, y
 
 
 def _tail(x: Floats, k: int) -> list[float]:
     """The last ``k`` values as floats (``x[-0:]`` would be all of them)."""
-    values: list[float] = x[len(x) - k:].tolist()
+    values: list[float] = x[len(x) - k :].tolist()
     return values
 
 
 def _with_history(x: Floats, offset: float, recent_first: list[float], hist: int) -> Floats:
     """``[0 ..., history oldest first, x - offset]``, ``hist`` values before ``x``, in one pass."""
     out = np.zeros(hist + len(x))
-    out[hist - len(recent_first):hist] = recent_first[::-1]
+    out[hist - len(recent_first) : hist] = recent_first[::-1]
     if offset:
         np.subtract(x, offset, out=out[hist:])
     else:
@@ -177,7 +181,7 @@ class Detector:
         self.thresholds: Thresholds | None = None
         self.training = {}
         self.step = _not_fitted
-        self._last = _NOT_YET   # update()'s result: its own list once update() exists
+        self._last = _NOT_YET  # update()'s result: its own list once update() exists
 
     @property
     def training(self) -> Mapping[str, Any]:
@@ -224,7 +228,7 @@ class Detector:
     @property
     def alarm(self) -> bool:
         """Whether the variance test (11) rejects "no change" (False until the window is full)."""
-        th = self.thresholds   # set exactly when fitted
+        th = self.thresholds  # set exactly when fitted
         return th is not None and bool(th.rejects(self._last[0][2], self._last[0][3])[0])
 
     @property
@@ -251,25 +255,37 @@ class Detector:
         structure = None
         if m.selected:
             # 'auto' orders: chosen on the training record, the choice kept for params
-            structure = select(u, y, na=m.na if isinstance(m.na, int) else None,
-                               nb=m.nb if isinstance(m.nb, int) else None,
-                               nk=m.nk if isinstance(m.nk, int) else None)
-            model = identify(u, y, na=structure.na, nb=structure.nb, nk=structure.nk,
-                             u0=m.u0, y0=m.y0)
-        elif m.a is None or m.b is None:   # identified: the validator gives both or neither
+            structure = select(
+                u,
+                y,
+                na=m.na if isinstance(m.na, int) else None,
+                nb=m.nb if isinstance(m.nb, int) else None,
+                nk=m.nk if isinstance(m.nk, int) else None,
+            )
+            model = identify(
+                u, y, na=structure.na, nb=structure.nb, nk=structure.nk, u0=m.u0, y0=m.y0
+            )
+        elif m.a is None or m.b is None:  # identified: the validator gives both or neither
             # and the orders, none of them 'auto' here
             assert isinstance(m.na, int) and isinstance(m.nb, int) and isinstance(m.nk, int)
             model = identify(u, y, na=m.na, nb=m.nb, nk=m.nk, u0=m.u0, y0=m.y0)
         else:
-            assert isinstance(m.nk, int)   # 'auto' orders are refused with coefficients
+            assert isinstance(m.nk, int)  # 'auto' orders are refused with coefficients
             model = ArxModel(tuple(m.a), tuple(m.b), m.nk, m.u0 or 0.0, m.y0 or 0.0)
         start = max(model.lag, lags)
         if len(y) < start + 10 * (lags + 3):
-            raise ValueError(f"training data: {len(y)} samples are too few for this model and L={lags}")
+            raise ValueError(
+                f"training data: {len(y)} samples are too few for this model and L={lags}"
+            )
         ud, yd = u - model.u0, y - model.y0
         eps = equation_error(model, ud, yd, start)
-        noise = estimate(eps, ud, lags, estimator=spec.undermodelling.estimator,
-                         noise_variance=spec.noise_variance)
+        noise = estimate(
+            eps,
+            ud,
+            lags,
+            estimator=spec.undermodelling.estimator,
+            noise_variance=spec.noise_variance,
+        )
         var = noise.sigma_w2 + noise.alpha * lagged_energy(ud * ud, noise.lam, lags)[start:]
         z = eps / np.sqrt(var)
         window, level = spec.test.window, spec.test.level
@@ -288,8 +304,11 @@ class Detector:
         if structure is not None:
             self.training = {**self.training, "structure": structure.as_dict()}
         state = kernel.empty_state(model, lags, window)
-        state.update(y_hist=_tail(yd, len(model.a))[::-1], u_hist=_tail(ud, model.u_lags)[::-1],
-                     u2=_tail(ud * ud, lags))
+        state.update(
+            y_hist=_tail(yd, len(model.a))[::-1],
+            u_hist=_tail(ud, model.u_lags)[::-1],
+            u2=_tail(ud * ud, lags),
+        )
         self._restore(state)
         return self
 
@@ -312,9 +331,16 @@ class Detector:
             return self._update_unfitted
         model, noise, _ = self._baseline()
         self._own_result()
-        step, update = kernel.build(model, noise.sigma_w2, noise.alpha, noise.lam,
-                                    self.spec.undermodelling.lags, self.spec.test.window,
-                                    self._export(), owner=self)
+        step, update = kernel.build(
+            model,
+            noise.sigma_w2,
+            noise.alpha,
+            noise.lam,
+            self.spec.undermodelling.lags,
+            self.spec.test.window,
+            self._export(),
+            owner=self,
+        )
         self.step = step
         return update  # type: ignore[no-any-return]
 
@@ -326,8 +352,14 @@ class Detector:
     def _update_unfitted(self, u: float, y: float) -> Detector:
         raise NotFittedError("the detector has no trained baseline: call fit() first")
 
-    def process(self, u: npt.ArrayLike, y: npt.ArrayLike, *, tested: npt.ArrayLike | None = None,
-                resets: Iterable[int] = ()) -> Batch:
+    def process(
+        self,
+        u: npt.ArrayLike,
+        y: npt.ArrayLike,
+        *,
+        tested: npt.ArrayLike | None = None,
+        resets: Iterable[int] = (),
+    ) -> Batch:
         """Test an array of samples at once; the same numbers as repeated :meth:`update`.
 
         ``tested`` (a boolean mask, default all) marks the samples that may be tested: the
@@ -344,7 +376,9 @@ class Detector:
         mask = np.ones(n, bool) if tested is None else np.asarray(tested, bool)
         if mask.shape != (n,):
             raise ValueError(f"samples: tested has shape {mask.shape}, the samples {(n,)}")
-        restart = {int(i) for i in resets} | set((np.flatnonzero(~mask[:-1] & mask[1:]) + 1).tolist())
+        restart = {int(i) for i in resets} | set(
+            (np.flatnonzero(~mask[:-1] & mask[1:]) + 1).tolist()
+        )
         edges = sorted(set((np.flatnonzero(np.diff(mask)) + 1).tolist()) | restart - {0})
         parts: list[Batch] = []
         for lo, hi in zip([0, *edges], [*edges, n]):
@@ -361,7 +395,10 @@ class Detector:
         hist = model.lag
         na, nu = len(model.a), model.u_lags
         n = len(y)
-        yd, ud = _with_history(y, model.y0, st["y_hist"], hist), _with_history(u, model.u0, st["u_hist"], hist)
+        yd, ud = (
+            _with_history(y, model.y0, st["y_hist"], hist),
+            _with_history(u, model.u0, st["u_hist"], hist),
+        )
         eps = equation_error(model, ud, yd, hist)
         u2 = np.empty(lags + n)
         u2[:lags] = st["u2"]
@@ -381,11 +418,17 @@ class Detector:
         empty = max(0, window - 1 - st["filled"])
         stat[:empty] = np.nan
         mean[:empty] = np.nan
-        z_tail = z[n - window:] if n >= window else np.concatenate((z_hist[n:], z))
-        self._restore({
-            "y_hist": _tail(yd, na)[::-1], "u_hist": _tail(ud, nu)[::-1], "u2": _tail(u2, lags),
-            "z": z_tail, "filled": int(min(window, st["filled"] + n)), "sums": sums,
-        })
+        z_tail = z[n - window :] if n >= window else np.concatenate((z_hist[n:], z))
+        self._restore(
+            {
+                "y_hist": _tail(yd, na)[::-1],
+                "u_hist": _tail(ud, nu)[::-1],
+                "u2": _tail(u2, lags),
+                "z": z_tail,
+                "filled": int(min(window, st["filled"] + n)),
+                "sums": sums,
+            }
+        )
         with np.errstate(invalid="ignore"):
             alarm, mean_alarm = th.rejects(stat, mean)
         return Batch(eps, var, stat, alarm, mean, mean_alarm, th)
@@ -409,9 +452,16 @@ class Detector:
 
     def _restore(self, state: Mapping[str, Any]) -> None:
         model, noise, _ = self._baseline()
-        args = (model, noise.sigma_w2, noise.alpha, noise.lam, self.spec.undermodelling.lags,
-                self.spec.test.window, state)
-        if "update" in self.__dict__:   # update() was asked for: it goes on with the new state
+        args = (
+            model,
+            noise.sigma_w2,
+            noise.alpha,
+            noise.lam,
+            self.spec.undermodelling.lags,
+            self.spec.test.window,
+            state,
+        )
+        if "update" in self.__dict__:  # update() was asked for: it goes on with the new state
             self._own_result()
             self.step, self.__dict__["update"] = kernel.build(*args, owner=self)
         else:
@@ -425,8 +475,12 @@ class Detector:
         if not self.fitted:
             return {}
         model, noise, th = self._baseline()
-        return {"model": model.as_dict(), **noise.as_dict(),
-                "thresholds": th.as_dict(), "training": dict(self.training)}
+        return {
+            "model": model.as_dict(),
+            **noise.as_dict(),
+            "thresholds": th.as_dict(),
+            "training": dict(self.training),
+        }
 
     def to_state(self) -> dict[str, Any]:
         """A plain (msgpack-able) form of the whole detector, trained or not: dicts, lists,
@@ -437,9 +491,13 @@ class Detector:
             kernel_state = self._export()
             # the window as float64 bytes, not a list of floats: smaller and faster to save
             kernel_state["z"] = kernel.double_bytes(kernel_state["z"])
-            state.update(model=model.as_dict(), noise=noise.as_dict(),
-                         thresholds=th.as_dict(), training=dict(self.training),
-                         kernel=kernel_state)
+            state.update(
+                model=model.as_dict(),
+                noise=noise.as_dict(),
+                thresholds=th.as_dict(),
+                training=dict(self.training),
+                kernel=kernel_state,
+            )
         return state
 
     @classmethod
@@ -449,7 +507,9 @@ class Detector:
         ``spec``, when given, is the spec object to share (it must be the state's own): a
         daemon holds thousands of detectors and need not hold each spec twice."""
         if state.get("version") != STATE_VERSION:
-            raise ValueError(f"detector state version {state.get('version')!r} is not {STATE_VERSION}")
+            raise ValueError(
+                f"detector state version {state.get('version')!r} is not {STATE_VERSION}"
+            )
         if spec is not None and not spec.describes(state["spec"]):
             raise ValueError("the spec given is not the one the detector state was made with")
         det = cls(spec if spec is not None else LoopSpec.model_validate(state["spec"]))

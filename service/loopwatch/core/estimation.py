@@ -70,21 +70,42 @@ class NoiseEstimate:
     message: str = ""
 
     def as_dict(self) -> dict[str, Any]:
-        return {"sigma_w2": self.sigma_w2, "alpha": self.alpha, "lambda": self.lam,
-                "estimator": self.estimator, "nll": self.nll, "iterations": self.iterations,
-                "on_bound": list(self.on_bound), "converged": self.converged, "message": self.message}
+        return {
+            "sigma_w2": self.sigma_w2,
+            "alpha": self.alpha,
+            "lambda": self.lam,
+            "estimator": self.estimator,
+            "nll": self.nll,
+            "iterations": self.iterations,
+            "on_bound": list(self.on_bound),
+            "converged": self.converged,
+            "message": self.message,
+        }
 
     @classmethod
     def from_dict(cls, d: Mapping[str, Any]) -> NoiseEstimate:
-        return cls(float(d["sigma_w2"]), float(d["alpha"]), float(d["lambda"]), str(d["estimator"]),
-                   float(d["nll"]), int(d.get("iterations", 0)),
-                   # interned: thousands of loops restored from disk share a handful of messages
-                   tuple(sys.intern(str(b)) for b in d.get("on_bound", ())), bool(d.get("converged", True)),
-                   sys.intern(str(d.get("message", ""))))
+        return cls(
+            float(d["sigma_w2"]),
+            float(d["alpha"]),
+            float(d["lambda"]),
+            str(d["estimator"]),
+            float(d["nll"]),
+            int(d.get("iterations", 0)),
+            # interned: thousands of loops restored from disk share a handful of messages
+            tuple(sys.intern(str(b)) for b in d.get("on_bound", ())),
+            bool(d.get("converged", True)),
+            sys.intern(str(d.get("message", ""))),
+        )
 
 
-def estimate(eps: np.ndarray, ud: np.ndarray, lags: int, *, estimator: str = "diagonal",
-             noise_variance: float | None = None) -> NoiseEstimate:
+def estimate(
+    eps: np.ndarray,
+    ud: np.ndarray,
+    lags: int,
+    *,
+    estimator: str = "diagonal",
+    noise_variance: float | None = None,
+) -> NoiseEstimate:
     """Estimate ``sigma_w2, alpha, lambda`` from residuals and input deviations.
 
     Parameters
@@ -121,13 +142,17 @@ def estimate(eps: np.ndarray, ud: np.ndarray, lags: int, *, estimator: str = "di
     if start < lags:
         raise ValueError(f"need {lags} inputs of history before the first residual, got {start}")
     if len(eps) < 3 * (lags + 3):
-        raise ValueError(f"{len(eps)} residuals are too few to estimate the variances with L={lags}")
+        raise ValueError(
+            f"{len(eps)} residuals are too few to estimate the variances with L={lags}"
+        )
     if not (np.all(np.isfinite(eps)) and np.all(np.isfinite(ud))):
         raise ValueError("training residuals or inputs are not finite")
     e2 = eps * eps
     v = float(e2.mean())
     if v <= 0.0:
-        raise ValueError("the training residuals are all zero: the model reproduces the data exactly")
+        raise ValueError(
+            "the training residuals are all zero: the model reproduces the data exactly"
+        )
     if lags == 0:
         s2 = float(noise_variance) if noise_variance is not None else v
         nll = 0.5 * float(np.sum(np.log(s2) + e2 / s2))
@@ -139,27 +164,46 @@ def estimate(eps: np.ndarray, ud: np.ndarray, lags: int, *, estimator: str = "di
     raise ValueError(f"unknown estimator {estimator!r}: use 'diagonal' or 'marginal'")
 
 
-def _best_of(objective: Callable[[Floats], Any], starts: Sequence[Sequence[float]], *, jac: bool,
-             bounds: Sequence[tuple[float, float]], what: str) -> tuple[Any, bool, str]:
+def _best_of(
+    objective: Callable[[Floats], Any],
+    starts: Sequence[Sequence[float]],
+    *,
+    jac: bool,
+    bounds: Sequence[tuple[float, float]],
+    what: str,
+) -> tuple[Any, bool, str]:
     """Minimise from each start; the best finite result, polished when it did not converge."""
     # scipy has no type stubs: its OptimizeResult is Any here
     results: list[Any] = []
     messages: list[str] = []
     for x0 in starts:
-        res = minimize(objective, np.asarray(x0, float), jac=jac, method="L-BFGS-B", bounds=bounds,
-                       options={"maxiter": 500})
+        res = minimize(
+            objective,
+            np.asarray(x0, float),
+            jac=jac,
+            method="L-BFGS-B",
+            bounds=bounds,
+            options={"maxiter": 500},
+        )
         if np.isfinite(res.fun):
             results.append(res)
         else:
             messages.append(str(res.message))
     if not results:
-        raise EstimationError(f"{what} likelihood is not finite from any start: " + "; ".join(messages))
+        raise EstimationError(
+            f"{what} likelihood is not finite from any start: " + "; ".join(messages)
+        )
     best = min(results, key=lambda r: r.fun)
     if best.success:
         return best, True, str(best.message)
     f = (lambda x: objective(x)[0]) if jac else objective
-    polished = minimize(f, best.x, method="Nelder-Mead", bounds=bounds,
-                        options={"xatol": 1e-10, "fatol": 1e-12, "maxiter": 4000})
+    polished = minimize(
+        f,
+        best.x,
+        method="Nelder-Mead",
+        bounds=bounds,
+        options={"xatol": 1e-10, "fatol": 1e-12, "maxiter": 4000},
+    )
     if np.isfinite(polished.fun) and polished.fun <= best.fun:
         best.x, best.fun = polished.x, polished.fun
     return best, False, f"L-BFGS-B: {best.message}; polished by Nelder-Mead: {polished.message}"
@@ -176,7 +220,9 @@ def _bounds_report(alpha: float, lam: float, alpha_floor: float) -> tuple[str, .
     return tuple(hit)
 
 
-def _diagonal(e2: np.ndarray, p2: np.ndarray, v: float, noise_variance: float | None) -> NoiseEstimate:
+def _diagonal(
+    e2: np.ndarray, p2: np.ndarray, v: float, noise_variance: float | None
+) -> NoiseEstimate:
     """Maximise ``sum -1/2 [log sigma2 + eps^2/sigma2]`` with an analytic gradient.
 
     The parameters are scaled so that all are of order one: ``sigma_w2 = v x0`` and
@@ -194,10 +240,10 @@ def _diagonal(e2: np.ndarray, p2: np.ndarray, v: float, noise_variance: float | 
 
     def nll_and_grad(x: Floats) -> tuple[float, Floats]:
         sw, al, lam = unpack(x)
-        w = lam ** i
+        w = lam**i
         s = p2 @ w
         s2 = sw + al * s
-        g = 0.5 * (1.0 / s2 - e2 / (s2 * s2))           # d nll / d sigma2(k)
+        g = 0.5 * (1.0 / s2 - e2 / (s2 * s2))  # d nll / d sigma2(k)
         nll = 0.5 * float(np.sum(np.log(s2) + e2 / s2))
         d_al = float(g @ s) * scale_a
         d_lam = al * float(g @ (p2 @ (i * lam ** (i - 1))))
@@ -207,16 +253,31 @@ def _diagonal(e2: np.ndarray, p2: np.ndarray, v: float, noise_variance: float | 
     # Nelder-Mead needs finite bounds; 1e6 in scaled units is far beyond any sensible variance
     bounds = ([] if fixed else [(1e-8, 1e6)]) + [(0.0, 1e6), (LAMBDA_MIN, LAMBDA_MAX)]
     # a short and a long undermodelling memory can explain the same data: start from both
-    starts = [([] if fixed else [1.0 - frac]) + [frac / float((lam0 ** i).sum()), lam0]
-              for lam0 in (0.3, 0.7, 0.95) for frac in (0.2, 0.8)]
-    best, converged, message = _best_of(nll_and_grad, starts, jac=True, bounds=bounds, what="diagonal")
+    starts = [
+        ([] if fixed else [1.0 - frac]) + [frac / float((lam0**i).sum()), lam0]
+        for lam0 in (0.3, 0.7, 0.95)
+        for frac in (0.2, 0.8)
+    ]
+    best, converged, message = _best_of(
+        nll_and_grad, starts, jac=True, bounds=bounds, what="diagonal"
+    )
     sw, al, lam = unpack(best.x)
-    return NoiseEstimate(float(sw), float(al), float(lam), "diagonal", float(best.fun * n), int(best.nit),
-                         _bounds_report(al, lam, 1e-12 * scale_a), converged, message)
+    return NoiseEstimate(
+        float(sw),
+        float(al),
+        float(lam),
+        "diagonal",
+        float(best.fun * n),
+        int(best.nit),
+        _bounds_report(al, lam, 1e-12 * scale_a),
+        converged,
+        message,
+    )
 
 
-def marginal_nll(sw: float, al: float, lam: float, gram: np.ndarray, phi_e: np.ndarray,
-                 e2: float, n: int) -> float:
+def marginal_nll(
+    sw: float, al: float, lam: float, gram: np.ndarray, phi_e: np.ndarray, e2: float, n: int
+) -> float:
     """Negative log-likelihood of ``eps ~ N(0, sw I + Phi diag(al lam^i) Phi^T)``, constant dropped.
 
     With ``D = C^(1/2)`` and ``M = I + D Phi^T Phi D / sw`` (L x L), Woodbury gives
@@ -234,7 +295,9 @@ def marginal_nll(sw: float, al: float, lam: float, gram: np.ndarray, phi_e: np.n
     return 0.5 * (logdet + quad)
 
 
-def _marginal(eps: np.ndarray, phi: np.ndarray, v: float, noise_variance: float | None) -> NoiseEstimate:
+def _marginal(
+    eps: np.ndarray, phi: np.ndarray, v: float, noise_variance: float | None
+) -> NoiseEstimate:
     """Maximise the stochastic-embedding marginal likelihood over log-scaled parameters.
 
     The logarithmic scaling lets the optimiser cover the many decades that alpha can take here.
@@ -251,7 +314,11 @@ def _marginal(eps: np.ndarray, phi: np.ndarray, v: float, noise_variance: float 
     def unpack(x: Floats) -> tuple[float, float, float]:
         sw = float(noise_variance) if noise_variance is not None else v * np.exp(x[0])
         la, ll = x[-2], x[-1]
-        return sw, scale_a * np.exp(la), LAMBDA_MIN + (LAMBDA_MAX - LAMBDA_MIN) / (1.0 + np.exp(-ll))
+        return (
+            sw,
+            scale_a * np.exp(la),
+            LAMBDA_MIN + (LAMBDA_MAX - LAMBDA_MIN) / (1.0 + np.exp(-ll)),
+        )
 
     def objective(x: Floats) -> float:
         try:
@@ -259,9 +326,22 @@ def _marginal(eps: np.ndarray, phi: np.ndarray, v: float, noise_variance: float 
         except np.linalg.LinAlgError:
             return math.inf
 
-    starts = [([] if fixed else [0.0]) + [la0, ll0] for la0 in (-6.0, 0.0, 6.0) for ll0 in (-1.0, 2.0)]
+    starts = [
+        ([] if fixed else [0.0]) + [la0, ll0] for la0 in (-6.0, 0.0, 6.0) for ll0 in (-1.0, 2.0)
+    ]
     bounds = ([] if fixed else [(-30.0, 5.0)]) + [(-40.0, 40.0), (-14.0, 14.0)]
-    best, converged, message = _best_of(objective, starts, jac=False, bounds=bounds, what="marginal")
+    best, converged, message = _best_of(
+        objective, starts, jac=False, bounds=bounds, what="marginal"
+    )
     sw, al, lam = unpack(best.x)
-    return NoiseEstimate(float(sw), float(al), float(lam), "marginal", float(best.fun * n), int(best.nit),
-                         _bounds_report(al, lam, scale_a * np.exp(-39.9)), converged, message)
+    return NoiseEstimate(
+        float(sw),
+        float(al),
+        float(lam),
+        "marginal",
+        float(best.fun * n),
+        int(best.nit),
+        _bounds_report(al, lam, scale_a * np.exp(-39.9)),
+        converged,
+        message,
+    )

@@ -59,10 +59,18 @@ class InnovationMonitor:
     arl0: float
 
     @classmethod
-    def fit(cls, u: npt.ArrayLike, y: npt.ArrayLike, *, arl0: float,
-            structure: Structure | dict[str, Any] | None = None,
-            lags: int = 20, block: int = 500, max_delay: int = MAX_DELAY,
-            seed: int = 0) -> InnovationMonitor:
+    def fit(
+        cls,
+        u: npt.ArrayLike,
+        y: npt.ArrayLike,
+        *,
+        arl0: float,
+        structure: Structure | dict[str, Any] | None = None,
+        lags: int = 20,
+        block: int = 500,
+        max_delay: int = MAX_DELAY,
+        seed: int = 0,
+    ) -> InnovationMonitor:
         """Identify, estimate and calibrate on a training record.
 
         ``arl0`` is the combined mean run length between false alarms (samples): the four
@@ -74,8 +82,12 @@ class InnovationMonitor:
         u = np.asarray(u, float)
         y = np.asarray(y, float)
         if isinstance(structure, dict):
-            structure = Structure(int(structure["na"]), int(structure["nb"]), int(structure["nk"]),
-                                  int(structure["nd"]))
+            structure = Structure(
+                int(structure["na"]),
+                int(structure["nb"]),
+                int(structure["nk"]),
+                int(structure["nd"]),
+            )
         s = structure or select(u, y, max_delay=max_delay)
         model = identify_ararx(u, y, na=s.na, nb=s.nb, nk=s.nk, nd=s.nd)
         e = model.innovations(u, y)
@@ -113,8 +125,10 @@ class InnovationMonitor:
         uf, yf, e = self._filtered(u, y)
         z = self._z(uf, e)
         lag = self.model.lag
-        out = {t.name: [k + lag for k in sequential.alarms(t.increments(z), t.h)]
-               for t in self.calibration.tests}
+        out = {
+            t.name: [k + lag for k in sequential.alarms(t.increments(z), t.h)]
+            for t in self.calibration.tests
+        }
         b = self.score.block
         rejected = np.flatnonzero(self._score(uf, yf, e) > self.score.threshold)
         out["score"] = [int((i + 1) * b - 1 + lag) for i in rejected]
@@ -136,17 +150,25 @@ class InnovationMonitor:
         b = self.score.block
         for i in np.flatnonzero(self._score(uf, yf, e) > self.score.threshold):
             end = (i + 1) * b + lag
-            f[end:end + b] = True
+            f[end : end + b] = True
         out["score"] = f
         return out
 
     def params(self) -> dict[str, Any]:
-        return {"structure": self.structure.as_dict(), "model": self.model.as_dict(),
-                "noise": self.noise.as_dict(), "inflation": self.calibration.inflation,
-                "thresholds": {t.name: t.h for t in self.calibration.tests},
-                "score": {"block": self.score.block, "threshold": self.score.threshold,
-                          "dof": self.score.dof},
-                "supported": self.calibration.supported, "reason": self.calibration.reason}
+        return {
+            "structure": self.structure.as_dict(),
+            "model": self.model.as_dict(),
+            "noise": self.noise.as_dict(),
+            "inflation": self.calibration.inflation,
+            "thresholds": {t.name: t.h for t in self.calibration.tests},
+            "score": {
+                "block": self.score.block,
+                "threshold": self.score.threshold,
+                "dof": self.score.dof,
+            },
+            "supported": self.calibration.supported,
+            "reason": self.calibration.reason,
+        }
 
 
 def _variance(noise: NoiseEstimate, uf: np.ndarray, lags: int, model: ArarxModel) -> np.ndarray:
@@ -154,4 +176,4 @@ def _variance(noise: NoiseEstimate, uf: np.ndarray, lags: int, model: ArarxModel
     if lags == 0 or noise.alpha == 0.0:
         return np.full(len(uf) - model.arx.lag, noise.sigma_w2)
     energy = lagged_energy(uf * uf, noise.lam, lags)
-    return noise.sigma_w2 + noise.alpha * energy[model.arx.lag:]
+    return noise.sigma_w2 + noise.alpha * energy[model.arx.lag :]

@@ -48,32 +48,46 @@ def _source(monitor: InnovationMonitor) -> str:
     na, nd, nk, nb = len(arx.a), len(m.d), arx.nk, len(arx.b)
     lags = monitor.lags if noise.alpha > 0.0 else 0
     lam = float(noise.lam)
-    nr = nk + nb - 1                       # past inputs the process part needs
-    ring = nr > nd                         # a long dead time reads a ring, not named cells
+    nr = nk + nb - 1  # past inputs the process part needs
+    ring = nr > nd  # a long dead time reads a ring, not named cells
     ys = [f"y_{i}" for i in range(1, na + 1)]
     us = [f"u_{i}" for i in range(1, nd + 1)]
     ps = [f"p_{i}" for i in range(1, nd + 1)]
     tests = monitor.calibration.tests
     gs = [f"g_{i}" for i in range(len(tests))]
-    cells = ys + us + ps + gs + ["filled"] + (["pu", "s", "h"] if lags else []) + \
-        (["pr"] if ring else [])
+    cells = (
+        ys
+        + us
+        + ps
+        + gs
+        + ["filled"]
+        + (["pu", "s", "h"] if lags else [])
+        + (["pr"] if ring else [])
+    )
 
     def past_u(j: int) -> str:
         return "u" if j == 0 else (f"uring[pr - {j}]" if ring else f"u_{j}")
 
-    eps = ("y" + "".join(f" + {c!r} * y_{i}" for i, c in enumerate(arx.a, start=1))
-           + "".join(f" - {c!r} * {past_u(nk + j)}" for j, c in enumerate(arx.b)))
+    eps = (
+        "y"
+        + "".join(f" + {c!r} * y_{i}" for i, c in enumerate(arx.a, start=1))
+        + "".join(f" - {c!r} * {past_u(nk + j)}" for j, c in enumerate(arx.b))
+    )
     e = "eps" + "".join(f" + {c!r} * p_{i}" for i, c in enumerate(m.d, start=1))
     uf = "u" + "".join(f" + {c!r} * u_{i}" for i, c in enumerate(m.d, start=1))
-    shifts = ([f"{ys[i]} = {ys[i - 1]}" for i in range(na - 1, 0, -1)] + (["y_1 = y"] if na else [])
-              + [f"{us[i]} = {us[i - 1]}" for i in range(nd - 1, 0, -1)]
-              + (["u_1 = u"] if nd else [])
-              + [f"{ps[i]} = {ps[i - 1]}" for i in range(nd - 1, 0, -1)]
-              + (["p_1 = eps"] if nd else []))
+    shifts = (
+        [f"{ys[i]} = {ys[i - 1]}" for i in range(na - 1, 0, -1)]
+        + (["y_1 = y"] if na else [])
+        + [f"{us[i]} = {us[i - 1]}" for i in range(nd - 1, 0, -1)]
+        + (["u_1 = u"] if nd else [])
+        + [f"{ps[i]} = {ps[i - 1]}" for i in range(nd - 1, 0, -1)]
+        + (["p_1 = eps"] if nd else [])
+    )
     if ring:
         shifts += ["uring[pr] = u", "pr += 1", f"if pr == {nr}:", "    pr = 0"]
     i8, i12 = "\n        ", "\n            "
-    energy = f"""
+    energy = (
+        f"""
         uu = uf * uf
         s = {lam!r} * (s + uu) - {lam ** (lags + 1)!r} * er[pu]
         h = {lam!r} * (h + uu)
@@ -82,7 +96,10 @@ def _source(monitor: InnovationMonitor) -> str:
         if pu == {lags}:
             pu = 0
             s = h
-            h = 0.0""" if lags else ""
+            h = 0.0"""
+        if lags
+        else ""
+    )
     var = f"{noise.sigma_w2!r} + {noise.alpha!r} * s" if lags else f"{noise.sigma_w2!r}"
     steps = []
     for i, t in enumerate(tests):
@@ -101,13 +118,13 @@ def _source(monitor: InnovationMonitor) -> str:
     zero = [c for c in cells if c not in ("filled", "pu", "pr")]
     return f"""
 def factory():
-    {' = '.join(zero)} = 0.0
+    {" = ".join(zero)} = 0.0
     filled = pu = pr = 0
     er = [0.0] * {max(lags, 1)}
     uring = [0.0] * {max(nr, 1)}
 
     def update(u, y):
-        nonlocal {', '.join(cells)}
+        nonlocal {", ".join(cells)}
         if (u + y) * 0.0 != 0.0:
             raise ValueError(f"non-finite sample u={{u!r}}, y={{y!r}}")
         u -= {arx.u0!r}
@@ -127,7 +144,7 @@ def factory():
         {i8.join(shifts)}
         z = e / sqrt(var)
         zz = z * z
-        alarm = 0{''.join(steps)}
+        alarm = 0{"".join(steps)}
         return e, var, z, alarm
 
     return update

@@ -60,8 +60,13 @@ KernelState = dict[str, Any]
 
 def empty_state(model: ArxModel, lags: int, window: int) -> KernelState:
     """A kernel state with no history: zeros everywhere and an empty window."""
-    return {"y_hist": [0.0] * len(model.a), "u_hist": [0.0] * model.u_lags,
-            "u2": [0.0] * lags, "z": [0.0] * window, "filled": 0}
+    return {
+        "y_hist": [0.0] * len(model.a),
+        "u_hist": [0.0] * model.u_lags,
+        "u2": [0.0] * lags,
+        "z": [0.0] * window,
+        "filled": 0,
+    }
 
 
 def _source(model: ArxModel, lags: int, window: int, owner: bool = False) -> str:
@@ -80,8 +85,11 @@ def _source(model: ArxModel, lags: int, window: int, owner: bool = False) -> str
     step = function("step", "return e, var, S, M", "return e, var, nan, nan")
     if not owner:
         return head + step + "    return step\n"
-    update = function("update", "last[0] = (e, var, S, M)\n            return det",
-                      "last[0] = (e, var, nan, nan)\n        return det")
+    update = function(
+        "update",
+        "last[0] = (e, var, S, M)\n            return det",
+        "last[0] = (e, var, nan, nan)\n        return det",
+    )
     return head + "    last = det._last\n" + step + update + "    return step, update\n"
 
 
@@ -92,8 +100,10 @@ def _template(model: ArxModel, lags: int, window: int) -> str:
     ys = [f"y_{i}" for i in range(1, na + 1)]
     us = [f"u_{i}" for i in range(1, nu + 1)]
     terms = "".join(f" + {a!r} * y_{i}" for i, a in enumerate(model.a, start=1))
-    terms += "".join(f" - {b!r} * {'u' if model.nk + j == 0 else f'u_{model.nk + j}'}"
-                     for j, b in enumerate(model.b))
+    terms += "".join(
+        f" - {b!r} * {'u' if model.nk + j == 0 else f'u_{model.nk + j}'}"
+        for j, b in enumerate(model.b)
+    )
     shift_y = [f"{ys[i]} = {ys[i - 1]}" for i in range(na - 1, 0, -1)] + (["y_1 = y"] if na else [])
     shift_u = [f"{us[i]} = {us[i - 1]}" for i in range(nu - 1, 0, -1)] + (["u_1 = u"] if nu else [])
     cells = ys + us + ["pz", "S", "M", "filled"] + (["pu", "s", "h"] if lags else [])
@@ -103,7 +113,8 @@ def _template(model: ArxModel, lags: int, window: int) -> str:
     # the squared input that leaves the lagged energy is read back from its ring, bit for bit
     # the one that entered; h is the exact sum of this pass over the ring, which s becomes when
     # the pass is complete
-    undermodelling = f"""
+    undermodelling = (
+        f"""
         var = sw + al * s
         uu = u * u
         s = lam * (s + uu) - lam_tail * rv[pu]
@@ -113,17 +124,23 @@ def _template(model: ArxModel, lags: int, window: int) -> str:
         if pu == {lags}:
             pu = 0
             s = h
-            h = 0.0""" if lags else """
+            h = 0.0"""
+        if lags
+        else """
         var = sw"""
+    )
     end = lags + window
     # the window's exact sums: numpy's for a long window (the faster there), Python's for a short one
-    resum = (f"v = frombuffer(rv, float, {window}, {8 * lags})\n            S = float(v @ v)\n"
-             f"            M = float(v.sum())" if window >= 64 else
-             f"S = sum(map(mul, rv[{lags}:], rv[{lags}:]))\n            M = sum(rv[{lags}:])")
+    resum = (
+        f"v = frombuffer(rv, float, {window}, {8 * lags})\n            S = float(v @ v)\n"
+        f"            M = float(v.sum())"
+        if window >= 64
+        else f"S = sum(map(mul, rv[{lags}:], rv[{lags}:]))\n            M = sum(rv[{lags}:])"
+    )
     return f"""
 def factory(sw, al, lam, lam_tail, w_rev, y_hist, u_hist, u2, zs, filled, pu, pz, sums, det):
-    {', '.join(ys + ['_'])} = y_hist + [None]
-    {', '.join(us + ['_'])} = u_hist + [None]
+    {", ".join(ys + ["_"])} = y_hist + [None]
+    {", ".join(us + ["_"])} = u_hist + [None]
     if sums is None:
         s = sum(map(mul, w_rev, u2))
         S = sum(map(mul, zs, zs))
@@ -141,11 +158,11 @@ def factory(sw, al, lam, lam_tail, w_rev, y_hist, u_hist, u2, zs, filled, pu, pz
         h = lam * (h + uu)
 
     def {{name}}(u, y):
-        nonlocal {', '.join(cells)}
+        nonlocal {", ".join(cells)}
         if (u + y) * 0.0 != 0.0:
             raise ValueError(f"non-finite sample u={{u!r}}, y={{y!r}}")
 {offsets}        e = y{terms}
-        {i8.join(shift_y + shift_u) or 'pass'}{undermodelling}
+        {i8.join(shift_y + shift_u) or "pass"}{undermodelling}
         z = e / sqrt(var)   # correctly rounded, as process()'s: a power of -0.5 is neither
         old = rv[pz]
         d = z - old
@@ -172,9 +189,21 @@ def _factory(model: ArxModel, lags: int, window: int, owner: bool = False) -> Ca
     """The compiled kernel factory for a model's orders and coefficients (cached: compiling
     costs far more than building a kernel from it)."""
     # globals of the kernel, not cells: a cell is memory in every loop
-    namespace: dict[str, Any] = {"mul": mul, "array": array, "frombuffer": np.frombuffer, "sqrt": math.sqrt, "nan": math.nan}
-    exec(compile(_source(model, lags, window, owner),
-                 f"<loopwatch kernel na={len(model.a)} nb={len(model.b)} nk={model.nk}>", "exec"), namespace)
+    namespace: dict[str, Any] = {
+        "mul": mul,
+        "array": array,
+        "frombuffer": np.frombuffer,
+        "sqrt": math.sqrt,
+        "nan": math.nan,
+    }
+    exec(
+        compile(
+            _source(model, lags, window, owner),
+            f"<loopwatch kernel na={len(model.a)} nb={len(model.b)} nk={model.nk}>",
+            "exec",
+        ),
+        namespace,
+    )
     factory: Callable[..., Any] = namespace["factory"]
     return factory
 
@@ -194,7 +223,7 @@ def doubles(values: bytes | bytearray | Floats | Iterable[float]) -> array[float
         if sys.byteorder != "little":
             out.byteswap()
         return out
-    if hasattr(values, "astype"):   # numpy: through its buffer, not element by element
+    if hasattr(values, "astype"):  # numpy: through its buffer, not element by element
         return array("d", values.astype("<f8", copy=False).tobytes())
     return array("d", values)
 
@@ -205,8 +234,16 @@ def _weights(lam: float, lags: int) -> tuple[float, ...]:
     return tuple(lam ** (lags - j) for j in range(lags))
 
 
-def build(model: ArxModel, sigma_w2: float, alpha: float, lam: float, lags: int, window: int,
-          state: Mapping[str, Any], owner: Any = None) -> Any:
+def build(
+    model: ArxModel,
+    sigma_w2: float,
+    alpha: float,
+    lam: float,
+    lags: int,
+    window: int,
+    state: Mapping[str, Any],
+    owner: Any = None,
+) -> Any:
     """Make ``update`` for a trained detector, continuing from ``state`` (:func:`export` gives
     the state back).
 
@@ -222,19 +259,36 @@ def build(model: ArxModel, sigma_w2: float, alpha: float, lam: float, lags: int,
     ``update(u, y)`` keeps the tuple in ``owner._last[0]`` and returns ``owner``.
     """
     return _factory(model, lags, window, owner is not None)(
-        float(sigma_w2), float(alpha), float(lam), float(lam) ** (lags + 1), _weights(float(lam), lags),
-        list(state["y_hist"]), list(state["u_hist"]), list(state["u2"]), doubles(state["z"]),
-        int(state["filled"]), *state.get("phase", (0, 0)), state.get("sums"), owner)
+        float(sigma_w2),
+        float(alpha),
+        float(lam),
+        float(lam) ** (lags + 1),
+        _weights(float(lam), lags),
+        list(state["y_hist"]),
+        list(state["u_hist"]),
+        list(state["u2"]),
+        doubles(state["z"]),
+        int(state["filled"]),
+        *state.get("phase", (0, 0)),
+        state.get("sums"),
+        owner,
+    )
 
 
 def export(update: Step, model: ArxModel, lags: int) -> KernelState:
     """The state of the kernel ``update`` (made by :func:`build` for ``model`` and ``lags``), in
     the form that :func:`build` takes."""
-    cells = dict(zip(update.__code__.co_freevars, (c.cell_contents for c in update.__closure__ or ())))
+    cells = dict(
+        zip(update.__code__.co_freevars, (c.cell_contents for c in update.__closure__ or ()))
+    )
     ring = cells["rv"].obj
     pu, pz = cells.get("pu", 0), cells["pz"]
-    return {"y_hist": [cells[f"y_{i}"] for i in range(1, len(model.a) + 1)],
-            "u_hist": [cells[f"u_{i}"] for i in range(1, model.u_lags + 1)],
-            "u2": ring[pu:lags].tolist() + ring[:pu].tolist(),
-            "z": ring[pz:] + ring[lags:pz], "filled": cells["filled"],
-            "phase": [pu, pz - lags], "sums": [cells.get("s", 0.0), cells["S"], cells["M"]]}
+    return {
+        "y_hist": [cells[f"y_{i}"] for i in range(1, len(model.a) + 1)],
+        "u_hist": [cells[f"u_{i}"] for i in range(1, model.u_lags + 1)],
+        "u2": ring[pu:lags].tolist() + ring[:pu].tolist(),
+        "z": ring[pz:] + ring[lags:pz],
+        "filled": cells["filled"],
+        "phase": [pu, pz - lags],
+        "sums": [cells.get("s", 0.0), cells["S"], cells["M"]],
+    }

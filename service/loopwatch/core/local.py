@@ -55,16 +55,19 @@ from loopwatch.core.noise import ArarxModel, whiten
 def score_directions(model: ArarxModel, u: np.ndarray, y: np.ndarray) -> np.ndarray:
     """``psi(k)`` (rows), aligned with :meth:`ArarxModel.innovations`."""
     arx = model.arx
-    return filtered_directions(model, whiten(model.d, np.asarray(u, float) - arx.u0),
-                               whiten(model.d, np.asarray(y, float) - arx.y0))
+    return filtered_directions(
+        model,
+        whiten(model.d, np.asarray(u, float) - arx.u0),
+        whiten(model.d, np.asarray(y, float) - arx.y0),
+    )
 
 
 def filtered_directions(model: ArarxModel, uf: np.ndarray, yf: np.ndarray) -> np.ndarray:
     """``psi(k)`` from the filtered deviations ``u_f = D(q)(u - u0)``, ``y_f = D(q)(y - y0)``."""
     arx = model.arx
     n, lag = len(yf), arx.lag
-    cols = [-yf[lag - i:n - i] for i in range(1, len(arx.a) + 1)]
-    cols += [uf[lag - arx.nk - j:n - arx.nk - j] for j in range(len(arx.b))]
+    cols = [-yf[lag - i : n - i] for i in range(1, len(arx.a) + 1)]
+    cols += [uf[lag - arx.nk - j : n - arx.nk - j] for j in range(len(arx.b))]
     return np.column_stack(cols)
 
 
@@ -79,8 +82,9 @@ def long_run_covariance(h: np.ndarray, max_lag: int) -> np.ndarray:
     return s
 
 
-def held_out_scale(model: ArarxModel, u: np.ndarray, y: np.ndarray, cov: np.ndarray,
-                   block: int) -> float:
+def held_out_scale(
+    model: ArarxModel, u: np.ndarray, y: np.ndarray, cov: np.ndarray, block: int
+) -> float:
     """Mean over training blocks of ``zeta_j^T cov^-1 zeta_j / d``, each block's score taken at
     the estimate fitted without it."""
     psi = score_directions(model, u, y)
@@ -89,7 +93,7 @@ def held_out_scale(model: ArarxModel, u: np.ndarray, y: np.ndarray, cov: np.ndar
     inv = np.linalg.inv(cov)
     stats = []
     for j in range(len(e) // block):
-        pj, ej = psi[j * block:(j + 1) * block], e[j * block:(j + 1) * block]
+        pj, ej = psi[j * block : (j + 1) * block], e[j * block : (j + 1) * block]
         ej = ej + pj @ np.linalg.solve(gram - pj.T @ pj, pj.T @ ej)
         zeta = pj.T @ ej / np.sqrt(block * model.sigma2)
         stats.append(float(zeta @ inv @ zeta))
@@ -104,7 +108,7 @@ class ScoreTest:
     block: int
     level: float
     threshold: float
-    whitener: np.ndarray    # Sigma^-1/2, so that the statistic is a plain sum of squares
+    whitener: np.ndarray  # Sigma^-1/2, so that the statistic is a plain sum of squares
     sigma: float
 
     @property
@@ -113,8 +117,16 @@ class ScoreTest:
         return d
 
     @classmethod
-    def fit(cls, model: ArarxModel, u: np.ndarray, y: np.ndarray, *, block: int, arl0: float,
-            max_lag: int = 50) -> ScoreTest:
+    def fit(
+        cls,
+        model: ArarxModel,
+        u: np.ndarray,
+        y: np.ndarray,
+        *,
+        block: int,
+        arl0: float,
+        max_lag: int = 50,
+    ) -> ScoreTest:
         """Sigma from the training record; the level that gives ``arl0`` samples between alarms.
 
         Raises ``ValueError`` when the score's covariance is singular (a regressor without
@@ -131,13 +143,14 @@ class ScoreTest:
         cov = long_run_covariance(h, max_lag)
         w = np.linalg.eigvalsh(cov)
         if not w[0] > 1e-9 * w[-1]:
-            raise ValueError("the score's covariance is singular: a regressor is not excited "
-                             "in the training data")
+            raise ValueError(
+                "the score's covariance is singular: a regressor is not excited "
+                "in the training data"
+            )
         cov = cov * max(1.0, held_out_scale(model, u, y, cov, block))
         w, v = np.linalg.eigh(cov)
         level = block / arl0
-        return cls(block, level, float(chi2.isf(level, cov.shape[0])),
-                   (v / np.sqrt(w)).T, sigma)
+        return cls(block, level, float(chi2.isf(level, cov.shape[0])), (v / np.sqrt(w)).T, sigma)
 
     def statistics(self, model: ArarxModel, u: np.ndarray, y: np.ndarray) -> np.ndarray:
         """The chi2 statistic of each complete block of a record (block ``i`` ends at innovation

@@ -51,16 +51,22 @@ class ArxModel:
 
     def residuals(self, u: np.ndarray, y: np.ndarray) -> np.ndarray:
         """Residuals ``eps(k)`` for ``k = lag, ..., len(y) - 1`` (the first ``lag`` lack history)."""
-        return equation_error(self, np.asarray(u, float) - self.u0, np.asarray(y, float) - self.y0,
-                              self.lag)
+        return equation_error(
+            self, np.asarray(u, float) - self.u0, np.asarray(y, float) - self.y0, self.lag
+        )
 
     def as_dict(self) -> dict[str, Any]:
         return {"a": list(self.a), "b": list(self.b), "nk": self.nk, "u0": self.u0, "y0": self.y0}
 
     @classmethod
     def from_dict(cls, d: Mapping[str, Any]) -> ArxModel:
-        return cls(tuple(float(c) for c in d["a"]), tuple(float(c) for c in d["b"]), int(d["nk"]),
-                   float(d["u0"]), float(d["y0"]))
+        return cls(
+            tuple(float(c) for c in d["a"]),
+            tuple(float(c) for c in d["b"]),
+            int(d["nk"]),
+            float(d["u0"]),
+            float(d["y0"]),
+        )
 
 
 def equation_error(model: ArxModel, ud: Floats, yd: Floats, start: int) -> Floats:
@@ -72,15 +78,23 @@ def equation_error(model: ArxModel, ud: Floats, yd: Floats, start: int) -> Float
     n = len(yd)
     eps: Floats = yd[start:].copy()
     for i, ai in enumerate(model.a, start=1):
-        eps += ai * yd[start - i:n - i]
+        eps += ai * yd[start - i : n - i]
     for j, bj in enumerate(model.b):
         lag = model.nk + j
-        eps -= bj * ud[start - lag:n - lag]
+        eps -= bj * ud[start - lag : n - lag]
     return eps
 
 
-def identify(u: np.ndarray, y: np.ndarray, *, na: int, nb: int, nk: int,
-             u0: float | None = None, y0: float | None = None) -> ArxModel:
+def identify(
+    u: np.ndarray,
+    y: np.ndarray,
+    *,
+    na: int,
+    nb: int,
+    nk: int,
+    u0: float | None = None,
+    y0: float | None = None,
+) -> ArxModel:
     """Least-squares ARX identification from training data.
 
     With no operating point given, the means of ``u`` and ``y`` are used.
@@ -99,9 +113,11 @@ def identify(u: np.ndarray, y: np.ndarray, *, na: int, nb: int, nk: int,
     lag = max(na, nk + nb - 1)
     n = len(y) - lag
     if n < 2 * (na + nb) + 10:
-        raise ValueError(f"{len(y)} training samples are too few to identify na={na}, nb={nb}, nk={nk}")
-    columns = [-yd[lag - i:len(y) - i] for i in range(1, na + 1)]
-    columns += [ud[lag - nk - j:len(y) - nk - j] for j in range(nb)]
+        raise ValueError(
+            f"{len(y)} training samples are too few to identify na={na}, nb={nb}, nk={nk}"
+        )
+    columns = [-yd[lag - i : len(y) - i] for i in range(1, na + 1)]
+    columns += [ud[lag - nk - j : len(y) - nk - j] for j in range(nb)]
     phi = np.column_stack(columns)
     theta, _, rank, sv = np.linalg.lstsq(phi, yd[lag:], rcond=None)
     if rank < phi.shape[1] or sv[-1] <= 1e-10 * sv[0]:
@@ -109,4 +125,6 @@ def identify(u: np.ndarray, y: np.ndarray, *, na: int, nb: int, nk: int,
             "the training data do not excite the model enough to identify it "
             f"(regressor rank {rank} of {phi.shape[1]}); is the input constant?"
         )
-    return ArxModel(tuple(float(c) for c in theta[:na]), tuple(float(c) for c in theta[na:]), nk, u0, y0)
+    return ArxModel(
+        tuple(float(c) for c in theta[:na]), tuple(float(c) for c in theta[na:]), nk, u0, y0
+    )

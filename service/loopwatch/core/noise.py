@@ -66,7 +66,7 @@ def whiten(d: tuple[float, ...] | Floats, x: Floats) -> Floats:
     p = len(d)
     out: Floats = x[p:].copy()
     for i, di in enumerate(d, start=1):
-        out += di * x[p - i:len(x) - i]
+        out += di * x[p - i : len(x) - i]
     return out
 
 
@@ -79,10 +79,10 @@ def fit_ar(x: np.ndarray, order: int, start: int | None = None) -> tuple[np.ndar
     start = order if start is None else start
     if order == 0:
         return np.zeros(0), float(np.mean(x[start:] ** 2))
-    phi = np.column_stack([-x[start - i:len(x) - i] for i in range(1, order + 1)])
+    phi = np.column_stack([-x[start - i : len(x) - i] for i in range(1, order + 1)])
     d, *_ = np.linalg.lstsq(phi, x[start:], rcond=None)
     e = x[start:] - phi @ d
-    return d, float(np.mean(e ** 2))
+    return d, float(np.mean(e**2))
 
 
 def select_noise_order(eps: np.ndarray, max_order: int = 10) -> tuple[int, dict[int, float]]:
@@ -108,9 +108,18 @@ def noise_poles(d: tuple[float, ...] | np.ndarray) -> np.ndarray:
     return np.roots(np.r_[1.0, d]) if len(d) else np.zeros(0)
 
 
-def identify_ararx(u: np.ndarray, y: np.ndarray, *, na: int, nb: int, nk: int, nd: int,
-                   iterations: int = 6, u0: float | None = None,
-                   y0: float | None = None) -> ArarxModel:
+def identify_ararx(
+    u: np.ndarray,
+    y: np.ndarray,
+    *,
+    na: int,
+    nb: int,
+    nk: int,
+    nd: int,
+    iterations: int = 6,
+    u0: float | None = None,
+    y0: float | None = None,
+) -> ArarxModel:
     """ARARX by iterated generalised least squares.
 
     Alternates an AR fit of the equation error with a least-squares ARX fit on the signals
@@ -138,7 +147,7 @@ def identify_ararx(u: np.ndarray, y: np.ndarray, *, na: int, nb: int, nk: int, n
     d, _ = fit_ar(eps, nd)
     _check_noise_filter(d)
     e = whiten(d, eps)
-    sigma2 = float(np.mean(e ** 2))
+    sigma2 = float(np.mean(e**2))
     if not sigma2 > 0:
         raise ValueError("the training innovations are identically zero: no noise to model")
     return ArarxModel(arx, tuple(float(c) for c in d), sigma2)
@@ -150,4 +159,5 @@ def _check_noise_filter(d: np.ndarray) -> None:
         raise ValueError(
             f"the noise model 1/D(q) is unstable or at the stability limit (pole modulus "
             f"{np.max(np.abs(poles)):.4f} >= {MAX_NOISE_POLE}): the training equation error "
-            "is not stationary (a drift or an integrating disturbance?)")
+            "is not stationary (a drift or an integrating disturbance?)"
+        )

@@ -63,20 +63,22 @@ def siegmund_arl(drift: float, spread: float, h: float, omega: float | None = No
     b = h + OVERSHOOT * spread
     if abs(drift) < 1e-12 * spread:
         return (b / spread) ** 2
-    omega = -2.0 * drift / spread ** 2 if omega is None else omega
+    omega = -2.0 * drift / spread**2 if omega is None else omega
     x = omega * b
     if x > 700:
         return math.inf
     return (math.exp(x) - x - 1.0) / (omega * abs(drift))
 
 
-def siegmund_threshold(arl0: float, drift: float, spread: float,
-                       omega: float | None = None) -> float:
+def siegmund_threshold(
+    arl0: float, drift: float, spread: float, omega: float | None = None
+) -> float:
     """The threshold ``h`` whose :func:`siegmund_arl` is ``arl0`` (``drift < 0``)."""
     if not drift < 0:
         raise ValueError(f"a CUSUM needs a negative drift under no change, got {drift}")
     if not arl0 > 1:
         raise ValueError(f"arl0 must be > 1 sample, got {arl0}")
+
     def f(h: float) -> float:
         return math.log(siegmund_arl(drift, spread, h, omega)) - math.log(arl0)
 
@@ -91,13 +93,13 @@ class Cusum:
     """One one-sided CUSUM on normalised innovations: its increment law and threshold."""
 
     name: str
-    kind: str          # "mean" or "variance"
-    sign: float        # +1 for an increase, -1 for a decrease
-    design: float      # the shift (mean) or the variance ratio (variance) it is optimal for
+    kind: str  # "mean" or "variance"
+    sign: float  # +1 for an increase, -1 for a decrease
+    design: float  # the shift (mean) or the variance ratio (variance) it is optimal for
     h: float
-    drift: float       # E s under no change
-    spread: float      # the (long-run) standard deviation of s
-    omega: float       # the adjustment coefficient used for h
+    drift: float  # E s under no change
+    spread: float  # the (long-run) standard deviation of s
+    omega: float  # the adjustment coefficient used for h
 
     def increments(self, z: Floats) -> Floats:
         """The log-likelihood-ratio increments ``s(k)`` (up to a positive factor)."""
@@ -111,8 +113,16 @@ class Cusum:
         return siegmund_arl(self.drift, self.spread, self.h if h is None else h, self.omega)
 
     def with_threshold(self, h: float) -> Cusum:
-        return Cusum(self.name, self.kind, self.sign, self.design, float(h), self.drift,
-                     self.spread, self.omega)
+        return Cusum(
+            self.name,
+            self.kind,
+            self.sign,
+            self.design,
+            float(h),
+            self.drift,
+            self.spread,
+            self.omega,
+        )
 
 
 def white_moments(kind: str, sign: float, design: float) -> tuple[float, float, float]:
@@ -128,12 +138,21 @@ def white_moments(kind: str, sign: float, design: float) -> tuple[float, float, 
     return -0.5 * math.log(r) + c, abs(c) * math.sqrt(2.0), 1.0
 
 
-TESTS = (("mean_up", "mean", 1.0), ("mean_down", "mean", -1.0),
-         ("variance_up", "variance", 1.0), ("variance_down", "variance", -1.0))
+TESTS = (
+    ("mean_up", "mean", 1.0),
+    ("mean_down", "mean", -1.0),
+    ("variance_up", "variance", 1.0),
+    ("variance_down", "variance", -1.0),
+)
 
 
-def design(arl0: float, *, shift: float = 0.5, ratio: float = 2.0,
-           inflation: dict[str, float] | None = None) -> tuple[Cusum, ...]:
+def design(
+    arl0: float,
+    *,
+    shift: float = 0.5,
+    ratio: float = 2.0,
+    inflation: dict[str, float] | None = None,
+) -> tuple[Cusum, ...]:
     """The four CUSUMs with thresholds for a combined ARL0 of ``arl0`` samples.
 
     ``inflation`` (by test name) is the ratio of the increments' long-run variance to their

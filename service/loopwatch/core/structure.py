@@ -51,19 +51,25 @@ class Structure:
     criteria: dict[str, Any] = field(default_factory=dict)
 
     def as_dict(self) -> dict[str, Any]:
-        return {"na": self.na, "nb": self.nb, "nk": self.nk, "nd": self.nd,
-                "criteria": self.criteria}
+        return {
+            "na": self.na,
+            "nb": self.nb,
+            "nk": self.nk,
+            "nd": self.nd,
+            "criteria": self.criteria,
+        }
 
 
 def _columns(ud: np.ndarray, yd: np.ndarray, na: int, nb: int, nk: int, start: int) -> np.ndarray:
     n = len(yd)
-    cols = [-yd[start - i:n - i] for i in range(1, na + 1)]
-    cols += [ud[start - nk - j:n - nk - j] for j in range(nb)]
+    cols = [-yd[start - i : n - i] for i in range(1, na + 1)]
+    cols += [ud[start - nk - j : n - nk - j] for j in range(nb)]
     return np.column_stack(cols)
 
 
-def validation_criterion(ud: np.ndarray, yd: np.ndarray, na: int, nb: int, nk: int, nd: int,
-                         split: int, start: int) -> float:
+def validation_criterion(
+    ud: np.ndarray, yd: np.ndarray, na: int, nb: int, nk: int, nd: int, split: int, start: int
+) -> float:
     """The criterion of one candidate: a two-step GLS fit on ``[start, split)``, scored on
     ``[split, end)`` by its one-step prediction error."""
     phi = _columns(ud, yd, na, nb, nk, start)
@@ -75,15 +81,24 @@ def validation_criterion(ud: np.ndarray, yd: np.ndarray, na: int, nb: int, nk: i
         d, _ = fit_ar(eps[:m], nd)
         theta, *_ = np.linalg.lstsq(whiten(d, phi[:m]), whiten(d, target[:m]), rcond=None)
         eps = whiten(d, target - phi @ theta)
-    v = eps[m - len(target) + len(eps):] if nd else eps[m:]
+    v = eps[m - len(target) + len(eps) :] if nd else eps[m:]
     nv = len(v)
     p = na + nb + nd
     return float(nv * np.log(np.mean(v * v)) + p * np.log(nv))
 
 
-def select(u: np.ndarray, y: np.ndarray, *, na: int | None = None, nb: int | None = None,
-           nk: int | None = None, max_delay: int = MAX_DELAY, max_order: int = 3,
-           max_noise_order: int = 10, validation: float = 0.3) -> Structure:
+def select(
+    u: np.ndarray,
+    y: np.ndarray,
+    *,
+    na: int | None = None,
+    nb: int | None = None,
+    nk: int | None = None,
+    max_delay: int = MAX_DELAY,
+    max_order: int = 3,
+    max_noise_order: int = 10,
+    validation: float = 0.3,
+) -> Structure:
     """Choose ``na, nb, nk, nd`` on a training record (see the module docstring); an order
     given (not None) is kept and only the others are searched.
 
@@ -103,8 +118,10 @@ def select(u: np.ndarray, y: np.ndarray, *, na: int | None = None, nb: int | Non
     start = max(max_delay, nk or 0) + top + SEARCH_NOISE_ORDER
     split = start + int((1.0 - validation) * (len(y) - start))
     if split - start < 20 * (2 * top + SEARCH_NOISE_ORDER) or len(y) - split < 100:
-        raise ValueError(f"{len(y)} training samples are too few for a structure search with "
-                         f"dead times up to {max_delay}")
+        raise ValueError(
+            f"{len(y)} training samples are too few for a structure search with "
+            f"dead times up to {max_delay}"
+        )
     ud, yd = u - u.mean(), y - y.mean()
     nd = SEARCH_NOISE_ORDER
     delays: dict[int, float] = {}
@@ -112,25 +129,40 @@ def select(u: np.ndarray, y: np.ndarray, *, na: int | None = None, nb: int | Non
     if nk is None:
         # the search's own orders, whatever is given: a first-order search in closed loop
         # cannot tell the dead time from the feedback
-        delays = {k: validation_criterion(ud, yd, 2, 2, k, nd, split, start)
-                  for k in range(1, max_delay + 1)}
+        delays = {
+            k: validation_criterion(ud, yd, 2, 2, k, nd, split, start)
+            for k in range(1, max_delay + 1)
+        }
         nk = min(delays, key=delays.__getitem__)
         if nk == max_delay:
-            raise ValueError(f"the dead time came out at the bound of its search ({max_delay} "
-                             "samples): raise the bound or give nk")
+            raise ValueError(
+                f"the dead time came out at the bound of its search ({max_delay} "
+                "samples): raise the bound or give nk"
+            )
         # nb = 2 in the delay search ties nk with nk + 1 when the first tap is the only one
         nks = range(nk, min(nk + 1, max_delay) + 1)
     else:
         nks = (nk,)
     nas = range(1, max_order + 1) if na is None else (na,)
     nbs = range(1, max_order + 1) if nb is None else (nb,)
-    orders = {(a, b, k): validation_criterion(ud, yd, a, b, k, nd, split, start)
-              for k in nks for a in nas for b in nbs}
+    orders = {
+        (a, b, k): validation_criterion(ud, yd, a, b, k, nd, split, start)
+        for k in nks
+        for a in nas
+        for b in nbs
+    }
     na, nb, nk = min(orders, key=orders.__getitem__)
     phi = _columns(ud, yd, na, nb, nk, start)
     theta, *_ = np.linalg.lstsq(phi, yd[start:], rcond=None)
     nd, bic = select_noise_order(yd[start:] - phi @ theta, max_noise_order)
-    return Structure(na, nb, nk, nd, {
-        "delay": {str(k): round(v, 2) for k, v in delays.items()},
-        "orders": {f"{a},{b},{k}": round(v, 2) for (a, b, k), v in orders.items()},
-        "noise_order_bic": {str(k): round(v, 2) for k, v in bic.items()}})
+    return Structure(
+        na,
+        nb,
+        nk,
+        nd,
+        {
+            "delay": {str(k): round(v, 2) for k, v in delays.items()},
+            "orders": {f"{a},{b},{k}": round(v, 2) for (a, b, k), v in orders.items()},
+            "noise_order_bic": {str(k): round(v, 2) for k, v in bic.items()},
+        },
+    )

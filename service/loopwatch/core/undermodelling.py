@@ -53,4 +53,8 @@ def lag_matrix(x: np.ndarray, lags: int, start: int) -> np.ndarray:
     """Rows ``[x(k-1), ..., x(k-L)]`` for ``k = start, ..., len(x) - 1`` (``start >= lags``)."""
     x = np.asarray(x, float)
     n = len(x)
-    return np.column_stack([x[start - i:n - i] for i in range(1, lags + 1)]) if lags else np.zeros((n - start, 0))
+    return (
+        np.column_stack([x[start - i : n - i] for i in range(1, lags + 1)])
+        if lags
+        else np.zeros((n - start, 0))
+    )

@@ -53,17 +53,25 @@ class Thresholds:
     mean_lower: float
     mean_upper: float
     calibration: str = "chi2"
-    scale: float = 1.0   # g of g*chi2(h); 1 for chi2
-    dof: float = 0.0     # h of g*chi2(h); N for chi2
+    scale: float = 1.0  # g of g*chi2(h); 1 for chi2
+    dof: float = 0.0  # h of g*chi2(h); N for chi2
 
     def as_dict(self) -> dict[str, str | float]:
-        return {"lower": self.lower, "upper": self.upper, "mean_lower": self.mean_lower,
-                "mean_upper": self.mean_upper, "calibration": self.calibration,
-                "scale": self.scale, "dof": self.dof}
+        return {
+            "lower": self.lower,
+            "upper": self.upper,
+            "mean_lower": self.mean_lower,
+            "mean_upper": self.mean_upper,
+            "calibration": self.calibration,
+            "scale": self.scale,
+            "dof": self.dof,
+        }
 
     @classmethod
     def from_dict(cls, d: Mapping[str, Any]) -> Thresholds:
-        fields: dict[str, Any] = {k: (str(v) if k == "calibration" else float(v)) for k, v in d.items()}
+        fields: dict[str, Any] = {
+            k: (str(v) if k == "calibration" else float(v)) for k, v in d.items()
+        }
         return cls(**fields)
 
     @overload
@@ -77,8 +85,10 @@ class Thresholds:
         >>> Thresholds(1.0, 5.0, -2.0, 2.0).rejects(9.0, 0.0)
         (True, False)
         """
-        return ((statistic < self.lower) | (statistic > self.upper),
-                (mean_statistic < self.mean_lower) | (mean_statistic > self.mean_upper))
+        return (
+            (statistic < self.lower) | (statistic > self.upper),
+            (mean_statistic < self.mean_lower) | (mean_statistic > self.mean_upper),
+        )
 
 
 def band_severity(statistic: float, lower: float, upper: float) -> float:
@@ -89,8 +99,13 @@ def band_severity(statistic: float, lower: float, upper: float) -> float:
     (0.5, -0.25)
     """
     width = upper - lower
-    return ((statistic - upper) if statistic > upper else (lower - statistic) if statistic < lower else
-            -min(statistic - lower, upper - statistic)) / width
+    return (
+        (statistic - upper)
+        if statistic > upper
+        else (lower - statistic)
+        if statistic < lower
+        else -min(statistic - lower, upper - statistic)
+    ) / width
 
 
 def chi2_band(window: int, level: float) -> tuple[float, float]:
@@ -132,20 +147,31 @@ def scaled_thresholds(z: np.ndarray, window: int, level: float) -> Thresholds:
     """
     z = np.asarray(z, float)
     if len(z) < 2 * window:
-        raise ValueError(f"'scaled' calibration needs at least 2 windows of training residuals "
-                         f"({2 * window}), got {len(z)}")
+        raise ValueError(
+            f"'scaled' calibration needs at least 2 windows of training residuals "
+            f"({2 * window}), got {len(z)}"
+        )
     z2 = z * z
     mean_s = window * float(z2.mean())
     var_s = _window_sum_variance(z2, window)
     var_m = _window_sum_variance(z, window)
     if not (var_s > 0.0 and var_m > 0.0):
-        raise ValueError("the estimated window-sum variance is not positive; use calibration 'chi2'")
+        raise ValueError(
+            "the estimated window-sum variance is not positive; use calibration 'chi2'"
+        )
     g = var_s / (2.0 * mean_s)
     h = 2.0 * mean_s * mean_s / var_s
     centre = window * float(z.mean())
     half = float(norm.ppf(1.0 - level / 2.0) * np.sqrt(var_m))
-    return Thresholds(g * float(chi2.ppf(level / 2.0, h)), g * float(chi2.ppf(1.0 - level / 2.0, h)),
-                      centre - half, centre + half, "scaled", g, h)
+    return Thresholds(
+        g * float(chi2.ppf(level / 2.0, h)),
+        g * float(chi2.ppf(1.0 - level / 2.0, h)),
+        centre - half,
+        centre + half,
+        "scaled",
+        g,
+        h,
+    )
 
 
 def window_sums(history: np.ndarray, x: np.ndarray, window: int, block: int = 65536) -> np.ndarray:
@@ -161,7 +187,7 @@ def window_sums(history: np.ndarray, x: np.ndarray, window: int, block: int = 65
     out = np.empty(x.shape)
     for b in range(0, n, block):
         # c[i] = ext[b] + ... + ext[b + i], so the window ending at x[b + k] is c[k + N] - c[k]
-        c = np.cumsum(ext[..., b:b + block + window], axis=-1)
+        c = np.cumsum(ext[..., b : b + block + window], axis=-1)
         m = min(block, n - b)
-        np.subtract(c[..., window:window + m], c[..., :m], out=out[..., b:b + m])
+        np.subtract(c[..., window : window + m], c[..., :m], out=out[..., b : b + m])
     return out

@@ -22,8 +22,9 @@ if TYPE_CHECKING:
 class Assessing(Collaborator):
     """The thread that refreshes the loops' assessments. Its lock is each runner's own."""
 
-    def __init__(self, ctx: Context, *, placement: Placement, publishing: Publishing,
-                 interval: float = 1.0):
+    def __init__(
+        self, ctx: Context, *, placement: Placement, publishing: Publishing, interval: float = 1.0
+    ):
         self.ctx = ctx
         self.placement = placement
         self.publishing = publishing

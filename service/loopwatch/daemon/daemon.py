@@ -81,11 +81,22 @@ class Daemon:
         0: a callback thread per loop; W > 0: W worker threads for all loops.
     """
 
-    def __init__(self, conf: zenoh.Config, *, registry: Path | None, state_dir: Path,
-                 daemon_id: str, log: EventLog | None = None, watch_interval: float = 1.0,
-                 flush_interval: float = 5.0, max_message_bytes: int = 4 << 20,
-                 health_interval: float = 1.0, shard: str | None = None, settle: float = 0.5,
-                 ingest_workers: int = 0):
+    def __init__(
+        self,
+        conf: zenoh.Config,
+        *,
+        registry: Path | None,
+        state_dir: Path,
+        daemon_id: str,
+        log: EventLog | None = None,
+        watch_interval: float = 1.0,
+        flush_interval: float = 5.0,
+        max_message_bytes: int = 4 << 20,
+        health_interval: float = 1.0,
+        shard: str | None = None,
+        settle: float = 0.5,
+        ingest_workers: int = 0,
+    ):
         self.conf = conf
         self.daemon_id = daemon_id
         self.shard = check_shard(shard) if shard else None
@@ -96,21 +107,50 @@ class Daemon:
         self.members = Members(ctx, self.shard)
         self.replication = Replication(ctx, store, self.members, wake=self.members.wake)
         self.fitter = Fitter(ctx, publish=lambda h, out: self.publishing.publish(h, out))
-        self.publishing = Publishing(ctx, save=self.replication.save, fit=self.fitter.submit,
-                                     declared=ingest_workers == 0, health_interval=health_interval)
-        self.ingest = Ingest(ctx, self.publishing, workers=ingest_workers,
-                             max_message_bytes=max_message_bytes)
-        self.placement = Placement(ctx, store, ingest=self.ingest, publishing=self.publishing,
-                                   replication=self.replication, members=self.members,
-                                   fitter=self.fitter)
+        self.publishing = Publishing(
+            ctx,
+            save=self.replication.save,
+            fit=self.fitter.submit,
+            declared=ingest_workers == 0,
+            health_interval=health_interval,
+        )
+        self.ingest = Ingest(
+            ctx, self.publishing, workers=ingest_workers, max_message_bytes=max_message_bytes
+        )
+        self.placement = Placement(
+            ctx,
+            store,
+            ingest=self.ingest,
+            publishing=self.publishing,
+            replication=self.replication,
+            members=self.members,
+            fitter=self.fitter,
+        )
         self.members.placement, self.members.replication = self.placement, self.replication
-        self.registry = Registry(ctx, store, self.placement, self.members,
-                                 path=Path(registry) if registry else None,
-                                 watch_interval=watch_interval)
-        self.queryables = Queryables(ctx, placement=self.placement, publishing=self.publishing,
-                                     members=self.members, registry=self.registry, shard=self.shard)
-        self.flusher = Flusher(ctx, store, placement=self.placement, publishing=self.publishing,
-                               replication=self.replication, interval=flush_interval)
+        self.registry = Registry(
+            ctx,
+            store,
+            self.placement,
+            self.members,
+            path=Path(registry) if registry else None,
+            watch_interval=watch_interval,
+        )
+        self.queryables = Queryables(
+            ctx,
+            placement=self.placement,
+            publishing=self.publishing,
+            members=self.members,
+            registry=self.registry,
+            shard=self.shard,
+        )
+        self.flusher = Flusher(
+            ctx,
+            store,
+            placement=self.placement,
+            publishing=self.publishing,
+            replication=self.replication,
+            interval=flush_interval,
+        )
         self.assessing = Assessing(ctx, placement=self.placement, publishing=self.publishing)
         self.session: zenoh.Session | None = None
         self._started = self._stopped = False
@@ -146,8 +186,9 @@ class Daemon:
         self.start()
         return self
 
-    def __exit__(self, kind: type[BaseException] | None, exc: BaseException | None,
-                 tb: TracebackType | None) -> None:
+    def __exit__(
+        self, kind: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None
+    ) -> None:
         self.stop()
 
     def start(self) -> None:
@@ -162,13 +203,14 @@ class Daemon:
         self.replication.learn()
         self.registry.learn()
         deadline = time.monotonic() + max(1.0, self.settle)
-        while self.members.pending and time.monotonic() < deadline:   # the others' shards
+        while self.members.pending and time.monotonic() < deadline:  # the others' shards
             time.sleep(0.01)
         if self.members.twin_alive():
             raise DaemonIdInUse(
                 f"daemon id {self.daemon_id!r} is already alive (its liveliness token "
                 f"{wire.daemon_key(self.daemon_id)} is present): give each daemon its own "
-                f"--daemon-id, or leave the option out for a unique one")
+                f"--daemon-id, or leave the option out for a unique one"
+            )
         self.registry.apply_all()
         self.members.declare()
         self.ctx.stopping.wait(self.settle)
@@ -177,9 +219,15 @@ class Daemon:
         self.assessing.start()
         self.registry.run_threads()
         counts = self.placement.counts()
-        self.log.info("daemon_started", loops=counts["loops"], registered=counts["registered"],
-                      daemons=sorted(self.members.shards), shard=self.shard,
-                      registry=str(self.registry.path), state_dir=str(self.store.root))
+        self.log.info(
+            "daemon_started",
+            loops=counts["loops"],
+            registered=counts["registered"],
+            daemons=sorted(self.members.shards),
+            shard=self.shard,
+            registry=str(self.registry.path),
+            state_dir=str(self.store.root),
+        )
 
     def stop(self) -> None:
         """Stop input, finish fits, hand the loops over (their final states published), flush,
@@ -195,7 +243,7 @@ class Daemon:
         # released, not cleared: the alarm state goes on with the loop's next owner; one sync
         self.flusher.save(loops, final=True)
         self.placement.close(loops)
-        self.members.withdraw()   # after the final states, which the next owners start from
+        self.members.withdraw()  # after the final states, which the next owners start from
         for part in (self.registry, self.members, self.replication, self.queryables):
             part.stop()
         self.ctx.join()

@@ -37,8 +37,12 @@ class Fitter(Collaborator):
             # samples that arrive meanwhile
             with h.runner.lock:
                 self.publish(h, h.runner.commission(trained))
-            self.ctx.log.info("loop_fitted", loop=h.loop, state=h.runner.state,
-                              reason=h.runner.reason,
-                              seconds=round(time.perf_counter() - started, 3))
+            self.ctx.log.info(
+                "loop_fitted",
+                loop=h.loop,
+                state=h.runner.state,
+                reason=h.runner.reason,
+                seconds=round(time.perf_counter() - started, 3),
+            )
         except Exception as exc:
             self.ctx.failed("fit_failed", exc, loop=h.loop)

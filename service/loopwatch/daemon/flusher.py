@@ -18,8 +18,16 @@ class Flusher(Collaborator):
     """Ticks every loop (stale input, end of shelving) and saves, with one sync for the lot, the
     state of every loop that saw samples since its last save."""
 
-    def __init__(self, ctx: Context, store: StateStore, *, placement: Placement,
-                 publishing: Publishing, replication: Replication, interval: float = 5.0):
+    def __init__(
+        self,
+        ctx: Context,
+        store: StateStore,
+        *,
+        placement: Placement,
+        publishing: Publishing,
+        replication: Replication,
+        interval: float = 5.0,
+    ):
         self.ctx = ctx
         self.store = store
         self.placement = placement

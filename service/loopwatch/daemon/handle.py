@@ -12,8 +12,19 @@ if TYPE_CHECKING:
 class LoopHandle:
     """A runner and its Zenoh entities (slots: a daemon holds thousands)."""
 
-    __slots__ = ("runner", "source", "inlet", "stats_pub", "alarms_pub", "health_pub", "liveliness",
-                 "health_last", "flushed", "generation", "seq")
+    __slots__ = (
+        "runner",
+        "source",
+        "inlet",
+        "stats_pub",
+        "alarms_pub",
+        "health_pub",
+        "liveliness",
+        "health_last",
+        "flushed",
+        "generation",
+        "seq",
+    )
 
     def __init__(self, runner: LoopRunner, source: str, inlet: Inlet, generation: int):
         self.runner = runner
@@ -23,8 +34,8 @@ class LoopHandle:
         self.alarms_pub: Any = None
         self.health_pub: Any = None
         self.liveliness: Any = None
-        self.health_last: dict[tuple, tuple[float, int]] | None = None   # made when first needed
-        self.flushed = -1   # the sample count of the last state saved
+        self.health_last: dict[tuple, tuple[float, int]] | None = None  # made when first needed
+        self.flushed = -1  # the sample count of the last state saved
         self.generation = generation
         self.seq = 0
 

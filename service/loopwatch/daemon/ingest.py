@@ -25,8 +25,8 @@ if TYPE_CHECKING:
     from loopwatch.daemon.handle import LoopHandle
     from loopwatch.daemon.publishing import Publishing
 
-BUFFER_LIMIT = 100_000   # messages a loop keeps while it waits to be handed over
-QUEUE_LIMIT = 10_000     # messages queued for one ingest worker
+BUFFER_LIMIT = 100_000  # messages a loop keeps while it waits to be handed over
+QUEUE_LIMIT = 10_000  # messages queued for one ingest worker
 _T, _U, _Y = wire.SINGLE_HEADS
 
 
@@ -68,7 +68,7 @@ class Inlet:
         with self.lock:
             for payload in self.buffer or ():
                 replay(payload)
-            self.buffer = None   # never used again: the handle is set from now on
+            self.buffer = None  # never used again: the handle is set from now on
             self.handle = handle
 
     def detach(self) -> None:
@@ -96,12 +96,18 @@ class Ingest(Collaborator):
     loop goes on with its next message. Its lock is each inlet's own.
     """
 
-    def __init__(self, ctx: Context, publishing: Publishing, *, workers: int = 0,
-                 max_message_bytes: int = 4 << 20):
+    def __init__(
+        self,
+        ctx: Context,
+        publishing: Publishing,
+        *,
+        workers: int = 0,
+        max_message_bytes: int = 4 << 20,
+    ):
         self.ctx = ctx
         self.publishing = publishing
         self.max_message_bytes = max_message_bytes
-        self._taking = [True]   # False once stopping: the subscribers' callbacks drop what comes
+        self._taking = [True]  # False once stopping: the subscribers' callbacks drop what comes
         # bounded: when the workers fall behind, zenoh's thread waits, and with BLOCK the
         # publishers do, instead of the queue growing without limit
         self._queues: list[queue.Queue] = [queue.Queue(maxsize=QUEUE_LIMIT) for _ in range(workers)]
@@ -119,7 +125,7 @@ class Ingest(Collaborator):
         takes 0.04 s with 10,000 of them, undeclaring them one by one 2.6 s)."""
         self._taking[0] = False
         for q in self._queues:
-            q.put(None)   # the workers finish what is queued, then stop
+            q.put(None)  # the workers finish what is queued, then stop
         self.ctx.join("loopwatch-ingest")
 
     def subscribe(self, loop: str, spec: LoopSpec, inlet: Inlet) -> None:
@@ -136,8 +142,9 @@ class Ingest(Collaborator):
             # (on zenoh's receive thread, indirect=False) caps a session's rate (benchmarks/)
             def callback(sample: zenoh.Sample) -> None:
                 if taking[0]:
-                    handle = inlet.handle   # attached: straight to the handler, a call less
+                    handle = inlet.handle  # attached: straight to the handler, a call less
                     (deliver if handle is None else handle)(sample.payload.to_bytes())
+
         inlet.subscriber = self.ctx.session.declare_subscriber(spec.samples, callback)
 
     def unsubscribe(self, inlet: Inlet) -> None:
@@ -147,10 +154,11 @@ class Ingest(Collaborator):
     def attach(self, h: LoopHandle) -> None:
         """Start delivering the loop's input to its runner, the kept messages first."""
         h.inlet.attach(functools.partial(self._on_payload, h), self._replay_handler(h))
-        if h.inlet.overflow:   # counted, not silent: the wait outlasted the buffer
+        if h.inlet.overflow:  # counted, not silent: the wait outlasted the buffer
             h.runner.reject("handover_buffer_full", h.inlet.overflow)
-            self.ctx.log.warning("handover_buffer_full", loop=h.loop, dropped=h.inlet.overflow,
-                                 kept=BUFFER_LIMIT)
+            self.ctx.log.warning(
+                "handover_buffer_full", loop=h.loop, dropped=h.inlet.overflow, kept=BUFFER_LIMIT
+            )
 
     def _worker(self, q: queue.Queue) -> None:
         get = q.get
@@ -158,15 +166,24 @@ class Ingest(Collaborator):
             item = get()
             if item is None:
                 return
-            item[0](item[1])   # the handler catches and counts its own exceptions
+            item[0](item[1])  # the handler catches and counts its own exceptions
 
-    def _on_payload(self, h: LoopHandle, payload: bytes, _unpack: Callable = wire.SINGLE.unpack,
-                    _t: bytes = _T, _u: bytes = _U, _y: bytes = _Y) -> None:
+    def _on_payload(
+        self,
+        h: LoopHandle,
+        payload: bytes,
+        _unpack: Callable = wire.SINGLE.unpack,
+        _t: bytes = _T,
+        _u: bytes = _U,
+        _y: bytes = _Y,
+    ) -> None:
         """One message's payload for loop ``h``: the daemon's hot path. Bound per loop with a
         partial (a closure with its cells costs a daemon of thousands of loops more memory)."""
         try:
             if len(payload) > self.max_message_bytes:
-                self.bad_input(h, "too_large", f"{len(payload)} bytes, limit {self.max_message_bytes}")
+                self.bad_input(
+                    h, "too_large", f"{len(payload)} bytes, limit {self.max_message_bytes}"
+                )
                 return
             # the common single sample read with one struct call (wire.read_single, inlined);
             # anything else, or anything the runner does not take as it is, goes the general way
@@ -207,9 +224,19 @@ class Ingest(Collaborator):
             block = block.after(runner.done_until())
             if block is not None:
                 self.publishing.publish(h, runner.feed(block))
+
         return replay
 
     def bad_input(self, h: LoopHandle, reason: str, detail: str) -> None:
         h.runner.reject(reason)
-        self.publishing.health(h, {"loop": h.loop, "daemon": self.ctx.daemon_id, "event": "rejected",
-                                   "reason": reason, "t": None, "detail": detail})
+        self.publishing.health(
+            h,
+            {
+                "loop": h.loop,
+                "daemon": self.ctx.daemon_id,
+                "event": "rejected",
+                "reason": reason,
+                "t": None,
+                "detail": detail,
+            },
+        )

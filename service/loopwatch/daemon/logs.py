@@ -28,8 +28,16 @@ class EventLog:
     def _write(self, level: str, event: str, fields: dict) -> None:
         if self.LEVELS.index(level) < self._min:
             return
-        line = json.dumps({"ts": round(self.clock(), 6), "level": level, "daemon": self.daemon,
-                           "event": event, **fields}, default=str)
+        line = json.dumps(
+            {
+                "ts": round(self.clock(), 6),
+                "level": level,
+                "daemon": self.daemon,
+                "event": event,
+                **fields,
+            },
+            default=str,
+        )
         with self._lock:
             self.stream.write(line + "\n")
             self.stream.flush()

@@ -27,15 +27,15 @@ class Members(Collaborator):
     def __init__(self, ctx: Context, shard: str | None):
         self.ctx = ctx
         self.shard = shard
-        self.placement: Placement | None = None       # set by the daemon: what is re-placed
-        self.replication: Replication | None = None   # set by the daemon: copies to apply
+        self.placement: Placement | None = None  # set by the daemon: what is re-placed
+        self.replication: Replication | None = None  # set by the daemon: copies to apply
         self._view = Membership(ctx.daemon_id, shard)
         self._lock = threading.Lock()
         self._wake = threading.Event()
-        self._due: float | None = None   # when every loop's ownership is to be looked at again
+        self._due: float | None = None  # when every loop's ownership is to be looked at again
         self._token: Any = None
         self._subscriber: Any = None
-        self._twin = False   # a token with this daemon's id, seen before it declared its own
+        self._twin = False  # a token with this daemon's id, seen before it declared its own
 
     # -- the view ------------------------------------------------------------------------------
 
@@ -69,7 +69,8 @@ class Members(Collaborator):
         s = self.ctx.session
         assert s is not None
         self._subscriber = s.liveliness().declare_subscriber(
-            wire.ALL_DAEMONS, self.ctx.guard(self._on_token), history=True)
+            wire.ALL_DAEMONS, self.ctx.guard(self._on_token), history=True
+        )
         self.ctx.thread(self._run, "loopwatch-members")
 
     def twin_alive(self, timeout: float = 0.5) -> bool:
@@ -81,7 +82,7 @@ class Members(Collaborator):
         key = wire.daemon_key(self.ctx.daemon_id)
         try:
             replies = list(self.ctx.session.liveliness().get(key, timeout=timeout))
-        except Exception as exc:   # the session is closing: no twin can be told apart then
+        except Exception as exc:  # the session is closing: no twin can be told apart then
             self.ctx.log.warning("daemon_query_failed", selector=key, reason=str(exc))
             return self._twin
         return self._twin or any(r.ok is not None for r in replies)
@@ -89,7 +90,9 @@ class Members(Collaborator):
     def declare(self) -> None:
         """Declare this daemon's own token: from now on the others count it in."""
         assert self.ctx.session is not None
-        self._token = self.ctx.session.liveliness().declare_token(wire.daemon_key(self.ctx.daemon_id))
+        self._token = self.ctx.session.liveliness().declare_token(
+            wire.daemon_key(self.ctx.daemon_id)
+        )
 
     def withdraw(self) -> None:
         """Undeclare this daemon's token (after its final states, which the next owners start from)."""
@@ -116,7 +119,7 @@ class Members(Collaborator):
         daemon = str(sample.key_expr).rpartition("/")[2]
         if daemon == self.ctx.daemon_id:
             if self._token is None and sample.kind == zenoh.SampleKind.PUT:
-                self._twin = True   # not ours: we have not declared ours yet
+                self._twin = True  # not ours: we have not declared ours yet
             return
         if sample.kind == zenoh.SampleKind.DELETE:
             with self._lock:
@@ -128,7 +131,7 @@ class Members(Collaborator):
             with self._lock:
                 new = self._view.seen(daemon)
             if new:
-                self.ctx.log.info("daemon_seen", peer=daemon)   # the thread asks its shard
+                self.ctx.log.info("daemon_seen", peer=daemon)  # the thread asks its shard
                 self._wake.set()
 
     def _run(self) -> None:
@@ -150,7 +153,7 @@ class Members(Collaborator):
                         continue
                     self._view.joined(daemon, info.get("shard"))
                 self.ctx.log.info("daemon_joined", peer=daemon, shard=info.get("shard"))
-                self.schedule(0.0)   # its token means it is ready for the loops it owns
+                self.schedule(0.0)  # its token means it is ready for the loops it owns
             with self._lock:
                 due = self._due is not None and time.monotonic() >= self._due
             if due and self.placement is not None and self.placement.claims_open:
@@ -167,6 +170,7 @@ class Members(Collaborator):
                 # two holders: views of the membership differed (a partition healing, say).
                 # The one that is not the owner by its own view lets go.
                 self.ctx.counters["conflicts"] += 1
-                self.ctx.log.warning("loop_held_twice", loop=loop, other=meta["daemon"],
-                                     owner=self.owner(loop))
+                self.ctx.log.warning(
+                    "loop_held_twice", loop=loop, other=meta["daemon"], owner=self.owner(loop)
+                )
             self.placement.reconcile(loop)

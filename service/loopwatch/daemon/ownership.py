@@ -70,12 +70,14 @@ def in_shard(loop: str, shard: str) -> bool:
     >>> in_shard("site1/area1/fic101", "site1/area1/**"), in_shard("site1/area2/fic101", "*/area1/**")
     (True, False)
     """
+
     def match(ls: list[str], ss: list[str]) -> bool:
         if not ss:
             return not ls
         if ss[0] == "**":
             return any(match(ls[i:], ss[1:]) for i in range(len(ls) + 1))
         return bool(ls) and (ss[0] == "*" or ss[0] == ls[0]) and match(ls[1:], ss[1:])
+
     return match(loop.split("/"), shard.split("/"))
 
 
@@ -100,7 +102,7 @@ class Membership:
 
     def __init__(self, me: str, shard: str | None):
         self.me = me
-        self.shards: dict[str, str | None] = {me: shard}   # known daemons
+        self.shards: dict[str, str | None] = {me: shard}  # known daemons
         self.present: set[str] = {me}
 
     def seen(self, daemon: str) -> bool:

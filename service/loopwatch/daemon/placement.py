@@ -28,6 +28,7 @@ if TYPE_CHECKING:
     from loopwatch.daemon.publishing import Publishing
     from loopwatch.daemon.replication import Replication
 
+
 class Placement(Collaborator):
     """The registered loops, the loops run here, and the loops waiting to be handed over.
 
@@ -35,8 +36,17 @@ class Placement(Collaborator):
     the replication's and the membership's.
     """
 
-    def __init__(self, ctx: Context, store: StateStore, *, ingest: Ingest, publishing: Publishing,
-                 replication: Replication, members: Members, fitter: Fitter):
+    def __init__(
+        self,
+        ctx: Context,
+        store: StateStore,
+        *,
+        ingest: Ingest,
+        publishing: Publishing,
+        replication: Replication,
+        members: Members,
+        fitter: Fitter,
+    ):
         self.ctx = ctx
         self.store = store
         self.ingest = ingest
@@ -44,12 +54,12 @@ class Placement(Collaborator):
         self.replication = replication
         self.members = members
         self.fitter = fitter
-        self.claims_open = False   # loops are taken only once the daemon has settled
-        self._stopped = False      # the final states are being made: nothing moves any more
+        self.claims_open = False  # loops are taken only once the daemon has settled
+        self._stopped = False  # the final states are being made: nothing moves any more
         self._lock = threading.RLock()
-        self._loops: dict[str, LoopHandle] = {}                  # the loops this daemon runs
-        self._applied: dict[str, tuple[LoopSpec, str]] = {}      # every registered loop: spec, source
-        self._waiting: dict[str, Inlet] = {}                     # ours, still held by another daemon
+        self._loops: dict[str, LoopHandle] = {}  # the loops this daemon runs
+        self._applied: dict[str, tuple[LoopSpec, str]] = {}  # every registered loop: spec, source
+        self._waiting: dict[str, Inlet] = {}  # ours, still held by another daemon
         replication.running = self.handles
 
     # -- views ---------------------------------------------------------------------------------
@@ -73,8 +83,11 @@ class Placement(Collaborator):
 
     def counts(self) -> dict[str, int]:
         with self._lock:
-            return {"loops": len(self._loops), "registered": len(self._applied),
-                    "waiting": len(self._waiting)}
+            return {
+                "loops": len(self._loops),
+                "registered": len(self._applied),
+                "waiting": len(self._waiting),
+            }
 
     # -- lifecycle -----------------------------------------------------------------------------
 
@@ -131,7 +144,8 @@ class Placement(Collaborator):
                 self._retire(h)
                 del self._loops[loop]
                 self.replication.announce_claim(
-                    self._start(loop, h.runner.to_state(), h.generation, Inlet()))
+                    self._start(loop, h.runner.to_state(), h.generation, Inlet())
+                )
             else:
                 self.reconcile(loop)
             if announce and self.members.mine(loop):
@@ -170,7 +184,7 @@ class Placement(Collaborator):
             for loop in list(self._applied):
                 try:
                     self.reconcile(loop)
-                except Exception as exc:   # one loop's trouble (a bad state file, say) is its own
+                except Exception as exc:  # one loop's trouble (a bad state file, say) is its own
                     self.ctx.failed("reconcile_failed", exc, loop=loop)
 
     def _claim(self, loop: str) -> None:
@@ -188,15 +202,21 @@ class Placement(Collaborator):
         resumed = replicated and copy is not None and bool(copy[0]["held"])
         h = self._start(loop, saved, version(saved)[0] + 1, inlet, resumed=resumed)
         if saved is not None and not replicated:
-            h.flushed = h.runner.counters["samples"]   # the file says it already
+            h.flushed = h.runner.counters["samples"]  # the file says it already
         if replicated and copy is not None:
             self.ctx.counters["taken_over"] += 1
-            self.ctx.log.info("loop_taken_over", loop=loop, previous=copy[0].get("daemon"),
-                              released=not copy[0].get("held"), generation=h.generation)
-        self.replication.announce_claim(h)   # held by this daemon, from this generation on
+            self.ctx.log.info(
+                "loop_taken_over",
+                loop=loop,
+                previous=copy[0].get("daemon"),
+                released=not copy[0].get("held"),
+                generation=h.generation,
+            )
+        self.replication.announce_claim(h)  # held by this daemon, from this generation on
 
-    def _start(self, loop: str, saved: dict | None, generation: int, inlet: Inlet, *,
-               resumed: bool = False) -> LoopHandle:
+    def _start(
+        self, loop: str, saved: dict | None, generation: int, inlet: Inlet, *, resumed: bool = False
+    ) -> LoopHandle:
         spec, source = self._applied[loop]
         runner = LoopRunner(spec, self.ctx.daemon_id, saved)
         if resumed:
@@ -208,14 +228,15 @@ class Placement(Collaborator):
         if spec.quality.liveliness:
             assert self.ctx.session is not None
             h.liveliness = self.ctx.session.liveliness().declare_subscriber(
-                spec.quality.liveliness, self.ctx.guard(self._on_publisher_token(h)), history=True)
+                spec.quality.liveliness, self.ctx.guard(self._on_publisher_token(h)), history=True
+            )
         self._loops[loop] = h
         self.ctx.log.info("loop_started", loop=loop, state=runner.state, generation=generation)
         if runner.outbox:
             # alarm events persisted but perhaps not published before a crash: again, same ids
             self.publishing.alarms(h, list(runner.outbox))
         self.ingest.attach(h)
-        if runner.state == "fitting":   # restored mid-commissioning with complete training data
+        if runner.state == "fitting":  # restored mid-commissioning with complete training data
             self.fitter.submit(h)
         return h
 
@@ -223,6 +244,7 @@ class Placement(Collaborator):
         def liveliness(sample: zenoh.Sample) -> None:
             if sample.kind == zenoh.SampleKind.DELETE:
                 self.publishing.publish(h, h.runner.publisher_gone())
+
         return liveliness
 
     def _stop_input(self, h: LoopHandle) -> None:
@@ -238,8 +260,9 @@ class Placement(Collaborator):
         self.replication.save(h, h.runner.release(), held=False)
         self.publishing.close(h)
         self.ctx.counters["handed_over"] += 1
-        self.ctx.log.info("loop_handed_over", loop=loop, to=self.members.owner(loop),
-                          generation=h.generation)
+        self.ctx.log.info(
+            "loop_handed_over", loop=loop, to=self.members.owner(loop), generation=h.generation
+        )
 
     def _retire(self, h: LoopHandle) -> None:
         """The loop is unregistered or replaced here: stop it and clear what is active."""

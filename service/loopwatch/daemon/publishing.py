@@ -56,9 +56,15 @@ class Publishing(Collaborator):
         Seconds between two health messages of one kind for one loop.
     """
 
-    def __init__(self, ctx: Context, *, save: Callable[[LoopHandle], None],
-                 fit: Callable[[LoopHandle], None], declared: bool = True,
-                 health_interval: float = 1.0):
+    def __init__(
+        self,
+        ctx: Context,
+        *,
+        save: Callable[[LoopHandle], None],
+        fit: Callable[[LoopHandle], None],
+        declared: bool = True,
+        health_interval: float = 1.0,
+    ):
         self.ctx = ctx
         self.save = save
         self.fit = fit
@@ -102,11 +108,17 @@ class Publishing(Collaborator):
         if not alarms:
             return
         if h.alarms_pub is None:
-            h.alarms_pub = self.publisher(wire.alarms_key(h.loop))   # rare: declared on first use
+            h.alarms_pub = self.publisher(wire.alarms_key(h.loop))  # rare: declared on first use
         for alarm in alarms:
             h.alarms_pub.put(wire.encode(alarm))
-            self.ctx.log.info(f"alarm_{alarm['kind']}", loop=h.loop, test=alarm["test"],
-                              event_id=alarm["event_id"], t=alarm["t"], statistic=alarm["statistic"])
+            self.ctx.log.info(
+                f"alarm_{alarm['kind']}",
+                loop=h.loop,
+                test=alarm["test"],
+                event_id=alarm["event_id"],
+                t=alarm["t"],
+                statistic=alarm["statistic"],
+            )
         h.runner.published([a["event_id"] for a in alarms])
         # the emptied outbox goes to disk and to the other daemons at once: a daemon that takes
         # the loop over must not publish these again
@@ -125,9 +137,14 @@ class Publishing(Collaborator):
             return
         h.health_last[kind] = (now, 0)
         if h.health_pub is None:
-            h.health_pub = self.publisher(wire.health_key(h.loop))   # rare: declared on first use
+            h.health_pub = self.publisher(wire.health_key(h.loop))  # rare: declared on first use
         h.health_pub.put(wire.encode({**message, "suppressed": suppressed}))
         level = "warning" if kind[0] in _WARNINGS else "info"
-        getattr(self.ctx.log, level)(f"quality_{kind[0]}", loop=h.loop, reason=kind[1],
-                                     t=message.get("t"), detail=message.get("detail"),
-                                     suppressed=suppressed)
+        getattr(self.ctx.log, level)(
+            f"quality_{kind[0]}",
+            loop=h.loop,
+            reason=kind[1],
+            t=message.get("t"),
+            detail=message.get("detail"),
+            suppressed=suppressed,
+        )

@@ -29,9 +29,11 @@ def badness(status: dict) -> tuple[float, float, float]:
     monitor's own finding, and band widths and the score have no common unit."""
     severity = status["severity"]
     assessed = status.get("assessments")
-    return (-(max(severity, 0.0) if severity is not None else 0.0),
-            -(assessed["score"] if assessed else 0.0),
-            -severity if severity is not None else float("inf"))
+    return (
+        -(max(severity, 0.0) if severity is not None else 0.0),
+        -(assessed["score"] if assessed else 0.0),
+        -severity if severity is not None else float("inf"),
+    )
 
 
 def rank(statuses: list[dict]) -> list[dict]:
@@ -46,8 +48,16 @@ class Queryables(Collaborator):
     """Answers ``loopwatch/status/**``, ``loopwatch/command/**`` and the daemon's status key.
     It holds no structure of its own: each answer reads the collaborators' views."""
 
-    def __init__(self, ctx: Context, *, placement: Placement, publishing: Publishing,
-                 members: Members, registry: Registry, shard: str | None):
+    def __init__(
+        self,
+        ctx: Context,
+        *,
+        placement: Placement,
+        publishing: Publishing,
+        members: Members,
+        registry: Registry,
+        shard: str | None,
+    ):
         self.ctx = ctx
         self.placement = placement
         self.publishing = publishing
@@ -62,8 +72,9 @@ class Queryables(Collaborator):
         assert s is not None
         guard = self.ctx.guard
         self._entities = [
-            s.declare_queryable(f"{wire.daemon_key(self.ctx.daemon_id)}/status",
-                                guard(self._on_daemon)),
+            s.declare_queryable(
+                f"{wire.daemon_key(self.ctx.daemon_id)}/status", guard(self._on_daemon)
+            ),
             s.declare_queryable(wire.ALL_STATUS, guard(self._on_status)),
             s.declare_queryable(wire.ALL_COMMANDS, guard(self._on_command)),
         ]
@@ -74,20 +85,25 @@ class Queryables(Collaborator):
 
     def _on_status(self, query: zenoh.Query) -> None:
         selector = query.key_expr
-        handles = [h for h in self.placement.handles()
-                   if selector.intersects(zenoh.KeyExpr(wire.status_key(h.loop)))]
+        handles = [
+            h
+            for h in self.placement.handles()
+            if selector.intersects(zenoh.KeyExpr(wire.status_key(h.loop)))
+        ]
         for status in rank([h.runner.status() for h in handles]):
             query.reply(wire.status_key(status["loop"]), wire.encode(status))
 
     def _on_command(self, query: zenoh.Query) -> None:
         key = str(query.key_expr)
-        loop, _, command = key[len(f"{wire.PREFIX}/command/"):].rpartition("/")
+        loop, _, command = key[len(f"{wire.PREFIX}/command/") :].rpartition("/")
         if command not in COMMANDS:
-            query.reply_err(f"unknown command {command!r} in {key!r}: use one of {', '.join(COMMANDS)}")
+            query.reply_err(
+                f"unknown command {command!r} in {key!r}: use one of {', '.join(COMMANDS)}"
+            )
             return
         h = self.placement.handle(loop)
         if h is None and loop in self.placement.registered():
-            return   # the daemon that runs it answers
+            return  # the daemon that runs it answers
         if h is None:
             query.reply_err(f"loop {loop!r} is not registered on daemon {self.ctx.daemon_id!r}")
             return
@@ -100,8 +116,10 @@ class Queryables(Collaborator):
             query.reply_err(f"{command} on {loop!r}: {exc}")
             return
         self.ctx.log.info(f"loop_{command}", loop=loop, params=params)
-        query.reply(key, wire.encode({"loop": loop, "command": command,
-                                      "daemon": self.ctx.daemon_id, **reply}))
+        query.reply(
+            key,
+            wire.encode({"loop": loop, "command": command, "daemon": self.ctx.daemon_id, **reply}),
+        )
 
     def _on_daemon(self, query: zenoh.Query) -> None:
         states: dict[str, int] = {}
@@ -110,9 +128,18 @@ class Queryables(Collaborator):
             states[h.runner.state] = states.get(h.runner.state, 0) + 1
             samples += h.runner.counters["samples"]
             tested += h.runner.counters["tested"]
-        reply = {"daemon": self.ctx.daemon_id, **self.placement.counts(), "states": states,
-                 "shard": self.shard, "samples": samples, "tested": tested,
-                 "daemons": sorted(self.members.shards), "registry": str(self.registry.path),
-                 "registry_digest": self.registry.digest, "registry_error": self.registry.error,
-                 "counters": dict(self.ctx.counters), "started": self.started}
+        reply = {
+            "daemon": self.ctx.daemon_id,
+            **self.placement.counts(),
+            "states": states,
+            "shard": self.shard,
+            "samples": samples,
+            "tested": tested,
+            "daemons": sorted(self.members.shards),
+            "registry": str(self.registry.path),
+            "registry_digest": self.registry.digest,
+            "registry_error": self.registry.error,
+            "counters": dict(self.ctx.counters),
+            "started": self.started,
+        }
         query.reply(query.key_expr, wire.encode(reply))

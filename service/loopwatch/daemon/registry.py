@@ -41,15 +41,23 @@ class Registry(Collaborator):
     Its lock is the outermost of the daemon's (applying a loop takes the placement's).
     """
 
-    def __init__(self, ctx: Context, store: StateStore, placement: Placement, members: Members, *,
-                 path: Path | None, watch_interval: float = 1.0):
+    def __init__(
+        self,
+        ctx: Context,
+        store: StateStore,
+        placement: Placement,
+        members: Members,
+        *,
+        path: Path | None,
+        watch_interval: float = 1.0,
+    ):
         self.ctx = ctx
         self.store = store
         self.placement = placement
         self.members = members
         self.path = path
         self.watch_interval = watch_interval
-        self.error: str | None = None   # why the file's last change was not applied
+        self.error: str | None = None  # why the file's last change was not applied
         self.digest: str | None = None
         self._lock = threading.RLock()
         self._file: dict[str, LoopSpec] = {}
@@ -73,7 +81,7 @@ class Registry(Collaborator):
         for loop, entry in self.store.load_registry().items():
             try:
                 self._zenoh[loop] = LoopSpec.model_validate(entry)
-            except Exception as exc:   # a persisted entry that no longer validates is reported
+            except Exception as exc:  # a persisted entry that no longer validates is reported
                 self.ctx.log.error("persisted_registration_invalid", loop=loop, reason=str(exc))
 
     def start(self) -> None:
@@ -93,8 +101,11 @@ class Registry(Collaborator):
                 self.placement.apply(loop, spec, "file")
             for loop, spec in self._zenoh.items():
                 if loop in self._file:
-                    self.ctx.log.warning("registration_shadowed", loop=loop,
-                                         reason="the registry file defines this loop; its entry wins")
+                    self.ctx.log.warning(
+                        "registration_shadowed",
+                        loop=loop,
+                        reason="the registry file defines this loop; its entry wins",
+                    )
                     continue
                 self.placement.apply(loop, spec, "zenoh")
 
@@ -120,8 +131,11 @@ class Registry(Collaborator):
         self.ctx.counters["registrations"] += 1
         with self._lock:
             if loop in self._file:
-                return self._reject(loop, f"loop {loop!r} is defined in the registry file "
-                                          f"{self.path}; edit the file instead")
+                return self._reject(
+                    loop,
+                    f"loop {loop!r} is defined in the registry file "
+                    f"{self.path}; edit the file instead",
+                )
             if sample.kind == zenoh.SampleKind.DELETE:
                 if loop not in self._zenoh:
                     return self._reject(loop, f"loop {loop!r} is not registered")
@@ -129,8 +143,9 @@ class Registry(Collaborator):
                 what = self.placement.apply(loop, None, "zenoh", announce=False)
             else:
                 try:
-                    spec = parse_text(sample.payload.to_string(), f"registration on {key}",
-                                      loop_id=loop)
+                    spec = parse_text(
+                        sample.payload.to_string(), f"registration on {key}", loop_id=loop
+                    )
                 except (RegistryError, UnicodeDecodeError) as exc:
                     return self._reject(loop, str(exc))
                 self._zenoh[loop] = spec
@@ -140,7 +155,7 @@ class Registry(Collaborator):
     def _reject(self, loop: str, reason: str) -> None:
         self.ctx.counters["registrations_rejected"] += 1
         self.ctx.log.warning("registration_rejected", loop=loop, reason=reason)
-        if self.members.mine(loop):   # every daemon hears the registration; the owner answers
+        if self.members.mine(loop):  # every daemon hears the registration; the owner answers
             self.ctx.event(loop, "rejected", reason)
 
     def _persist(self, loop: str | None = None, outcome: str | None = None) -> None:
@@ -170,16 +185,23 @@ class Registry(Collaborator):
             with self._lock:
                 # dumps are cached per entry object: a burst dumps each entry once
                 cached = self._dumps
-                self._dumps = {k: cached[k] if k in cached and cached[k][0] is v
-                               else (v, v.model_dump(mode="json")) for k, v in self._zenoh.items()}
+                self._dumps = {
+                    k: cached[k]
+                    if k in cached and cached[k][0] is v
+                    else (v, v.model_dump(mode="json"))
+                    for k, v in self._zenoh.items()
+                }
                 snapshot = {k: dump for k, (_, dump) in self._dumps.items()}
             try:
                 self.store.save_registry(snapshot)
             except Exception as exc:
                 self.ctx.log.error("registry_write_failed", reason=f"{type(exc).__name__}: {exc}")
                 for loop, _ in events:
-                    self.ctx.event(loop, "rejected", f"daemon {self.ctx.daemon_id} could not "
-                                                     f"persist the registration: {exc}")
+                    self.ctx.event(
+                        loop,
+                        "rejected",
+                        f"daemon {self.ctx.daemon_id} could not persist the registration: {exc}",
+                    )
                 continue
             for loop, outcome in events:
                 if outcome is not None and self.members.mine(loop):
@@ -194,8 +216,11 @@ class Registry(Collaborator):
             with self._lock:
                 items = [(loop, "zenoh", spec) for loop, spec in self._zenoh.items()]
         else:
-            items = [(loop, source, spec) for loop, (spec, source) in self.placement.registered().items()
-                     if self.members.mine(loop)]
+            items = [
+                (loop, source, spec)
+                for loop, (spec, source) in self.placement.registered().items()
+                if self.members.mine(loop)
+            ]
         for loop, source, spec in items:
             key = wire.registry_key(loop)
             if selector.intersects(zenoh.KeyExpr(key)):
@@ -264,8 +289,9 @@ class Registry(Collaborator):
             entries = load_text(data.decode("utf-8", errors="replace"), str(self.path))
         except RegistryError as exc:
             self.error = str(exc)
-            self.ctx.log.error("registry_invalid", reason=self.error,
-                               action="running loops kept as they were")
+            self.ctx.log.error(
+                "registry_invalid", reason=self.error, action="running loops kept as they were"
+            )
             return
         self.digest = digest
         self.error = None
@@ -279,8 +305,11 @@ class Registry(Collaborator):
                 if loop in self._zenoh:
                     del self._zenoh[loop]
                     self._persist()
-                    self.ctx.log.warning("registration_shadowed", loop=loop,
-                                         reason="the registry file now defines this loop; its entry wins")
+                    self.ctx.log.warning(
+                        "registration_shadowed",
+                        loop=loop,
+                        reason="the registry file now defines this loop; its entry wins",
+                    )
                 what = self.placement.apply(loop, spec, "file")
                 if what != "unchanged":
                     changed.append((loop, what))

@@ -42,16 +42,17 @@ def _meta(attachment: zenoh.ZBytes) -> dict:
 class Replication(Collaborator):
     """This daemon's states out, the other daemons' copies in. Its lock is over the copies."""
 
-    def __init__(self, ctx: Context, store: StateStore, members: Members, *,
-                 wake: Callable[[], None]):
+    def __init__(
+        self, ctx: Context, store: StateStore, members: Members, *, wake: Callable[[], None]
+    ):
         self.ctx = ctx
         self.store = store
         self.members = members
         self.wake = wake
-        self.running: Callable[[], Iterable[LoopHandle]] = tuple   # set by the placement
+        self.running: Callable[[], Iterable[LoopHandle]] = tuple  # set by the placement
         self._lock = threading.Lock()
-        self._copies: dict[str, tuple[dict, bytes]] = {}   # loop: the latest meta and state
-        self._incoming: collections.deque = collections.deque()   # copies to apply, in order
+        self._copies: dict[str, tuple[dict, bytes]] = {}  # loop: the latest meta and state
+        self._incoming: collections.deque = collections.deque()  # copies to apply, in order
         self._entities: list[Any] = []
 
     def start(self) -> None:
@@ -75,8 +76,9 @@ class Replication(Collaborator):
         try:
             self.store.save_loop(h.loop, self.replicate(h, state, held=held))
         except Exception as exc:
-            self.ctx.log.error("state_write_failed", loop=h.loop,
-                               reason=f"{type(exc).__name__}: {exc}")
+            self.ctx.log.error(
+                "state_write_failed", loop=h.loop, reason=f"{type(exc).__name__}: {exc}"
+            )
 
     def replicate(self, h: LoopHandle, state: dict | None = None, *, held: bool = True) -> bytes:
         """Publish the loop's state on ``loopwatch/state/<loop>``; returns its bytes."""
@@ -97,7 +99,9 @@ class Replication(Collaborator):
         the state is the one we started from, or older; the next flush brings it up to date)."""
         self._put(self._next_meta(h, True), b"")
 
-    def states(self, loops: Iterable[LoopHandle], *, final: bool = False) -> Iterator[tuple[str, bytes]]:
+    def states(
+        self, loops: Iterable[LoopHandle], *, final: bool = False
+    ) -> Iterator[tuple[str, bytes]]:
         """``(loop, state bytes)``, each published as it is made: of every loop with samples since
         its last save, or (``final``) of every loop, released for its next owner."""
         for h in loops:
@@ -105,23 +109,29 @@ class Replication(Collaborator):
             if not (final or changed):
                 continue
             try:
-                if final:   # published for every loop; on disk, the file says it if unchanged
+                if final:  # published for every loop; on disk, the file says it if unchanged
                     data = self.replicate(h, h.runner.release(), held=False)
                     if changed:
                         yield h.loop, data
                 else:
                     yield h.loop, self.replicate(h)
             except Exception as exc:
-                self.ctx.log.error("state_write_failed", loop=h.loop,
-                                   reason=f"{type(exc).__name__}: {exc}")
+                self.ctx.log.error(
+                    "state_write_failed", loop=h.loop, reason=f"{type(exc).__name__}: {exc}"
+                )
 
     def _put(self, meta: dict, data: bytes) -> None:
         self.ctx.put(wire.state_key(meta["loop"]), data, attachment=msgpack.packb(meta))
 
     def _next_meta(self, h: LoopHandle, held: bool) -> dict:
         h.seq += 1
-        return {"loop": h.loop, "daemon": self.ctx.daemon_id, "generation": h.generation,
-                "seq": h.seq, "held": held}
+        return {
+            "loop": h.loop,
+            "daemon": self.ctx.daemon_id,
+            "generation": h.generation,
+            "seq": h.seq,
+            "held": held,
+        }
 
     # -- in ------------------------------------------------------------------------------------
 
@@ -132,7 +142,7 @@ class Replication(Collaborator):
         if sample.attachment is None:
             raise ValueError(f"state on {sample.key_expr} without its attachment")
         meta = _meta(sample.attachment)
-        if meta["daemon"] != self.ctx.daemon_id:   # (REMOTE only, but a copy could come round)
+        if meta["daemon"] != self.ctx.daemon_id:  # (REMOTE only, but a copy could come round)
             self._incoming.append((meta, sample.payload.to_bytes()))
             self.wake()
 
@@ -148,7 +158,10 @@ class Replication(Collaborator):
         loop = meta["loop"]
         with self._lock:
             old = self._copies.get(loop)
-            if old is not None and (old[0]["generation"], old[0]["seq"]) >= (meta["generation"], meta["seq"]):
+            if old is not None and (old[0]["generation"], old[0]["seq"]) >= (
+                meta["generation"],
+                meta["seq"],
+            ):
                 return False
             # an empty payload is a claim: who holds it now; the state is still the one we have
             self._copies[loop] = (meta, payload or (old[1] if old is not None else b""))
@@ -190,7 +203,7 @@ class Replication(Collaborator):
                 continue
             try:
                 meta = _meta(reply.attachment)
-            except ValueError as exc:   # pydantic's error is a ValueError too
+            except ValueError as exc:  # pydantic's error is a ValueError too
                 self.ctx.log.warning("state_not_learned", key=str(reply.key_expr), reason=str(exc))
                 continue
             if meta["daemon"] != self.ctx.daemon_id:
@@ -204,10 +217,14 @@ class Replication(Collaborator):
 
         def asked(loop: str) -> bool:
             return selector.intersects(zenoh.KeyExpr(wire.state_key(loop)))
+
         running = [h for h in self.running() if asked(h.loop)]
         with self._lock:
-            copies = [(loop, meta, data) for loop, (meta, data) in self._copies.items()
-                      if data and asked(loop)]
+            copies = [
+                (loop, meta, data)
+                for loop, (meta, data) in self._copies.items()
+                if data and asked(loop)
+            ]
         orphans = [(meta, data) for loop, meta, data in copies if self.holder(loop) is None]
         for h in running:
             with h.runner.lock:

@@ -47,8 +47,14 @@ class Context:
         self.log = log
         self.session: zenoh.Session | None = None
         self.stopping = threading.Event()
-        self.counters = {"callback_errors": 0, "registrations": 0, "registrations_rejected": 0,
-                         "taken_over": 0, "handed_over": 0, "conflicts": 0}
+        self.counters = {
+            "callback_errors": 0,
+            "registrations": 0,
+            "registrations_rejected": 0,
+            "taken_over": 0,
+            "handed_over": 0,
+            "conflicts": 0,
+        }
         self._threads: list[threading.Thread] = []
 
     def thread(self, target: Callable[..., None], name: str, *args: Any) -> threading.Thread:
@@ -70,11 +76,13 @@ class Context:
 
     def guard(self, fn: Callable[[Any], None]) -> Callable[[Any], None]:
         """Wrap a callback: its exceptions are counted and logged, never lost in zenoh's logger."""
+
         def callback(arg: Any) -> None:
             try:
                 fn(arg)
             except Exception as exc:
                 self.failed("callback_failed", exc, callback=fn.__name__)
+
         return callback
 
     def undeclare(self, entity: Any) -> None:
@@ -87,27 +95,34 @@ class Context:
 
     def put(self, key: str, payload: bytes, **options: Any) -> None:
         assert self.session is not None
-        self.session.put(key, payload, congestion_control=BLOCK, allowed_destination=REMOTE,
-                         **options)
+        self.session.put(
+            key, payload, congestion_control=BLOCK, allowed_destination=REMOTE, **options
+        )
 
     def event(self, loop: str, event: str, reason: str | None = None) -> None:
         """A loop event (``docs/protocol.md``) on ``loopwatch/loops/<loop>/events``."""
-        self.put(wire.events_key(loop), wire.encode(
-            {"loop": loop, "daemon": self.daemon_id, "event": event, "reason": reason}))
+        self.put(
+            wire.events_key(loop),
+            wire.encode({"loop": loop, "daemon": self.daemon_id, "event": event, "reason": reason}),
+        )
 
     def replies(self, selector: str, timeout: float):
         """The good replies of the other daemons, every one (no consolidation); a failed query
         is logged and ends the replies (the daemon went away meanwhile, or the session closes)."""
         assert self.session is not None
         try:
-            for reply in self.session.get(selector, timeout=timeout,
-                                          consolidation=zenoh.ConsolidationMode.NONE,
-                                          allowed_destination=REMOTE):
+            for reply in self.session.get(
+                selector,
+                timeout=timeout,
+                consolidation=zenoh.ConsolidationMode.NONE,
+                allowed_destination=REMOTE,
+            ):
                 if reply.ok is not None:
                     yield reply.ok
         except Exception as exc:
-            self.log.warning("daemon_query_failed", selector=selector,
-                             reason=f"{type(exc).__name__}: {exc}")
+            self.log.warning(
+                "daemon_query_failed", selector=selector, reason=f"{type(exc).__name__}: {exc}"
+            )
 
     def ask(self, selector: str, timeout: float = 1.0) -> dict | None:
         """The first good reply of another daemon, decoded."""

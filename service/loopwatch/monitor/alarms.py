@@ -48,14 +48,23 @@ class AlarmTracker:
     # one per loop: slots and two-item lists, not dicts (memory: benchmarks/README.md)
     __slots__ = ("loop", "on_delay", "off_delay", "_active", "_run", "_events", "calm")
 
-    def __init__(self, loop: str, *, on_delay: int = 1, off_delay: int = 1,
-                 state: Mapping[str, Any] | None = None):
+    def __init__(
+        self,
+        loop: str,
+        *,
+        on_delay: int = 1,
+        off_delay: int = 1,
+        state: Mapping[str, Any] | None = None,
+    ):
         self.loop = loop
         self.on_delay = on_delay
         self.off_delay = off_delay
         state = state or {}
         active, run = state.get("active", {}), state.get("run", {})
-        self._active = [bool(active.get("variance", False)), bool(active.get("mean", False))]   # as TESTS
+        self._active = [
+            bool(active.get("variance", False)),
+            bool(active.get("mean", False)),
+        ]  # as TESTS
         # consecutive decisions against the current alarm state
         self._run = [int(run.get("variance", 0)), int(run.get("mean", 0))]
         self._events = int(state.get("events", 0))
@@ -73,14 +82,37 @@ class AlarmTracker:
     def events(self) -> int:
         return self._events
 
-    def _event(self, kind: str, test: str, t: float | None, statistic: float | None,
-               lower: float | None, upper: float | None) -> AlarmTransition:
+    def _event(
+        self,
+        kind: str,
+        test: str,
+        t: float | None,
+        statistic: float | None,
+        lower: float | None,
+        upper: float | None,
+    ) -> AlarmTransition:
         self._events += 1
-        return {"loop": self.loop, "event_id": f"{self.loop}#{self._events}", "kind": kind, "test": test,
-                "t": t, "statistic": statistic, "lower": lower, "upper": upper}
+        return {
+            "loop": self.loop,
+            "event_id": f"{self.loop}#{self._events}",
+            "kind": kind,
+            "test": test,
+            "t": t,
+            "statistic": statistic,
+            "lower": lower,
+            "upper": upper,
+        }
 
-    def observe(self, test: str, rejected: bool, *, t: float, statistic: float | None,
-                lower: float | None, upper: float | None) -> AlarmTransition | None:
+    def observe(
+        self,
+        test: str,
+        rejected: bool,
+        *,
+        t: float,
+        statistic: float | None,
+        lower: float | None,
+        upper: float | None,
+    ) -> AlarmTransition | None:
         """Account one decision; returns the alarm event if this one makes a transition."""
         i = _INDEX[test]
         if rejected != self._active[i]:
@@ -89,7 +121,9 @@ class AlarmTracker:
                 self._active[i] = rejected
                 self._run[i] = 0
                 self._changed()
-                return self._event("raised" if rejected else "cleared", test, t, statistic, lower, upper)
+                return self._event(
+                    "raised" if rejected else "cleared", test, t, statistic, lower, upper
+                )
             self._run[i] = run
             self._changed()
         elif self._run[i]:
@@ -97,28 +131,54 @@ class AlarmTracker:
             self._changed()
         return None
 
-    def observe_many(self, test: str, rejected: Flags, tested: Flags, t: Floats, statistic: Floats,
-                     *, lower: float | None, upper: float | None) -> list[AlarmTransition]:
+    def observe_many(
+        self,
+        test: str,
+        rejected: Flags,
+        tested: Flags,
+        t: Floats,
+        statistic: Floats,
+        *,
+        lower: float | None,
+        upper: float | None,
+    ) -> list[AlarmTransition]:
         """:meth:`observe` for arrays of decisions; ``tested`` masks the samples that count."""
         i = _INDEX[test]
         if not self._run[i]:
             # the common case: every decision that counts agrees with the alarm state (one
             # operation: no rejection that counts, or, while active, no acceptance that counts)
-            against = np.logical_and(tested, np.logical_not(rejected) if self._active[i] else rejected)
+            against = np.logical_and(
+                tested, np.logical_not(rejected) if self._active[i] else rejected
+            )
             if not against.any():
                 return []
         events: list[AlarmTransition] = []
         for k in np.flatnonzero(tested):
-            event = self.observe(test, bool(rejected[k]), t=float(t[k]), statistic=float(statistic[k]),
-                                 lower=lower, upper=upper)
+            event = self.observe(
+                test,
+                bool(rejected[k]),
+                t=float(t[k]),
+                statistic=float(statistic[k]),
+                lower=lower,
+                upper=upper,
+            )
             if event is not None:
                 events.append(event)
         return events
 
-    def restate(self, test: str, *, t: float | None, statistic: float | None, lower: float | None,
-                upper: float | None) -> AlarmTransition:
+    def restate(
+        self,
+        test: str,
+        *,
+        t: float | None,
+        statistic: float | None,
+        lower: float | None,
+        upper: float | None,
+    ) -> AlarmTransition:
         """A fresh event stating the current state (after a shelving hid the transitions)."""
-        return self._event("raised" if self._active[_INDEX[test]] else "cleared", test, t, statistic, lower, upper)
+        return self._event(
+            "raised" if self._active[_INDEX[test]] else "cleared", test, t, statistic, lower, upper
+        )
 
     def clear(self, test: str, *, t: float | None) -> AlarmTransition | None:
         """Clear an active alarm whatever the statistic (the loop is retrained or removed)."""
@@ -135,7 +195,9 @@ class AlarmTracker:
 
 
 _INDEX = {t: i for i, t in enumerate(TESTS)}
-_CALM: dict[tuple[bool, bool], tuple[bool, bool]] = {(a, m): (a, m) for a in (False, True) for m in (False, True)}   # shared, not one per loop
+_CALM: dict[tuple[bool, bool], tuple[bool, bool]] = {
+    (a, m): (a, m) for a in (False, True) for m in (False, True)
+}  # shared, not one per loop
 
 
 class Lifecycle:
@@ -144,15 +206,22 @@ class Lifecycle:
 
     __slots__ = ("acknowledged", "shelved_until", "annunciated")
 
-    def __init__(self, acknowledged: bool = True, shelved_until: float | None = None,
-                 annunciated: bool = False):
+    def __init__(
+        self,
+        acknowledged: bool = True,
+        shelved_until: float | None = None,
+        annunciated: bool = False,
+    ):
         self.acknowledged = acknowledged
-        self.shelved_until = shelved_until   # wall-clock seconds, or None
-        self.annunciated = annunciated       # whether operators last heard "raised"
+        self.shelved_until = shelved_until  # wall-clock seconds, or None
+        self.annunciated = annunciated  # whether operators last heard "raised"
 
     def as_dict(self) -> dict[str, Any]:
-        return {"acknowledged": self.acknowledged, "shelved_until": self.shelved_until,
-                "annunciated": self.annunciated}
+        return {
+            "acknowledged": self.acknowledged,
+            "shelved_until": self.shelved_until,
+            "annunciated": self.annunciated,
+        }
 
 
 class Lifecycles:
@@ -164,8 +233,13 @@ class Lifecycles:
     def __init__(self, state: Mapping[str, Mapping[str, Any]] | None = None):
         for test in TESTS:
             life = (state or {}).get(test)
-            setattr(self, test, Lifecycle(**{k: life[k] for k in Lifecycle.__slots__ if k in life})
-                    if life else Lifecycle())
+            setattr(
+                self,
+                test,
+                Lifecycle(**{k: life[k] for k in Lifecycle.__slots__ if k in life})
+                if life
+                else Lifecycle(),
+            )
 
     def __getitem__(self, test: str) -> Lifecycle:
         life: Lifecycle = getattr(self, test)
@@ -196,16 +270,25 @@ class Annunciator(AlarmTracker):
 
     __slots__ = ("daemon", "wall", "lifecycle", "outbox")
 
-    def __init__(self, loop: str, daemon: str, *, on_delay: int = 1, off_delay: int = 1,
-                 state: Mapping[str, Any] | None = None,
-                 lifecycle: Mapping[str, Mapping[str, Any]] | None = None,
-                 outbox: Iterable[AlarmMessage] = (),
-                 wall: Callable[[], float] = time.time):
+    def __init__(
+        self,
+        loop: str,
+        daemon: str,
+        *,
+        on_delay: int = 1,
+        off_delay: int = 1,
+        state: Mapping[str, Any] | None = None,
+        lifecycle: Mapping[str, Mapping[str, Any]] | None = None,
+        outbox: Iterable[AlarmMessage] = (),
+        wall: Callable[[], float] = time.time,
+    ):
         super().__init__(loop, on_delay=on_delay, off_delay=off_delay, state=state)
         self.daemon = daemon
         self.wall = wall
         self.lifecycle = Lifecycles(lifecycle)
-        self.outbox: tuple[AlarmMessage, ...] = tuple(outbox)   # a tuple: mostly empty, and () is shared
+        self.outbox: tuple[AlarmMessage, ...] = tuple(
+            outbox
+        )  # a tuple: mostly empty, and () is shared
 
     def shelved(self, test: str) -> bool:
         until = self.lifecycle[test].shelved_until
@@ -217,7 +300,7 @@ class Annunciator(AlarmTracker):
         if event["kind"] == "raised":
             self.lifecycle[event["test"]].acknowledged = False
         if self.shelved(event["test"]):
-            return None   # annunciation waits for the end of the shelving
+            return None  # annunciation waits for the end of the shelving
         return self._announce(event)
 
     def _announce(self, transition: AlarmTransition) -> AlarmMessage:
@@ -247,20 +330,32 @@ class Annunciator(AlarmTracker):
             self.lifecycle[t].shelved_until = until
         return until
 
-    def unshelve(self, test: str, *, t: float | None, statistic: float | None,
-                 lower: float | None, upper: float | None) -> AlarmMessage | None:
+    def unshelve(
+        self,
+        test: str,
+        *,
+        t: float | None,
+        statistic: float | None,
+        lower: float | None,
+        upper: float | None,
+    ) -> AlarmMessage | None:
         """End the shelving of ``test``; returns the event that tells operators the current
         state, when they have not heard it."""
         self.lifecycle[test].shelved_until = None
         if self.active[test] == self.lifecycle[test].annunciated:
             return None
-        return self._announce(self.restate(test, t=t, statistic=statistic, lower=lower, upper=upper))
+        return self._announce(
+            self.restate(test, t=t, statistic=statistic, lower=lower, upper=upper)
+        )
 
     def expired(self) -> list[str]:
         """The tests whose shelving time is up (their shelving is not yet ended)."""
         now = self.wall()
-        return [test for test, life in self.lifecycle.items()
-                if life.shelved_until is not None and now >= life.shelved_until]
+        return [
+            test
+            for test, life in self.lifecycle.items()
+            if life.shelved_until is not None and now >= life.shelved_until
+        ]
 
     def clear_all(self, *, t: float | None) -> list[AlarmMessage]:
         """Clear every active alarm (the loop is retrained or removed: no longer monitored) and
@@ -280,7 +375,13 @@ class Annunciator(AlarmTracker):
     def detail(self) -> dict[str, dict[str, Any]]:
         """The status's ``alarm_detail``: each test's activity, acknowledgement and shelving."""
         now = self.wall()
-        return {t: {"active": self.active[t], "acknowledged": life.acknowledged,
-                    "shelved_until": life.shelved_until
-                    if life.shelved_until and life.shelved_until > now else None}
-                for t, life in self.lifecycle.items()}
+        return {
+            t: {
+                "active": self.active[t],
+                "acknowledged": life.acknowledged,
+                "shelved_until": life.shelved_until
+                if life.shelved_until and life.shelved_until > now
+                else None,
+            }
+            for t, life in self.lifecycle.items()
+        }

@@ -69,8 +69,15 @@ def compute(snap: Snapshot) -> dict[str, Any] | None:
     """
     if snap.sample_time is None or not snap.sample_time > 0:
         return None
-    out = assess(snap.u, snap.y, None, snap.manual, sample_time=snap.sample_time,
-                 dead_time=snap.dead_time, u_limits=snap.u_limits)
+    out = assess(
+        snap.u,
+        snap.y,
+        None,
+        snap.manual,
+        sample_time=snap.sample_time,
+        dead_time=snap.dead_time,
+        u_limits=snap.u_limits,
+    )
     out["t"] = snap.t
     return out
 
@@ -79,28 +86,54 @@ class Assessor:
     """The rolling horizon and latest assessments of one loop."""
 
     # slots: add() runs on the sample path, and slot access is the cheaper
-    __slots__ = ("section", "dead_time", "u_limits", "_u", "_y", "_manual", "_views", "_size",
-                 "_next", "_count", "_since", "_t_first", "_t_last", "_sample_time", "_latest",
-                 "_verdicts")
+    __slots__ = (
+        "section",
+        "dead_time",
+        "u_limits",
+        "_u",
+        "_y",
+        "_manual",
+        "_views",
+        "_size",
+        "_next",
+        "_count",
+        "_since",
+        "_t_first",
+        "_t_last",
+        "_sample_time",
+        "_latest",
+        "_verdicts",
+    )
 
-    def __init__(self, section: AssessSpec, *, dead_time: int | None = None,
-                 u_limits: tuple[float, float] | None = None) -> None:
+    def __init__(
+        self,
+        section: AssessSpec,
+        *,
+        dead_time: int | None = None,
+        u_limits: tuple[float, float] | None = None,
+    ) -> None:
         self.section = section
         self.dead_time = section.dead_time if section.dead_time is not None else dead_time
         self.u_limits = u_limits
         n = section.horizon
         # array rings: a scalar store costs a sample far less than numpy's; numpy views over the
         # same memory take blocks and make the snapshot
-        self._u, self._y, self._manual = array("f", bytes(4 * n)), array("f", bytes(4 * n)), \
-            array("b", bytes(n))
+        self._u, self._y, self._manual = (
+            array("f", bytes(4 * n)),
+            array("f", bytes(4 * n)),
+            array("b", bytes(n)),
+        )
         # u, y (float32) and manual (int8)
-        self._views: tuple[npt.NDArray[Any], ...] = (np.frombuffer(self._u, np.float32), np.frombuffer(self._y, np.float32),
-                       np.frombuffer(self._manual, np.int8))
+        self._views: tuple[npt.NDArray[Any], ...] = (
+            np.frombuffer(self._u, np.float32),
+            np.frombuffer(self._y, np.float32),
+            np.frombuffer(self._manual, np.int8),
+        )
         self._size = n
-        self._next = 0           # the ring's next slot
-        self._count = 0          # samples ever added
-        self._since = 0          # samples added since the last snapshot
-        self._t_first = self._t_last = 0.0   # of the samples since the last snapshot
+        self._next = 0  # the ring's next slot
+        self._count = 0  # samples ever added
+        self._since = 0  # samples added since the last snapshot
+        self._t_first = self._t_last = 0.0  # of the samples since the last snapshot
         self._sample_time: float | None = None
         self._latest: dict[str, Any] | None = None
         self._verdicts = {"oscillating": False, "stiction": False}
@@ -120,15 +153,23 @@ class Assessor:
         self._count += 1
         self._since += 1
 
-    def extend(self, t: Sequence[float] | Floats, u: Sequence[float] | Floats,
-               y: Sequence[float] | Floats, manual: Sequence[bool] | None = None) -> None:
+    def extend(
+        self,
+        t: Sequence[float] | Floats,
+        u: Sequence[float] | Floats,
+        y: Sequence[float] | Floats,
+        manual: Sequence[bool] | None = None,
+    ) -> None:
         """A block of samples into the ring (sequences of one length)."""
         n, size = len(t), self.section.horizon
         if n == 0:
             return
         keep = slice(max(0, n - size), n)
-        cols: tuple[npt.NDArray[Any], ...] = (np.asarray(u, np.float32), np.asarray(y, np.float32),
-                np.zeros(n, np.int8) if manual is None else np.asarray(manual, np.int8))
+        cols: tuple[npt.NDArray[Any], ...] = (
+            np.asarray(u, np.float32),
+            np.asarray(y, np.float32),
+            np.zeros(n, np.int8) if manual is None else np.asarray(manual, np.int8),
+        )
         idx = (self._count + np.arange(n)[keep]) % size
         for view, col in zip(self._views, cols):
             view[idx] = col[keep]
@@ -142,8 +183,11 @@ class Assessor:
     @property
     def due(self) -> bool:
         """Whether a refresh is due: enabled, ``every`` new samples, and a full horizon."""
-        return (self.section.enabled and self._since >= self.section.every
-                and self._count >= self.section.horizon)
+        return (
+            self.section.enabled
+            and self._since >= self.section.every
+            and self._count >= self.section.horizon
+        )
 
     def snapshot(self) -> Snapshot:
         """A copy of the horizon in time order; restarts the count to the next refresh."""
@@ -154,8 +198,15 @@ class Assessor:
         if self._since >= 2 and self._t_last > self._t_first:
             self._sample_time = (self._t_last - self._t_first) / (self._since - 1)
         self._since = 0
-        return Snapshot(u.astype(np.float64), y.astype(np.float64), manual.astype(bool),
-                        self._sample_time, self._t_last, self.dead_time, self.u_limits)
+        return Snapshot(
+            u.astype(np.float64),
+            y.astype(np.float64),
+            manual.astype(bool),
+            self._sample_time,
+            self._t_last,
+            self.dead_time,
+            self.u_limits,
+        )
 
     # -- the result ----------------------------------------------------------------------------
 
@@ -172,21 +223,35 @@ class Assessor:
         if osc is not None and osc["detected"] != self._verdicts["oscillating"]:
             self._verdicts["oscillating"] = osc["detected"]
             if osc["detected"]:
-                events.append(_event("oscillating", result["t"],
-                                     f"period {osc['period_s']:.4g} s, amplitude "
-                                     f"{osc['amplitude']:.4g}, regularity {osc['regularity']:.3g}"))
+                events.append(
+                    _event(
+                        "oscillating",
+                        result["t"],
+                        f"period {osc['period_s']:.4g} s, amplitude "
+                        f"{osc['amplitude']:.4g}, regularity {osc['regularity']:.3g}",
+                    )
+                )
             else:
                 events.append(_event("oscillation_ended", result["t"], "no regular oscillation"))
         if st is not None and st["detected"] != self._verdicts["stiction"]:
             self._verdicts["stiction"] = st["detected"]
             said = [m for m, v in st["methods"].items() if v["verdict"]]
             if st["detected"]:
-                events.append(_event("stiction_suspected", result["t"],
-                                     f"index {st['index']}, confidence {st['confidence']} "
-                                     f"({', '.join(said)})"))
+                events.append(
+                    _event(
+                        "stiction_suspected",
+                        result["t"],
+                        f"index {st['index']}, confidence {st['confidence']} ({', '.join(said)})",
+                    )
+                )
             else:
-                events.append(_event("stiction_cleared", result["t"],
-                                     f"index {st['index']}, confidence {st['confidence']}"))
+                events.append(
+                    _event(
+                        "stiction_cleared",
+                        result["t"],
+                        f"index {st['index']}, confidence {st['confidence']}",
+                    )
+                )
         return events
 
     def status(self) -> dict[str, Any] | None:
@@ -196,8 +261,10 @@ class Assessor:
             return None
         osc, st = a["oscillation"], a["stiction"]
         return {
-            "t": a["t"], "samples": a["samples"],
-            "service_factor": a["service_factor"], "saturation": a["saturation"],
+            "t": a["t"],
+            "samples": a["samples"],
+            "service_factor": a["service_factor"],
+            "saturation": a["saturation"],
             "oscillating": self._verdicts["oscillating"],
             "period_s": osc["period_s"] if osc else None,
             "amplitude": osc["amplitude"] if osc else None,
@@ -205,7 +272,8 @@ class Assessor:
             "stiction": self._verdicts["stiction"],
             "stiction_index": st["index"] if st else None,
             "stiction_confidence": st["confidence"] if st else None,
-            "harris_index": a["harris_index"], "score": score(a),
+            "harris_index": a["harris_index"],
+            "score": score(a),
         }
 
     def score(self) -> float:

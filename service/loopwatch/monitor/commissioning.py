@@ -39,7 +39,7 @@ class Commissioning:
         self.t: list[float] = list(saved.get("t", ()))
         self.u: list[float] = list(saved.get("u", ()))
         self.y: list[float] = list(saved.get("y", ()))
-        self.pending: list[SampleBlock | Admitted] = []   # in order of arrival
+        self.pending: list[SampleBlock | Admitted] = []  # in order of arrival
 
     def complete(self, need: int) -> bool:
         return len(self.t) >= need
@@ -57,15 +57,19 @@ class Commissioning:
             restarted = True
         take = min(len(a.t) - start, need - len(self.t))
         for into, values in ((self.t, a.t), (self.u, a.u), (self.y, a.y)):
-            part = values[start:start + take]
+            part = values[start : start + take]
             into.extend(part.tolist() if type(part) is np.ndarray else part)
         rest = start + take
         if not self.complete(need) or rest >= len(a.t):
             return restarted, None
         # what overflows the training set is tested once the fit is done; the gate passed it
-        return restarted, Admitted(a.t[rest:], a.u[rest:], a.y[rest:],
-                                   None if a.tested is None else a.tested[rest:],
-                                   [i - rest for i in a.resets if i >= rest])
+        return restarted, Admitted(
+            a.t[rest:],
+            a.u[rest:],
+            a.y[rest:],
+            None if a.tested is None else a.tested[rest:],
+            [i - rest for i in a.resets if i >= rest],
+        )
 
     def hold(self, item: SampleBlock | Admitted) -> None:
         """Keep what arrives while the fit runs, to test it once the fit is in."""
@@ -84,6 +88,8 @@ def train(spec: LoopSpec, t: npt.ArrayLike, u: npt.ArrayLike, y: npt.ArrayLike) 
     except Exception as exc:
         return f"{type(exc).__name__}: {exc}"
     times = np.asarray(t, float)
-    det.training = {**det.training,
-                    "period": float(np.median(np.diff(times))) if len(times) > 1 else math.nan}
+    det.training = {
+        **det.training,
+        "period": float(np.median(np.diff(times))) if len(times) > 1 else math.nan,
+    }
     return det

@@ -69,20 +69,26 @@ class Admitted:
     u: Samples = field(default_factory=list)
     y: Samples = field(default_factory=list)
     tested: list[bool] | None = field(default_factory=list)  # None: every sample may be tested
-    resets: list[int] = field(default_factory=list)    # indices before which the window restarts
+    resets: list[int] = field(default_factory=list)  # indices before which the window restarts
     untested: dict[str, int] = field(default_factory=dict)  # condition -> samples not tested for it
-    flagged: dict[str, int] = field(default_factory=dict)   # "uncertain" -> samples tested though so
+    flagged: dict[str, int] = field(default_factory=dict)  # "uncertain" -> samples tested though so
     events: list[QualityEvent] = field(default_factory=list)
     rejected: dict[str, int] = field(default_factory=dict)  # reason -> samples refused
-    lost: int = 0                                  # samples missing by seq
-    arrays: tuple[Floats, Floats] | None = None    # (u, y) as numpy arrays, when the gate made them
+    lost: int = 0  # samples missing by seq
+    arrays: tuple[Floats, Floats] | None = None  # (u, y) as numpy arrays, when the gate made them
 
 
 class QualityGate:
     """Per-loop quality state. Not thread-safe: the runner's lock covers it."""
 
-    def __init__(self, spec: QualitySpec, *, warmup: int, gap: float | None = None,
-                 state: Mapping[str, Any] | None = None):
+    def __init__(
+        self,
+        spec: QualitySpec,
+        *,
+        warmup: int,
+        gap: float | None = None,
+        state: Mapping[str, Any] | None = None,
+    ):
         self.spec = spec
         self._u_min = -math.inf if spec.u_min is None else spec.u_min
         self._u_max = math.inf if spec.u_max is None else spec.u_max
@@ -93,35 +99,56 @@ class QualityGate:
         self.last_t: float | None = s.get("last_t")
         self.last_seq: int | None = s.get("last_seq")
         self.last_y: float | None = s.get("last_y")
-        self.same = int(s.get("same", 0))        # consecutive samples equal to last_y
-        self.warm = int(s.get("warm", 0))        # warm-up samples still to go
+        self.same = int(s.get("same", 0))  # consecutive samples equal to last_y
+        self.warm = int(s.get("warm", 0))  # warm-up samples still to go
         flags = {c: bool(s.get("flags", {}).get(c, False)) for c in FLAGS}
-        self._flagged = any(flags.values())   # kept in step by _set: read on every sample
+        self._flagged = any(flags.values())  # kept in step by _set: read on every sample
         self.flags = flags if self._flagged else _ALL_OFF
         self.was_tested = bool(s.get("was_tested", True))
         # the reorder buffer; a shared empty tuple until something is held (most gates never do)
         self.heap: list[Held] | tuple[()] = [tuple(x) for x in s["heap"]] if s.get("heap") else ()
-        self.bridge = bool(s.get("bridge", False))   # keep the window across the next untested stretch
+        self.bridge = bool(
+            s.get("bridge", False)
+        )  # keep the window across the next untested stretch
         self._arrays: tuple[Floats, Floats] | None = None
         if self.gap is None and s.get("gap") is not None:
             self.gap = float(s["gap"])
 
     def done_until(self) -> float | None:
         """The time of the latest sample taken (passed on, or held to be put back in order)."""
-        return max((t for t in [self.last_t, *(x[0] for x in self.heap)] if t is not None),
-                   default=None)
+        return max(
+            (t for t in [self.last_t, *(x[0] for x in self.heap)] if t is not None), default=None
+        )
 
     def to_state(self) -> dict[str, Any]:
-        return {"last_t": self.last_t, "last_seq": self.last_seq, "last_y": self.last_y, "same": self.same,
-                "warm": self.warm, "flags": dict(self.flags), "was_tested": self.was_tested,
-                "heap": [list(x) for x in self.heap], "gap": self.gap,
-                "bridge": self.bridge}
+        return {
+            "last_t": self.last_t,
+            "last_seq": self.last_seq,
+            "last_y": self.last_y,
+            "same": self.same,
+            "warm": self.warm,
+            "flags": dict(self.flags),
+            "was_tested": self.was_tested,
+            "heap": [list(x) for x in self.heap],
+            "gap": self.gap,
+            "bridge": self.bridge,
+        }
 
-    def admit(self, t: Samples, u: Samples, y: Samples, seq: Sequence[int] | None = None,
-              mode: Sequence[str] | None = None, quality: Sequence[str] | None = None) -> Admitted:
+    def admit(
+        self,
+        t: Samples,
+        u: Samples,
+        y: Samples,
+        seq: Sequence[int] | None = None,
+        mode: Sequence[str] | None = None,
+        quality: Sequence[str] | None = None,
+    ) -> Admitted:
         """Account one message's samples (lists of equal length; ``quality`` None: all good)."""
         if quality is None and not self.spec.reorder and self._clean(t, u, y, seq, mode):
-            arrays, self._arrays = self._arrays, None   # not kept past the batch: a loop's largest object
+            arrays, self._arrays = (
+                self._arrays,
+                None,
+            )  # not kept past the batch: a loop's largest object
             return Admitted(t, u, y, None, arrays=arrays)
         if isinstance(t, np.ndarray) and isinstance(u, np.ndarray) and isinstance(y, np.ndarray):
             # sample by sample from here: Python floats, not numpy's
@@ -141,8 +168,14 @@ class QualityGate:
                 self._one(out, t[i], u[i], y[i], seqs[i], modes[i], qualities[i])
         return out
 
-    def _clean(self, t: Samples, u: Samples, y: Samples, seq: Sequence[int] | None,
-               mode: Sequence[str] | None) -> bool:
+    def _clean(
+        self,
+        t: Samples,
+        u: Samples,
+        y: Samples,
+        seq: Sequence[int] | None,
+        mode: Sequence[str] | None,
+    ) -> bool:
         """The common case, checked without a Python loop per sample: in order, no gap, no
         loss, automatic, within limits, not frozen, nothing pending. Updates the state if so."""
         if not self.quiet:
@@ -171,13 +204,14 @@ class QualityGate:
             if sa[0] != first or (n > 1 and not (np.diff(sa) == 1).all()):
                 return False
         ua = np.asarray(u, float)
-        if (spec.u_min is not None and (ua <= spec.u_min).any()) or \
-                (spec.u_max is not None and (ua >= spec.u_max).any()):
+        if (spec.u_min is not None and (ua <= spec.u_min).any()) or (
+            spec.u_max is not None and (ua >= spec.u_max).any()
+        ):
             return False
         ya = np.asarray(y, float)
         if spec.frozen:
             repeats = ya[1:] == ya[:-1]
-            if not repeats.any():   # the common case: runs of one, the first perhaps continuing
+            if not repeats.any():  # the common case: runs of one, the first perhaps continuing
                 if ya[0] == self.last_y and self.same + 1 >= spec.frozen:
                     return False
                 self.same = 1
@@ -186,7 +220,7 @@ class QualityGate:
         self.last_t, self.last_y = float(t[-1]), float(y[-1])
         if seq is not None:
             self.last_seq = seq[-1]
-        self._arrays = (ua, ya)   # handed on, so that nothing converts the lists again
+        self._arrays = (ua, ya)  # handed on, so that nothing converts the lists again
         return True
 
     def _runs_short(self, ya: Floats, n: int) -> bool:
@@ -217,7 +251,10 @@ class QualityGate:
         last_t = self.last_t
         if last_t is None:
             return self._first(t, u, y)
-        if not (t > last_t and t - last_t <= self._gap and self._u_min < u < self._u_max) or not self.quiet:
+        if (
+            not (t > last_t and t - last_t <= self._gap and self._u_min < u < self._u_max)
+            or not self.quiet
+        ):
             return False
         same = self.same + 1 if y == self.last_y else 1
         if same >= self._frozen:
@@ -248,8 +285,16 @@ class QualityGate:
             self._one(out, *heapq.heappop(self.heap))
         return out
 
-    def _push(self, out: Admitted, t: float, u: float, y: float, seq: int | None,
-              mode: str | None, quality: str | None = None) -> None:
+    def _push(
+        self,
+        out: Admitted,
+        t: float,
+        u: float,
+        y: float,
+        seq: int | None,
+        mode: str | None,
+        quality: str | None = None,
+    ) -> None:
         if self.last_t is not None and t <= self.last_t:
             self._refuse(out, "late" if t < self.last_t else "duplicate_t")
         elif any(h[0] == t for h in self.heap):
@@ -272,11 +317,19 @@ class QualityGate:
             flags = {**self.flags, condition: on}
             self._flagged = any(flags.values())
             self.flags = flags if self._flagged else _ALL_OFF
-            if condition != "warmup":   # implied by the gap or frozen event that started it
+            if condition != "warmup":  # implied by the gap or frozen event that started it
                 self._event(out, condition if on else f"{condition}_end", t, detail)
 
-    def _one(self, out: Admitted, t: float, u: float, y: float, seq: int | None,
-             mode: str | None, quality: str | None = None) -> None:
+    def _one(
+        self,
+        out: Admitted,
+        t: float,
+        u: float,
+        y: float,
+        seq: int | None,
+        mode: str | None,
+        quality: str | None = None,
+    ) -> None:
         last_t = self.last_t
         if last_t is not None and t <= last_t:
             self._refuse(out, "duplicate_t" if t == last_t else "t_backwards")
@@ -289,14 +342,18 @@ class QualityGate:
                     return
                 if seq > last + 1:
                     out.lost += seq - last - 1
-                    self._event(out, "sample_loss", t, f"{seq - last - 1} samples missing before seq {seq}")
+                    self._event(
+                        out, "sample_loss", t, f"{seq - last - 1} samples missing before seq {seq}"
+                    )
                 elif seq < last:
                     # time went on but seq went back: the publisher restarted its count
                     self._event(out, "seq_reset", t, f"seq went from {last} to {seq}")
             self.last_seq = seq
         self.last_t = t
         if last_t is not None and self.gap is not None and t - last_t > self.gap:
-            self._event(out, "gap", t, f"{t - last_t:g} s since the last sample (tolerance {self.gap:g} s)")
+            self._event(
+                out, "gap", t, f"{t - last_t:g} s since the last sample (tolerance {self.gap:g} s)"
+            )
             self.warm = self.warmup
         frozen_limit = self.spec.frozen
         if frozen_limit:
@@ -304,26 +361,63 @@ class QualityGate:
             self.last_y = y
             frozen = self.same >= frozen_limit
             if frozen != self.flags["frozen"]:
-                self._set(out, "frozen", frozen, t, f"y = {y!r} for {self.same} samples" if frozen else "y moves again")
+                self._set(
+                    out,
+                    "frozen",
+                    frozen,
+                    t,
+                    f"y = {y!r} for {self.same} samples" if frozen else "y moves again",
+                )
                 if not frozen:
-                    self.warm = self.warmup   # the model's lags hold the frozen values
-        self._set(out, "manual", mode == "manual", t, "mode is manual" if mode == "manual" else "mode is auto")
+                    self.warm = self.warmup  # the model's lags hold the frozen values
+        self._set(
+            out,
+            "manual",
+            mode == "manual",
+            t,
+            "mode is manual" if mode == "manual" else "mode is auto",
+        )
         lo, hi = self.spec.u_min, self.spec.u_max
         saturated = (lo is not None and u <= lo) or (hi is not None and u >= hi)
-        self._set(out, "saturated", saturated, t, f"u = {u!r} at its limit" if saturated else "u off its limits")
+        self._set(
+            out,
+            "saturated",
+            saturated,
+            t,
+            f"u = {u!r} at its limit" if saturated else "u off its limits",
+        )
         bad = quality == "bad"
         if bad != self.flags["bad_quality"]:
-            self._set(out, "bad_quality", bad, t, "the source marks the value bad" if bad else
-                      "the source's value is good again")
+            self._set(
+                out,
+                "bad_quality",
+                bad,
+                t,
+                "the source marks the value bad" if bad else "the source's value is good again",
+            )
             if not bad:
-                self.warm = self.warmup   # the model's lags hold the bad stretch's values
+                self.warm = self.warmup  # the model's lags hold the bad stretch's values
         uncertain = quality == "uncertain"
-        self._set(out, "uncertain", uncertain, t, "the source marks the value uncertain" if uncertain else
-                  "the source's value is no longer uncertain")
+        self._set(
+            out,
+            "uncertain",
+            uncertain,
+            t,
+            "the source marks the value uncertain"
+            if uncertain
+            else "the source's value is no longer uncertain",
+        )
         if uncertain:
             out.flagged["uncertain"] = out.flagged.get("uncertain", 0) + 1
-        self._set(out, "warmup", self.warm > 0, t, f"{self.warm} samples refill the model's lags" if self.warm else
-                  "model history valid again")
+        self._set(
+            out,
+            "warmup",
+            self.warm > 0,
+            t,
+            f"{self.warm} samples refill the model's lags"
+            if self.warm
+            else "model history valid again",
+        )
         reasons = [c for c in CONDITIONS if self.flags[c]]
         if self.warm:
             self.warm -= 1

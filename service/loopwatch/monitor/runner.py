@@ -71,9 +71,9 @@ class Output:
     alarms: list[AlarmMessage] = field(default_factory=list)
     # loop events (registry, commissioning, ack, shelve)
     events: list[LoopEventMessage] = field(default_factory=list)
-    health: list[HealthMessage] = field(default_factory=list)   # data-quality events
-    fit: bool = False       # training data are complete: run train() off the sample path
-    persist: bool = False   # something durable changed (baseline, alarm state): save now
+    health: list[HealthMessage] = field(default_factory=list)  # data-quality events
+    fit: bool = False  # training data are complete: run train() off the sample path
+    persist: bool = False  # something durable changed (baseline, alarm state): save now
 
 
 class LoopRunner:
@@ -85,8 +85,15 @@ class LoopRunner:
     loop's outputs go out in the order they were made (re-entrant: the call takes it again).
     """
 
-    def __init__(self, spec: LoopSpec, daemon: str, saved: Mapping[str, Any] | None = None, *,
-                 wall: Callable[[], float] = time.time, mono: Callable[[], float] = time.monotonic):
+    def __init__(
+        self,
+        spec: LoopSpec,
+        daemon: str,
+        saved: Mapping[str, Any] | None = None,
+        *,
+        wall: Callable[[], float] = time.time,
+        mono: Callable[[], float] = time.monotonic,
+    ):
         self.spec = spec
         # a runner's spec comes from the registry, which sets the id
         self.loop: str = spec.id  # type: ignore[assignment]
@@ -97,14 +104,22 @@ class LoopRunner:
         self.state = "training"
         self.reason: str | None = None
         # counts, and three maps of counts by reason, by condition and by flag
-        self.counters: dict[str, Any] = {"samples": 0, "tested": 0, "lost": 0, "training_restarts": 0, "alarms_raised": 0,
-                         "rejected": _NONE_YET, "untested": _NONE_YET, "flagged": _NONE_YET}   # made on the first count
-        self.last_t: float | None = None   # of the last sample
-        self.last_statistic: float | None = None   # of the last decision
+        self.counters: dict[str, Any] = {
+            "samples": 0,
+            "tested": 0,
+            "lost": 0,
+            "training_restarts": 0,
+            "alarms_raised": 0,
+            "rejected": _NONE_YET,
+            "untested": _NONE_YET,
+            "flagged": _NONE_YET,
+        }  # made on the first count
+        self.last_t: float | None = None  # of the last sample
+        self.last_statistic: float | None = None  # of the last decision
         self.stale = False
-        self.closed = False   # handed over to another daemon: input is no longer taken
+        self.closed = False  # handed over to another daemon: input is no longer taken
         self._arrival, self._seen = mono(), 0
-        self._commissioning: Commissioning | None = Commissioning()   # None once commissioned
+        self._commissioning: Commissioning | None = Commissioning()  # None once commissioned
         alarm_state, gate_state, events, lifecycle, outbox = None, None, 0, None, ()
         if saved is not None:
             events = int(saved.get("alarm", {}).get("events", 0))
@@ -112,10 +127,16 @@ class LoopRunner:
                 self._restore(saved)
                 alarm_state, gate_state = saved.get("alarm"), saved.get("quality")
                 lifecycle, outbox = saved.get("lifecycle"), saved.get("outbox", ())
-        self.alarms = Annunciator(self.loop, daemon, on_delay=spec.alarm.on_delay,
-                                  off_delay=spec.alarm.off_delay or spec.test.window,
-                                  state=alarm_state or {"events": events}, lifecycle=lifecycle,
-                                  outbox=outbox, wall=wall)
+        self.alarms = Annunciator(
+            self.loop,
+            daemon,
+            on_delay=spec.alarm.on_delay,
+            off_delay=spec.alarm.off_delay or spec.test.window,
+            state=alarm_state or {"events": events},
+            lifecycle=lifecycle,
+            outbox=outbox,
+            wall=wall,
+        )
         self.gate = QualityGate(spec.quality, warmup=self._warmup(), state=gate_state)
         self.assessor = _assessor(spec)
         self._encoder: StatsEncoder | None = None
@@ -127,13 +148,14 @@ class LoopRunner:
         th = self.detector.thresholds
         self._rejects: Callable[[float, float], tuple[bool, bool]]
         if th is not None and self.state in ("monitoring", "alarm"):
-            self._encoder = StatsEncoder(self.loop, self.daemon, th.lower, th.upper, th.mean_lower,
-                                         th.mean_upper)
+            self._encoder = StatsEncoder(
+                self.loop, self.daemon, th.lower, th.upper, th.mean_lower, th.mean_upper
+            )
             self._rejects = th.rejects
         else:
             self._encoder = None
             self._rejects = _undecided
-        self._step: Step = self.detector.step   # called only while there is an encoder
+        self._step: Step = self.detector.step  # called only while there is an encoder
         self._mean_alarms = self.spec.alarm.mean
 
     def _warmup(self) -> int:
@@ -151,8 +173,12 @@ class LoopRunner:
     def _restore(self, saved: Mapping[str, Any]) -> None:
         det = saved.get("detector")
         if det and "kernel" in det:
-            self.detector = Detector.from_state(det, self.spec if self.spec.describes(det.get("spec")) else None)
-            self.state = saved["state"] if saved.get("state") in ("monitoring", "alarm") else "monitoring"
+            self.detector = Detector.from_state(
+                det, self.spec if self.spec.describes(det.get("spec")) else None
+            )
+            self.state = (
+                saved["state"] if saved.get("state") in ("monitoring", "alarm") else "monitoring"
+            )
             self._commissioning = None
         elif saved.get("state") == "failed":
             self.state, self.reason = "failed", saved.get("reason")
@@ -160,23 +186,33 @@ class LoopRunner:
         else:
             self._commissioning = Commissioning(saved.get("training"))
             if self._commissioning.complete(self.spec.training.samples):
-                self.state = "fitting"   # stopped before the fit was in: the daemon fits at once
+                self.state = "fitting"  # stopped before the fit was in: the daemon fits at once
         for key in self.counters:
             if key in saved.get("counters", {}):
                 value = saved["counters"][key]
-                self.counters[key] = (dict(value) if value else _NONE_YET) if isinstance(value, dict) else value
+                self.counters[key] = (
+                    (dict(value) if value else _NONE_YET) if isinstance(value, dict) else value
+                )
         last = saved.get("last", {})
         self.last_t, self.last_statistic = last.get("t"), last.get("statistic")
 
     def to_state(self) -> dict[str, Any]:
         with self.lock:
-            state: dict[str, Any] = {"version": STATE_VERSION, "spec": self.spec.dump(),
-                     "state": self.state, "reason": self.reason, "alarm": self.alarms.to_state(),
-                     "lifecycle": {k: v.as_dict() for k, v in self.alarms.lifecycle.items()},
-                     "outbox": list(self.alarms.outbox), "quality": self.gate.to_state(),
-                     "counters": {k: (dict(v) if isinstance(v, Mapping) else v) for k, v in self.counters.items()},
-                     "last": {"t": self.last_t, "statistic": self.last_statistic},
-                     "detector": self.detector.to_state() if self.detector.fitted else None}
+            state: dict[str, Any] = {
+                "version": STATE_VERSION,
+                "spec": self.spec.dump(),
+                "state": self.state,
+                "reason": self.reason,
+                "alarm": self.alarms.to_state(),
+                "lifecycle": {k: v.as_dict() for k, v in self.alarms.lifecycle.items()},
+                "outbox": list(self.alarms.outbox),
+                "quality": self.gate.to_state(),
+                "counters": {
+                    k: (dict(v) if isinstance(v, Mapping) else v) for k, v in self.counters.items()
+                },
+                "last": {"t": self.last_t, "statistic": self.last_statistic},
+                "detector": self.detector.to_state() if self.detector.fitted else None,
+            }
             if self.state in ("training", "fitting") and self._commissioning is not None:
                 state["training"] = self._commissioning.to_state()
             return state
@@ -197,7 +233,7 @@ class LoopRunner:
         Nothing is cleared: the alarm state goes with the loop to its next owner."""
         with self.lock:
             self.closed = True
-            self._encoder = None   # the fast path now declines, and feed() drops
+            self._encoder = None  # the fast path now declines, and feed() drops
             return self.to_state()
 
     def done_until(self) -> float | None:
@@ -240,13 +276,17 @@ class LoopRunner:
                 return out
             if self.stale:
                 self.stale = False
-                out.health.append(self._health("stale_end", float(block.t[0]), "samples arrive again"))
+                out.health.append(
+                    self._health("stale_end", float(block.t[0]), "samples arrive again")
+                )
             self.counters["samples"] += len(block.t)
             if self.state == "fitting":
                 # held back and tested once the fit is in: its stats come then
                 self._training_set().hold(block)
                 return out
-            admitted = self.gate.admit(block.t, block.u, block.y, block.seq, block.mode, block.quality)
+            admitted = self.gate.admit(
+                block.t, block.u, block.y, block.seq, block.mode, block.quality
+            )
             self._account(out, admitted)
             if not len(admitted.t):
                 return out
@@ -279,17 +319,29 @@ class LoopRunner:
                 self.assessor.add(t, u, y)
             alarm, mean_alarm = self._rejects(stat, mean)
             calm = self.alarms.calm
-            if stat == stat and calm is not None and alarm == calm[0] and (
-                    not self._mean_alarms or mean_alarm == calm[1]):
+            if (
+                stat == stat
+                and calm is not None
+                and alarm == calm[0]
+                and (not self._mean_alarms or mean_alarm == calm[1])
+            ):
                 self.last_t = t
                 self.last_statistic = stat
-                return encoder.single(self.state, t, residual, variance, stat, alarm, mean, mean_alarm)
+                return encoder.single(
+                    self.state, t, residual, variance, stat, alarm, mean, mean_alarm
+                )
             out = Output()
             self._decided(out, t, (residual, variance, stat, mean), alarm, mean_alarm)
             return out
 
-    def _decided(self, out: Output, t: float, r: tuple[float, float, float, float], alarm: bool,
-                 mean_alarm: bool) -> None:
+    def _decided(
+        self,
+        out: Output,
+        t: float,
+        r: tuple[float, float, float, float],
+        alarm: bool,
+        mean_alarm: bool,
+    ) -> None:
         """Decisions and stats of one tested sample (``r`` is what the detector's update gave)."""
         # only while testing, so fitted: the thresholds are there (no check on the sample path)
         th: Thresholds = self.detector.thresholds  # type: ignore[assignment]
@@ -299,10 +351,21 @@ class LoopRunner:
         if self.spec.alarm.mean:
             self._decide(out, "mean", mean_alarm, t, mean, th.mean_lower, th.mean_upper)
         self._note(t, raw_stat)
-        out.stats = {**self._head(), "state": self.state, "t": t, "residual": residual,
-                     "variance": variance, "statistic": stat, "lower": th.lower, "upper": th.upper,
-                     "alarm": alarm, "mean_statistic": mean, "mean_lower": th.mean_lower,
-                     "mean_upper": th.mean_upper, "mean_alarm": mean_alarm}
+        out.stats = {
+            **self._head(),
+            "state": self.state,
+            "t": t,
+            "residual": residual,
+            "variance": variance,
+            "statistic": stat,
+            "lower": th.lower,
+            "upper": th.upper,
+            "alarm": alarm,
+            "mean_statistic": mean,
+            "mean_lower": th.mean_lower,
+            "mean_upper": th.mean_upper,
+            "mean_alarm": mean_alarm,
+        }
 
     def _account(self, out: Output, a: Admitted) -> None:
         c = self.counters
@@ -316,32 +379,70 @@ class LoopRunner:
         for e in a.events:
             out.health.append(self._health(e["event"], e["t"], e["detail"]))
         for reason, n in a.rejected.items():
-            out.health.append(self._health("rejected", float(a.t[-1]) if len(a.t) else None,
-                                           f"{n} sample(s) of one message refused", reason=reason))
+            out.health.append(
+                self._health(
+                    "rejected",
+                    float(a.t[-1]) if len(a.t) else None,
+                    f"{n} sample(s) of one message refused",
+                    reason=reason,
+                )
+            )
 
     def _head(self) -> Head:
         return {"loop": self.loop, "daemon": self.daemon}
 
-    def _health(self, event: str, t: float | None, detail: str, *,
-                reason: str | None = None) -> HealthMessage:
-        return {"loop": self.loop, "daemon": self.daemon, "event": event, "reason": reason, "t": t,
-                "detail": detail}
+    def _health(
+        self, event: str, t: float | None, detail: str, *, reason: str | None = None
+    ) -> HealthMessage:
+        return {
+            "loop": self.loop,
+            "daemon": self.daemon,
+            "event": event,
+            "reason": reason,
+            "t": t,
+            "detail": detail,
+        }
 
     def _untested_stats(self, t: Samples, batch: bool) -> StatsMessage:
         th = self.detector.thresholds
-        lower, upper, mean_lower, mean_upper = ((th.lower, th.upper, th.mean_lower, th.mean_upper)
-                                                if th is not None else (None, None, None, None))
+        lower, upper, mean_lower, mean_upper = (
+            (th.lower, th.upper, th.mean_lower, th.mean_upper)
+            if th is not None
+            else (None, None, None, None)
+        )
         if batch:
             n = len(t)
             none, false = np.full(n, np.nan), np.zeros(n, bool)
-            return {**self._head(), "state": self.state, "t": np.asarray(t, float), "residual": none,
-                    "variance": none, "statistic": none, "mean_statistic": none, "alarm": false,
-                    "mean_alarm": false, "lower": lower, "upper": upper, "mean_lower": mean_lower,
-                    "mean_upper": mean_upper}
-        return {**self._head(), "state": self.state, "t": float(t[0]), "residual": None,
-                "variance": None, "statistic": None, "mean_statistic": None, "alarm": False,
-                "mean_alarm": False, "lower": lower, "upper": upper, "mean_lower": mean_lower,
-                "mean_upper": mean_upper}
+            return {
+                **self._head(),
+                "state": self.state,
+                "t": np.asarray(t, float),
+                "residual": none,
+                "variance": none,
+                "statistic": none,
+                "mean_statistic": none,
+                "alarm": false,
+                "mean_alarm": false,
+                "lower": lower,
+                "upper": upper,
+                "mean_lower": mean_lower,
+                "mean_upper": mean_upper,
+            }
+        return {
+            **self._head(),
+            "state": self.state,
+            "t": float(t[0]),
+            "residual": None,
+            "variance": None,
+            "statistic": None,
+            "mean_statistic": None,
+            "alarm": False,
+            "mean_alarm": False,
+            "lower": lower,
+            "upper": upper,
+            "mean_lower": mean_lower,
+            "mean_upper": mean_upper,
+        }
 
     def _collect(self, out: Output, a: Admitted, batch: bool) -> None:
         need = self.spec.training.samples
@@ -365,7 +466,9 @@ class LoopRunner:
             self._decided(out, a.t[0], r, *th.rejects(r[2], r[3]))
             return
         n = len(a.t)
-        u, y = a.arrays if a.arrays is not None else (np.asarray(a.u, float), np.asarray(a.y, float))
+        u, y = (
+            a.arrays if a.arrays is not None else (np.asarray(a.u, float), np.asarray(a.y, float))
+        )
         res = det.process(u, y, tested=a.tested, resets=a.resets)
         tested = np.ones(n, bool) if a.tested is None else np.array(a.tested)
         stat, mean = res.statistic, res.mean_statistic
@@ -374,38 +477,77 @@ class LoopRunner:
         t = np.asarray(a.t, float)
         self._decide_array(out, "variance", res.alarm, decided, t, stat, th.lower, th.upper)
         if self.spec.alarm.mean:
-            self._decide_array(out, "mean", res.mean_alarm, decided, t, mean, th.mean_lower, th.mean_upper)
+            self._decide_array(
+                out, "mean", res.mean_alarm, decided, t, mean, th.mean_lower, th.mean_upper
+            )
         if decided[-1] or decided.any():
             last = n - 1 if decided[-1] else int(np.flatnonzero(decided)[-1])
             self._note(float(t[last]), float(stat[last]))
         if not batch and n == 1:
             # one sample in (released by the reorder buffer, say): the scalar form, as always
-            out.stats = {**self._head(), "state": self.state, "t": float(t[0]),
-                         "residual": finite_or_none(float(res.residual[0])),
-                         "variance": finite_or_none(float(res.variance[0])),
-                         "statistic": finite_or_none(float(stat[0])),
-                         "mean_statistic": finite_or_none(float(mean[0])),
-                         "alarm": bool(res.alarm[0]), "mean_alarm": bool(res.mean_alarm[0]),
-                         "lower": th.lower, "upper": th.upper, "mean_lower": th.mean_lower,
-                         "mean_upper": th.mean_upper}
+            out.stats = {
+                **self._head(),
+                "state": self.state,
+                "t": float(t[0]),
+                "residual": finite_or_none(float(res.residual[0])),
+                "variance": finite_or_none(float(res.variance[0])),
+                "statistic": finite_or_none(float(stat[0])),
+                "mean_statistic": finite_or_none(float(mean[0])),
+                "alarm": bool(res.alarm[0]),
+                "mean_alarm": bool(res.mean_alarm[0]),
+                "lower": th.lower,
+                "upper": th.upper,
+                "mean_lower": th.mean_lower,
+                "mean_upper": th.mean_upper,
+            }
             return
         # a batch's numbers stay arrays (NaN where nothing was decided): wire.encode packs them
-        out.stats = {**self._head(), "state": self.state, "t": t, "residual": res.residual,
-                     "variance": res.variance, "statistic": stat, "mean_statistic": mean,
-                     "alarm": res.alarm, "mean_alarm": res.mean_alarm, "lower": th.lower,
-                     "upper": th.upper, "mean_lower": th.mean_lower, "mean_upper": th.mean_upper}
+        out.stats = {
+            **self._head(),
+            "state": self.state,
+            "t": t,
+            "residual": res.residual,
+            "variance": res.variance,
+            "statistic": stat,
+            "mean_statistic": mean,
+            "alarm": res.alarm,
+            "mean_alarm": res.mean_alarm,
+            "lower": th.lower,
+            "upper": th.upper,
+            "mean_lower": th.mean_lower,
+            "mean_upper": th.mean_upper,
+        }
 
     # -- alarms -------------------------------------------------------------------------------
 
-    def _decide(self, out: Output, test: str, rejected: bool, t: float, stat: float | None,
-                lower: float, upper: float) -> None:
+    def _decide(
+        self,
+        out: Output,
+        test: str,
+        rejected: bool,
+        t: float,
+        stat: float | None,
+        lower: float,
+        upper: float,
+    ) -> None:
         event = self.alarms.observe(test, rejected, t=t, statistic=stat, lower=lower, upper=upper)
         if event is not None:
             self._transition(out, event)
 
-    def _decide_array(self, out: Output, test: str, decisions: Flags, tested: Flags, t: Floats,
-                      stat: Floats, lower: float, upper: float) -> None:
-        for event in self.alarms.observe_many(test, decisions, tested, t, stat, lower=lower, upper=upper):
+    def _decide_array(
+        self,
+        out: Output,
+        test: str,
+        decisions: Flags,
+        tested: Flags,
+        t: Floats,
+        stat: Floats,
+        lower: float,
+        upper: float,
+    ) -> None:
+        for event in self.alarms.observe_many(
+            test, decisions, tested, t, stat, lower=lower, upper=upper
+        ):
             self._transition(out, event)
 
     def _transition(self, out: Output, event: AlarmTransition) -> None:
@@ -445,7 +587,9 @@ class LoopRunner:
             out = Output(persist=True)
             if name == "ack":
                 acked = self.alarms.acknowledge(tests)
-                out.events.append({**self._head(), "event": "acknowledged", "reason": ",".join(acked) or None})
+                out.events.append(
+                    {**self._head(), "event": "acknowledged", "reason": ",".join(acked) or None}
+                )
                 return out, {"result": "ok", "acknowledged": acked}
             if name == "shelve":
                 try:
@@ -453,8 +597,13 @@ class LoopRunner:
                 except ValueError:
                     raise ValueError(f"minutes={params.get('minutes')!r} is not a number") from None
                 until = self.alarms.shelve(tests, minutes)
-                out.events.append({**self._head(), "event": "shelved",
-                                   "reason": f"{','.join(tests)} until {until:.0f}"})
+                out.events.append(
+                    {
+                        **self._head(),
+                        "event": "shelved",
+                        "reason": f"{','.join(tests)} until {until:.0f}",
+                    }
+                )
                 return out, {"result": "ok", "shelved": tests, "until": until}
             if name == "unshelve":
                 for t in tests:
@@ -466,9 +615,13 @@ class LoopRunner:
     def _unshelve(self, out: Output, test: str) -> None:
         """After shelving: annunciate the alarm's current state if operators have not seen it."""
         th = self.detector.thresholds
-        event = self.alarms.unshelve(test, t=self.last_t, statistic=self.last_statistic,
-                                     lower=th.lower if th is not None else None,
-                                     upper=th.upper if th is not None else None)
+        event = self.alarms.unshelve(
+            test,
+            t=self.last_t,
+            statistic=self.last_statistic,
+            lower=th.lower if th is not None else None,
+            upper=th.upper if th is not None else None,
+        )
         if event is not None:
             out.alarms.append(event)
             out.persist = True
@@ -479,13 +632,18 @@ class LoopRunner:
         with self.lock:
             out = Output()
             # the sample path keeps no clock: the timer notes when the sample count last moved
-            now, seen = self.mono(), self.counters["samples"] + sum(self.counters["rejected"].values())
+            now, seen = (
+                self.mono(),
+                self.counters["samples"] + sum(self.counters["rejected"].values()),
+            )
             if seen != self._seen:
                 self._seen, self._arrival = seen, now
             elif not self.stale and now - self._arrival > self.spec.quality.stale:
                 self._go_stale(out, f"no sample for {self.spec.quality.stale:g} s")
             for test in self.alarms.expired():
-                out.events.append({**self._head(), "event": "unshelved", "reason": f"{test}: time is up"})
+                out.events.append(
+                    {**self._head(), "event": "unshelved", "reason": f"{test}: time is up"}
+                )
                 self._unshelve(out, test)
                 out.persist = True
             return out
@@ -547,13 +705,15 @@ class LoopRunner:
                 if isinstance(item, Admitted):
                     admitted, batch = item, True
                 else:
-                    admitted = self.gate.admit(item.t, item.u, item.y, item.seq, item.mode, item.quality)
+                    admitted = self.gate.admit(
+                        item.t, item.u, item.y, item.seq, item.mode, item.quality
+                    )
                     batch = item.batch
                     self._account(step, admitted)
                     self._assess_later(admitted, item.mode)
                 if len(admitted.t):
                     self._test(step, admitted, batch)
-                    if step.stats is not None:   # _test always sets them
+                    if step.stats is not None:  # _test always sets them
                         out.backlog.append(step.stats)
                 out.alarms.extend(step.alarms)
                 out.health.extend(step.health)
@@ -596,8 +756,11 @@ class LoopRunner:
         """Copy admitted samples into the assessments' horizon."""
         if self.assessor is not None and len(admitted.t):
             # the modes line up with the admitted samples unless the gate refused some
-            manual = ([m == "manual" for m in mode]
-                      if mode is not None and len(mode) == len(admitted.t) else None)
+            manual = (
+                [m == "manual" for m in mode]
+                if mode is not None and len(mode) == len(admitted.t)
+                else None
+            )
             self.assessor.extend(admitted.t, admitted.u, admitted.y, manual)
 
     def assessment_due(self) -> Snapshot | None:
@@ -611,24 +774,41 @@ class LoopRunner:
         with self.lock:
             out = Output()
             if self.assessor is not None and not self.closed:
-                out.events = [{**self._head(), "event": e["event"], "reason": e["reason"]}
-                              for e in self.assessor.apply(result)]
+                out.events = [
+                    {**self._head(), "event": e["event"], "reason": e["reason"]}
+                    for e in self.assessor.apply(result)
+                ]
             return out
 
     def status(self) -> LoopStatusMessage:
         with self.lock:
             alarm_detail = self.alarms.detail()
             quality = {**self.gate.flags, "stale": self.stale, "gap_tolerance": self.gate.gap}
-            return {"loop": self.loop, "daemon": self.daemon, "state": self.state, "reason": self.reason,
-                    "t": self.last_t, "statistic": self.last_statistic,
-                    "severity": self.severity(), "params": self.detector.params(),
-                    "alarms": self.alarms.active, "alarm_detail": alarm_detail, "quality": quality,
-                    "assessments": self.assessor.status() if self.assessor is not None else None,
-                    "counters": {**{k: (dict(v) if isinstance(v, Mapping) else v) for k, v in self.counters.items()},
-                                 "training_collected": len(self._commissioning.t)
-                                 if self._commissioning is not None else 0,
-                                 "training_needed": self.spec.training.samples,
-                                 "alarm_events": self.alarms.events}}
+            return {
+                "loop": self.loop,
+                "daemon": self.daemon,
+                "state": self.state,
+                "reason": self.reason,
+                "t": self.last_t,
+                "statistic": self.last_statistic,
+                "severity": self.severity(),
+                "params": self.detector.params(),
+                "alarms": self.alarms.active,
+                "alarm_detail": alarm_detail,
+                "quality": quality,
+                "assessments": self.assessor.status() if self.assessor is not None else None,
+                "counters": {
+                    **{
+                        k: (dict(v) if isinstance(v, Mapping) else v)
+                        for k, v in self.counters.items()
+                    },
+                    "training_collected": len(self._commissioning.t)
+                    if self._commissioning is not None
+                    else 0,
+                    "training_needed": self.spec.training.samples,
+                    "alarm_events": self.alarms.events,
+                },
+            }
 
 
 def _assessor(spec: LoopSpec) -> Assessor | None:
@@ -637,6 +817,7 @@ def _assessor(spec: LoopSpec) -> Assessor | None:
         return None
     q = spec.quality
     limits = (q.u_min, q.u_max) if q.u_min is not None and q.u_max is not None else None
-    nk = spec.model.nk   # 'auto' before the fit: the dead time is not known
-    return Assessor(spec.assess, dead_time=nk if isinstance(nk, int) and nk else None,
-                    u_limits=limits)
+    nk = spec.model.nk  # 'auto' before the fit: the dead time is not known
+    return Assessor(
+        spec.assess, dead_time=nk if isinstance(nk, int) and nk else None, u_limits=limits
+    )

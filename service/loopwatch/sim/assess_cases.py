@@ -70,7 +70,7 @@ def _closed_loop_poles(c0: float, c1: float) -> np.ndarray:
     # A(q)(1 - q^-1) + B(q)(c0 + c1 q^-1), in powers of q^-1
     char = np.zeros(DELAY + 3)
     char[:3] += np.convolve([1.0, -p], [1.0, -1.0])
-    char[DELAY + 1: DELAY + 3] += b0 * np.array([c0, c1])
+    char[DELAY + 1 : DELAY + 3] += b0 * np.array([c0, c1])
     return np.roots(char)
 
 
@@ -119,12 +119,23 @@ def simulate_case(name: str, seed: int = 0) -> Case:
         phase = rng.uniform(0, 2 * np.pi)
         d = d + np.sin(2 * np.pi * np.arange(total) * SAMPLE_TIME / period + phase)
     steps = random_steps(LEVEL - 5, LEVEL + 5, min_hold=300, max_hold=900, seed=seed)
-    setpoint = np.array([steps(k) for k in range(total)]) if name == "healthy_steps" \
+    setpoint = (
+        np.array([steps(k) for k in range(total)])
+        if name == "healthy_steps"
         else np.full(total, LEVEL)
+    )
     setpoint[50:] += KICK
     reference = setpoint - d
-    loop = fopdt(seed, gain=GAIN, tau=TAU, delay=DELAY, noise_std=NOISE, dt=SAMPLE_TIME,
-                 tauc=LAMBDA, reference=lambda k: float(reference[k]))
+    loop = fopdt(
+        seed,
+        gain=GAIN,
+        tau=TAU,
+        delay=DELAY,
+        noise_std=NOISE,
+        dt=SAMPLE_TIME,
+        tauc=LAMBDA,
+        reference=lambda k: float(reference[k]),
+    )
     if name == "aggressive":
         (c0, c1), period_samples = aggressive_controller(loop.c0, loop.c1)
         loop.c0, loop.c1 = c0, c1
@@ -138,7 +149,17 @@ def simulate_case(name: str, seed: int = 0) -> Case:
     keep = slice(WARM_UP, None)
     valve = name.startswith(("stiction_", "deadband_"))
     # a sticking valve's loop may or may not limit-cycle: no oscillation verdict is expected
-    truth = {"oscillating": None if valve else name.startswith(("aggressive", "external_")),
-             "stiction": valve}
-    return Case(name, trace.u[keep], trace.y[keep] + d[keep], setpoint[keep], SAMPLE_TIME,
-                DELAY + 1, truth, period)
+    truth = {
+        "oscillating": None if valve else name.startswith(("aggressive", "external_")),
+        "stiction": valve,
+    }
+    return Case(
+        name,
+        trace.u[keep],
+        trace.y[keep] + d[keep],
+        setpoint[keep],
+        SAMPLE_TIME,
+        DELAY + 1,
+        truth,
+        period,
+    )

@@ -38,8 +38,10 @@ PAPER_MODEL = plants.PAPER_MODEL
 
 # plant keywords that a loop spec may not set: the controller is a pair, and the sample period
 # is set by --rate for every loop alike
-_NOT_SETTABLE = {"controller": "the controller is a pair (c0, c1) and cannot be given here",
-                 "dt": "the sample period is 1/--rate for every loop"}
+_NOT_SETTABLE = {
+    "controller": "the controller is a pair (c0, c1) and cannot be given here",
+    "dt": "the sample period is 1/--rate for every loop",
+}
 
 
 class UsageError(ValueError):
@@ -48,6 +50,7 @@ class UsageError(ValueError):
 
 # -- loop specs ------------------------------------------------------------------------------------
 
+
 @dataclass(frozen=True)
 class LoopDef:
     """One ``ID=KIND[:key=value,...]`` loop spec, parsed."""
@@ -55,7 +58,7 @@ class LoopDef:
     id: str
     kind: str
     kwargs: dict = field(default_factory=dict)
-    seed: int | None = None   # given in the spec; else derived from --seed and the id
+    seed: int | None = None  # given in the spec; else derived from --seed and the id
     text: str = ""
 
     def plant(self, seed: int | None = None) -> plants.ClosedLoop:
@@ -68,8 +71,12 @@ def _parameters(kind: str) -> dict[str, inspect.Parameter]:
     params = {}
     for name, p in inspect.signature(plants.PLANTS[kind]).parameters.items():
         if p.kind is inspect.Parameter.VAR_KEYWORD:
-            params.update({k: inspect.Parameter(k, inspect.Parameter.KEYWORD_ONLY, default=v)
-                           for k, v in plants.SIMC_OPTIONS.items()})
+            params.update(
+                {
+                    k: inspect.Parameter(k, inspect.Parameter.KEYWORD_ONLY, default=v)
+                    for k, v in plants.SIMC_OPTIONS.items()
+                }
+            )
         elif name != "seed":
             params[name] = p
     return params
@@ -96,15 +103,19 @@ def parse_loop(text: str) -> LoopDef:
     if not sep or not ident:
         raise UsageError(f"{where}: expected ID=KIND[:key=value,...], e.g. area1/dcmotor1=dc_motor")
     if not is_loop_id(ident):
-        raise UsageError(f"{where}: loop id {ident!r} must be '/'-separated chunks of [A-Za-z0-9_-]")
+        raise UsageError(
+            f"{where}: loop id {ident!r} must be '/'-separated chunks of [A-Za-z0-9_-]"
+        )
     kind, _, params = rest.partition(":")
     kind = kind.strip()
     if kind not in plants.PLANTS:
-        raise UsageError(f"{where}: unknown plant kind {kind!r}; expected one of {', '.join(sorted(plants.PLANTS))}")
+        raise UsageError(
+            f"{where}: unknown plant kind {kind!r}; expected one of {', '.join(sorted(plants.PLANTS))}"
+        )
     allowed = _parameters(kind)
     kwargs: dict = {}
     seed = None
-    for item in (params.split(",") if params.strip() else []):
+    for item in params.split(",") if params.strip() else []:
         name, eq, value = item.partition("=")
         name = name.strip()
         if not eq or not name:
@@ -113,7 +124,9 @@ def parse_loop(text: str) -> LoopDef:
             raise UsageError(f"{where}: {name!r} cannot be set: {_NOT_SETTABLE[name]}")
         if name != "seed" and name not in allowed:
             names = sorted(["seed", *(n for n in allowed if n not in _NOT_SETTABLE)])
-            raise UsageError(f"{where}: unknown parameter {name!r} of {kind}; expected one of {', '.join(names)}")
+            raise UsageError(
+                f"{where}: unknown parameter {name!r} of {kind}; expected one of {', '.join(names)}"
+            )
         number = _number(value, f"{where}: {name}")
         integer = name == "seed" or type(allowed[name].default) is int
         if integer and not isinstance(number, int):
@@ -126,7 +139,7 @@ def parse_loop(text: str) -> LoopDef:
             kwargs[name] = number
     loop = LoopDef(ident, kind, kwargs, seed, text)
     try:
-        loop.plant()   # the plant's own checks (time_scale > 0, ...), now rather than mid-run
+        loop.plant()  # the plant's own checks (time_scale > 0, ...), now rather than mid-run
     except (ValueError, TypeError) as exc:
         raise UsageError(f"{where}: {exc}") from None
     return loop
@@ -161,8 +174,9 @@ def _sample_index(text: str, rate: float, where: str) -> int:
             raise ValueError
         return index
     except ValueError:
-        raise UsageError(f"{where}: {text!r} is neither seconds ('120s') nor a sample index ('1200'), "
-                         "both >= 0") from None
+        raise UsageError(
+            f"{where}: {text!r} is neither seconds ('120s') nor a sample index ('1200'), both >= 0"
+        ) from None
 
 
 def _known_loop(loop: str, loop_ids, where: str) -> str:
@@ -177,7 +191,9 @@ def parse_fault(text: str, rate: float, loop_ids) -> tuple[str, plants.Fault]:
     loop, sep, rest = text.partition("@")
     when, sep2, spec = rest.partition(":")
     if not sep or not sep2 or not spec.strip():
-        raise UsageError(f"{where}: expected LOOP@WHEN:KIND[:magnitude], e.g. area1/dcmotor1@120s:poles")
+        raise UsageError(
+            f"{where}: expected LOOP@WHEN:KIND[:magnitude], e.g. area1/dcmotor1@120s:poles"
+        )
     _known_loop(loop.strip(), loop_ids, where)
     if "@" in spec:
         raise UsageError(f"{where}: give the time once, after the loop id")
@@ -195,7 +211,9 @@ def parse_manual(text: str, rate: float, loop_ids) -> tuple[str, int, int]:
     loop, sep, rest = text.partition("@")
     m = re.fullmatch(r"\s*([0-9.eE+]+)s?\s*-\s*([0-9.eE+]+)s?\s*", rest)
     if not sep or m is None:
-        raise UsageError(f"{where}: expected LOOP@START-END in seconds, e.g. area1/dcmotor1@300-360")
+        raise UsageError(
+            f"{where}: expected LOOP@START-END in seconds, e.g. area1/dcmotor1@300-360"
+        )
     _known_loop(loop.strip(), loop_ids, where)
     try:
         start, end = float(m.group(1)), float(m.group(2))
@@ -208,6 +226,7 @@ def parse_manual(text: str, rate: float, loop_ids) -> tuple[str, int, int]:
 
 # -- registry entries ------------------------------------------------------------------------------
 
+
 def _delay_nk(plant: plants.ClosedLoop) -> int:
     """The ``nk`` that fits the plant: its dead time plus the hold's one sample."""
     nonzero = np.flatnonzero(np.abs(plant.process_b) > 0)
@@ -217,8 +236,11 @@ def _delay_nk(plant: plants.ClosedLoop) -> int:
 def model_for(loop: LoopDef) -> dict:
     """The model section for a loop: the paper's (13) for the nominal DC motor, else identified."""
     plant = loop.plant()
-    if (loop.kind == "dc_motor" and np.allclose(plant.process_a, plants.DC_MOTOR_A)
-            and np.allclose(plant.process_b, plants.DC_MOTOR_B)):
+    if (
+        loop.kind == "dc_motor"
+        and np.allclose(plant.process_a, plants.DC_MOTOR_A)
+        and np.allclose(plant.process_b, plants.DC_MOTOR_B)
+    ):
         return {**PAPER_MODEL, "a": list(PAPER_MODEL["a"]), "b": list(PAPER_MODEL["b"])}
     return {"na": 1, "nb": 1, "nk": _delay_nk(plant)}
 
@@ -229,20 +251,29 @@ def liveliness_key(key: str) -> str:
     return f"{key}/alive"
 
 
-def registry_entries(loops, *, key_pattern: str = DEFAULT_KEY_PATTERN, training_samples: int = 3000,
-                     window: int = 500, level: float = 0.001, lags: int = 20) -> list[dict]:
+def registry_entries(
+    loops,
+    *,
+    key_pattern: str = DEFAULT_KEY_PATTERN,
+    training_samples: int = 3000,
+    window: int = 500,
+    level: float = 0.001,
+    lags: int = 20,
+) -> list[dict]:
     """Registry entries matching what :func:`main` publishes for ``loops`` (specs or strings)."""
     entries = []
     for loop in parse_loops(loops):
-        entries.append({
-            "id": loop.id,
-            "samples": key_pattern.format(loop=loop.id),
-            "model": model_for(loop),
-            "undermodelling": {"lags": lags},
-            "training": {"samples": training_samples},
-            "test": {"window": window, "level": level},
-            "quality": {"liveliness": liveliness_key(key_pattern.format(loop=loop.id))},
-        })
+        entries.append(
+            {
+                "id": loop.id,
+                "samples": key_pattern.format(loop=loop.id),
+                "model": model_for(loop),
+                "undermodelling": {"lags": lags},
+                "training": {"samples": training_samples},
+                "test": {"window": window, "level": level},
+                "quality": {"liveliness": liveliness_key(key_pattern.format(loop=loop.id))},
+            }
+        )
     return entries
 
 

@@ -60,7 +60,9 @@ class Fault:
         try:
             at = operator.index(self.at)
         except TypeError:
-            raise ValueError(f"fault 'at' must be an integer sample index, got {self.at!r}") from None
+            raise ValueError(
+                f"fault 'at' must be an integer sample index, got {self.at!r}"
+            ) from None
         if at < 0:
             raise ValueError(f"fault 'at' must be >= 0, got {at}")
         object.__setattr__(self, "at", at)
@@ -110,11 +112,15 @@ class Fault:
             try:
                 at = int(at_text.strip())
             except ValueError:
-                raise ValueError(f"bad fault spec {text!r}: 'at' {at_text!r} is not an integer") from None
+                raise ValueError(
+                    f"bad fault spec {text!r}: 'at' {at_text!r} is not an integer"
+                ) from None
         parts = [p.strip() for p in spec.split(":")]
         kind = parts[0].lower()
         if kind not in FAULT_KINDS:
-            raise ValueError(f"bad fault spec {text!r}: unknown kind {parts[0]!r}; expected one of {FAULT_KINDS}")
+            raise ValueError(
+                f"bad fault spec {text!r}: unknown kind {parts[0]!r}; expected one of {FAULT_KINDS}"
+            )
         max_parts = 3 if kind == "stiction" else 2
         if len(parts) > max_parts:
             raise ValueError(f"bad fault spec {text!r}: too many ':' fields for {kind!r}")

@@ -104,10 +104,10 @@ PAPER_MODEL = {"a": [-0.8930], "b": [0.1067], "nk": 1}
 _NOISE_BLOCK = 4096
 
 
-
 # --------------------------------------------------------------------------
 # Trace
 # --------------------------------------------------------------------------
+
 
 @dataclass
 class Trace:
@@ -134,6 +134,7 @@ class Trace:
 # --------------------------------------------------------------------------
 # Polynomial helpers
 # --------------------------------------------------------------------------
+
 
 def _as_poly(coeffs: Iterable[float], name: str) -> np.ndarray:
     arr = np.asarray(list(coeffs), dtype=np.float64)
@@ -162,7 +163,7 @@ def _map_poles(a: np.ndarray, exponent: float, *, dominant_only: bool = False) -
         if abs(p.imag) < 1e-12 and p.real < 0:
             raise ValueError(f"cannot rescale the time constant of a negative real pole {p.real:g}")
         if p != 0:
-            poles[i] = p ** exponent
+            poles[i] = p**exponent
     new = np.poly(poles)
     if np.max(np.abs(new.imag)) > 1e-9:
         raise ValueError("pole mapping gave complex polynomial coefficients")
@@ -173,7 +174,9 @@ def _first_order_zoh(tau: float, dt: float) -> float:
     return math.exp(-dt / tau)
 
 
-def simc_pi(gain: float, tau: float, theta: float, dt: float, tauc: float | None = None) -> tuple[float, float]:
+def simc_pi(
+    gain: float, tau: float, theta: float, dt: float, tauc: float | None = None
+) -> tuple[float, float]:
     """SIMC PI for ``K e^{-theta s}/(tau s + 1)``, in velocity form ``(c0, c1)``.
 
     ``Kc = tau / (K (tauc + theta))``, ``Ti = min(tau, 4 (tauc + theta))``,
@@ -193,6 +196,7 @@ def simc_pi(gain: float, tau: float, theta: float, dt: float, tauc: float | None
 # --------------------------------------------------------------------------
 # Closed loop
 # --------------------------------------------------------------------------
+
 
 class ClosedLoop:
     """Streaming simulator of a discrete process under a velocity-form PI.
@@ -337,9 +341,11 @@ class ClosedLoop:
         return np.asarray(self._b, dtype=np.float64)
 
     def __repr__(self) -> str:
-        return (f"ClosedLoop(name={self.name!r}, b={self.process_b.tolist()}, "
-                f"a={self.process_a.tolist()}, c0={self.c0}, c1={self.c1}, "
-                f"noise_std={self.noise_std}, dt={self.dt}, k={self.k})")
+        return (
+            f"ClosedLoop(name={self.name!r}, b={self.process_b.tolist()}, "
+            f"a={self.process_a.tolist()}, c0={self.c0}, c1={self.c1}, "
+            f"noise_std={self.noise_std}, dt={self.dt}, k={self.k})"
+        )
 
     # ---- faults ---------------------------------------------------------
 
@@ -477,14 +483,19 @@ class ClosedLoop:
         step = self.step
         for i in range(n):
             out[i] = step()
-        return Trace(out[:, 0].copy(), out[:, 1].copy(), out[:, 2].copy(), out[:, 3].copy(), self.dt)
+        return Trace(
+            out[:, 0].copy(), out[:, 1].copy(), out[:, 2].copy(), out[:, 3].copy(), self.dt
+        )
 
 
 # --------------------------------------------------------------------------
 # Plants
 # --------------------------------------------------------------------------
 
-def _controller(controller: Sequence[float] | None, default: tuple[float, float]) -> tuple[float, float]:
+
+def _controller(
+    controller: Sequence[float] | None, default: tuple[float, float]
+) -> tuple[float, float]:
     if controller is None:
         return default
     c = tuple(float(v) for v in controller)
@@ -550,9 +561,16 @@ def dc_motor(
         a_fault = _map_poles(a_fault, 1.0 / time_scale)
     valve = 0.02 / abs(gain) if gain else 0.02
     return ClosedLoop(
-        b, a, *_controller(controller, DC_MOTOR_PI),
-        reference=reference, noise_std=noise_std, dt=dt, seed=seed,
-        u_min=u_min, u_max=u_max, faulty_a=a_fault,
+        b,
+        a,
+        *_controller(controller, DC_MOTOR_PI),
+        reference=reference,
+        noise_std=noise_std,
+        dt=dt,
+        seed=seed,
+        u_min=u_min,
+        u_max=u_max,
+        faulty_a=a_fault,
         fault_defaults={"stiction": valve, "deadband": valve},
         name="dc_motor",
     )
@@ -562,12 +580,29 @@ def dc_motor(
 #: process and sample time, with their defaults: measurement noise std, reference (default a square
 #: wave), controller ``(c0, c1)`` overriding the SIMC tuning, SIMC's closed-loop time constant
 #: (default the effective dead time), controller-output limits.
-SIMC_OPTIONS: dict[str, object] = {"noise_std": 0.02, "reference": None, "controller": None,
-                                   "tauc": None, "u_min": None, "u_max": None}
+SIMC_OPTIONS: dict[str, object] = {
+    "noise_std": 0.02,
+    "reference": None,
+    "controller": None,
+    "tauc": None,
+    "u_min": None,
+    "u_max": None,
+}
 
 
-def _simc_loop(name: str, b: list[float], a: list[float], *, gain: float, tau: float,
-               theta: float, dt: float, period: int, seed: int | None, options: dict) -> ClosedLoop:
+def _simc_loop(
+    name: str,
+    b: list[float],
+    a: list[float],
+    *,
+    gain: float,
+    tau: float,
+    theta: float,
+    dt: float,
+    period: int,
+    seed: int | None,
+    options: dict,
+) -> ClosedLoop:
     """A process under SIMC PI, the keywords of :data:`SIMC_OPTIONS` checked and defaulted."""
     unknown = set(options) - set(SIMC_OPTIONS)
     if unknown:
@@ -577,14 +612,29 @@ def _simc_loop(name: str, b: list[float], a: list[float], *, gain: float, tau: f
     reference = o["reference"] if o["reference"] is not None else square_wave(0.0, 1.0, period)
     valve = 0.02 / abs(gain)
     return ClosedLoop(
-        b, a, *pi, reference=reference, noise_std=o["noise_std"], dt=dt, seed=seed,
-        u_min=o["u_min"], u_max=o["u_max"], name=name,
+        b,
+        a,
+        *pi,
+        reference=reference,
+        noise_std=o["noise_std"],
+        dt=dt,
+        seed=seed,
+        u_min=o["u_min"],
+        u_max=o["u_max"],
+        name=name,
         fault_defaults={"stiction": valve, "deadband": valve},
     )
 
 
-def fopdt(seed: int | None = 0, *, gain: float = 2.0, tau: float = 20.0, delay: int = 5,
-          dt: float = 1.0, **options: object) -> ClosedLoop:
+def fopdt(
+    seed: int | None = 0,
+    *,
+    gain: float = 2.0,
+    tau: float = 20.0,
+    delay: int = 5,
+    dt: float = 1.0,
+    **options: object,
+) -> ClosedLoop:
     """First-order plus dead time ``K e^{-theta s}/(tau s + 1)`` under SIMC PI.
 
     Zero-order-hold discretisation: ``x(t) = p x(t-1) + K (1-p) u(t-1-delay)``,
@@ -612,8 +662,18 @@ def fopdt(seed: int | None = 0, *, gain: float = 2.0, tau: float = 20.0, delay: 
         raise ValueError("fopdt needs delay >= 0, tau > 0, gain != 0")
     p = _first_order_zoh(tau, dt)
     b = [0.0] * delay + [gain * (1.0 - p)]
-    return _simc_loop("fopdt", b, [1.0, -p], gain=gain, tau=tau, theta=delay * dt + dt / 2.0,
-                      dt=dt, period=300, seed=seed, options=options)
+    return _simc_loop(
+        "fopdt",
+        b,
+        [1.0, -p],
+        gain=gain,
+        tau=tau,
+        theta=delay * dt + dt / 2.0,
+        dt=dt,
+        period=300,
+        seed=seed,
+        options=options,
+    )
 
 
 def _sopdt_zoh(gain: float, tau1: float, tau2: float, dt: float) -> tuple[list[float], list[float]]:
@@ -631,8 +691,16 @@ def _sopdt_zoh(gain: float, tau1: float, tau2: float, dt: float) -> tuple[list[f
     return b, a
 
 
-def sopdt(seed: int | None = 0, *, gain: float = 1.0, tau1: float = 15.0, tau2: float = 5.0,
-          delay: int = 3, dt: float = 1.0, **options: object) -> ClosedLoop:
+def sopdt(
+    seed: int | None = 0,
+    *,
+    gain: float = 1.0,
+    tau1: float = 15.0,
+    tau2: float = 5.0,
+    delay: int = 3,
+    dt: float = 1.0,
+    **options: object,
+) -> ClosedLoop:
     """Second-order plus dead time ``K e^{-theta s}/((tau1 s+1)(tau2 s+1))`` under SIMC PI.
 
     Exact zero-order-hold discretisation of the two real poles, ``delay``
@@ -661,12 +729,25 @@ def sopdt(seed: int | None = 0, *, gain: float = 1.0, tau1: float = 15.0, tau2: 
     tau1, tau2 = max(tau1, tau2), min(tau1, tau2)
     b2, a = _sopdt_zoh(gain, tau1, tau2, dt)
     b = [0.0] * delay + b2
-    return _simc_loop("sopdt", b, a, gain=gain, tau=tau1 + tau2 / 2.0,
-                      theta=delay * dt + tau2 / 2.0 + dt / 2.0, dt=dt, period=400, seed=seed,
-                      options=options)
+    return _simc_loop(
+        "sopdt",
+        b,
+        a,
+        gain=gain,
+        tau=tau1 + tau2 / 2.0,
+        theta=delay * dt + tau2 / 2.0 + dt / 2.0,
+        dt=dt,
+        period=400,
+        seed=seed,
+        options=options,
+    )
 
 
-PLANTS: dict[str, Callable[..., ClosedLoop]] = {"dc_motor": dc_motor, "fopdt": fopdt, "sopdt": sopdt}
+PLANTS: dict[str, Callable[..., ClosedLoop]] = {
+    "dc_motor": dc_motor,
+    "fopdt": fopdt,
+    "sopdt": sopdt,
+}
 
 
 def make_plant(kind: str, **kwargs) -> ClosedLoop:
@@ -700,7 +781,9 @@ def simulate(
     """
     if isinstance(kind_or_plant, ClosedLoop):
         if plant_kwargs:
-            raise TypeError(f"plant keywords {sorted(plant_kwargs)} given with a ClosedLoop instance")
+            raise TypeError(
+                f"plant keywords {sorted(plant_kwargs)} given with a ClosedLoop instance"
+            )
         loop = kind_or_plant
     else:
         loop = make_plant(kind_or_plant, seed=seed, **plant_kwargs)

@@ -27,8 +27,9 @@ class LoadDisturbedLoop(plants.ClosedLoop):
     it), so it is simulated as a time-varying part of that offset.
     """
 
-    def __init__(self, *args, load_pole: float, load_std: float, load_seed: int | None,
-                 **kwargs) -> None:
+    def __init__(
+        self, *args, load_pole: float, load_std: float, load_seed: int | None, **kwargs
+    ) -> None:
         if not -1.0 < load_pole < 1.0:
             raise ValueError(f"load_pole must be in (-1, 1), got {load_pole}")
         if not load_std >= 0.0:
@@ -49,17 +50,36 @@ class LoadDisturbedLoop(plants.ClosedLoop):
         return super().step()
 
 
-def regulating_fopdt(seed: int = 0, *, gain: float = 2.0, tau: float = 20.0, delay: int = 5,
-                     noise_std: float = 0.02, load_pole: float = 0.95, load_std: float = 0.01,
-                     mean_hold: int = 2500) -> LoadDisturbedLoop:
+def regulating_fopdt(
+    seed: int = 0,
+    *,
+    gain: float = 2.0,
+    tau: float = 20.0,
+    delay: int = 5,
+    noise_std: float = 0.02,
+    load_pole: float = 0.95,
+    load_std: float = 0.01,
+    mean_hold: int = 2500,
+) -> LoadDisturbedLoop:
     """FOPDT under SIMC PI in regulation (see the module docstring); the defaults of issue 11.
 
     Set-point levels uniform on [0, 1], hold times uniform on [mean_hold/2, 3 mean_hold/2].
     """
     base = plants.fopdt(seed=seed, gain=gain, tau=tau, delay=delay, noise_std=noise_std)
-    ref = plants.random_steps(0.0, 1.0, min_hold=mean_hold // 2, max_hold=3 * mean_hold // 2,
-                              seed=seed + 7_000_003)
+    ref = plants.random_steps(
+        0.0, 1.0, min_hold=mean_hold // 2, max_hold=3 * mean_hold // 2, seed=seed + 7_000_003
+    )
     return LoadDisturbedLoop(
-        base.process_b, base.process_a, base.c0, base.c1, reference=ref, noise_std=noise_std,
-        seed=seed, fault_defaults={"stiction": 0.02 / abs(gain), "deadband": 0.02 / abs(gain)},
-        load_pole=load_pole, load_std=load_std, load_seed=seed + 9_000_011, name="fopdt_regulation")
+        base.process_b,
+        base.process_a,
+        base.c0,
+        base.c1,
+        reference=ref,
+        noise_std=noise_std,
+        seed=seed,
+        fault_defaults={"stiction": 0.02 / abs(gain), "deadband": 0.02 / abs(gain)},
+        load_pole=load_pole,
+        load_std=load_std,
+        load_seed=seed + 9_000_011,
+        name="fopdt_regulation",
+    )

@@ -67,8 +67,10 @@ class ModelSpec(_Section):
     def _coefficients_or_orders(self) -> ModelSpec:
         if self.a is not None and self.b is not None:
             if self.selected:
-                raise ValueError("'auto' orders are for an identified model: give them without "
-                                 "the coefficients 'a' and 'b'")
+                raise ValueError(
+                    "'auto' orders are for an identified model: give them without "
+                    "the coefficients 'a' and 'b'"
+                )
             if not self.b:
                 raise ValueError("'b' needs at least one coefficient")
             for name, order, coef in (("na", self.na, self.a), ("nb", self.nb, self.b)):
@@ -99,9 +101,12 @@ class ModelSpec(_Section):
     def largest_orders(self) -> tuple[int, int, int]:
         """``(na, nb, nk)``, an ``auto`` order at its search's largest value: what the history
         and the training set must allow for before the orders are chosen."""
-        na, nb, nk = self.na, self.nb, self.nk   # the validator has set na and nb
-        return (na if isinstance(na, int) else 3, nb if isinstance(nb, int) else 3,
-                nk if isinstance(nk, int) else MAX_DELAY)
+        na, nb, nk = self.na, self.nb, self.nk  # the validator has set na and nb
+        return (
+            na if isinstance(na, int) else 3,
+            nb if isinstance(nb, int) else 3,
+            nk if isinstance(nk, int) else MAX_DELAY,
+        )
 
 
 class UndermodellingSpec(_Section):
@@ -245,8 +250,13 @@ class LoopSpec(_Section):
     @field_validator("samples")
     @classmethod
     def _check_samples(cls, value: str | None) -> str | None:
-        if value is not None and (not value or value.startswith("/") or value.endswith("/")
-                                  or "//" in value or " " in value):
+        if value is not None and (
+            not value
+            or value.startswith("/")
+            or value.endswith("/")
+            or "//" in value
+            or " " in value
+        ):
             raise ValueError(f"samples key expression {value!r} is not a valid key expression")
         return value
 
@@ -270,7 +280,9 @@ class LoopSpec(_Section):
             self.__dict__[name] = _shared(getattr(self, name))[0]
         # so does the set of the fields given (safe: pydantic copies it before a change)
         given = self.__pydantic_fields_set__
-        object.__setattr__(self, "__pydantic_fields_set__", _FIELDS_SETS.setdefault(frozenset(given), given))
+        object.__setattr__(
+            self, "__pydantic_fields_set__", _FIELDS_SETS.setdefault(frozenset(given), given)
+        )
         return self
 
     def describes(self, dumped: Mapping[str, Any] | None) -> bool:
@@ -283,16 +295,24 @@ class LoopSpec(_Section):
             return True
         try:
             return LoopSpec.model_validate(dumped).dump() == self.dump()
-        except ValueError:   # pydantic's ValidationError is one
+        except ValueError:  # pydantic's ValidationError is one
             return False
 
     def dump(self) -> dict[str, Any]:
         """``model_dump(mode="json")``, with the sections' dicts shared between specs: read-only."""
-        out: dict[str, Any] = {"id": self.id, "samples": self.samples, "noise_variance": self.noise_variance}
+        out: dict[str, Any] = {
+            "id": self.id,
+            "samples": self.samples,
+            "noise_variance": self.noise_variance,
+        }
         for name in SECTIONS:
             section = getattr(self, name)
             known = _DUMPS.get(id(section))
-            out[name] = known[1] if known is not None and known[0] is section else section.model_dump(mode="json")
+            out[name] = (
+                known[1]
+                if known is not None and known[0] is section
+                else section.model_dump(mode="json")
+            )
         # no columns: they are where an offline export keeps the tags, and adding them to a
         # running plant's registry must not retrain its loops
         return out
@@ -300,7 +320,9 @@ class LoopSpec(_Section):
 
 SECTIONS = ("model", "undermodelling", "training", "test", "alarm", "quality", "assess")
 _SHARED: dict[tuple[str, str], tuple[_Section, dict]] = {}
-_DUMPS: dict[int, tuple[_Section, dict]] = {}   # by id of a shared section, which _SHARED keeps alive
+_DUMPS: dict[
+    int, tuple[_Section, dict]
+] = {}  # by id of a shared section, which _SHARED keeps alive
 _FIELDS_SETS: dict[frozenset, set] = {}
 
 

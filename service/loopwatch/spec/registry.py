@@ -55,7 +55,9 @@ def parse_entry(obj, where: str, *, loop_id: str | None = None) -> LoopSpec:
         raise RegistryError(f"{where}: an entry must be a mapping, got {type(obj).__name__}")
     if loop_id is not None:
         if obj.get("id", loop_id) != loop_id:
-            raise RegistryError(f"{where}: id: {obj['id']!r} does not match the key's loop id {loop_id!r}")
+            raise RegistryError(
+                f"{where}: id: {obj['id']!r} does not match the key's loop id {loop_id!r}"
+            )
         obj = {**obj, "id": loop_id}
     try:
         spec = LoopSpec.model_validate(obj)
@@ -97,7 +99,7 @@ def load_text(text: str, where: str) -> dict[str, LoopSpec]:
         label = f"loops[{i}]" + (f" ({obj['id']})" if isinstance(obj, dict) and "id" in obj else "")
         spec = parse_entry(obj, f"{where}: {label}")
         loop_id = spec.id
-        assert loop_id is not None   # parse_entry requires it
+        assert loop_id is not None  # parse_entry requires it
         if loop_id in out:
             raise RegistryError(f"{where}: {label}: id: duplicate loop id {loop_id!r}")
         out[loop_id] = spec

@@ -50,9 +50,23 @@ class SampleBlock:
             return None
 
         def pick(xs):
-            return None if xs is None else xs[keep] if type(xs) is np.ndarray else [xs[i] for i in keep]
-        return SampleBlock(pick(self.t), pick(self.u), pick(self.y), pick(self.seq), pick(self.mode), self.batch,
-                           pick(self.quality))
+            return (
+                None
+                if xs is None
+                else xs[keep]
+                if type(xs) is np.ndarray
+                else [xs[i] for i in keep]
+            )
+
+        return SampleBlock(
+            pick(self.t),
+            pick(self.u),
+            pick(self.y),
+            pick(self.seq),
+            pick(self.mode),
+            self.batch,
+            pick(self.quality),
+        )
 
 
 _packb = msgpack.Packer(use_bin_type=True).pack
@@ -82,8 +96,13 @@ _F64 = np.dtype([("tag", "u1"), ("v", ">f8")])
 
 
 def _array_head(n: int) -> bytes:
-    return bytes([0x90 | n]) if n < 16 else b"\xdc" + n.to_bytes(2, "big") if n < 65536 else \
-        b"\xdd" + n.to_bytes(4, "big")
+    return (
+        bytes([0x90 | n])
+        if n < 16
+        else b"\xdc" + n.to_bytes(2, "big")
+        if n < 65536
+        else b"\xdd" + n.to_bytes(4, "big")
+    )
 
 
 def _pack_array(a: np.ndarray) -> bytes:
@@ -91,7 +110,7 @@ def _pack_array(a: np.ndarray) -> bytes:
     element, msgpack would be a batch's largest cost)."""
     if a.dtype == bool:
         return _array_head(len(a)) + np.where(a, 0xC3, 0xC2).astype(np.uint8).tobytes()
-    if not np.isfinite(a).all():   # NaN (not decided) goes as nil: elements of two sizes
+    if not np.isfinite(a).all():  # NaN (not decided) goes as nil: elements of two sizes
         return _packb([finite_or_none(v) for v in a.tolist()])
     out = np.empty(len(a), _F64)
     out["tag"] = 0xCB
@@ -109,17 +128,17 @@ def _float_arrays(payload: bytes) -> dict | None:
     try:
         for _ in range(payload[0] & 0x0F):
             k = payload[pos]
-            if k & 0xE0 != 0xA0:   # a fixstr key
+            if k & 0xE0 != 0xA0:  # a fixstr key
                 return None
-            key = payload[pos + 1:pos + 1 + (k & 0x1F)].decode()
+            key = payload[pos + 1 : pos + 1 + (k & 0x1F)].decode()
             pos += 1 + (k & 0x1F)
             h = payload[pos]
             if h & 0xF0 == 0x90:
                 n, pos = h & 0x0F, pos + 1
             elif h == 0xDC:
-                n, pos = int.from_bytes(payload[pos + 1:pos + 3], "big"), pos + 3
+                n, pos = int.from_bytes(payload[pos + 1 : pos + 3], "big"), pos + 3
             elif h == 0xDD:
-                n, pos = int.from_bytes(payload[pos + 1:pos + 5], "big"), pos + 5
+                n, pos = int.from_bytes(payload[pos + 1 : pos + 5], "big"), pos + 5
             else:
                 return None
             if n == 0 or pos + 9 * n > end:
@@ -169,7 +188,7 @@ def _numbers(values: list, name: str) -> list:
     kinds = set(map(type, values))
     if not kinds <= _FLOAT_TYPES:
         if not kinds <= _NUMBER_TYPES:
-            for i, v in enumerate(values):   # the slow way, only to name the culprit
+            for i, v in enumerate(values):  # the slow way, only to name the culprit
                 _number(v, f"{name}[{i}]")
         values = [float(v) for v in values]
     if not math.isfinite(sum(values)):
@@ -184,8 +203,13 @@ def decode_samples(payload: bytes) -> SampleBlock:
     arrays = _float_arrays(payload)
     if arrays is not None and len(arrays) == 3:
         t, u, y = arrays.get("t"), arrays.get("u"), arrays.get("y")
-        if t is not None and u is not None and y is not None and len(t) == len(u) == len(y) and \
-                np.isfinite(t.sum() + u.sum() + y.sum()):
+        if (
+            t is not None
+            and u is not None
+            and y is not None
+            and len(t) == len(u) == len(y)
+            and np.isfinite(t.sum() + u.sum() + y.sum())
+        ):
             return SampleBlock(t, u, y, None, None, True)
     d = decode(payload)
     try:
@@ -197,9 +221,16 @@ def decode_samples(payload: bytes) -> SampleBlock:
         if not (type(u) is list and type(y) is list):
             raise WireError("wrong_type", "batch: t, u and y must all be arrays")
         n = len(t)
-        if len(u) != n or len(y) != n or (seq is not None and (type(seq) is not list or len(seq) != n)):
+        if (
+            len(u) != n
+            or len(y) != n
+            or (seq is not None and (type(seq) is not list or len(seq) != n))
+        ):
             lengths = f"t {n}, u {len(u)}, y {len(y)}" + (
-                f", seq {len(seq) if type(seq) is list else type(seq).__name__}" if seq is not None else "")
+                f", seq {len(seq) if type(seq) is list else type(seq).__name__}"
+                if seq is not None
+                else ""
+            )
             raise WireError("unequal_length", f"batch arrays differ in length ({lengths})")
         if n == 0:
             raise WireError("empty_batch", "batch has no samples")
@@ -211,31 +242,46 @@ def decode_samples(payload: bytes) -> SampleBlock:
         r = d.get("r")
         if r is not None:
             if type(r) is not list or len(r) != n:
-                raise WireError("unequal_length" if type(r) is list else "wrong_type",
-                                f"batch: r must be an array of length {n}")
+                raise WireError(
+                    "unequal_length" if type(r) is list else "wrong_type",
+                    f"batch: r must be an array of length {n}",
+                )
             _numbers(r, "r")
         if mode is not None:
             if type(mode) is str:
                 mode = [mode] * n
             elif type(mode) is not list or len(mode) != n:
-                raise WireError("unequal_length", "batch: mode must be a string or an array of length n")
+                raise WireError(
+                    "unequal_length", "batch: mode must be a string or an array of length n"
+                )
             for i, v in enumerate(mode):
                 if v not in ("auto", "manual"):
-                    raise WireError("wrong_type", f"mode[{i}] must be 'auto' or 'manual', got {v!r}")
+                    raise WireError(
+                        "wrong_type", f"mode[{i}] must be 'auto' or 'manual', got {v!r}"
+                    )
         if quality is not None:
             quality = _qualities(quality, n)
-        return SampleBlock(np.array(t, float), np.array(u, float), np.array(y, float), seq, mode, True, quality)
+        return SampleBlock(
+            np.array(t, float), np.array(u, float), np.array(y, float), seq, mode, True, quality
+        )
     t, u, y = _number(t, "t"), _number(u, "u"), _number(y, "y")
     if d.get("r") is not None:
-        _number(d["r"], "r")   # the setpoint is not used, but is no less checked
+        _number(d["r"], "r")  # the setpoint is not used, but is no less checked
     if seq is not None and type(seq) is not int:
         raise WireError("wrong_type", f"seq must be an integer, got {type(seq).__name__}")
     if mode is not None and mode not in ("auto", "manual"):
         raise WireError("wrong_type", f"mode must be 'auto' or 'manual', got {mode!r}")
     if quality is not None:
         quality = _qualities(quality, None)
-    return SampleBlock([t], [u], [y], None if seq is None else [seq], None if mode is None else [mode], False,
-                       quality)
+    return SampleBlock(
+        [t],
+        [u],
+        [y],
+        None if seq is None else [seq],
+        None if mode is None else [mode],
+        False,
+        quality,
+    )
 
 
 QUALITIES = ("good", "uncertain", "bad")
@@ -246,18 +292,23 @@ def _qualities(quality, n: int | None) -> list | None:
     (``n`` None: a single sample, whose quality is a string)."""
     if n is None or type(quality) is str:
         if quality not in QUALITIES:
-            raise WireError("wrong_type", f"quality must be one of {', '.join(QUALITIES)}, got {quality!r}")
+            raise WireError(
+                "wrong_type", f"quality must be one of {', '.join(QUALITIES)}, got {quality!r}"
+            )
         return None if quality == "good" else [quality] * (n or 1)
     if type(quality) is not list or len(quality) != n:
         raise WireError("unequal_length", "batch: quality must be a string or an array of length n")
     for i, v in enumerate(quality):
         if v not in QUALITIES:
-            raise WireError("wrong_type", f"quality[{i}] must be one of {', '.join(QUALITIES)}, got {v!r}")
+            raise WireError(
+                "wrong_type", f"quality[{i}] must be one of {', '.join(QUALITIES)}, got {v!r}"
+            )
     return None if all(v == "good" for v in quality) else quality
 
 
-_RESIDUAL, _VARIANCE, _STATISTIC, _MEAN_STATISTIC = (_packb(k) + b"\xcb" for k in (
-    "residual", "variance", "statistic", "mean_statistic"))
+_RESIDUAL, _VARIANCE, _STATISTIC, _MEAN_STATISTIC = (
+    _packb(k) + b"\xcb" for k in ("residual", "variance", "statistic", "mean_statistic")
+)
 
 
 class StatsEncoder:
@@ -272,25 +323,69 @@ class StatsEncoder:
     # one per loop: only the heads (they hold the loop id) are the loop's own; the band's parts
     # and the packers are shared by the loops with equal bands and ids as long
     __slots__ = ("_monitoring", "_alarm", "_parts")
-    _monitoring: tuple[Callable[..., bytes], bytes]   # (pack, head) for each state
+    _monitoring: tuple[Callable[..., bytes], bytes]  # (pack, head) for each state
     _alarm: tuple[Callable[..., bytes], bytes]
 
-    def __init__(self, loop: str, daemon: str, lower: float, upper: float, mean_lower: float, mean_upper: float):
-        self._parts = parts = _band_parts(float(lower), float(upper), float(mean_lower), float(mean_upper))
+    def __init__(
+        self,
+        loop: str,
+        daemon: str,
+        lower: float,
+        upper: float,
+        mean_lower: float,
+        mean_upper: float,
+    ):
+        self._parts = parts = _band_parts(
+            float(lower), float(upper), float(mean_lower), float(mean_upper)
+        )
         for state in ("monitoring", "alarm"):
-            head = (b"\x8e" + _packb("loop") + _packb(loop) + _packb("daemon") + _packb(daemon) + _packb("state")
-                    + _packb(state) + _packb("t") + b"\xcb")
-            pack = _packer(f">{len(head)}sd{len(parts[0])}sd{len(parts[1])}sd{len(parts[2])}sd"
-                           f"{len(parts[3])}sB{len(parts[4])}sd{len(parts[5])}sB")
+            head = (
+                b"\x8e"
+                + _packb("loop")
+                + _packb(loop)
+                + _packb("daemon")
+                + _packb(daemon)
+                + _packb("state")
+                + _packb(state)
+                + _packb("t")
+                + b"\xcb"
+            )
+            pack = _packer(
+                f">{len(head)}sd{len(parts[0])}sd{len(parts[1])}sd{len(parts[2])}sd"
+                f"{len(parts[3])}sB{len(parts[4])}sd{len(parts[5])}sB"
+            )
             setattr(self, "_" + state, (pack, head))
 
-    def single(self, state: str, t: float, residual: float, variance: float, statistic: float, alarm: bool,
-               mean_statistic: float, mean_alarm: bool) -> bytes:
+    def single(
+        self,
+        state: str,
+        t: float,
+        residual: float,
+        variance: float,
+        statistic: float,
+        alarm: bool,
+        mean_statistic: float,
+        mean_alarm: bool,
+    ) -> bytes:
         """Finite numbers only (the caller encodes a not-yet-full window the slow way)."""
         pack, head = self._alarm if state == "alarm" else self._monitoring
         p = self._parts
-        return pack(head, t, p[0], residual, p[1], variance, p[2], statistic, p[3],
-                    0xC3 if alarm else 0xC2, p[4], mean_statistic, p[5], 0xC3 if mean_alarm else 0xC2)
+        return pack(
+            head,
+            t,
+            p[0],
+            residual,
+            p[1],
+            variance,
+            p[2],
+            statistic,
+            p[3],
+            0xC3 if alarm else 0xC2,
+            p[4],
+            mean_statistic,
+            p[5],
+            0xC3 if mean_alarm else 0xC2,
+        )
 
 
 @functools.lru_cache(maxsize=1024)
@@ -300,13 +395,22 @@ def _packer(fmt: str):
 
 
 @functools.lru_cache(maxsize=4096)
-def _band_parts(lower: float, upper: float, mean_lower: float, mean_upper: float) -> tuple[bytes, ...]:
+def _band_parts(
+    lower: float, upper: float, mean_lower: float, mean_upper: float
+) -> tuple[bytes, ...]:
     """The constant stretches between a stats message's numbers, for one band."""
-    return (_RESIDUAL, _VARIANCE, _STATISTIC,
-            _packb("lower") + _packb(lower) + _packb("upper") + _packb(upper) + _packb("alarm"),
-            _MEAN_STATISTIC,
-            _packb("mean_lower") + _packb(mean_lower) + _packb("mean_upper") + _packb(mean_upper)
-            + _packb("mean_alarm"))
+    return (
+        _RESIDUAL,
+        _VARIANCE,
+        _STATISTIC,
+        _packb("lower") + _packb(lower) + _packb("upper") + _packb(upper) + _packb("alarm"),
+        _MEAN_STATISTIC,
+        _packb("mean_lower")
+        + _packb(mean_lower)
+        + _packb("mean_upper")
+        + _packb(mean_upper)
+        + _packb("mean_alarm"),
+    )
 
 
 def finite_or_none(v: float) -> float | None:

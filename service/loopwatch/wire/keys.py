@@ -7,6 +7,7 @@ PREFIX = "loopwatch"
 
 # -- key expressions ---------------------------------------------------------------------------
 
+
 def stats_key(loop: str) -> str:
     return f"{PREFIX}/loops/{loop}/stats"
 
@@ -68,4 +69,4 @@ def loop_of(key: str, prefix: str, suffix: str = "") -> str:
     tail = f"/{suffix}" if suffix else ""
     if not key.startswith(head) or not key.endswith(tail) or len(key) <= len(head) + len(tail):
         raise ValueError(f"key {key!r} is not of the form {head}<loop id>{tail}")
-    return key[len(head):len(key) - len(tail)]
+    return key[len(head) : len(key) - len(tail)]

@@ -28,7 +28,9 @@ class Sample(_Message):
     r: float | None = Field(None, allow_inf_nan=False, description="setpoint")
     mode: Literal["auto", "manual"] | None = None
     quality: Literal["good", "uncertain", "bad"] | None = Field(
-        None, description="the source's quality (OPC UA status): bad is not tested, uncertain is counted")
+        None,
+        description="the source's quality (OPC UA status): bad is not tested, uncertain is counted",
+    )
 
 
 class SampleBatch(_Message):
@@ -41,7 +43,9 @@ class SampleBatch(_Message):
     seq: list[int] | None = None
     r: list[float] | None = None
     mode: list[Literal["auto", "manual"]] | Literal["auto", "manual"] | None = None
-    quality: list[Literal["good", "uncertain", "bad"]] | Literal["good", "uncertain", "bad"] | None = None
+    quality: (
+        list[Literal["good", "uncertain", "bad"]] | Literal["good", "uncertain", "bad"] | None
+    ) = None
 
 
 class Stats(_Message):
@@ -126,8 +130,11 @@ class LoopStatus(_Message):
     quality: dict[str, Any] = {}
     counters: dict[str, Any] = {}
     reason: str | None = None
-    assessments: dict[str, Any] | None = Field(None, description="the latest loop assessments "
-                                     "(docs/assessments.md); null until the first refresh")
+    assessments: dict[str, Any] | None = Field(
+        None,
+        description="the latest loop assessments "
+        "(docs/assessments.md); null until the first refresh",
+    )
 
 
 class StateMeta(_Message):
@@ -139,12 +146,14 @@ class StateMeta(_Message):
     daemon: str = Field(description="the daemon that published this copy")
     generation: int = Field(description="one more than the copy its holder started from")
     seq: int = Field(description="counts this holder's copies within the generation")
-    held: bool = Field(description="true while the daemon processes the loop; false once it released it")
+    held: bool = Field(
+        description="true while the daemon processes the loop; false once it released it"
+    )
 
 
 # -- what the runner builds: the same messages as plain dicts, before msgpack -----------------
 
-_Floats = npt.NDArray[np.float64]   # a batch's numbers, one per sample (NaN packs as nil)
+_Floats = npt.NDArray[np.float64]  # a batch's numbers, one per sample (NaN packs as nil)
 _Flags = npt.NDArray[np.bool_]
 
 
@@ -177,8 +186,8 @@ class AlarmTransition(TypedDict):
 
     loop: str
     event_id: str
-    kind: str   # raised, cleared
-    test: str   # variance, mean
+    kind: str  # raised, cleared
+    test: str  # variance, mean
     t: float | None
     statistic: float | None
     lower: float | None
