@@ -159,7 +159,7 @@ def factory(sw, al, lam, lam_tail, w_rev, y_hist, u_hist, u2, zs, filled, pu, pz
 
     def {{name}}(u, y):
         nonlocal {", ".join(cells)}
-        if (u + y) * 0.0 != 0.0:
+        if (u + y) * 0.0:   # NaN is true and 0.0 false: a comparison less than "!= 0.0"
             raise ValueError(f"non-finite sample u={{u!r}}, y={{y!r}}")
 {offsets}        e = y{terms}
         {i8.join(shift_y + shift_u) or "pass"}{undermodelling}
