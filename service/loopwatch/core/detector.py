@@ -34,7 +34,7 @@ import math
 from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass
 from types import MappingProxyType
-from typing import Any
+from typing import Any, NoReturn
 
 import numpy as np
 import numpy.typing as npt
@@ -62,6 +62,9 @@ _NOT_YET: list[tuple[float, float, float, float]] = [_NOTHING_YET]
 
 class NotFittedError(RuntimeError):
     """The detector has no trained baseline yet."""
+
+    def __init__(self, message: str = "the detector has no trained baseline: call fit() first"):
+        super().__init__(message)
 
 
 @dataclass(frozen=True)
@@ -149,8 +152,9 @@ def _floats(state: Mapping[str, Any]) -> kernel.KernelState:
     return out
 
 
-def _not_fitted(u: float, y: float) -> tuple[float, float, float, float]:
-    raise NotFittedError("the detector has no trained baseline: call fit() first")
+def _not_fitted(u: float, y: float) -> NoReturn:
+    """``step`` and ``update`` before :meth:`Detector.fit`."""
+    raise NotFittedError
 
 
 class Detector:
@@ -328,7 +332,7 @@ class Detector:
         one call a sample, as fast as :attr:`step`.
         """
         if not self.fitted:
-            return self._update_unfitted
+            return _not_fitted
         model, noise, _ = self._baseline()
         self._own_result()
         step, update = kernel.build(
@@ -349,9 +353,6 @@ class Detector:
         if self._last is _NOT_YET:
             self._last = [_NOTHING_YET]
 
-    def _update_unfitted(self, u: float, y: float) -> Detector:
-        raise NotFittedError("the detector has no trained baseline: call fit() first")
-
     def process(
         self,
         u: npt.ArrayLike,
@@ -368,7 +369,7 @@ class Detector:
         at each index in ``resets`` (a gap before that sample, say).
         """
         if not self.fitted:
-            raise NotFittedError("the detector has no trained baseline: call fit() first")
+            raise NotFittedError
         u, y = _as_arrays(u, y, "samples")
         if tested is None and not resets:
             return self._process(u, y)
@@ -447,7 +448,7 @@ class Detector:
         """The trained model, noise and thresholds (raises NotFittedError before a fit)."""
         model, noise, th = self.model, self.noise, self.thresholds
         if model is None or noise is None or th is None:
-            raise NotFittedError("the detector has no trained baseline: call fit() first")
+            raise NotFittedError
         return model, noise, th
 
     def _restore(self, state: Mapping[str, Any]) -> None:

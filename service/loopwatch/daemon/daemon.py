@@ -176,10 +176,6 @@ class Daemon:
         """Other daemons' latest copy of each loop: metadata and state bytes (a copy)."""
         return self.replication.copies()
 
-    def check_registry(self) -> None:
-        """Apply the registry file now if it changed (the watcher does so every interval)."""
-        self.registry.check()
-
     # -- lifecycle -----------------------------------------------------------------------------
 
     def __enter__(self) -> Daemon:
