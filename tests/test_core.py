@@ -328,6 +328,27 @@ def test_update_returns_the_detector_with_read_only_results():
     assert math.isnan(twin.residual) and twin.update(float(u[3]), float(y[3])) is twin
 
 
+@pytest.mark.parametrize("window", [5, 100])  # the window's exact re-summation: Python's, numpy's
+def test_the_attributes_are_what_the_bare_kernel_of_a_twin_returns(window):
+    det, u, y = fitted(test={"window": window})
+    twin = Detector.from_state(det.to_state())  # its step() has the daemon's rings, an array
+    for a, b in zip(u[:12].tolist(), y[:12].tolist()):
+        got = det.update(a, b)
+        want = twin.step(a, b)
+        assert (got.residual, got.variance) == want[:2]
+        np.testing.assert_equal((got.statistic, got.mean_statistic), want[2:])
+    # a vectorised pass goes on from the same state; the residual stays the last update()'s
+    residual = det.residual
+    det.process(u[12:40], y[12:40])
+    twin.process(u[12:40], y[12:40])
+    assert det.residual == residual
+    for a, b in zip(u[40:400].tolist(), y[40:400].tolist()):  # past both rings' wrap
+        np.testing.assert_equal(det.update(a, b).statistic, twin.step(a, b)[2])
+    assert math.isfinite(det.statistic)
+    det.reset_window()
+    assert math.isnan(det.statistic) and math.isfinite(det.residual)
+
+
 def test_process_with_a_tested_mask_restarts_the_window_after_untested_runs():
     det, u, y = fitted(test={"window": 20})
     twin = Detector.from_state(det.to_state())

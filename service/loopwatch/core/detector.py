@@ -56,8 +56,6 @@ from loopwatch.spec import LoopSpec
 STATE_VERSION = 1
 _TRAINING_KEYS: dict[tuple[str, ...], tuple[str, ...]] = {}
 _NOTHING_YET = (math.nan, math.nan, math.nan, math.nan)  # what update() gave, before any
-# shared by the detectors whose update() was never made (the daemon's): never written to
-_NOT_YET: list[tuple[float, float, float, float]] = [_NOTHING_YET]
 
 
 class NotFittedError(RuntimeError):
@@ -174,8 +172,10 @@ class Detector:
 
     #: The bare streaming kernel (:mod:`loopwatch.core.kernel`): ``step(u, y)`` tests one
     #: sample and returns ``(residual, variance, statistic, mean_statistic)``, the statistics
-    #: NaN until the window is full, and sets none of the attributes. For a hot path that
-    #: decides itself (``thresholds.rejects``); it raises NotFittedError before :meth:`fit`.
+    #: NaN until the window is full; it sets neither ``residual`` nor ``variance`` (the window
+    #: statistics describe the window as it stands, whichever call moved it last). For a hot
+    #: path that decides itself (``thresholds.rejects``); it raises NotFittedError before
+    #: :meth:`fit`.
     step: kernel.Step
 
     def __init__(self, spec: LoopSpec):
@@ -185,7 +185,6 @@ class Detector:
         self.thresholds: Thresholds | None = None
         self.training = {}
         self.step = _not_fitted
-        self._last = _NOT_YET  # update()'s result: its own list once update() exists
 
     @property
     def training(self) -> Mapping[str, Any]:
@@ -209,37 +208,44 @@ class Detector:
 
     # -- what the last update() gave ------------------------------------------------------------
 
+    def _last(self) -> tuple[float, float, float, float]:
+        """What the last update() gave (its kernel's cells: :func:`kernel.result`)."""
+        update = self.__dict__.get("update")
+        if update is None or update is _not_fitted:
+            return _NOTHING_YET
+        return kernel.result(update, self.spec.test.window)
+
     @property
     def residual(self) -> float:
         """The residual (7) of the last sample: ``A(q) y - B(q) u`` on the deviations."""
-        return self._last[0][0]
+        return self._last()[0]
 
     @property
     def variance(self) -> float:
         """Its variance under "no change" (10): the noise plus the undermodelling term."""
-        return self._last[0][1]
+        return self._last()[1]
 
     @property
     def statistic(self) -> float:
         """The window statistic (8), NaN until the window is full."""
-        return self._last[0][2]
+        return self._last()[2]
 
     @property
     def mean_statistic(self) -> float:
         """The sum of the window's normalised residuals, NaN until the window is full."""
-        return self._last[0][3]
+        return self._last()[3]
 
     @property
     def alarm(self) -> bool:
         """Whether the variance test (11) rejects "no change" (False until the window is full)."""
         th = self.thresholds  # set exactly when fitted
-        return th is not None and bool(th.rejects(self._last[0][2], self._last[0][3])[0])
+        return th is not None and bool(th.rejects(*self._last()[2:])[0])
 
     @property
     def mean_alarm(self) -> bool:
         """Whether the mean test rejects (False until the window is full)."""
         th = self.thresholds
-        return th is not None and bool(th.rejects(self._last[0][2], self._last[0][3])[1])
+        return th is not None and bool(th.rejects(*self._last()[2:])[1])
 
     # -- training -----------------------------------------------------------------------------
 
@@ -334,7 +340,6 @@ class Detector:
         if not self.fitted:
             return _not_fitted
         model, noise, _ = self._baseline()
-        self._own_result()
         step, update = kernel.build(
             model,
             noise.sigma_w2,
@@ -347,11 +352,6 @@ class Detector:
         )
         self.step = step
         return update  # type: ignore[no-any-return]
-
-    def _own_result(self) -> None:
-        """A result list of this detector's own, which its update() writes (item 0)."""
-        if self._last is _NOT_YET:
-            self._last = [_NOTHING_YET]
 
     def process(
         self,
@@ -463,8 +463,9 @@ class Detector:
             state,
         )
         if "update" in self.__dict__:  # update() was asked for: it goes on with the new state
-            self._own_result()
-            self.step, self.__dict__["update"] = kernel.build(*args, owner=self)
+            self.step, self.__dict__["update"] = kernel.build(
+                *args, owner=self, last=self._last()[:2]
+            )
         else:
             self.step = kernel.build(*args)
 

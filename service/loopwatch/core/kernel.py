@@ -47,7 +47,7 @@ import numpy as np
 from loopwatch.core.arrays import Floats
 from loopwatch.core.model import ArxModel
 
-__all__ = ["FIELDS", "KernelState", "Step", "build", "empty_state", "export"]
+__all__ = ["FIELDS", "KernelState", "Step", "build", "empty_state", "export", "result"]
 
 #: What ``update()`` returns, in order.
 FIELDS = ("residual", "variance", "statistic", "mean_statistic")
@@ -71,10 +71,11 @@ def empty_state(model: ArxModel, lags: int, window: int) -> KernelState:
 
 def _source(model: ArxModel, lags: int, window: int, owner: bool = False) -> str:
     """The Python source of the kernel factory for this model's orders: a factory of ``step``,
-    or (``owner``) of ``step`` and ``update``, the same body on the same cells, which keeps its
-    result in ``det._last[0]`` and returns ``det`` (one call a sample, not two; a list item is
-    the cheapest place to keep it)."""
-    template = _template(model, lags, window)
+    or (``owner``) of ``step`` and ``update``, the same body on the same cells, where ``update``
+    keeps the residual and its variance in cells of their own (``e``, ``var``; :func:`result`
+    reads them) and returns ``det`` (one call a sample, not two; a cell is the cheapest place to
+    keep a result: no tuple to build)."""
+    template = _template(model, lags, window, owner)
     head, rest = template.split("    def {name}(u, y):\n", 1)
     body, _ = rest.split("    {returns}\n", 1)
     body = "    def {name}(u, y):\n" + body
@@ -85,17 +86,15 @@ def _source(model: ArxModel, lags: int, window: int, owner: bool = False) -> str
     step = function("step", "return e, var, S, M", "return e, var, nan, nan")
     if not owner:
         return head + step + "    return step\n"
-    update = function(
-        "update",
-        "last[0] = (e, var, S, M)\n            return det",
-        "last[0] = (e, var, nan, nan)\n        return det",
+    update = function("update", "return det", "return det").replace(
+        "        nonlocal ", "        nonlocal e, var, ", 1
     )
-    return head + "    last = det._last\n" + step + update + "    return step, update\n"
+    return head + "    e, var = last\n" + step + update + "    return step, update\n"
 
 
-def _template(model: ArxModel, lags: int, window: int) -> str:
+def _template(model: ArxModel, lags: int, window: int, owner: bool) -> str:
     """The factory's source with the kernel's name and returns left as ``{name}``, ``{full}``,
-    ``{empty}`` (and the factory's return as ``{returns}``)."""
+    ``{empty}`` (and the factory's return as ``{returns}``); an ``owner``'s rings are a list."""
     na, nu = len(model.a), model.u_lags
     ys = [f"y_{i}" for i in range(1, na + 1)]
     us = [f"u_{i}" for i in range(1, nu + 1)]
@@ -131,14 +130,17 @@ def _template(model: ArxModel, lags: int, window: int) -> str:
     )
     end = lags + window
     # the window's exact sums: numpy's for a long window (the faster there), Python's for a short one
+    view = f"to_numpy(rv[{lags}:])" if owner else f"frombuffer(rv, float, {window}, {8 * lags})"
     resum = (
-        f"v = frombuffer(rv, float, {window}, {8 * lags})\n            S = float(v @ v)\n"
-        f"            M = float(v.sum())"
+        f"v = {view}\n            S = float(v @ v)\n            M = float(v.sum())"
         if window >= 64
         else f"S = sum(map(mul, rv[{lags}:], rv[{lags}:]))\n            M = sum(rv[{lags}:])"
     )
+    # a detector's own update() (not the daemon's step) reads and writes its rings as a list:
+    # four times the memory, a third less time a sample (benchmarks/README.md)
+    rings = "ring.tolist()" if owner else "memoryview(ring)"
     return f"""
-def factory(sw, al, lam, lam_tail, w_rev, y_hist, u_hist, u2, zs, filled, pu, pz, sums, det):
+def factory(sw, al, lam, lam_tail, w_rev, y_hist, u_hist, u2, zs, filled, pu, pz, sums, det, last):
     {", ".join(ys + ["_"])} = y_hist + [None]
     {", ".join(us + ["_"])} = u_hist + [None]
     if sums is None:
@@ -149,9 +151,9 @@ def factory(sw, al, lam, lam_tail, w_rev, y_hist, u_hist, u2, zs, filled, pu, pz
         s, S, M = sums
     # Both rings in one array of doubles, the L squared inputs then the N normalised residuals,
     # rotated back to where they were written (they are handed over oldest first): a quarter
-    # of a list's memory, read and written through a memoryview, as fast as a list.
+    # of a list's memory, read and written through a memoryview.
     ring = array("d", u2[len(u2) - pu:] + u2[:len(u2) - pu]) + zs[len(zs) - pz:] + zs[:len(zs) - pz]
-    rv = memoryview(ring)
+    rv = {rings}
     pz += {lags}
     h = 0.0   # this pass's sum so far, by the very recursion that update() runs
     for uu in ring[:pu]:
@@ -193,6 +195,7 @@ def _factory(model: ArxModel, lags: int, window: int, owner: bool = False) -> Ca
         "mul": mul,
         "array": array,
         "frombuffer": np.frombuffer,
+        "to_numpy": np.array,
         "sqrt": math.sqrt,
         "nan": math.nan,
     }
@@ -243,6 +246,7 @@ def build(
     window: int,
     state: Mapping[str, Any],
     owner: Any = None,
+    last: tuple[float, float] = (math.nan, math.nan),
 ) -> Any:
     """Make ``update`` for a trained detector, continuing from ``state`` (:func:`export` gives
     the state back).
@@ -256,7 +260,8 @@ def build(
     the sums are recomputed exactly from the rings.
 
     With an ``owner`` (a detector), the pair ``(step, update)`` on one state, where
-    ``update(u, y)`` keeps the tuple in ``owner._last[0]`` and returns ``owner``.
+    ``update(u, y)`` returns ``owner`` and :func:`result` reads what it gave; ``last`` is the
+    ``(residual, variance)`` it starts from (NaN, or what the kernel it replaces gave).
     """
     return _factory(model, lags, window, owner is not None)(
         float(sigma_w2),
@@ -272,7 +277,18 @@ def build(
         *state.get("phase", (0, 0)),
         state.get("sums"),
         owner,
+        last,
     )
+
+
+def result(update: Callable[..., Any], window: int) -> tuple[float, float, float, float]:
+    """What the owner's ``update`` (of :func:`build`) gave last, as :data:`FIELDS`: the two
+    statistics NaN until the window is full (all four NaN before its first sample)."""
+    cells = dict(zip(update.__code__.co_freevars, update.__closure__ or ()))
+    e, var = cells["e"].cell_contents, cells["var"].cell_contents
+    if cells["filled"].cell_contents < window:
+        return e, var, math.nan, math.nan
+    return e, var, cells["S"].cell_contents, cells["M"].cell_contents
 
 
 def export(update: Step, model: ArxModel, lags: int) -> KernelState:
@@ -281,7 +297,8 @@ def export(update: Step, model: ArxModel, lags: int) -> KernelState:
     cells = dict(
         zip(update.__code__.co_freevars, (c.cell_contents for c in update.__closure__ or ()))
     )
-    ring = cells["rv"].obj
+    rv = cells["rv"]
+    ring = rv.obj if isinstance(rv, memoryview) else array("d", rv)
     pu, pz = cells.get("pu", 0), cells["pz"]
     return {
         "y_hist": [cells[f"y_{i}"] for i in range(1, len(model.a) + 1)],
