@@ -298,7 +298,7 @@ def export(update: Step, model: ArxModel, lags: int) -> KernelState:
         zip(update.__code__.co_freevars, (c.cell_contents for c in update.__closure__ or ()))
     )
     rv = cells["rv"]
-    ring = rv.obj if isinstance(rv, memoryview) else array("d", rv)
+    ring: array[float] = rv.obj if isinstance(rv, memoryview) else array("d", rv)
     pu, pz = cells.get("pu", 0), cells["pz"]
     return {
         "y_hist": [cells[f"y_{i}"] for i in range(1, len(model.a) + 1)],
