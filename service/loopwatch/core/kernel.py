@@ -298,7 +298,8 @@ def export(update: Step, model: ArxModel, lags: int) -> KernelState:
         zip(update.__code__.co_freevars, (c.cell_contents for c in update.__closure__ or ()))
     )
     rv = cells["rv"]
-    ring: array[float] = rv.obj if isinstance(rv, memoryview) else array("d", rv)
+    # the daemon's kernel views an array; a detector's own update() keeps a list
+    ring: array[float] = rv.obj if isinstance(rv, memoryview) else array("d", rv)  # type: ignore[assignment]
     pu, pz = cells.get("pu", 0), cells["pz"]
     return {
         "y_hist": [cells[f"y_{i}"] for i in range(1, len(model.a) + 1)],
