@@ -249,6 +249,15 @@ def write_output(
         fh.writelines(",".join(row) + "\r\n" for row in zip(*columns))
 
 
+def first_alarm(samples: Samples, stop: int, first: np.ndarray) -> str:
+    """The summary's last line: the first alarm's time and row (``first``: the tested rows in
+    alarm, from the end of training ``stop``)."""
+    if not first.size:
+        return "  no alarm"
+    i = stop + int(first[0])
+    return f"  first alarm at t={float(samples.t[i])!r} (row {i + 1})"
+
+
 def summary(
     det: Detector, samples: Samples, train: tuple[int, int], fields: dict, names: tuple[str, str]
 ) -> str:
@@ -293,11 +302,7 @@ def summary(
             f"({episodes(alarm)} alarm episodes); the mean test in "
             f"{np.mean(fields['mean_alarm'][full] > 0.5):.2%}"
         )
-    if first.size:
-        i = stop + int(first[0])
-        lines.append(f"  first alarm at t={float(samples.t[i])!r} (row {i + 1})")
-    else:
-        lines.append("  no alarm")
+    lines.append(first_alarm(samples, stop, first))
     return "\n".join(lines)
 
 
@@ -511,11 +516,7 @@ def summary_cusum(
         f"  crossings: {int(np.nansum(fields['alarm']))} of the variance tests, "
         f"{int(np.nansum(fields['mean_alarm']))} of the mean tests",
     ]
-    if first.size:
-        i = stop + int(first[0])
-        lines.append(f"  first alarm at t={float(samples.t[i])!r} (row {i + 1})")
-    else:
-        lines.append("  no alarm")
+    lines.append(first_alarm(samples, stop, first))
     return "\n".join(lines)
 
 
