@@ -69,8 +69,8 @@ def block_bootstrap(x: np.ndarray, n: int, block: int, rng: np.random.Generator)
     if not 1 <= block <= len(x):
         raise ValueError(f"block length must be in [1, {len(x)}], got {block}")
     starts = rng.integers(0, len(x) - block + 1, size=-(-n // block))
-    idx = (starts[:, None] + np.arange(block)[None, :]).ravel()[:n]
-    out: Floats = x[idx]
+    # rows of a strided view: a copy per block instead of a gather per sample
+    out: Floats = np.lib.stride_tricks.sliding_window_view(x, block)[starts].ravel()[:n]
     return out
 
 
@@ -126,7 +126,7 @@ def calibrate(
     out, mc = [], {}
     for t in tests:
         h1 = sequential.siegmund_threshold(share / MC_FACTOR, t.drift, t.spread, t.omega)
-        k = len(sequential.alarms(t.increments(zb), h1))
+        k = len(t.alarms(zb, h1))
         arl1 = m / max(k, 0.5)
         mc[t.name] = arl1
         h = max(t.h, h1 + (math.log(share) - math.log(arl1)) / t.omega)

@@ -32,6 +32,7 @@ them (:func:`design`).
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -107,6 +108,32 @@ class Cusum:
             return self.sign * z - 0.5 * self.design
         r = self.design if self.sign > 0 else 1.0 / self.design
         return -0.5 * math.log(r) + 0.5 * (1.0 - 1.0 / r) * z * z
+
+    def increments_into(self, z: Floats, out: Floats) -> Floats:
+        """:meth:`increments` written into ``out`` (the same operations in the same order, so
+        the same numbers), for the chunked scan of :func:`alarms_of`."""
+        if self.kind == "mean":
+            np.multiply(z, self.sign, out=out)
+            out -= 0.5 * self.design
+            return out
+        r = self.design if self.sign > 0 else 1.0 / self.design
+        np.multiply(z, 0.5 * (1.0 - 1.0 / r), out=out)
+        out *= z
+        out += -0.5 * math.log(r)
+        return out
+
+    def alarms(self, z: Floats, h: float | None = None, held: np.ndarray | None = None) -> list[int]:
+        """Indices where this test alarms over normalised innovations ``z`` (threshold ``h``,
+        default its own), with the increments taken as 0 where ``held``: what
+        :func:`alarms` gives on ``increments(z)``, without the whole record's increments."""
+
+        def fill(start: int, stop: int, out: Floats) -> Floats:
+            s = self.increments_into(z[start:stop], out)
+            if held is not None:
+                s[held[start:stop]] = 0.0
+            return s
+
+        return _scan(len(z), fill, self.h if h is None else h)
 
     def arl(self, h: float | None = None) -> float:
         """Siegmund's ARL at ``h`` (default: this test's threshold)."""
@@ -187,19 +214,37 @@ def alarms(s: np.ndarray, h: float, block: int = 65536) -> list[int]:
     The record is scanned in chunks that start small after each alarm and double while none
     is found, so that frequent alarms do not cost a full chunk each.
     """
+    s = np.asarray(s, float)
+    return _scan(len(s), lambda start, stop, out: s[start:stop], h, block)
+
+
+def _scan(
+    n: int, fill: Callable[[int, int, Floats], Floats], h: float, block: int = 65536
+) -> list[int]:
+    """:func:`alarms` over increments that ``fill(start, stop, out)`` gives chunk by chunk
+    (in ``out`` or a view of its own): each chunk is :func:`cusum_path`'s arithmetic in
+    buffers reused across chunks, which stay in the cache."""
     out: list[int] = []
     start, g0, size = 0, 0.0, 256
-    n = len(s)
+    width = min(n, block)
+    inc, c, m = np.empty(width), np.empty(width), np.empty(width)
+    above = np.empty(width, bool)
     while start < n:
         stop = min(n, start + size)
-        g = cusum_path(s[start:stop], g0)
-        hit = np.flatnonzero(g > h)
-        if len(hit):
-            k = start + int(hit[0])
+        w = stop - start
+        cw, mw = c[:w], m[:w]
+        np.cumsum(fill(start, stop, inc[:w]), out=cw)
+        cw += g0
+        np.minimum.accumulate(cw, out=mw)
+        np.minimum(mw, 0.0, out=mw)
+        np.subtract(cw, mw, out=mw)  # g, as cusum_path
+        hit = int(np.greater(mw, h, out=above[:w]).argmax())
+        if above[hit]:
+            k = start + hit
             out.append(k)
             start, g0, size = k + 1, 0.0, 256
         else:
-            start, g0, size = stop, float(g[-1]), min(2 * size, block)
+            start, g0, size = stop, float(mw[w - 1]), min(2 * size, block)
     return out
 
 
