@@ -40,6 +40,20 @@ def test_vectorised_cusum_equals_the_recursion():
     np.testing.assert_allclose(g, ref, atol=1e-9)
 
 
+def test_a_tests_chunked_alarms_equal_the_whole_records():
+    # Cusum.alarms forms the increments chunk by chunk, in reused buffers: the same indices as
+    # alarms() on the whole record's increments, with the held samples' increments at 0
+    rng = np.random.default_rng(5)
+    z = rng.normal(size=70_001) * np.repeat(rng.uniform(0.7, 1.6, size=71), 1000)[:70_001]
+    held = rng.random(len(z)) < 0.1
+    for t in design(arl0=2_000):
+        assert t.alarms(z) == alarms(t.increments(z), t.h)
+        assert t.alarms(z, 0.5 * t.h) == alarms(t.increments(z), 0.5 * t.h)
+        assert t.alarms(z, held=held) == alarms(np.where(held, 0.0, t.increments(z)), t.h)
+        assert len(t.alarms(z)) > 0
+    assert design(arl0=2_000)[0].alarms(np.zeros(0)) == []
+
+
 @pytest.mark.parametrize("name", ["mean_up", "mean_down", "variance_up", "variance_down"])
 def test_siegmund_thresholds_hold_their_arl_on_white_data(name):
     # a target small enough to count many run lengths: 400 alarms expected per test

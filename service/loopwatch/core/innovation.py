@@ -148,12 +148,15 @@ class InnovationMonitor:
     def alarms(self, u: npt.ArrayLike, y: npt.ArrayLike) -> dict[str, list[int]]:
         """Sample indices of each test's alarms over a record (a CUSUM restarts after each)."""
         uf, yf, e = self._filtered(u, y)
-        z = self._z(uf, e)
+        # one variance law serves z and the training-range check
+        var = _variance(self.noise, uf, self.lags, self.model)
+        z = e / np.sqrt(var)
         lag = self.model.lag
-        held = self.outside(u)
+        held = var > self.variance_max if self.hold_outside else None
+        if held is not None and not held.any():
+            held = None
         out = {
-            t.name: [k + lag for k in sequential.alarms(self._held(t.increments(z), held), t.h)]
-            for t in self.calibration.tests
+            t.name: [k + lag for k in t.alarms(z, held=held)] for t in self.calibration.tests
         }
         if self.score is not None:
             b = self.score.block

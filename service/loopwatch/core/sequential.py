@@ -130,7 +130,7 @@ class Cusum:
         def fill(start: int, stop: int, out: Floats) -> Floats:
             s = self.increments_into(z[start:stop], out)
             if held is not None:
-                s[held[start:stop]] = 0.0
+                np.putmask(s, held[start:stop], 0.0)
             return s
 
         return _scan(len(z), fill, self.h if h is None else h)
