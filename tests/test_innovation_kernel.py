@@ -40,3 +40,33 @@ def test_non_finite_sample_is_refused():
     update = build(InnovationMonitor.fit(tr.u, tr.y, arl0=1e5))
     with pytest.raises(ValueError, match="non-finite sample"):
         update(math.nan, 1.0)
+
+
+def test_a_ring_state_of_an_older_kernel_goes_on_in_named_cells():
+    # kernels made before named cells reached a dead time of nd + 8 kept the past inputs in a
+    # ring (uring, pr): such a saved state must restore into the named cells exactly
+    from loopwatch.core.innovation_kernel import NAMED_EXTRA, export
+
+    loop = regulating_fopdt(seed=22)
+    tr = loop.run(5000)
+    mon = InnovationMonitor.fit(
+        tr.u, tr.y, arl0=20_000, structure={"na": 1, "nb": 2, "nk": 5, "nd": 2}, score=False
+    )
+    nr = 5 + 2 - 1
+    assert 2 < nr <= 2 + NAMED_EXTRA
+    first, rest = loop.run(777), loop.run(2000)
+    update = build(mon)
+    for a, b in zip(first.u.tolist(), first.y.tolist()):
+        update(a, b)
+    state = export(update)
+    assert "uring" not in state and f"u_{nr}" in state
+    pr = 3  # any ring position: the input of lag j sits at (pr - j) mod nr
+    ring = [0.0] * nr
+    for j in range(1, nr + 1):
+        ring[(pr - j) % nr] = state[f"u_{j}"]
+    old = {k: v for k, v in state.items() if not (k.startswith("u_") and int(k[2:]) > 2)}
+    old.update(uring=ring, pr=pr)
+    restored = build(mon, old)
+    go_on = [update(a, b) for a, b in zip(rest.u.tolist(), rest.y.tolist())]
+    assert [restored(a, b) for a, b in zip(rest.u.tolist(), rest.y.tolist())] == go_on
+    assert any(o[3] for o in go_on) or max(o[4] for o in go_on) > 0.1  # the CUSUMs moved

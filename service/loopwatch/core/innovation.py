@@ -155,9 +155,7 @@ class InnovationMonitor:
         held = var > self.variance_max if self.hold_outside else None
         if held is not None and not held.any():
             held = None
-        out = {
-            t.name: [k + lag for k in t.alarms(z, held=held)] for t in self.calibration.tests
-        }
+        out = {t.name: [k + lag for k in t.alarms(z, held=held)] for t in self.calibration.tests}
         if self.score is not None:
             b = self.score.block
             rejected = np.flatnonzero(self._score(uf, yf, e) > self.score.threshold)

@@ -52,6 +52,9 @@ InnovationState = dict[str, Any]
 #: the alarm mask's bit of a sample held because the variance law extrapolates beyond its
 #: training range (``InnovationMonitor.variance_max``): not tested, the CUSUMs hold
 OUTSIDE_TRAINING = 1 << len(sequential.TESTS)
+#: past inputs beyond the noise filter's kept in named cells before a ring takes over: a shift
+#: is one load and one store, the ring's index arithmetic about eight
+NAMED_EXTRA = 8
 
 
 def _source(monitor: InnovationMonitor) -> str:
@@ -62,9 +65,9 @@ def _source(monitor: InnovationMonitor) -> str:
     lags = monitor.lags if noise.alpha > 0.0 else 0
     lam = float(noise.lam)
     nr = nk + nb - 1  # past inputs the process part needs
-    ring = nr > nd  # a long dead time reads a ring, not named cells
+    ring = nr > nd + NAMED_EXTRA  # a long dead time reads a ring, not named cells
     ys = [f"y_{i}" for i in range(1, na + 1)]
-    us = [f"u_{i}" for i in range(1, nd + 1)]
+    us = [f"u_{i}" for i in range(1, (nd if ring else max(nd, nr)) + 1)]
     ps = [f"p_{i}" for i in range(1, nd + 1)]
     tests = monitor.calibration.tests
     gs = [f"g_{i}" for i in range(len(tests))]
@@ -91,8 +94,8 @@ def _source(monitor: InnovationMonitor) -> str:
     shifts = (
         [f"{ys[i]} = {ys[i - 1]}" for i in range(na - 1, 0, -1)]
         + (["y_1 = y"] if na else [])
-        + [f"{us[i]} = {us[i - 1]}" for i in range(nd - 1, 0, -1)]
-        + (["u_1 = u"] if nd else [])
+        + [f"{us[i]} = {us[i - 1]}" for i in range(len(us) - 1, 0, -1)]
+        + (["u_1 = u"] if us else [])
         + [f"{ps[i]} = {ps[i - 1]}" for i in range(nd - 1, 0, -1)]
         + (["p_1 = eps"] if nd else [])
     )
@@ -122,15 +125,18 @@ def _source(monitor: InnovationMonitor) -> str:
         else:
             r = t.design if t.sign > 0 else 1.0 / t.design
             inc = f"{-0.5 * math.log(r)!r} + {0.5 * (1.0 - 1.0 / r)!r} * zz"
-        # the ratio before the restart, so that a crossing shows as a statistic above 1
+        # the ratio before the restart, so that a crossing shows as a statistic above 1; a
+        # statistic held at 0 cannot cross (h > 0), and its ratio is 0 * (1/h) = 0.0
         steps.append(f"""
             g_{i} += {inc}
             if g_{i} < 0.0:
                 g_{i} = 0.0
-            r_{i} = g_{i} * {1.0 / t.h!r}
-            if g_{i} > {t.h!r}:
-                g_{i} = 0.0
-                alarm |= {1 << i}""")
+                r_{i} = 0.0
+            else:
+                r_{i} = g_{i} * {1.0 / t.h!r}
+                if g_{i} > {t.h!r}:
+                    g_{i} = 0.0
+                    alarm |= {1 << i}""")
         ratios[t.kind].append(f"r_{i}")
     held = "\n        ".join(f"r_{i} = g_{i} * {1.0 / t.h!r}" for i, t in enumerate(tests))
     # a conditional, not max(): a call costs more than the comparison
@@ -206,7 +212,20 @@ def _factory(source: str) -> Callable[[InnovationState | None], InnovationStep]:
 def build(monitor: InnovationMonitor, state: InnovationState | None = None) -> InnovationStep:
     """``update(u, y, tested=True)`` for a fitted monitor, from empty histories or from what
     :func:`export` gave (of a kernel of the same monitor)."""
-    return _factory(_source(monitor))(state)
+    return _factory(_source(monitor))(None if state is None else _named_inputs(monitor, state))
+
+
+def _named_inputs(monitor: InnovationMonitor, state: InnovationState) -> InnovationState:
+    """A state whose past inputs sit in a ring (a kernel made before named cells reached the
+    process part's dead time) given as the named cells ``u_j`` this kernel reads instead."""
+    arx = monitor.model.arx
+    nr = arx.nk + len(arx.b) - 1
+    nd = len(monitor.model.d)
+    if nr <= nd or nr > nd + NAMED_EXTRA or f"u_{nr}" in state or "uring" not in state:
+        return state
+    ring, pr = state["uring"], int(state["pr"])
+    # the ring holds the input of lag j at (pr - j) mod its length
+    return {**state, **{f"u_{j}": float(ring[(pr - j) % len(ring)]) for j in range(1, nr + 1)}}
 
 
 def export(update: InnovationStep) -> InnovationState:

@@ -122,7 +122,9 @@ class Cusum:
         out += -0.5 * math.log(r)
         return out
 
-    def alarms(self, z: Floats, h: float | None = None, held: np.ndarray | None = None) -> list[int]:
+    def alarms(
+        self, z: Floats, h: float | None = None, held: np.ndarray | None = None
+    ) -> list[int]:
         """Indices where this test alarms over normalised innovations ``z`` (threshold ``h``,
         default its own), with the increments taken as 0 where ``held``: what
         :func:`alarms` gives on ``increments(z)``, without the whole record's increments."""
