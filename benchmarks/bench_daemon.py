@@ -90,13 +90,19 @@ def samples_key(i: int) -> str:
     return f"bench/plant/l{i}"
 
 
+#: the registry's test entry; ``--method cusum`` replaces it with ``{"method": "cusum"}`` and
+#: the model with the orders of the DC motor's process (12) (cusum identifies its own)
+TEST: dict = {"window": 500, "level": 0.001}
+CUSUM_MODEL = {"na": 2, "nb": 2, "nk": 3}
+
+
 def loop_entry(samples: str) -> dict:
     return {
         "samples": samples,
-        "model": MODEL,
+        "model": CUSUM_MODEL if TEST.get("method") == "cusum" else MODEL,
         "undermodelling": {"lags": 20},
         "training": {"samples": TRAINING},
-        "test": {"window": 500, "level": 0.001},
+        "test": TEST,
     }
 
 
@@ -771,7 +777,9 @@ def breakdown(quick: bool) -> dict:
     repeats = 3 if quick else 7
     packb = msgpack.Packer(use_bin_type=True).pack
     unpackb, decode, feed, encode = msgpack.unpackb, wire.decode_samples, runner.feed, wire.encode
-    update = runner.detector.step  # the kernel the hot path runs
+    # the kernel the hot path runs (test.method cusum: its CUSUMs' kernel, which has none)
+    det = runner.cusum if getattr(runner, "cusum", None) is not None else runner.detector
+    update = det.step
     single: dict[str, list] = {
         k: []
         for k in (
@@ -837,7 +845,15 @@ def breakdown(quick: bool) -> dict:
         blocks = timed(decode, payloads, batched["decode_samples"], n)
         outs = timed(feed, blocks, batched["runner_feed"], n)
         arrays = [(np.asarray(b.u), np.asarray(b.y)) for b in blocks]
-        timed(lambda uy: runner.detector.process(*uy), arrays, batched["detector_process"], n)
+        if det is runner.detector:
+            process = det.process
+        else:  # test.method cusum: its kernel over the arrays, as the runner runs it
+            from loopwatch.core.cusum_detector import cusum_arrays
+
+            def process(u, y, step=det.step):
+                return cusum_arrays(step, u, y, np.ones(len(u), bool))
+
+        timed(lambda uy: process(*uy), arrays, batched["detector_process"], n)
         timed(lambda o: encode(o.stats), outs, batched["encode_stats"], n)
 
     def summary(stages, unit, key):
@@ -893,6 +909,12 @@ def main(argv=None) -> int:
     p.add_argument(
         "--hot-loops", type=int, help="loops registered over Zenoh (default 1000, quick 200)"
     )
+    p.add_argument(
+        "--method",
+        choices=("window", "cusum"),
+        default="window",
+        help="the loops' test.method (default window: the paper's test at window 500, level 0.001)",
+    )
     p.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
     p.add_argument("--raw-router", action="store_true", help=argparse.SUPPRESS)
     p.add_argument("--port", type=int, help=argparse.SUPPRESS)
@@ -902,6 +924,9 @@ def main(argv=None) -> int:
     if args.raw_router:
         return raw_router_main(args.port)
 
+    if args.method == "cusum":
+        global TEST
+        TEST = {"method": "cusum"}
     quick = args.quick
     repeats = args.repeats or (2 if quick else 5)
     m_single = args.messages or (20_000 if quick else 100_000)
@@ -927,6 +952,7 @@ def main(argv=None) -> int:
     result: dict = {
         "benchmark": "daemon",
         "quick": quick,
+        "method": args.method,
         "repeats": repeats,
         "environment": env,
         "targets": TARGETS,

@@ -113,9 +113,10 @@ class Cusum:
         """:meth:`increments` written into ``out`` (the same operations in the same order, so
         the same numbers), for the chunked scan of :func:`alarms_of`."""
         if self.kind == "mean":
-            np.multiply(z, self.sign, out=out)
-            out -= 0.5 * self.design
-            return out
+            # z - c, and -c - z = -(z + c) = (-z) - c exactly: one pass each
+            if self.sign > 0:
+                return np.subtract(z, 0.5 * self.design, out=out)
+            return np.subtract(-0.5 * self.design, z, out=out)
         r = self.design if self.sign > 0 else 1.0 / self.design
         np.multiply(z, 0.5 * (1.0 - 1.0 / r), out=out)
         out *= z
@@ -225,28 +226,30 @@ def _scan(
 ) -> list[int]:
     """:func:`alarms` over increments that ``fill(start, stop, out)`` gives chunk by chunk
     (in ``out`` or a view of its own): each chunk is :func:`cusum_path`'s arithmetic in
-    buffers reused across chunks, which stay in the cache."""
+    buffers reused across chunks, which stay in the cache; ``min(0, min_{j <= k} C(j))`` is one
+    running minimum over the sums with a 0 in front, and a chunk whose largest ``g`` is below
+    ``h`` is not searched."""
     out: list[int] = []
     start, g0, size = 0, 0.0, 256
     width = min(n, block)
-    inc, c, m = np.empty(width), np.empty(width), np.empty(width)
-    above = np.empty(width, bool)
+    inc = np.empty(width)
+    sums, low = np.zeros(width + 1), np.empty(width + 1)  # sums[0] stays 0
     while start < n:
         stop = min(n, start + size)
         w = stop - start
-        cw, mw = c[:w], m[:w]
-        np.cumsum(fill(start, stop, inc[:w]), out=cw)
-        cw += g0
-        np.minimum.accumulate(cw, out=mw)
-        np.minimum(mw, 0.0, out=mw)
-        np.subtract(cw, mw, out=mw)  # g, as cusum_path
-        hit = int(np.greater(mw, h, out=above[:w]).argmax())
-        if above[hit]:
+        c = sums[1 : w + 1]
+        np.cumsum(fill(start, stop, inc[:w]), out=c)
+        if g0 != 0.0:  # adding 0 changes no sum (but the sign of a zero)
+            c += g0
+        np.minimum.accumulate(sums[: w + 1], out=low[: w + 1])
+        g = np.subtract(c, low[1 : w + 1], out=low[1 : w + 1])  # as cusum_path
+        hit = int((g > h).argmax()) if g.max() > h else -1
+        if hit >= 0:
             k = start + hit
             out.append(k)
             start, g0, size = k + 1, 0.0, 256
         else:
-            start, g0, size = stop, float(mw[w - 1]), min(2 * size, block)
+            start, g0, size = stop, float(g[w - 1]), min(2 * size, block)
     return out
 
 
