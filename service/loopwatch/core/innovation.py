@@ -36,8 +36,8 @@ from loopwatch.core import calibration as cal
 from loopwatch.core import sequential
 from loopwatch.core.arrays import Flags, Floats
 from loopwatch.core.estimation import NoiseEstimate, estimate
-from loopwatch.core.local import ScoreTest, filtered_directions
-from loopwatch.core.model import ArxModel, equation_error
+from loopwatch.core.local import ScoreTest
+from loopwatch.core.model import ArxModel
 from loopwatch.core.noise import ArarxModel, identify_ararx, whiten
 from loopwatch.core.structure import Structure, select
 from loopwatch.core.undermodelling import lagged_energy
@@ -117,9 +117,15 @@ class InnovationMonitor:
         """``u_f``, ``y_f`` and the innovations: ``e = A(q) y_f - B(q) u_f``, since ``D``
         commutes with ``A`` and ``B`` (one filtering of each signal serves everything)."""
         arx = self.model.arx
-        uf = whiten(self.model.d, np.asarray(u, float) - arx.u0)
-        yf = whiten(self.model.d, np.asarray(y, float) - arx.y0)
-        return uf, yf, equation_error(arx, uf, yf, arx.lag)
+        taps = np.r_[1.0, self.model.d]
+        uf = fir(taps, np.asarray(u, float) - arx.u0)
+        yf = fir(taps, np.asarray(y, float) - arx.y0)
+        n, lag = len(yf), arx.lag
+        e = fir(np.r_[1.0, arx.a], yf)[lag - len(arx.a) :]
+        if arx.b:
+            e -= fir(np.r_[np.zeros(arx.nk), arx.b], uf)[lag - arx.nk - len(arx.b) + 1 :]
+        assert len(e) == n - lag
+        return uf, yf, e
 
     def _z(self, uf: Floats, e: Floats) -> Floats:
         z: Floats = e / np.sqrt(_variance(self.noise, uf, self.lags, self.model))
@@ -129,7 +135,7 @@ class InnovationMonitor:
         """For the samples ``k = model.lag ..``: whether the variance law extrapolates beyond
         the largest value it took in training (the input's lagged energy is outside the
         training's range), where the CUSUMs hold (their increments are taken as 0)."""
-        uf = whiten(self.model.d, np.asarray(u, float) - self.model.arx.u0)
+        uf = fir(np.r_[1.0, self.model.d], np.asarray(u, float) - self.model.arx.u0)
         out: Flags = _variance(self.noise, uf, self.lags, self.model) > self.variance_max
         return out
 
@@ -143,7 +149,7 @@ class InnovationMonitor:
 
     def _score(self, uf: np.ndarray, yf: np.ndarray, e: np.ndarray) -> np.ndarray:
         assert self.score is not None  # only called when the score test was fitted
-        return self.score.block_statistics(filtered_directions(self.model, uf, yf), e)
+        return self.score.filtered_statistics(self.model, uf, yf, e)
 
     def alarms(self, u: npt.ArrayLike, y: npt.ArrayLike) -> dict[str, list[int]]:
         """Sample indices of each test's alarms over a record (a CUSUM restarts after each)."""
@@ -263,6 +269,14 @@ class InnovationMonitor:
             float(d.get("variance_max", math.inf)),
             bool(d.get("hold_outside", True)),
         )
+
+
+def fir(taps: np.ndarray, x: np.ndarray) -> np.ndarray:
+    """``sum_i taps[i] x(k-i)`` for the samples with ``len(taps) - 1`` predecessors, by one
+    convolution: :func:`~loopwatch.core.noise.whiten` (and ``model.equation_error``) in one
+    pass, their sums in another order (equal to a few units in the last place)."""
+    out: np.ndarray = np.convolve(x, taps)[len(taps) - 1 : len(x)]
+    return out
 
 
 def _variance(noise: NoiseEstimate, uf: np.ndarray, lags: int, model: ArarxModel) -> np.ndarray:

@@ -157,6 +157,30 @@ class ScoreTest:
         ``(i + 1) * block - 1``)."""
         return self.block_statistics(score_directions(model, u, y), model.innovations(u, y))
 
+    def filtered_statistics(
+        self, model: ArarxModel, uf: np.ndarray, yf: np.ndarray, e: np.ndarray
+    ) -> np.ndarray:
+        """:meth:`block_statistics` from the filtered deviations (as
+        :func:`filtered_directions` takes them), a direction at a time: no matrix of the
+        directions is formed, and each block's sum is numpy's pairwise one (equal to a few
+        units in the last place)."""
+        arx = model.arx
+        lag = arx.lag
+        nb = len(e) // self.block
+        m = nb * self.block
+        w = e[:m] / self.sigma
+        cols = [(yf, lag - i, -1.0) for i in range(1, len(arx.a) + 1)]
+        cols += [(uf, lag - arx.nk - j, 1.0) for j in range(len(arx.b))]
+        sums = np.empty((nb, len(cols)))
+        for c, (x, start, sign) in enumerate(cols):
+            col = x[start : start + m] * w
+            sums[:, c] = col.reshape(nb, self.block).sum(axis=1)
+            if sign < 0:
+                sums[:, c] *= -1.0
+        sums /= np.sqrt(self.block)
+        out: Floats = np.sum((sums @ self.whitener.T) ** 2, axis=1)
+        return out
+
     def block_statistics(self, psi: np.ndarray, e: np.ndarray) -> np.ndarray:
         """:meth:`statistics` from the score directions and the innovations."""
         nb = len(e) // self.block
