@@ -180,12 +180,13 @@ def cusum_arrays(
     out = [step(a, b, t) for a, b, t in zip(u.tolist(), y.tolist(), tested.tolist())]
     if not out:
         return tuple(np.zeros(0) for _ in range(6))
-    e, var, z, mask, vs, ms = zip(*out)
+    # one conversion of the rows (the mask's small integers are exact as floats)
+    rows = np.array(out, float)
     return (
-        np.array(e, float),
-        np.array(var, float),
-        np.array(z, float),
-        np.array(mask, np.int64),
-        np.array(vs, float),
-        np.array(ms, float),
+        rows[:, 0].copy(),
+        rows[:, 1].copy(),
+        rows[:, 2].copy(),
+        rows[:, 3].astype(np.int64),
+        rows[:, 4].copy(),
+        rows[:, 5].copy(),
     )
