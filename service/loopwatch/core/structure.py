@@ -145,8 +145,11 @@ def select(
         nks = (nk,)
     nas = range(1, max_order + 1) if na is None else (na,)
     nbs = range(1, max_order + 1) if nb is None else (nb,)
+    # (2, 2, nk) and (2, 2, nk + 1) were scored in the delay search already
     orders = {
-        (a, b, k): validation_criterion(ud, yd, a, b, k, nd, split, start)
+        (a, b, k): delays[k]
+        if (a, b) == (2, 2) and k in delays
+        else validation_criterion(ud, yd, a, b, k, nd, split, start)
         for k in nks
         for a in nas
         for b in nbs
