@@ -293,3 +293,44 @@ def test_with_outside_training_test_the_cusums_test_there_and_the_samples_are_fl
     # to this other record's start)
     got = np.flatnonzero(out.stats["alarm"])
     assert got[got >= 100].tolist() == [k for k in whole if k >= 100] and whole
+
+
+def test_single_samples_give_the_numbers_decisions_and_counters_of_batches():
+    # a single sample takes the scalar path (no numpy): the same as the same samples in batches,
+    # manual samples, samples outside the training range and alarms included
+    tr = regulating_fopdt(seed=1000).run(TRAIN)
+    loop = regulating_fopdt(seed=2000)
+    loop.schedule(plants.Fault("noise", at=loop.k + 2500, magnitude=2.0))
+    test = loop.run(4000)
+    t = tr.t[-1] + 1.0 + np.arange(len(test.u))
+    modes = ["manual" if 300 <= k < 340 else None for k in range(len(t))]
+    one, many = trained(tr), trained(tr)
+    singles, batches = [], []
+    for k in range(len(t)):
+        b = SampleBlock([float(t[k])], [float(test.u[k])], [float(test.y[k])], None, None, False)
+        if modes[k]:
+            b = SampleBlock(b.t, b.u, b.y, None, [modes[k]], False)
+        singles.append(one.feed(b))
+    for a in range(0, len(t), 50):
+        mode = modes[a : a + 50]
+        b = SampleBlock(t[a : a + 50], test.u[a : a + 50], test.y[a : a + 50], None, mode, True)
+        batches.append(many.feed(b))
+    fields = ("residual", "variance", "statistic", "mean_statistic", "alarm", "mean_alarm")
+    for f in fields:
+        got = [np.nan if o.stats[f] is None else float(o.stats[f]) for o in singles]
+        want = np.concatenate([np.asarray(o.stats[f], float) for o in batches])
+        np.testing.assert_array_equal(got, want, err_msg=f)
+    # a batch gives its events test by test, single samples in time order
+    assert sorted((e["t"], e["test"], e["kind"]) for o in singles for e in o.alarms) == sorted(
+        (e["t"], e["test"], e["kind"]) for o in batches for e in o.alarms
+    )
+    assert any(o.alarms for o in singles)  # the noise change raised alarms
+    assert one.counters == many.counters
+    assert one.counters["untested"]["manual"] == 40
+    assert one.counters["untested"]["outside_training"] > 0
+    assert (one.outside_training, one.last_t, one.last_statistic, one.state) == (
+        many.outside_training,
+        many.last_t,
+        many.last_statistic,
+        many.state,
+    )

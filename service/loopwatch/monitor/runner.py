@@ -552,6 +552,9 @@ class LoopRunner:
         """Test admitted samples with the CUSUMs (docs/protocol.md, "Statistics out"): each
         crossing is a rejection of its test, unless the training does not support the ARL0."""
         n = len(a.t)
+        if n == 1 and not batch:
+            self._test_cusum_one(out, a, det)
+            return
         u, y = (
             a.arrays if a.arrays is not None else (np.asarray(a.u, float), np.asarray(a.y, float))
         )
@@ -614,6 +617,43 @@ class LoopRunner:
             "mean_upper": 1.0,
         }
 
+    def _test_cusum_one(self, out: Output, a: Admitted, det: CusumDetector) -> None:
+        """:meth:`_test_cusum` for one sample, in scalars: the same numbers, decisions and
+        stats (numpy's per-call cost is most of a single sample's otherwise)."""
+        t = float(a.t[0])
+        tested = True if a.tested is None else bool(a.tested[0])
+        e, var, z, mask, vstat, mstat = det.step(float(a.u[0]), float(a.y[0]), tested)
+        out_of_range = bool(mask & OUTSIDE_TRAINING)
+        hold = det.monitor is not None and det.monitor.hold_outside
+        decided = tested and z == z and not (hold and out_of_range)
+        if out_of_range:
+            self._count("untested" if hold else "flagged", "outside_training", 1)
+        if tested:
+            self.outside_training = out_of_range
+        self.counters["tested"] += int(tested) - int(out_of_range and hold)
+        if not det.supported:
+            mask = 0
+        if decided:
+            for i, test in enumerate(self.alarms.tests):
+                stat = vstat if test.startswith("variance") else mstat
+                self._decide(out, test, bool(mask >> i & 1), t, stat, None, 1.0)
+            self._note(t, max(vstat, mstat))
+        out.stats = {
+            **self._head(),
+            "state": self.state,
+            "t": t,
+            "residual": finite_or_none(e),
+            "variance": finite_or_none(var),
+            "statistic": finite_or_none(vstat),
+            "mean_statistic": finite_or_none(mstat),
+            "alarm": bool(mask & VARIANCE_BITS),
+            "mean_alarm": bool(mask & MEAN_BITS),
+            "lower": None,
+            "upper": 1.0,
+            "mean_lower": None,
+            "mean_upper": 1.0,
+        }
+
     # -- alarms -------------------------------------------------------------------------------
 
     def _decide(
@@ -623,8 +663,8 @@ class LoopRunner:
         rejected: bool,
         t: float,
         stat: float | None,
-        lower: float,
-        upper: float,
+        lower: float | None,
+        upper: float | None,
     ) -> None:
         event = self.alarms.observe(test, rejected, t=t, statistic=stat, lower=lower, upper=upper)
         if event is not None:
