@@ -334,3 +334,47 @@ def test_single_samples_give_the_numbers_decisions_and_counters_of_batches():
         many.last_statistic,
         many.state,
     )
+
+
+def _hot_against_feed(tr, u, y, t):
+    hot, slow = trained(tr), trained(tr)
+    packed = outputs = 0
+    for k in range(len(t)):
+        a, b, c = float(t[k]), float(u[k]), float(y[k])
+        got = hot.fast_single(a, b, c)
+        want = slow.feed(SampleBlock([a], [b], [c], None, None, False))
+        if got is None:
+            got = hot.feed(SampleBlock([a], [b], [c], None, None, False))
+        if isinstance(got, bytes):
+            packed += 1
+            assert msgpack.unpackb(got) == want.stats, k
+            assert want.alarms == [] and want.events == []
+        else:
+            outputs += 1
+            assert got.stats == want.stats, k
+            assert [(e["kind"], e["test"], e["t"]) for e in got.alarms] == [
+                (e["kind"], e["test"], e["t"]) for e in want.alarms
+            ]
+    assert hot.counters == slow.counters
+    assert (hot.outside_training, hot.last_t, hot.last_statistic, hot.state) == (
+        slow.outside_training,
+        slow.last_t,
+        slow.last_statistic,
+        slow.state,
+    )
+    return packed, outputs, hot.counters
+
+
+def test_the_hot_path_gives_the_stats_events_and_counters_of_feed():
+    # runner.fast_single (the daemon's hot path) against feed() on the same samples: the
+    # encoded stats decode to feed's, and where an alarm changes it hands back feed's Output
+    tr = record(31, TRAIN + 4000, fault_at=TRAIN + 2500)
+    s = slice(TRAIN, None)
+    packed, outputs, counters = _hot_against_feed(tr, tr.u[s], tr.y[s], tr.t[s])
+    assert packed > 0.5 * 4000 and outputs > 0 and counters["alarms_raised"] > 0
+    # a test record mostly outside the training's range: held samples and alarms
+    tr = regulating_fopdt(seed=1000).run(TRAIN)
+    test = regulating_fopdt(seed=2000).run(3000)
+    t = tr.t[-1] + 1.0 + np.arange(len(test.u))
+    packed, outputs, counters = _hot_against_feed(tr, test.u, test.y, t)
+    assert outputs > 0 and counters["untested"]["outside_training"] > 1000

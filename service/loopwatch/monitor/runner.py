@@ -22,6 +22,7 @@ clears an active alarm. Commissioning is :mod:`loopwatch.monitor.commissioning`.
 
 from __future__ import annotations
 
+import functools
 import math
 import threading
 import time
@@ -57,6 +58,12 @@ from loopwatch.wire.messages import (
 STATE_VERSION = 2
 # shared read-only empty counts: most loops count nothing
 _NONE_YET: Mapping[str, int] = types.MappingProxyType({})
+
+
+@functools.cache
+def _bits(active: tuple[bool, ...]) -> int:
+    """The kernel's alarm mask of the tests active in ``active`` (bit i for test i)."""
+    return sum(1 << i for i, a in enumerate(active) if a)
 
 
 def _undecided(statistic: float, mean_statistic: float) -> tuple[bool, bool]:
@@ -154,7 +161,11 @@ class LoopRunner:
         changes."""
         th = self.detector.thresholds
         self._rejects: Callable[[float, float], tuple[bool, bool]]
-        if th is not None and self.state in ("monitoring", "alarm"):
+        if self.cusum is not None and self.state in ("monitoring", "alarm"):
+            # a CUSUM's statistic is a fraction of its threshold: band nil to 1
+            self._encoder = StatsEncoder(self.loop, self.daemon, None, 1.0, None, 1.0)
+            self._rejects = _undecided
+        elif th is not None and self.state in ("monitoring", "alarm"):
             self._encoder = StatsEncoder(
                 self.loop, self.daemon, th.lower, th.upper, th.mean_lower, th.mean_upper
             )
@@ -331,6 +342,8 @@ class LoopRunner:
                 return None
             counters = self.counters
             counters["samples"] += 1
+            if self.cusum is not None:
+                return self._fast_cusum(t, u, y, encoder, self.cusum)
             counters["tested"] += 1
             residual, variance, stat, mean = self._step(u, y)
             if self.assessor is not None:
@@ -351,6 +364,37 @@ class LoopRunner:
             out = Output()
             self._decided(out, t, (residual, variance, stat, mean), alarm, mean_alarm)
             return out
+
+    def _fast_cusum(
+        self, t: float, u: float, y: float, encoder: StatsEncoder, det: CusumDetector
+    ) -> bytes | Output:
+        """:meth:`fast_single` for the CUSUMs: the encoded stats while every test's crossing
+        (or not) agrees with its alarm state, else what :meth:`feed` would give."""
+        self.last_t = t
+        r = det.step(u, y)
+        if self.assessor is not None:
+            self.assessor.add(t, u, y)
+        mask = r[3]
+        calm = self.alarms.calm
+        # mask 0 where the training does not support the ARL0; OUTSIDE_TRAINING is never calm
+        if r[2] == r[2] and calm is not None and (mask if det.supported else 0) == _bits(calm):
+            self.counters["tested"] += 1
+            self.outside_training = False
+            e, var, _, _, vstat, mstat = r
+            self._note(t, max(vstat, mstat))
+            return encoder.single(
+                self.state,
+                t,
+                e,
+                var,
+                vstat,
+                bool(mask & VARIANCE_BITS),
+                mstat,
+                bool(mask & MEAN_BITS),
+            )
+        out = Output()
+        self._cusum_decided(out, t, True, r, det)
+        return out
 
     def _decided(
         self,
@@ -620,9 +664,20 @@ class LoopRunner:
     def _test_cusum_one(self, out: Output, a: Admitted, det: CusumDetector) -> None:
         """:meth:`_test_cusum` for one sample, in scalars: the same numbers, decisions and
         stats (numpy's per-call cost is most of a single sample's otherwise)."""
-        t = float(a.t[0])
         tested = True if a.tested is None else bool(a.tested[0])
-        e, var, z, mask, vstat, mstat = det.step(float(a.u[0]), float(a.y[0]), tested)
+        r = det.step(float(a.u[0]), float(a.y[0]), tested)
+        self._cusum_decided(out, float(a.t[0]), tested, r, det)
+
+    def _cusum_decided(
+        self,
+        out: Output,
+        t: float,
+        tested: bool,
+        r: tuple[float, float, float, int, float, float],
+        det: CusumDetector,
+    ) -> None:
+        """Decisions, counters and stats of one sample the CUSUMs' kernel gave ``r`` for."""
+        e, var, z, mask, vstat, mstat = r
         out_of_range = bool(mask & OUTSIDE_TRAINING)
         hold = det.monitor is not None and det.monitor.hold_outside
         decided = tested and z == z and not (hold and out_of_range)

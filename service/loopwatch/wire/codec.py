@@ -335,13 +335,17 @@ class StatsEncoder:
         self,
         loop: str,
         daemon: str,
-        lower: float,
+        lower: float | None,
         upper: float,
-        mean_lower: float,
+        mean_lower: float | None,
         mean_upper: float,
     ):
+        # a bound of None (a CUSUM's band has no lower end) goes on the wire as nil
         self._parts = parts = _band_parts(
-            float(lower), float(upper), float(mean_lower), float(mean_upper)
+            None if lower is None else float(lower),
+            float(upper),
+            None if mean_lower is None else float(mean_lower),
+            float(mean_upper),
         )
         for state in ("monitoring", "alarm"):
             head = (
@@ -401,7 +405,7 @@ def _packer(fmt: str):
 
 @functools.lru_cache(maxsize=4096)
 def _band_parts(
-    lower: float, upper: float, mean_lower: float, mean_upper: float
+    lower: float | None, upper: float, mean_lower: float | None, mean_upper: float
 ) -> tuple[bytes, ...]:
     """The constant stretches between a stats message's numbers, for one band."""
     return (
