@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 from pydantic import ValidationError
 
+from loopwatch import wire
 from loopwatch.core.innovation import InnovationMonitor
 from loopwatch.core.sequential import alarms as cusum_alarms
 from loopwatch.monitor.alarms import SEQUENTIAL_TESTS
@@ -348,6 +349,7 @@ def _hot_against_feed(tr, u, y, t):
         if isinstance(got, bytes):
             packed += 1
             assert msgpack.unpackb(got) == want.stats, k
+            assert got == wire.encode(want.stats), k  # byte for byte (a take-over replays)
             assert want.alarms == [] and want.events == []
         else:
             outputs += 1

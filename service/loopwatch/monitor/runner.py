@@ -628,23 +628,6 @@ class LoopRunner:
             last = int(np.flatnonzero(decided)[-1])
             self._note(float(t[last]), float(max(vstat[last], mstat[last])))
         alarm, mean_alarm = (mask & VARIANCE_BITS) != 0, (mask & MEAN_BITS) != 0
-        if not batch and n == 1:
-            out.stats = {
-                **self._head(),
-                "state": self.state,
-                "t": float(t[0]),
-                "residual": finite_or_none(float(e[0])),
-                "variance": finite_or_none(float(var[0])),
-                "statistic": finite_or_none(float(vstat[0])),
-                "mean_statistic": finite_or_none(float(mstat[0])),
-                "alarm": bool(alarm[0]),
-                "mean_alarm": bool(mean_alarm[0]),
-                "lower": None,
-                "upper": 1.0,
-                "mean_lower": None,
-                "mean_upper": 1.0,
-            }
-            return
         out.stats = {
             **self._head(),
             "state": self.state,
@@ -700,13 +683,13 @@ class LoopRunner:
             "residual": finite_or_none(e),
             "variance": finite_or_none(var),
             "statistic": finite_or_none(vstat),
-            "mean_statistic": finite_or_none(mstat),
-            "alarm": bool(mask & VARIANCE_BITS),
-            "mean_alarm": bool(mask & MEAN_BITS),
             "lower": None,
             "upper": 1.0,
+            "alarm": bool(mask & VARIANCE_BITS),
+            "mean_statistic": finite_or_none(mstat),
             "mean_lower": None,
             "mean_upper": 1.0,
+            "mean_alarm": bool(mask & MEAN_BITS),
         }
 
     # -- alarms -------------------------------------------------------------------------------
