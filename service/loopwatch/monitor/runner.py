@@ -22,6 +22,7 @@ clears an active alarm. Commissioning is :mod:`loopwatch.monitor.commissioning`.
 
 from __future__ import annotations
 
+import functools
 import math
 import threading
 import time
@@ -57,6 +58,12 @@ from loopwatch.wire.messages import (
 STATE_VERSION = 2
 # shared read-only empty counts: most loops count nothing
 _NONE_YET: Mapping[str, int] = types.MappingProxyType({})
+
+
+@functools.cache
+def _bits(active: tuple[bool, ...]) -> int:
+    """The kernel's alarm mask of the tests active in ``active`` (bit i for test i)."""
+    return sum(1 << i for i, a in enumerate(active) if a)
 
 
 def _undecided(statistic: float, mean_statistic: float) -> tuple[bool, bool]:
@@ -154,7 +161,11 @@ class LoopRunner:
         changes."""
         th = self.detector.thresholds
         self._rejects: Callable[[float, float], tuple[bool, bool]]
-        if th is not None and self.state in ("monitoring", "alarm"):
+        if self.cusum is not None and self.state in ("monitoring", "alarm"):
+            # a CUSUM's statistic is a fraction of its threshold: band nil to 1
+            self._encoder = StatsEncoder(self.loop, self.daemon, None, 1.0, None, 1.0)
+            self._rejects = _undecided
+        elif th is not None and self.state in ("monitoring", "alarm"):
             self._encoder = StatsEncoder(
                 self.loop, self.daemon, th.lower, th.upper, th.mean_lower, th.mean_upper
             )
@@ -331,6 +342,8 @@ class LoopRunner:
                 return None
             counters = self.counters
             counters["samples"] += 1
+            if self.cusum is not None:
+                return self._fast_cusum(t, u, y, encoder, self.cusum)
             counters["tested"] += 1
             residual, variance, stat, mean = self._step(u, y)
             if self.assessor is not None:
@@ -351,6 +364,37 @@ class LoopRunner:
             out = Output()
             self._decided(out, t, (residual, variance, stat, mean), alarm, mean_alarm)
             return out
+
+    def _fast_cusum(
+        self, t: float, u: float, y: float, encoder: StatsEncoder, det: CusumDetector
+    ) -> bytes | Output:
+        """:meth:`fast_single` for the CUSUMs: the encoded stats while every test's crossing
+        (or not) agrees with its alarm state, else what :meth:`feed` would give."""
+        self.last_t = t
+        r = det.step(u, y)
+        if self.assessor is not None:
+            self.assessor.add(t, u, y)
+        mask = r[3]
+        calm = self.alarms.calm
+        # mask 0 where the training does not support the ARL0; OUTSIDE_TRAINING is never calm
+        if r[2] == r[2] and calm is not None and (mask if det.supported else 0) == _bits(calm):
+            self.counters["tested"] += 1
+            self.outside_training = False
+            e, var, _, _, vstat, mstat = r
+            self._note(t, max(vstat, mstat))
+            return encoder.single(
+                self.state,
+                t,
+                e,
+                var,
+                vstat,
+                bool(mask & VARIANCE_BITS),
+                mstat,
+                bool(mask & MEAN_BITS),
+            )
+        out = Output()
+        self._cusum_decided(out, t, True, r, det)
+        return out
 
     def _decided(
         self,
@@ -552,6 +596,9 @@ class LoopRunner:
         """Test admitted samples with the CUSUMs (docs/protocol.md, "Statistics out"): each
         crossing is a rejection of its test, unless the training does not support the ARL0."""
         n = len(a.t)
+        if n == 1 and not batch:
+            self._test_cusum_one(out, a, det)
+            return
         u, y = (
             a.arrays if a.arrays is not None else (np.asarray(a.u, float), np.asarray(a.y, float))
         )
@@ -581,23 +628,6 @@ class LoopRunner:
             last = int(np.flatnonzero(decided)[-1])
             self._note(float(t[last]), float(max(vstat[last], mstat[last])))
         alarm, mean_alarm = (mask & VARIANCE_BITS) != 0, (mask & MEAN_BITS) != 0
-        if not batch and n == 1:
-            out.stats = {
-                **self._head(),
-                "state": self.state,
-                "t": float(t[0]),
-                "residual": finite_or_none(float(e[0])),
-                "variance": finite_or_none(float(var[0])),
-                "statistic": finite_or_none(float(vstat[0])),
-                "mean_statistic": finite_or_none(float(mstat[0])),
-                "alarm": bool(alarm[0]),
-                "mean_alarm": bool(mean_alarm[0]),
-                "lower": None,
-                "upper": 1.0,
-                "mean_lower": None,
-                "mean_upper": 1.0,
-            }
-            return
         out.stats = {
             **self._head(),
             "state": self.state,
@@ -614,6 +644,54 @@ class LoopRunner:
             "mean_upper": 1.0,
         }
 
+    def _test_cusum_one(self, out: Output, a: Admitted, det: CusumDetector) -> None:
+        """:meth:`_test_cusum` for one sample, in scalars: the same numbers, decisions and
+        stats (numpy's per-call cost is most of a single sample's otherwise)."""
+        tested = True if a.tested is None else bool(a.tested[0])
+        r = det.step(float(a.u[0]), float(a.y[0]), tested)
+        self._cusum_decided(out, float(a.t[0]), tested, r, det)
+
+    def _cusum_decided(
+        self,
+        out: Output,
+        t: float,
+        tested: bool,
+        r: tuple[float, float, float, int, float, float],
+        det: CusumDetector,
+    ) -> None:
+        """Decisions, counters and stats of one sample the CUSUMs' kernel gave ``r`` for."""
+        e, var, z, mask, vstat, mstat = r
+        out_of_range = bool(mask & OUTSIDE_TRAINING)
+        hold = det.monitor is not None and det.monitor.hold_outside
+        decided = tested and z == z and not (hold and out_of_range)
+        if out_of_range:
+            self._count("untested" if hold else "flagged", "outside_training", 1)
+        if tested:
+            self.outside_training = out_of_range
+        self.counters["tested"] += int(tested) - int(out_of_range and hold)
+        if not det.supported:
+            mask = 0
+        if decided:
+            for i, test in enumerate(self.alarms.tests):
+                stat = vstat if test.startswith("variance") else mstat
+                self._decide(out, test, bool(mask >> i & 1), t, stat, None, 1.0)
+            self._note(t, max(vstat, mstat))
+        out.stats = {
+            **self._head(),
+            "state": self.state,
+            "t": t,
+            "residual": finite_or_none(e),
+            "variance": finite_or_none(var),
+            "statistic": finite_or_none(vstat),
+            "lower": None,
+            "upper": 1.0,
+            "alarm": bool(mask & VARIANCE_BITS),
+            "mean_statistic": finite_or_none(mstat),
+            "mean_lower": None,
+            "mean_upper": 1.0,
+            "mean_alarm": bool(mask & MEAN_BITS),
+        }
+
     # -- alarms -------------------------------------------------------------------------------
 
     def _decide(
@@ -623,8 +701,8 @@ class LoopRunner:
         rejected: bool,
         t: float,
         stat: float | None,
-        lower: float,
-        upper: float,
+        lower: float | None,
+        upper: float | None,
     ) -> None:
         event = self.alarms.observe(test, rejected, t=t, statistic=stat, lower=lower, upper=upper)
         if event is not None:
