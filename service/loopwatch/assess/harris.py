@@ -19,6 +19,7 @@ minimum-variance control, near 0 a loop far from it.
 from __future__ import annotations
 
 import numpy as np
+from scipy import linalg
 
 from .signals import Unassessable
 
@@ -26,6 +27,30 @@ from .signals import Unassessable
 AR_ORDER = 25
 #: samples needed per AR coefficient
 SAMPLES_PER_COEFFICIENT = 10
+
+
+#: squared ratio of the smallest to the largest Cholesky pivot below which the normal equations
+#: are too ill-conditioned to trust (a near-noise-free oscillation): the SVD's least squares then
+ILL_CONDITIONED = 1e-8
+
+
+def _ar_coefficients(lagged: np.ndarray) -> np.ndarray:
+    """Least-squares AR coefficients, ``lagged[:, 0]`` on ``lagged[:, 1:]``.
+
+    By the normal equations (a 26x26 product and a Cholesky solve, a third of the SVD's time),
+    unless they are ill-conditioned.
+    """
+    gram = lagged.T @ lagged
+    try:
+        factor = linalg.cho_factor(gram[1:, 1:], lower=True, check_finite=False)
+    except linalg.LinAlgError:
+        factor = None
+    if factor is not None:
+        pivots = np.diag(factor[0])
+        if float(np.min(pivots)) ** 2 > ILL_CONDITIONED * float(np.max(pivots)) ** 2:
+            return linalg.cho_solve(factor, gram[1:, 0], check_finite=False)
+    coef, *_ = np.linalg.lstsq(lagged[:, 1:], lagged[:, 0], rcond=None)
+    return coef
 
 
 def harris_index(e: np.ndarray, dead_time: int, order: int = AR_ORDER) -> float:
@@ -38,10 +63,10 @@ def harris_index(e: np.ndarray, dead_time: int, order: int = AR_ORDER) -> float:
             f"{len(x)} samples, at least {SAMPLES_PER_COEFFICIENT * order} "
             f"needed for an AR({order}) fit"
         )
-    lagged = np.lib.stride_tricks.sliding_window_view(x, order + 1)[:, ::-1]
-    target, past = lagged[:, 0], lagged[:, 1:]
-    coef, *_ = np.linalg.lstsq(past, target, rcond=None)
-    innovation = float(np.mean((target - past @ coef) ** 2))
+    lagged = np.ascontiguousarray(np.lib.stride_tricks.sliding_window_view(x, order + 1)[:, ::-1])
+    coef = _ar_coefficients(lagged)
+    residual = lagged[:, 0] - lagged[:, 1:] @ coef
+    innovation = float(residual @ residual) / len(residual)
     psi = np.zeros(dead_time)
     psi[0] = 1.0
     for k in range(1, dead_time):

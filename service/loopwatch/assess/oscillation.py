@@ -27,7 +27,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .signals import autocorrelation, detrend, zero_crossings
+from .signals import Detrended, autocorrelation, zero_crossings
 
 #: Thornhill's threshold on the regularity r
 REGULARITY_THRESHOLD = 1.0
@@ -45,8 +45,9 @@ BAND = 1.5
 MIN_SPREAD = 1e-3
 
 
-def oscillation(e: np.ndarray, sample_time: float) -> dict:
-    """``{detected, period_s, amplitude, regularity, crossings}`` of the control error ``e``.
+def oscillation(e: np.ndarray | Detrended, sample_time: float) -> dict:
+    """``{detected, period_s, amplitude, regularity, crossings}`` of the control error ``e``
+    (an array, or its :class:`Detrended` when the caller shares it with other assessments).
 
     ``period_s`` and ``amplitude`` are given whenever the ACF has enough crossings to measure
     them, also when the oscillation is not regular enough to be ``detected``.
@@ -56,7 +57,7 @@ def oscillation(e: np.ndarray, sample_time: float) -> dict:
     Unassessable
         When ``e`` is too short or constant.
     """
-    x = detrend(e, "the control error", MIN_SAMPLES)
+    x = (e if isinstance(e, Detrended) else Detrended(e, "the control error")).at_least(MIN_SAMPLES)
     rho = autocorrelation(x)
     z = significant_crossings(rho, len(x))
     if len(z) < MIN_CROSSINGS:

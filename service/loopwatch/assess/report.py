@@ -22,7 +22,7 @@ from __future__ import annotations
 import numpy as np
 
 from . import basic, harris, oscillation, stiction
-from .signals import Unassessable, detrend, longest_run
+from .signals import Detrended, Unassessable, detrend, longest_run
 
 #: fewest automatic samples for the stiction methods
 MIN_STICTION_SAMPLES = 256
@@ -97,19 +97,20 @@ def assess(
     run = longest_run(auto)
     ur, yr = u[run], y[run]
     e = (r[run] - yr) if r is not None else -yr
+    error = Detrended(e, "the control error")  # shared by the oscillation, stiction and Harris
     try:
-        osc = oscillation.oscillation(e, sample_time)
+        osc = oscillation.oscillation(error, sample_time)
     except Unassessable as exc:
         osc = None
         reasons["oscillation"] = _reason(exc, run, n)
     out["oscillation"] = osc
-    out["stiction"] = _stiction(ur, yr, e, osc, sample_time, reasons, run, n)
+    out["stiction"] = _stiction(ur, yr, error, osc, sample_time, reasons, run, n)
     if dead_time is None:
         out["harris_index"] = None
         reasons["harris_index"] = "the dead time is unknown: give it, or a spec with model.nk"
     else:
         try:
-            detrend(e, "the control error", 1)
+            error.at_least(1)
             out["harris_index"] = harris.harris_index(e, int(dead_time))
         except Unassessable as exc:
             out["harris_index"] = None
@@ -142,9 +143,9 @@ def _reason(exc: Exception, run: slice, n: int) -> str:
     return str(exc)
 
 
-def _stiction(u, y, e, osc, sample_time, reasons, run, n) -> dict | None:
+def _stiction(u, y, error, osc, sample_time, reasons, run, n) -> dict | None:
     try:
-        x = detrend(e, "the control error", MIN_STICTION_SAMPLES)
+        x = error.at_least(MIN_STICTION_SAMPLES)
         du = detrend(u, "u", MIN_STICTION_SAMPLES)
         dy = detrend(y, "y", MIN_STICTION_SAMPLES)
     except Unassessable as exc:

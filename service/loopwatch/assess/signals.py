@@ -56,9 +56,45 @@ def detrend(x: np.ndarray, name: str, minimum: int) -> np.ndarray:
     return out
 
 
+class Detrended:
+    """:func:`detrend` of one signal, computed once for assessments that need different lengths.
+
+    >>> d = Detrended(np.r_[0.0, 1.0, 0.0, 1.0], "e")
+    >>> d.at_least(4).round(2).tolist()
+    [-0.2, 0.6, -0.6, 0.2]
+    >>> d.at_least(5)
+    Traceback (most recent call last):
+    ...
+    loopwatch.assess.signals.Unassessable: 4 samples of e, at least 5 needed
+    """
+
+    def __init__(self, x: np.ndarray, name: str) -> None:
+        self.x, self.name = np.asarray(x, dtype=np.float64), name
+        self._out: np.ndarray | None = None
+        self._error: Unassessable | None = None
+
+    def at_least(self, minimum: int) -> np.ndarray:
+        """The detrended signal; :class:`Unassessable` if shorter than ``minimum`` or constant."""
+        if len(self.x) < minimum:
+            detrend(self.x, self.name, minimum)  # raises the length's reason
+        if self._out is None and self._error is None:
+            try:
+                self._out = detrend(self.x, self.name, 0)
+            except Unassessable as exc:
+                self._error = exc
+        if self._error is not None:
+            raise Unassessable(str(self._error))
+        assert self._out is not None
+        return self._out
+
+
 def autocorrelation(x: np.ndarray) -> np.ndarray:
     """Biased autocorrelation of a zero-mean ``x`` at lags ``0 .. n-1``, normalised to 1 at 0."""
-    return cross_correlation(x, x)[len(x) - 1 :]
+    n = len(x)
+    size = 1 << (2 * n - 1).bit_length()
+    f = np.fft.rfft(x, size)
+    full = np.fft.irfft(f.real**2 + f.imag**2, size)[:n]
+    return full / float(x @ x)
 
 
 def cross_correlation(x: np.ndarray, y: np.ndarray) -> np.ndarray:

@@ -50,8 +50,10 @@ False
 
 from __future__ import annotations
 
+from functools import lru_cache
+
 import numpy as np
-from scipy import stats
+from scipy import sparse, stats
 
 from .signals import Unassessable, cross_correlation, zero_crossings
 
@@ -69,6 +71,17 @@ MIN_SEGMENTS = 8
 #: added to the bicoherence's denominator, relative to its mean: bins without power would
 #: otherwise give spurious values near 1 (Choudhury's conditioning)
 CONDITIONING = 1e-3
+#: the 95 % point of chi-squared with 2 degrees of freedom (once: scipy's ppf is slow to call)
+_CHI2_CRITICAL = float(stats.chi2.ppf(1.0 - BICOHERENCE_ALPHA, 2))
+
+
+@lru_cache(maxsize=4)
+def _bifrequencies(segment: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The Hann window and the principal domain's bifrequencies ``(f1, f2)``, ``f2 <= f1``."""
+    half = segment // 2
+    f1, f2 = np.meshgrid(np.arange(1, half), np.arange(1, half), indexing="ij")
+    keep = (f2 <= f1) & (f1 + f2 <= half)
+    return np.hanning(segment), f1[keep], f2[keep]
 
 
 def bicoherence(x: np.ndarray, segment: int) -> tuple[np.ndarray, int]:
@@ -76,25 +89,27 @@ def bicoherence(x: np.ndarray, segment: int) -> tuple[np.ndarray, int]:
 
     Direct estimate: Hann-windowed segments of ``segment`` samples overlapping by half.
     """
-    step = segment // 2
+    step = half = segment // 2
     k = (len(x) - segment) // step + 1
     if k < MIN_SEGMENTS:
         raise Unassessable(
             f"{len(x)} samples give {max(k, 0)} bicoherence segments of "
             f"{segment}, at least {MIN_SEGMENTS} needed"
         )
-    idx = np.arange(segment)[None, :] + step * np.arange(k)[:, None]
-    seg = x[idx]
-    seg = (seg - seg.mean(axis=1, keepdims=True)) * np.hanning(segment)
-    spec = np.fft.rfft(seg, axis=1)
-    half = segment // 2
-    f1, f2 = np.meshgrid(np.arange(1, half), np.arange(1, half), indexing="ij")
-    keep = (f2 <= f1) & (f1 + f2 <= half)
-    i, j = f1[keep], f2[keep]
-    pair = spec[:, i] * spec[:, j]
-    total = spec[:, i + j]
-    num = np.abs(np.mean(pair * np.conj(total), axis=0)) ** 2
-    den = np.mean(np.abs(pair) ** 2, axis=0) * np.mean(np.abs(total) ** 2, axis=0)
+    window, i, j = _bifrequencies(segment)
+    seg = np.lib.stride_tricks.sliding_window_view(x, segment)[::step][:k]
+    seg = (seg - seg.mean(axis=1, keepdims=True)) * window
+    spec = np.fft.rfft(seg, axis=1).T.copy()  # one row a frequency, one column a segment
+    power = spec.real**2 + spec.imag**2
+    # sum over segments of X(f1) X(f2) conj X(f1 + f2), one f2 at a time: contiguous slices
+    # and a product with a vector instead of gathering every bifrequency's segments
+    triple = np.empty((half + 1, half + 1), dtype=complex)
+    for f in range(1, half // 2 + 1):
+        lo, hi = f, half - f + 1
+        triple[lo:hi, f] = (spec[lo:hi] * np.conj(spec[lo + f : hi + f])) @ spec[f]
+    mean = triple[i, j] / k
+    num = mean.real**2 + mean.imag**2
+    den = (power @ power.T)[i, j] / k * np.mean(power, axis=1)[i + j]
     return num / (den + CONDITIONING * float(np.mean(den))), k
 
 
@@ -102,7 +117,7 @@ def bicoherence_test(e: np.ndarray) -> dict:
     """Choudhury's NGI and NLI of the control error (zero-mean, detrended)."""
     segment = SEGMENT_LONG if len(e) >= LONG_RECORD else SEGMENT_SHORT
     bic2, k = bicoherence(e, segment)
-    critical = stats.chi2.ppf(1.0 - BICOHERENCE_ALPHA, 2) / (2.0 * k)
+    critical = _CHI2_CRITICAL / (2.0 * k)
     mean = float(np.mean(bic2))
     ngi = mean - critical
     nli = float(np.max(bic2)) - (mean + 2.0 * float(np.std(bic2)))
@@ -164,23 +179,50 @@ def _smooth(x: np.ndarray, width: int) -> np.ndarray:
     return np.convolve(np.pad(x, width // 2, mode="edge"), kernel, mode="valid")[: len(x)]
 
 
-def _shapes(n: int) -> tuple[np.ndarray, np.ndarray]:
-    """Triangles and peak-shifted half sines of ``n`` samples, one row per peak position."""
-    s = (np.arange(n) + 0.5) / n
-    p = _PEAKS[:, None]
-    tri = np.where(s <= p, s / p, (1.0 - s) / (1.0 - p))
+def _runs(lengths: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Where each run of ``lengths`` starts when they are laid end to end, and each sample's
+    index within its run."""
+    starts = np.cumsum(lengths) - lengths
+    return starts, np.arange(int(np.sum(lengths))) - np.repeat(starts, lengths)
+
+
+def _shapes(lengths: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Triangles (the first ``len(_PEAKS)`` columns, one a peak position) and peak-shifted half
+    sines (the rest) of each of ``lengths`` samples, one row a sample, the lengths laid end to
+    end; and the row where each starts."""
+    starts, within = _runs(lengths)
+    s = ((within + 0.5) / np.repeat(lengths, lengths))[:, None]
+    p = _PEAKS[None, :]
+    g = np.empty((len(s), 2 * len(_PEAKS)))
+    # the rising side below the peak, the falling side above it: the smaller of the two lines
+    np.minimum(s / p, (1.0 - s) / (1.0 - p), out=g[:, : len(_PEAKS)])
     # a half sine whose peak is moved to p by warping time: the same freedom as the triangle
-    sine = np.sin(np.pi * s ** (np.log(0.5) / np.log(p)))
-    return tri, sine
+    g[:, len(_PEAKS) :] = np.sin(np.pi * s ** (np.log(0.5) / np.log(p)))
+    return g, starts
 
 
-def _fit_errors(segments: np.ndarray, shapes: np.ndarray) -> np.ndarray:
-    """Per segment (rows), the least squared error of ``a * shape + b`` over the shapes (rows)."""
-    x = segments - segments.mean(axis=1, keepdims=True)
-    g = shapes - shapes.mean(axis=1, keepdims=True)
+def _fit_errors(x: np.ndarray, a: np.ndarray, lengths: np.ndarray) -> tuple[float, float]:
+    """Summed over the half cycles ``x[a:a + lengths]``, the least squared error of
+    ``c * shape + d`` for the best triangle and for the best half sine of each."""
+    unique, which = np.unique(lengths, return_inverse=True)
+    g, first = _shapes(unique)
+    sums = np.add.reduceat(g, first, axis=0)
+    spread = np.add.reduceat(g * g, first, axis=0) - sums**2 / unique[:, None]
+    starts, within = _runs(lengths)
+    seg = x[np.repeat(a, lengths) + within]
+    seg -= np.repeat(np.add.reduceat(seg, starts) / lengths, lengths)
+    # one sparse row a half cycle, holding it against its length's shapes: all the dot
+    # products in one product (a centred half cycle needs no centred shape)
+    rows = np.repeat(first[which], lengths) + within
+    cycles = sparse.csr_array((seg, rows, np.r_[starts, len(seg)]), shape=(len(a), len(g)))
     # the line's least-squares fit removes (x . g)^2 / (g . g) of x's sum of squares
-    explained = (x @ g.T) ** 2 / np.sum(g * g, axis=1)
-    return np.sum(x * x, axis=1) - np.max(explained, axis=1)
+    explained = (cycles @ g) ** 2 / spread[which]
+    squares = np.add.reduceat(seg * seg, starts)
+    peaks = len(_PEAKS)
+    return (
+        float(np.sum(squares - np.max(explained[:, :peaks], axis=1))),
+        float(np.sum(squares - np.max(explained[:, peaks:], axis=1))),
+    )
 
 
 def curve_fit_test(u: np.ndarray, period: float) -> dict:
@@ -196,14 +238,7 @@ def curve_fit_test(u: np.ndarray, period: float) -> dict:
             "figure": None,
             "reason": f"{len(a)} complete half cycles, at least {MIN_HALF_CYCLES} needed",
         }
-    err_sin = err_tri = 0.0
-    lengths = b - a
-    for n in np.unique(lengths):
-        starts = a[lengths == n]
-        segments = x[starts[:, None] + np.arange(n)[None, :]]
-        tri, sine = _shapes(int(n))
-        err_tri += float(np.sum(_fit_errors(segments, tri)))
-        err_sin += float(np.sum(_fit_errors(segments, sine)))
+    err_tri, err_sin = _fit_errors(x, a, b - a)
     si = err_sin / (err_sin + err_tri) if err_sin + err_tri > 0 else 0.5
     verdict = True if si > SI_STICTION else False if si < SI_NONE else None
     out = {"verdict": verdict, "figure": si, "half_cycles": int(len(a))}
