@@ -3,7 +3,8 @@
 Prints one JSON object: the median (and quartiles) over ``--repeats`` calls of
 :func:`loopwatch.assess.assess` on simulated records (a healthy loop, an oscillating one and a
 sticking valve, whose work differs: the shape methods only run on an oscillation), next to the
-median of one ``numpy.fft.rfft`` of 3,600 samples measured in the same run, and their ratio.
+median of one ``numpy.fft.rfft`` of 3,600 samples measured in the same run, and their ratio
+(of the wall times, and of the CPU times: on a loaded machine the CPU ratio is the steadier).
 The issue's target is 20 ms a loop. BLAS is held to one thread (the assessments of many loops
 are meant to share one core, and the AR fit's least squares would otherwise spread a 3,600-row
 problem over threads that other work needs); ``cpu_ms`` is the process CPU time a call, which
@@ -87,7 +88,9 @@ def main(argv=None) -> int:
             )
         )
         s["ratio_to_rfft"] = s["median_ms"] / fft["median_ms"]
+        s["cpu_ratio_to_rfft"] = s["cpu_median_ms"] / fft["cpu_median_ms"]
         s["within_target"] = s["median_ms"] <= TARGET_MS
+        s["cpu_within_target"] = s["cpu_median_ms"] <= TARGET_MS
         result["cases"][name] = s
     json.dump(result, sys.stdout, indent=1)
     print()

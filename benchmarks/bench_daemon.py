@@ -25,6 +25,11 @@ the baselines and of the daemon alternate, so that the noise of a shared machine
 
     python benchmarks/bench_daemon.py            # ~2 min
     python benchmarks/bench_daemon.py --quick    # ~20 s smoke run
+    python benchmarks/bench_daemon.py --assess   # the same with the online assessments on
+
+``--assess`` turns on every benchmarked loop's online assessments (``assess: {enabled: true}``,
+the default horizon and refresh): each sample is also copied into the assessments' ring, and the
+daemon's assessing thread computes them off the sample path while the load runs.
 
 Prints one JSON object on stdout; progress goes to stderr.
 """
@@ -90,14 +95,17 @@ def samples_key(i: int) -> str:
     return f"bench/plant/l{i}"
 
 
-def loop_entry(samples: str) -> dict:
-    return {
+def loop_entry(samples: str, assess: bool = False) -> dict:
+    entry = {
         "samples": samples,
         "model": MODEL,
         "undermodelling": {"lags": 20},
         "training": {"samples": TRAINING},
         "test": {"window": 500, "level": 0.001},
     }
+    if assess:
+        entry["assess"] = {"enabled": True}
+    return entry
 
 
 # == the load generator (--worker) ====================================================================
@@ -393,7 +401,12 @@ class Bench:
         registry = os.path.join(self.tmp, "registry.yaml")
         with open(registry, "w") as f:  # JSON is YAML
             json.dump(
-                {"loops": [{"id": loop_id(i), **loop_entry(samples_key(i))} for i in range(LOOPS)]},
+                {
+                    "loops": [
+                        {"id": loop_id(i), **loop_entry(samples_key(i), self.args.assess)}
+                        for i in range(LOOPS)
+                    ]
+                },
                 f,
             )
         daemon_err = self.daemon_err = open(self.daemon_log, "w")
@@ -738,7 +751,7 @@ class Bench:
         return out
 
 
-def breakdown(quick: bool) -> dict:
+def breakdown(quick: bool, assess: bool = False) -> dict:
     """The daemon's per-message Python work in-process, without zenoh, stage by stage, on a
     trained runner. A single sample: ``hot_path`` (what the daemon runs for one: the struct read
     and ``runner.fast_single``, giving the stats bytes; ``hot_path_share`` is the fraction it
@@ -754,7 +767,7 @@ def breakdown(quick: bool) -> dict:
     from loopwatch.monitor.runner import LoopRunner
     from loopwatch.spec import LoopSpec
 
-    spec = LoopSpec.model_validate({"id": "bench/x", **loop_entry("bench/plant/x")})
+    spec = LoopSpec.model_validate({"id": "bench/x", **loop_entry("bench/plant/x", assess)})
     runner = LoopRunner(spec, DAEMON_ID)
     plant = SyntheticPlant(seed=99)
     t, u, y = plant.run(TRAINING)
@@ -893,6 +906,11 @@ def main(argv=None) -> int:
     p.add_argument(
         "--hot-loops", type=int, help="loops registered over Zenoh (default 1000, quick 200)"
     )
+    p.add_argument(
+        "--assess",
+        action="store_true",
+        help="turn on the online assessments of every benchmarked loop (assess.enabled)",
+    )
     p.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
     p.add_argument("--raw-router", action="store_true", help=argparse.SUPPRESS)
     p.add_argument("--port", type=int, help=argparse.SUPPRESS)
@@ -927,6 +945,7 @@ def main(argv=None) -> int:
     result: dict = {
         "benchmark": "daemon",
         "quick": quick,
+        "assess": args.assess,
         "repeats": repeats,
         "environment": env,
         "targets": TARGETS,
@@ -935,7 +954,7 @@ def main(argv=None) -> int:
 
     log("in-process breakdown of the per-message work (no zenoh)")
     try:
-        result["breakdown"] = breakdown(quick)
+        result["breakdown"] = breakdown(quick, args.assess)
     except Exception as exc:  # an API change must not stop the Zenoh measurements
         result["breakdown"] = {"error": f"{type(exc).__name__}: {exc}"}
         errors.append(f"breakdown: {exc}")
@@ -977,6 +996,12 @@ def main(argv=None) -> int:
                 f"latency {r + 1}/{lat_repeats}: daemon p50 {lat_d[-1]['p50_us']:.0f} us p99 "
                 f"{lat_d[-1]['p99_us']:.0f} us; raw echo p50 {lat_r[-1]['p50_us']:.0f} us p99 {lat_r[-1]['p99_us']:.0f} us"
             )
+        # that the assessments ran (or did not) during the load: each loop's latest, from its status
+        assessed = {loop_id(i): bench.status(i).get("assessments") for i in range(LOOPS)}
+        if args.assess and not any(assessed.values()):
+            raise RuntimeError("--assess: no loop has assessments after the load")
+        if not args.assess and any(assessed.values()):
+            raise RuntimeError("assessments found on loops that should have none")
         hot = bench.hot_registration(hot_n, timeout=30 if quick else 90)
         log(f"hot registration: {hot}")
 
@@ -1059,6 +1084,10 @@ def main(argv=None) -> int:
                 "latency": latency,
                 "hot_registration": hot,
                 "alarms_seen": bench.alarms.n,
+                "assessments": {
+                    k: None if a is None else {"t": a["t"], "samples": a["samples"]}
+                    for k, a in assessed.items()
+                },
             }
         )
         result["meets_targets"] = {
