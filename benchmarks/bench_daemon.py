@@ -549,7 +549,10 @@ class Bench:
         )
 
         def all_monitoring():
-            states = [self.status(i)["state"] for i in range(LOOPS)]
+            try:
+                states = [self.status(i)["state"] for i in range(LOOPS)]
+            except RuntimeError:  # no status reply while the daemon fits, on a loaded machine
+                return False
             if "failed" in states:
                 raise RuntimeError(
                     f"training failed: {[self.status(i).get('reason') for i in range(LOOPS)]}"

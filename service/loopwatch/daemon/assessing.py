@@ -2,7 +2,7 @@
 
 Once a second it visits the loops; for each whose horizon is due (``assess.every`` new samples,
 see :class:`~loopwatch.monitor.assessor.Assessor`) it copies the horizon under the loop's lock,
-computes the assessments without any lock (about 5 ms a loop over 3,600 samples,
+computes the assessments without any lock (a few milliseconds a loop over 3,600 samples,
 ``benchmarks/README.md``), and hands the result back under the lock; the changed verdicts go out
 as loop events. A sample never waits for an assessment longer than the copy.
 """
