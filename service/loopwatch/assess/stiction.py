@@ -81,7 +81,10 @@ def _bifrequencies(segment: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     half = segment // 2
     f1, f2 = np.meshgrid(np.arange(1, half), np.arange(1, half), indexing="ij")
     keep = (f2 <= f1) & (f1 + f2 <= half)
-    return np.hanning(segment), f1[keep], f2[keep]
+    out = np.hanning(segment), f1[keep], f2[keep]
+    for a in out:
+        a.flags.writeable = False  # shared by every call through the cache
+    return out
 
 
 def bicoherence(x: np.ndarray, segment: int) -> tuple[np.ndarray, int]:
