@@ -37,7 +37,7 @@ ILL_CONDITIONED = 1e-8
 def _ar_coefficients(lagged: np.ndarray) -> np.ndarray:
     """Least-squares AR coefficients, ``lagged[:, 0]`` on ``lagged[:, 1:]``.
 
-    By the normal equations (a 26x26 product and a Cholesky solve, a third of the SVD's time),
+    By the normal equations (a 26x26 product and a Cholesky solve, cheaper than the SVD),
     unless they are ill-conditioned.
     """
     gram = lagged.T @ lagged
