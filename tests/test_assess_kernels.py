@@ -74,6 +74,20 @@ def test_the_curve_fit_is_a_least_squares_per_half_cycle_and_shape():
     np.testing.assert_allclose(fast, _plain_fit_errors(x, a, lengths), rtol=1e-10)
 
 
+@pytest.mark.parametrize("rows", [50, 1000])
+def test_the_curve_fit_in_parts_is_the_curve_fit_at_once(rows, monkeypatch):
+    # a long record's shapes are taken a bounded number of rows at a time: one length a part
+    # (50, under most lengths), or several
+    rng = np.random.default_rng(6)
+    x = np.cumsum(rng.standard_normal(20000))
+    lengths = rng.integers(3, 300, 120)
+    a = rng.integers(0, len(x) - 300, len(lengths))
+    at_once = stiction._fit_errors(x, a, lengths)
+    monkeypatch.setattr(stiction, "_SHAPE_ROWS", rows)
+    np.testing.assert_allclose(stiction._fit_errors(x, a, lengths), at_once, rtol=1e-12)
+    np.testing.assert_allclose(at_once, _plain_fit_errors(x, a, lengths), rtol=1e-10)
+
+
 @pytest.mark.parametrize("name", RECORDS)
 def test_the_curve_fit_index_of_a_record_is_the_plain_fits(name):
     case = simulate_case(name, 3)

@@ -173,6 +173,9 @@ MIN_HALF_CYCLE = 0.25
 MIN_HALF_CYCLES = 4
 #: peak positions (fraction of the half cycle) tried by both shapes
 _PEAKS = np.linspace(0.2, 0.8, 13)
+#: most rows of shapes (one a sample of a distinct half-cycle length, 208 bytes) held at once:
+#: bounds the memory on a long record whose half cycles are all of different lengths
+_SHAPE_ROWS = 1 << 16
 
 
 def _smooth(x: np.ndarray, width: int) -> np.ndarray:
@@ -207,6 +210,21 @@ def _shapes(lengths: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 def _fit_errors(x: np.ndarray, a: np.ndarray, lengths: np.ndarray) -> tuple[float, float]:
     """Summed over the half cycles ``x[a:a + lengths]``, the least squared error of
     ``c * shape + d`` for the best triangle and for the best half sine of each."""
+    unique = np.unique(lengths)
+    ends = np.cumsum(unique)
+    err_tri = err_sin = 0.0
+    first = 0
+    while first < len(unique):  # once, unless the distinct lengths' shapes exceed _SHAPE_ROWS
+        done = int(ends[first] - unique[first])
+        last = max(first, int(np.searchsorted(ends, done + _SHAPE_ROWS, side="right")) - 1)
+        pick = (lengths >= unique[first]) & (lengths <= unique[last])
+        tri, sine = _fit_errors_at_once(x, a[pick], lengths[pick])
+        err_tri, err_sin, first = err_tri + tri, err_sin + sine, last + 1
+    return err_tri, err_sin
+
+
+def _fit_errors_at_once(x: np.ndarray, a: np.ndarray, lengths: np.ndarray) -> tuple[float, float]:
+    """:func:`_fit_errors` with the shapes of every distinct length in one array."""
     unique, which = np.unique(lengths, return_inverse=True)
     g, first = _shapes(unique)
     sums = np.add.reduceat(g, first, axis=0)
