@@ -82,6 +82,16 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "query can hold a loop's samples back (docs/guarantees.md)",
     )
     opt(
+        "--recover-timeout",
+        "LOOPWATCH_RECOVER_TIMEOUT",
+        type=float,
+        default=1.5,
+        metavar="SECONDS",
+        help="with plain subscribers, a hole that seq shows (a router restart) is asked of the "
+        "publishers' caches (zenoh's advanced publishers), each get waiting this long, three "
+        "tries; 0: holes are only counted as lost",
+    )
+    opt(
         "--shard",
         "LOOPWATCH_SHARD",
         metavar="KEYEXPR",
@@ -133,9 +143,19 @@ def run(args: argparse.Namespace) -> int:
     try:
         if args.shard:
             check_shard(args.shard)
-        if min(args.ingest_workers, args.settle, args.flush_samples, args.history) < 0:
+        if (
+            min(
+                args.ingest_workers,
+                args.settle,
+                args.flush_samples,
+                args.history,
+                args.recover_timeout,
+            )
+            < 0
+        ):
             raise ValueError(
-                "--ingest-workers, --settle, --flush-samples and --history must not be negative"
+                "--ingest-workers, --settle, --flush-samples, --history and --recover-timeout "
+                "must not be negative"
             )
     except ValueError as exc:
         print(f"loopwatch serve: {exc}", file=sys.stderr)
@@ -166,6 +186,7 @@ def run(args: argparse.Namespace) -> int:
         ingest_workers=args.ingest_workers,
         flush_samples=args.flush_samples,
         history=args.history,
+        recover_timeout=args.recover_timeout,
     )
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):

@@ -95,6 +95,9 @@ class Daemon:
         subscriber, which also counts what never came); 0: plain subscribers. Off by default:
         with zenoh 1.10 the history query can hold a loop's samples back for good
         (docs/guarantees.md); a take-over replays from the standby's kept input either way.
+    recover_timeout
+        With plain subscribers: seconds each get of the publishers' caches waits for the
+        samples of a hole that ``seq`` shows (a router restart); 0: holes are only counted.
     """
 
     def __init__(
@@ -114,6 +117,7 @@ class Daemon:
         ingest_workers: int = 0,
         flush_samples: int = 1000,
         history: float = 0.0,
+        recover_timeout: float = 1.5,
     ):
         self.conf = conf
         self.daemon_id = daemon_id
@@ -139,6 +143,7 @@ class Daemon:
             max_message_bytes=max_message_bytes,
             recovery=history > 0,
             history=history,
+            recover_timeout=recover_timeout,
         )
         self.placement = Placement(
             ctx,

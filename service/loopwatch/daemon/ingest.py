@@ -20,12 +20,14 @@ import zenoh.ext
 
 from loopwatch import wire
 from loopwatch.daemon.ownership import weight
+from loopwatch.daemon.recovery import Recovery
 from loopwatch.daemon.shell import Collaborator, Context
 from loopwatch.spec import LoopSpec
 
 if TYPE_CHECKING:
     from loopwatch.daemon.handle import LoopHandle
     from loopwatch.daemon.publishing import Publishing
+    from loopwatch.monitor.runner import Output
 
 BUFFER_LIMIT = 100_000  # messages a loop keeps while it waits to be handed over
 QUEUE_LIMIT = 10_000  # messages queued for one ingest worker
@@ -54,7 +56,17 @@ class Inlet:
     stands by to take it over, subscribes first, so that it has every message the owner did not
     put in a replicated state yet (:meth:`trim` drops those it did)."""
 
-    __slots__ = ("handle", "buffer", "lock", "subscriber", "misses", "overflow", "runs")
+    __slots__ = (
+        "handle",
+        "buffer",
+        "lock",
+        "subscriber",
+        "misses",
+        "overflow",
+        "runs",
+        "held",
+        "resumes",
+    )
 
     def __init__(self) -> None:
         self.handle: Callable[[bytes], None] | None = None
@@ -65,6 +77,9 @@ class Inlet:
         self.misses: Any = None  # the advanced subscriber's sample-miss listener
         self.overflow = 0
         self.runs: LoopHandle | None = None  # the loop it feeds, once attached
+        # while a hole is asked of the publishers' caches: the live messages, and their handler
+        self.held: collections.deque[bytes] | None = None
+        self.resumes: Callable[[bytes], None] | None = None
 
     def deliver(self, payload: bytes) -> None:
         handle = self.handle
@@ -72,6 +87,9 @@ class Inlet:
             with self.lock:
                 handle = self.handle
                 if handle is None:
+                    if self.held is not None:  # a hole is being filled: after it
+                        self.held.append(payload)
+                        return
                     assert self.buffer is not None
                     if len(self.buffer) == BUFFER_LIMIT:
                         self.overflow += 1  # the oldest goes
@@ -118,8 +136,32 @@ class Inlet:
             self.buffer = None  # never used again: the handle is set from now on
             self.handle = handle
 
+    def hold(self, payload: bytes) -> bool:
+        """Hold the input from ``payload`` on (a hole before it is being filled); False when
+        there is no handler to come back to (not attached, handed over, already holding)."""
+        with self.lock:
+            handle = self.handle
+            if handle is None or handle is _drop or self.held is not None:
+                return False
+            self.held, self.resumes, self.handle = collections.deque([payload]), handle, None
+            return True
+
+    def resume(self) -> None:
+        """The hole is filled and the held messages fed (the caller holds the lock): live input
+        goes straight to the handler again."""
+        self.handle, self.held, self.resumes = self.resumes, None, None
+
+    def keep(self) -> None:
+        """Keep the input from now on, for the loop's start from another state: what a hole's
+        recovery held comes first (the recovery, finding nothing held, ends)."""
+        with self.lock:
+            self.handle, self.runs = None, None
+            self.buffer = collections.deque(self.held or (), maxlen=BUFFER_LIMIT)
+            self.held = self.resumes = None
+
     def detach(self) -> None:
-        self.handle = _drop
+        with self.lock:  # not while a recovery feeds the loop
+            self.handle, self.held, self.resumes = _drop, None, None
 
 
 class _Forward:
@@ -152,12 +194,20 @@ class Ingest(Collaborator):
         max_message_bytes: int = 4 << 20,
         recovery: bool = True,
         history: float = 0.0,
+        recover_timeout: float = 1.5,
     ):
         self.ctx = ctx
         self.publishing = publishing
         self.max_message_bytes = max_message_bytes
-        self.recovery = recovery
+        self.recovery = recovery  # zenoh's advanced subscriber (``--history``)
         self.history = history
+        # holes asked of the publishers' caches, with plain subscribers (the advanced one's
+        # own miss listener counts what never came)
+        self.holes: Recovery | None = (
+            Recovery(ctx, self._feed, self._on_payload, timeout=recover_timeout)
+            if recover_timeout > 0 and not recovery
+            else None
+        )
         self._taking = [True]  # False once stopping: the subscribers' callbacks drop what comes
         # bounded: when the workers fall behind, zenoh's thread waits, and with BLOCK the
         # publishers do, instead of the queue growing without limit
@@ -170,11 +220,15 @@ class Ingest(Collaborator):
     def start(self) -> None:
         for i, q in enumerate(self._queues):
             self.ctx.thread(self._worker, f"loopwatch-ingest-{i}", q)
+        if self.holes is not None:
+            self.holes.start()
 
     def stop(self) -> None:
         """Input stops here; the loops' subscribers go with the session at the end (closing it
         takes 0.04 s with 10,000 of them, undeclaring them one by one 2.6 s)."""
         self._taking[0] = False
+        if self.holes is not None:
+            self.holes.stop()  # what holes were held is fed, for the final states
         for q in self._queues:
             q.put(None)  # the workers finish what is queued, then stop
         self.ctx.join("loopwatch-ingest")
@@ -284,15 +338,28 @@ class Ingest(Collaborator):
             except wire.WireError as exc:
                 self.bad_input(h, exc.reason, exc.detail)
                 return
-            out = h.runner.feed(block)
-            if out.alarms or out.events or out.health or out.fit or out.persist:
-                self.publishing.publish(h, out)
-            elif out.stats is not None:
-                h.stats_pub.put(wire.encode(out.stats))
+            if block.seq is not None and self.holes is not None:
+                missing = h.runner.missing_before(block)
+                if missing and self.holes.begin(h, payload, block, missing):
+                    return  # held: fed once the publishers' caches have filled the hole
+            self._out(h, h.runner.feed(block))
         except Exception as exc:
             if h.inlet.handle is _drop:  # handed over while this one was on its way: its publishers
                 return  # are gone, and the next owner has the message from its own input
             self.ctx.failed("sample_callback_failed", exc, loop=h.loop)
+
+    def _feed(self, h: LoopHandle, block: wire.SampleBlock, recovered: bool) -> None:
+        """A block from a hole's recovery (``recovered``: from a cache, else held live input)."""
+        try:
+            self._out(h, h.runner.recovered(block) if recovered else h.runner.feed(block))
+        except Exception as exc:
+            self.ctx.failed("sample_callback_failed", exc, loop=h.loop)
+
+    def _out(self, h: LoopHandle, out: Output) -> None:
+        if out.alarms or out.events or out.health or out.fit or out.persist:
+            self.publishing.publish(h, out)
+        elif out.stats is not None:
+            h.stats_pub.put(wire.encode(out.stats))
 
     def _replay_handler(self, h: LoopHandle, replayed: bool) -> Callable[[bytes], None]:
         """The handler of the messages kept while the loop was held elsewhere: the samples the

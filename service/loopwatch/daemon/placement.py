@@ -8,14 +8,13 @@ from the newest copy of its state, so that no loop runs on two daemons at once (
 
 from __future__ import annotations
 
-import collections
 import threading
 from typing import TYPE_CHECKING, Any
 
 import zenoh
 
 from loopwatch.daemon.handle import LoopHandle
-from loopwatch.daemon.ingest import BUFFER_LIMIT, Inlet
+from loopwatch.daemon.ingest import Inlet
 from loopwatch.daemon.replication import version
 from loopwatch.daemon.shell import Collaborator, Context
 from loopwatch.daemon.store import StateStore
@@ -263,9 +262,7 @@ class Placement(Collaborator):
                 # from their state, on the same subscription: what arrives meanwhile is kept
                 # for it, as for a hand-over (their final state: no replay to count)
                 inlet = h.inlet
-                with inlet.lock:
-                    inlet.handle, inlet.runs = None, None
-                    inlet.buffer = collections.deque(maxlen=BUFFER_LIMIT)
+                inlet.keep()
                 h.runner.release()
                 self.ctx.undeclare(h.liveliness)
                 h.liveliness = None

@@ -55,6 +55,7 @@ class Context:
             "handed_over": 0,
             "conflicts": 0,
             "replayed": 0,
+            "recovered": 0,
         }
         self._threads: list[threading.Thread] = []
 

@@ -120,6 +120,17 @@ class QualityGate:
             (t for t in [self.last_t, *(x[0] for x in self.heap)] if t is not None), default=None
         )
 
+    def missing_before(self, seq: int, t: float) -> int:
+        """How many samples ``seq`` jumps over (what :meth:`admit` would count as ``lost``), so that
+        they can be asked for first; 0 without a jump, or when the reorder buffer puts samples back
+        in order by time (a jump there may be a late sample still to come)."""
+        last = self.last_seq
+        if last is None or self.spec.reorder or seq <= last + 1:
+            return 0
+        if self.last_t is not None and t <= self.last_t:
+            return 0  # refused anyway
+        return seq - last - 1
+
     def to_state(self) -> dict[str, Any]:
         return {
             "last_t": self.last_t,

@@ -114,6 +114,7 @@ class LoopRunner:
             "samples": 0,
             "tested": 0,
             "lost": 0,
+            "recovered": 0,
             "training_restarts": 0,
             "alarms_raised": 0,
             "rejected": _NONE_YET,
@@ -317,6 +318,23 @@ class LoopRunner:
             else:
                 out.stats = self._untested_stats(admitted.t, block.batch)
             return out
+
+    def missing_before(self, block: SampleBlock) -> int:
+        """Samples missing by ``seq`` before the block (0: none, or none to ask for: no ``seq``,
+        fitting, handed over): the daemon asks the publisher's cache for them before the block."""
+        if block.seq is None:
+            return 0
+        with self.lock:
+            if self.closed or self.state == "fitting":  # the gate has not seen the held samples
+                return 0
+            return self.gate.missing_before(int(block.seq[0]), float(block.t[0]))
+
+    def recovered(self, block: SampleBlock) -> Output:
+        """Samples that a publisher's cache gave back after a hole: :meth:`feed`, counted."""
+        with self.lock:
+            if not self.closed:
+                self.counters["recovered"] += len(block.t)
+            return self.feed(block)
 
     def fast_single(self, t: float, u: float, y: float) -> bytes | Output | None:
         """The daemon's hot path: one automatic sample of finite floats, no ``seq``, no ``mode``.

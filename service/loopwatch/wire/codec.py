@@ -47,7 +47,15 @@ class SampleBlock:
         """The samples later than ``t0`` (all when it is None), or None when there are none."""
         if t0 is None or self.t[0] > t0:
             return self
-        keep = np.flatnonzero(np.asarray(self.t) > t0)
+        return self._pick(np.flatnonzero(np.asarray(self.t) > t0))
+
+    def before(self, t1: float | None) -> SampleBlock | None:
+        """The samples earlier than ``t1`` (all when it is None), or None when there are none."""
+        if t1 is None or self.t[-1] < t1:
+            return self
+        return self._pick(np.flatnonzero(np.asarray(self.t) < t1))
+
+    def _pick(self, keep: np.ndarray) -> SampleBlock | None:
         if not len(keep):
             return None
 

@@ -48,6 +48,13 @@ def state_key(loop: str) -> str:
     return f"{PREFIX}/state/{loop}"
 
 
+def cache_key(samples: str) -> str:
+    """The queryable of the caches of zenoh's advanced publishers on a samples key (zenoh-ext's
+    ``<key>/@adv/pub/<zid>/<eid>/<meta>``): a get on it with ``_max=N`` gives the newest N
+    messages cached, oldest first, with the publisher's key (accept replies of any key)."""
+    return f"{samples}/@adv/**"
+
+
 def bridge_status_key(bridge: str) -> str:
     """Where a bridge (``loopwatch-opcua``) reports its own health: put and queryable."""
     return f"{PREFIX}/bridges/{bridge}/status"
