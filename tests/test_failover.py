@@ -6,8 +6,8 @@ every sample time of every loop is in the stats at least once, a sample in the s
 (tested by the dead daemon after its last copy, then again by its successor) has the same
 numbers both times and lies in the replay interval, and no alarm is raised twice under two ids.
 Across a router restart, with the daemons' and the plant's sessions its clients: every sample
-reaches its daemon once or is counted as lost (the daemons' plain subscribers do not fetch what
-the outage lost from the publishers' caches), and no daemon cut off from its router takes the
+time of every loop is in the stats once, the ones put while the route was broken recovered from
+the publishers' caches (none counted lost), and no daemon cut off from its router takes the
 others' loops, so no sample is tested twice.
 """
 
@@ -260,39 +260,16 @@ def test_a_router_restart_loses_no_sample(cluster):
     )
     # the plant goes on: a sample it put last before stopping could go down with its session,
     # and a hole at the very end would have no later sample to show it
-    sent = the_plant.command("burst 0")
-
-    def counters() -> dict[str, dict]:
-        return {loop: (loop_status(c["session"], loop) or {}).get("counters", {}) for loop in LOOPS}
-
-    def counted() -> dict[str, int]:
-        """Samples that reached the loop's daemon, and those it counted as lost."""
-        return {loop: n.get("samples", -1) + n.get("lost", 0) for loop, n in counters().items()}
-
-    def detail() -> dict:
-        return {
-            loop: (n.get("samples"), n.get("lost"), n.get("rejected"))
-            for loop, n in counters().items()
-        }
-
-    # every sample reached its daemon or, put while the route was broken, is counted as lost
-    # (the daemons' plain subscribers do not ask the publishers' caches, docs/guarantees.md); a
-    # stats message put at the moment the router died can be lost to a consumer too
-    deadline = time.monotonic() + 30
-    got = counted()
-    while not all(n >= sent for n in got.values()):
-        assert time.monotonic() < deadline, (
-            sent,
-            detail(),
-            {
-                k: (v[:3], v[-3:])
-                for k, v in every_sample_once_at_least(stats, the_plant.put, c["since"]).items()
-            },
-        )
-        time.sleep(0.2)
-        got = counted()
-    lost = {loop: n["lost"] for loop, n in counters().items() if n.get("lost")}
-    print(f"router restart: {sent} samples a loop, lost (not recovered) {lost or 'none'}")
+    the_plant.command("burst 0")
+    # every sample put while the route was broken came back from the publishers' caches: the
+    # daemons saw the hole in seq and asked for it before going on
+    settle_all(c)
+    counters = {loop: (loop_status(c["session"], loop) or {}).get("counters", {}) for loop in LOOPS}
+    figures = {loop: (n.get("recovered"), n.get("lost")) for loop, n in counters.items()}
+    print(f"router restart: (recovered, lost) by loop {figures}")
+    assert all(n.get("lost") == 0 for n in counters.values()), figures
+    assert all(not n.get("rejected") for n in counters.values()), counters
+    assert sum(n.get("recovered", 0) for n in counters.values()) > 0, figures
     # a daemon that lost its router took nothing over: each loop stayed where it was, so no
-    # sample was tested twice
+    # sample was tested twice (nor fed twice, from the cache and live)
     assert not stats.twice(), stats.twice()
