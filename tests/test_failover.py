@@ -245,10 +245,17 @@ def status(c: dict, daemon_id: str) -> dict:
     return reply
 
 
+def loop_counters(c: dict) -> dict[str, dict]:
+    return {loop: (loop_status(c["session"], loop) or {}).get("counters", {}) for loop in LOOPS}
+
+
 def test_a_router_restart_loses_no_sample(cluster):
     c = cluster
     stats, the_plant = c["stats"], c["plant"]
     time.sleep(1.0)
+    # what the daemons' start lost (samples put while loops moved between settling daemons,
+    # before ``since``) is not the restart's
+    before = loop_counters(c)
     stop_process(c["procs"]["router"])
     time.sleep(1.0)  # the plant goes on publishing into its caches meanwhile
     c["procs"]["router"] = spawn_router(c["port"])
@@ -264,12 +271,18 @@ def test_a_router_restart_loses_no_sample(cluster):
     # every sample put while the route was broken came back from the publishers' caches: the
     # daemons saw the hole in seq and asked for it before going on
     settle_all(c)
-    counters = {loop: (loop_status(c["session"], loop) or {}).get("counters", {}) for loop in LOOPS}
-    figures = {loop: (n.get("recovered"), n.get("lost")) for loop, n in counters.items()}
-    print(f"router restart: (recovered, lost) by loop {figures}")
-    assert all(n.get("lost") == 0 for n in counters.values()), figures
-    assert all(not n.get("rejected") for n in counters.values()), counters
-    assert sum(n.get("recovered", 0) for n in counters.values()) > 0, figures
+    after = loop_counters(c)
+    figures = {
+        loop: {k: n.get(k, 0) - before[loop].get(k, 0) for k in ("recovered", "lost")}
+        for loop, n in after.items()
+    }
+    print(f"router restart: recovered and lost by loop {figures}")
+    assert all(f["lost"] == 0 for f in figures.values()), figures
+    assert all(n.get("rejected") == before[loop].get("rejected") for loop, n in after.items()), (
+        before,
+        after,
+    )
+    assert sum(f["recovered"] for f in figures.values()) > 0, figures
     # a daemon that lost its router took nothing over: each loop stayed where it was, so no
     # sample was tested twice (nor fed twice, from the cache and live)
     assert not stats.twice(), stats.twice()

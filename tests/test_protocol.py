@@ -74,6 +74,7 @@ def test_the_key_expressions_of_the_page_are_those_of_wire():
         assert make(name) == documented
     assert wire.command_key("<loop>", "<command>") == "loopwatch/command/<loop>/<command>"
     assert "`loopwatch/command/<loop>/<command>`" in DOC
+    assert f"`{wire.cache_key('<samples key>')}`" in DOC
 
 
 def test_the_fast_stats_encoder_sends_what_the_page_documents():

@@ -58,6 +58,14 @@ def default_daemon_id(zid: str) -> str:
     return f"{host}-{zid[:6]}"
 
 
+def _lease(conf: zenoh.Config) -> float:
+    """The link lease the config sets, in seconds (zenoh's default 10 s)."""
+    try:
+        return float(json.loads(conf.get_json("transport/link/tx/lease"))) / 1000.0
+    except Exception:
+        return 10.0
+
+
 def _mode(conf: zenoh.Config) -> str | None:
     try:
         return json.loads(conf.get_json("mode"))
@@ -126,7 +134,9 @@ class Daemon:
         self.log = log or EventLog(daemon_id)
         self.ctx = ctx = Context(daemon_id, self.log)
         self.store = store = StateStore(state_dir)
-        self.members = Members(ctx, self.shard, client=_mode(conf) == "client")
+        self.members = Members(
+            ctx, self.shard, client=_mode(conf) == "client", back_grace=_lease(conf)
+        )
         self.replication = Replication(ctx, store, self.members, wake=self.members.wake)
         self.fitter = Fitter(ctx, publish=lambda h, out: self.publishing.publish(h, out))
         self.publishing = Publishing(

@@ -338,7 +338,8 @@ class Ingest(Collaborator):
             except wire.WireError as exc:
                 self.bad_input(h, exc.reason, exc.detail)
                 return
-            if block.seq is not None and self.holes is not None:
+            # attached (not the replay of kept input, which runs under the inlet's lock)
+            if block.seq is not None and self.holes is not None and h.inlet.handle is not None:
                 missing = h.runner.missing_before(block)
                 if missing and self.holes.begin(h, payload, block, missing):
                     return  # held: fed once the publishers' caches have filled the hole

@@ -24,10 +24,15 @@ class Members(Collaborator):
     Its lock is the innermost of the daemon's: nothing is called while it is held.
     """
 
-    def __init__(self, ctx: Context, shard: str | None, *, client: bool = False):
+    def __init__(
+        self, ctx: Context, shard: str | None, *, client: bool = False, back_grace: float = 10.0
+    ):
         self.ctx = ctx
         self.shard = shard
         self.client = client  # a client daemon's whole network is its router
+        # seconds after the router came back during which no loop is taken from a holder not
+        # seen again yet: a live one reconnects within its lease (its own retries are shorter)
+        self.back_grace = back_grace
         self.placement: Placement | None = None  # set by the daemon: what is re-placed
         self.replication: Replication | None = None  # set by the daemon: copies to apply
         self._view = Membership(ctx.daemon_id, shard)
@@ -184,8 +189,14 @@ class Members(Collaborator):
                     "router_lost", detail="loops stay as they are until it is back"
                 )
             else:
-                self.ctx.log.info("router_back")
+                self._back_until = time.monotonic() + self.back_grace
+                self.schedule(self.back_grace)  # then the loops of holders still away are taken
+                self.ctx.log.info("router_back", grace=self.back_grace)
         return cut
+
+    def returning(self) -> bool:
+        """Just back from a lost router: a holder not seen again may still be reconnecting."""
+        return time.monotonic() < self._back_until
 
     def _apply_copies(self) -> None:
         if self.replication is None or self.placement is None:

@@ -189,7 +189,13 @@ class Placement(Collaborator):
                 if inlet is not None:
                     self.ingest.release(inlet)
                 return
-            if mine and self.claims_open and self.replication.holder(loop) is None:
+            if (
+                mine
+                and self.claims_open
+                and self.replication.holder(loop) is None
+                # just back from a lost router, its holder may be reconnecting still
+                and not (self.members.returning() and self.replication.holder(loop, live=False))
+            ):
                 self._claim(loop)
             elif loop not in self._kept:
                 # subscribed before we need it: a holder that hands it over, or dies, leaves

@@ -168,15 +168,16 @@ class Replication(Collaborator):
             self._copies[loop] = (meta, payload or (old[1] if old is not None else b""))
             return True
 
-    def holder(self, loop: str) -> str | None:
-        """Another live daemon that holds the loop, as its latest copy says."""
+    def holder(self, loop: str, *, live: bool = True) -> str | None:
+        """Another daemon that holds the loop, as its latest copy says: a live one (``live``),
+        or any."""
         with self._lock:
             copy = self._copies.get(loop)
         if copy is None:
             return None
         d = copy[0].get("daemon")
         held = copy[0].get("held") and d != self.ctx.daemon_id
-        return d if held and self.members.present(d) else None
+        return d if held and (not live or self.members.present(d)) else None
 
     def take(self, loop: str) -> tuple[dict, dict | None] | None:
         """Remove and return the latest copy of the loop: its metadata and its state, if any."""
