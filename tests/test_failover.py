@@ -256,7 +256,9 @@ def test_a_router_restart_loses_no_sample(cluster):
     # what the daemons' start lost (samples put while loops moved between settling daemons,
     # before ``since``) is not the restart's
     before = loop_counters(c)
+    down = [the_plant.command("burst 0") / RATE]
     stop_process(c["procs"]["router"])
+    down.append(the_plant.command("burst 0") / RATE)
     time.sleep(1.0)  # the plant goes on publishing into its caches meanwhile
     c["procs"]["router"] = spawn_router(c["port"])
     t_back = the_plant.command("burst 0") / RATE
@@ -267,16 +269,44 @@ def test_a_router_restart_loses_no_sample(cluster):
     )
     # the plant goes on: a sample it put last before stopping could go down with its session,
     # and a hole at the very end would have no later sample to show it
-    the_plant.command("burst 0")
+    sent = the_plant.command("burst 0")
     # every sample put while the route was broken came back from the publishers' caches: the
-    # daemons saw the hole in seq and asked for it before going on
-    settle_all(c)
+    # daemons saw the hole in seq and asked for it before going on. Every sample time is in the
+    # stats but for the stats messages on their way through the router as it died (put from
+    # half a second before the stop on: lost to every consumer, though the daemon tested the
+    # sample, as its count below says)
+    dying = (down[0] - 0.5, down[1])
+
+    def missing() -> dict[str, list[float]]:
+        gone = every_sample_once_at_least(stats, the_plant.put, c["since"])
+        return {
+            k: ts
+            for k, v in gone.items()
+            if (ts := [t for t in v if not dying[0] <= t <= dying[1]])
+        }
+
+    deadline = time.monotonic() + 30
+    while (left := missing()) and time.monotonic() < deadline:
+        time.sleep(0.2)
+    assert not left, {k: (len(v), v[:3], v[-1]) for k, v in left.items()}
+    in_flight = every_sample_once_at_least(stats, the_plant.put, c["since"])
+    # every sample reached its daemon once: received (live or from a cache) or counted lost
+    wait_for(
+        lambda: all(
+            n.get("samples", -1) + n.get("lost", 0) >= sent for n in loop_counters(c).values()
+        ),
+        30,
+        "every sample counted by its daemon",
+    )
     after = loop_counters(c)
     figures = {
         loop: {k: n.get(k, 0) - before[loop].get(k, 0) for k in ("recovered", "lost")}
         for loop, n in after.items()
     }
-    print(f"router restart: recovered and lost by loop {figures}")
+    print(
+        f"router restart: recovered and lost by loop {figures}; stats lost with the router "
+        f"{ {k: v for k, v in in_flight.items()} or 'none' }"
+    )
     assert all(f["lost"] == 0 for f in figures.values()), figures
     assert all(n.get("rejected") == before[loop].get("rejected") for loop, n in after.items()), (
         before,
