@@ -128,7 +128,9 @@ class Recovery(Collaborator):
         try:
             self.ctx.session.get(
                 selector,
-                zenoh.handlers.Callback(reply, done),
+                # on zenoh's thread: a Python thread per get would be one per loop after a
+                # router restart; both callbacks only keep bytes and set a flag
+                zenoh.handlers.Callback(reply, done, indirect=False),
                 target=zenoh.QueryTarget.ALL,
                 consolidation=zenoh.ConsolidationMode.NONE,
                 accept_replies=zenoh.ReplyKeyExpr.ANY,  # a cache replies with the samples' key
