@@ -28,7 +28,7 @@ from loopwatch import wire
 from loopwatch.sim.catalog import registry_entries, registry_yaml
 from loopwatch.testing import StatsLog, client_config, free_port, loop_status, query, wait_for
 from loopwatch.testing.events import alarm_sequence_is_consistent, distinct_events
-from loopwatch.testing.processes import serve, spawn_router, stop_process
+from loopwatch.testing.processes import log_events, serve, spawn_router, stop_process, wait_log
 
 pytestmark = [pytest.mark.zenoh, pytest.mark.slow]
 
@@ -316,3 +316,78 @@ def test_a_router_restart_loses_no_sample(cluster):
     # a daemon that lost its router took nothing over: each loop stayed where it was, so no
     # sample was tested twice (nor fed twice, from the cache and live)
     assert not stats.twice(), stats.twice()
+
+
+def test_back_from_a_lost_router_a_daemon_takes_a_dead_holders_loops_only_after_a_lease(
+    tmp_path, monkeypatch
+):
+    """Two client daemons of a router process; the router stops, one daemon is SIGKILLed
+    meanwhile, the router comes back. The survivor, back, takes the dead daemon's loops, but only
+    once a lease has passed since ``router_back``: a holder that is alive reconnects within it
+    (its own retries are shorter), and taking its loops at once would run them twice."""
+    monkeypatch.setenv("OPENBLAS_NUM_THREADS", "1")
+    lease = 2.0
+    port = free_port()
+    registry = tmp_path / "registry.yaml"
+    registry.write_text(registry_yaml(registry_entries(DEFS, training_samples=TRAIN, window=100)))
+    logs = {name: tmp_path / f"{name}.log" for name in ("d1", "d2")}
+    procs: dict[str, object] = {"router": spawn_router(port)}
+    try:
+        for name, log in logs.items():
+            procs[name] = serve(
+                log,
+                "--registry",
+                registry,
+                "--state-dir",
+                tmp_path / f"state-{name}",
+                "--mode",
+                "client",
+                "--connect",
+                f"tcp/127.0.0.1:{port}",
+                "--daemon-id",
+                name,
+                "--lease",
+                lease,
+                "--reconnect",
+                0.5,
+            )
+        for name, log in logs.items():
+            wait_log(log, "daemon_started", procs[name], 60)
+
+        def started(name: str) -> set[str]:
+            return {e["loop"] for e in log_events(logs[name]) if e["event"] == "loop_started"}
+
+        wait_for(lambda: started("d2"), 30, "d2 running loops")
+        time.sleep(1.0)  # d1 handed d2's over
+        theirs = started("d2")
+        stop_process(procs["router"])
+        wait_for(lambda: _last(logs["d1"], "router_lost"), 10, "d1 sees its router gone")
+        procs["d2"].send_signal(signal.SIGKILL)
+        procs["d2"].wait(timeout=5)
+        procs["router"] = spawn_router(port)
+        back = wait_for(lambda: _last(logs["d1"], "router_back"), 30, "d1 back")["ts"]
+
+        def taken() -> dict[str, float]:
+            """d1's loops started since it was back, in seconds after ``router_back``."""
+            return {
+                e["loop"]: e["ts"] - back
+                for e in log_events(logs["d1"])
+                if e["event"] == "loop_started" and e["ts"] > back
+            }
+
+        wait_for(lambda: set(taken()) >= theirs, lease + 10, "d2's loops on d1")
+        time.sleep(0.5)  # nothing more comes
+        got = taken()
+        print(f"d2's loops taken by d1, seconds after router_back: {got}")
+        assert set(got) == theirs, (got, theirs)
+        # the membership thread looks again when the grace ends: a tick (20 ms) later at most,
+        # and the claims one after another
+        assert all(lease - 0.05 <= dt <= lease + 2.0 for dt in got.values()), got
+    finally:
+        for proc in procs.values():
+            stop_process(proc)
+
+
+def _last(log: Path, event: str) -> dict | None:
+    found = [e for e in log_events(log) if e["event"] == event]
+    return found[-1] if found else None

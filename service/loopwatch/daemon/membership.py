@@ -175,6 +175,8 @@ class Members(Collaborator):
                 with self._lock:
                     self._due = None
                 self.placement.reconcile_all()
+                if self.returning():  # then the loops of holders still away are taken
+                    self.schedule(self._back_until - time.monotonic())
 
     def cut_off(self) -> bool:
         """A client daemon without its router sees every other daemon leave at once, and no
@@ -190,7 +192,6 @@ class Members(Collaborator):
                 )
             else:
                 self._back_until = time.monotonic() + self.back_grace
-                self.schedule(self.back_grace)  # then the loops of holders still away are taken
                 self.ctx.log.info("router_back", grace=self.back_grace)
         return cut
 
