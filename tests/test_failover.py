@@ -6,8 +6,8 @@ every sample time of every loop is in the stats at least once, a sample in the s
 (tested by the dead daemon after its last copy, then again by its successor) has the same
 numbers both times and lies in the replay interval, and no alarm is raised twice under two ids.
 Across a router restart, with the daemons' and the plant's sessions its clients: every sample
-reaches its daemon once or is counted as lost (the daemons' plain subscribers do not fetch what
-the outage lost from the publishers' caches), and no daemon cut off from its router takes the
+time of every loop is in the stats once, the ones put while the route was broken recovered from
+the publishers' caches (none counted lost), and no daemon cut off from its router takes the
 others' loops, so no sample is tested twice.
 """
 
@@ -28,7 +28,7 @@ from loopwatch import wire
 from loopwatch.sim.catalog import registry_entries, registry_yaml
 from loopwatch.testing import StatsLog, client_config, free_port, loop_status, query, wait_for
 from loopwatch.testing.events import alarm_sequence_is_consistent, distinct_events
-from loopwatch.testing.processes import serve, spawn_router, stop_process
+from loopwatch.testing.processes import log_events, serve, spawn_router, stop_process, wait_log
 
 pytestmark = [pytest.mark.zenoh, pytest.mark.slow]
 
@@ -245,11 +245,20 @@ def status(c: dict, daemon_id: str) -> dict:
     return reply
 
 
+def loop_counters(c: dict) -> dict[str, dict]:
+    return {loop: (loop_status(c["session"], loop) or {}).get("counters", {}) for loop in LOOPS}
+
+
 def test_a_router_restart_loses_no_sample(cluster):
     c = cluster
     stats, the_plant = c["stats"], c["plant"]
     time.sleep(1.0)
+    # what the daemons' start lost (samples put while loops moved between settling daemons,
+    # before ``since``) is not the restart's
+    before = loop_counters(c)
+    down = [the_plant.command("burst 0") / RATE]
     stop_process(c["procs"]["router"])
+    down.append(the_plant.command("burst 0") / RATE)
     time.sleep(1.0)  # the plant goes on publishing into its caches meanwhile
     c["procs"]["router"] = spawn_router(c["port"])
     t_back = the_plant.command("burst 0") / RATE
@@ -261,38 +270,124 @@ def test_a_router_restart_loses_no_sample(cluster):
     # the plant goes on: a sample it put last before stopping could go down with its session,
     # and a hole at the very end would have no later sample to show it
     sent = the_plant.command("burst 0")
+    # every sample put while the route was broken came back from the publishers' caches: the
+    # daemons saw the hole in seq and asked for it before going on. Every sample time is in the
+    # stats but for the stats messages on their way through the router as it died (put from
+    # half a second before the stop on: lost to every consumer, though the daemon tested the
+    # sample, as its count below says)
+    dying = (down[0] - 0.5, down[1])
 
-    def counters() -> dict[str, dict]:
-        return {loop: (loop_status(c["session"], loop) or {}).get("counters", {}) for loop in LOOPS}
-
-    def counted() -> dict[str, int]:
-        """Samples that reached the loop's daemon, and those it counted as lost."""
-        return {loop: n.get("samples", -1) + n.get("lost", 0) for loop, n in counters().items()}
-
-    def detail() -> dict:
+    def missing() -> dict[str, list[float]]:
+        gone = every_sample_once_at_least(stats, the_plant.put, c["since"])
         return {
-            loop: (n.get("samples"), n.get("lost"), n.get("rejected"))
-            for loop, n in counters().items()
+            k: ts
+            for k, v in gone.items()
+            if (ts := [t for t in v if not dying[0] <= t <= dying[1]])
         }
 
-    # every sample reached its daemon or, put while the route was broken, is counted as lost
-    # (the daemons' plain subscribers do not ask the publishers' caches, docs/guarantees.md); a
-    # stats message put at the moment the router died can be lost to a consumer too
     deadline = time.monotonic() + 30
-    got = counted()
-    while not all(n >= sent for n in got.values()):
-        assert time.monotonic() < deadline, (
-            sent,
-            detail(),
-            {
-                k: (v[:3], v[-3:])
-                for k, v in every_sample_once_at_least(stats, the_plant.put, c["since"]).items()
-            },
-        )
+    while (left := missing()) and time.monotonic() < deadline:
         time.sleep(0.2)
-        got = counted()
-    lost = {loop: n["lost"] for loop, n in counters().items() if n.get("lost")}
-    print(f"router restart: {sent} samples a loop, lost (not recovered) {lost or 'none'}")
+    assert not left, {k: (len(v), v[:3], v[-1]) for k, v in left.items()}
+    in_flight = every_sample_once_at_least(stats, the_plant.put, c["since"])
+    # every sample reached its daemon once: received (live or from a cache) or counted lost
+    wait_for(
+        lambda: all(
+            n.get("samples", -1) + n.get("lost", 0) >= sent for n in loop_counters(c).values()
+        ),
+        30,
+        "every sample counted by its daemon",
+    )
+    after = loop_counters(c)
+    figures = {
+        loop: {k: n.get(k, 0) - before[loop].get(k, 0) for k in ("recovered", "lost")}
+        for loop, n in after.items()
+    }
+    print(
+        f"router restart: recovered and lost by loop {figures}; stats lost with the router "
+        f"{ {k: v for k, v in in_flight.items()} or 'none' }"
+    )
+    assert all(f["lost"] == 0 for f in figures.values()), figures
+    assert all(n.get("rejected") == before[loop].get("rejected") for loop, n in after.items()), (
+        before,
+        after,
+    )
+    assert sum(f["recovered"] for f in figures.values()) > 0, figures
     # a daemon that lost its router took nothing over: each loop stayed where it was, so no
-    # sample was tested twice
+    # sample was tested twice (nor fed twice, from the cache and live)
     assert not stats.twice(), stats.twice()
+
+
+def test_back_from_a_lost_router_a_daemon_takes_a_dead_holders_loops_only_after_a_lease(
+    tmp_path, monkeypatch
+):
+    """Two client daemons of a router process; the router stops, one daemon is SIGKILLed
+    meanwhile, the router comes back. The survivor, back, takes the dead daemon's loops, but only
+    once a lease has passed since ``router_back``: a holder that is alive reconnects within it
+    (its own retries are shorter), and taking its loops at once would run them twice."""
+    monkeypatch.setenv("OPENBLAS_NUM_THREADS", "1")
+    lease = 2.0
+    port = free_port()
+    registry = tmp_path / "registry.yaml"
+    registry.write_text(registry_yaml(registry_entries(DEFS, training_samples=TRAIN, window=100)))
+    logs = {name: tmp_path / f"{name}.log" for name in ("d1", "d2")}
+    procs: dict[str, object] = {"router": spawn_router(port)}
+    try:
+        for name, log in logs.items():
+            procs[name] = serve(
+                log,
+                "--registry",
+                registry,
+                "--state-dir",
+                tmp_path / f"state-{name}",
+                "--mode",
+                "client",
+                "--connect",
+                f"tcp/127.0.0.1:{port}",
+                "--daemon-id",
+                name,
+                "--lease",
+                lease,
+                "--reconnect",
+                0.5,
+            )
+        for name, log in logs.items():
+            wait_log(log, "daemon_started", procs[name], 60)
+
+        def started(name: str) -> set[str]:
+            return {e["loop"] for e in log_events(logs[name]) if e["event"] == "loop_started"}
+
+        wait_for(lambda: started("d2"), 30, "d2 running loops")
+        time.sleep(1.0)  # d1 handed d2's over
+        theirs = started("d2")
+        stop_process(procs["router"])
+        wait_for(lambda: _last(logs["d1"], "router_lost"), 10, "d1 sees its router gone")
+        procs["d2"].send_signal(signal.SIGKILL)
+        procs["d2"].wait(timeout=5)
+        procs["router"] = spawn_router(port)
+        back = wait_for(lambda: _last(logs["d1"], "router_back"), 30, "d1 back")["ts"]
+
+        def taken() -> dict[str, float]:
+            """d1's loops started since it was back, in seconds after ``router_back``."""
+            return {
+                e["loop"]: e["ts"] - back
+                for e in log_events(logs["d1"])
+                if e["event"] == "loop_started" and e["ts"] > back
+            }
+
+        wait_for(lambda: set(taken()) >= theirs, lease + 10, "d2's loops on d1")
+        time.sleep(0.5)  # nothing more comes
+        got = taken()
+        print(f"d2's loops taken by d1, seconds after router_back: {got}")
+        assert set(got) == theirs, (got, theirs)
+        # the membership thread looks again when the grace ends: a tick (20 ms) later at most,
+        # and the claims one after another
+        assert all(lease - 0.05 <= dt <= lease + 2.0 for dt in got.values()), got
+    finally:
+        for proc in procs.values():
+            stop_process(proc)
+
+
+def _last(log: Path, event: str) -> dict | None:
+    found = [e for e in log_events(log) if e["event"] == event]
+    return found[-1] if found else None

@@ -58,6 +58,14 @@ def default_daemon_id(zid: str) -> str:
     return f"{host}-{zid[:6]}"
 
 
+def _lease(conf: zenoh.Config) -> float:
+    """The link lease the config sets, in seconds (zenoh's default 10 s)."""
+    try:
+        return float(json.loads(conf.get_json("transport/link/tx/lease"))) / 1000.0
+    except Exception:
+        return 10.0
+
+
 def _mode(conf: zenoh.Config) -> str | None:
     try:
         return json.loads(conf.get_json("mode"))
@@ -95,6 +103,9 @@ class Daemon:
         subscriber, which also counts what never came); 0: plain subscribers. Off by default:
         with zenoh 1.10 the history query can hold a loop's samples back for good
         (docs/guarantees.md); a take-over replays from the standby's kept input either way.
+    recover_timeout
+        With plain subscribers: seconds each get of the publishers' caches waits for the
+        samples of a hole that ``seq`` shows (a router restart); 0: holes are only counted.
     """
 
     def __init__(
@@ -114,6 +125,7 @@ class Daemon:
         ingest_workers: int = 0,
         flush_samples: int = 1000,
         history: float = 0.0,
+        recover_timeout: float = 1.5,
     ):
         self.conf = conf
         self.daemon_id = daemon_id
@@ -122,7 +134,9 @@ class Daemon:
         self.log = log or EventLog(daemon_id)
         self.ctx = ctx = Context(daemon_id, self.log)
         self.store = store = StateStore(state_dir)
-        self.members = Members(ctx, self.shard, client=_mode(conf) == "client")
+        self.members = Members(
+            ctx, self.shard, client=_mode(conf) == "client", back_grace=_lease(conf)
+        )
         self.replication = Replication(ctx, store, self.members, wake=self.members.wake)
         self.fitter = Fitter(ctx, publish=lambda h, out: self.publishing.publish(h, out))
         self.publishing = Publishing(
@@ -139,6 +153,7 @@ class Daemon:
             max_message_bytes=max_message_bytes,
             recovery=history > 0,
             history=history,
+            recover_timeout=recover_timeout,
         )
         self.placement = Placement(
             ctx,

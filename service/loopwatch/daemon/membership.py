@@ -24,10 +24,15 @@ class Members(Collaborator):
     Its lock is the innermost of the daemon's: nothing is called while it is held.
     """
 
-    def __init__(self, ctx: Context, shard: str | None, *, client: bool = False):
+    def __init__(
+        self, ctx: Context, shard: str | None, *, client: bool = False, back_grace: float = 10.0
+    ):
         self.ctx = ctx
         self.shard = shard
         self.client = client  # a client daemon's whole network is its router
+        # seconds after the router came back during which no loop is taken from a holder not
+        # seen again yet: a live one reconnects within its lease (its own retries are shorter)
+        self.back_grace = back_grace
         self.placement: Placement | None = None  # set by the daemon: what is re-placed
         self.replication: Replication | None = None  # set by the daemon: copies to apply
         self._view = Membership(ctx.daemon_id, shard)
@@ -170,6 +175,8 @@ class Members(Collaborator):
                 with self._lock:
                     self._due = None
                 self.placement.reconcile_all()
+                if self.returning():  # then the loops of holders still away are taken
+                    self.schedule(self._back_until - time.monotonic())
 
     def cut_off(self) -> bool:
         """A client daemon without its router sees every other daemon leave at once, and no
@@ -184,8 +191,13 @@ class Members(Collaborator):
                     "router_lost", detail="loops stay as they are until it is back"
                 )
             else:
-                self.ctx.log.info("router_back")
+                self._back_until = time.monotonic() + self.back_grace
+                self.ctx.log.info("router_back", grace=self.back_grace)
         return cut
+
+    def returning(self) -> bool:
+        """Just back from a lost router: a holder not seen again may still be reconnecting."""
+        return time.monotonic() < self._back_until
 
     def _apply_copies(self) -> None:
         if self.replication is None or self.placement is None:

@@ -8,14 +8,13 @@ from the newest copy of its state, so that no loop runs on two daemons at once (
 
 from __future__ import annotations
 
-import collections
 import threading
 from typing import TYPE_CHECKING, Any
 
 import zenoh
 
 from loopwatch.daemon.handle import LoopHandle
-from loopwatch.daemon.ingest import BUFFER_LIMIT, Inlet
+from loopwatch.daemon.ingest import Inlet
 from loopwatch.daemon.replication import version
 from loopwatch.daemon.shell import Collaborator, Context
 from loopwatch.daemon.store import StateStore
@@ -190,7 +189,13 @@ class Placement(Collaborator):
                 if inlet is not None:
                     self.ingest.release(inlet)
                 return
-            if mine and self.claims_open and self.replication.holder(loop) is None:
+            if (
+                mine
+                and self.claims_open
+                and self.replication.holder(loop) is None
+                # just back from a lost router, its holder may be reconnecting still
+                and not (self.members.returning() and self.replication.holder(loop, live=False))
+            ):
                 self._claim(loop)
             elif loop not in self._kept:
                 # subscribed before we need it: a holder that hands it over, or dies, leaves
@@ -263,9 +268,7 @@ class Placement(Collaborator):
                 # from their state, on the same subscription: what arrives meanwhile is kept
                 # for it, as for a hand-over (their final state: no replay to count)
                 inlet = h.inlet
-                with inlet.lock:
-                    inlet.handle, inlet.runs = None, None
-                    inlet.buffer = collections.deque(maxlen=BUFFER_LIMIT)
+                inlet.keep()
                 h.runner.release()
                 self.ctx.undeclare(h.liveliness)
                 h.liveliness = None
