@@ -28,7 +28,13 @@ from loopwatch import wire
 from loopwatch.sim.catalog import registry_entries, registry_yaml
 from loopwatch.testing import StatsLog, client_config, free_port, loop_status, query, wait_for
 from loopwatch.testing.events import alarm_sequence_is_consistent, distinct_events
-from loopwatch.testing.processes import log_events, serve, spawn_router, stop_process, wait_log
+from loopwatch.testing.processes import (
+    client_daemon,
+    log_events,
+    spawn_router,
+    stop_process,
+    wait_log,
+)
 
 pytestmark = [pytest.mark.zenoh, pytest.mark.slow]
 
@@ -92,22 +98,13 @@ class Plant:
 
 
 def daemon(tmp_path: Path, name: str, port: int, registry: Path) -> object:
-    return serve(
+    return client_daemon(
         tmp_path / f"{name}.log",
-        "--registry",
-        registry,
-        "--state-dir",
-        tmp_path / f"state-{name}",
-        "--mode",
-        "client",
-        "--connect",
-        f"tcp/127.0.0.1:{port}",
-        "--daemon-id",
+        port,
         name,
-        "--flush-interval",
-        "1",
-        "--flush-samples",
-        "100",
+        registry,
+        tmp_path / f"state-{name}",
+        *("--flush-interval", "1", "--flush-samples", "100"),
     )
 
 
@@ -334,18 +331,12 @@ def test_back_from_a_lost_router_a_daemon_takes_a_dead_holders_loops_only_after_
     procs: dict[str, object] = {"router": spawn_router(port)}
     try:
         for name, log in logs.items():
-            procs[name] = serve(
+            procs[name] = client_daemon(
                 log,
-                "--registry",
-                registry,
-                "--state-dir",
-                tmp_path / f"state-{name}",
-                "--mode",
-                "client",
-                "--connect",
-                f"tcp/127.0.0.1:{port}",
-                "--daemon-id",
+                port,
                 name,
+                registry,
+                tmp_path / f"state-{name}",
                 "--lease",
                 lease,
                 "--reconnect",

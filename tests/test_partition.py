@@ -25,11 +25,10 @@ from loopwatch.daemon.ownership import assign
 from loopwatch.testing import StatsLog, client_config, free_port, holds, wait_for
 from loopwatch.testing.events import alarm_sequence_is_consistent, distinct_events
 from loopwatch.testing.netns import Namespaces, measure_cut, unavailable
-from loopwatch.testing.processes import log_events, stop_process
+from loopwatch.testing.processes import log_events, plant_command, plant_registry, stop_process
 
 pytestmark = [pytest.mark.zenoh, pytest.mark.slow]
 
-ROOT = Path(__file__).resolve().parents[1]
 LEASE_S, KEEP_ALIVE_S = 2.0, 0.5  # the daemons' and the router's
 DAEMONS = {"a": "a", "b1": "b", "b2": "b"}  # daemon id: namespace
 LOOPS = [f"area{a}/m{i}" for a in (1, 2) for i in range(6)]
@@ -128,31 +127,9 @@ def test_a_daemon_cut_off_from_two_gives_its_loops_to_them_then_one_owner_remain
     assert {OWNER[FAULTY_A], OWNER[FAULTY_B]} != {"a"} and OWNER[FAULTY_A] == "a"
     sides = {"a": netns.add("a"), "b": netns.add("b")}
     port = free_port()
-    plant_args = [
-        sys.executable,
-        str(ROOT / "clients" / "plant.py"),
-        "--rate",
-        str(RATE),
-        "--batch",
-        str(BATCH),
-        "--mode",
-        "client",
-        "--connect",
-        f"tcp/127.0.0.1:{port}",
-        "--seed",
-        "7",
-    ]
-    for loop in LOOPS:
-        plant_args += ["--loops", f"{loop}=dc_motor"]
+    plant_args = plant_command(port, LOOPS, rate=RATE, batch=BATCH, seed=7)
     registry = tmp_path / "registry.yaml"
-    registry.write_text(
-        subprocess.run(
-            plant_args + ["--print-registry", "--training-samples", "300", "--window", "50"],
-            capture_output=True,
-            text=True,
-            check=True,
-        ).stdout
-    )
+    registry.write_text(plant_registry(plant_args, training_samples=300, window=50))
     for loop in (FAULTY_A, FAULTY_B):
         plant_args += ["--fault", f"{loop}@{FAULT_AT:g}s:poles"]
     router_args = [sys.executable, "-m", "loopwatch.commands.cli", "router"]

@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import signal
 import subprocess
-import sys
 import time
 from pathlib import Path
 
@@ -21,11 +20,17 @@ from loopwatch.daemon.ownership import assign
 from loopwatch.testing import StatsLog as Stats
 from loopwatch.testing import client_config, free_port, holds, wait_for
 from loopwatch.testing.events import alarm_sequence_is_consistent, distinct_events
-from loopwatch.testing.processes import log_events, serve, spawn_router, stop_process
+from loopwatch.testing.processes import (
+    client_daemon,
+    log_events,
+    plant_command,
+    plant_registry,
+    spawn_router,
+    stop_process,
+)
 
 pytestmark = [pytest.mark.zenoh, pytest.mark.slow]
 
-ROOT = Path(__file__).resolve().parents[1]
 LEASE_S = 10.0  # zenoh's default transport/link/tx/lease
 DAEMONS = ("d1", "d2", "d3")
 LOOPS = [f"area{a}/m{i}" for a in range(1, 4) for i in range(20)]
@@ -39,20 +44,8 @@ def daemon(
     log = tmp_path / f"{name}.log"
     if mode == "a":  # a restart: keep the first life's log
         (tmp_path / f"{name}.1.log").write_bytes(log.read_bytes())
-    return serve(
-        log,
-        "--registry",
-        registry,
-        "--state-dir",
-        tmp_path / f"state-{name}",
-        "--mode",
-        "client",
-        "--connect",
-        f"tcp/127.0.0.1:{port}",
-        "--daemon-id",
-        name,
-        "--flush-interval",
-        "1",
+    return client_daemon(
+        log, port, name, registry, tmp_path / f"state-{name}", "--flush-interval", "1"
     )
 
 
@@ -60,31 +53,9 @@ def test_three_daemons_share_the_loops_survive_a_sigkill_and_rebalance(tmp_path,
     # five processes on two cores: a BLAS pool per daemon would make the 60 fits crawl
     monkeypatch.setenv("OPENBLAS_NUM_THREADS", "1")
     port = free_port()
-    plant_args = [
-        sys.executable,
-        str(ROOT / "clients" / "plant.py"),
-        "--rate",
-        str(RATE),
-        "--batch",
-        str(BATCH),
-        "--mode",
-        "client",
-        "--connect",
-        f"tcp/127.0.0.1:{port}",
-        "--seed",
-        "7",
-    ]
-    for loop in LOOPS:
-        plant_args += ["--loops", f"{loop}=dc_motor"]
+    plant_args = plant_command(port, LOOPS, rate=RATE, batch=BATCH, seed=7)
     registry = tmp_path / "registry.yaml"
-    registry.write_text(
-        subprocess.run(
-            plant_args + ["--print-registry", "--training-samples", "300", "--window", "50"],
-            capture_output=True,
-            text=True,
-            check=True,
-        ).stdout
-    )
+    registry.write_text(plant_registry(plant_args, training_samples=300, window=50))
     for loop in FAULTY:
         plant_args += ["--fault", f"{loop}@12s:poles"]
     router = spawn_router(port)

@@ -43,6 +43,49 @@ def serve(log: Path, *args: object) -> subprocess.Popen:
         )
 
 
+def client_daemon(
+    log: Path, port: int, name: str, registry: Path, state_dir: Path, *args: object
+) -> subprocess.Popen:
+    """:func:`serve` as the client ``name`` of the router at ``port`` on loopback."""
+    return serve(
+        log,
+        "--registry",
+        registry,
+        "--state-dir",
+        state_dir,
+        "--mode",
+        "client",
+        "--connect",
+        f"tcp/127.0.0.1:{port}",
+        "--daemon-id",
+        name,
+        *args,
+    )
+
+
+def plant_command(port: int, loops: list[str], *, rate: float, batch: int, seed: int) -> list[str]:
+    """``python -m clients.plant`` as a client of the router at ``port``: one DC motor a loop."""
+    return [
+        sys.executable,
+        "-m",
+        "clients.plant",
+        *[a for loop in loops for a in ("--loops", f"{loop}=dc_motor")],
+        *("--rate", str(rate), "--batch", str(batch), "--seed", str(seed)),
+        *("--mode", "client", "--connect", f"tcp/127.0.0.1:{port}"),
+    ]
+
+
+def plant_registry(plant: list[str], *, training_samples: int, window: int) -> str:
+    """The registry the plant command ``plant`` prints for its loops."""
+    return subprocess.run(
+        [*plant, "--print-registry", "--training-samples", str(training_samples)]
+        + ["--window", str(window)],
+        capture_output=True,
+        text=True,
+        check=True,
+    ).stdout
+
+
 def log_events(log: Path) -> list[dict]:
     """The JSON lines of a log file written so far."""
     events = []
