@@ -137,7 +137,7 @@ def _template(model: ArxModel, lags: int, window: int, owner: bool) -> str:
         else f"S = sum(map(mul, rv[{lags}:], rv[{lags}:]))\n            M = sum(rv[{lags}:])"
     )
     # a detector's own update() (not the daemon's step) reads and writes its rings as a list:
-    # four times the memory, a third less time a sample (benchmarks/README.md)
+    # cheaper item access for more memory (figures in benchmarks/README.md)
     rings = "ring.tolist()" if owner else "memoryview(ring)"
     return f"""
 def factory(sw, al, lam, lam_tail, w_rev, y_hist, u_hist, u2, zs, filled, pu, pz, sums, det, last):
