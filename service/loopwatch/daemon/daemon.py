@@ -25,6 +25,7 @@ import socket
 import time
 from pathlib import Path
 from types import TracebackType
+from typing import Any
 
 import zenoh
 
@@ -58,19 +59,12 @@ def default_daemon_id(zid: str) -> str:
     return f"{host}-{zid[:6]}"
 
 
-def _lease(conf: zenoh.Config) -> float:
-    """The link lease the config sets, in seconds (zenoh's default 10 s)."""
+def _setting(conf: zenoh.Config, key: str, default: Any) -> Any:
+    """The value the config gives ``key``, or ``default`` where it has none (zenoh's own)."""
     try:
-        return float(json.loads(conf.get_json("transport/link/tx/lease"))) / 1000.0
+        return json.loads(conf.get_json(key))
     except Exception:
-        return 10.0
-
-
-def _mode(conf: zenoh.Config) -> str | None:
-    try:
-        return json.loads(conf.get_json("mode"))
-    except Exception:  # a config without the key: zenoh's default, a peer
-        return None
+        return default
 
 
 class Daemon:
@@ -135,7 +129,11 @@ class Daemon:
         self.ctx = ctx = Context(daemon_id, self.log)
         self.store = store = StateStore(state_dir)
         self.members = Members(
-            ctx, self.shard, client=_mode(conf) == "client", back_grace=_lease(conf)
+            ctx,
+            self.shard,
+            client=_setting(conf, "mode", "peer") == "client",
+            # the link lease, in seconds (zenoh's default 10 s)
+            back_grace=float(_setting(conf, "transport/link/tx/lease", None) or 10_000) / 1000.0,
         )
         self.replication = Replication(ctx, store, self.members, wake=self.members.wake)
         self.fitter = Fitter(ctx, publish=lambda h, out: self.publishing.publish(h, out))
