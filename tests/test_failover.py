@@ -345,12 +345,13 @@ def test_back_from_a_lost_router_a_daemon_takes_a_dead_holders_loops_only_after_
         for name, log in logs.items():
             wait_log(log, "daemon_started", procs[name], 60)
 
-        def started(name: str) -> set[str]:
-            return {e["loop"] for e in log_events(logs[name]) if e["event"] == "loop_started"}
+        def settled() -> set[str] | None:
+            """d2's loops once the two daemons hold every loop between them, once each (a daemon
+            that starts first may run another's loops for a moment and hand them over)."""
+            d1, d2 = _held(logs["d1"]), _held(logs["d2"])
+            return d2 if d2 and not d1 & d2 and d1 | d2 == set(LOOPS) else None
 
-        wait_for(lambda: started("d2"), 30, "d2 running loops")
-        time.sleep(1.0)  # d1 handed d2's over
-        theirs = started("d2")
+        theirs = wait_for(settled, 30, "the loops split between d1 and d2")
         stop_process(procs["router"])
         wait_for(lambda: _last(logs["d1"], "router_lost"), 10, "d1 sees its router gone")
         procs["d2"].send_signal(signal.SIGKILL)
@@ -377,6 +378,17 @@ def test_back_from_a_lost_router_a_daemon_takes_a_dead_holders_loops_only_after_
     finally:
         for proc in procs.values():
             stop_process(proc)
+
+
+def _held(log: Path) -> set[str]:
+    """The loops a daemon runs now, by its log."""
+    held: set[str] = set()
+    for e in log_events(log):
+        if e["event"] == "loop_started":
+            held.add(e["loop"])
+        elif e["event"] == "loop_handed_over":
+            held.discard(e["loop"])
+    return held
 
 
 def _last(log: Path, event: str) -> dict | None:

@@ -235,6 +235,13 @@ def test_bad_status_leaves_samples_untested_and_uncertain_ones_are_flagged(
                 what="uncertain samples",
             )
             dcs.set_status(TAG, ua.StatusCodes.Good)
+            # counted once a good sample follows: the ones before it have all arrived (one
+            # publisher's samples come in order), as at the daemon
+            wait_for(
+                lambda: samples.payloads()[-1].get("quality", "good") == "good",
+                timeout=20,
+                what="a good sample after the uncertain ones",
+            )
             bad, uncertain = (
                 len(samples.messages(quality="bad")),
                 len(samples.messages(quality="uncertain")),
