@@ -23,9 +23,9 @@ The recursion subtracts, so rounding could build up where the input's energy fal
 of magnitude within L samples and lambda is near 1 (the error of the large terms stays while
 the sum becomes small). So ``s`` is replaced every L samples by an exact sum: one that is
 accumulated over the ring's pass without subtraction, ``h <- lambda (h + u(k)^2)`` from 0 (two
-operations a sample instead of an L-term sum at each wrap). The window sums are re-summed
-every N samples. Both bound the drift by what one ring's worth of updates can accumulate
-(amortised O(1)).
+operations a sample: cheaper than an L-term sum at each wrap, ``benchmarks/README.md``). The
+window sums are re-summed every N samples. Both bound the drift by what one ring's worth of
+updates can accumulate (amortised O(1)).
 
 The state is the closure's cells: :func:`export` reads them by name into plain lists (which
 :func:`build` takes back), which is what the detector persists and what its vectorised
@@ -56,6 +56,8 @@ FIELDS = ("residual", "variance", "statistic", "mean_statistic")
 Step = Callable[[float, float], tuple[float, float, float, float]]
 #: A kernel's state as plain data (see :func:`build` for its keys): what a file or the wire holds.
 KernelState = dict[str, Any]
+#: ``(sigma_w2, alpha, lambda, lambda^(L+1))``: the variance law's numbers, as a kernel uses them.
+Constants = tuple[float, float, float, float]
 
 
 def empty_state(model: ArxModel, lags: int, window: int) -> KernelState:
@@ -69,32 +71,37 @@ def empty_state(model: ArxModel, lags: int, window: int) -> KernelState:
     }
 
 
-def _source(model: ArxModel, lags: int, window: int, owner: bool = False) -> str:
+def _source(model: ArxModel, lags: int, window: int, owner: Constants | None = None) -> str:
     """The Python source of the kernel factory for this model's orders: a factory of ``step``,
     or (``owner``) of ``step`` and ``update``, the same body on the same cells, where ``update``
     keeps the residual and its variance in cells of their own (``e``, ``var``; :func:`result`
     reads them) and returns ``det`` (one call a sample, not two; a cell is the cheapest place to
-    keep a result: no tuple to build)."""
+    keep a result: no tuple to build). An owner's kernels have its :data:`Constants` written
+    into their code, as the model's coefficients are: a constant is cheaper to load than a cell."""
     template = _template(model, lags, window, owner)
     head, rest = template.split("    def {name}(u, y):\n", 1)
     body, _ = rest.split("    {returns}\n", 1)
     body = "    def {name}(u, y):\n" + body
 
-    def function(name: str, full: str, empty: str) -> str:
-        return body.replace("{name}", name).replace("{full}", full).replace("{empty}", empty)
+    def function(name: str, finish: str) -> str:
+        return body.replace("{name}", name).replace("{finish}", finish)
 
-    step = function("step", "return e, var, S, M", "return e, var, nan, nan")
-    if not owner:
+    step = function(
+        "step",
+        f"if filled == {window}:\n            return e, var, S, M\n        return e, var, nan, nan",
+    )
+    if owner is None:
         return head + step + "    return step\n"
-    update = function("update", "return det", "return det").replace(
+    # update() needs no look at the window's fill: result() makes it when asked
+    update = function("update", "return det").replace(
         "        nonlocal ", "        nonlocal e, var, ", 1
     )
     return head + "    e, var = last\n" + step + update + "    return step, update\n"
 
 
-def _template(model: ArxModel, lags: int, window: int, owner: bool) -> str:
-    """The factory's source with the kernel's name and returns left as ``{name}``, ``{full}``,
-    ``{empty}`` (and the factory's return as ``{returns}``); an ``owner``'s rings are a list."""
+def _template(model: ArxModel, lags: int, window: int, owner: Constants | None) -> str:
+    """The factory's source with the kernel's name and its last line left as ``{name}`` and
+    ``{finish}`` (and the factory's return as ``{returns}``); an ``owner``'s rings are a list."""
     na, nu = len(model.a), model.u_lags
     ys = [f"y_{i}" for i in range(1, na + 1)]
     us = [f"u_{i}" for i in range(1, nu + 1)]
@@ -109,15 +116,19 @@ def _template(model: ArxModel, lags: int, window: int, owner: bool) -> str:
     i8 = "\n        "
     # the operating point is subtracted only where there is one, to spare two subtractions
     offsets = "".join(f"        {v} -= {c!r}\n" for v, c in (("y", model.y0), ("u", model.u0)) if c)
+    # the variance law's numbers: the factory's arguments, or an owner's written in
+    sw, al, lam, tail = (
+        ("sw", "al", "lam", "lam_tail") if owner is None else (repr(c) for c in owner)
+    )
     # the squared input that leaves the lagged energy is read back from its ring, bit for bit
     # the one that entered; h is the exact sum of this pass over the ring, which s becomes when
     # the pass is complete
     undermodelling = (
         f"""
-        var = sw + al * s
+        var = {sw} + {al} * s
         uu = u * u
-        s = lam * (s + uu) - lam_tail * rv[pu]
-        h = lam * (h + uu)
+        s = {lam} * (s + uu) - {tail} * rv[pu]
+        h = {lam} * (h + uu)
         rv[pu] = uu
         pu += 1
         if pu == {lags}:
@@ -125,12 +136,16 @@ def _template(model: ArxModel, lags: int, window: int, owner: bool) -> str:
             s = h
             h = 0.0"""
         if lags
-        else """
-        var = sw"""
+        else f"""
+        var = {sw}"""
     )
     end = lags + window
     # the window's exact sums: numpy's for a long window (the faster there), Python's for a short one
-    view = f"to_numpy(rv[{lags}:])" if owner else f"frombuffer(rv, float, {window}, {8 * lags})"
+    view = (
+        f"to_numpy(rv[{lags}:])"
+        if owner is not None
+        else f"frombuffer(rv, float, {window}, {8 * lags})"
+    )
     resum = (
         f"v = {view}\n            S = float(v @ v)\n            M = float(v.sum())"
         if window >= 64
@@ -138,7 +153,7 @@ def _template(model: ArxModel, lags: int, window: int, owner: bool) -> str:
     )
     # a detector's own update() (not the daemon's step) reads and writes its rings as a list:
     # cheaper item access for more memory (figures in benchmarks/README.md)
-    rings = "ring.tolist()" if owner else "memoryview(ring)"
+    rings = "ring.tolist()" if owner is not None else "memoryview(ring)"
     return f"""
 def factory(sw, al, lam, lam_tail, w_rev, y_hist, u_hist, u2, zs, filled, pu, pz, sums, det, last):
     {", ".join(ys + ["_"])} = y_hist + [None]
@@ -175,21 +190,19 @@ def factory(sw, al, lam, lam_tail, w_rev, y_hist, u_hist, u2, zs, filled, pu, pz
         if pz == {end}:
             pz = {lags}
             {resum}
-        if filled == {window}:
-            {{full}}
-        filled += 1
-        if filled == {window}:
-            {{full}}
-        {{empty}}
+            filled = {window}
+        {{finish}}
 
     {{returns}}
 """
 
 
 @functools.lru_cache(maxsize=512)
-def _factory(model: ArxModel, lags: int, window: int, owner: bool = False) -> Callable[..., Any]:
-    """The compiled kernel factory for a model's orders and coefficients (cached: compiling
-    costs far more than building a kernel from it)."""
+def _factory(
+    model: ArxModel, lags: int, window: int, owner: Constants | None = None
+) -> Callable[..., Any]:
+    """The compiled kernel factory for a model's orders and coefficients, and an owner's
+    constants (cached: compiling costs far more than building a kernel from it)."""
     # globals of the kernel, not cells: a cell is memory in every loop
     namespace: dict[str, Any] = {
         "mul": mul,
@@ -263,18 +276,23 @@ def build(
     ``update(u, y)`` returns ``owner`` and :func:`result` reads what it gave; ``last`` is the
     ``(residual, variance)`` it starts from (NaN, or what the kernel it replaces gave).
     """
-    return _factory(model, lags, window, owner is not None)(
-        float(sigma_w2),
-        float(alpha),
-        float(lam),
-        float(lam) ** (lags + 1),
+    pu, pz = state.get("phase", (0, 0))
+    filled = int(state["filled"])
+    if filled < window:
+        # a window that is filling starts at the ring's start, so that it is full when the ring
+        # wraps (then the kernel marks it so) and until then holds pz - L values
+        pz = filled
+    constants = (float(sigma_w2), float(alpha), float(lam), float(lam) ** (lags + 1))
+    return _factory(model, lags, window, None if owner is None else constants)(
+        *constants,
         _weights(float(lam), lags),
         list(state["y_hist"]),
         list(state["u_hist"]),
         list(state["u2"]),
         doubles(state["z"]),
-        int(state["filled"]),
-        *state.get("phase", (0, 0)),
+        filled,
+        pu,
+        pz,
         state.get("sums"),
         owner,
         last,
@@ -301,12 +319,15 @@ def export(update: Step, model: ArxModel, lags: int) -> KernelState:
     # the daemon's kernel views an array; a detector's own update() keeps a list
     ring: array[float] = rv.obj if isinstance(rv, memoryview) else array("d", rv)  # type: ignore[assignment]
     pu, pz = cells.get("pu", 0), cells["pz"]
+    window = len(ring) - lags
     return {
         "y_hist": [cells[f"y_{i}"] for i in range(1, len(model.a) + 1)],
         "u_hist": [cells[f"u_{i}"] for i in range(1, model.u_lags + 1)],
         "u2": ring[pu:lags].tolist() + ring[:pu].tolist(),
         "z": ring[pz:] + ring[lags:pz],
-        "filled": cells["filled"],
+        # all once the ring has wrapped since the window began filling (the kernel marks that),
+        # else those written since the ring's start (where build() begins a filling window)
+        "filled": window if cells["filled"] == window else pz - lags,
         "phase": [pu, pz - lags],
         "sums": [cells.get("s", 0.0), cells["S"], cells["M"]],
     }
