@@ -277,6 +277,26 @@ def test_statistic_is_nan_until_the_window_is_full_then_reset_empties_it():
     assert math.isnan(det.update(float(u[12]), float(y[12])).statistic)
 
 
+@pytest.mark.parametrize("phase", [0, 17, 49])
+def test_a_filling_window_saved_at_any_ring_phase_fills_after_the_samples_it_lacks(phase):
+    # an older version kept a filling window wherever its ring stood: the state says so in
+    # "phase", and the restored window must still be full exactly N samples after it began
+    det, u, y = fitted(seed=3, test={"window": 50})
+    det.reset_window()
+    for a, b in zip(u[:20], y[:20]):
+        det.update(float(a), float(b))
+    state = det.to_state()
+    assert state["kernel"]["filled"] == 20
+    state["kernel"]["phase"][1] = phase
+    clone = Detector.from_state(state)
+    for k, (a, b) in enumerate(zip(u[20:200], y[20:200])):
+        r1, r2 = det.step(float(a), float(b)), clone.step(float(a), float(b))
+        assert r1[:2] == r2[:2]
+        assert math.isnan(r2[2]) == (k < 29), k  # the 50th sample since the reset is the first
+        assert math.isnan(r1[2]) or r1[2:] == pytest.approx(r2[2:], rel=1e-12)
+    assert clone.to_state()["kernel"]["filled"] == 50
+
+
 def test_window_of_one_is_the_squared_normalised_residual():
     det, u, y = fitted(test={"window": 1})
     residual, variance, statistic, _ = det.step(float(u[0]), float(y[0]))
