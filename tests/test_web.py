@@ -296,6 +296,8 @@ def test_metrics_parse_and_agree_with_the_status(make_daemon, port, client_sessi
             assert value("loopwatch_loop_samples", loop, daemon="t1") == s["counters"]["samples"]
             assert value("loopwatch_loop_tested", loop) == s["counters"]["tested"]
             assert value("loopwatch_loop_alarms_raised", loop) == s["counters"]["alarms_raised"]
+            assert value("loopwatch_loop_lost", loop) == s["counters"]["lost"]
+            assert value("loopwatch_loop_recovered", loop) == s["counters"]["recovered"]
             assert value("loopwatch_loop_active_alarms", loop) == sum(s["alarms"].values())
             assert value("loopwatch_loop_state", loop, state=s["state"]) == 1.0
             assert value("loopwatch_loop_statistic", loop) == pytest.approx(s["statistic"])

@@ -2,8 +2,9 @@
 
 Per loop (labels ``loop`` and ``daemon``): gauges of the statistic, the severity, the state
 (one series per state, 1 for the loop's current one) and the active alarms; counters of the
-samples received, tested, rejected (label ``reason``) and the alarms raised, as the daemon's
-status counts them. Per daemon: gauges of its loops, loops per state and active alarms. And
+samples received, tested, rejected (label ``reason``), lost (missing by ``seq``) and
+recovered (from the publishers' caches), and the alarms raised, as the daemon's status counts
+them. Per daemon: gauges of its loops, loops per state and active alarms. And
 the web server's own: event-stream clients, messages received, age of the last status poll,
 and its process (CPU, memory).
 """
@@ -62,6 +63,12 @@ class PlantCollector(Collector):
             labels=[*ll, "reason"],
         )
         raised = CounterMetricFamily("loopwatch_loop_alarms_raised", "alarms raised", labels=ll)
+        lost = CounterMetricFamily(
+            "loopwatch_loop_lost", "samples missing by seq that no cache gave back", labels=ll
+        )
+        recovered = CounterMetricFamily(
+            "loopwatch_loop_recovered", "samples of holes the publishers' caches gave", labels=ll
+        )
         per_daemon: dict[str, dict] = {}
         for v in self.view.views():
             labels = [v["loop"], v.get("daemon") or ""]
@@ -76,6 +83,8 @@ class PlantCollector(Collector):
                 samples.add_metric(labels, counters["samples"])
                 tested.add_metric(labels, counters.get("tested", 0))
                 raised.add_metric(labels, counters.get("alarms_raised", 0))
+                lost.add_metric(labels, counters.get("lost", 0))
+                recovered.add_metric(labels, counters.get("recovered", 0))
                 for reason, n in sorted((counters.get("rejected") or {}).items()):
                     rejected.add_metric([*labels, reason], n)
             d = per_daemon.setdefault(
@@ -85,7 +94,18 @@ class PlantCollector(Collector):
             d["alarms"] += n_active
             if v.get("state") in d["states"]:
                 d["states"][v["state"]] += 1
-        yield from (statistic, severity, state, active, samples, tested, rejected, raised)
+        yield from (
+            statistic,
+            severity,
+            state,
+            active,
+            samples,
+            tested,
+            rejected,
+            raised,
+            lost,
+            recovered,
+        )
         loops = GaugeMetricFamily(
             "loopwatch_daemon_loops", "loops the daemon runs", labels=["daemon"]
         )
