@@ -204,6 +204,19 @@ def test_duplicates_backwards_times_and_seq_losses_are_counted_and_refused():
     assert r.counters["tested"] == 11
 
 
+def test_the_transports_misses_count_only_where_no_seq_does():
+    tr = motor()
+    plain, numbered = trained(tr), trained(tr)
+    k = TRAIN
+    plain.feed(block(tr, k, k + 5))
+    out = plain.missed(3)
+    assert plain.counters["lost"] == 3 and out.health[0]["event"] == "sample_loss"
+    numbered.feed(block(tr, k, k + 5, seq=[0, 1, 2, 3, 4]))
+    assert not numbered.missed(3).health  # the gate counts what the next message's seq skips
+    numbered.feed(block(tr, k + 8, k + 10, seq=[8, 9]))
+    assert numbered.counters["lost"] == 3
+
+
 def test_stale_keeps_an_active_alarm_and_resumes():
     clock = Clock()
     tr = motor(fault="poles", at=TRAIN + 1000)

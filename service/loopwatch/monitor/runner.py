@@ -844,8 +844,13 @@ class LoopRunner:
             return out
 
     def missed(self, n: int) -> Output:
-        """The transport says ``n`` samples never came and its recovery could not fill them."""
+        """The transport says ``n`` messages never came and its recovery could not fill them.
+
+        Counted only for a stream without ``seq``: where the messages carry it, the gate counts
+        the jump itself, in samples (a message may be a batch), once."""
         with self.lock:
+            if self.gate.last_seq is not None:
+                return Output()
             self.counters["lost"] += n
             out = Output()
             detail = f"{n} messages missed that the publisher's cache could not fill"
