@@ -149,3 +149,87 @@ def test_the_online_variability_is_that_of_r_minus_y():
     plain.extend(t, c.u, c.y)
     _refresh(plain)
     assert plain.status()["variability"] is None and plain.status()["setpoint_changes"] is None
+
+
+def _snapshots_equal(a: Assessor, b: Assessor) -> None:
+    assert a.due == b.due
+    sa, sb = a.snapshot(), b.snapshot()
+    for name in ("u", "y", "manual"):
+        x, z = getattr(sa, name), getattr(sb, name)
+        assert x.dtype == z.dtype and np.array_equal(x, z), name
+    assert (sa.r is None) == (sb.r is None)
+    if sa.r is not None:
+        assert np.array_equal(sa.r, sb.r, equal_nan=True)
+    assert (sa.sample_time, sa.t, sa.dead_time, sa.u_limits) == (
+        sb.sample_time,
+        sb.t,
+        sb.dead_time,
+        sb.u_limits,
+    )
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_add_and_extend_give_the_same_snapshot_exactly(seed):
+    # irregular sample times, values that float32 rounds, manual samples, a set point that
+    # starts midway: sample by sample, in blocks, and mixed, across several ring wraps
+    rng = np.random.default_rng(seed)
+    n, spec = 2300, AssessSpec(enabled=True, horizon=300, every=97)
+    t = np.cumsum(rng.uniform(0.5, 1.5, n))
+    u, y = rng.standard_normal(n) * 1e3, rng.standard_normal(n) / 3.0
+    manual = rng.random(n) < 0.1
+    r = np.where(np.arange(n) >= 700, rng.standard_normal(n), np.nan)
+    one, block, mixed = (Assessor(spec, dead_time=3, u_limits=(-1.0, 1.0)) for _ in range(3))
+    cuts = np.sort(rng.choice(np.arange(1, n), 40, replace=False)).tolist()
+    for lo, hi in zip([0, *cuts], [*cuts, n]):
+        for k in range(lo, hi):
+            one.add(float(t[k]), float(u[k]), float(y[k]), bool(manual[k]), float(r[k]))
+        with_r = not np.isnan(r[lo:hi]).any()
+        block.extend(t[lo:hi], u[lo:hi], y[lo:hi], manual[lo:hi], r[lo:hi] if with_r else None)
+        if with_r and hi - lo > 1 and lo % 2:
+            mixed.extend(t[lo:hi], u[lo:hi], y[lo:hi], manual[lo:hi], r[lo:hi])
+        else:
+            for k in range(lo, hi):
+                mixed.add(float(t[k]), float(u[k]), float(y[k]), bool(manual[k]), float(r[k]))
+        if hi in cuts[::7]:  # a refresh now and then, as the daemon's thread takes them
+            _snapshots_equal(one, mixed)
+            block.snapshot()
+    # a block with r None stores NaN as add() does without r: every snapshot equal
+    _snapshots_equal(one, mixed)
+
+
+def test_the_runners_fast_path_and_feed_give_the_same_snapshot_exactly():
+    from loopwatch.monitor.runner import LoopRunner
+    from loopwatch.wire import SampleBlock
+
+    spec = LoopSpec.model_validate(
+        {
+            "id": "a/b",
+            "samples": "plant/a/b",
+            "model": {"na": 1, "nb": 1, "nk": 1},
+            "test": {"window": 50},
+            "training": {"samples": 400},
+            "assess": {"enabled": True, "horizon": 256, "every": 100},
+        }
+    )
+    rng = np.random.default_rng(7)
+    n = 1500
+    u = rng.standard_normal(n)
+    y = np.zeros(n)
+    for k in range(1, n):
+        y[k] = 0.7 * y[k - 1] + 0.5 * u[k - 1] + 0.1 * rng.standard_normal()
+    t = np.arange(n) * 0.25
+    fast, general = LoopRunner(spec, "d"), LoopRunner(spec, "d")
+    for runner in (fast, general):
+        runner.feed(SampleBlock(t[:400], u[:400], y[:400], None, None, True))
+        runner.commission(runner.train())
+        assert runner.state == "monitoring"
+    took = 0
+    for k in range(400, n):
+        took += fast.fast_single(float(t[k]), float(u[k]), float(y[k])) is not None
+        general.feed(SampleBlock(t[k : k + 1], u[k : k + 1], y[k : k + 1], None, None, False))
+        if k % 333 == 0:
+            a, b = fast.assessment_due(), general.assessment_due()
+            assert (a is None) == (b is None)
+    assert took == n - 400  # every sample took the fast path
+    assert fast.assessor is not None and general.assessor is not None
+    _snapshots_equal(fast.assessor, general.assessor)
