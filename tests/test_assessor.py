@@ -233,3 +233,29 @@ def test_the_runners_fast_path_and_feed_give_the_same_snapshot_exactly():
     assert took == n - 400  # every sample took the fast path
     assert fast.assessor is not None and general.assessor is not None
     _snapshots_equal(fast.assessor, general.assessor)
+
+
+@pytest.mark.parametrize("horizon", [256, 300, 1000])
+def test_plain_single_samples_wait_in_a_list_and_reach_the_ring_exactly(horizon):
+    # no manual, no set point: the samples go through the pending list, in blocks that wrap
+    # round the ring, and every read (due, snapshot, a block, a manual sample) takes them first
+    rng = np.random.default_rng(horizon)
+    n, spec = 5000, AssessSpec(enabled=True, horizon=horizon, every=123)
+    t = np.cumsum(rng.uniform(0.5, 1.5, n))
+    u, y = rng.standard_normal(n) * 7.0, rng.standard_normal(n) / 3.0
+    one, block = Assessor(spec), Assessor(spec)
+    k = 0
+    for step in rng.integers(1, 700, 40).tolist():
+        hi = min(n, k + step)
+        for j in range(k, hi):
+            one.add(float(t[j]), float(u[j]), float(y[j]))
+        block.extend(t[k:hi], u[k:hi], y[k:hi])
+        k = hi
+        assert one.due == block.due
+        if step % 3 == 0:
+            _snapshots_equal(one, block)
+        if k >= n:
+            break
+    one.add(float(t[-1]) + 1.0, 0.5, 0.5, manual=True)
+    block.extend([float(t[-1]) + 1.0], [0.5], [0.5], [True])
+    _snapshots_equal(one, block)

@@ -3,8 +3,10 @@
 
 The runner keeps an :class:`Assessor` per loop with ``assess.enabled`` and feeds it every
 admitted sample (:meth:`Assessor.add`, :meth:`Assessor.extend`: a copy into a ring, no
-computation). When :attr:`Assessor.due`, the daemon takes a :meth:`Assessor.snapshot` (a copy of
-the horizon), computes :func:`compute` off the sample path, and hands the result back to
+computation; a plain single sample is appended to a short list, which goes into the ring in
+blocks of :data:`PENDING` or before anything reads the ring). When :attr:`Assessor.due`, the
+daemon takes a :meth:`Assessor.snapshot` (a copy of the horizon), computes :func:`compute` off
+the sample path, and hands the result back to
 :meth:`Assessor.apply`, which keeps it for the status map and returns the events of the verdicts
 that changed: ``oscillating``, ``oscillation_ended``, ``stiction_suspected``,
 ``stiction_cleared``.
@@ -42,6 +44,10 @@ import numpy.typing as npt
 from loopwatch.assess import assess, score
 from loopwatch.core.arrays import Floats
 from loopwatch.spec import AssessSpec
+
+#: plain single samples kept in a list before they go into the ring as one block: a list's
+#: append is the cheapest store on the sample path (benchmarks/README.md, "Loop assessments")
+PENDING = 256
 
 
 class AssessmentEvent(TypedDict):
@@ -108,6 +114,7 @@ class Assessor:
         "_sample_time",
         "_latest",
         "_verdicts",
+        "_pending",
     )
 
     def __init__(
@@ -143,11 +150,20 @@ class Assessor:
         self._sample_time: float | None = None
         self._latest: dict[str, Any] | None = None
         self._verdicts = {"oscillating": False, "stiction": False}
+        self._pending: list[float] = []  # t, u, y of plain single samples, not in the ring yet
 
     # -- the sample path: copies only ------------------------------------------------------
 
     def add(self, t: float, u: float, y: float, manual: bool = False, r: float = math.nan) -> None:
         """One sample into the ring (``r`` NaN: no set point)."""
+        if not manual and r != r:  # the common sample: into the list, the ring takes it later
+            p = self._pending
+            p += (t, u, y)
+            if len(p) >= 3 * PENDING:
+                self.flush()
+            return
+        if self._pending:
+            self.flush()
         i = self._next
         self._u[i] = u
         self._y[i] = y
@@ -176,6 +192,8 @@ class Assessor:
         n, size = len(t), self.section.horizon
         if n == 0:
             return
+        if self._pending:
+            self.flush()
         keep = slice(max(0, n - size), n)
         cols: tuple[npt.NDArray[Any], ...] = (
             np.asarray(u, np.float32),
@@ -196,6 +214,27 @@ class Assessor:
         self._since += n
         self._next = self._count % size
 
+    def flush(self) -> None:
+        """The pending single samples into the ring, as :meth:`add` would have put them one by
+        one (no manual, no set point)."""
+        p = self._pending
+        if not p:
+            return
+        block = np.array(p, np.float64).reshape(-1, 3)
+        p.clear()
+        n, size, i = len(block), self._size, self._next  # n <= PENDING <= the horizon
+        first = min(n, size - i)  # up to the ring's end, then from its start
+        for view, col in zip(self._views, (block[:, 1], block[:, 2], 0, np.nan)):
+            view[i : i + first] = col if np.isscalar(col) else col[:first]
+            if first < n:
+                view[: n - first] = col if np.isscalar(col) else col[first:]
+        if not self._since:
+            self._t_first = float(block[0, 0])
+        self._t_last = float(block[-1, 0])
+        self._count += n
+        self._since += n
+        self._next = (i + n) % size
+
     def _with_r(self) -> array[float]:
         """The set point's ring, made on its first value: NaN (unknown) for what came before."""
         self._r = array("f", np.full(self._size, np.nan, np.float32).tobytes())
@@ -205,6 +244,8 @@ class Assessor:
     @property
     def due(self) -> bool:
         """Whether a refresh is due: enabled, ``every`` new samples, and a full horizon."""
+        if self._pending:
+            self.flush()
         return (
             self.section.enabled
             and self._since >= self.section.every
@@ -213,6 +254,8 @@ class Assessor:
 
     def snapshot(self) -> Snapshot:
         """A copy of the horizon in time order; restarts the count to the next refresh."""
+        if self._pending:
+            self.flush()
         size = self.section.horizon
         n = min(self._count, size)
         order = np.arange(self._count - n, self._count) % size
