@@ -224,10 +224,10 @@ class Assessor:
         p.clear()
         n, size, i = len(block), self._size, self._next  # n <= PENDING <= the horizon
         first = min(n, size - i)  # up to the ring's end, then from its start
-        for view, col in zip(self._views, (block[:, 1], block[:, 2], 0, np.nan)):
-            view[i : i + first] = col if np.isscalar(col) else col[:first]
-            if first < n:
-                view[: n - first] = col if np.isscalar(col) else col[first:]
+        cols = (block[:, 1], block[:, 2], np.zeros(n, np.int8), np.full(n, np.nan))
+        for view, col in zip(self._views, cols):  # the set point's ring, if any: NaN
+            view[i : i + first] = col[:first]
+            view[: n - first] = col[first:]
         if not self._since:
             self._t_first = float(block[0, 0])
         self._t_last = float(block[-1, 0])
