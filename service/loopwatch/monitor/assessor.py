@@ -4,8 +4,8 @@
 The runner keeps an :class:`Assessor` per loop with ``assess.enabled`` and feeds it every
 admitted sample (:meth:`Assessor.add`, :meth:`Assessor.extend`: a copy into a ring, no
 computation; a plain single sample is appended to a short list, which goes into the ring in
-blocks of :data:`PENDING` or before anything reads the ring). When :attr:`Assessor.due`, the
-daemon takes a :meth:`Assessor.snapshot` (a copy of the horizon), computes :func:`compute` off
+blocks of :data:`PENDING` (at most the horizon) or before anything reads the ring). When
+:attr:`Assessor.due`, the daemon takes a :meth:`Assessor.snapshot` (a copy of the horizon), computes :func:`compute` off
 the sample path, and hands the result back to
 :meth:`Assessor.apply`, which keeps it for the status map and returns the events of the verdicts
 that changed: ``oscillating``, ``oscillation_ended``, ``stiction_suspected``,
@@ -47,7 +47,7 @@ from loopwatch.spec import AssessSpec
 
 #: plain single samples kept in a list before they go into the ring as one block: a list's
 #: append is the cheapest store on the sample path (benchmarks/README.md, "Loop assessments")
-PENDING = 256
+PENDING = 1024
 
 
 class AssessmentEvent(TypedDict):
@@ -115,6 +115,7 @@ class Assessor:
         "_latest",
         "_verdicts",
         "_pending",
+        "_limit",
     )
 
     def __init__(
@@ -151,6 +152,7 @@ class Assessor:
         self._latest: dict[str, Any] | None = None
         self._verdicts = {"oscillating": False, "stiction": False}
         self._pending: list[float] = []  # t, u, y of plain single samples, not in the ring yet
+        self._limit = 3 * min(PENDING, n)  # a block no longer than the ring
 
     # -- the sample path: copies only ------------------------------------------------------
 
@@ -159,7 +161,7 @@ class Assessor:
         if not manual and r != r:  # the common sample: into the list, the ring takes it later
             p = self._pending
             p += (t, u, y)
-            if len(p) >= 3 * PENDING:
+            if len(p) >= self._limit:
                 self.flush()
             return
         if self._pending:
@@ -220,14 +222,17 @@ class Assessor:
         p = self._pending
         if not p:
             return
-        block = np.array(p, np.float64).reshape(-1, 3)
+        block = np.frombuffer(array("d", p), np.float64).reshape(-1, 3)
         p.clear()
-        n, size, i = len(block), self._size, self._next  # n <= PENDING <= the horizon
+        n, size, i = len(block), self._size, self._next  # n <= the horizon
         first = min(n, size - i)  # up to the ring's end, then from its start
-        cols = (block[:, 1], block[:, 2], np.zeros(n, np.int8), np.full(n, np.nan))
-        for view, col in zip(self._views, cols):  # the set point's ring, if any: NaN
+        views = self._views
+        for view, col in ((views[0], block[:, 1]), (views[1], block[:, 2])):
             view[i : i + first] = col[:first]
             view[: n - first] = col[first:]
+        for view, fill in zip(views[2:], (0, np.nan)):  # manual; the set point's ring, if any
+            view[i : i + first] = fill
+            view[: n - first] = fill
         if not self._since:
             self._t_first = float(block[0, 0])
         self._t_last = float(block[-1, 0])
