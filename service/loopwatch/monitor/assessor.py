@@ -196,25 +196,39 @@ class Assessor:
             return
         if self._pending:
             self.flush()
-        keep = slice(max(0, n - size), n)
-        cols: tuple[npt.NDArray[Any], ...] = (
-            np.asarray(u, np.float32),
-            np.asarray(y, np.float32),
-            np.zeros(n, np.int8) if manual is None else np.asarray(manual, np.int8),
-        )
-        idx = (self._count + np.arange(n)[keep]) % size
-        for view, col in zip(self._views, cols):
-            view[idx] = col[keep]
+        keep = slice(max(0, n - size), n)  # a block longer than the ring: its last samples
         if r is not None and self._r is None:
             self._with_r()
+        cols: list[Any] = [
+            np.asarray(u, np.float32)[keep],
+            np.asarray(y, np.float32)[keep],
+            0 if manual is None else np.asarray(manual, np.int8)[keep],
+        ]
         if self._r is not None:
-            self._views[3][idx] = np.nan if r is None else np.asarray(r, np.float32)[keep]
+            cols.append(np.nan if r is None else np.asarray(r, np.float32)[keep])
+        skipped = n - min(n, size)  # the samples the kept ones overwrite
+        self._count += skipped
+        self._next = (self._next + skipped) % size
+        self._store(n - skipped, cols)
         if not self._since:
             self._t_first = float(t[0])
         self._t_last = float(t[-1])
-        self._count += n
         self._since += n
-        self._next = self._count % size
+
+    def _store(self, m: int, cols: Sequence[Any]) -> None:
+        """``m`` samples (at most the horizon) into the rings from the next slot on, wrapping
+        round: one column (or one value for all ``m``) a ring, in the order of the views."""
+        size, i = self._size, self._next
+        first = min(m, size - i)  # up to the ring's end, then from its start
+        for view, col in zip(self._views, cols):
+            if np.isscalar(col):
+                view[i : i + first] = col
+                view[: m - first] = col
+            else:
+                view[i : i + first] = col[:first]
+                view[: m - first] = col[first:]
+        self._count += m
+        self._next = (i + m) % size
 
     def flush(self) -> None:
         """The pending single samples into the ring, as :meth:`add` would have put them one by
@@ -224,21 +238,12 @@ class Assessor:
             return
         block = np.frombuffer(array("d", p), np.float64).reshape(-1, 3)
         p.clear()
-        n, size, i = len(block), self._size, self._next  # n <= the horizon
-        first = min(n, size - i)  # up to the ring's end, then from its start
-        views = self._views
-        for view, col in ((views[0], block[:, 1]), (views[1], block[:, 2])):
-            view[i : i + first] = col[:first]
-            view[: n - first] = col[first:]
-        for view, fill in zip(views[2:], (0, np.nan)):  # manual; the set point's ring, if any
-            view[i : i + first] = fill
-            view[: n - first] = fill
+        n = len(block)  # at most the horizon
+        self._store(n, (block[:, 1], block[:, 2], 0, np.nan))  # no manual, no set point
         if not self._since:
             self._t_first = float(block[0, 0])
         self._t_last = float(block[-1, 0])
-        self._count += n
         self._since += n
-        self._next = (i + n) % size
 
     def _with_r(self) -> array[float]:
         """The set point's ring, made on its first value: NaN (unknown) for what came before."""
