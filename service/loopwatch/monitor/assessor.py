@@ -5,8 +5,8 @@ The runner keeps an :class:`Assessor` per loop with ``assess.enabled`` and feeds
 admitted sample (:meth:`Assessor.add`, :meth:`Assessor.extend`: a copy into a ring, no
 computation; a plain single sample is appended to a short list, which goes into the ring in
 blocks of :data:`PENDING` (at most the horizon) or before anything reads the ring). When
-:attr:`Assessor.due`, the daemon takes a :meth:`Assessor.snapshot` (a copy of the horizon), computes :func:`compute` off
-the sample path, and hands the result back to
+:attr:`Assessor.due`, the daemon takes a :meth:`Assessor.snapshot` (a copy of the horizon),
+computes :func:`compute` off the sample path, and hands the result back to
 :meth:`Assessor.apply`, which keeps it for the status map and returns the events of the verdicts
 that changed: ``oscillating``, ``oscillation_ended``, ``stiction_suspected``,
 ``stiction_cleared``.
@@ -46,7 +46,9 @@ from loopwatch.core.arrays import Floats
 from loopwatch.spec import AssessSpec
 
 #: plain single samples kept in a list before they go into the ring as one block: a list's
-#: append is the cheapest store on the sample path (benchmarks/README.md, "Loop assessments")
+#: append is the cheapest store on the sample path (benchmarks/README.md, "Loop assessments");
+#: the daemon's once-a-second refresh check empties it, so only a loop of more samples a second
+#: than this holds a full one (about 100 KB of float objects)
 PENDING = 1024
 
 
