@@ -3,8 +3,10 @@
 
 The runner keeps an :class:`Assessor` per loop with ``assess.enabled`` and feeds it every
 admitted sample (:meth:`Assessor.add`, :meth:`Assessor.extend`: a copy into a ring, no
-computation). When :attr:`Assessor.due`, the daemon takes a :meth:`Assessor.snapshot` (a copy of
-the horizon), computes :func:`compute` off the sample path, and hands the result back to
+computation; a plain single sample is appended to a short list, which goes into the ring in
+blocks of :data:`PENDING` (at most the horizon) or before anything reads the ring). When
+:attr:`Assessor.due`, the daemon takes a :meth:`Assessor.snapshot` (a copy of the horizon),
+computes :func:`compute` off the sample path, and hands the result back to
 :meth:`Assessor.apply`, which keeps it for the status map and returns the events of the verdicts
 that changed: ``oscillating``, ``oscillation_ended``, ``stiction_suspected``,
 ``stiction_cleared``.
@@ -42,6 +44,12 @@ import numpy.typing as npt
 from loopwatch.assess import assess, score
 from loopwatch.core.arrays import Floats
 from loopwatch.spec import AssessSpec
+
+#: plain single samples kept in a list before they go into the ring as one block: a list's
+#: append is the cheapest store on the sample path (benchmarks/README.md, "Loop assessments");
+#: the daemon's once-a-second refresh check empties it, so only a loop of more samples a second
+#: than this holds a full one (about 100 KB of float objects)
+PENDING = 1024
 
 
 class AssessmentEvent(TypedDict):
@@ -108,6 +116,8 @@ class Assessor:
         "_sample_time",
         "_latest",
         "_verdicts",
+        "_pending",
+        "_limit",
     )
 
     def __init__(
@@ -143,11 +153,21 @@ class Assessor:
         self._sample_time: float | None = None
         self._latest: dict[str, Any] | None = None
         self._verdicts = {"oscillating": False, "stiction": False}
+        self._pending: list[float] = []  # t, u, y of plain single samples, not in the ring yet
+        self._limit = 3 * min(PENDING, n)  # a block no longer than the ring
 
     # -- the sample path: copies only ------------------------------------------------------
 
     def add(self, t: float, u: float, y: float, manual: bool = False, r: float = math.nan) -> None:
         """One sample into the ring (``r`` NaN: no set point)."""
+        if not manual and r != r:  # the common sample: into the list, the ring takes it later
+            p = self._pending
+            p += (t, u, y)
+            if len(p) >= self._limit:
+                self.flush()
+            return
+        if self._pending:
+            self.flush()
         i = self._next
         self._u[i] = u
         self._y[i] = y
@@ -176,25 +196,56 @@ class Assessor:
         n, size = len(t), self.section.horizon
         if n == 0:
             return
-        keep = slice(max(0, n - size), n)
-        cols: tuple[npt.NDArray[Any], ...] = (
-            np.asarray(u, np.float32),
-            np.asarray(y, np.float32),
-            np.zeros(n, np.int8) if manual is None else np.asarray(manual, np.int8),
-        )
-        idx = (self._count + np.arange(n)[keep]) % size
-        for view, col in zip(self._views, cols):
-            view[idx] = col[keep]
+        if self._pending:
+            self.flush()
+        keep = slice(max(0, n - size), n)  # a block longer than the ring: its last samples
         if r is not None and self._r is None:
             self._with_r()
+        cols: list[Any] = [
+            np.asarray(u, np.float32)[keep],
+            np.asarray(y, np.float32)[keep],
+            0 if manual is None else np.asarray(manual, np.int8)[keep],
+        ]
         if self._r is not None:
-            self._views[3][idx] = np.nan if r is None else np.asarray(r, np.float32)[keep]
+            cols.append(np.nan if r is None else np.asarray(r, np.float32)[keep])
+        skipped = n - min(n, size)  # the samples the kept ones overwrite
+        self._count += skipped
+        self._next = (self._next + skipped) % size
+        self._store(n - skipped, cols)
         if not self._since:
             self._t_first = float(t[0])
         self._t_last = float(t[-1])
-        self._count += n
         self._since += n
-        self._next = self._count % size
+
+    def _store(self, m: int, cols: Sequence[Any]) -> None:
+        """``m`` samples (at most the horizon) into the rings from the next slot on, wrapping
+        round: one column (or one value for all ``m``) a ring, in the order of the views."""
+        size, i = self._size, self._next
+        first = min(m, size - i)  # up to the ring's end, then from its start
+        for view, col in zip(self._views, cols):
+            if np.isscalar(col):
+                view[i : i + first] = col
+                view[: m - first] = col
+            else:
+                view[i : i + first] = col[:first]
+                view[: m - first] = col[first:]
+        self._count += m
+        self._next = (i + m) % size
+
+    def flush(self) -> None:
+        """The pending single samples into the ring, as :meth:`add` would have put them one by
+        one (no manual, no set point)."""
+        p = self._pending
+        if not p:
+            return
+        block = np.frombuffer(array("d", p), np.float64).reshape(-1, 3)
+        p.clear()
+        n = len(block)  # at most the horizon
+        self._store(n, (block[:, 1], block[:, 2], 0, np.nan))  # no manual, no set point
+        if not self._since:
+            self._t_first = float(block[0, 0])
+        self._t_last = float(block[-1, 0])
+        self._since += n
 
     def _with_r(self) -> array[float]:
         """The set point's ring, made on its first value: NaN (unknown) for what came before."""
@@ -205,6 +256,8 @@ class Assessor:
     @property
     def due(self) -> bool:
         """Whether a refresh is due: enabled, ``every`` new samples, and a full horizon."""
+        if self._pending:
+            self.flush()
         return (
             self.section.enabled
             and self._since >= self.section.every
@@ -213,6 +266,8 @@ class Assessor:
 
     def snapshot(self) -> Snapshot:
         """A copy of the horizon in time order; restarts the count to the next refresh."""
+        if self._pending:
+            self.flush()
         size = self.section.horizon
         n = min(self._count, size)
         order = np.arange(self._count - n, self._count) % size
