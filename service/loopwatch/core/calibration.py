@@ -64,14 +64,76 @@ def long_run_variance(x: np.ndarray, max_lag: int | None = None) -> float:
     return float(acov[0] + 2.0 * np.sum(w[1:] * acov[1:]))
 
 
+def block_starts(size: int, n: int, block: int, rng: np.random.Generator) -> np.ndarray:
+    """Where each block of an ``n``-sample moving-block bootstrap of ``size`` samples starts."""
+    if not 1 <= block <= size:
+        raise ValueError(f"block length must be in [1, {size}], got {block}")
+    return rng.integers(0, size - block + 1, size=-(-n // block))
+
+
 def block_bootstrap(x: np.ndarray, n: int, block: int, rng: np.random.Generator) -> np.ndarray:
     """``n`` samples made of random blocks of ``block`` consecutive samples of ``x``."""
-    if not 1 <= block <= len(x):
-        raise ValueError(f"block length must be in [1, {len(x)}], got {block}")
-    starts = rng.integers(0, len(x) - block + 1, size=-(-n // block))
+    starts = block_starts(len(x), n, block, rng)
     # rows of a strided view: a copy per block instead of a gather per sample
     out: Floats = np.lib.stride_tricks.sliding_window_view(x, block)[starts].ravel()[:n]
     return out
+
+
+def bootstrap_alarms(
+    s: np.ndarray, starts: np.ndarray, block: int, n: int, h: float, chunk: int = 1024
+) -> list[int]:
+    """:func:`sequential.alarms` of the block bootstrap of increments ``s`` (``starts`` from
+    :func:`block_starts`, ``n`` samples) at threshold ``h``, without forming the sample.
+
+    Over a block the CUSUM maps its entry ``g`` to ``max(g + S, R)`` and peaks at
+    ``max(g + P, Q)``, with ``S`` and ``P`` the block's sum and largest partial sum and ``R``
+    and ``Q`` the end and peak of a CUSUM started at 0 in it; these are computed once per
+    start, and only a block whose peak exceeds ``h`` is scanned sample by sample. The
+    statistic's rounding differs from the sample-wise scan (by about 1e-12): an alarm moves
+    only where ``g`` comes that close to ``h``.
+    """
+    s = np.asarray(s, float)
+    rows = np.lib.stride_tricks.sliding_window_view(s, block)
+    c = np.cumsum(rows, axis=1)
+    r = c - np.minimum(np.minimum.accumulate(c, axis=1), 0.0)
+    total, peak_sum = c[:, -1], c.max(axis=1)
+    end0, peak0 = r[:, -1], r.max(axis=1)
+    full = n // block
+    out: list[int] = []
+    g, i, size = 0.0, 0, 16
+    while i < full:
+        j = min(full, i + size)
+        b = starts[i:j]
+        sums = np.cumsum(total[b])
+        # g at each block's end: T + max(g, running max of R - T), T the chunk's partial sums
+        ends = sums + np.maximum.accumulate(np.maximum(end0[b] - sums, g))
+        entry = np.concatenate(([g], ends[:-1]))
+        over = np.maximum(entry + peak_sum[b], peak0[b]) > h
+        if over.any():
+            k = int(over.argmax())
+            g = _scan_block(s[b[k] : b[k] + block], float(entry[k]), h, (i + k) * block, out)
+            i, size = i + k + 1, 16
+        else:
+            g, i, size = float(ends[-1]), j, min(2 * size, chunk)
+    if n > full * block:
+        first = int(starts[full])
+        _scan_block(s[first : first + n - full * block], g, h, full * block, out)
+    return out
+
+
+def _scan_block(s: np.ndarray, g: float, h: float, offset: int, out: list[int]) -> float:
+    """The CUSUM over ``s`` from ``g``, restarting after each alarm (appended to ``out`` as
+    ``offset + index``); returns ``g`` at the end."""
+    start = 0
+    while start < len(s):
+        path = sequential.cusum_path(s[start:], g)
+        hit = path > h
+        if not hit.any():
+            return float(path[-1])
+        k = start + int(hit.argmax())
+        out.append(offset + k)
+        start, g = k + 1, 0.0
+    return g
 
 
 @dataclass(frozen=True)
@@ -119,14 +181,14 @@ def calibrate(
     block = block or max(20, int(round(n ** (1 / 3))) * 4)
     rng = np.random.default_rng(seed)
     m = int(MC_ALARMS * share / MC_FACTOR)
-    zb = block_bootstrap(z, m, min(block, n), rng)
+    starts = block_starts(n, m, min(block, n), rng)
     # the variance that normalises z is estimated: its standard error from the z^2 correlation
     tau = long_run_variance(z * z) / max(float(np.var(z * z)), 1e-12)
     se = math.sqrt(2.0 * max(tau, 1.0) / n)
     out, mc = [], {}
     for t in tests:
         h1 = sequential.siegmund_threshold(share / MC_FACTOR, t.drift, t.spread, t.omega)
-        k = len(t.alarms(zb, h1))
+        k = len(bootstrap_alarms(t.increments(z), starts, min(block, n), m, h1))
         arl1 = m / max(k, 0.5)
         mc[t.name] = arl1
         h = max(t.h, h1 + (math.log(share) - math.log(arl1)) / t.omega)
