@@ -55,3 +55,31 @@ def test_bad_training_innovations_are_refused():
     z[5] = np.nan
     with pytest.raises(ValueError, match="not finite"):
         cal.calibrate(z, 1000.0)
+
+
+@pytest.mark.parametrize(
+    ("size", "block", "n", "seed"),
+    [(5000, 68, 100_000, 0), (700, 1, 10_001, 1), (700, 700, 9_999, 2), (3000, 37, 50_003, 3)],
+)
+def test_bootstrap_alarms_are_those_of_the_formed_sample(size, block, n, seed):
+    z = _ma1(size, 0.5, seed)
+    zb = cal.block_bootstrap(z, n, block, np.random.default_rng(seed))
+    starts = cal.block_starts(size, n, block, np.random.default_rng(seed))
+    for t in sequential.design(2000.0):
+        # the design's threshold (rare alarms) and low ones (several alarms in a block)
+        for h in (t.h, 0.5 * t.h, 2.0):
+            expected = t.alarms(zb, h)
+            got = cal.bootstrap_alarms(t.increments(z), starts, block, n, h)
+            assert got == expected, (t.name, h)
+    assert len(cal.bootstrap_alarms(z - 0.25, starts, block, n, 4.0)) > 10
+
+
+def test_window_extrema_against_their_definition():
+    p = np.cumsum(np.random.default_rng(4).normal(size=200) - 0.1)
+    for w in (1, 2, 7, 64, 69):
+        top, low, rise = cal._window_extrema(p, w)
+        assert len(top) == len(p) - w + 1
+        for st in range(0, len(top), 7):
+            x = p[st : st + w]
+            best = max(x[b] - x[a] for a in range(w) for b in range(a, w))
+            assert (top[st], low[st], rise[st]) == (x.max(), x.min(), best)

@@ -85,39 +85,80 @@ def bootstrap_alarms(
     """:func:`sequential.alarms` of the block bootstrap of increments ``s`` (``starts`` from
     :func:`block_starts`, ``n`` samples) at threshold ``h``, without forming the sample.
 
-    Over a block the CUSUM maps its entry ``g`` to ``max(g + S, R)`` and peaks at
-    ``max(g + P, Q)``, with ``S`` and ``P`` the block's sum and largest partial sum and ``R``
-    and ``Q`` the end and peak of a CUSUM started at 0 in it; these are computed once per
-    start, and only a block whose peak exceeds ``h`` is scanned sample by sample. The
-    statistic's rounding differs from the sample-wise scan (by about 1e-12): an alarm moves
-    only where ``g`` comes that close to ``h``.
+    Over a block the CUSUM maps its entry ``g <= h`` to ``max(g + S, R)`` and peaks at
+    ``max(g + P, Q)``: with ``p`` the partial sums of ``s`` over the block's ``block + 1``
+    points (``p[0] = 0``), ``S`` is its last, ``P`` its largest, ``R`` the last minus the
+    smallest and ``Q`` the largest rise ``max_{a <= b} p[b] - p[a]`` (the end and the peak of
+    a CUSUM started at 0 there). These come from the record's partial sums for every start at
+    once, and only a block whose peak exceeds ``h`` is scanned sample by sample. Their rounding
+    differs from the sample-wise scan's (by about 1e-12): an alarm moves only where ``g`` comes
+    that close to ``h``.
     """
     s = np.asarray(s, float)
-    rows = np.lib.stride_tricks.sliding_window_view(s, block)
-    c = np.cumsum(rows, axis=1)
-    r = c - np.minimum(np.minimum.accumulate(c, axis=1), 0.0)
-    total, peak_sum = c[:, -1], c.max(axis=1)
-    end0, peak0 = r[:, -1], r.max(axis=1)
+    p = np.concatenate(([0.0], np.cumsum(s)))
+    top, low, rise = _window_extrema(p, block + 1)
+    first = p[: len(top)]
     full = n // block
+    b = starts[:full]
+    # per block of the sample, in the sample's order
+    total, peak_sum = p[b + block] - first[b], top[b] - first[b]
+    end0, peak0 = p[b + block] - low[b], rise[b]
     out: list[int] = []
-    g, i, size = 0.0, 0, 16
+    g, i, size, last = 0.0, 0, 256, 0
     while i < full:
         j = min(full, i + size)
-        b = starts[i:j]
-        sums = np.cumsum(total[b])
+        sums = np.cumsum(total[i:j])
         # g at each block's end: T + max(g, running max of R - T), T the chunk's partial sums
-        ends = sums + np.maximum.accumulate(np.maximum(end0[b] - sums, g))
+        ends = sums + np.maximum.accumulate(np.maximum(end0[i:j] - sums, g))
         entry = np.concatenate(([g], ends[:-1]))
-        over = np.maximum(entry + peak_sum[b], peak0[b]) > h
+        over = np.maximum(entry + peak_sum[i:j], peak0[i:j]) > h
         if over.any():
-            k = int(over.argmax())
-            g = _scan_block(s[b[k] : b[k] + block], float(entry[k]), h, (i + k) * block, out)
-            i, size = i + k + 1, 16
+            k = i + int(over.argmax())
+            at = int(b[k])
+            g = _scan_block(s[at : at + block], float(entry[k - i]), h, k * block, out)
+            # the next chunk about as long as the last gap between alarms
+            i, size, last = k + 1, min(max(8, k - last), chunk), k
         else:
             g, i, size = float(ends[-1]), j, min(2 * size, chunk)
     if n > full * block:
-        first = int(starts[full])
-        _scan_block(s[first : first + n - full * block], g, h, full * block, out)
+        at = int(starts[full])
+        _scan_block(s[at : at + n - full * block], g, h, full * block, out)
+    return out
+
+
+def _window_extrema(p: np.ndarray, w: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """For every ``w`` consecutive values of ``p``: their largest, their smallest and their
+    largest rise ``max_{a <= b} p[b] - p[a]``, by doubling windows (``log2 w`` passes) joined
+    left to right over the binary digits of ``w``."""
+    levels = [(p, p, np.zeros(len(p)))]
+    while 2 ** len(levels) <= w:
+        mx, mn, du = levels[-1]
+        half = 2 ** (len(levels) - 1)
+        levels.append(
+            (
+                np.maximum(mx[:-half], mx[half:]),
+                np.minimum(mn[:-half], mn[half:]),
+                np.maximum(np.maximum(du[:-half], du[half:]), mx[half:] - mn[:-half]),
+            )
+        )
+    count = len(p) - w + 1
+    out: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
+    at = 0
+    for k in range(len(levels) - 1, -1, -1):
+        if not w >> k & 1:
+            continue
+        mx, mn, du = (x[at : at + count] for x in levels[k])
+        if out is None:
+            out = (mx, mn, du)
+        else:
+            omx, omn, odu = out
+            out = (
+                np.maximum(omx, mx),
+                np.minimum(omn, mn),
+                np.maximum(np.maximum(odu, du), mx - omn),
+            )
+        at += 1 << k
+    assert out is not None
     return out
 
 
