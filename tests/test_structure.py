@@ -95,3 +95,39 @@ def test_auto_is_refused_with_coefficients():
 
     with pytest.raises(ValidationError, match="'auto' orders are for an identified model"):
         LoopSpec.model_validate({"model": {"a": [-0.9], "b": [0.1], "nk": "auto"}})
+
+
+def _lstsq_criterion(ud, yd, na, nb, nk, nd, split, start):
+    """The criterion by ``lstsq`` on the formed regressors, as the search computed it before."""
+    from loopwatch.core.noise import fit_ar, whiten
+
+    n = len(yd)
+    phi = np.column_stack(
+        [-yd[start - i : n - i] for i in range(1, na + 1)]
+        + [ud[start - nk - j : n - nk - j] for j in range(nb)]
+    )
+    target, m = yd[start:], split - start
+    theta = np.linalg.lstsq(phi[:m], target[:m], rcond=None)[0]
+    eps = target - phi @ theta
+    if nd:
+        d, _ = fit_ar(eps[:m], nd)
+        theta = np.linalg.lstsq(whiten(d, phi[:m]), whiten(d, target[:m]), rcond=None)[0]
+        eps = whiten(d, target - phi @ theta)[m - nd :]
+    else:
+        eps = eps[m:]
+    return len(eps) * np.log(np.mean(eps * eps)) + (na + nb + nd) * np.log(len(eps))
+
+
+@pytest.mark.parametrize("nd", [0, 1, 4])
+def test_the_batched_criteria_are_the_least_squares_ones(nd):
+    from loopwatch.core.structure import criteria
+
+    # closed loop (collinear regressors at short delays) and an open-loop plant
+    tr = regulating_fopdt(seed=3).run(3000)
+    for u, y in ((tr.u, tr.y), _plant(3000, 9, seed=4)):
+        ud, yd = u - u.mean(), y - y.mean()
+        start, split = 40, 2000
+        cands = [(2, 2, k) for k in range(1, 30)] + [(a, b, 6) for a in (0, 1, 3) for b in (1, 3)]
+        got = criteria(ud, yd, cands, nd, split, start)
+        want = [_lstsq_criterion(ud, yd, *c, nd, split, start) for c in cands]
+        np.testing.assert_allclose(got, want, rtol=1e-13, atol=0)
