@@ -64,14 +64,117 @@ def long_run_variance(x: np.ndarray, max_lag: int | None = None) -> float:
     return float(acov[0] + 2.0 * np.sum(w[1:] * acov[1:]))
 
 
+def block_starts(size: int, n: int, block: int, rng: np.random.Generator) -> np.ndarray:
+    """Where each block of an ``n``-sample moving-block bootstrap of ``size`` samples starts."""
+    if not 1 <= block <= size:
+        raise ValueError(f"block length must be in [1, {size}], got {block}")
+    return rng.integers(0, size - block + 1, size=-(-n // block))
+
+
 def block_bootstrap(x: np.ndarray, n: int, block: int, rng: np.random.Generator) -> np.ndarray:
     """``n`` samples made of random blocks of ``block`` consecutive samples of ``x``."""
-    if not 1 <= block <= len(x):
-        raise ValueError(f"block length must be in [1, {len(x)}], got {block}")
-    starts = rng.integers(0, len(x) - block + 1, size=-(-n // block))
+    starts = block_starts(len(x), n, block, rng)
     # rows of a strided view: a copy per block instead of a gather per sample
     out: Floats = np.lib.stride_tricks.sliding_window_view(x, block)[starts].ravel()[:n]
     return out
+
+
+def bootstrap_alarms(
+    s: np.ndarray, starts: np.ndarray, block: int, n: int, h: float, chunk: int = 1024
+) -> list[int]:
+    """:func:`sequential.alarms` of the block bootstrap of increments ``s`` (``starts`` from
+    :func:`block_starts`, ``n`` samples) at threshold ``h``, without forming the sample.
+
+    Over a block the CUSUM maps its entry ``g <= h`` to ``max(g + S, R)`` and peaks at
+    ``max(g + P, Q)``: with ``p`` the partial sums of ``s`` over the block's ``block + 1``
+    points (``p[0] = 0``), ``S`` is its last, ``P`` its largest, ``R`` the last minus the
+    smallest and ``Q`` the largest rise ``max_{a <= b} p[b] - p[a]`` (the end and the peak of
+    a CUSUM started at 0 there). These come from the record's partial sums for every start at
+    once, and only a block whose peak exceeds ``h`` is scanned sample by sample. Their rounding
+    differs from the sample-wise scan's (by about 1e-12): an alarm moves only where ``g`` comes
+    that close to ``h``.
+    """
+    s = np.asarray(s, float)
+    p = np.concatenate(([0.0], np.cumsum(s)))
+    top, low, rise = _window_extrema(p, block + 1)
+    first = p[: len(top)]
+    full = n // block
+    b = starts[:full]
+    # per block of the sample, in the sample's order
+    total, peak_sum = p[b + block] - first[b], top[b] - first[b]
+    end0, peak0 = p[b + block] - low[b], rise[b]
+    out: list[int] = []
+    g, i, size, last = 0.0, 0, 256, 0
+    while i < full:
+        j = min(full, i + size)
+        sums = np.cumsum(total[i:j])
+        # g at each block's end: T + max(g, running max of R - T), T the chunk's partial sums
+        ends = sums + np.maximum.accumulate(np.maximum(end0[i:j] - sums, g))
+        entry = np.concatenate(([g], ends[:-1]))
+        over = np.maximum(entry + peak_sum[i:j], peak0[i:j]) > h
+        if over.any():
+            k = i + int(over.argmax())
+            at = int(b[k])
+            g = _scan_block(s[at : at + block], float(entry[k - i]), h, k * block, out)
+            # the next chunk about as long as the last gap between alarms
+            i, size, last = k + 1, min(max(8, k - last), chunk), k
+        else:
+            g, i, size = float(ends[-1]), j, min(2 * size, chunk)
+    if n > full * block:
+        at = int(starts[full])
+        _scan_block(s[at : at + n - full * block], g, h, full * block, out)
+    return out
+
+
+def _window_extrema(p: np.ndarray, w: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """For every ``w`` consecutive values of ``p``: their largest, their smallest and their
+    largest rise ``max_{a <= b} p[b] - p[a]``, by doubling windows (``log2 w`` passes) joined
+    left to right over the binary digits of ``w``."""
+    levels = [(p, p, np.zeros(len(p)))]
+    while 2 ** len(levels) <= w:
+        mx, mn, du = levels[-1]
+        half = 2 ** (len(levels) - 1)
+        levels.append(
+            (
+                np.maximum(mx[:-half], mx[half:]),
+                np.minimum(mn[:-half], mn[half:]),
+                np.maximum(np.maximum(du[:-half], du[half:]), mx[half:] - mn[:-half]),
+            )
+        )
+    count = len(p) - w + 1
+    out: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
+    at = 0
+    for k in range(len(levels) - 1, -1, -1):
+        if not w >> k & 1:
+            continue
+        mx, mn, du = (x[at : at + count] for x in levels[k])
+        if out is None:
+            out = (mx, mn, du)
+        else:
+            omx, omn, odu = out
+            out = (
+                np.maximum(omx, mx),
+                np.minimum(omn, mn),
+                np.maximum(np.maximum(odu, du), mx - omn),
+            )
+        at += 1 << k
+    assert out is not None
+    return out
+
+
+def _scan_block(s: np.ndarray, g: float, h: float, offset: int, out: list[int]) -> float:
+    """The CUSUM over ``s`` from ``g``, restarting after each alarm (appended to ``out`` as
+    ``offset + index``); returns ``g`` at the end."""
+    start = 0
+    while start < len(s):
+        path = sequential.cusum_path(s[start:], g)
+        hit = path > h
+        if not hit.any():
+            return float(path[-1])
+        k = start + int(hit.argmax())
+        out.append(offset + k)
+        start, g = k + 1, 0.0
+    return g
 
 
 @dataclass(frozen=True)
@@ -119,14 +222,14 @@ def calibrate(
     block = block or max(20, int(round(n ** (1 / 3))) * 4)
     rng = np.random.default_rng(seed)
     m = int(MC_ALARMS * share / MC_FACTOR)
-    zb = block_bootstrap(z, m, min(block, n), rng)
+    starts = block_starts(n, m, min(block, n), rng)
     # the variance that normalises z is estimated: its standard error from the z^2 correlation
     tau = long_run_variance(z * z) / max(float(np.var(z * z)), 1e-12)
     se = math.sqrt(2.0 * max(tau, 1.0) / n)
     out, mc = [], {}
     for t in tests:
         h1 = sequential.siegmund_threshold(share / MC_FACTOR, t.drift, t.spread, t.omega)
-        k = len(t.alarms(zb, h1))
+        k = len(bootstrap_alarms(t.increments(z), starts, min(block, n), m, h1))
         arl1 = m / max(k, 0.5)
         mc[t.name] = arl1
         h = max(t.h, h1 + (math.log(share) - math.log(arl1)) / t.omega)
