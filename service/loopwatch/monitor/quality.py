@@ -124,12 +124,14 @@ class QualityGate:
         """How many samples ``seq`` jumps over (what :meth:`admit` would count as ``lost``), so that
         they can be asked for first; 0 without a jump, or when the reorder buffer puts samples back
         in order by time (a jump there may be a late sample still to come)."""
+        if self.spec.reorder or (self.last_t is not None and t <= self.last_t):
+            return 0  # put back in order later, or refused anyway
+        return self._skipped(seq)
+
+    def _skipped(self, seq: int) -> int:
+        """How many sequence numbers ``seq`` skips after the last one taken."""
         last = self.last_seq
-        if last is None or self.spec.reorder or seq <= last + 1:
-            return 0
-        if self.last_t is not None and t <= self.last_t:
-            return 0  # refused anyway
-        return seq - last - 1
+        return seq - last - 1 if last is not None and seq > last + 1 else 0
 
     def to_state(self) -> dict[str, Any]:
         return {
@@ -351,10 +353,11 @@ class QualityGate:
                 if seq == last:
                     self._refuse(out, "duplicate_seq")
                     return
-                if seq > last + 1:
-                    out.lost += seq - last - 1
+                skipped = self._skipped(seq)
+                if skipped:
+                    out.lost += skipped
                     self._event(
-                        out, "sample_loss", t, f"{seq - last - 1} samples missing before seq {seq}"
+                        out, "sample_loss", t, f"{skipped} samples missing before seq {seq}"
                     )
                 elif seq < last:
                     # time went on but seq went back: the publisher restarted its count
