@@ -159,6 +159,13 @@ def train(session, loops, traces, stop: int = TRAIN + 100) -> None:
             pub.undeclare()
 
 
+def _counters(runner) -> dict:
+    """A runner's counters as one message left them: under its lock, which a message's whole
+    feed holds (``samples`` is counted before the samples are tested)."""
+    with runner.lock:
+        return dict(runner.counters)
+
+
 def runner_of(daemons, loop: str):
     for d in daemons:
         h = d.loops.get(loop)
@@ -436,7 +443,7 @@ def test_a_late_joiner_learns_the_states_and_takes_over_without_retraining(tmp_p
         timeout=5,
         what="450 samples counted on every loop",
     )
-    counted = {loop: dict(runner_of((a, b), loop).counters) for loop in loops}
+    counted = {loop: _counters(runner_of((a, b), loop)) for loop in loops}
 
     a.stop()  # graceful: the final states, released, then the token goes
     wait_for(

@@ -131,6 +131,7 @@ def test_the_decoder_accepts_exactly_what_the_schema_accepts(d):
 
 @settings(max_examples=200, deadline=None)
 @given(sample_maps())
+@example({"t": [0.0], "u": [0.0], "y": [0.0], "r": [0.0]})  # a batch: r comes as an array
 def test_the_decoded_set_point_is_the_messages_own(d):
     try:
         block = wire.decode_samples(wire.encode(d))
@@ -142,7 +143,8 @@ def test_the_decoded_set_point_is_the_messages_own(d):
     else:
         expected = r if isinstance(r, list) else [r]
         assert list(block.r) == [float(v) for v in expected]
-        assert len(block.r) == len(block.t) and all(type(v) is float for v in list(block.r))
+        # a batch's set point is a float array, a single sample's a list of one float
+        assert len(block.r) == len(block.t) and all(isinstance(v, float) for v in list(block.r))
 
 
 MSGPACK_OBJECTS = st.recursive(

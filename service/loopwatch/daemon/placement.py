@@ -71,6 +71,7 @@ class Placement(Collaborator):
         self._stopped = False  # the final states are being made: nothing moves any more
         self._lock = threading.RLock()
         self._loops: dict[str, LoopHandle] = {}  # the loops this daemon runs
+        self._released: list[tuple[str, bytes]] | None = None  # during reconcile_all
         self._applied: dict[str, tuple[LoopSpec, str]] = {}  # every registered loop: spec, source
         # the input kept of loops not run here: ours but still held by another daemon, or
         # another's that this daemon would take over if it went (its standby)
@@ -213,11 +214,21 @@ class Placement(Collaborator):
 
     def reconcile_all(self) -> None:
         with self._lock:
-            for loop in list(self._applied):
-                try:
-                    self.reconcile(loop)
-                except Exception as exc:  # one loop's trouble (a bad state file, say) is its own
-                    self.ctx.failed("reconcile_failed", exc, loop=loop)
+            # the final states of the loops handed over in this pass go to disk with one sync
+            # at its end: an fsync each, under this lock, held every next hand-over back
+            outer = self._released is None  # the lock is re-entrant: the outermost pass writes
+            if outer:
+                self._released = []
+            try:
+                for loop in list(self._applied):
+                    try:
+                        self.reconcile(loop)
+                    except Exception as exc:  # one loop's trouble (a bad state file, say)
+                        self.ctx.failed("reconcile_failed", exc, loop=loop)
+            finally:
+                if outer:
+                    released, self._released = self._released, None
+                    self.replication.write(released or [])
 
     def _claim(self, loop: str) -> None:
         """Take the loop, from the newest of the state on disk and the replicated copy."""
@@ -330,7 +341,12 @@ class Placement(Collaborator):
         loop = h.loop
         self._stop_input(h)
         del self._loops[loop]
-        self.replication.save(h, h.runner.release(), held=False)
+        if self._released is None:
+            self.replication.save(h, h.runner.release(), held=False)
+        else:  # published now, written with the pass's others (reconcile_all)
+            self._released.append(
+                (loop, self.replication.replicate(h, h.runner.release(), held=False))
+            )
         self.publishing.close(h)
         self.ctx.counters["handed_over"] += 1
         self.ctx.log.info(

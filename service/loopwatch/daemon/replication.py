@@ -80,6 +80,15 @@ class Replication(Collaborator):
                 "state_write_failed", loop=h.loop, reason=f"{type(exc).__name__}: {exc}"
             )
 
+    def write(self, states: list[tuple[str, bytes]]) -> None:
+        """Write states already published (``(loop, bytes)``) to disk, with one sync."""
+        if not states:
+            return
+        try:
+            self.store.save_loops(states)
+        except Exception as exc:
+            self.ctx.log.error("state_write_failed", reason=f"{type(exc).__name__}: {exc}")
+
     def replicate(self, h: LoopHandle, state: dict | None = None, *, held: bool = True) -> bytes:
         """Publish the loop's state on ``loopwatch/state/<loop>``; returns its bytes."""
         state = state if state is not None else h.runner.to_state()
