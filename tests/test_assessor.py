@@ -238,7 +238,7 @@ def test_the_runners_fast_path_and_feed_give_the_same_snapshot_exactly():
 @pytest.mark.parametrize("horizon", [256, 300, 1000])
 def test_plain_single_samples_wait_in_a_list_and_reach_the_ring_exactly(horizon):
     # no manual, no set point: the samples go through the pending list, in blocks that wrap
-    # round the ring, and every read (due, snapshot, a block, a manual sample) takes them first
+    # round the ring; due counts them, and a snapshot, a block or a manual sample takes them first
     rng = np.random.default_rng(horizon)
     n, spec = 5000, AssessSpec(enabled=True, horizon=horizon, every=123)
     t = np.cumsum(rng.uniform(0.5, 1.5, n))

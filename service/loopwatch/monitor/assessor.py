@@ -166,8 +166,7 @@ class Assessor:
             if len(p) >= self._limit:
                 self.flush()
             return
-        if self._pending:
-            self.flush()
+        self.flush()
         i = self._next
         self._u[i] = u
         self._y[i] = y
@@ -196,8 +195,7 @@ class Assessor:
         n, size = len(t), self.section.horizon
         if n == 0:
             return
-        if self._pending:
-            self.flush()
+        self.flush()
         keep = slice(max(0, n - size), n)  # a block longer than the ring: its last samples
         if r is not None and self._r is None:
             self._with_r()
@@ -256,18 +254,16 @@ class Assessor:
     @property
     def due(self) -> bool:
         """Whether a refresh is due: enabled, ``every`` new samples, and a full horizon."""
-        if self._pending:
-            self.flush()
+        waiting = len(self._pending) // 3  # the single samples not yet in the ring count too
         return (
             self.section.enabled
-            and self._since >= self.section.every
-            and self._count >= self.section.horizon
+            and self._since + waiting >= self.section.every
+            and self._count + waiting >= self.section.horizon
         )
 
     def snapshot(self) -> Snapshot:
         """A copy of the horizon in time order; restarts the count to the next refresh."""
-        if self._pending:
-            self.flush()
+        self.flush()
         size = self.section.horizon
         n = min(self._count, size)
         order = np.arange(self._count - n, self._count) % size
