@@ -145,20 +145,23 @@ def runner_spec(lags: int) -> LoopSpec:
 def runner_trained(spec: LoopSpec, tr) -> dict:
     """A cusum runner's state after its training on ``tr`` (sample times 0, 1, ...)."""
     r = LoopRunner(spec, "bench")
-    r.feed(SampleBlock(np.arange(TRAIN, dtype=float), tr.u.copy(), tr.y.copy(), None, None, True))
+    n = len(tr.u)
+    r.feed(SampleBlock(np.arange(n, dtype=float), tr.u.copy(), tr.y.copy(), None, None, True))
     r.commission(r.train())
     if r.state != "monitoring":
         raise RuntimeError(f"cusum runner did not train: {r.reason}")
     return r.to_state()
 
 
-def runner_raised(spec: LoopSpec, state: dict, rec, block: int = 1000) -> list[int]:
+def runner_raised(
+    spec: LoopSpec, state: dict, rec, block: int = 1000, train: int = TRAIN
+) -> list[int]:
     """Sample indices (in ``rec``) of the ``raised`` events of a runner restored from ``state``,
     in time order. The record is not the training record's continuation (another seed): it
     starts after a gap in time, so that the daemon's warm-up refills the filters (the first
     ``max(lag, L) + 1`` samples are not tested), as a real discontinuity would."""
     r = LoopRunner(spec, "bench", state)
-    t0 = TRAIN + GAP
+    t0 = train + GAP  # after the training record's ``train`` samples
     out = []
     for k in range(0, len(rec.u), block):
         t = t0 + np.arange(k, min(k + block, len(rec.u)), dtype=float)
