@@ -55,6 +55,9 @@ OUTSIDE_TRAINING = 1 << len(sequential.TESTS)
 #: past inputs beyond the noise filter's kept in named cells before a ring takes over: a shift
 #: is one load and one store, the ring's index arithmetic about eight
 NAMED_EXTRA = 8
+#: cells of a kernel that are not its state: itself and the filled kernel's code, which the
+#: filling kernel installs in itself once the histories are full (no fill check per sample)
+_HANDOVER = ("update", "run")
 
 
 def _source(monitor: InnovationMonitor) -> str:
@@ -101,7 +104,7 @@ def _source(monitor: InnovationMonitor) -> str:
     )
     if ring:
         shifts += ["uring[pr] = u", "pr += 1", f"if pr == {nr}:", "    pr = 0"]
-    i8, i12 = "\n        ", "\n            "
+    i8 = "\n        "
     energy = (
         f"""
         uu = uf * uf
@@ -121,14 +124,16 @@ def _source(monitor: InnovationMonitor) -> str:
     ratios: dict[str, list[str]] = {"variance": [], "mean": []}
     for i, t in enumerate(tests):
         if t.kind == "mean":
-            inc = f"{'' if t.sign > 0 else '-'}z - {0.5 * t.design!r}"
+            # g + ((-z) - c) is g - (z + c) exactly: one negation fewer
+            add = f"g_{i} {'+' if t.sign > 0 else '-'}= z {'-' if t.sign > 0 else '+'} "
+            add += repr(0.5 * t.design)
         else:
             r = t.design if t.sign > 0 else 1.0 / t.design
-            inc = f"{-0.5 * math.log(r)!r} + {0.5 * (1.0 - 1.0 / r)!r} * zz"
+            add = f"g_{i} += {-0.5 * math.log(r)!r} + {0.5 * (1.0 - 1.0 / r)!r} * zz"
         # the ratio before the restart, so that a crossing shows as a statistic above 1; a
         # statistic held at 0 cannot cross (h > 0), and its ratio is 0 * (1/h) = 0.0
         steps.append(f"""
-            g_{i} += {inc}
+            {add}
             if g_{i} < 0.0:
                 g_{i} = 0.0
                 r_{i} = 0.0
@@ -148,20 +153,39 @@ def _source(monitor: InnovationMonitor) -> str:
         else f"\n        {c} = int(state[{c!r}])"
         for c in cells
     )
-    hold = "\n            tested = False" if monitor.hold_outside else ""
-    outside = (
-        f"""
+    reindent = chr(10) + "        "
+    held_block = held.replace(reindent, reindent + "    ")
+    tests_block = f"""
+        if tested:{"".join(steps)}
+        else:
+            {held_block}"""
+    if math.isfinite(monitor.variance_max) and monitor.hold_outside:
+        # one look at tested on the common path; the held samples take the rare branch
+        tests_block = f"""
+        if tested and not var > {monitor.variance_max!r}:{"".join(steps)}
+        else:
+            if tested:
+                alarm = {OUTSIDE_TRAINING}
+            {held_block}"""
+    elif math.isfinite(monitor.variance_max):
+        tests_block = f"""
         if tested and var > {monitor.variance_max!r}:
-            alarm = {OUTSIDE_TRAINING}{hold}"""
-        if math.isfinite(monitor.variance_max)
-        else ""
-    )
+            alarm = {OUTSIDE_TRAINING}""" + tests_block
     # the lists are cells of update() only where it reads them
     lists = "".join(
         f"\n        {c} = [float(v) for v in state[{c!r}]]"
         for c, used in (("er", bool(lags)), ("uring", ring))
         if used
     )
+    # both functions declare the same cells (in the same order), so that one's code can run
+    # on the other's closure: the filling kernel hands over to the filled one by its code
+    free = ", ".join(cells + list(_HANDOVER))
+    head = f"""nonlocal {free}
+        if (u + y) * 0.0 != 0.0:
+            raise ValueError(f"non-finite sample u={{u!r}}, y={{y!r}}")
+        u -= {arx.u0!r}
+        y -= {arx.y0!r}
+        eps = {eps}"""
     return f"""
 def factory(state):
     {" = ".join(zero)} = 0.0
@@ -171,32 +195,31 @@ def factory(state):
     if state is not None:{restore}{lists}
 
     def update(u, y, tested=True):
-        nonlocal {", ".join(cells)}
-        if (u + y) * 0.0 != 0.0:
-            raise ValueError(f"non-finite sample u={{u!r}}, y={{y!r}}")
-        u -= {arx.u0!r}
-        y -= {arx.y0!r}
-        eps = {eps}
-        if filled < {m.lag}:
-            # the histories fill; u_f and eps are zero where the record has no history for them
-            uf = {uf} if filled >= {nd} else 0.0
-            if filled < {arx.lag}:
-                eps = 0.0{energy.replace(i8, i12)}
-            filled += 1
-            {i12.join(shifts)}
-            return nan, nan, nan, 0, nan, nan
+        {head}
         uf = {uf}
         e = {e}
         var = {var}{energy}
         {i8.join(shifts)}
         z = e / sqrt(var)
         zz = z * z
-        alarm = 0{outside}
-        if tested:{"".join(steps)}
-        else:
-            {held.replace(chr(10) + "        ", chr(10) + "            ")}
+        alarm = 0{tests_block}
         return e, var, z, alarm, {stats}
 
+    def fill(u, y, tested=True):
+        # the histories fill; u_f and eps are zero where the record has no history for them
+        {head}
+        uf = {uf} if filled >= {nd} else 0.0
+        if filled < {arx.lag}:
+            eps = 0.0{energy}
+        filled += 1
+        {i8.join(shifts)}
+        if filled == {m.lag}:
+            update.__code__ = run
+        return nan, nan, nan, 0, nan, nan
+
+    run = update.__code__
+    if filled < {m.lag}:
+        update.__code__ = fill.__code__
     return update
 """
 
@@ -235,4 +258,5 @@ def export(update: InnovationStep) -> InnovationState:
     return {
         name: list(c.cell_contents) if type(c.cell_contents) is list else c.cell_contents
         for name, c in zip(code.co_freevars, cells)
+        if name not in _HANDOVER
     }
