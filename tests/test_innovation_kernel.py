@@ -70,3 +70,35 @@ def test_a_ring_state_of_an_older_kernel_goes_on_in_named_cells():
     go_on = [update(a, b) for a, b in zip(rest.u.tolist(), rest.y.tolist())]
     assert [restored(a, b) for a, b in zip(rest.u.tolist(), rest.y.tolist())] == go_on
     assert any(o[3] for o in go_on) or max(o[4] for o in go_on) > 0.1  # the CUSUMs moved
+
+
+@pytest.mark.parametrize(
+    "structure",
+    [None, {"na": 1, "nb": 2, "nk": 40, "nd": 4}, {"na": 2, "nb": 1, "nk": 1, "nd": 0}],
+)
+def test_a_kernel_restored_while_filling_hands_over_as_the_uninterrupted_one(structure):
+    # the filling function installs the filled one's code in the function the caller holds:
+    # both must read the same cells, from a fresh kernel or from a state saved mid-fill
+    from loopwatch.core.innovation_kernel import export
+
+    loop = regulating_fopdt(seed=23)
+    tr = loop.run(5000)
+    mon = InnovationMonitor.fit(tr.u, tr.y, arl0=5_000, structure=structure, score=False)
+    loop.schedule(plants.Fault("noise", at=loop.k + 300, magnitude=2.5))
+    test = loop.run(3000)
+    u, y = test.u.tolist(), test.y.tolist()
+    lag = mon.model.lag
+    whole = build(mon)
+    filling_code = whole.__code__
+    out = [whole(a, b) for a, b in zip(u, y)]
+    assert whole.__code__ is not filling_code  # handed over
+    assert all(math.isnan(o[2]) for o in out[:lag]) and not math.isnan(out[lag][2])
+    for cut in {1, lag // 2, lag - 1}:
+        first = build(mon)
+        for a, b in zip(u[:cut], y[:cut]):
+            first(a, b)
+        state = export(first)
+        assert int(state["filled"]) == cut and "update" not in state and "run" not in state
+        restored = build(mon, state)
+        assert [restored(a, b) for a, b in zip(u[cut:], y[cut:])] == out[cut:]
+    assert any(o[3] for o in out)  # the CUSUMs crossed, so the comparison covers restarts

@@ -19,7 +19,10 @@ sample with ``tested=False`` (manual, after a gap) carries the filters on and le
 CUSUMs where they are (its statistics are theirs, its mask 0). Like the paper's kernel it is
 generated Python for the model's orders, so that the arithmetic is plain float operations on
 local cells; :func:`export` reads the cells into plain data that :func:`build` takes back, so
-that a kernel restored from a file goes on exactly as if it had never stopped.
+that a kernel restored from a file goes on exactly as if it had never stopped. The filling
+samples run a second function on the same cells, which installs the filled kernel's code in
+the function the caller holds once the histories are full: a filled kernel never looks at the
+fill.
 
 >>> import numpy as np
 >>> from loopwatch.core.innovation import InnovationMonitor
@@ -121,7 +124,12 @@ def _source(monitor: InnovationMonitor) -> str:
     )
     var = f"{noise.sigma_w2!r} + {noise.alpha!r} * s" if lags else f"{noise.sigma_w2!r}"
     steps: list[str] = []
-    ratios: dict[str, list[str]] = {"variance": [], "mean": []}
+    held_lines: list[str] = []
+    # each kind's statistic (the larger ratio of its tests) is kept as the tests go: a clipped
+    # test's ratio is 0.0, which changes no larger one (all are >= 0), so it stores nothing
+    stat = {"variance": "sv", "mean": "sm"}
+    seen: set[str] = set()
+    i16 = "\n                "
     for i, t in enumerate(tests):
         if t.kind == "mean":
             # g + ((-z) - c) is g - (z + c) exactly: one negation fewer
@@ -130,22 +138,28 @@ def _source(monitor: InnovationMonitor) -> str:
         else:
             r = t.design if t.sign > 0 else 1.0 / t.design
             add = f"g_{i} += {-0.5 * math.log(r)!r} + {0.5 * (1.0 - 1.0 / r)!r} * zz"
+        v, ratio = stat[t.kind], f"g_{i} * {1.0 / t.h!r}"
+        if t.kind in seen:
+            clipped = ""
+            keep = [f"r = {ratio}", f"if r > {v}:", f"    {v} = r"]
+        else:
+            clipped = f"{i16}{v} = 0.0"
+            keep = [f"{v} = {ratio}"]
+            seen.add(t.kind)
+        held_lines += keep
         # the ratio before the restart, so that a crossing shows as a statistic above 1; a
         # statistic held at 0 cannot cross (h > 0), and its ratio is 0 * (1/h) = 0.0
         steps.append(f"""
             {add}
             if g_{i} < 0.0:
-                g_{i} = 0.0
-                r_{i} = 0.0
+                g_{i} = 0.0{clipped}
             else:
-                r_{i} = g_{i} * {1.0 / t.h!r}
+                {i16.join(keep)}
                 if g_{i} > {t.h!r}:
                     g_{i} = 0.0
                     alarm |= {1 << i}""")
-        ratios[t.kind].append(f"r_{i}")
-    held = "\n        ".join(f"r_{i} = g_{i} * {1.0 / t.h!r}" for i, t in enumerate(tests))
-    # a conditional, not max(): a call costs more than the comparison
-    stats = ", ".join(f"{a} if {a} > {b} else {b}" for a, b in ratios.values())
+    held = "\n        ".join(held_lines)
+    stats = ", ".join(stat.values())
     zero = [c for c in cells if c not in ("filled", "pu", "pr")]
     restore = "".join(
         f"\n        {c} = float(state[{c!r}])"
@@ -168,9 +182,12 @@ def _source(monitor: InnovationMonitor) -> str:
                 alarm = {OUTSIDE_TRAINING}
             {held_block}"""
     elif math.isfinite(monitor.variance_max):
-        tests_block = f"""
+        tests_block = (
+            f"""
         if tested and var > {monitor.variance_max!r}:
-            alarm = {OUTSIDE_TRAINING}""" + tests_block
+            alarm = {OUTSIDE_TRAINING}"""
+            + tests_block
+        )
     # the lists are cells of update() only where it reads them
     lists = "".join(
         f"\n        {c} = [float(v) for v in state[{c!r}]]"
