@@ -16,7 +16,7 @@ from loopwatch import Detector, LoopSpec, NotFittedError
 from loopwatch.core import kernel
 from loopwatch.core.estimation import estimate, marginal_nll
 from loopwatch.core.model import ArxModel, identify
-from loopwatch.core.undermodelling import lag_matrix, lagged_energy
+from loopwatch.core.undermodelling import lag_matrix, lagged_energy, lagged_energy_by_pieces
 from loopwatch.core.window import chi2_thresholds, scaled_thresholds, window_sums
 
 
@@ -73,6 +73,22 @@ def test_lagged_energy_is_the_direct_sum():
     lam, lags = 0.83, 7
     direct = [sum(lam**i * u2[k - i] for i in range(1, lags + 1) if k - i >= 0) for k in range(300)]
     assert np.allclose(lagged_energy(u2, lam, lags), direct, rtol=1e-13, atol=0)
+
+
+@pytest.mark.parametrize("lags", [1, 7, 8, 9, 16, 20, 33])
+@pytest.mark.parametrize("n", [0, 1, 2, 5, 17, 400])
+def test_lagged_energy_by_short_pieces_is_the_same_sum(lags, n):
+    # the record pass's energy: convolutions of at most 8 taps, shifted and added; every term
+    # is >= 0, so the other order of the sum moves it by a few units in the last place only
+    rng = np.random.default_rng(lags * 1000 + n)
+    u2 = rng.exponential(size=n) * np.repeat(10.0 ** rng.integers(-3, 3, size=n // 10 + 1), 10)[:n]
+    ref = lagged_energy(u2, 0.91, lags)
+    got = lagged_energy_by_pieces(u2, 0.91, lags)
+    assert got.shape == ref.shape
+    assert np.all(np.abs(got - ref) <= 8 * np.spacing(ref)), np.max(
+        np.abs(got - ref) / np.spacing(ref)
+    )
+    assert lagged_energy_by_pieces(u2, 0.91, 0).tolist() == [0.0] * n
 
 
 @pytest.mark.parametrize("lam", [0.3, 0.95, 0.999999])

@@ -40,7 +40,7 @@ from loopwatch.core.local import ScoreTest
 from loopwatch.core.model import ArxModel
 from loopwatch.core.noise import ArarxModel, identify_ararx, whiten
 from loopwatch.core.structure import Structure, select
-from loopwatch.core.undermodelling import lagged_energy
+from loopwatch.core.undermodelling import lagged_energy, lagged_energy_by_pieces
 from loopwatch.spec.loop import MAX_DELAY
 
 #: the tests that share the ARL0 of the combined monitor
@@ -106,7 +106,7 @@ class InnovationMonitor:
         uf = whiten(model.d, u - model.arx.u0)
         skip = max(0, lags - model.arx.lag)
         noise = estimate(e[skip:], uf, lags, estimator=estimator)
-        var = _variance(noise, uf, lags, model)[skip:]
+        var = _variance(noise, uf, lags, model, record=False)[skip:]
         z = e[skip:] / np.sqrt(var)
         share = (N_TESTS if score else len(sequential.TESTS)) * arl0
         calib = cal.calibrate(z, share / len(sequential.TESTS), seed=seed)
@@ -123,7 +123,9 @@ class InnovationMonitor:
         n, lag = len(yf), arx.lag
         e = fir(np.r_[1.0, arx.a], yf)[lag - len(arx.a) :]
         if arx.b:
-            e -= fir(np.r_[np.zeros(arx.nk), arx.b], uf)[lag - arx.nk - len(arx.b) + 1 :]
+            # B(q) q^-nk by its own taps on the delayed input: no products with the delay's zeros
+            nb = len(arx.b)
+            e -= fir(np.asarray(arx.b, float), uf[: n - arx.nk])[lag - arx.nk - nb + 1 :]
         assert len(e) == n - lag
         return uf, yf, e
 
@@ -279,9 +281,12 @@ def fir(taps: np.ndarray, x: np.ndarray) -> np.ndarray:
     return out
 
 
-def _variance(noise: NoiseEstimate, uf: np.ndarray, lags: int, model: ArarxModel) -> np.ndarray:
-    """``sigma_e2 + alpha * energy(u_f)`` aligned with the innovations."""
+def _variance(
+    noise: NoiseEstimate, uf: np.ndarray, lags: int, model: ArarxModel, record: bool = True
+) -> np.ndarray:
+    """``sigma_e2 + alpha * energy(u_f)`` aligned with the innovations; a record pass
+    (``record``) sums the energy by short pieces, a fit as its estimation did."""
     if lags == 0 or noise.alpha == 0.0:
         return np.full(len(uf) - model.arx.lag, noise.sigma_w2)
-    energy = lagged_energy(uf * uf, noise.lam, lags)
+    energy = (lagged_energy_by_pieces if record else lagged_energy)(uf * uf, noise.lam, lags)
     return noise.sigma_w2 + noise.alpha * energy[model.arx.lag :]

@@ -88,7 +88,12 @@ def _source(monitor: InnovationMonitor) -> str:
     )
 
     def past_u(j: int) -> str:
-        return "u" if j == 0 else (f"uring[pr - {j}]" if ring else f"u_{j}")
+        if j == 0:
+            return "u"
+        if not ring:
+            return f"u_{j}"
+        # the ring holds lag j at (pr - j) mod nr: lag nr is the slot pr itself, next written
+        return "uring[pr]" if j == nr else f"uring[pr - {j}]"
 
     eps = (
         "y"

@@ -172,8 +172,9 @@ class ScoreTest:
         cols = [(yf, lag - i, -1.0) for i in range(1, len(arx.a) + 1)]
         cols += [(uf, lag - arx.nk - j, 1.0) for j in range(len(arx.b))]
         sums = np.empty((nb, len(cols)))
+        col = np.empty(m)  # one product buffer for all directions: no fresh pages per direction
         for c, (x, start, sign) in enumerate(cols):
-            col = x[start : start + m] * w
+            np.multiply(x[start : start + m], w, out=col)
             sums[:, c] = col.reshape(nb, self.block).sum(axis=1)
             if sign < 0:
                 sums[:, c] *= -1.0

@@ -41,6 +41,31 @@ def lagged_energy(u2: np.ndarray, lam: float, lags: int, ahead: int = 0) -> np.n
     return np.convolve(u2, _taps(float(lam), lags))[:n]
 
 
+#: the longest kernel numpy convolves by its own unrolled loop (a longer one costs a BLAS dot
+#: call per output sample, far more than its multiplications)
+SHORT_TAPS = 8
+
+
+def lagged_energy_by_pieces(u2: np.ndarray, lam: float, lags: int) -> np.ndarray:
+    """:func:`lagged_energy` (``ahead = 0``) as the sum of convolutions of at most
+    :data:`SHORT_TAPS` taps each, shifted: the same terms summed in another order (equal to a
+    few units in the last place; every term is >= 0, so nothing cancels). For whole-record
+    passes; a fit keeps :func:`lagged_energy`, so that its estimates stay where they are."""
+    u2 = np.asarray(u2, float)
+    n = len(u2)
+    out = np.zeros(n)
+    if lags == 0 or n < 2:
+        return out
+    w = _taps(float(lam), lags)[1:]  # lambda^1.. : s(k) = sum_t w[t] u2(k - 1 - t)
+    for j in range(0, min(lags, n - 1), SHORT_TAPS):
+        part = np.convolve(u2[: n - 1 - j], w[j : j + SHORT_TAPS])[: n - 1 - j]
+        if j == 0:
+            out[1:] = part
+        else:
+            out[1 + j :] += part
+    return out
+
+
 @functools.lru_cache(maxsize=1024)
 def _taps(lam: float, lags: int) -> np.ndarray:
     """``[0, lambda^1, ..., lambda^L]`` (read-only; a detector's batches all use the same)."""
