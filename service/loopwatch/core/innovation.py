@@ -158,11 +158,12 @@ class InnovationMonitor:
         uf, yf, e = self._filtered(u, y)
         # one variance law serves z and the training-range check
         var = _variance(self.noise, uf, self.lags, self.model)
-        z = e / np.sqrt(var)
         lag = self.model.lag
         held = var > self.variance_max if self.hold_outside else None
         if held is not None and not held.any():
             held = None
+        # z in the variance's own buffer (the same operations): no fresh pages for two arrays
+        z = np.divide(e, np.sqrt(var, out=var), out=var)
         out = {t.name: [k + lag for k in t.alarms(z, held=held)] for t in self.calibration.tests}
         if self.score is not None:
             b = self.score.block
