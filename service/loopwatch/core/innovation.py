@@ -290,4 +290,8 @@ def _variance(
     if lags == 0 or noise.alpha == 0.0:
         return np.full(len(uf) - model.arx.lag, noise.sigma_w2)
     energy = (lagged_energy_by_pieces if record else lagged_energy)(uf * uf, noise.lam, lags)
-    return noise.sigma_w2 + noise.alpha * energy[model.arx.lag :]
+    # in the energy's own (fresh) buffer: the same two operations, no new arrays
+    var = energy[model.arx.lag :]
+    np.multiply(var, noise.alpha, out=var)
+    var += noise.sigma_w2
+    return var
