@@ -102,3 +102,26 @@ def test_a_kernel_restored_while_filling_hands_over_as_the_uninterrupted_one(str
         restored = build(mon, state)
         assert [restored(a, b) for a, b in zip(u[cut:], y[cut:])] == out[cut:]
     assert any(o[3] for o in out)  # the CUSUMs crossed, so the comparison covers restarts
+
+
+def test_a_filled_kernel_is_freed_without_the_cycle_collector():
+    # the filling kernel holds itself in a cell until it hands over: after that (and for a
+    # kernel restored filled) nothing but its caller keeps it alive
+    import gc
+    import weakref
+
+    from loopwatch.core.innovation_kernel import export
+
+    tr = plants.dc_motor(seed=4).run(3000)
+    mon = InnovationMonitor.fit(tr.u, tr.y, arl0=1e5, score=False)
+    gc.disable()
+    try:
+        kernels = [build(mon), build(mon)]
+        for a, b in zip(tr.u[:50].tolist(), tr.y[:50].tolist()):
+            kernels[0](a, b)
+        kernels[1] = build(mon, export(kernels[0]))
+        refs = [weakref.ref(k) for k in kernels]
+        del kernels
+        assert [r() for r in refs] == [None, None]
+    finally:
+        gc.enable()

@@ -237,12 +237,15 @@ def factory(state):
         {i8.join(shifts)}
         if filled == {m.lag}:
             update.__code__ = run
+            update = run = None  # no cycle through the kernel's own cell once it is filled
         return nan, nan, nan, 0, nan, nan
 
-    run = update.__code__
+    kernel, run = update, update.__code__
     if filled < {m.lag}:
-        update.__code__ = fill.__code__
-    return update
+        kernel.__code__ = fill.__code__
+    else:
+        update = run = None
+    return kernel
 """
 
 
