@@ -76,9 +76,8 @@ def test_a_ring_state_of_an_older_kernel_goes_on_in_named_cells():
     "structure",
     [None, {"na": 1, "nb": 2, "nk": 40, "nd": 4}, {"na": 2, "nb": 1, "nk": 1, "nd": 0}],
 )
-def test_a_kernel_restored_while_filling_hands_over_as_the_uninterrupted_one(structure):
-    # the filling function installs the filled one's code in the function the caller holds:
-    # both must read the same cells, from a fresh kernel or from a state saved mid-fill
+def test_a_kernel_restored_while_filling_goes_on_as_the_uninterrupted_one(structure):
+    # from a state saved while the histories fill, the filling and then the testing go on
     from loopwatch.core.innovation_kernel import export
 
     loop = regulating_fopdt(seed=23)
@@ -89,39 +88,14 @@ def test_a_kernel_restored_while_filling_hands_over_as_the_uninterrupted_one(str
     u, y = test.u.tolist(), test.y.tolist()
     lag = mon.model.lag
     whole = build(mon)
-    filling_code = whole.__code__
     out = [whole(a, b) for a, b in zip(u, y)]
-    assert whole.__code__ is not filling_code  # handed over
     assert all(math.isnan(o[2]) for o in out[:lag]) and not math.isnan(out[lag][2])
     for cut in {1, lag // 2, lag - 1}:
         first = build(mon)
         for a, b in zip(u[:cut], y[:cut]):
             first(a, b)
         state = export(first)
-        assert int(state["filled"]) == cut and "update" not in state and "run" not in state
+        assert int(state["filled"]) == cut
         restored = build(mon, state)
         assert [restored(a, b) for a, b in zip(u[cut:], y[cut:])] == out[cut:]
     assert any(o[3] for o in out)  # the CUSUMs crossed, so the comparison covers restarts
-
-
-def test_a_filled_kernel_is_freed_without_the_cycle_collector():
-    # the filling kernel holds itself in a cell until it hands over: after that (and for a
-    # kernel restored filled) nothing but its caller keeps it alive
-    import gc
-    import weakref
-
-    from loopwatch.core.innovation_kernel import export
-
-    tr = plants.dc_motor(seed=4).run(3000)
-    mon = InnovationMonitor.fit(tr.u, tr.y, arl0=1e5, score=False)
-    gc.disable()
-    try:
-        kernels = [build(mon), build(mon)]
-        for a, b in zip(tr.u[:50].tolist(), tr.y[:50].tolist()):
-            kernels[0](a, b)
-        kernels[1] = build(mon, export(kernels[0]))
-        refs = [weakref.ref(k) for k in kernels]
-        del kernels
-        assert [r() for r in refs] == [None, None]
-    finally:
-        gc.enable()

@@ -19,10 +19,7 @@ sample with ``tested=False`` (manual, after a gap) carries the filters on and le
 CUSUMs where they are (its statistics are theirs, its mask 0). Like the paper's kernel it is
 generated Python for the model's orders, so that the arithmetic is plain float operations on
 local cells; :func:`export` reads the cells into plain data that :func:`build` takes back, so
-that a kernel restored from a file goes on exactly as if it had never stopped. The filling
-samples run a second function on the same cells, which installs the filled kernel's code in
-the function the caller holds once the histories are full: a filled kernel never looks at the
-fill.
+that a kernel restored from a file goes on exactly as if it had never stopped.
 
 >>> import numpy as np
 >>> from loopwatch.core.innovation import InnovationMonitor
@@ -58,9 +55,6 @@ OUTSIDE_TRAINING = 1 << len(sequential.TESTS)
 #: past inputs beyond the noise filter's kept in named cells before a ring takes over: a shift
 #: is one load and one store, the ring's index arithmetic about eight
 NAMED_EXTRA = 8
-#: cells of a kernel that are not its state: itself and the filled kernel's code, which the
-#: filling kernel installs in itself once the histories are full (no fill check per sample)
-_HANDOVER = ("update", "run")
 
 
 def _source(monitor: InnovationMonitor) -> str:
@@ -199,15 +193,7 @@ def _source(monitor: InnovationMonitor) -> str:
         for c, used in (("er", bool(lags)), ("uring", ring))
         if used
     )
-    # both functions declare the same cells (in the same order), so that one's code can run
-    # on the other's closure: the filling kernel hands over to the filled one by its code
-    free = ", ".join(cells + list(_HANDOVER))
-    head = f"""nonlocal {free}
-        if (u + y) * 0.0 != 0.0:
-            raise ValueError(f"non-finite sample u={{u!r}}, y={{y!r}}")
-        u -= {arx.u0!r}
-        y -= {arx.y0!r}
-        eps = {eps}"""
+    i12 = i8 + "    "
     return f"""
 def factory(state):
     {" = ".join(zero)} = 0.0
@@ -217,7 +203,20 @@ def factory(state):
     if state is not None:{restore}{lists}
 
     def update(u, y, tested=True):
-        {head}
+        nonlocal {", ".join(cells)}
+        if (u + y) * 0.0 != 0.0:
+            raise ValueError(f"non-finite sample u={{u!r}}, y={{y!r}}")
+        u -= {arx.u0!r}
+        y -= {arx.y0!r}
+        eps = {eps}
+        if filled < {m.lag}:
+            # the histories fill; u_f and eps are zero where the record has no history for them
+            uf = {uf} if filled >= {nd} else 0.0
+            if filled < {arx.lag}:
+                eps = 0.0{energy.replace(i8, i12)}
+            filled += 1
+            {i12.join(shifts)}
+            return nan, nan, nan, 0, nan, nan
         uf = {uf}
         e = {e}
         var = {var}{energy}
@@ -227,25 +226,7 @@ def factory(state):
         alarm = 0{tests_block}
         return e, var, z, alarm, {stats}
 
-    def fill(u, y, tested=True):
-        # the histories fill; u_f and eps are zero where the record has no history for them
-        {head}
-        uf = {uf} if filled >= {nd} else 0.0
-        if filled < {arx.lag}:
-            eps = 0.0{energy}
-        filled += 1
-        {i8.join(shifts)}
-        if filled == {m.lag}:
-            update.__code__ = run
-            update = run = None  # no cycle through the kernel's own cell once it is filled
-        return nan, nan, nan, 0, nan, nan
-
-    kernel, run = update, update.__code__
-    if filled < {m.lag}:
-        kernel.__code__ = fill.__code__
-    else:
-        update = run = None
-    return kernel
+    return update
 """
 
 
@@ -283,5 +264,4 @@ def export(update: InnovationStep) -> InnovationState:
     return {
         name: list(c.cell_contents) if type(c.cell_contents) is list else c.cell_contents
         for name, c in zip(code.co_freevars, cells)
-        if name not in _HANDOVER
     }
