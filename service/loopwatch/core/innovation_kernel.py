@@ -82,7 +82,12 @@ def _source(monitor: InnovationMonitor) -> str:
     )
 
     def past_u(j: int) -> str:
-        return "u" if j == 0 else (f"uring[pr - {j}]" if ring else f"u_{j}")
+        if j == 0:
+            return "u"
+        if not ring:
+            return f"u_{j}"
+        # the ring holds lag j at (pr - j) mod nr: lag nr is the slot pr itself, next written
+        return "uring[pr]" if j == nr else f"uring[pr - {j}]"
 
     eps = (
         "y"
@@ -101,7 +106,7 @@ def _source(monitor: InnovationMonitor) -> str:
     )
     if ring:
         shifts += ["uring[pr] = u", "pr += 1", f"if pr == {nr}:", "    pr = 0"]
-    i8, i12 = "\n        ", "\n            "
+    i8 = "\n        "
     energy = (
         f"""
         uu = uf * uf
@@ -118,29 +123,42 @@ def _source(monitor: InnovationMonitor) -> str:
     )
     var = f"{noise.sigma_w2!r} + {noise.alpha!r} * s" if lags else f"{noise.sigma_w2!r}"
     steps: list[str] = []
-    ratios: dict[str, list[str]] = {"variance": [], "mean": []}
+    held_lines: list[str] = []
+    # each kind's statistic (the larger ratio of its tests) is kept as the tests go: a clipped
+    # test's ratio is 0.0, which changes no larger one (all are >= 0), so it stores nothing
+    stat = {"variance": "sv", "mean": "sm"}
+    seen: set[str] = set()
+    i16 = "\n                "
     for i, t in enumerate(tests):
         if t.kind == "mean":
-            inc = f"{'' if t.sign > 0 else '-'}z - {0.5 * t.design!r}"
+            # g + ((-z) - c) is g - (z + c) exactly: one negation fewer
+            add = f"g_{i} {'+' if t.sign > 0 else '-'}= z {'-' if t.sign > 0 else '+'} "
+            add += repr(0.5 * t.design)
         else:
             r = t.design if t.sign > 0 else 1.0 / t.design
-            inc = f"{-0.5 * math.log(r)!r} + {0.5 * (1.0 - 1.0 / r)!r} * zz"
+            add = f"g_{i} += {-0.5 * math.log(r)!r} + {0.5 * (1.0 - 1.0 / r)!r} * zz"
+        v, ratio = stat[t.kind], f"g_{i} * {1.0 / t.h!r}"
+        if t.kind in seen:
+            clipped = ""
+            keep = [f"r = {ratio}", f"if r > {v}:", f"    {v} = r"]
+        else:
+            clipped = f"{i16}{v} = 0.0"
+            keep = [f"{v} = {ratio}"]
+            seen.add(t.kind)
+        held_lines += keep
         # the ratio before the restart, so that a crossing shows as a statistic above 1; a
         # statistic held at 0 cannot cross (h > 0), and its ratio is 0 * (1/h) = 0.0
         steps.append(f"""
-            g_{i} += {inc}
+            {add}
             if g_{i} < 0.0:
-                g_{i} = 0.0
-                r_{i} = 0.0
+                g_{i} = 0.0{clipped}
             else:
-                r_{i} = g_{i} * {1.0 / t.h!r}
+                {i16.join(keep)}
                 if g_{i} > {t.h!r}:
                     g_{i} = 0.0
                     alarm |= {1 << i}""")
-        ratios[t.kind].append(f"r_{i}")
-    held = "\n        ".join(f"r_{i} = g_{i} * {1.0 / t.h!r}" for i, t in enumerate(tests))
-    # a conditional, not max(): a call costs more than the comparison
-    stats = ", ".join(f"{a} if {a} > {b} else {b}" for a, b in ratios.values())
+    held = "\n        ".join(held_lines)
+    stats = ", ".join(stat.values())
     zero = [c for c in cells if c not in ("filled", "pu", "pr")]
     restore = "".join(
         f"\n        {c} = float(state[{c!r}])"
@@ -148,20 +166,34 @@ def _source(monitor: InnovationMonitor) -> str:
         else f"\n        {c} = int(state[{c!r}])"
         for c in cells
     )
-    hold = "\n            tested = False" if monitor.hold_outside else ""
-    outside = (
-        f"""
+    reindent = chr(10) + "        "
+    held_block = held.replace(reindent, reindent + "    ")
+    tests_block = f"""
+        if tested:{"".join(steps)}
+        else:
+            {held_block}"""
+    if math.isfinite(monitor.variance_max) and monitor.hold_outside:
+        # one look at tested on the common path; the held samples take the rare branch
+        tests_block = f"""
+        if tested and not var > {monitor.variance_max!r}:{"".join(steps)}
+        else:
+            if tested:
+                alarm = {OUTSIDE_TRAINING}
+            {held_block}"""
+    elif math.isfinite(monitor.variance_max):
+        tests_block = (
+            f"""
         if tested and var > {monitor.variance_max!r}:
-            alarm = {OUTSIDE_TRAINING}{hold}"""
-        if math.isfinite(monitor.variance_max)
-        else ""
-    )
+            alarm = {OUTSIDE_TRAINING}"""
+            + tests_block
+        )
     # the lists are cells of update() only where it reads them
     lists = "".join(
         f"\n        {c} = [float(v) for v in state[{c!r}]]"
         for c, used in (("er", bool(lags)), ("uring", ring))
         if used
     )
+    i12 = i8 + "    "
     return f"""
 def factory(state):
     {" = ".join(zero)} = 0.0
@@ -191,10 +223,7 @@ def factory(state):
         {i8.join(shifts)}
         z = e / sqrt(var)
         zz = z * z
-        alarm = 0{outside}
-        if tested:{"".join(steps)}
-        else:
-            {held.replace(chr(10) + "        ", chr(10) + "            ")}
+        alarm = 0{tests_block}
         return e, var, z, alarm, {stats}
 
     return update
