@@ -106,7 +106,7 @@ def _source(monitor: InnovationMonitor) -> str:
     )
     if ring:
         shifts += ["uring[pr] = u", "pr += 1", f"if pr == {nr}:", "    pr = 0"]
-    i8 = "\n        "
+    i8, i12 = "\n        ", "\n            "
     energy = (
         f"""
         uu = uf * uf
@@ -157,7 +157,7 @@ def _source(monitor: InnovationMonitor) -> str:
                 if g_{i} > {t.h!r}:
                     g_{i} = 0.0
                     alarm |= {1 << i}""")
-    held = "\n        ".join(held_lines)
+    held = i8.join(held_lines)
     stats = ", ".join(stat.values())
     zero = [c for c in cells if c not in ("filled", "pu", "pr")]
     restore = "".join(
@@ -166,8 +166,7 @@ def _source(monitor: InnovationMonitor) -> str:
         else f"\n        {c} = int(state[{c!r}])"
         for c in cells
     )
-    reindent = chr(10) + "        "
-    held_block = held.replace(reindent, reindent + "    ")
+    held_block = held.replace(i8, i12)
     tests_block = f"""
         if tested:{"".join(steps)}
         else:
@@ -193,7 +192,6 @@ def _source(monitor: InnovationMonitor) -> str:
         for c, used in (("er", bool(lags)), ("uring", ring))
         if used
     )
-    i12 = i8 + "    "
     return f"""
 def factory(state):
     {" = ".join(zero)} = 0.0
