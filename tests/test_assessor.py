@@ -259,3 +259,34 @@ def test_plain_single_samples_wait_in_a_list_and_reach_the_ring_exactly(horizon)
     one.add(float(t[-1]) + 1.0, 0.5, 0.5, manual=True)
     block.extend([float(t[-1]) + 1.0], [0.5], [0.5], [True])
     _snapshots_equal(one, block)
+
+
+def test_a_check_that_finds_no_refresh_due_still_empties_the_single_samples_list():
+    # the daemon checks every loop once a second: a slow loop's waiting samples go into the
+    # ring then, instead of piling up as float objects until the list's limit
+    from loopwatch.monitor.runner import LoopRunner
+    from loopwatch.wire import SampleBlock
+
+    spec = LoopSpec.model_validate(
+        {
+            "id": "a/b",
+            "samples": "plant/a/b",
+            "model": {"na": 1, "nb": 1, "nk": 1},
+            "test": {"window": 50},
+            "training": {"samples": 400},
+            "assess": {"enabled": True, "horizon": 3600, "every": 300},
+        }
+    )
+    rng = np.random.default_rng(8)
+    u = rng.standard_normal(500)
+    y = np.convolve(u, [0.0, 0.5, 0.35])[:500] + 0.1 * rng.standard_normal(500)
+    t = np.arange(500.0)
+    runner = LoopRunner(spec, "d")
+    runner.feed(SampleBlock(t[:400], u[:400], y[:400], None, None, True))
+    runner.commission(runner.train())
+    assert runner.state == "monitoring" and runner.assessor is not None
+    for k in range(400, 410):
+        assert runner.fast_single(float(t[k]), float(u[k]), float(y[k])) is not None
+    assert runner.assessor._pending  # the fast path's samples wait in the list
+    assert runner.assessment_due() is None  # no full horizon yet
+    assert not runner.assessor._pending

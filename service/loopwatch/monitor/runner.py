@@ -986,10 +986,15 @@ class LoopRunner:
             )
 
     def assessment_due(self) -> Snapshot | None:
-        """A copy of the assessments' horizon when a refresh is due, else None."""
+        """A copy of the assessments' horizon when a refresh is due, else None (the single
+        samples waiting for the ring go into it: this check, once a second, keeps that list
+        short)."""
         with self.lock:
             a = self.assessor
-            return a.snapshot() if a is not None and not self.closed and a.due else None
+            if a is None or self.closed:
+                return None
+            a.flush()
+            return a.snapshot() if a.due else None
 
     def assessed(self, result: dict[str, Any] | None) -> Output:
         """Keep the assessments computed from a snapshot; the changed verdicts are loop events."""
