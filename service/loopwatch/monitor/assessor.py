@@ -47,8 +47,8 @@ from loopwatch.spec import AssessSpec
 
 #: plain single samples kept in a list before they go into the ring as one block: a list's
 #: append is the cheapest store on the sample path (benchmarks/README.md, "Loop assessments");
-#: the daemon's once-a-second refresh check empties it, so only a loop of more samples a second
-#: than this holds a full one (about 100 KB of float objects)
+#: the daemon's once-a-second refresh check (``LoopRunner.assessment_due``) empties it, so only
+#: a loop of more samples a second than this holds a full one (about 100 KB of float objects)
 PENDING = 1024
 
 
@@ -196,7 +196,8 @@ class Assessor:
         if n == 0:
             return
         self.flush()
-        keep = slice(max(0, n - size), n)  # a block longer than the ring: its last samples
+        skipped = max(0, n - size)  # a block longer than the ring: the samples its last overwrite
+        keep = slice(skipped, n)
         if r is not None and self._r is None:
             self._with_r()
         cols: list[Any] = [
@@ -206,7 +207,6 @@ class Assessor:
         ]
         if self._r is not None:
             cols.append(np.nan if r is None else np.asarray(r, np.float32)[keep])
-        skipped = n - min(n, size)  # the samples the kept ones overwrite
         self._count += skipped
         self._next = (self._next + skipped) % size
         self._store(n - skipped, cols)
