@@ -45,6 +45,9 @@ pytestmark = pytest.mark.zenoh
 TRAIN, WINDOW = 300, 50  # the DC motor trains in a moment with these
 BLOCK = zenoh.CongestionControl.BLOCK
 QUIET = 0.5  # seconds a "nothing more comes" check waits, after the positive one
+# seconds a positive wait may take: generous, since it returns as soon as it holds, and a CI
+# machine at a load of 9 took more than 10 s where a quiet one takes 1
+WAIT = 30.0
 BAD_LOG_EVENTS = (
     "loop_held_twice",
     "callback_failed",
@@ -151,7 +154,7 @@ def train(session, loops, traces, stop: int = TRAIN + 100) -> None:
         try:
             wait_for(
                 lambda pub=pub: pub.matching_status.matching,
-                timeout=5,
+                timeout=WAIT,
                 what=f"a subscriber of {loop}",
             )
             put_batches(pub, traces[loop], 0, stop)
@@ -193,7 +196,9 @@ def test_a_shard_pins_its_area_and_its_loops_fall_back_when_its_daemon_stops(tmp
     c = cl.daemon("C", reg)
     ds = (a, b, c)
     expected = {**{loop: "A" for loop in AREA1}, **split}
-    wait_for(lambda: placed_as(ds, expected), timeout=5, what="A runs area1, B and C split area2")
+    wait_for(
+        lambda: placed_as(ds, expected), timeout=WAIT, what="A runs area1, B and C split area2"
+    )
     assert set(a.loops) == set(AREA1)
     assert set(b.loops) | set(c.loops) == set(AREA2) and set(b.loops) and set(c.loops)
     # every daemon knows every loop and every daemon's shard
@@ -206,14 +211,14 @@ def test_a_shard_pins_its_area_and_its_loops_fall_back_when_its_daemon_stops(tmp
     stopped = time.monotonic()
     a.stop()
     after = {**fallback, **split}
-    wait_for(lambda: placed_as((b, c), after), timeout=5, what="area1 falls back to B and C")
+    wait_for(lambda: placed_as((b, c), after), timeout=WAIT, what="area1 falls back to B and C")
     fell_back = time.monotonic() - stopped
     assert all(d.members.shards == {"B": None, "C": None} for d in (b, c))
     # from A's final (released) states, not from scratch (the counter moves just after the
     # loop is in ``loops``: waited for, not read at once)
     wait_for(
         lambda: b.counters["taken_over"] + c.counters["taken_over"] - taken == len(AREA1),
-        timeout=2,
+        timeout=WAIT,
         what="area1 taken over from A's copies",
     )
     holds(
@@ -260,7 +265,7 @@ def test_a_registration_is_applied_by_every_daemon_run_by_its_owner_and_announce
     ds = (a, b)
     wait_for(
         lambda: all(set(d.members.shards) == {"A", "B"} for d in ds),
-        timeout=5,
+        timeout=WAIT,
         what="each sees the other",
     )
     tool = cl.client()
@@ -270,12 +275,12 @@ def test_a_registration_is_applied_by_every_daemon_run_by_its_owner_and_announce
     for loop in loops:
         tool.put(wire.registry_key(loop), registration(loop))
     wait_for(
-        lambda: all(set(d.applied) == set(loops) for d in ds), timeout=5, what="applied by both"
+        lambda: all(set(d.applied) == set(loops) for d in ds), timeout=WAIT, what="applied by both"
     )
-    wait_for(lambda: placed_as(ds, owners), timeout=5, what="each loop run by its owner only")
+    wait_for(lambda: placed_as(ds, owners), timeout=WAIT, what="each loop run by its owner only")
     wait_for(
         lambda: len(events.messages(event="registered")) >= len(loops),
-        timeout=5,
+        timeout=WAIT,
         what="registered events",
     )
     holds(
@@ -296,10 +301,12 @@ def test_a_registration_is_applied_by_every_daemon_run_by_its_owner_and_announce
 
     # an invalid entry: rejected by both, announced once, applied by neither
     tool.put(wire.registry_key(bad), registration(bad, window=0))
-    wait_for(lambda: events.messages(loop=bad, event="rejected"), timeout=5, what="the rejection")
+    wait_for(
+        lambda: events.messages(loop=bad, event="rejected"), timeout=WAIT, what="the rejection"
+    )
     wait_for(
         lambda: all(d.counters["registrations_rejected"] == 1 for d in ds),
-        timeout=5,
+        timeout=WAIT,
         what="both daemons refused it",
     )
     holds(lambda: len(events.messages(loop=bad)) == 1, QUIET, "one event of the bad entry")
@@ -317,12 +324,12 @@ def test_a_registration_is_applied_by_every_daemon_run_by_its_owner_and_announce
         tool.delete(wire.registry_key(loop))
     wait_for(
         lambda: all(not set(gone) & set(d.applied) for d in ds),
-        timeout=5,
+        timeout=WAIT,
         what="unregistered on both",
     )
     wait_for(
         lambda: len(events.messages(event="unregistered")) >= len(gone),
-        timeout=5,
+        timeout=WAIT,
         what="unregistered events",
     )
     holds(
@@ -353,18 +360,20 @@ def test_a_daemon_joining_after_a_zenoh_registration_leaves_no_loop_unrun(tmp_pa
     tool = cl.client()
     for loop in loops:
         tool.put(wire.registry_key(loop), registration(loop))
-    wait_for(lambda: set(a.loops) == set(loops), timeout=5, what="A runs every registered loop")
+    wait_for(lambda: set(a.loops) == set(loops), timeout=WAIT, what="A runs every registered loop")
     b = cl.daemon("B")
     wait_for(
         lambda: "B" in a.members.shards and "A" in b.members.shards,
-        timeout=3,
+        timeout=WAIT,
         what="A and B see each other",
     )
     # A acts upon B's arrival: B takes the loops that hash to it
-    wait_for(lambda: placed_as((a, b), owners), timeout=5, what="each loop on its owner")
+    wait_for(lambda: placed_as((a, b), owners), timeout=WAIT, what="each loop on its owner")
     # whoever runs them: each registered loop on exactly one daemon, and listed once
     wait_for(
-        lambda: set(running((a, b))) == set(loops), timeout=3, what="every registered loop running"
+        lambda: set(running((a, b))) == set(loops),
+        timeout=WAIT,
+        what="every registered loop running",
     )
     assert all(len(ds) == 1 for ds in running((a, b)).values()), running((a, b))
     assert sorted(k for k, _ in registry_replies(tool)) == sorted(
@@ -399,7 +408,7 @@ def test_a_late_joiner_learns_the_states_and_takes_over_without_retraining(tmp_p
             and a.loops[loop].runner.counters["samples"] == TRAIN + 100
             for loop in loops
         ),
-        timeout=10,
+        timeout=WAIT,
         what="every loop monitoring on A",
     )
     thresholds = {loop: a.loops[loop].runner.detector.thresholds for loop in loops}
@@ -415,10 +424,10 @@ def test_a_late_joiner_learns_the_states_and_takes_over_without_retraining(tmp_p
         state = msgpack.unpackb(data, raw=False, strict_map_key=False)
         assert state["state"] == "monitoring" and state["counters"]["samples"] == TRAIN + 100
         assert state["detector"] is not None
-    wait_for(lambda: placed_as((a, b), owners), timeout=5, what="B takes its share")
+    wait_for(lambda: placed_as((a, b), owners), timeout=WAIT, what="B takes its share")
     wait_for(
         lambda: b.counters["taken_over"] == len(moved) and a.counters["handed_over"] == len(moved),
-        timeout=2,
+        timeout=WAIT,
         what="handed over by A, taken over by B",
     )
     assert all(loop in b.replicas for loop in kept), "the copies of A's loops stay"
@@ -440,14 +449,16 @@ def test_a_late_joiner_learns_the_states_and_takes_over_without_retraining(tmp_p
             runner_of((a, b), loop) and runner_of((a, b), loop).counters["samples"] == 450
             for loop in loops
         ),
-        timeout=5,
+        timeout=WAIT,
         what="450 samples counted on every loop",
     )
     counted = {loop: _counters(runner_of((a, b), loop)) for loop in loops}
 
     a.stop()  # graceful: the final states, released, then the token goes
     wait_for(
-        lambda: placed_as((b,), {loop: "B" for loop in loops}), timeout=5, what="B runs every loop"
+        lambda: placed_as((b,), {loop: "B" for loop in loops}),
+        timeout=WAIT,
+        what="B runs every loop",
     )
     for loop in loops:
         r = b.loops[loop].runner
@@ -470,12 +481,12 @@ def test_a_late_joiner_learns_the_states_and_takes_over_without_retraining(tmp_p
         )
     wait_for(
         lambda: all(b.loops[loop].runner.counters["samples"] == 500 for loop in loops),
-        timeout=5,
+        timeout=WAIT,
         what="B counts on from A's 450",
     )
     wait_for(
         lambda: all(450.0 in [t for r in stats.of(loop, "B") for t in r[3]] for loop in loops),
-        timeout=5,
+        timeout=WAIT,
         what="B's stats of the last batch",
     )
     for loop in loops:
@@ -549,7 +560,7 @@ def test_a_daemon_joining_while_data_flows_makes_no_sample_processed_twice_nor_l
     cl = cluster
     a = cl.daemon("A", reg, flush_interval=1.0)
     b = cl.daemon("B", reg, flush_interval=1.0)
-    wait_for(lambda: placed_as((a, b), two), timeout=5, what="A and B share the loops")
+    wait_for(lambda: placed_as((a, b), two), timeout=WAIT, what="A and B share the loops")
     tool = cl.client()
     stats = Stats(tool)
     cl.closers.append(stats.close)
@@ -557,22 +568,22 @@ def test_a_daemon_joining_while_data_flows_makes_no_sample_processed_twice_nor_l
     train(tool, loops, traces)
     wait_for(
         lambda: all(runner_of((a, b), loop).state == "monitoring" for loop in loops),
-        timeout=10,
+        timeout=WAIT,
         what="every loop monitoring",
     )
     streamer = Streamer(tool, traces)
     cl.closers.append(streamer.close)
     streamer.start()
-    wait_for(lambda: len(streamer.sent) >= RATE, timeout=10, what="a second's samples streamed")
+    wait_for(lambda: len(streamer.sent) >= RATE, timeout=WAIT, what="a second's samples streamed")
     handed = a.counters["handed_over"] + b.counters["handed_over"]  # B's share, when B started
     joined = time.monotonic()
     c = cl.daemon("C", reg, flush_interval=1.0)
-    wait_for(lambda: placed_as((a, b, c), three), timeout=5, what="C takes its share")
+    wait_for(lambda: placed_as((a, b, c), three), timeout=WAIT, what="C takes its share")
     placed = time.monotonic()
     moved_by = placed - joined
     wait_for(
         lambda: sum(when >= placed for when, _ in streamer.sent) >= 1.5 * RATE,
-        timeout=10,
+        timeout=WAIT,
         what="1.5 s of samples streamed after the handover",
     )
     streamer.close()
@@ -586,7 +597,7 @@ def test_a_daemon_joining_while_data_flows_makes_no_sample_processed_twice_nor_l
         return all(len(stats.times(loop)) >= len(expected) for loop in loops)
 
     with contextlib.suppress(AssertionError):
-        wait_for(complete, timeout=10, what="every sample's stats")
+        wait_for(complete, timeout=WAIT, what="every sample's stats")
     holds(lambda: not stats.twice(), 0.3, "each sample's stats once", explain=stats.twice)
 
     report = {
@@ -669,7 +680,7 @@ def test_only_a_daemon_identity_may_publish_a_loops_state(site, tmp_path):
         forge(probe, "probe")
         wait_for(
             lambda: "area1/probe" in d.replicas,
-            timeout=3,
+            timeout=WAIT,
             what="the daemon identity's state at the daemon",
         )
         holds(
@@ -690,13 +701,13 @@ def test_two_daemons_on_the_secured_site_share_the_loop(site, tmp_path):
             d.start()
         wait_for(
             lambda: all(set(d.members.shards) == {"sec1", "sec2"} for d in ds),
-            timeout=3,
+            timeout=WAIT,
             what="each daemon sees the other",
         )
         owner = assign([SECURE_LOOP], ["sec1", "sec2"])[SECURE_LOOP]
         wait_for(
             lambda: placed_as(ds, {SECURE_LOOP: owner}),
-            timeout=3,
+            timeout=WAIT,
             what="the loop on its owner only",
         )
     finally:
