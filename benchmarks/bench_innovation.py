@@ -12,6 +12,7 @@ Targets (issue 11):
 
 All on the loop in regulation (``sim.regulation.regulating_fopdt``), whose selected structure is
 reported; ``update`` also on a model with a 40-sample dead time (the kernel's ring path).
+``--input`` gives the undermodelling term's form (default ``level``, the spec's).
 
     python benchmarks/bench_innovation.py            # ~1 min
     python benchmarks/bench_innovation.py --quick    # smoke run
@@ -37,19 +38,20 @@ PROCESS_TARGET_NS = 150.0
 FIT_TARGET_MS = 300.0
 
 
-def fitted(seed: int, structure=None):
+def fitted(seed: int, structure=None, change: bool = False):
     from loopwatch.core.innovation import InnovationMonitor
     from loopwatch.sim.regulation import regulating_fopdt
 
     loop = regulating_fopdt(seed=seed)
     tr = loop.run(5000)
-    return InnovationMonitor.fit(tr.u, tr.y, arl0=604_800, structure=structure), loop
+    mon = InnovationMonitor.fit(tr.u, tr.y, arl0=604_800, structure=structure, input_change=change)
+    return mon, loop
 
 
-def bench_update(structure, n: int, repeats: int) -> dict:
+def bench_update(structure, n: int, repeats: int, change: bool) -> dict:
     from loopwatch.core.innovation_kernel import build
 
-    mon, loop = fitted(1, structure)
+    mon, loop = fitted(1, structure, change)
     test = loop.run(n)
     pairs = list(zip(test.u.tolist(), test.y.tolist()))
     update = build(mon)
@@ -88,8 +90,8 @@ def bench_update(structure, n: int, repeats: int) -> dict:
     }
 
 
-def bench_process(n: int, repeats: int) -> dict:
-    mon, loop = fitted(2)
+def bench_process(n: int, repeats: int, change: bool) -> dict:
+    mon, loop = fitted(2, change=change)
     test = loop.run(n)
     times = []
     for _ in range(repeats):
@@ -106,7 +108,7 @@ def bench_process(n: int, repeats: int) -> dict:
     }
 
 
-def bench_fit(repeats: int) -> dict:
+def bench_fit(repeats: int, change: bool) -> dict:
     from loopwatch.core.innovation import InnovationMonitor
     from loopwatch.sim.regulation import regulating_fopdt
 
@@ -114,7 +116,7 @@ def bench_fit(repeats: int) -> dict:
     times = []
     for tr in records:
         t0 = time.perf_counter()
-        InnovationMonitor.fit(tr.u, tr.y, arl0=604_800)
+        InnovationMonitor.fit(tr.u, tr.y, arl0=604_800, input_change=change)
         times.append((time.perf_counter() - t0) * 1e3)
         log(f"fit {len(times)}/{repeats}: {times[-1]:.0f} ms")
     med = median(times)
@@ -131,7 +133,14 @@ def bench_fit(repeats: int) -> dict:
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--quick", action="store_true")
+    p.add_argument(
+        "--input",
+        choices=("level", "change"),
+        default="level",
+        help="undermodelling.input (default level, the spec's)",
+    )
     args = p.parse_args(argv)
+    change = args.input == "change"
     started = time.perf_counter()
     n_up, r_up = (20_000, 3) if args.quick else (100_000, 9)
     n_pr, r_pr = (100_000, 2) if args.quick else (1_000_000, 5)
@@ -139,12 +148,13 @@ def main(argv=None) -> int:
     result = {
         "environment": environment(),
         "load_average_start": load_average(),
+        "undermodelling_input": args.input,
         "update": {
-            "auto": bench_update(None, n_up, r_up),
-            "dead_time_40": bench_update({"na": 1, "nb": 2, "nk": 40, "nd": 4}, n_up, r_up),
+            "auto": bench_update(None, n_up, r_up, change),
+            "dead_time_40": bench_update({"na": 1, "nb": 2, "nk": 40, "nd": 4}, n_up, r_up, change),
         },
-        "process": bench_process(n_pr, r_pr),
-        "fit": bench_fit(r_fit),
+        "process": bench_process(n_pr, r_pr, change),
+        "fit": bench_fit(r_fit, change),
     }
     result["load_average_end"] = load_average()
     result["seconds"] = time.perf_counter() - started

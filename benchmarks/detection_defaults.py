@@ -41,7 +41,7 @@ def main(argv=None) -> int:
     }
     train = specs["window"].training.samples  # the registry's default
     counts: dict[str, list[int]] = {m: [] for m in METHODS}
-    failed = []
+    failed, not_alarming = [], []
     for seed in range(args.seeds):
         tr = regulating_fopdt(seed=1000 + seed).run(train)
         try:
@@ -49,6 +49,9 @@ def main(argv=None) -> int:
         except RuntimeError as exc:  # training_failed: reported, not counted
             failed.append({"seed": seed, "reason": str(exc)})
             continue
+        if str(state.get("reason") or "").startswith("not alarming"):
+            # counted (as 0 raised, which it is), and listed with its reason
+            not_alarming.append({"seed": seed, "reason": state["reason"]})
         det = Detector(specs["window"]).fit(tr.u, tr.y)
         test = regulating_fopdt(seed=2000 + seed).run(args.samples)
         counts["window"].append(len(window_raised(det, test.u, test.y)))
@@ -64,6 +67,7 @@ def main(argv=None) -> int:
         "seeds_without": {m: sum(x == 0 for x in c) for m, c in counts.items()},
         "raised_per_seed": counts,
         "training_failed": failed,
+        "cusum_not_alarming": not_alarming,
     }
     print(json.dumps(out, indent=1))
     return 0

@@ -130,12 +130,12 @@ def window_raised(det: Detector, u, y) -> list[int]:
     return [int(e["t"]) for e in events if e["kind"] == "raised"]
 
 
-def runner_spec(lags: int) -> LoopSpec:
+def runner_spec(lags: int, energy_input: str = "level") -> LoopSpec:
     return LoopSpec.model_validate(
         {
             "id": "bench/cusum",
             "model": {"na": "auto", "nb": "auto", "nk": "auto"},
-            "undermodelling": {"lags": lags},
+            "undermodelling": {"lags": lags, "input": energy_input},
             "training": {"samples": TRAIN},
             "test": {"method": "cusum"},
         }
@@ -153,24 +153,31 @@ def runner_trained(spec: LoopSpec, tr) -> dict:
     return r.to_state()
 
 
-def runner_raised(
+def runner_events(
     spec: LoopSpec, state: dict, rec, block: int = 1000, train: int = TRAIN
-) -> list[int]:
-    """Sample indices (in ``rec``) of the ``raised`` events of a runner restored from ``state``,
-    in time order. The record is not the training record's continuation (another seed): it
-    starts after a gap in time, so that the daemon's warm-up refills the filters (the first
-    ``max(lag, L) + 1`` samples are not tested), as a real discontinuity would."""
+) -> list[tuple[int, str]]:
+    """``(sample index in rec, test)`` of the ``raised`` events of a runner restored from
+    ``state``, in time order. The record is not the training record's continuation (another
+    seed): it starts after a gap in time, so that the daemon's warm-up refills the filters (the
+    first ``max(lag, L) + 1`` samples are not tested), as a real discontinuity would."""
     r = LoopRunner(spec, "bench", state)
     t0 = train + GAP  # after the training record's ``train`` samples
     out = []
     for k in range(0, len(rec.u), block):
         t = t0 + np.arange(k, min(k + block, len(rec.u)), dtype=float)
         o = r.feed(SampleBlock(t, rec.u[k : k + block], rec.y[k : k + block], None, None, True))
-        out += [int(e["t"] - t0) for e in o.alarms if e["kind"] == "raised"]
+        out += [(int(e["t"] - t0), str(e["test"])) for e in o.alarms if e["kind"] == "raised"]
     return sorted(out)
 
 
-def plant_experiment(name: str, seeds, n: int, at: int, after: int, lags: int = 20) -> dict:
+def runner_raised(spec: LoopSpec, state: dict, rec, **kw) -> list[int]:
+    """The sample indices of :func:`runner_events`."""
+    return [k for k, _ in runner_events(spec, state, rec, **kw)]
+
+
+def plant_experiment(
+    name: str, seeds, n: int, at: int, after: int, lags: int = 20, energy_input: str = "level"
+) -> dict:
     make, entry = PLANTS[name]
     arl0 = WEEK_S  # dt = 1 s
     methods = (*METHODS, "cusum_runner")
@@ -178,25 +185,30 @@ def plant_experiment(name: str, seeds, n: int, at: int, after: int, lags: int = 
     per_seed = {m: [] for m in methods}
     total = 0
     delays = {f[0]: {m: [] for m in methods} for f in FAULTS}
-    rspec = runner_spec(lags)
+    rspec = runner_spec(lags, energy_input)
+    change = rspec.undermodelling.input == "change"
     fits, unsupported = [], []
+    by_test: dict[str, int] = {}
     for seed in seeds:
         tr = make(1000 + seed).run(TRAIN)
         det = Detector(window_spec(entry)).fit(tr.u, tr.y)
         state = det.to_state()
         t0 = time.perf_counter()
-        mons = monitors(tr.u, tr.y, arl0, lags=lags)
+        mons = monitors(tr.u, tr.y, arl0, lags=lags, input_change=change)
         fits.append((time.perf_counter() - t0) / 3)
         c = mons["combined"]
-        if not c.calibration.supported:
-            unsupported.append(c.calibration.reason)
+        if not c.supported:
+            unsupported.append(c.reason)
         rstate = runner_trained(rspec, tr)
         test = make(2000 + seed).run(n)
         total += n
         per_seed["window"].append(len(window_raised(Detector.from_state(state), test.u, test.y)))
         for m in METHODS[1:]:
             per_seed[m].append(len(alarm_times(m, mons[m], test.u, test.y)))
-        per_seed["cusum_runner"].append(len(runner_raised(rspec, rstate, test)))
+        events = runner_events(rspec, rstate, test)
+        per_seed["cusum_runner"].append(len(events))
+        for _, name in events:
+            by_test[name] = by_test.get(name, 0) + 1
         for m in methods:
             false[m] += per_seed[m][-1]
         for label, kind, mag in FAULTS:
@@ -220,9 +232,11 @@ def plant_experiment(name: str, seeds, n: int, at: int, after: int, lags: int = 
         "false_per_1e6": {m: false[m] * 1e6 / total for m in methods},
         "false_count": false,
         "false_count_per_seed": per_seed,
+        "cusum_runner_by_test": by_test,
         "delay": delays,
         "fit_seconds_median": float(np.median(fits)),
         "structure_last_seed": {"na": s.na, "nb": s.nb, "nk": s.nk, "nd": s.nd},
+        "undermodelling_input": rspec.undermodelling.input,
         "unsupported": unsupported,
     }
 
@@ -233,7 +247,7 @@ def _tep(name: str) -> np.ndarray:
     return d.T if d.shape[0] == 52 else d
 
 
-def tep_experiment() -> dict:
+def tep_experiment(energy_input: str = "level") -> dict:
     arl0 = WEEK_S / 180.0
     train = _tep("d00.dat.gz")
     runs = {
@@ -242,7 +256,10 @@ def tep_experiment() -> dict:
         "d04_te": _tep("d04_te.dat.gz"),
         "d14_te": _tep("d14_te.dat.gz"),
     }
+    change = runner_spec(20, energy_input).undermodelling.input == "change"
     flags = {m: {r: np.zeros(960, bool) for r in runs} for m in METHODS}
+    # the same, of the loops that alarm (trained and supported): what an operator sees
+    alarming = {m: {r: np.zeros(960, bool) for r in runs} for m in METHODS}
     per_loop = {}
     for loop, (k, j) in TEP_LOOPS.items():
         cu, cy = 40 + k, j - 1
@@ -258,7 +275,7 @@ def tep_experiment() -> dict:
         det = Detector(spec).fit(u[:480], y[:480])
         state = det.to_state()
         try:
-            mons = monitors(u, y, arl0, block=50, max_delay=20)
+            mons = monitors(u, y, arl0, block=50, max_delay=20, input_change=change)
         except ValueError as exc:  # training_failed, reported with its reason
             per_loop[loop] = {"training_failed": str(exc)}
             mons = None
@@ -267,6 +284,7 @@ def tep_experiment() -> dict:
             out = Detector.from_state(state).process(d[:, cu], d[:, cy])
             fw = np.nan_to_num(out.alarm.astype(float)).astype(bool) & ~np.isnan(out.statistic)
             flags["window"][r] |= fw
+            alarming["window"][r] |= fw
             info[r] = {"window": float(fw.mean())}
             if mons is not None:
                 for m in METHODS[1:]:
@@ -278,25 +296,29 @@ def tep_experiment() -> dict:
                     }[m]
                     fm = np.any([f[x] for x in keys], axis=0)
                     flags[m][r] |= fm
+                    if mons[m].supported:
+                        alarming[m][r] |= fm
                     info[r][m] = float(fm.mean())
         if mons is not None:
             s = mons["combined"].structure
             per_loop[loop] = {
                 "structure": {"na": s.na, "nb": s.nb, "nk": s.nk, "nd": s.nd},
-                "supported": mons["combined"].calibration.supported,
-                "reason": mons["combined"].calibration.reason,
+                "supported": mons["combined"].supported,
+                "reason": mons["combined"].reason,
                 "flagged": info,
             }
-    summary = {
-        m: {
-            "d00_te_flagged_any_loop": float(flags[m]["d00_te"].mean()),
+
+    def rates(f: dict) -> dict:
+        return {
+            "d00_te_flagged_any_loop": float(f["d00_te"].mean()),
             **{
-                f"{r}_detection_rate": float(flags[m][r][160:].mean())
+                f"{r}_detection_rate": float(f[r][160:].mean())
                 for r in ("d01_te", "d04_te", "d14_te")
             },
         }
-        for m in METHODS
-    }
+
+    summary = {m: rates(flags[m]) for m in METHODS}
+    summary.update({f"{m}_alarming_loops_only": rates(alarming[m]) for m in METHODS[1:]})
     return {
         "arl0": arl0,
         "train": len(train),
@@ -329,21 +351,30 @@ def main(argv=None) -> int:
     p.add_argument("--plants", default=",".join(PLANTS))
     p.add_argument("--no-tep", action="store_true")
     p.add_argument(
+        "--first-seed", type=int, default=0, help="seeds first-seed, first-seed + 1, ..."
+    )
+    p.add_argument(
+        "--input",
+        choices=("level", "change"),
+        default="level",
+        help="undermodelling.input of the new tests (default level, the spec's)",
+    )
+    p.add_argument(
         "--lags",
         type=int,
         default=20,
         help="L of the new tests' normalisation (0: innovation variance only)",
     )
     args = p.parse_args(argv)
-    seeds = range(1 if args.quick else args.seeds)
+    seeds = range(args.first_seed, args.first_seed + (1 if args.quick else args.seeds))
     n = 20_000 if args.quick else args.samples
     results = []
     for name in args.plants.split(","):
         print(name, file=sys.stderr, flush=True)
-        results.append(plant_experiment(name, seeds, n, args.at, args.after, args.lags))
+        results.append(plant_experiment(name, seeds, n, args.at, args.after, args.lags, args.input))
     out = {"seeds": len(seeds), "samples_per_seed": n, "lags": args.lags, "results": results}
     if not args.no_tep:
-        out["tep"] = tep_experiment()
+        out["tep"] = tep_experiment(args.input)
     print(json.dumps(out, indent=1))
     return 0
 

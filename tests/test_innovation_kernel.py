@@ -16,13 +16,16 @@ def _stream(update, u, y):
     return np.array([o[2] for o in out]), [o[3] for o in out]
 
 
+@pytest.mark.parametrize("change", [False, True], ids=["level", "change"])
 @pytest.mark.parametrize(
     "structure", [None, {"na": 1, "nb": 2, "nk": 23, "nd": 2}, {"na": 2, "nb": 1, "nk": 1, "nd": 0}]
 )
-def test_stream_equals_record(structure):
+def test_stream_equals_record(structure, change):
     loop = regulating_fopdt(seed=21)
     tr = loop.run(5000)
-    mon = InnovationMonitor.fit(tr.u, tr.y, arl0=20_000, structure=structure)
+    mon = InnovationMonitor.fit(tr.u, tr.y, arl0=20_000, structure=structure, input_change=change)
+    # the change of u_f is there to be compared (the level's term is 0 on two of these)
+    assert mon.noise.alpha > 0.0 or not change
     loop.schedule(plants.Fault("noise", at=loop.k + 1500, magnitude=2.0))
     test = loop.run(4000)
     z, bits = _stream(build(mon), test.u, test.y)
@@ -72,17 +75,20 @@ def test_a_ring_state_of_an_older_kernel_goes_on_in_named_cells():
     assert any(o[3] for o in go_on) or max(o[4] for o in go_on) > 0.1  # the CUSUMs moved
 
 
+@pytest.mark.parametrize("change", [False, True], ids=["level", "change"])
 @pytest.mark.parametrize(
     "structure",
     [None, {"na": 1, "nb": 2, "nk": 40, "nd": 4}, {"na": 2, "nb": 1, "nk": 1, "nd": 0}],
 )
-def test_a_kernel_restored_while_filling_goes_on_as_the_uninterrupted_one(structure):
+def test_a_kernel_restored_while_filling_goes_on_as_the_uninterrupted_one(structure, change):
     # from a state saved while the histories fill, the filling and then the testing go on
     from loopwatch.core.innovation_kernel import export
 
     loop = regulating_fopdt(seed=23)
     tr = loop.run(5000)
-    mon = InnovationMonitor.fit(tr.u, tr.y, arl0=5_000, structure=structure, score=False)
+    mon = InnovationMonitor.fit(
+        tr.u, tr.y, arl0=5_000, structure=structure, score=False, input_change=change
+    )
     loop.schedule(plants.Fault("noise", at=loop.k + 300, magnitude=2.5))
     test = loop.run(3000)
     u, y = test.u.tolist(), test.y.tolist()

@@ -212,12 +212,36 @@ def test_method_defaults_leave_existing_entries_unchanged():
         ({"test": {"method": "sprt"}}, "test.method"),
         ({"test": {"method": "cusum"}, "alarm": {"on_delay": 100}}, "alarm.on_delay"),
         ({"test": {"method": "cusum"}, "noise_variance": 0.1}, "noise_variance"),
+        ({"undermodelling": {"input": "change"}}, "undermodelling.input"),
+        (
+            {"test": {"method": "cusum"}, "undermodelling": {"input": "rate"}},
+            "undermodelling.input",
+        ),
     ],
 )
 def test_bad_method_settings_are_refused_naming_the_field(bad, field):
     with pytest.raises(ValidationError) as err:
         LoopSpec.model_validate({"model": {"na": 1, "nb": 1}, **bad})
     assert field in str(err.value)
+
+
+def test_the_undermodelling_input_is_the_papers_level_for_the_window_test_and_kept_by_the_cusums():
+    window = LoopSpec.model_validate({"model": {"na": 1, "nb": 1}})
+    assert window.undermodelling.input == "level"
+    cusum = LoopSpec.model_validate({"model": {"na": 1, "nb": 1}, "test": {"method": "cusum"}})
+    assert cusum.undermodelling.input == "level"
+    tr = record(37, TRAIN)
+    for form in ("level", "change"):
+        r = trained(tr, undermodelling={"input": form})
+        assert r.status()["params"]["undermodelling_input"] == form
+        assert r.cusum.monitor.input_change is (form == "change")
+        saved = msgpack.unpackb(msgpack.packb(r.to_state()))
+        back = LoopRunner(r.spec, "t", saved)
+        assert back.cusum.monitor.input_change is (form == "change")
+        more = record(38, 300)
+        assert [back.cusum.step(a, b) for a, b in zip(more.u, more.y)] == [
+            r.cusum.step(a, b) for a, b in zip(more.u, more.y)
+        ]
 
 
 def test_cusum_refuses_given_coefficients():

@@ -80,8 +80,9 @@ class CusumDetector:
 
     @property
     def supported(self) -> bool:
-        """Whether the training record supports the ARL0 (``core.calibration``)."""
-        return self.monitor is not None and self.monitor.calibration.supported
+        """Whether the training record supports the ARL0 and identifies the process gain
+        (:attr:`InnovationMonitor.supported`)."""
+        return self.monitor is not None and self.monitor.supported
 
     def fit(
         self, u: npt.ArrayLike, y: npt.ArrayLike, *, period: float | None = None
@@ -115,6 +116,7 @@ class CusumDetector:
             estimator=spec.undermodelling.estimator,
             u0=m.u0,
             y0=m.y0,
+            input_change=spec.undermodelling.input == "change",
         )
         if spec.test.outside_training == "test":
             mon = replace(mon, hold_outside=False)

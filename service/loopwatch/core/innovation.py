@@ -15,7 +15,7 @@ the whitened signals (``docs/method.md``, "The undermodelling term under the noi
 >>> loop = regulating_fopdt(seed=4)
 >>> train = loop.run(5000)
 >>> mon = InnovationMonitor.fit(train.u, train.y, arl0=604_800)
->>> mon.structure.nk, mon.calibration.supported
+>>> mon.structure.nk, mon.supported
 (6, True)
 >>> test = loop.run(20_000)
 >>> {k: len(v) for k, v in mon.alarms(test.u, test.y).items()}   # the score test is liberal here
@@ -36,6 +36,7 @@ from loopwatch.core import calibration as cal
 from loopwatch.core import sequential
 from loopwatch.core.arrays import Flags, Floats
 from loopwatch.core.estimation import NoiseEstimate, estimate
+from loopwatch.core.excitation import Gain, gain_of
 from loopwatch.core.local import ScoreTest
 from loopwatch.core.model import ArxModel
 from loopwatch.core.noise import ArarxModel, identify_ararx, whiten
@@ -63,6 +64,25 @@ class InnovationMonitor:
     variance_max: float = math.inf
     #: whether the CUSUMs hold there (False: they test, and the samples are only reported)
     hold_outside: bool = True
+    #: whether the undermodelling term is driven by the change of ``u_f`` (``undermodelling.input:
+    #: change``) instead of its level (the paper's)
+    input_change: bool = False
+    #: the process gain the training record gave, with its standard error (None: a monitor
+    #: saved before it was kept)
+    gain: Gain | None = None
+
+    @property
+    def supported(self) -> bool:
+        """Whether the training supports the ARL0 (:mod:`~loopwatch.core.calibration`) and
+        identifies the process gain (:mod:`~loopwatch.core.excitation`): else the tests do
+        not alarm."""
+        return self.calibration.supported and (self.gain is None or self.gain.identified)
+
+    @property
+    def reason(self) -> str:
+        """Why the tests do not alarm ("" when :attr:`supported`)."""
+        parts = [self.calibration.reason, "" if self.gain is None else self.gain.reason()]
+        return "; ".join(p for p in parts if p)
 
     @classmethod
     def fit(
@@ -80,6 +100,7 @@ class InnovationMonitor:
         estimator: str = "diagonal",
         u0: float | None = None,
         y0: float | None = None,
+        input_change: bool = False,
     ) -> InnovationMonitor:
         """Identify, estimate and calibrate on a training record.
 
@@ -105,13 +126,24 @@ class InnovationMonitor:
         e = model.innovations(u, y)
         uf = whiten(model.d, u - model.arx.u0)
         skip = max(0, lags - model.arx.lag)
-        noise = estimate(e[skip:], uf, lags, estimator=estimator)
-        var = _variance(noise, uf, lags, model, record=False)[skip:]
+        noise = estimate(e[skip:], energy_input(uf, input_change), lags, estimator=estimator)
+        var = _variance(noise, uf, lags, model, record=False, change=input_change)[skip:]
         z = e[skip:] / np.sqrt(var)
         share = (N_TESTS if score else len(sequential.TESTS)) * arl0
         calib = cal.calibrate(z, share / len(sequential.TESTS), seed=seed)
         test = ScoreTest.fit(model, u, y, block=block, arl0=share) if score else None
-        return cls(s, model, noise, lags, calib, test, float(arl0), float(var.max()))
+        return cls(
+            s,
+            model,
+            noise,
+            lags,
+            calib,
+            test,
+            float(arl0),
+            float(var.max()),
+            input_change=input_change,
+            gain=gain_of(model, u, y),
+        )
 
     def _filtered(self, u: npt.ArrayLike, y: npt.ArrayLike) -> tuple[Floats, Floats, Floats]:
         """``u_f``, ``y_f`` and the innovations: ``e = A(q) y_f - B(q) u_f``, since ``D``
@@ -130,7 +162,9 @@ class InnovationMonitor:
         return uf, yf, e
 
     def _z(self, uf: Floats, e: Floats) -> Floats:
-        z: Floats = e / np.sqrt(_variance(self.noise, uf, self.lags, self.model))
+        z: Floats = e / np.sqrt(
+            _variance(self.noise, uf, self.lags, self.model, change=self.input_change)
+        )
         return z
 
     def outside(self, u: npt.ArrayLike) -> Flags:
@@ -138,7 +172,10 @@ class InnovationMonitor:
         the largest value it took in training (the input's lagged energy is outside the
         training's range), where the CUSUMs hold (their increments are taken as 0)."""
         uf = fir(np.r_[1.0, self.model.d], np.asarray(u, float) - self.model.arx.u0)
-        out: Flags = _variance(self.noise, uf, self.lags, self.model) > self.variance_max
+        out: Flags = (
+            _variance(self.noise, uf, self.lags, self.model, change=self.input_change)
+            > self.variance_max
+        )
         return out
 
     def _held(self, s: Floats, outside: Flags) -> Floats:
@@ -157,7 +194,7 @@ class InnovationMonitor:
         """Sample indices of each test's alarms over a record (a CUSUM restarts after each)."""
         uf, yf, e = self._filtered(u, y)
         # one variance law serves z and the training-range check
-        var = _variance(self.noise, uf, self.lags, self.model)
+        var = _variance(self.noise, uf, self.lags, self.model, change=self.input_change)
         lag = self.model.lag
         held = var > self.variance_max if self.hold_outside else None
         if held is not None and not held.any():
@@ -207,10 +244,12 @@ class InnovationMonitor:
                 "threshold": self.score.threshold,
                 "dof": self.score.dof,
             },
-            "supported": self.calibration.supported,
-            "reason": self.calibration.reason,
+            "supported": self.supported,
+            "reason": self.reason,
+            "gain": None if self.gain is None else self.gain.as_dict(),
             "variance_max": self.variance_max,
             "hold_outside": self.hold_outside,
+            "undermodelling_input": "change" if self.input_change else "level",
         }
 
     def to_state(self) -> dict[str, Any]:
@@ -227,6 +266,8 @@ class InnovationMonitor:
             "arl0": self.arl0,
             "variance_max": self.variance_max,
             "hold_outside": self.hold_outside,
+            "undermodelling_input": "change" if self.input_change else "level",
+            "gain": None if self.gain is None else self.gain.as_dict(),
             "tests": [
                 [t.name, t.kind, t.sign, t.design, t.h, t.drift, t.spread, t.omega] for t in c.tests
             ],
@@ -271,6 +312,8 @@ class InnovationMonitor:
             float(d["arl0"]),
             float(d.get("variance_max", math.inf)),
             bool(d.get("hold_outside", True)),
+            d.get("undermodelling_input", "level") == "change",
+            None if d.get("gain") is None else Gain.from_dict(d["gain"]),
         )
 
 
@@ -282,14 +325,29 @@ def fir(taps: np.ndarray, x: np.ndarray) -> np.ndarray:
     return out
 
 
+def energy_input(uf: np.ndarray, change: bool) -> np.ndarray:
+    """What the undermodelling term's lagged energy sums the squares of: ``u_f`` itself (the
+    paper's law), or its change ``u_f(k) - u_f(k-1)`` (0 at the record's first), for an
+    undermodelling with no static-gain error, ``G_delta(q) = (1 - q^-1) H(q)`` with ``H`` the
+    random FIR (docs/method.md, "Excitation, and the input's change")."""
+    return np.diff(uf, prepend=uf[:1]) if change else uf
+
+
 def _variance(
-    noise: NoiseEstimate, uf: np.ndarray, lags: int, model: ArarxModel, record: bool = True
+    noise: NoiseEstimate,
+    uf: np.ndarray,
+    lags: int,
+    model: ArarxModel,
+    record: bool = True,
+    change: bool = False,
 ) -> np.ndarray:
-    """``sigma_e2 + alpha * energy(u_f)`` aligned with the innovations; a record pass
-    (``record``) sums the energy by short pieces, a fit as its estimation did."""
+    """``sigma_e2 + alpha * energy(x)`` aligned with the innovations, ``x`` the
+    :func:`energy_input` of ``u_f``; a record pass (``record``) sums the energy by short
+    pieces, a fit as its estimation did."""
     if lags == 0 or noise.alpha == 0.0:
         return np.full(len(uf) - model.arx.lag, noise.sigma_w2)
-    energy = (lagged_energy_by_pieces if record else lagged_energy)(uf * uf, noise.lam, lags)
+    x = energy_input(uf, change)
+    energy = (lagged_energy_by_pieces if record else lagged_energy)(x * x, noise.lam, lags)
     # in the energy's own (fresh) buffer: the same two operations, no new arrays
     var = energy[model.arx.lag :]
     np.multiply(var, noise.alpha, out=var)

@@ -78,6 +78,7 @@ def _source(monitor: InnovationMonitor) -> str:
         + gs
         + ["filled"]
         + (["pu", "s", "h"] if lags else [])
+        + (["q"] if monitor.input_change and lags else [])
         + (["pr"] if ring else [])
     )
 
@@ -107,9 +108,12 @@ def _source(monitor: InnovationMonitor) -> str:
     if ring:
         shifts += ["uring[pr] = u", "pr += 1", f"if pr == {nr}:", "    pr = 0"]
     i8, i12 = "\n        ", "\n            "
+    change = monitor.input_change and bool(lags)
+    # the change of u_f (undermodelling.input: change), 0 at the first u_f, as the record's
+    square = "x = uf - q\n        q = uf\n        uu = x * x" if change else "uu = uf * uf"
     energy = (
         f"""
-        uu = uf * uf
+        {square}
         s = {lam!r} * (s + uu) - {lam ** (lags + 1)!r} * er[pu]
         h = {lam!r} * (h + uu)
         er[pu] = uu
@@ -157,6 +161,8 @@ def _source(monitor: InnovationMonitor) -> str:
                 if g_{i} > {t.h!r}:
                     g_{i} = 0.0
                     alarm |= {1 << i}""")
+    # the first u_f's change is 0: q starts at that u_f
+    first_change = f"\n            if filled == {nd}:\n                q = uf" if change else ""
     held = i8.join(held_lines)
     stats = ", ".join(stat.values())
     zero = [c for c in cells if c not in ("filled", "pu", "pr")]
@@ -209,7 +215,7 @@ def factory(state):
         eps = {eps}
         if filled < {m.lag}:
             # the histories fill; u_f and eps are zero where the record has no history for them
-            uf = {uf} if filled >= {nd} else 0.0
+            uf = {uf} if filled >= {nd} else 0.0{first_change}
             if filled < {arx.lag}:
                 eps = 0.0{energy.replace(i8, i12)}
             filled += 1

@@ -608,7 +608,7 @@ class LoopRunner:
         c = self.cusum
         if c is None or c.monitor is None or c.supported:
             return None
-        return f"not alarming: {c.monitor.calibration.reason}"
+        return f"not alarming: {c.monitor.reason}"
 
     def _test_cusum(self, out: Output, a: Admitted, batch: bool, det: CusumDetector) -> None:
         """Test admitted samples with the CUSUMs (docs/protocol.md, "Statistics out"): each

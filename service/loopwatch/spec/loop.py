@@ -120,11 +120,16 @@ class UndermodellingSpec(_Section):
     ``lags`` is the FIR length L; ``lags: 0`` disregards undermodelling
     (``sigma2(k) = sigma_w2``). ``estimator`` chooses the likelihood that estimates
     ``sigma_w2, alpha, lambda``: ``diagonal`` (the default) or ``marginal``; see
-    :mod:`loopwatch.core.estimation` for what each assumes.
+    :mod:`loopwatch.core.estimation` for what each assumes. ``input`` is what the term's
+    lagged energy is of: ``level``, the input deviation itself (the paper's law, and the only
+    form of ``test.method: window``), or ``change``, its change from one sample to the next
+    (an undermodelling with no static-gain error; docs/method.md, "Excitation, and the
+    input's change").
     """
 
     lags: int = Field(20, ge=0, le=1000)
     estimator: Literal["diagonal", "marginal"] = "diagonal"
+    input: Literal["level", "change"] = "level"
 
 
 class TrainingSpec(_Section):
@@ -329,6 +334,11 @@ class LoopSpec(_Section):
                 f"alarm.on_delay is {self.alarm.on_delay}, but test.method cusum alarms at its "
                 "threshold's first crossing (its arl0 sets the false-alarm rate): leave "
                 "on_delay out, or give 1"
+            )
+        if not cusum and self.undermodelling.input == "change":
+            raise ValueError(
+                "undermodelling.input: change is a form of test.method cusum; the window "
+                "test's variance law is the paper's (level): leave input out, or give level"
             )
         if self.alarm.on_delay is None:
             # the default by method: the window's 100 (docs/method.md), the cusum's 1

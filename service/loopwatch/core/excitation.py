@@ -1,0 +1,132 @@
+"""Whether a training record identifies the process gain well enough to test for its change.
+
+A loop in regulation whose set point hardly moved while it was trained has its process gain
+fixed by little more than its disturbances. The model then predicts well at the operating
+point it saw and is biased at the ones it did not: when the set point later moves, the
+innovation's mean shifts by the gain's error times the move, and the mean and variance tests
+take the model's own error for a change of the process (docs/method.md, "Excitation").
+
+The gain's standard error comes from the least-squares covariance of the ARARX parameters,
+``sigma_e2 (Psi^T Psi)^-1`` with ``Psi`` the score directions (the filtered regressors of
+:mod:`loopwatch.core.local`), by the delta method, for the static gain ``K = B(1) / A(1)``.
+The loop is identified when that standard error is at most :data:`MAX_GAIN_SE` of the gain:
+a change of gain by 30 % (the smallest that docs/method.md's benchmark asks a test to catch)
+is then three standard errors of the model's own error, so that a test can tell them apart.
+
+A record whose ``A(1)`` is within two standard errors of 0 cannot tell a self-regulating
+process from an integrating one (a loop held at one set point shows neither a steady state
+nor a drift), so its static gain is unknown (kind ``undetermined``): not identified either.
+An integrating process, a level, always reads so: the ARARX model here has no integrator
+(docs/method.md, "Excitation", says where that is weak).
+
+>>> import numpy as np
+>>> from loopwatch.core.noise import identify_ararx
+>>> rng = np.random.default_rng(0)
+>>> def record(steps):
+...     u = np.repeat(rng.normal(size=100) * steps, 50); y = np.zeros(5000)
+...     for k in range(1, 5000):
+...         y[k] = 0.9 * y[k - 1] + 0.2 * u[k - 1] + 0.05 * rng.normal()
+...     return u, y
+>>> u, y = record(1.0)
+>>> g = gain_of(identify_ararx(u, y, na=1, nb=1, nk=1, nd=0), u, y)
+>>> round(g.gain, 1), g.identified
+(2.0, True)
+>>> u, y = record(0.001)   # the input hardly moves
+>>> gain_of(identify_ararx(u, y, na=1, nb=1, nk=1, nd=0), u, y).identified
+False
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from loopwatch.core.local import score_directions
+from loopwatch.core.noise import ArarxModel
+
+#: the largest relative standard error of the gain with which the loop counts as identified
+MAX_GAIN_SE = 0.1
+
+
+@dataclass(frozen=True, slots=True)
+class Gain:
+    """The model's static gain on its training record, and what fixes it."""
+
+    #: ``static``, or ``undetermined`` (``A(1)`` within two standard errors of 0)
+    kind: str
+    gain: float
+    standard_error: float
+    #: ``A(1)`` and its standard error: how far the model is from an integrator
+    a1: float
+    a1_standard_error: float
+
+    @property
+    def relative_se(self) -> float:
+        """The standard error as a fraction of the gain (inf for a gain of 0)."""
+        return self.standard_error / abs(self.gain) if self.gain != 0.0 else math.inf
+
+    @property
+    def identified(self) -> bool:
+        """Whether the record fixes a static gain to :data:`MAX_GAIN_SE` (a NaN does not)."""
+        return self.kind == "static" and self.relative_se <= MAX_GAIN_SE
+
+    def reason(self) -> str:
+        """Why a loop whose gain is not identified does not alarm ("" when it is)."""
+        if self.identified:
+            return ""
+        retrain = "retrain over a record in which the set point or the load moves"
+        if self.kind == "undetermined":
+            return (
+                "the training record cannot tell a self-regulating process from an integrating "
+                f"one: A(1) = {self.a1:.3g} +- {self.a1_standard_error:.2g} (1 s.e.), so its "
+                f"static gain is unknown; {retrain} (an integrating process always reads so: "
+                "use test.method window for it)"
+            )
+        return (
+            f"the training record does not identify the process static gain: {self.gain:.4g} "
+            f"+- {100 * self.relative_se:.0f} % (1 s.e.; at most {100 * MAX_GAIN_SE:.0f} % "
+            f"is needed to tell a change of gain from the model's own error); {retrain}"
+        )
+
+    def as_dict(self) -> dict[str, Any]:
+        return {
+            "kind": self.kind,
+            "gain": self.gain,
+            "standard_error": self.standard_error,
+            "relative_se": self.relative_se,
+            "a1": self.a1,
+            "a1_standard_error": self.a1_standard_error,
+            "identified": self.identified,
+        }
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> Gain:
+        return cls(
+            str(d["kind"]),
+            float(d["gain"]),
+            float(d["standard_error"]),
+            float(d["a1"]),
+            float(d["a1_standard_error"]),
+        )
+
+
+def gain_of(model: ArarxModel, u: np.ndarray, y: np.ndarray) -> Gain:
+    """The static gain of ``model`` and its standard error on its training record."""
+    arx = model.arx
+    na, nb = len(arx.a), len(arx.b)
+    a1, b1 = 1.0 + sum(arx.a), sum(arx.b)
+    psi = score_directions(model, np.asarray(u, float), np.asarray(y, float))
+    try:
+        cov = model.sigma2 * np.linalg.inv(psi.T @ psi)
+    except np.linalg.LinAlgError:
+        return Gain("undetermined", math.nan, math.inf, a1, math.inf)
+    ones_a = np.r_[np.ones(na), np.zeros(nb)]
+    se_a1 = math.sqrt(max(float(ones_a @ cov @ ones_a), 0.0))
+    if abs(a1) <= 2.0 * se_a1:
+        return Gain("undetermined", b1 / a1 if a1 else math.inf, math.inf, a1, se_a1)
+    # d(B1/A1) = dB1 / A1 - B1 dA1 / A1^2
+    grad = np.r_[np.zeros(na), np.ones(nb)] / a1 - ones_a * b1 / a1**2
+    return Gain("static", b1 / a1, math.sqrt(max(float(grad @ cov @ grad), 0.0)), a1, se_a1)

@@ -1,0 +1,113 @@
+"""Whether a training record identifies the process gain: its standard error, and a cusum loop
+that says it cannot tell a change of gain from its own model's error instead of alarming."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy.signal import lfilter
+
+from loopwatch.core.excitation import MAX_GAIN_SE, Gain, gain_of
+from loopwatch.core.innovation import InnovationMonitor
+from loopwatch.core.noise import identify_ararx
+from loopwatch.monitor.runner import LoopRunner
+from loopwatch.sim.regulation import regulating_fopdt
+from loopwatch.spec.registry import parse_entry
+from loopwatch.wire import SampleBlock
+
+
+def _first_order(n, seed, step_std=1.0, a=0.9, b=0.2, d=(-0.7,)):
+    """Open loop, a piecewise constant input, an AR(1) equation-error noise."""
+    rng = np.random.default_rng(seed)
+    u = step_std * np.repeat(rng.normal(size=n // 50 + 1), 50)[:n]
+    v = lfilter([1.0], np.r_[1.0, d], 0.05 * rng.normal(size=n))
+    y = lfilter([0.0, b], [1.0, -a], u) + lfilter([1.0], [1.0, -a], v)
+    return u, y
+
+
+def test_the_gains_standard_error_is_the_spread_of_its_estimates():
+    gains, errors = [], []
+    for seed in range(120):
+        u, y = _first_order(1500, seed)
+        g = gain_of(identify_ararx(u, y, na=1, nb=1, nk=1, nd=1), u, y)
+        assert g.kind == "static"
+        gains.append(g.gain)
+        errors.append(g.standard_error)
+    assert np.mean(gains) == pytest.approx(2.0, rel=0.02)
+    # 120 estimates: the spread's own sampling error is about 7 %
+    assert np.std(gains) / np.median(errors) == pytest.approx(1.0, abs=0.2)
+
+
+def test_a_record_whose_input_hardly_moves_does_not_identify_the_gain():
+    u, y = _first_order(5000, 1, step_std=0.002)
+    g = gain_of(identify_ararx(u, y, na=1, nb=1, nk=1, nd=1), u, y)
+    assert g.relative_se > MAX_GAIN_SE and not g.identified
+    assert "does not identify the process static gain" in g.reason()
+    moved = _first_order(5000, 1)
+    assert gain_of(identify_ararx(*moved, na=1, nb=1, nk=1, nd=1), *moved).identified
+
+
+def test_an_integrating_process_is_told_to_use_the_window_test_not_given_a_gain():
+    # y(k) = y(k-1) + 0.05 u(k-1): A(1) = 0, however well the record is excited
+    rng = np.random.default_rng(3)
+    n = 5000
+    u = np.repeat(rng.normal(size=n // 50 + 1), 50)[:n]
+    u -= u.mean()
+    y = lfilter([0.0, 0.05], [1.0, -1.0], u) + 0.02 * rng.normal(size=n)
+    g = gain_of(identify_ararx(u, y, na=1, nb=1, nk=1, nd=1), u, y)
+    assert g.kind == "undetermined" and not g.identified
+    assert abs(g.a1) <= 2 * g.a1_standard_error < 0.01
+    assert "cannot tell a self-regulating process from an integrating one" in g.reason()
+    assert "test.method window" in g.reason()
+
+
+def test_a_gain_survives_the_monitors_state_and_an_old_state_has_none():
+    tr = regulating_fopdt(seed=4).run(5000)
+    mon = InnovationMonitor.fit(tr.u, tr.y, arl0=604_800, score=False)
+    back = InnovationMonitor.from_state(mon.to_state())
+    assert back.gain == mon.gain and back.supported == mon.supported
+    assert mon.params()["gain"]["identified"] is True
+    old = mon.to_state()
+    del old["gain"]
+    assert InnovationMonitor.from_state(old).gain is None
+    assert Gain.from_dict(mon.gain.as_dict()) == mon.gain
+
+
+def _block(t0, u, y):
+    return SampleBlock(t0 + np.arange(len(u), dtype=float), u.copy(), y.copy(), None, None, True)
+
+
+def test_a_cusum_loop_trained_where_the_set_point_hardly_moved_does_not_alarm_and_says_why():
+    # benchmarks/detection_tests.py's regulating loop, training seed 1005: its set point moved
+    # by 0.019 (a typical step is 0.1-0.8), and the CUSUMs raised 40 alarms in 200,000
+    # fault-free samples of test seed 2005 before the gain was checked
+    spec = parse_entry(
+        {
+            "id": "a/c1",
+            "samples": "plant/a/c1",
+            "model": {"na": "auto", "nb": "auto", "nk": "auto"},
+            "training": {"samples": 5000},
+            "test": {"method": "cusum"},
+        },
+        "test",
+    )
+    tr = regulating_fopdt(seed=1005).run(5000)
+    assert np.ptp(tr.r) < 0.02
+    r = LoopRunner(spec, "t")
+    r.feed(_block(0.0, tr.u, tr.y))
+    out = r.commission(r.train())
+    st = r.status()
+    assert r.state == "monitoring"
+    assert st["params"]["supported"] is False and st["params"]["gain"]["identified"] is False
+    assert st["reason"].startswith("not alarming: the training record does not identify")
+    assert out.events[-1]["event"] == "trained" and out.events[-1]["reason"] == st["reason"]
+    test = regulating_fopdt(seed=2005).run(40_000)
+    crossed, events = 0, []
+    for k in range(0, len(test.u), 1000):
+        o = r.feed(_block(5010.0 + k, test.u[k : k + 1000], test.y[k : k + 1000]))
+        events += o.alarms
+        crossed += int(
+            np.nansum(o.stats["statistic"] > 1.0) + np.nansum(o.stats["mean_statistic"] > 1.0)
+        )
+    assert crossed > 0  # the model's error is there: these would have been alarms
+    assert events == [] and r.counters["alarms_raised"] == 0
