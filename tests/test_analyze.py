@@ -156,6 +156,29 @@ def test_auto_orders_are_chosen_and_reported(tmp_path, capsys):
     assert "structure chosen: na=2 nb=1 nk=6" in err and "best candidates: delay" in err
 
 
+def test_a_cusum_record_that_does_not_identify_the_gain_says_so_and_raises_nothing(
+    tmp_path, capsys
+):
+    # the training rows of tests/test_excitation.py's unexcited loop (set point moved by 0.019),
+    # then a test record whose set point moves: crossings, but no alarm column set
+    from loopwatch.sim.regulation import regulating_fopdt
+
+    train, test = regulating_fopdt(seed=1005).run(5000), regulating_fopdt(seed=2005).run(20_000)
+    t = np.arange(25_000, dtype=float)
+    trace = plants.Trace(t, np.r_[train.u, test.u], np.r_[train.y, test.y], np.r_[train.r, test.r])
+    spec = tmp_path / "cusum.yaml"
+    spec.write_text(
+        "model: {na: auto, nb: auto, nk: auto}\ntraining: {samples: 5000}\ntest: {method: cusum}\n"
+    )
+    out = tmp_path / "out.csv"
+    assert run_analyze(spec, write_csv(tmp_path / "in.csv", trace), out) == 0
+    err = capsys.readouterr().err
+    assert "NOT ALARMING: the training record does not identify the process static gain" in err
+    _, rows = read_out(out)
+    assert not any(r["alarm"] == "1" or r["mean_alarm"] == "1" for r in rows)
+    assert max(float(r["mean_statistic"] or 0) for r in rows[5000:]) > 1.0
+
+
 def test_manual_rows_are_left_out_of_training_and_test(motor, tmp_path):
     trace, spec, _ = motor
     mode = ["manual"] * 50 + ["auto"] * (TRAIN + 700) + ["Manual"] * 100 + [""] * 2000
