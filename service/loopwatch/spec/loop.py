@@ -193,12 +193,18 @@ class AlarmSpec(_Section):
     on identified first-order models, for about 100 samples more detection delay
     (docs/method.md). With ``test.method: cusum`` the on-delay is 1 (the default there, and
     the only value accepted): a CUSUM's threshold already sets its false-alarm rate (ARL0), and
-    it restarts at 0 when it crosses, so there are no consecutive rejections to count. ``off_delay`` defaults to the test window N: consecutive window
-    statistics share all but one sample, so a statistic that has just re-entered its band
-    would otherwise clear and raise again as it hovers at the threshold. ``mean`` makes the mean test raise alarms too; it is off by default
+    it restarts at 0 when it crosses, so there are no consecutive rejections to count.
+
+    ``off_delay`` defaults to the test window N: consecutive window statistics share all but
+    one sample, so a statistic that has just re-entered its band would otherwise clear and
+    raise again as it hovers at the threshold. For ``cusum`` the same default means that a
+    crossing within N samples of the last one raises nothing new.
+
+    ``mean`` makes the mean test raise alarms too; it is off by default
     because with ``chi2`` calibration a reduced model whose gain differs from the process's
     leaves a residual mean that the mean test rejects in every window (the paper's own model
-    (13) does: see docs/paper.md). Its statistic is always reported.
+    (13) does: see docs/paper.md). Its statistic is always reported. (``window`` only: the
+    ``cusum`` mean tests alarm as the others do.)
     """
 
     on_delay: int | None = Field(None, ge=1, le=1_000_000)  # None: by method (LoopSpec)
@@ -238,7 +244,8 @@ class AssessSpec(_Section):
     """The loop assessments run online (see :mod:`loopwatch.monitor.assessor`, docs/assessments.md).
 
     ``enabled``: off by default, because the horizon's ring costs 9 bytes a sample (32 KB at the
-    default 3,600; 13 once the samples carry ``r``), more than the rest of a loop; ``horizon``: the last samples assessed;
+    default 3,600; 13 once the samples carry ``r``), more than the rest of a loop; ``horizon``:
+    the last samples assessed;
     ``every``: new samples between two refreshes; ``dead_time``: samples, for the Harris index
     (default the model's ``nk``).
     """
