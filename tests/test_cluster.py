@@ -39,15 +39,13 @@ from loopwatch.testing import (
 )
 from loopwatch.testing import StatsLog as Stats
 from loopwatch.testing.secure import SECURE_LOOP, SECURE_REGISTRY
+from loopwatch.testing.waits import WAIT
 
 pytestmark = pytest.mark.zenoh
 
 TRAIN, WINDOW = 300, 50  # the DC motor trains in a moment with these
 BLOCK = zenoh.CongestionControl.BLOCK
 QUIET = 0.5  # seconds a "nothing more comes" check waits, after the positive one
-# seconds a positive wait may take: generous, since it returns as soon as it holds, and a CI
-# machine at a load of 9 took more than 10 s where a quiet one takes 1
-WAIT = 30.0
 BAD_LOG_EVENTS = (
     "loop_held_twice",
     "callback_failed",

@@ -37,6 +37,7 @@ from loopwatch.commands.router import router_config
 from loopwatch.sim import catalog
 from loopwatch.spec.registry import load_file
 from loopwatch.testing import Collector, free_port, wait_for
+from loopwatch.testing.waits import WAIT
 
 ROOT = Path(__file__).resolve().parent.parent
 DEPLOY = ROOT / "deploy"
@@ -624,11 +625,11 @@ def test_loopwatch_router_routes_between_clients_and_stops_on_sigterm(tmp_path):
         )
         wait_for(
             lambda: publisher.matching_status.matching,
-            timeout=5,
+            timeout=WAIT,
             what="the subscriber, seen by the publisher",
         )
         publisher.put(b"sample-1")
-        wait_for(received.payloads, timeout=5, what="the sample through the router")
+        wait_for(received.payloads, timeout=WAIT, what="the sample through the router")
         assert received.payloads() == [b"sample-1"]
         publisher.undeclare()
         received.close()
@@ -737,7 +738,7 @@ def test_the_site_and_area_topology_on_loopback():
                 r.ok.payload.to_bytes() for r in hmi.get("loopwatch/status/**", timeout=2.0) if r.ok
             ]
 
-        assert wait_for(ask, timeout=10, interval=0.1, what="a reply across both routers") == [
+        assert wait_for(ask, timeout=WAIT, interval=0.1, what="a reply across both routers") == [
             b"ok"
         ]
         queryable.undeclare()

@@ -45,6 +45,7 @@ from loopwatch.testing.processes import (
     stop_process,
     wait_log,
 )
+from loopwatch.testing.waits import WAIT
 
 pytestmark = [pytest.mark.zenoh, pytest.mark.slow]
 
@@ -141,7 +142,7 @@ def test_daemon_sigkill_mid_stream_then_restart_keeps_baseline_and_alarm(
         # the periodic flush writes what came after the alarm's own save
         wait_for(
             lambda: (s := store.load_loop(loop)) and s["counters"]["samples"] == first,
-            timeout=5,
+            timeout=WAIT,
             what="the state flushed",
         )
 
@@ -159,7 +160,7 @@ def test_daemon_sigkill_mid_stream_then_restart_keeps_baseline_and_alarm(
         streamer.start()
         wait_for(
             lambda: loop_status(c1, loop)["counters"]["tested"] >= first - TRAIN + 200,
-            timeout=10,
+            timeout=WAIT,
             what="the stream under way",
         )
         d1.send_signal(signal.SIGKILL)
@@ -366,11 +367,13 @@ def test_daemon_as_client_reconnects_after_a_router_restart(
         newcomer.undeclare()
 
         wait_for(
-            lambda: pub.matching_status.matching, timeout=10, what="the daemon's subscriber again"
+            lambda: pub.matching_status.matching, timeout=WAIT, what="the daemon's subscriber again"
         )
         sent += put_batches(pub, trace, 400, 600)
         wait_for(
-            lambda: len(stats.messages()) == sent, timeout=10, what="stats after the router restart"
+            lambda: len(stats.messages()) == sent,
+            timeout=WAIT,
+            what="stats after the router restart",
         )
         st = wait_for(
             lambda: (s := loop_status(c2, loop)) and s["counters"]["samples"] == 600 and s,
@@ -508,7 +511,7 @@ def test_a_silent_loop_without_liveliness_goes_stale_after_quality_stale(
     # an earlier 'stale' (silence before the first sample) has t None: look for this one
     stale = wait_for(
         lambda: [m for m in health.messages(event="stale") if m["t"] == 399.0],
-        timeout=5.0,
+        timeout=WAIT,
         interval=0.01,
         what="the loop stale",
     )

@@ -23,6 +23,7 @@ from loopwatch.sim import plants  # noqa: E402
 from loopwatch.testing import Collector, free_port, router_config, wait_for  # noqa: E402
 from loopwatch.testing.opcua import SimulatedDcs, make_certificate  # noqa: E402
 from loopwatch.testing.processes import stop_process  # noqa: E402
+from loopwatch.testing.waits import WAIT
 
 pytestmark = [pytest.mark.zenoh, pytest.mark.slow]
 
@@ -178,7 +179,7 @@ def test_samples_arrive_a_fault_raises_the_alarm_and_the_verdict_is_written_back
             )
             wait_for(
                 lambda: dcs.written[TAG].get("LW_STATE") == "monitoring",
-                timeout=10,
+                timeout=WAIT,
                 what="state written",
             )
             assert not alarms.messages(kind="raised"), "no alarm before the fault"
@@ -187,12 +188,12 @@ def test_samples_arrive_a_fault_raises_the_alarm_and_the_verdict_is_written_back
             assert raised[0]["test"] == "variance" and raised[0]["statistic"] > raised[0]["upper"]
             wait_for(
                 lambda: dcs.written[TAG].get("LW_ALARMS") == "variance",
-                timeout=10,
+                timeout=WAIT,
                 what="alarm written",
             )
             wait_for(
                 lambda: dcs.written[TAG].get("LW_STATE") == "alarm",
-                timeout=10,
+                timeout=WAIT,
                 what="alarm state written",
             )
             assert dcs.written[TAG]["LW_SEVERITY"] > 0  # outside the band
@@ -253,7 +254,7 @@ def test_bad_status_leaves_samples_untested_and_uncertain_ones_are_flagged(
                     and s["counters"].get("flagged", {}).get("uncertain", 0) >= uncertain
                     and s["counters"]
                 ),
-                timeout=10,
+                timeout=WAIT,
                 what="the daemon's counts",
             )
             assert counters["untested"]["bad_quality"] == bad
@@ -280,10 +281,10 @@ def test_the_server_restarts_and_the_bridge_carries_on(tmp_path, port, client_se
             wait_for(lambda: len(samples.messages()) > 50, timeout=30, what="samples")
             dcs.stop()
             # the bridge drops its liveliness token: the daemon marks the loop stale at once
-            wait_for(lambda: health.messages(event="stale"), timeout=10, what="stale")
+            wait_for(lambda: health.messages(event="stale"), timeout=WAIT, what="stale")
             wait_for(
                 lambda: (bridge_status(c) or {}).get("state") == "reconnecting",
-                timeout=10,
+                timeout=WAIT,
                 what="the bridge reconnecting",
             )
             before = len(samples.messages())
@@ -301,7 +302,7 @@ def test_the_server_restarts_and_the_bridge_carries_on(tmp_path, port, client_se
                 and status["disconnects"] == 1
             )
             assert status["gaps"] == 1 and status["last_gap"]["seconds"] > 0
-            wait_for(lambda: health.messages(event="stale_end"), timeout=10, what="stale_end")
+            wait_for(lambda: health.messages(event="stale_end"), timeout=WAIT, what="stale_end")
             ts = [m["t"] for m in samples.messages()]
             assert ts == sorted(ts)
         finally:

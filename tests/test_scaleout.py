@@ -28,6 +28,7 @@ from loopwatch.testing.processes import (
     spawn_router,
     stop_process,
 )
+from loopwatch.testing.waits import WAIT
 
 pytestmark = [pytest.mark.zenoh, pytest.mark.slow]
 
@@ -160,7 +161,7 @@ def test_three_daemons_share_the_loops_survive_a_sigkill_and_rebalance(tmp_path,
         restarted = time.monotonic()
         wait_for(
             lambda: {r[1] for r in stats.since(restarted) if r[2] == victim} >= set(moved),
-            timeout=10,
+            timeout=WAIT,
             what=f"{victim}'s loops back on it",
         )
         # the last 0.8 s read below then come after the handback (its transient owners left out)

@@ -47,6 +47,7 @@ from loopwatch.testing.secure import (
 )
 from loopwatch.testing.secure import SECURE_TRAIN as TRAIN
 from loopwatch.testing.secure import SECURE_WINDOW as WINDOW
+from loopwatch.testing.waits import WAIT
 
 DEPLOY = Path(__file__).resolve().parent.parent / "deploy" / "security"
 LOOP, SAMPLES, TOKEN, REGISTRY = SECURE_LOOP, SECURE_SAMPLES, SECURE_TOKEN, SECURE_REGISTRY
@@ -194,7 +195,7 @@ def test_the_allowed_roles_do_their_jobs(site, daemon):
         # engineering: sees the daemon's liveliness token and status, registers a loop over Zenoh
         wait_for(
             lambda: wire.daemon_key("sec1") in tokens,
-            timeout=5,
+            timeout=WAIT,
             what="the daemon's token at engineering",
         )
         wait_for(
@@ -203,19 +204,19 @@ def test_the_allowed_roles_do_their_jobs(site, daemon):
                 for r in eng.liveliness().get(wire.ALL_DAEMONS, timeout=1.0)
                 if r.ok
             ],
-            timeout=5,
+            timeout=WAIT,
             what="the daemon's token, by a liveliness query",
         )
         wait_for(
             lambda: ok_replies(eng, wire.daemon_key("sec1") + "/status"),
-            timeout=5,
+            timeout=WAIT,
             what="daemon status",
         )
-        wait_for(lambda: loop_status(eng) is not None, timeout=5, what="the status queryable")
+        wait_for(lambda: loop_status(eng) is not None, timeout=WAIT, what="the status queryable")
         eng.put(wire.registry_key("area2/zreg"), entry_json("area2/zreg"))
         wait_for(
             lambda: events.messages(loop="area2/zreg", event="registered"),
-            timeout=5,
+            timeout=WAIT,
             what="the registered event",
         )
         assert "area2/zreg" in daemon.loops
@@ -223,7 +224,7 @@ def test_the_allowed_roles_do_their_jobs(site, daemon):
         assert registry == {wire.registry_key(LOOP), wire.registry_key("area2/zreg")}
         wait_for(
             lambda: hmi_events.messages(loop="area2/zreg", event="registered"),
-            timeout=5,
+            timeout=WAIT,
             what="the registered event at the HMI",
         )
 
@@ -231,33 +232,33 @@ def test_the_allowed_roles_do_their_jobs(site, daemon):
         pub = plant.declare_publisher(SAMPLES, congestion_control=zenoh.CongestionControl.BLOCK)
         wait_for(
             lambda: pub.matching_status.matching,
-            timeout=5,
+            timeout=WAIT,
             what="the daemon's subscriber, seen by the plant",
         )
         trace = plant_trace()
         for k in range(0, len(trace), 100):
             pub.put(batch(trace, k, k + 100))
         wait_for(
-            lambda: samples_counted(eng) == len(trace), timeout=10, what="every sample counted"
+            lambda: samples_counted(eng) == len(trace), timeout=WAIT, what="every sample counted"
         )
         wait_for(
             lambda: (
                 sum(len(m["t"]) for m in everything.messages(loop=LOOP) if "residual" in m)
                 == len(trace)
             ),
-            timeout=10,
+            timeout=WAIT,
             what="every stats at engineering's loopwatch/** subscriber",
         )
 
         # the HMI: stats and the alarm of the fault, and the status ("bad actors") query
         wait_for(
             lambda: hmi_alarms.messages(loop=LOOP, kind="raised"),
-            timeout=10,
+            timeout=WAIT,
             what="the alarm at the HMI",
         )
         wait_for(
             lambda: sum(len(m["t"]) for m in hmi_stats.messages(loop=LOOP)) == len(trace),
-            timeout=10,
+            timeout=WAIT,
             what="every stats at the HMI",
         )
         statuses = {
@@ -276,7 +277,7 @@ def test_the_allowed_roles_do_their_jobs(site, daemon):
             assert [msgpack.unpackb(p)["result"] for _, p in replies] == ["ok"], command
         wait_for(
             lambda: events.messages(loop=LOOP, event="retraining"),
-            timeout=5,
+            timeout=WAIT,
             what="the retraining event",
         )
         pub.undeclare()
@@ -292,14 +293,14 @@ def test_the_allowed_roles_do_their_jobs(site, daemon):
         token = plant.liveliness().declare_token(TOKEN)
         wait_for(
             lambda: any(k.endswith("PUT") for k in seen),
-            timeout=5,
+            timeout=WAIT,
             what="the plant's token at the router",
         )
         token.undeclare()
         watching.undeclare()
         wait_for(
             lambda: hmi_health.messages(loop=LOOP, event="stale"),
-            timeout=5,
+            timeout=WAIT,
             what="stale at the HMI",
         )
         assert "liveliness" in hmi_health.messages(loop=LOOP, event="stale")[0]["detail"]
@@ -319,20 +320,20 @@ def test_an_hmi_cannot_inject_samples_register_publish_or_command(site, daemon):
     alarms = Collector(eng, wire.ALL_ALARMS)
     trace = plant_trace(n=400)
     try:
-        wait_for(lambda: samples_counted(eng) == 0, timeout=5, what="the daemon's status")
+        wait_for(lambda: samples_counted(eng) == 0, timeout=WAIT, what="the daemon's status")
         pub = plant.declare_publisher(SAMPLES, congestion_control=zenoh.CongestionControl.BLOCK)
         wait_for(
             lambda: pub.matching_status.matching,
-            timeout=5,
+            timeout=WAIT,
             what="the daemon's subscriber, seen by the plant",
         )
 
         # samples: the plant's arrive; the HMI's, sent between two of the plant's, do not
         pub.put(batch(trace, 0, 100))
-        wait_for(lambda: samples_counted(eng) == 100, timeout=5, what="the plant's first batch")
+        wait_for(lambda: samples_counted(eng) == 100, timeout=WAIT, what="the plant's first batch")
         hmi.put(SAMPLES, batch(trace, 100, 200))
         pub.put(batch(trace, 200, 300))
-        wait_for(lambda: samples_counted(eng) >= 200, timeout=5, what="the plant's second batch")
+        wait_for(lambda: samples_counted(eng) >= 200, timeout=WAIT, what="the plant's second batch")
         holds(
             lambda: samples_counted(eng) == 200,
             NEVER,
@@ -346,14 +347,14 @@ def test_an_hmi_cannot_inject_samples_register_publish_or_command(site, daemon):
         eng.put(wire.registry_key("area9/eng"), entry_json("area9/eng"))
         wait_for(
             lambda: events.messages(loop="area9/eng", event="registered"),
-            timeout=5,
+            timeout=WAIT,
             what="engineering's",
         )
         hmi.delete(wire.registry_key("area9/eng"))
         eng.put(wire.registry_key("area9/eng2"), entry_json("area9/eng2"))
         wait_for(
             lambda: events.messages(loop="area9/eng2", event="registered"),
-            timeout=5,
+            timeout=WAIT,
             what="the second",
         )
         holds(
@@ -387,7 +388,9 @@ def test_an_hmi_cannot_inject_samples_register_publish_or_command(site, daemon):
         )
         probe.put(wire.alarms_key(LOOP), wire.encode({**forged, "daemon": "probe"}))
         wait_for(
-            lambda: alarms.messages(daemon="probe"), timeout=5, what="the daemon identity's alarm"
+            lambda: alarms.messages(daemon="probe"),
+            timeout=WAIT,
+            what="the daemon identity's alarm",
         )
         holds(
             lambda: not (alarms.messages(daemon="forged") or events.messages(daemon="forged")),
@@ -402,7 +405,7 @@ def test_an_hmi_cannot_inject_samples_register_publish_or_command(site, daemon):
         ] == ["ok"]
         wait_for(
             lambda: events.messages(loop=LOOP, event="shelved"),
-            timeout=5,
+            timeout=WAIT,
             what="engineering's shelve",
         )
         assert ok_replies(eng, wire.ALL_REGISTRY) and ok_replies(
@@ -446,18 +449,18 @@ def test_a_plant_publisher_cannot_register_or_publish_results(site, daemon):
     events = Collector(eng, wire.ALL_EVENTS)
     results = Results(eng, "loopwatch/**")  # alone, and as wide as engineering may
     try:
-        wait_for(lambda: loop_status(eng) is not None, timeout=5, what="the daemon's status")
+        wait_for(lambda: loop_status(eng) is not None, timeout=WAIT, what="the daemon's status")
         # the control for results: the daemon's own stats of the plant's samples arrive
         pub = plant.declare_publisher(SAMPLES, congestion_control=zenoh.CongestionControl.BLOCK)
         wait_for(
             lambda: pub.matching_status.matching,
-            timeout=5,
+            timeout=WAIT,
             what="the daemon's subscriber, seen by the plant",
         )
         pub.put(batch(plant_trace(n=100), 0, 100))
         wait_for(
             lambda: results.messages(loop=LOOP, daemon="sec1", state="training"),
-            timeout=5,
+            timeout=WAIT,
             what="the daemon's stats at engineering",
         )
         pub.undeclare()
@@ -476,11 +479,13 @@ def test_a_plant_publisher_cannot_register_or_publish_results(site, daemon):
         )
         wait_for(
             lambda: events.messages(loop="area9/eng", event="registered"),
-            timeout=5,
+            timeout=WAIT,
             what="engineering's",
         )
         wait_for(
-            lambda: results.messages(daemon="probe"), timeout=5, what="the daemon identity's alarm"
+            lambda: results.messages(daemon="probe"),
+            timeout=WAIT,
+            what="the daemon identity's alarm",
         )
         holds(
             lambda: not (events.messages(loop="area9/plant") or results.messages(daemon="forged")),
@@ -511,12 +516,12 @@ def test_a_role_needs_its_own_certificate_and_its_own_password(site, daemon):
     events = Collector(eng, wire.ALL_EVENTS)
     mixed_events = Collector(mixed, wire.ALL_EVENTS)
     try:
-        wait_for(lambda: loop_status(eng) is not None, timeout=5, what="the daemon's status")
+        wait_for(lambda: loop_status(eng) is not None, timeout=WAIT, what="the daemon's status")
         mixed.put(wire.registry_key("area9/mixed"), entry_json("area9/mixed"))
         eng.put(wire.registry_key("area9/eng"), entry_json("area9/eng"))
         wait_for(
             lambda: events.messages(loop="area9/eng", event="registered"),
-            timeout=5,
+            timeout=WAIT,
             what="engineering's",
         )
         holds(
@@ -551,19 +556,19 @@ def test_the_daemon_may_embed_the_router_itself(pki, tmp_path):
         try:
             pub = plant.declare_publisher(SAMPLES, congestion_control=zenoh.CongestionControl.BLOCK)
             wait_for(
-                lambda: pub.matching_status.matching, timeout=5, what="the daemon's subscriber"
+                lambda: pub.matching_status.matching, timeout=WAIT, what="the daemon's subscriber"
             )
             trace = plant_trace(n=300)
             pub.put(batch(trace, 0, 100))
             wait_for(
                 lambda: stats.messages(loop=LOOP, daemon="embedded"),
-                timeout=5,
+                timeout=WAIT,
                 what="stats at the HMI",
             )
             hmi.put(SAMPLES, batch(trace, 100, 200))
             pub.put(batch(trace, 200, 300))
             wait_for(
-                lambda: samples_counted(hmi) >= 200, timeout=5, what="the plant's second batch"
+                lambda: samples_counted(hmi) >= 200, timeout=WAIT, what="the plant's second batch"
             )
             holds(
                 lambda: samples_counted(hmi) == 200,
@@ -623,7 +628,7 @@ def test_loopwatch_serve_runs_from_the_daemon_file(site, tmp_path):
         assert proc.poll() is None, proc.stderr.read()
         # the daemon answers its own status before it has settled and taken its loops
         assert (
-            wait_for(lambda: loop_status(eng), timeout=10, what="the loop's status")["daemon"]
+            wait_for(lambda: loop_status(eng), timeout=WAIT, what="the loop's status")["daemon"]
             == "cli1"
         )
     finally:

@@ -22,6 +22,7 @@ from prometheus_client.parser import text_string_to_metric_families  # noqa: E40
 from loopwatch import wire  # noqa: E402
 from loopwatch.commands import cli  # noqa: E402
 from loopwatch.testing import Collector, client_config, fault_trace, publish, query, wait_for  # noqa: E402
+from loopwatch.testing.waits import WAIT
 from loopwatch.testing.web import EventStream, get, get_json, post_json, serving  # noqa: E402
 from loopwatch.web.app import create_app, zenoh_identity  # noqa: E402
 from loopwatch.web.plant_view import PlantView  # noqa: E402
@@ -169,7 +170,7 @@ def test_an_alarm_reaches_an_event_stream_client(make_daemon, port, client_sessi
                     got = wait_for(
                         lambda: stream.of("alarm", loop="area1/bad", kind="raised"),
                         what="the alarm on every event stream",
-                        timeout=5.0,
+                        timeout=WAIT,
                     )
                     data = got[0][1]
                     assert data["event_id"] == alarms.messages(kind="raised")[0]["event_id"]

@@ -37,6 +37,7 @@ from loopwatch.sim import plants  # noqa: E402
 from loopwatch.testing import Collector, batch, client_config, free_port, wait_for  # noqa: E402
 from loopwatch.testing.processes import stop_process as stop  # noqa: E402
 from loopwatch.testing.secure import SECURE_LOOP, SECURE_REGISTRY, SECURE_SAMPLES, SECURE_TOKEN  # noqa: E402
+from loopwatch.testing.waits import WAIT
 from loopwatch.testing.web import get, post_json, serving  # noqa: E402
 from loopwatch.web.app import create_app  # noqa: E402
 from loopwatch.web.plant_view import PlantView  # noqa: E402
@@ -300,7 +301,7 @@ def test_the_pages_list_the_loops_show_the_alarm_in_time_and_acknowledge_it(plan
         button.click()
         wait_for(
             lambda: events.messages(loop=FAULTY, event="acknowledged"),
-            timeout=10,
+            timeout=WAIT,
             what="the acknowledged event from the daemon",
         )
         assert events.messages(loop=FAULTY, event="acknowledged")[0]["reason"] == "variance"
@@ -458,7 +459,7 @@ def test_the_hmi_server_cannot_acknowledge_and_the_engineering_one_can(site, tmp
             button.click()
             wait_for(
                 lambda: events.messages(loop=SECURE_LOOP, event="acknowledged"),
-                timeout=10,
+                timeout=WAIT,
                 what="engineering's acknowledgement",
             )
             page.wait_for_selector(

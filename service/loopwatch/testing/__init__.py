@@ -30,10 +30,11 @@ from loopwatch.testing.net import (
     zenoh_config,
 )
 from loopwatch.testing.queries import loop_status, ok_replies, query
-from loopwatch.testing.waits import holds, wait_for
+from loopwatch.testing.waits import WAIT, holds, wait_for
 
 __all__ = [
     "HOST",
+    "WAIT",
     "Collector",
     "StatsLog",
     "batch",

@@ -8,6 +8,11 @@ from typing import TypeVar
 
 T = TypeVar("T")
 
+#: the bound of a test's wait for something that will happen: generous, since a wait returns as
+#: soon as its condition holds, and a CI machine at a load of 9 took over 10 s where a quiet one
+#: takes 1
+WAIT = 30.0
+
 
 def wait_for(
     condition: Callable[[], T],
