@@ -7,8 +7,10 @@ import pytest
 
 from loopwatch.assess import assess
 from loopwatch.monitor.assessor import Assessor, compute
+from loopwatch.monitor.runner import LoopRunner
 from loopwatch.sim.assess_cases import simulate_case
 from loopwatch.spec import AssessSpec, LoopSpec
+from loopwatch.wire import SampleBlock
 
 
 def _feed(a: Assessor, name: str, seed: int = 0, start: float = 0.0) -> float:
@@ -81,9 +83,6 @@ def test_the_ring_keeps_the_last_horizon_in_time_order():
 
 
 def test_the_runner_feeds_its_assessor_and_turns_changes_into_loop_events():
-    from loopwatch.monitor.runner import LoopRunner
-    from loopwatch.wire import SampleBlock
-
     spec = LoopSpec.model_validate(
         {
             "id": "a/b",
@@ -197,10 +196,8 @@ def test_add_and_extend_give_the_same_snapshot_exactly(seed):
     _snapshots_equal(one, mixed)
 
 
-def test_the_runners_fast_path_and_feed_give_the_same_snapshot_exactly():
-    from loopwatch.monitor.runner import LoopRunner
-    from loopwatch.wire import SampleBlock
-
+def _trained_runners(count, t, u, y, horizon, every):
+    """``count`` runners of one loop with the assessments on, trained on the first 400 samples."""
     spec = LoopSpec.model_validate(
         {
             "id": "a/b",
@@ -208,9 +205,18 @@ def test_the_runners_fast_path_and_feed_give_the_same_snapshot_exactly():
             "model": {"na": 1, "nb": 1, "nk": 1},
             "test": {"window": 50},
             "training": {"samples": 400},
-            "assess": {"enabled": True, "horizon": 256, "every": 100},
+            "assess": {"enabled": True, "horizon": horizon, "every": every},
         }
     )
+    runners = [LoopRunner(spec, "d") for _ in range(count)]
+    for runner in runners:
+        runner.feed(SampleBlock(t[:400], u[:400], y[:400], None, None, True))
+        runner.commission(runner.train())
+        assert runner.state == "monitoring" and runner.assessor is not None
+    return runners
+
+
+def test_the_runners_fast_path_and_feed_give_the_same_snapshot_exactly():
     rng = np.random.default_rng(7)
     n = 1500
     u = rng.standard_normal(n)
@@ -218,11 +224,7 @@ def test_the_runners_fast_path_and_feed_give_the_same_snapshot_exactly():
     for k in range(1, n):
         y[k] = 0.7 * y[k - 1] + 0.5 * u[k - 1] + 0.1 * rng.standard_normal()
     t = np.arange(n) * 0.25
-    fast, general = LoopRunner(spec, "d"), LoopRunner(spec, "d")
-    for runner in (fast, general):
-        runner.feed(SampleBlock(t[:400], u[:400], y[:400], None, None, True))
-        runner.commission(runner.train())
-        assert runner.state == "monitoring"
+    fast, general = _trained_runners(2, t, u, y, horizon=256, every=100)
     took = 0
     for k in range(400, n):
         took += fast.fast_single(float(t[k]), float(u[k]), float(y[k])) is not None
@@ -264,27 +266,11 @@ def test_plain_single_samples_wait_in_a_list_and_reach_the_ring_exactly(horizon)
 def test_a_check_that_finds_no_refresh_due_still_empties_the_single_samples_list():
     # the daemon checks every loop once a second: a slow loop's waiting samples go into the
     # ring then, instead of piling up as float objects until the list's limit
-    from loopwatch.monitor.runner import LoopRunner
-    from loopwatch.wire import SampleBlock
-
-    spec = LoopSpec.model_validate(
-        {
-            "id": "a/b",
-            "samples": "plant/a/b",
-            "model": {"na": 1, "nb": 1, "nk": 1},
-            "test": {"window": 50},
-            "training": {"samples": 400},
-            "assess": {"enabled": True, "horizon": 3600, "every": 300},
-        }
-    )
     rng = np.random.default_rng(8)
     u = rng.standard_normal(500)
     y = np.convolve(u, [0.0, 0.5, 0.35])[:500] + 0.1 * rng.standard_normal(500)
     t = np.arange(500.0)
-    runner = LoopRunner(spec, "d")
-    runner.feed(SampleBlock(t[:400], u[:400], y[:400], None, None, True))
-    runner.commission(runner.train())
-    assert runner.state == "monitoring" and runner.assessor is not None
+    (runner,) = _trained_runners(1, t, u, y, horizon=3600, every=300)
     for k in range(400, 410):
         assert runner.fast_single(float(t[k]), float(u[k]), float(y[k])) is not None
     assert runner.assessor._pending  # the fast path's samples wait in the list
