@@ -37,6 +37,7 @@ Prints one JSON object on stdout; progress goes to stderr.
 from __future__ import annotations
 
 import argparse
+import inspect
 import json
 import os
 import queue
@@ -808,14 +809,16 @@ def breakdown(quick: bool, assess: bool = False) -> dict:
         )
     }
     # the daemon's hot path for a single sample, as the daemon's ingest runs it
-    fast, unpack34 = runner.fast_single, wire.SINGLE.unpack
-    _T, _U, _Y = wire.SINGLE_HEADS
+    hot = runner.fast_single
+    if "payload" not in inspect.signature(hot).parameters:  # older trees read the struct first
+        fast, unpack34 = runner.fast_single, wire.SINGLE.unpack
+        _T, _U, _Y = wire.SINGLE_HEADS
 
-    def hot(payload):
-        h1, a, h2, b, h3, c = unpack34(payload)
-        if h1 == _T and h2 == _U and h3 == _Y and (a + b + c) * 0.0 == 0.0:
-            return fast(a, b, c)
-        return None
+        def hot(payload):
+            h1, a, h2, b, h3, c = unpack34(payload)
+            if h1 == _T and h2 == _U and h3 == _Y and (a + b + c) * 0.0 == 0.0:
+                return fast(a, b, c)
+            return None
 
     hot_share = []
     batched: dict[str, list] = {

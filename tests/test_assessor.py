@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from loopwatch import wire
 from loopwatch.assess import assess
 from loopwatch.monitor.assessor import Assessor, compute
 from loopwatch.monitor.runner import LoopRunner
@@ -150,6 +151,11 @@ def test_the_online_variability_is_that_of_r_minus_y():
     assert plain.status()["variability"] is None and plain.status()["setpoint_changes"] is None
 
 
+def message(t, u, y) -> bytes:
+    """A single sample as the daemon's hot path gets it (``wire.SINGLE``)."""
+    return wire.encode({"t": float(t), "u": float(u), "y": float(y)})
+
+
 def _snapshots_equal(a: Assessor, b: Assessor) -> None:
     assert a.due == b.due
     sa, sb = a.snapshot(), b.snapshot()
@@ -227,7 +233,7 @@ def test_the_runners_fast_path_and_feed_give_the_same_snapshot_exactly():
     fast, general = _trained_runners(2, t, u, y, horizon=256, every=100)
     took = 0
     for k in range(400, n):
-        took += fast.fast_single(float(t[k]), float(u[k]), float(y[k])) is not None
+        took += fast.fast_single(message(t[k], u[k], y[k])) is not None
         general.feed(SampleBlock(t[k : k + 1], u[k : k + 1], y[k : k + 1], None, None, False))
         if k % 333 == 0:
             a, b = fast.assessment_due(), general.assessment_due()
@@ -239,7 +245,7 @@ def test_the_runners_fast_path_and_feed_give_the_same_snapshot_exactly():
 
 @pytest.mark.parametrize("horizon", [256, 300, 1000])
 def test_plain_single_samples_wait_in_a_list_and_reach_the_ring_exactly(horizon):
-    # no manual, no set point: the samples go through the pending list, in blocks that wrap
+    # the hot path's messages go through the pending list, in blocks that wrap
     # round the ring; due counts them, and a snapshot, a block or a manual sample takes them first
     rng = np.random.default_rng(horizon)
     n, spec = 5000, AssessSpec(enabled=True, horizon=horizon, every=123)
@@ -250,7 +256,7 @@ def test_plain_single_samples_wait_in_a_list_and_reach_the_ring_exactly(horizon)
     for step in rng.integers(1, 700, 40).tolist():
         hi = min(n, k + step)
         for j in range(k, hi):
-            one.add(float(t[j]), float(u[j]), float(y[j]))
+            one.add_single(message(t[j], u[j], y[j]))
         block.extend(t[k:hi], u[k:hi], y[k:hi])
         k = hi
         assert one.due == block.due
@@ -265,14 +271,14 @@ def test_plain_single_samples_wait_in_a_list_and_reach_the_ring_exactly(horizon)
 
 def test_a_check_that_finds_no_refresh_due_still_empties_the_single_samples_list():
     # the daemon checks every loop once a second: a slow loop's waiting samples go into the
-    # ring then, instead of piling up as float objects until the list's limit
+    # ring then, instead of piling up as messages until the list's limit
     rng = np.random.default_rng(8)
     u = rng.standard_normal(500)
     y = np.convolve(u, [0.0, 0.5, 0.35])[:500] + 0.1 * rng.standard_normal(500)
     t = np.arange(500.0)
     (runner,) = _trained_runners(1, t, u, y, horizon=3600, every=300)
     for k in range(400, 410):
-        assert runner.fast_single(float(t[k]), float(u[k]), float(y[k])) is not None
-    assert runner.assessor._pending  # the fast path's samples wait in the list
+        assert runner.fast_single(message(t[k], u[k], y[k])) is not None
+    assert runner.assessor.pending  # the fast path's samples wait in the list
     assert runner.assessment_due() is None  # no full horizon yet
-    assert not runner.assessor._pending
+    assert not runner.assessor.pending

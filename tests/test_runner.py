@@ -105,7 +105,7 @@ def test_fast_path_gives_the_numbers_of_the_general_path():
     fast, slow = trained(tr), trained(tr)
     for k in range(TRAIN, TRAIN + 1500):
         args = float(tr.t[k]), float(tr.u[k]), float(tr.y[k])
-        a = fast.fast_single(*args)
+        a = fast.fast_single(wire.encode(dict(zip("tuy", args))))
         b = slow.feed(SampleBlock([args[0]], [args[1]], [args[2]], None, None, False))
         a_stats = msgpack.unpackb(a) if isinstance(a, bytes) else a.stats
         assert a_stats == b.stats
@@ -116,7 +116,8 @@ def test_fast_path_declines_samples_it_cannot_take_without_changing_anything():
     tr = motor()
     r = trained(tr)
     before = r.to_state()
-    assert r.fast_single(float(tr.t[TRAIN - 1]), 0.5, 0.5) is None  # time goes back
+    back = wire.encode({"t": float(tr.t[TRAIN - 1]), "u": 0.5, "y": 0.5})
+    assert r.fast_single(back) is None  # time goes back
     assert r.to_state() == before
 
 
@@ -433,7 +434,9 @@ def test_a_take_over_replays_from_the_copy_to_the_same_stats_and_event_ids(fast)
             return [wire.encode(out.stats)], out.alarms
         stats, alarms = [], []
         for k in range(a, b):
-            out = r.fast_single(float(tr.t[k]), float(tr.u[k]), float(tr.y[k]))
+            out = r.fast_single(
+                wire.encode({"t": float(tr.t[k]), "u": float(tr.u[k]), "y": float(tr.y[k])})
+            )
             if out is None:  # not for the fast path: the daemon's general way
                 out = r.feed(block(tr, k, k + 1))
             if out.__class__ is bytes:

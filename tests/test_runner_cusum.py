@@ -366,7 +366,7 @@ def _hot_against_feed(tr, u, y, t):
     packed = outputs = 0
     for k in range(len(t)):
         a, b, c = float(t[k]), float(u[k]), float(y[k])
-        got = hot.fast_single(a, b, c)
+        got = hot.fast_single(wire.encode({"t": a, "u": b, "y": c}))
         want = slow.feed(SampleBlock([a], [b], [c], None, None, False))
         if got is None:
             got = hot.feed(SampleBlock([a], [b], [c], None, None, False))

@@ -31,7 +31,6 @@ if TYPE_CHECKING:
 
 BUFFER_LIMIT = 100_000  # messages a loop keeps while it waits to be handed over
 QUEUE_LIMIT = 10_000  # messages queued for one ingest worker
-_T, _U, _Y = wire.SINGLE_HEADS
 
 
 def _drop(payload: bytes) -> None:
@@ -304,15 +303,7 @@ class Ingest(Collaborator):
                 return
             item[0](item[1])  # the handler catches and counts its own exceptions
 
-    def _on_payload(
-        self,
-        h: LoopHandle,
-        payload: bytes,
-        _unpack: Callable = wire.SINGLE.unpack,
-        _t: bytes = _T,
-        _u: bytes = _U,
-        _y: bytes = _Y,
-    ) -> None:
+    def _on_payload(self, h: LoopHandle, payload: bytes) -> None:
         """One message's payload for loop ``h``: the daemon's hot path. Bound per loop with a
         partial (a closure with its cells costs a daemon of thousands of loops more memory)."""
         try:
@@ -321,18 +312,15 @@ class Ingest(Collaborator):
                     h, "too_large", f"{len(payload)} bytes, limit {self.max_message_bytes}"
                 )
                 return
-            # the common single sample read with one struct call (wire.read_single, inlined);
-            # anything else, or anything the runner does not take as it is, goes the general way
-            if len(payload) == 34:
-                h1, t, h2, u, h3, y = _unpack(payload)
-                if h1 == _t and h2 == _u and h3 == _y and (t + u + y) * 0.0 == 0.0:
-                    out = h.runner.fast_single(t, u, y)
-                    if out.__class__ is bytes:
-                        h.stats_pub.put(out)
-                        return
-                    if out is not None:
-                        self.publishing.publish(h, out)
-                        return
+            # the common single sample the runner's fast way; anything else, or anything the
+            # runner does not take as it is, goes the general way
+            out = h.runner.fast_single(payload)
+            if out.__class__ is bytes:
+                h.stats_pub.put(out)
+                return
+            if out is not None:
+                self.publishing.publish(h, out)
+                return
             try:
                 block = wire.decode_samples(payload)
             except wire.WireError as exc:

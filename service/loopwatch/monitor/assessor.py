@@ -3,8 +3,9 @@
 
 The runner keeps an :class:`Assessor` per loop with ``assess.enabled`` and feeds it every
 admitted sample (:meth:`Assessor.add`, :meth:`Assessor.extend`: a copy into a ring, no
-computation; a plain single sample is appended to a short list, which goes into the ring in
-blocks of :data:`PENDING` (at most the horizon) or before anything reads the ring). When
+computation; the hot path's single-sample message is kept as it came, in a short list
+(:meth:`Assessor.add_single`), which is read into the ring in blocks of :data:`PENDING` (at most
+the horizon) or before anything reads the ring). When
 :attr:`Assessor.due`, the daemon takes a :meth:`Assessor.snapshot` (a copy of the horizon),
 computes :func:`compute` off the sample path, and hands the result back to
 :meth:`Assessor.apply`, which keeps it for the status map and returns the events of the verdicts
@@ -41,14 +42,16 @@ from typing import Any, TypedDict
 import numpy as np
 import numpy.typing as npt
 
+from loopwatch import wire
 from loopwatch.assess import assess, score
 from loopwatch.core.arrays import Floats
 from loopwatch.spec import AssessSpec
 
-#: plain single samples kept in a list before they go into the ring as one block: a list's
-#: append is the cheapest store on the sample path (benchmarks/README.md, "Loop assessments");
-#: the daemon's once-a-second refresh check (``LoopRunner.assessment_due``) empties it, so only
-#: a loop of more samples a second than this holds a full one (about 100 KB of float objects)
+#: single-sample messages kept in a list before they go into the ring as one block: appending
+#: the message that is already there is the cheapest store on the sample path
+#: (benchmarks/README.md, "Loop assessments"); the daemon's once-a-second refresh check
+#: (``LoopRunner.assessment_due``) empties it, so only a loop of more samples a second than this
+#: holds a full one (about 70 KB of bytes objects)
 PENDING = 1024
 
 
@@ -116,8 +119,8 @@ class Assessor:
         "_sample_time",
         "_latest",
         "_verdicts",
-        "_pending",
-        "_limit",
+        "pending",
+        "limit",
     )
 
     def __init__(
@@ -153,19 +156,24 @@ class Assessor:
         self._sample_time: float | None = None
         self._latest: dict[str, Any] | None = None
         self._verdicts = {"oscillating": False, "stiction": False}
-        self._pending: list[float] = []  # t, u, y of plain single samples, not in the ring yet
-        self._limit = 3 * min(PENDING, n)  # a block no longer than the ring
+        #: wire.SINGLE messages not in the ring yet: :meth:`add_single` appends to it, and so
+        #: does the runner's hot path itself (a call costs more than the append), each calling
+        #: :meth:`flush` once it holds ``limit``
+        self.pending: list[bytes] = []
+        self.limit = min(PENDING, n)  # a block no longer than the ring
 
     # -- the sample path: copies only ------------------------------------------------------
 
+    def add_single(self, payload: bytes) -> None:
+        """One automatic sample without a set point, as the message of the wire's
+        :data:`~loopwatch.wire.SINGLE` form it came in (already read and admitted)."""
+        p = self.pending
+        p.append(payload)
+        if len(p) >= self.limit:
+            self.flush()
+
     def add(self, t: float, u: float, y: float, manual: bool = False, r: float = math.nan) -> None:
         """One sample into the ring (``r`` NaN: no set point)."""
-        if not manual and r != r:  # the common sample: into the list, the ring takes it later
-            p = self._pending
-            p += (t, u, y)
-            if len(p) >= self._limit:
-                self.flush()
-            return
         self.flush()
         i = self._next
         self._u[i] = u
@@ -231,18 +239,18 @@ class Assessor:
         self._next = (i + m) % size
 
     def flush(self) -> None:
-        """The pending single samples into the ring, as :meth:`add` would have put them one by
-        one (no manual, no set point)."""
-        p = self._pending
+        """The pending single-sample messages into the ring, as :meth:`add` would have put them
+        one by one (no manual, no set point)."""
+        p = self.pending
         if not p:
             return
-        block = np.frombuffer(array("d", p), np.float64).reshape(-1, 3)
+        block = wire.read_singles(p)
         p.clear()
         n = len(block)  # at most the horizon
-        self._store(n, (block[:, 1], block[:, 2], 0, np.nan))  # no manual, no set point
+        self._store(n, (block["u"], block["y"], 0, np.nan))  # no manual, no set point
         if not self._since:
-            self._t_first = float(block[0, 0])
-        self._t_last = float(block[-1, 0])
+            self._t_first = float(block["t"][0])
+        self._t_last = float(block["t"][-1])
         self._since += n
 
     def _with_r(self) -> array[float]:
@@ -254,7 +262,7 @@ class Assessor:
     @property
     def due(self) -> bool:
         """Whether a refresh is due: enabled, ``every`` new samples, and a full horizon."""
-        waiting = len(self._pending) // 3  # the single samples not yet in the ring count too
+        waiting = len(self.pending)  # the single samples not yet in the ring count too
         return (
             self.section.enabled
             and self._since + waiting >= self.section.every

@@ -44,7 +44,7 @@ from loopwatch.monitor.assessor import Assessor, Snapshot
 from loopwatch.monitor.commissioning import Commissioning, train
 from loopwatch.monitor.quality import Admitted, QualityGate, Samples
 from loopwatch.spec import LoopSpec
-from loopwatch.wire import SampleBlock, StatsEncoder, finite_or_none
+from loopwatch.wire import SINGLE, SINGLE_HEADS, SampleBlock, StatsEncoder, finite_or_none
 from loopwatch.wire.messages import (
     AlarmMessage,
     AlarmTransition,
@@ -154,6 +154,8 @@ class LoopRunner:
         )
         self.gate = QualityGate(spec.quality, warmup=self._warmup(), state=gate_state)
         self.assessor = _assessor(spec)
+        # the hot path appends its messages to the assessor's list itself: a call costs more
+        self._assess_pending = self.assessor.pending if self.assessor is not None else None
         self._encoder: StatsEncoder | None = None
         self._baseline_changed()
 
@@ -347,13 +349,28 @@ class LoopRunner:
                 self.counters["recovered"] += len(block.t)
             return self.feed(block)
 
-    def fast_single(self, t: float, u: float, y: float) -> bytes | Output | None:
-        """The daemon's hot path: one automatic sample of finite floats, no ``seq``, no ``mode``.
+    def fast_single(
+        self,
+        payload: bytes,
+        _unpack: Callable[[bytes], tuple[Any, ...]] = SINGLE.unpack,
+        _t: bytes = SINGLE_HEADS[0],
+        _u: bytes = SINGLE_HEADS[1],
+        _y: bytes = SINGLE_HEADS[2],
+    ) -> bytes | Output | None:
+        """The daemon's hot path: one message in the wire's :data:`~loopwatch.wire.SINGLE` form,
+        an automatic sample with no ``seq`` or ``mode``.
 
         Returns the encoded stats when nothing else happened, an :class:`Output` when something
         did (an alarm transition, a window not yet full), or None, having changed nothing, when
-        the sample needs :meth:`feed`.
+        the message needs :meth:`feed`: not in that form, a number not finite, or a sample that
+        the quality gate must look at more closely.
         """
+        if len(payload) != 34:
+            return None
+        # wire.read_single, inlined: every call counts on this path
+        h1, t, h2, u, h3, y = _unpack(payload)
+        if h1 != _t or h2 != _u or h3 != _y or (t + u + y) * 0.0 != 0.0:
+            return None
         with self.lock:
             encoder = self._encoder
             if encoder is None or self.stale or not self.gate.clean_one(t, u, y):
@@ -361,11 +378,14 @@ class LoopRunner:
             counters = self.counters
             counters["samples"] += 1
             if self.cusum is not None:
-                return self._fast_cusum(t, u, y, encoder, self.cusum)
+                return self._fast_cusum(payload, t, u, y, encoder, self.cusum)
             counters["tested"] += 1
             residual, variance, stat, mean = self._step(u, y)
-            if self.assessor is not None:
-                self.assessor.add(t, u, y)
+            pending = self._assess_pending
+            if pending is not None:
+                pending.append(payload)
+                if len(pending) >= self.assessor.limit:  # type: ignore[union-attr]
+                    self.assessor.flush()  # type: ignore[union-attr]
             alarm, mean_alarm = self._rejects(stat, mean)
             calm = self.alarms.calm
             if (
@@ -384,14 +404,23 @@ class LoopRunner:
             return out
 
     def _fast_cusum(
-        self, t: float, u: float, y: float, encoder: StatsEncoder, det: CusumDetector
+        self,
+        payload: bytes,
+        t: float,
+        u: float,
+        y: float,
+        encoder: StatsEncoder,
+        det: CusumDetector,
     ) -> bytes | Output:
         """:meth:`fast_single` for the CUSUMs: the encoded stats while every test's crossing
         (or not) agrees with its alarm state, else what :meth:`feed` would give."""
         self.last_t = t
         r = det.step(u, y)
-        if self.assessor is not None:
-            self.assessor.add(t, u, y)
+        pending = self._assess_pending
+        if pending is not None:
+            pending.append(payload)
+            if len(pending) >= self.assessor.limit:  # type: ignore[union-attr]
+                self.assessor.flush()  # type: ignore[union-attr]
         mask = r[3]
         calm = self.alarms.calm
         # mask 0 where the training does not support the ARL0; OUTSIDE_TRAINING is never calm

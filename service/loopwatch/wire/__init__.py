@@ -21,6 +21,7 @@ from loopwatch.wire.codec import (
     encode,
     finite_or_none,
     read_single,
+    read_singles,
 )
 from loopwatch.wire.keys import (
     ALL_ALARMS,
@@ -94,6 +95,7 @@ __all__ = [
     "health_key",
     "loop_of",
     "read_single",
+    "read_singles",
     "registry_key",
     "state_key",
     "stats_key",

@@ -10,11 +10,12 @@ from __future__ import annotations
 import functools
 import math
 import struct
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import msgpack
 import numpy as np
+import numpy.typing as npt
 from pydantic import BaseModel
 
 
@@ -458,3 +459,26 @@ def read_single(payload: bytes) -> tuple[float, float, float] | None:
     if (h1, h2, h3) != SINGLE_HEADS or (t + u + y) * 0.0 != 0.0:
         return None
     return t, u, y
+
+
+#: the numbers of :data:`SINGLE` as a numpy record, for many payloads at once
+SINGLE_RECORD = np.dtype(
+    {
+        "names": ["t", "u", "y"],
+        "formats": [">f8", ">f8", ">f8"],
+        "offsets": [4, 15, 26],
+        "itemsize": SINGLE.size,
+    }
+)
+
+
+def read_singles(payloads: Sequence[bytes]) -> npt.NDArray[np.void]:
+    """The ``t``, ``u`` and ``y`` fields of payloads already read as :data:`SINGLE` (by
+    :func:`read_single` or the hot path): one join and one numpy view instead of three floats
+    kept alive per sample.
+
+    >>> rec = read_singles([encode({"t": 1.0, "u": 0.5, "y": 0.25})] * 2)
+    >>> rec["u"].tolist(), rec["t"].tolist()
+    ([0.5, 0.5], [1.0, 1.0])
+    """
+    return np.frombuffer(b"".join(payloads), SINGLE_RECORD)
