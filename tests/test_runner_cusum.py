@@ -275,10 +275,15 @@ def test_outside_the_training_range_the_cusums_hold_and_the_status_says_so():
     mon = r.cusum.monitor
     held = mon.outside(test.u)
     assert 0.05 < held.mean() < 0.95  # the case this is about
+    # there the law's variance is too large: z's variance decrease test alarms, unless held
+    down = next(t for t in mon.calibration.tests if t.name == "variance_down")
+    z = mon.normalised(test.u, test.y)
+    on_z = down.alarms(z)
+    assert len(on_z) > 0 and len(down.alarms(z, held=held)) < len(on_z)
+    # read against the noise floor (InnovationMonitor.on_noise_floor), it does not even unheld
     unheld = replace(mon, variance_max=math.inf)
-    before = sum(len(v) for v in unheld.alarms(test.u, test.y).values())
+    assert mon.on_noise_floor(down) and unheld.alarms(test.u, test.y)["variance_down"] == []
     after = mon.alarms(test.u, test.y)
-    assert sum(len(v) for v in after.values()) < before
     # the streaming kernel holds exactly where the whole record does
     update = build(mon)
     out = [update(u, y) for u, y in zip(test.u.tolist(), test.y.tolist())]
@@ -299,7 +304,10 @@ def test_with_outside_training_test_the_cusums_test_there_and_the_samples_are_fl
     from dataclasses import replace
 
     tr = regulating_fopdt(seed=1000).run(TRAIN)
-    test = regulating_fopdt(seed=2000).run(30_000)
+    loop = regulating_fopdt(seed=2000)
+    # crossings to compare: the noise doubles for the record's second half
+    loop.schedule(plants.Fault("noise", at=loop.k + 15_000, magnitude=2.0))
+    test = loop.run(30_000)
     r = trained(tr, test={"method": "cusum", "outside_training": "test"})
     mon = r.cusum.monitor
     assert mon.hold_outside is False

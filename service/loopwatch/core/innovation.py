@@ -78,6 +78,31 @@ class InnovationMonitor:
         not alarm."""
         return self.calibration.supported and (self.gain is None or self.gain.identified)
 
+    def on_noise_floor(self, test: sequential.Cusum) -> bool:
+        """Whether ``test`` reads the innovation against the noise variance alone,
+        ``e / sigma_e``, instead of ``z = e / sigma(k)``: the variance decrease does, where the
+        law has an undermodelling term.
+
+        The law's term is the undermodelling's expected energy under the stochastic
+        embedding's prior, not a floor: over a stretch where the actual undermodelling error is
+        smaller (regulation at one operating point), ``z^2`` averages below 1 with nothing
+        changed. Below ``sigma_e^2`` the innovation cannot go while the model holds. Since
+        ``e^2 / sigma_e^2 >= z^2`` and the decrease's increments fall as the square grows, its
+        CUSUM on ``e / sigma_e`` stays at or below the one on ``z`` from every restart on, so it
+        alarms no more often: the threshold calibrated on ``z`` still bounds its false alarms
+        (docs/method.md, "The variance decrease against the noise floor").
+        """
+        return (
+            test.kind == "variance" and test.sign < 0 and self.noise.alpha > 0.0 and self.lags > 0
+        )
+
+    def _read(self, test: sequential.Cusum, z: Floats, e: Floats) -> Floats:
+        """The series ``test`` reads (:meth:`on_noise_floor`)."""
+        if self.on_noise_floor(test):
+            ze: Floats = e * (1.0 / math.sqrt(self.noise.sigma_w2))
+            return ze
+        return z
+
     @property
     def reason(self) -> str:
         """Why the tests do not alarm ("" when :attr:`supported`)."""
@@ -201,7 +226,10 @@ class InnovationMonitor:
             held = None
         # z in the variance's own buffer (the same operations): no fresh pages for two arrays
         z = np.divide(e, np.sqrt(var, out=var), out=var)
-        out = {t.name: [k + lag for k in t.alarms(z, held=held)] for t in self.calibration.tests}
+        out = {
+            t.name: [k + lag for k in t.alarms(self._read(t, z, e), held=held)]
+            for t in self.calibration.tests
+        }
         if self.score is not None:
             b = self.score.block
             rejected = np.flatnonzero(self._score(uf, yf, e) > self.score.threshold)
@@ -213,13 +241,16 @@ class InnovationMonitor:
         restart), the score test over the block after a rejecting block."""
         n = len(y)
         uf, yf, e = self._filtered(u, y)
-        z = self._z(uf, e)
+        # one variance law serves z and the training-range check
+        var = _variance(self.noise, uf, self.lags, self.model, change=self.input_change)
+        held = var > self.variance_max
+        z = e / np.sqrt(var)
         lag = self.model.lag
-        held = self.outside(u)
         out = {}
         for t in self.calibration.tests:
             f = np.zeros(n, bool)
-            f[lag:] = sequential.cusum_path(self._held(t.increments(z), held)) > t.h
+            s = t.increments(self._read(t, z, e))
+            f[lag:] = sequential.cusum_path(self._held(s, held)) > t.h
             out[t.name] = f
         if self.score is not None:
             f = np.zeros(n, bool)

@@ -7,7 +7,8 @@ Per sample, as :class:`loopwatch.core.innovation.InnovationMonitor` does on a wh
 3. the variance ``sigma_e2 + alpha s`` with the lagged energy of ``u_f`` advanced by the
    recursion of :mod:`loopwatch.core.kernel` (replaced by an exact pass sum every L samples);
 4. ``z = e / sigma`` and the four CUSUMs of :mod:`loopwatch.core.sequential`, each restarted at
-   0 when it crosses its threshold.
+   0 when it crosses its threshold; the variance decrease reads ``e / sigma_e`` instead
+   (:meth:`~loopwatch.core.innovation.InnovationMonitor.on_noise_floor`).
 
 ``update(u, y, tested=True)`` returns ``(innovation, variance, z, alarms, variance_statistic,
 mean_statistic)``: ``alarms`` a bit mask of the tests that crossed at this sample (bit i for
@@ -140,7 +141,8 @@ def _source(monitor: InnovationMonitor) -> str:
             add += repr(0.5 * t.design)
         else:
             r = t.design if t.sign > 0 else 1.0 / t.design
-            add = f"g_{i} += {-0.5 * math.log(r)!r} + {0.5 * (1.0 - 1.0 / r)!r} * zz"
+            square = "ee" if monitor.on_noise_floor(t) else "zz"
+            add = f"g_{i} += {-0.5 * math.log(r)!r} + {0.5 * (1.0 - 1.0 / r)!r} * {square}"
         v, ratio = stat[t.kind], f"g_{i} * {1.0 / t.h!r}"
         if t.kind in seen:
             clipped = ""
@@ -164,6 +166,12 @@ def _source(monitor: InnovationMonitor) -> str:
     # the first u_f's change is 0: q starts at that u_f
     first_change = f"\n            if filled == {nd}:\n                q = uf" if change else ""
     held = i8.join(held_lines)
+    # the square of e / sigma_e, for a test on the noise floor (as InnovationMonitor._read)
+    floor = (
+        f"\n        ee = e * {1.0 / math.sqrt(noise.sigma_w2)!r}\n        ee = ee * ee"
+        if any(monitor.on_noise_floor(t) for t in tests)
+        else ""
+    )
     stats = ", ".join(stat.values())
     zero = [c for c in cells if c not in ("filled", "pu", "pr")]
     restore = "".join(
@@ -226,7 +234,7 @@ def factory(state):
         var = {var}{energy}
         {i8.join(shifts)}
         z = e / sqrt(var)
-        zz = z * z
+        zz = z * z{floor}
         alarm = 0{tests_block}
         return e, var, z, alarm, {stats}
 
