@@ -160,7 +160,8 @@ def test_a_cusum_record_that_does_not_identify_the_gain_says_so_and_raises_nothi
     tmp_path, capsys
 ):
     # the training rows of tests/test_excitation.py's unexcited loop (set point moved by 0.019),
-    # then a test record whose set point moves: crossings, but no alarm column set
+    # then a test record whose set point moves: no alarm column set (its statistics stay below
+    # 1 since the mean tests' allowance; tests/test_excitation.py has a record that crosses)
     from loopwatch.sim.regulation import regulating_fopdt
 
     train, test = regulating_fopdt(seed=1005).run(5000), regulating_fopdt(seed=2005).run(20_000)
@@ -176,7 +177,6 @@ def test_a_cusum_record_that_does_not_identify_the_gain_says_so_and_raises_nothi
     assert "NOT ALARMING: the training record does not identify the process static gain" in err
     _, rows = read_out(out)
     assert not any(r["alarm"] == "1" or r["mean_alarm"] == "1" for r in rows)
-    assert max(float(r["mean_statistic"] or 0) for r in rows[5000:]) > 1.0
 
 
 def test_manual_rows_are_left_out_of_training_and_test(motor, tmp_path):

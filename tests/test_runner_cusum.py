@@ -300,21 +300,26 @@ def test_outside_the_training_range_the_cusums_hold_and_the_status_says_so():
     assert st["counters"]["tested"] + st["counters"]["untested"]["outside_training"] == 30_000
 
 
-def test_the_variance_decrease_on_the_noise_floor_crosses_no_more_often_than_on_z():
-    # docs/method.md, "The variance decrease against the noise floor": from each restart of its
-    # own, the CUSUM on e / sigma_e stays at or below the one on z, so each of its crossings
+@pytest.mark.parametrize("name", ["variance_down", "mean_up", "mean_down"])
+def test_the_floor_and_the_allowance_cross_no_more_often_than_the_tests_on_z(name):
+    # docs/method.md, "The variance decrease against the noise floor" and "The mean tests'
+    # allowance": what these tests read gives increments at or below those of z, so from each
+    # restart of its own their CUSUM stays at or below the one on z, and each of its crossings
     # has a crossing on z since its previous one (checked at a low threshold, to have many)
     tr = regulating_fopdt(seed=1000).run(TRAIN)
     test = regulating_fopdt(seed=2000).run(30_000)
-    mon = trained(tr).cusum.monitor
-    down = next(t for t in mon.calibration.tests if t.name == "variance_down")
+    r = trained(tr)
+    mon = r.cusum.monitor
+    assert mon.bias_factor > 0.0 and r.status()["params"]["bias_factor"] == mon.bias_factor
+    t = next(t for t in mon.calibration.tests if t.name == name)
+    uf, _, e = mon._filtered(test.u, test.y)
     z = mon.normalised(test.u, test.y)
-    ze = mon._read(down, z, mon._filtered(test.u, test.y)[2])
-    assert np.all(ze * ze >= z * z * (1.0 - 1e-12))
-    h = down.h / 8.0
-    on_z, on_floor = down.alarms(z, h=h), down.alarms(ze, h=h)
-    assert len(on_z) > 20 and len(on_floor) < len(on_z)
-    for before, k in zip([-1, *on_floor], on_floor):
+    read = mon._read(t, z, e, mon._allowance(uf, e / z))  # sigma(k) as e / z
+    assert np.all(t.increments(read) <= t.increments(z) + 1e-12)
+    h = t.h / 8.0
+    on_z, on_read = t.alarms(z, h=h), t.alarms(read, h=h)
+    assert len(on_z) > 20 and len(on_read) < len(on_z)
+    for before, k in zip([-1, *on_read], on_read):
         assert any(before < j <= k for j in on_z), k
 
 

@@ -96,11 +96,42 @@ class InnovationMonitor:
             test.kind == "variance" and test.sign < 0 and self.noise.alpha > 0.0 and self.lags > 0
         )
 
-    def _read(self, test: sequential.Cusum, z: Floats, e: Floats) -> Floats:
-        """The series ``test`` reads (:meth:`on_noise_floor`)."""
+    @property
+    def bias_factor(self) -> float:
+        """``2 |A(1)| se(K)``: the mean tests' allowance ``2 b(k)`` is this times
+        ``|u_f(k)| / sigma(k)`` (0 without a finite standard error of the gain).
+
+        At a steady operating point the model's innovation is biased by
+        ``A(1) (K - K_hat) u_f``, the static gain's error times the filtered input's distance
+        from the training mean. Its standard deviation in ``z`` units is
+        ``b(k) = |A(1)| se(K) |u_f(k)| / sigma(k)``. The mean CUSUMs subtract ``2 b(k)`` from
+        their increments, so that a bias within two standard errors of the gain gives them no
+        drift above the one they were calibrated for (docs/method.md, "The mean tests'
+        allowance for the gain's error").
+        """
+        g = self.gain
+        if g is None or not math.isfinite(g.standard_error):
+            return 0.0
+        return 2.0 * abs(g.a1) * g.standard_error
+
+    def _allowance(self, uf: Floats, sd: Floats) -> Floats | None:
+        """``2 b(k)`` for the innovations' samples (``sd`` their ``sigma(k)``), or None."""
+        f = self.bias_factor
+        if f == 0.0:
+            return None
+        bias: Floats = f * np.abs(uf[len(uf) - len(sd) :]) / sd
+        return bias
+
+    def _read(self, test: sequential.Cusum, z: Floats, e: Floats, bias: Floats | None) -> Floats:
+        """The series ``test`` reads: ``e / sigma_e`` on the noise floor
+        (:meth:`on_noise_floor`), ``z`` less its allowance ``bias`` in the test's direction for
+        a mean test (:attr:`bias_factor`), else ``z``."""
         if self.on_noise_floor(test):
             ze: Floats = e * (1.0 / math.sqrt(self.noise.sigma_w2))
             return ze
+        if test.kind == "mean" and bias is not None:
+            shifted: Floats = z - bias if test.sign > 0 else z + bias
+            return shifted
         return z
 
     @property
@@ -224,10 +255,11 @@ class InnovationMonitor:
         held = var > self.variance_max if self.hold_outside else None
         if held is not None and not held.any():
             held = None
-        # z in the variance's own buffer (the same operations): no fresh pages for two arrays
-        z = np.divide(e, np.sqrt(var, out=var), out=var)
+        sd = np.sqrt(var, out=var)
+        z = e / sd
+        bias = self._allowance(uf, sd)
         out = {
-            t.name: [k + lag for k in t.alarms(self._read(t, z, e), held=held)]
+            t.name: [k + lag for k in t.alarms(self._read(t, z, e, bias), held=held)]
             for t in self.calibration.tests
         }
         if self.score is not None:
@@ -244,12 +276,14 @@ class InnovationMonitor:
         # one variance law serves z and the training-range check
         var = _variance(self.noise, uf, self.lags, self.model, change=self.input_change)
         held = var > self.variance_max
-        z = e / np.sqrt(var)
+        sd = np.sqrt(var)
+        z = e / sd
+        bias = self._allowance(uf, sd)
         lag = self.model.lag
         out = {}
         for t in self.calibration.tests:
             f = np.zeros(n, bool)
-            s = t.increments(self._read(t, z, e))
+            s = t.increments(self._read(t, z, e, bias))
             f[lag:] = sequential.cusum_path(self._held(s, held)) > t.h
             out[t.name] = f
         if self.score is not None:
@@ -281,6 +315,7 @@ class InnovationMonitor:
             "variance_max": self.variance_max,
             "hold_outside": self.hold_outside,
             "undermodelling_input": "change" if self.input_change else "level",
+            "bias_factor": self.bias_factor,
         }
 
     def to_state(self) -> dict[str, Any]:

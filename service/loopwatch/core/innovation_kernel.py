@@ -8,7 +8,9 @@ Per sample, as :class:`loopwatch.core.innovation.InnovationMonitor` does on a wh
    recursion of :mod:`loopwatch.core.kernel` (replaced by an exact pass sum every L samples);
 4. ``z = e / sigma`` and the four CUSUMs of :mod:`loopwatch.core.sequential`, each restarted at
    0 when it crosses its threshold; the variance decrease reads ``e / sigma_e`` instead
-   (:meth:`~loopwatch.core.innovation.InnovationMonitor.on_noise_floor`).
+   (:meth:`~loopwatch.core.innovation.InnovationMonitor.on_noise_floor`), and the mean tests
+   ``z`` less their allowance for the gain's error
+   (:attr:`~loopwatch.core.innovation.InnovationMonitor.bias_factor`).
 
 ``update(u, y, tested=True)`` returns ``(innovation, variance, z, alarms, variance_statistic,
 mean_statistic)``: ``alarms`` a bit mask of the tests that crossed at this sample (bit i for
@@ -132,12 +134,16 @@ def _source(monitor: InnovationMonitor) -> str:
     # each kind's statistic (the larger ratio of its tests) is kept as the tests go: a clipped
     # test's ratio is 0.0, which changes no larger one (all are >= 0), so it stores nothing
     stat = {"variance": "sv", "mean": "sm"}
+    # the mean tests' allowance 2 b(k) = bias_factor |u_f| / sigma(k)
+    bias = monitor.bias_factor if any(t.kind == "mean" for t in tests) else 0.0
     seen: set[str] = set()
     i16 = "\n                "
     for i, t in enumerate(tests):
         if t.kind == "mean":
-            # g + ((-z) - c) is g - (z + c) exactly: one negation fewer
-            add = f"g_{i} {'+' if t.sign > 0 else '-'}= z {'-' if t.sign > 0 else '+'} "
+            # g + ((-z) - c) is g - (z + c) exactly: one negation fewer; with an allowance, z
+            # less it in the test's direction (zu, zd), as InnovationMonitor._read
+            read = ("zu" if t.sign > 0 else "zd") if bias else "z"
+            add = f"g_{i} {'+' if t.sign > 0 else '-'}= {read} {'-' if t.sign > 0 else '+'} "
             add += repr(0.5 * t.design)
         else:
             r = t.design if t.sign > 0 else 1.0 / t.design
@@ -166,6 +172,12 @@ def _source(monitor: InnovationMonitor) -> str:
     # the first u_f's change is 0: q starts at that u_f
     first_change = f"\n            if filled == {nd}:\n                q = uf" if change else ""
     held = i8.join(held_lines)
+    allowance = (
+        i8
+        + i8.join([f"ab = {bias!r} * (uf if uf > 0.0 else -uf) / sd", "zu = z - ab", "zd = z + ab"])
+        if bias
+        else ""
+    )
     # the square of e / sigma_e, for a test on the noise floor (as InnovationMonitor._read)
     floor = (
         f"\n        ee = e * {1.0 / math.sqrt(noise.sigma_w2)!r}\n        ee = ee * ee"
@@ -233,8 +245,9 @@ def factory(state):
         e = {e}
         var = {var}{energy}
         {i8.join(shifts)}
-        z = e / sqrt(var)
-        zz = z * z{floor}
+        sd = sqrt(var)
+        z = e / sd
+        zz = z * z{floor}{allowance}
         alarm = 0{tests_block}
         return e, var, z, alarm, {stats}
 
