@@ -365,7 +365,7 @@ class LoopRunner:
         the message needs :meth:`feed`: not in that form, a number not finite, or a sample that
         the quality gate must look at more closely.
         """
-        if len(payload) != 34:
+        if len(payload) != 34:  # SINGLE.size
             return None
         # wire.read_single, inlined: every call counts on this path
         h1, t, h2, u, h3, y = _unpack(payload)
