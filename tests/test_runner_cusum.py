@@ -300,7 +300,7 @@ def test_outside_the_training_range_the_cusums_hold_and_the_status_says_so():
     assert st["counters"]["tested"] + st["counters"]["untested"]["outside_training"] == 30_000
 
 
-@pytest.mark.parametrize("name", ["variance_down", "mean_up", "mean_down"])
+@pytest.mark.parametrize("name", ["variance_down", "mean_up", "mean_down", "variance_up"])
 def test_the_floor_and_the_allowance_cross_no_more_often_than_the_tests_on_z(name):
     # docs/method.md, "The variance decrease against the noise floor" and "The mean tests'
     # allowance": what these tests read gives increments at or below those of z, so from each

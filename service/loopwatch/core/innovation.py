@@ -106,8 +106,9 @@ class InnovationMonitor:
         from the training mean. Its standard deviation in ``z`` units is
         ``b(k) = |A(1)| se(K) |u_f(k)| / sigma(k)``. The mean CUSUMs subtract ``2 b(k)`` from
         their increments, so that a bias within two standard errors of the gain gives them no
-        drift above the one they were calibrated for (docs/method.md, "The mean tests'
-        allowance for the gain's error").
+        drift above the one they were calibrated for, and the variance increase reads
+        ``z / sqrt(1 + (2 b)^2)``, the bias's square being in the innovation's too
+        (docs/method.md, "The mean tests' allowance for the gain's error").
         """
         g = self.gain
         if g is None or not math.isfinite(g.standard_error):
@@ -124,14 +125,19 @@ class InnovationMonitor:
 
     def _read(self, test: sequential.Cusum, z: Floats, e: Floats, bias: Floats | None) -> Floats:
         """The series ``test`` reads: ``e / sigma_e`` on the noise floor
-        (:meth:`on_noise_floor`), ``z`` less its allowance ``bias`` in the test's direction for
-        a mean test (:attr:`bias_factor`), else ``z``."""
+        (:meth:`on_noise_floor`); with an allowance ``bias`` (:attr:`bias_factor`), ``z`` less
+        it in the test's direction for a mean test and ``z / sqrt(1 + bias^2)`` for the
+        variance increase; else ``z``."""
         if self.on_noise_floor(test):
             ze: Floats = e * (1.0 / math.sqrt(self.noise.sigma_w2))
             return ze
         if test.kind == "mean" and bias is not None:
             shifted: Floats = z - bias if test.sign > 0 else z + bias
             return shifted
+        if test.sign > 0 and bias is not None:
+            # the variance increase: the bias's square is in E e^2 too, 1 + (2 b)^2 in z units
+            scaled: Floats = z / np.sqrt(1.0 + bias * bias)
+            return scaled
         return z
 
     @property

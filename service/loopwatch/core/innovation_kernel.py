@@ -8,8 +8,8 @@ Per sample, as :class:`loopwatch.core.innovation.InnovationMonitor` does on a wh
    recursion of :mod:`loopwatch.core.kernel` (replaced by an exact pass sum every L samples);
 4. ``z = e / sigma`` and the four CUSUMs of :mod:`loopwatch.core.sequential`, each restarted at
    0 when it crosses its threshold; the variance decrease reads ``e / sigma_e`` instead
-   (:meth:`~loopwatch.core.innovation.InnovationMonitor.on_noise_floor`), and the mean tests
-   ``z`` less their allowance for the gain's error
+   (:meth:`~loopwatch.core.innovation.InnovationMonitor.on_noise_floor`), and the mean and
+   variance-increase tests ``z`` with their allowance for the gain's error
    (:attr:`~loopwatch.core.innovation.InnovationMonitor.bias_factor`).
 
 ``update(u, y, tested=True)`` returns ``(innovation, variance, z, alarms, variance_statistic,
@@ -134,8 +134,8 @@ def _source(monitor: InnovationMonitor) -> str:
     # each kind's statistic (the larger ratio of its tests) is kept as the tests go: a clipped
     # test's ratio is 0.0, which changes no larger one (all are >= 0), so it stores nothing
     stat = {"variance": "sv", "mean": "sm"}
-    # the mean tests' allowance 2 b(k) = bias_factor |u_f| / sigma(k)
-    bias = monitor.bias_factor if any(t.kind == "mean" for t in tests) else 0.0
+    # the allowance 2 b(k) = bias_factor |u_f| / sigma(k) of the mean and variance-up tests
+    bias = monitor.bias_factor
     seen: set[str] = set()
     i16 = "\n                "
     for i, t in enumerate(tests):
@@ -147,7 +147,7 @@ def _source(monitor: InnovationMonitor) -> str:
             add += repr(0.5 * t.design)
         else:
             r = t.design if t.sign > 0 else 1.0 / t.design
-            square = "ee" if monitor.on_noise_floor(t) else "zz"
+            square = "ee" if monitor.on_noise_floor(t) else ("zv" if t.sign > 0 and bias else "zz")
             add = f"g_{i} += {-0.5 * math.log(r)!r} + {0.5 * (1.0 - 1.0 / r)!r} * {square}"
         v, ratio = stat[t.kind], f"g_{i} * {1.0 / t.h!r}"
         if t.kind in seen:
@@ -174,7 +174,14 @@ def _source(monitor: InnovationMonitor) -> str:
     held = i8.join(held_lines)
     allowance = (
         i8
-        + i8.join([f"ab = {bias!r} * (uf if uf > 0.0 else -uf) / sd", "zu = z - ab", "zd = z + ab"])
+        + i8.join(
+            [
+                f"ab = {bias!r} * (uf if uf > 0.0 else -uf) / sd",
+                "zu = z - ab",
+                "zd = z + ab",
+                "zv = zz / (1.0 + ab * ab)",  # the square of z / sqrt(1 + ab^2), no root
+            ]
+        )
         if bias
         else ""
     )
