@@ -3,6 +3,8 @@ that says it cannot tell a change of gain from its own model's error instead of 
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 from scipy.signal import lfilter
@@ -102,12 +104,12 @@ def test_a_cusum_loop_trained_where_the_set_point_hardly_moved_does_not_alarm_an
     assert st["reason"].startswith("not alarming: the training record does not identify")
     assert out.events[-1]["event"] == "trained" and out.events[-1]["reason"] == st["reason"]
     test = regulating_fopdt(seed=2005).run(40_000)
-    crossed, events = 0, []
+    events = []
     for k in range(0, len(test.u), 1000):
         o = r.feed(_block(5010.0 + k, test.u[k : k + 1000], test.y[k : k + 1000]))
         events += o.alarms
-        crossed += int(
-            np.nansum(o.stats["statistic"] > 1.0) + np.nansum(o.stats["mean_statistic"] > 1.0)
-        )
-    assert crossed > 0  # the model's error is there: these would have been alarms
     assert events == [] and r.counters["alarms_raised"] == 0
+    # the model's error is there: without the allowance for the gain's error (which its large
+    # standard error makes wide, docs/method.md), the tests cross on this record
+    bare = replace(r.cusum.monitor, gain=None)
+    assert bare.bias_factor == 0.0 and sum(map(len, bare.alarms(test.u, test.y).values())) > 0

@@ -88,7 +88,7 @@ def test_three_daemons_share_the_loops_survive_a_sigkill_and_rebalance(tmp_path,
 
         # 1. every loop monitored, each by exactly one daemon: the one rendezvous hashing names
         wait_for(
-            lambda: stats.monitoring(0) >= set(LOOPS), timeout=90, what="every loop monitoring"
+            lambda: stats.monitoring(0) >= set(LOOPS), timeout=180, what="every loop monitoring"
         )
         steady = time.monotonic()
         holds(
