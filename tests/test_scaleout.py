@@ -161,7 +161,7 @@ def test_three_daemons_share_the_loops_survive_a_sigkill_and_rebalance(tmp_path,
         restarted = time.monotonic()
         wait_for(
             lambda: {r[1] for r in stats.since(restarted) if r[2] == victim} >= set(moved),
-            timeout=WAIT,
+            timeout=3 * WAIT,  # a handback of 20 loops: 30 s ran out twice in CI on two cores
             what=f"{victim}'s loops back on it",
         )
         # the last 0.8 s read below then come after the handback (its transient owners left out)
