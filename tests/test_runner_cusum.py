@@ -281,7 +281,7 @@ def test_outside_the_training_range_the_cusums_hold_and_the_status_says_so():
     on_z = down.alarms(z)
     assert len(on_z) > 0 and len(down.alarms(z, held=held)) < len(on_z)
     # read against the noise floor (InnovationMonitor.on_noise_floor), it does not even unheld
-    unheld = replace(mon, variance_max=math.inf)
+    unheld = replace(mon, variance_max=math.inf, change_max=math.inf)
     assert mon.on_noise_floor(down) and unheld.alarms(test.u, test.y)["variance_down"] == []
     after = mon.alarms(test.u, test.y)
     # the streaming kernel holds exactly where the whole record does
@@ -298,6 +298,33 @@ def test_outside_the_training_range_the_cusums_hold_and_the_status_says_so():
     assert st["counters"]["untested"]["outside_training"] > 0
     assert st["quality"]["outside_training"] is bool(held[-1])
     assert st["counters"]["tested"] + st["counters"]["untested"]["outside_training"] == 30_000
+
+
+def test_a_change_larger_than_any_in_training_holds_the_cusums_through_its_transient():
+    # docs/method.md, "The input's change against its training": this training record's set
+    # point moved by at most 0.18, and its dead time came out one sample short (nk 4 for 5);
+    # after each larger step of the test's set point the innovation bursts, and variance_up
+    # crosses there unless the CUSUMs hold
+    from dataclasses import replace
+
+    tr = regulating_fopdt(seed=1068).run(TRAIN)
+    test = regulating_fopdt(seed=2068).run(60_000)
+    r = trained(tr)
+    mon = r.cusum.monitor
+    assert mon.structure.nk == 4 and mon.gain.identified  # the case this is about
+    assert 0.0 < mon.change_max < math.inf
+    assert r.status()["params"]["change_max"] == mon.change_max
+    unheld = replace(mon, change_max=math.inf)
+    extra = mon.outside(test.u) & ~unheld.outside(test.u)
+    assert 0.0 < extra.mean() < 0.02  # the transients only
+    # each stretch held for the change starts within L samples of a set-point step
+    k = np.flatnonzero(extra) + mon.model.lag
+    starts = k[np.r_[True, np.diff(k) > 1]]
+    steps = np.flatnonzero(np.diff(test.r) != 0) + 1
+    assert all(0 <= s - steps[steps <= s][-1] < mon.lags for s in starts)
+    before = unheld.alarms(test.u, test.y)["variance_up"]
+    after = mon.alarms(test.u, test.y)["variance_up"]
+    assert len(before) >= 5 and 3 * len(after) <= len(before)
 
 
 @pytest.mark.parametrize("name", ["variance_down", "mean_up", "mean_down", "variance_up"])
@@ -337,13 +364,14 @@ def test_with_outside_training_test_the_cusums_test_there_and_the_samples_are_fl
     held = mon.outside(test.u)
     out = r.feed(SampleBlock(TRAIN + test.t, test.u, test.y, None, None, True))
     st = r.status()
-    # the runner tests the record's first samples too (its filters come from training)
+    # the runner tests the record's first samples too (its filters come from training), and
+    # its input's change sum sees the jump from the training's last sample for L samples
     flagged = st["counters"]["flagged"]["outside_training"]
-    assert 0 < int(held.sum()) <= flagged <= int(held.sum()) + mon.model.lag
+    assert 0 < int(held.sum()) <= flagged <= int(held.sum()) + mon.model.lag + mon.lags
     assert "outside_training" not in st["counters"]["untested"]
     assert st["counters"]["tested"] == 30_000
     # the crossings are those of the whole record without the hold
-    unheld = replace(mon, variance_max=math.inf).alarms(test.u, test.y)
+    unheld = replace(mon, variance_max=math.inf, change_max=math.inf).alarms(test.u, test.y)
     whole = sorted({k for name, v in unheld.items() if name.startswith("variance") for k in v})
     # (past the first samples, where the runner sees the jump from the training record's end
     # to this other record's start)

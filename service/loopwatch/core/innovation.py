@@ -70,6 +70,10 @@ class InnovationMonitor:
     #: the process gain the training record gave, with its standard error (None: a monitor
     #: saved before it was kept)
     gain: Gain | None = None
+    #: the largest :func:`change_energy` of training: beyond it the input changes by more than
+    #: the model was identified on (a set-point step larger than any in training), where its
+    #: dynamics are untested, and the CUSUMs hold as beyond ``variance_max`` (inf: never)
+    change_max: float = math.inf
 
     @property
     def supported(self) -> bool:
@@ -190,6 +194,7 @@ class InnovationMonitor:
         skip = max(0, lags - model.arx.lag)
         noise = estimate(e[skip:], energy_input(uf, input_change), lags, estimator=estimator)
         var = _variance(noise, uf, lags, model, record=False, change=input_change)[skip:]
+        changes = change_energy(uf, lags, model)[skip:]
         z = e[skip:] / np.sqrt(var)
         share = (N_TESTS if score else len(sequential.TESTS)) * arl0
         calib = cal.calibrate(z, share / len(sequential.TESTS), seed=seed)
@@ -205,6 +210,7 @@ class InnovationMonitor:
             float(var.max()),
             input_change=input_change,
             gain=gain_of(model, u, y),
+            change_max=float(changes.max()) if lags and len(changes) else math.inf,
         )
 
     def _filtered(self, u: npt.ArrayLike, y: npt.ArrayLike) -> tuple[Floats, Floats, Floats]:
@@ -230,14 +236,19 @@ class InnovationMonitor:
         return z
 
     def outside(self, u: npt.ArrayLike) -> Flags:
-        """For the samples ``k = model.lag ..``: whether the variance law extrapolates beyond
-        the largest value it took in training (the input's lagged energy is outside the
-        training's range), where the CUSUMs hold (their increments are taken as 0)."""
+        """For the samples ``k = model.lag ..``: whether the input is outside the training's
+        range, where the CUSUMs hold (their increments are taken as 0): the variance law
+        extrapolates beyond the largest value it took in training (the input's lagged energy),
+        or the input changed by more than it did in training (:attr:`change_max`)."""
         uf = fir(np.r_[1.0, self.model.d], np.asarray(u, float) - self.model.arx.u0)
-        out: Flags = (
-            _variance(self.noise, uf, self.lags, self.model, change=self.input_change)
-            > self.variance_max
-        )
+        var = _variance(self.noise, uf, self.lags, self.model, change=self.input_change)
+        return self._outside(uf, var)
+
+    def _outside(self, uf: Floats, var: Floats) -> Flags:
+        """:meth:`outside` from ``u_f`` and the variance law on it."""
+        out: Flags = var > self.variance_max
+        if math.isfinite(self.change_max):
+            out |= change_energy(uf, self.lags, self.model, record=True) > self.change_max
         return out
 
     def _held(self, s: Floats, outside: Flags) -> Floats:
@@ -258,7 +269,7 @@ class InnovationMonitor:
         # one variance law serves z and the training-range check
         var = _variance(self.noise, uf, self.lags, self.model, change=self.input_change)
         lag = self.model.lag
-        held = var > self.variance_max if self.hold_outside else None
+        held = self._outside(uf, var) if self.hold_outside else None
         if held is not None and not held.any():
             held = None
         sd = np.sqrt(var, out=var)
@@ -281,7 +292,7 @@ class InnovationMonitor:
         uf, yf, e = self._filtered(u, y)
         # one variance law serves z and the training-range check
         var = _variance(self.noise, uf, self.lags, self.model, change=self.input_change)
-        held = var > self.variance_max
+        held = self._outside(uf, var)
         sd = np.sqrt(var)
         z = e / sd
         bias = self._allowance(uf, sd)
@@ -319,6 +330,7 @@ class InnovationMonitor:
             "reason": self.reason,
             "gain": None if self.gain is None else self.gain.as_dict(),
             "variance_max": self.variance_max,
+            "change_max": self.change_max,
             "hold_outside": self.hold_outside,
             "undermodelling_input": "change" if self.input_change else "level",
             "bias_factor": self.bias_factor,
@@ -337,6 +349,7 @@ class InnovationMonitor:
             "lags": self.lags,
             "arl0": self.arl0,
             "variance_max": self.variance_max,
+            "change_max": self.change_max,
             "hold_outside": self.hold_outside,
             "undermodelling_input": "change" if self.input_change else "level",
             "gain": None if self.gain is None else self.gain.as_dict(),
@@ -386,6 +399,7 @@ class InnovationMonitor:
             bool(d.get("hold_outside", True)),
             d.get("undermodelling_input", "level") == "change",
             None if d.get("gain") is None else Gain.from_dict(d["gain"]),
+            float(d.get("change_max", math.inf)),
         )
 
 
@@ -403,6 +417,18 @@ def energy_input(uf: np.ndarray, change: bool) -> np.ndarray:
     undermodelling with no static-gain error, ``G_delta(q) = (1 - q^-1) H(q)`` with ``H`` the
     random FIR (docs/method.md, "Excitation, and the input's change")."""
     return np.diff(uf, prepend=uf[:1]) if change else uf
+
+
+def change_energy(uf: np.ndarray, lags: int, model: ArarxModel, record: bool = False) -> Floats:
+    """``sum_{i=0..L-1} x(k-i)^2``, ``x`` the change of ``u_f`` (:func:`energy_input`), over
+    the last ``L`` samples with this one, aligned with the innovations: how much the input
+    changed lately, which :attr:`InnovationMonitor.change_max` bounds. A record pass
+    (``record``) sums by short pieces, as the kernel's exact sums do."""
+    x = energy_input(uf, True)
+    xx = np.r_[x * x, 0.0]  # the sum for k is the lagged one of k + 1
+    sums = (lagged_energy_by_pieces if record else lagged_energy)(xx, 1.0, lags)
+    out: Floats = sums[1:][model.arx.lag :]
+    return out
 
 
 def _variance(

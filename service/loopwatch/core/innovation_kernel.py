@@ -15,7 +15,9 @@ Per sample, as :class:`loopwatch.core.innovation.InnovationMonitor` does on a wh
 ``update(u, y, tested=True)`` returns ``(innovation, variance, z, alarms, variance_statistic,
 mean_statistic)``: ``alarms`` a bit mask of the tests that crossed at this sample (bit i for
 ``calibration.tests[i]``; :data:`OUTSIDE_TRAINING` for a sample where the variance law
-extrapolates beyond its training range, held unless ``monitor.hold_outside`` is False), and the two statistics the larger of the variance (mean) CUSUMs
+extrapolates beyond its training range or the input changed by more than in training
+(:meth:`~loopwatch.core.innovation.InnovationMonitor.outside`), held unless
+``monitor.hold_outside`` is False), and the two statistics the larger of the variance (mean) CUSUMs
 as a fraction of its threshold, before a crossing's restart (so above 1 exactly when a bit of
 theirs is set). The first ``model.lag`` samples fill the histories and return NaN and 0. A
 sample with ``tested=False`` (manual, after a gap) carries the filters on and leaves the
@@ -52,8 +54,8 @@ from loopwatch.core.innovation import InnovationMonitor
 InnovationStep = Callable[..., tuple[float, float, float, int, float, float]]
 #: a kernel's state as plain data (its cells by name): what :func:`export` gives
 InnovationState = dict[str, Any]
-#: the alarm mask's bit of a sample held because the variance law extrapolates beyond its
-#: training range (``InnovationMonitor.variance_max``): not tested, the CUSUMs hold
+#: the alarm mask's bit of a sample held because the input is outside the training's range
+#: (``InnovationMonitor.variance_max``, ``change_max``): not tested, the CUSUMs hold
 OUTSIDE_TRAINING = 1 << len(sequential.TESTS)
 #: past inputs beyond the noise filter's kept in named cells before a ring takes over: a shift
 #: is one load and one store, the ring's index arithmetic about eight
@@ -66,6 +68,10 @@ def _source(monitor: InnovationMonitor) -> str:
     m, arx, noise = monitor.model, monitor.model.arx, monitor.noise
     na, nd, nk, nb = len(arx.a), len(m.d), arx.nk, len(arx.b)
     lags = monitor.lags if noise.alpha > 0.0 else 0
+    # the input's change over the last L samples, against its largest in training
+    hold_change = math.isfinite(monitor.change_max) and monitor.lags > 0
+    window = monitor.lags if lags or hold_change else 0  # the rings' length (one index)
+    change = monitor.input_change and bool(lags)
     lam = float(noise.lam)
     nr = nk + nb - 1  # past inputs the process part needs
     ring = nr > nd + NAMED_EXTRA  # a long dead time reads a ring, not named cells
@@ -80,8 +86,10 @@ def _source(monitor: InnovationMonitor) -> str:
         + ps
         + gs
         + ["filled"]
-        + (["pu", "s", "h"] if lags else [])
-        + (["q"] if monitor.input_change and lags else [])
+        + (["pu"] if window else [])
+        + (["s", "h"] if lags else [])
+        + (["q"] if change or hold_change else [])
+        + (["c", "hc"] if hold_change else [])
         + (["pr"] if ring else [])
     )
 
@@ -111,23 +119,26 @@ def _source(monitor: InnovationMonitor) -> str:
     if ring:
         shifts += ["uring[pr] = u", "pr += 1", f"if pr == {nr}:", "    pr = 0"]
     i8, i12 = "\n        ", "\n            "
-    change = monitor.input_change and bool(lags)
-    # the change of u_f (undermodelling.input: change), 0 at the first u_f, as the record's
-    square = "x = uf - q\n        q = uf\n        uu = x * x" if change else "uu = uf * uf"
-    energy = (
-        f"""
-        {square}
-        s = {lam!r} * (s + uu) - {lam ** (lags + 1)!r} * er[pu]
-        h = {lam!r} * (h + uu)
-        er[pu] = uu
-        pu += 1
-        if pu == {lags}:
-            pu = 0
-            s = h
-            h = 0.0"""
-        if lags
-        else ""
-    )
+    # the change of u_f (undermodelling.input: change, and the change hold), 0 at the first
+    # u_f, as the record's
+    lines = ["x = uf - q", "q = uf", "xx = x * x"] if change or hold_change else []
+    if lags:
+        sq = "xx" if change else "uu"
+        lines += [] if change else ["uu = uf * uf"]
+        lines += [
+            f"s = {lam!r} * (s + {sq}) - {lam ** (lags + 1)!r} * er[pu]",
+            f"h = {lam!r} * (h + {sq})",
+            f"er[pu] = {sq}",
+        ]
+    if hold_change:
+        # the plain sum of the last L changes (this one with them): the same ring index
+        lines += ["c = c + xx - cr[pu]", "hc = hc + xx", "cr[pu] = xx"]
+    if window:
+        # the exact sums of the last L samples replace the recursions once a round
+        lines += ["pu += 1", f"if pu == {window}:", "    pu = 0"]
+        lines += ["    s = h", "    h = 0.0"] if lags else []
+        lines += ["    c = hc", "    hc = 0.0"] if hold_change else []
+    energy = "".join(i8 + line for line in lines)
     var = f"{noise.sigma_w2!r} + {noise.alpha!r} * s" if lags else f"{noise.sigma_w2!r}"
     steps: list[str] = []
     held_lines: list[str] = []
@@ -170,7 +181,9 @@ def _source(monitor: InnovationMonitor) -> str:
                     g_{i} = 0.0
                     alarm |= {1 << i}""")
     # the first u_f's change is 0: q starts at that u_f
-    first_change = f"\n            if filled == {nd}:\n                q = uf" if change else ""
+    first_change = (
+        f"\n            if filled == {nd}:\n                q = uf" if change or hold_change else ""
+    )
     held = i8.join(held_lines)
     allowance = (
         i8
@@ -204,25 +217,31 @@ def _source(monitor: InnovationMonitor) -> str:
         if tested:{"".join(steps)}
         else:
             {held_block}"""
-    if math.isfinite(monitor.variance_max) and monitor.hold_outside:
+    # outside the training's range (InnovationMonitor.outside): the law beyond its largest,
+    # or the input's change
+    far = " or ".join(
+        ([f"var > {monitor.variance_max!r}"] if math.isfinite(monitor.variance_max) else [])
+        + ([f"c > {monitor.change_max!r}"] if hold_change else [])
+    )
+    if far and monitor.hold_outside:
         # one look at tested on the common path; the held samples take the rare branch
         tests_block = f"""
-        if tested and not var > {monitor.variance_max!r}:{"".join(steps)}
+        if tested and not ({far}):{"".join(steps)}
         else:
             if tested:
                 alarm = {OUTSIDE_TRAINING}
             {held_block}"""
-    elif math.isfinite(monitor.variance_max):
+    elif far:
         tests_block = (
             f"""
-        if tested and var > {monitor.variance_max!r}:
+        if tested and ({far}):
             alarm = {OUTSIDE_TRAINING}"""
             + tests_block
         )
     # the lists are cells of update() only where it reads them
     lists = "".join(
         f"\n        {c} = [float(v) for v in state[{c!r}]]"
-        for c, used in (("er", bool(lags)), ("uring", ring))
+        for c, used in (("er", bool(lags)), ("cr", hold_change), ("uring", ring))
         if used
     )
     return f"""
@@ -230,6 +249,7 @@ def factory(state):
     {" = ".join(zero)} = 0.0
     filled = pu = pr = 0
     er = [0.0] * {max(lags, 1)}
+    cr = [0.0] * {max(window, 1)}
     uring = [0.0] * {max(nr, 1)}
     if state is not None:{restore}{lists}
 

@@ -154,9 +154,11 @@ class TestSpec(_Section):
     tests together, in samples; by default one week at the sample period measured in training
     (:func:`default_arl0`: 604,800 samples at 1 s), at most :data:`MAX_ARL0`.
     ``outside_training`` is what the CUSUMs do where the input takes the variance law beyond
-    the largest value it gave in training (the law extrapolates): ``hold`` (the default: not
-    tested, the CUSUMs left where they are) or ``test`` (tested all the same); the status
-    reports it either way (docs/method.md, "Coverage").
+    the largest value it gave in training (the law extrapolates), or changes by more over L
+    samples than it did in training (the model's dynamics untested): ``hold`` (the default:
+    not tested, the CUSUMs left where they are) or ``test`` (tested all the same); the status
+    reports it either way (docs/method.md, "Coverage", "The input's change against its
+    training").
     """
 
     __test__ = False  # not a pytest class, despite its name
