@@ -40,6 +40,31 @@ def test_the_gains_standard_error_is_the_spread_of_its_estimates():
     assert np.std(gains) / np.median(errors) == pytest.approx(1.0, abs=0.2)
 
 
+def test_a_gain_resting_on_a_wrong_structure_is_not_identified_by_its_jackknife(monkeypatch):
+    # docs/method.md, "The gain's jackknife": a new user's entry (dead time one sample short,
+    # na 1) on a record whose set point moved by 0.08: the delta method's covariance, which
+    # assumes the structure, gives 9 %; the gain is 0.72 for a true 2.0
+    from loopwatch.core import excitation
+    from loopwatch.core.structure import select
+
+    tr = regulating_fopdt(seed=1037).run(3000)
+    s = select(tr.u, tr.y, na=1, nb=1, nk=5)
+    m = identify_ararx(tr.u, tr.y, na=1, nb=1, nk=5, nd=s.nd)
+    g = gain_of(m, tr.u, tr.y)
+    assert g.gain == pytest.approx(0.72, abs=0.05) and not g.identified
+    assert g.relative_se > 2 * MAX_GAIN_SE
+    with monkeypatch.context() as mp:  # the delta method alone
+        mp.setattr(excitation, "_jackknife_se", lambda *args: 0.0)
+        alone = gain_of(m, tr.u, tr.y)
+    assert alone.identified and alone.relative_se < MAX_GAIN_SE
+    # and on a well-excited record the jackknife agrees with the delta method
+    u, y = _first_order(5000, 2)
+    m = identify_ararx(u, y, na=1, nb=1, nk=1, nd=1)
+    psi = excitation.score_directions(m, u, y)
+    jack = excitation._jackknife_se(m, psi, m.innovations(u, y), psi.T @ psi)
+    assert jack == pytest.approx(gain_of(m, u, y).standard_error, rel=0.5)
+
+
 def test_a_record_whose_input_hardly_moves_does_not_identify_the_gain():
     u, y = _first_order(5000, 1, step_std=0.002)
     g = gain_of(identify_ararx(u, y, na=1, nb=1, nk=1, nd=1), u, y)

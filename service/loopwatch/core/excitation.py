@@ -9,6 +9,12 @@ take the model's own error for a change of the process (docs/method.md, "Excitat
 The gain's standard error comes from the least-squares covariance of the ARARX parameters,
 ``sigma_e2 (Psi^T Psi)^-1`` with ``Psi`` the score directions (the filtered regressors of
 :mod:`loopwatch.core.local`), by the delta method, for the static gain ``K = B(1) / A(1)``.
+That covariance holds only for the structure chosen: a record whose set point hardly moved can
+select a wrong dead time or order and claim a gain known to a few percent that is wrong by half.
+So the standard error is the larger of the delta method's and a block jackknife's
+(:data:`JACKKNIFE_BLOCKS` contiguous blocks, each left out in turn, the estimate without it exact
+at fixed ``D``), which does not assume the structure: a gain that rests on one block's step moves
+when that block is left out.
 The loop is identified when that standard error is at most :data:`MAX_GAIN_SE` of the gain:
 a change of gain by 30 % (the smallest that docs/method.md's benchmark asks a test to catch)
 is then three standard errors of the model's own error, so that a test can tell them apart.
@@ -49,6 +55,8 @@ from loopwatch.core.noise import ArarxModel
 
 #: the largest relative standard error of the gain with which the loop counts as identified
 MAX_GAIN_SE = 0.1
+#: the training record's blocks for the jackknife standard error of the gain (the usual ten)
+JACKKNIFE_BLOCKS = 10
 
 
 @dataclass(frozen=True, slots=True)
@@ -118,9 +126,11 @@ def gain_of(model: ArarxModel, u: np.ndarray, y: np.ndarray) -> Gain:
     arx = model.arx
     na, nb = len(arx.a), len(arx.b)
     a1, b1 = 1.0 + sum(arx.a), sum(arx.b)
-    psi = score_directions(model, np.asarray(u, float), np.asarray(y, float))
+    u, y = np.asarray(u, float), np.asarray(y, float)
+    psi = score_directions(model, u, y)
+    gram = psi.T @ psi
     try:
-        cov = model.sigma2 * np.linalg.inv(psi.T @ psi)
+        cov = model.sigma2 * np.linalg.inv(gram)
     except np.linalg.LinAlgError:
         return Gain("undetermined", math.nan, math.inf, a1, math.inf)
     ones_a = np.r_[np.ones(na), np.zeros(nb)]
@@ -129,4 +139,31 @@ def gain_of(model: ArarxModel, u: np.ndarray, y: np.ndarray) -> Gain:
         return Gain("undetermined", b1 / a1 if a1 else math.inf, math.inf, a1, se_a1)
     # d(B1/A1) = dB1 / A1 - B1 dA1 / A1^2
     grad = np.r_[np.zeros(na), np.ones(nb)] / a1 - ones_a * b1 / a1**2
-    return Gain("static", b1 / a1, math.sqrt(max(float(grad @ cov @ grad), 0.0)), a1, se_a1)
+    se = math.sqrt(max(float(grad @ cov @ grad), 0.0))
+    se = max(se, _jackknife_se(model, psi, model.innovations(u, y), gram))
+    return Gain("static", b1 / a1, se, a1, se_a1)
+
+
+def _jackknife_se(model: ArarxModel, psi: np.ndarray, e: np.ndarray, gram: np.ndarray) -> float:
+    """The block jackknife's standard error of ``B(1) / A(1)``: each of
+    :data:`JACKKNIFE_BLOCKS` contiguous blocks left out in turn, the least-squares estimate
+    without it ``theta - (Psi^T Psi - Psi_j^T Psi_j)^-1 Psi_j^T e_j`` (exact at fixed ``D``;
+    ``psi = -de/dtheta``)."""
+    arx = model.arx
+    na = len(arx.a)
+    theta = np.r_[arx.a, arx.b]
+    edges = np.linspace(0, len(e), JACKKNIFE_BLOCKS + 1).astype(int)
+    gains = []
+    for lo, hi in zip(edges[:-1], edges[1:]):
+        pj = psi[lo:hi]
+        try:
+            t = theta - np.linalg.solve(gram - pj.T @ pj, pj.T @ e[lo:hi])
+        except np.linalg.LinAlgError:
+            return math.inf
+        a1 = 1.0 + float(t[:na].sum())
+        gains.append(float(t[na:].sum()) / a1 if a1 else math.inf)
+    g = np.asarray(gains)
+    if not np.all(np.isfinite(g)):
+        return math.inf
+    n = len(g)
+    return math.sqrt((n - 1) / n * float(np.sum((g - g.mean()) ** 2)))
