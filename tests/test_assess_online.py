@@ -94,6 +94,22 @@ def test_an_oscillating_loop_is_announced_and_shown_in_its_status(
     assert not events.messages(event="stiction_suspected")
 
 
+def test_the_daemon_process_runs_blas_on_one_thread():
+    # README, "Dependencies": OpenBLAS's workers, spinning after an assessment, took the other
+    # core from the sample path; loopwatch serve limits numpy's and scipy's BLAS to one thread
+    from threadpoolctl import threadpool_info
+
+    from loopwatch.commands.serve import one_blas_thread
+
+    limiter = one_blas_thread()
+    try:
+        blas = [i for i in threadpool_info() if i["user_api"] == "blas"]
+        assert blas  # numpy's and scipy's (each wheel has its own OpenBLAS)
+        assert all(i["num_threads"] == 1 for i in blas), blas
+    finally:
+        limiter.restore_original_limits()
+
+
 def test_the_ranking_puts_an_alarm_first_then_the_assessments():
     def s(loop, severity, score=None):
         return {

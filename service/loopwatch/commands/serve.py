@@ -12,6 +12,7 @@ import threading
 from pathlib import Path
 
 import zenoh
+from threadpoolctl import threadpool_limits
 
 from loopwatch.commands.args import (
     DEFAULT_ENDPOINT,
@@ -133,6 +134,18 @@ def daemon_config(args: argparse.Namespace) -> zenoh.Config:
     return conf
 
 
+def one_blas_thread() -> threadpool_limits:
+    """Limit numpy's and scipy's BLAS to one thread for the daemon's process (undone by the
+    returned object's ``restore_original_limits``).
+
+    The daemon's numerical work is small and runs beside the sample path: an assessment's least
+    squares over 3,600 samples gains nothing from a second thread, and OpenBLAS's workers,
+    spinning after it, took the other core from the sample path (p99 latency 2.8-4.3 ms with
+    the assessments on, 1.1-1.6 ms with one thread: benchmarks/README.md, "Loop assessments").
+    """
+    return threadpool_limits(1, user_api="blas")
+
+
 def run(args: argparse.Namespace) -> int:
     if args.daemon_id is not None and not re.fullmatch(r"[A-Za-z0-9_-]+", args.daemon_id):
         print(
@@ -173,6 +186,7 @@ def run(args: argparse.Namespace) -> int:
     if args.daemon_id is None:
         args.daemon_id = default_daemon_id(str(zid))
     log = EventLog(args.daemon_id)
+    one_blas_thread()
     daemon = Daemon(
         conf,
         registry=Path(args.registry) if args.registry else None,
