@@ -251,8 +251,8 @@ class InnovationMonitor:
             out |= change_energy(uf, self.lags, self.model, record=True) > self.change_max
         return out
 
-    def _held(self, s: Floats, outside: Flags) -> Floats:
-        return np.where(outside, 0.0, s) if self.hold_outside and outside.any() else s
+    def _held(self, s: Floats, outside: Flags | None) -> Floats:
+        return np.where(outside, 0.0, s) if outside is not None and outside.any() else s
 
     def normalised(self, u: npt.ArrayLike, y: npt.ArrayLike) -> Floats:
         """``z(k)`` for the samples ``k = model.lag ..`` of a record."""
@@ -292,7 +292,7 @@ class InnovationMonitor:
         uf, yf, e = self._filtered(u, y)
         # one variance law serves z and the training-range check
         var = _variance(self.noise, uf, self.lags, self.model, change=self.input_change)
-        held = self._outside(uf, var)
+        held = self._outside(uf, var) if self.hold_outside else None
         sd = np.sqrt(var)
         z = e / sd
         bias = self._allowance(uf, sd)
