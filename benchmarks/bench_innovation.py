@@ -11,7 +11,9 @@ Targets (issue 11):
   most 300 ms (median over fits on different seeds).
 
 All on the loop in regulation (``sim.regulation.regulating_fopdt``), whose selected structure is
-reported; ``update`` also on a model with a 40-sample dead time (the kernel's ring path).
+reported, and the fit also on ``loopwatch-plant``'s FOPDT under its square wave
+(``sim.plants.fopdt``, ``fit_plain_fopdt``), whose poorly whitened innovations make the
+calibration's bootstrap alarm often; ``update`` also on a model with a 40-sample dead time (the kernel's ring path).
 ``--input`` gives the undermodelling term's form (default ``level``, the spec's).
 
     python benchmarks/bench_innovation.py            # ~1 min
@@ -108,17 +110,19 @@ def bench_process(n: int, repeats: int, change: bool) -> dict:
     }
 
 
-def bench_fit(repeats: int, change: bool) -> dict:
+def bench_fit(repeats: int, change: bool, plant: str = "regulating") -> dict:
     from loopwatch.core.innovation import InnovationMonitor
+    from loopwatch.sim.plants import fopdt
     from loopwatch.sim.regulation import regulating_fopdt
 
-    records = [regulating_fopdt(seed=100 + r).run(5000) for r in range(repeats)]
+    make = regulating_fopdt if plant == "regulating" else fopdt
+    records = [make(seed=100 + r).run(5000) for r in range(repeats)]
     times = []
     for tr in records:
         t0 = time.perf_counter()
         InnovationMonitor.fit(tr.u, tr.y, arl0=604_800, input_change=change)
         times.append((time.perf_counter() - t0) * 1e3)
-        log(f"fit {len(times)}/{repeats}: {times[-1]:.0f} ms")
+        log(f"fit {plant} {len(times)}/{repeats}: {times[-1]:.0f} ms")
     med = median(times)
     return {
         "training_samples": 5000,
@@ -155,6 +159,8 @@ def main(argv=None) -> int:
         },
         "process": bench_process(n_pr, r_pr, change),
         "fit": bench_fit(r_fit, change),
+        # loopwatch-plant's FOPDT under a square wave: innovations that cross often
+        "fit_plain_fopdt": bench_fit(r_fit, change, "plain"),
     }
     result["load_average_end"] = load_average()
     result["seconds"] = time.perf_counter() - started

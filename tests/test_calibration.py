@@ -71,7 +71,28 @@ def test_bootstrap_alarms_are_those_of_the_formed_sample(size, block, n, seed):
             expected = t.alarms(zb, h)
             got = cal.bootstrap_alarms(t.increments(z), starts, block, n, h)
             assert got == expected, (t.name, h)
+            first = cal.bootstrap_alarms(t.increments(z), starts, block, n, h, limit=3)
+            assert first == expected[:3], (t.name, h)
     assert len(cal.bootstrap_alarms(z - 0.25, starts, block, n, 4.0)) > 10
+
+
+def test_a_bootstrap_that_alarms_often_stops_at_its_count_and_keeps_its_thresholds(monkeypatch):
+    # white innovations with an 8-sigma burst every 300 samples: the variance tests cross
+    # thousands of times in the bootstrap at the reduced threshold
+    z = np.random.default_rng(5).normal(size=5000)
+    z[::300] += 8.0
+    z = (z - z.mean()) / z.std()
+    capped = cal.calibrate(z, 604_800, seed=0)
+    m = capped.params["bootstrap_samples"]
+    cap = cal.MC_MAX_ALARMS
+    assert m / capped.mc_arl["variance_up"] > cap  # the count was reached: the spacing's ARL
+    monkeypatch.setattr(cal, "MC_MAX_ALARMS", 10**9)
+    full = cal.calibrate(z, 604_800, seed=0)
+    assert m / full.mc_arl["variance_up"] > 3 * cap  # all m samples: several times the count
+    assert capped.mc_arl["variance_up"] != full.mc_arl["variance_up"]  # from the first alarms
+    for a, b in zip(capped.tests, full.tests):
+        # the first alarms' spacing estimates the same ARL: the thresholds agree to its error
+        assert a.h == pytest.approx(b.h, rel=0.005), a.name
 
 
 def test_window_extrema_against_their_definition():

@@ -10,7 +10,8 @@ record only:
 2. a **moving-block bootstrap** of the training innovations (Kuensch 1989) simulates run
    lengths at a threshold whose ARL the simulation can measure (the target divided by
    ``MC_FACTOR``), and the threshold is moved to the target along the approximation's slope
-   ``d log ARL / dh = omega``.
+   ``d log ARL / dh = omega``. The simulation stops at ``MC_MAX_ALARMS`` alarms, whose mean
+   spacing is then the ARL: innovations that cross every few dozen samples cost no more.
 
 A training record too short for the target says so (:attr:`Calibration.supported` False, with
 the reason): the innovation variance that normalises ``z`` is itself estimated, and when an
@@ -43,6 +44,9 @@ from loopwatch.core.arrays import Floats
 MC_FACTOR = 100.0
 #: bootstrap samples per expected alarm at the reduced target
 MC_ALARMS = 60
+#: the bootstrap stops at this many alarms: its ARL is then their mean spacing (an inverse
+#: sample), known to about 3 %, and a loop whose innovations cross often costs no more
+MC_MAX_ALARMS = 1000
 #: a record supports ARL0 if a 2-standard-error variance error keeps ARL >= arl0 / this
 SUPPORT_FACTOR = 10.0
 
@@ -80,10 +84,17 @@ def block_bootstrap(x: np.ndarray, n: int, block: int, rng: np.random.Generator)
 
 
 def bootstrap_alarms(
-    s: np.ndarray, starts: np.ndarray, block: int, n: int, h: float, chunk: int = 1024
+    s: np.ndarray,
+    starts: np.ndarray,
+    block: int,
+    n: int,
+    h: float,
+    chunk: int = 1024,
+    limit: int | None = None,
 ) -> list[int]:
     """:func:`sequential.alarms` of the block bootstrap of increments ``s`` (``starts`` from
-    :func:`block_starts`, ``n`` samples) at threshold ``h``, without forming the sample.
+    :func:`block_starts`, ``n`` samples) at threshold ``h``, without forming the sample; only
+    the first ``limit`` of them when it is given.
 
     Over a block the CUSUM maps its entry ``g <= h`` to ``max(g + S, R)`` and peaks at
     ``max(g + P, Q)``: with ``p`` the partial sums of ``s`` over the block's ``block + 1``
@@ -116,6 +127,8 @@ def bootstrap_alarms(
             k = i + int(over.argmax())
             at = int(b[k])
             g = _scan_block(s[at : at + block], float(entry[k - i]), h, k * block, out)
+            if limit is not None and len(out) >= limit:
+                return out[:limit]
             # the next chunk about as long as the last gap between alarms
             i, size, last = k + 1, min(max(8, k - last), chunk), k
         else:
@@ -123,7 +136,7 @@ def bootstrap_alarms(
     if n > full * block:
         at = int(starts[full])
         _scan_block(s[at : at + n - full * block], g, h, full * block, out)
-    return out
+    return out if limit is None else out[:limit]
 
 
 def _window_extrema(p: np.ndarray, w: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -229,8 +242,9 @@ def calibrate(
     out, mc = [], {}
     for t in tests:
         h1 = sequential.siegmund_threshold(share / MC_FACTOR, t.drift, t.spread, t.omega)
-        k = len(bootstrap_alarms(t.increments(z), starts, min(block, n), m, h1))
-        arl1 = m / max(k, 0.5)
+        hits = bootstrap_alarms(t.increments(z), starts, min(block, n), m, h1, limit=MC_MAX_ALARMS)
+        # all m samples, or up to the last alarm counted
+        arl1 = m / max(len(hits), 0.5) if len(hits) < MC_MAX_ALARMS else (hits[-1] + 1) / len(hits)
         mc[t.name] = arl1
         h = max(t.h, h1 + (math.log(share) - math.log(arl1)) / t.omega)
         robust = sequential.siegmund_threshold(share, *moments_at(t, 1.0 + se))
