@@ -143,13 +143,17 @@ def test_fopdt_with_an_identified_model(tmp_path, capsys):
     assert "(identified)" in capsys.readouterr().err
 
 
-def test_auto_orders_are_chosen_and_reported(tmp_path, capsys):
-    """A model entry with ``auto`` orders: the structure chosen, and its criteria, on stderr."""
+@pytest.mark.parametrize("method", ["cusum", "window"])
+def test_auto_orders_are_chosen_and_reported(method, tmp_path, capsys):
+    """A model entry with ``auto`` orders: the structure chosen, and its criteria, on stderr
+    (each method)."""
     from loopwatch.sim.regulation import regulating_fopdt
 
     trace = regulating_fopdt(seed=12).run(7000)
     spec = tmp_path / "auto.yaml"
-    spec.write_text("model: {na: auto, nb: auto, nk: auto}\ntraining: {samples: 5000}\n")
+    spec.write_text(
+        f"model: {{na: auto, nb: auto, nk: auto}}\ntraining: {{samples: 5000}}\ntest: {{method: {method}}}\n"
+    )
     csv_path = write_csv(tmp_path / "auto.csv", trace, header=("t", "u", "y"))
     assert run_analyze(spec, csv_path, tmp_path / "out.csv") == 0
     err = capsys.readouterr().err
@@ -367,15 +371,24 @@ def test_bad_spec_exits_2_naming_file_and_field(name, text, expected, motor, tmp
     assert expected in err and len(err.strip().splitlines()) == 1
 
 
-def test_estimation_failure_exits_2(tmp_path, capsys):
+@pytest.mark.parametrize(
+    "method, expected",
+    [
+        ("cusum", "the training input is constant: no structure can be identified"),
+        ("window", "the training data do not excite the model"),
+    ],
+)
+def test_estimation_failure_exits_2(method, expected, tmp_path, capsys):
     spec = tmp_path / "ident.yaml"
-    spec.write_text("model: {na: 1, nb: 1}\ntraining: {samples: 200}\n")
+    spec.write_text(
+        f"model: {{na: 1, nb: 1}}\ntraining: {{samples: 200}}\ntest: {{method: {method}}}\n"
+    )
     rows = "".join(f"{k},1.0,{2.0 + 0.001 * (k * 7919 % 13)}\n" for k in range(300))
     path = tmp_path / "constant.csv"
     path.write_text("t,u,y\n" + rows)
     assert run_analyze(spec, path, tmp_path / "out.csv") == 2
     err = capsys.readouterr().err
-    assert "constant.csv: training rows 1-200: the training data do not excite the model" in err
+    assert f"constant.csv: training rows 1-200: {expected}" in err
 
 
 def test_unwritable_output(motor, tmp_path, capsys):

@@ -258,6 +258,17 @@ def first_alarm(samples: Samples, stop: int, first: np.ndarray) -> str:
     return f"  first alarm at t={float(samples.t[i])!r} (row {i + 1})"
 
 
+def structure_line(chosen: dict) -> str:
+    """The summary's line for orders chosen on the training data: the choice and the best few
+    candidates of each search (its criterion values, lower is better)."""
+    best = {k: sorted(v.items(), key=lambda kv: kv[1])[:3] for k, v in chosen["criteria"].items()}
+    return (
+        f"  structure chosen: na={chosen['na']} nb={chosen['nb']} "
+        f"nk={chosen['nk']} (noise order {chosen['nd']}); best candidates: "
+        + "; ".join(f"{k} " + ", ".join(f"{c}={v:.1f}" for c, v in b) for k, b in best.items() if b)
+    )
+
+
 def summary(
     det: Detector, samples: Samples, train: tuple[int, int], fields: dict, names: tuple[str, str]
 ) -> str:
@@ -284,18 +295,7 @@ def summary(
     ]
     chosen = p["training"].get("structure")
     if chosen is not None:
-        # 'auto' orders: the choice and the best few candidates of each search
-        best = {
-            k: sorted(v.items(), key=lambda kv: kv[1])[:3] for k, v in chosen["criteria"].items()
-        }
-        lines.insert(
-            2,
-            f"  structure chosen: na={chosen['na']} nb={chosen['nb']} "
-            f"nk={chosen['nk']} (noise order {chosen['nd']}); best candidates: "
-            + "; ".join(
-                f"{k} " + ", ".join(f"{c}={v:.1f}" for c, v in b) for k, b in best.items() if b
-            ),
-        )
+        lines.insert(2, structure_line(chosen))
     if full.any():
         lines.append(
             f"  (11) rejects H0 in {np.mean(alarm[full] > 0.5):.2%} of the full windows "
@@ -516,6 +516,8 @@ def summary_cusum(
         f"  crossings: {int(np.nansum(fields['alarm']))} of the variance tests, "
         f"{int(np.nansum(fields['mean_alarm']))} of the mean tests",
     ]
+    if det.spec.model.selected:
+        lines.insert(2, structure_line(s))
     lines.append(first_alarm(samples, stop, first))
     return "\n".join(lines)
 
