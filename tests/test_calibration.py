@@ -40,6 +40,18 @@ def test_calibration_holds_the_arl_where_the_white_design_does_not():
     assert calibrated.supported and calibrated.inflation["mean_up"] > 1.3
 
 
+def test_anticorrelated_innovations_keep_the_arl_their_long_run_variance_would_lose():
+    # white measurement noise through A(q), partly whitened: an MA whose root is near 1. Its
+    # long-run variance is a small fraction of its variance; a CUSUM held at 0 still makes its
+    # short excursions with the variance (with the ratio as inflation the ARL was 2-5 samples)
+    target = 2000.0
+    train, fresh = _ma1(8000, -0.9, 1), _ma1(1_000_000, -0.9, 2)
+    assert cal.long_run_variance(train) < 0.05 * np.var(train)
+    calibrated = cal.calibrate(train, target, seed=0)
+    assert calibrated.inflation["mean_up"] == calibrated.inflation["mean_down"] == 1.0
+    assert _combined_arl(calibrated.tests, fresh) > 0.7 * target
+
+
 def test_a_short_record_cannot_support_a_long_arl():
     c = cal.calibrate(_ma1(300, 0.3, 3), 1e7, seed=0)
     assert not c.supported

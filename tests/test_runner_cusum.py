@@ -12,7 +12,6 @@ from pydantic import ValidationError
 
 from loopwatch import wire
 from loopwatch.core.innovation import InnovationMonitor
-from loopwatch.core.sequential import alarms as cusum_alarms
 from loopwatch.monitor.alarms import SEQUENTIAL_TESTS
 from loopwatch.monitor.runner import LoopRunner
 from loopwatch.sim import plants
@@ -116,8 +115,14 @@ def test_the_runner_gives_the_whole_record_numbers_and_crossings():
     # the whole-record monitor over training and test together: the same filters
     z_whole = mon.normalised(tr.u, tr.y)[TRAIN - mon.model.lag :]
     np.testing.assert_allclose(rows[:, 1] / np.sqrt(rows[:, 2]), z_whole, rtol=1e-9, atol=1e-12)
-    # the CUSUMs start at 0 with the test record: each test's crossings on z_whole
-    crossed = {t.name: cusum_alarms(t.increments(z_whole), t.h) for t in mon.calibration.tests}
+    # the CUSUMs start at 0 with the test record: each test's crossings on what it reads there
+    # (z, or e / sigma_e on the noise floor, with the gain's allowance), held where the runner is
+    read = mon.readings(tr.u, tr.y)
+    held = mon.outside(tr.u)[TRAIN - mon.model.lag :]
+    crossed = {
+        t.name: t.alarms(read[t.name][TRAIN - mon.model.lag :], held=held)
+        for t in mon.calibration.tests
+    }
     variance = sorted(set(crossed["variance_up"]) | set(crossed["variance_down"]))
     mean = sorted(set(crossed["mean_up"]) | set(crossed["mean_down"]))
     assert np.flatnonzero(rows[:, 5]).tolist() == variance
@@ -324,7 +329,8 @@ def test_a_change_larger_than_any_in_training_holds_the_cusums_through_its_trans
     assert all(0 <= s - steps[steps <= s][-1] < mon.lags for s in starts)
     before = unheld.alarms(test.u, test.y)["variance_up"]
     after = mon.alarms(test.u, test.y)["variance_up"]
-    assert len(before) >= 5 and 3 * len(after) <= len(before)
+    # 4 and 0 (7 and 0 before the calibration's inflation floor raised the thresholds)
+    assert len(before) >= 3 and 3 * len(after) <= len(before), (before, after)
 
 
 @pytest.mark.parametrize("name", ["variance_down", "mean_up", "mean_down", "variance_up"])
@@ -463,3 +469,24 @@ def test_the_hot_path_gives_the_stats_events_and_counters_of_feed():
     t = tr.t[-1] + 1.0 + np.arange(len(test.u))
     packed, outputs, counters = _hot_against_feed(tr, test.u, test.y, t)
     assert outputs > 0 and counters["untested"]["outside_training"] > 1000
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_a_plain_loop_with_white_measurement_noise_holds_its_false_alarm_rate(seed):
+    # loopwatch-plant's FOPDT under its square wave: the equation error A(q) w is a moving
+    # average with a root near 1, which the noise model leaves anticorrelated; the mean CUSUMs
+    # crossed 100-240 times in 200,000 samples before the calibration's inflation floor
+    tr = plants.make_plant("fopdt", seed=seed).run(3000 + 100_000)
+    spec = {"model": {"na": 1, "nb": 1, "nk": 6}, "training": {"samples": 3000}}
+    r = LoopRunner(parse_entry(entry(**spec), "test"), "t")
+    assert r.feed(block(tr, 0, 3000)).fit
+    r.commission(r.train())
+    assert r.state == "monitoring", r.reason
+    raised = [
+        e
+        for a in range(3000, len(tr.y), 1000)
+        for e in r.feed(block(tr, a, a + 1000)).alarms
+        if e["kind"] == "raised"
+    ]
+    # ARL0 604,800 samples: 0.17 expected over 10^5
+    assert len(raised) <= 2, raised

@@ -6,7 +6,8 @@ bursts after set-point steps, so ``z^2`` is correlated. Two corrections, both fr
 record only:
 
 1. the **long-run variance** of each CUSUM's increments (Bartlett-weighted autocovariances)
-   replaces their variance in the diffusion approximation (its ratio is the ``inflation``);
+   replaces their variance in the diffusion approximation where it is the larger (their ratio
+   is the ``inflation``, at least 1);
 2. a **moving-block bootstrap** of the training innovations (Kuensch 1989) simulates run
    lengths at a threshold whose ARL the simulation can measure (the target divided by
    ``MC_FACTOR``), and the threshold is moved to the target along the approximation's slope
@@ -229,7 +230,9 @@ def calibrate(
     inflation = {}
     for t in white:
         s = t.increments(z)
-        inflation[t.name] = max(long_run_variance(s) / float(np.var(s)), 1e-3)
+        # at least 1: a CUSUM held at 0 makes its short excursions with the increments' own
+        # variance, which a negative correlation (a long-run variance below it) does not reduce
+        inflation[t.name] = max(long_run_variance(s) / float(np.var(s)), 1.0)
     tests = sequential.design(arl0, shift=shift, ratio=ratio, inflation=inflation)
     share = len(tests) * arl0
     block = block or max(20, int(round(n ** (1 / 3))) * 4)

@@ -259,6 +259,15 @@ class InnovationMonitor:
         uf, _, e = self._filtered(u, y)
         return self._z(uf, e)
 
+    def readings(self, u: npt.ArrayLike, y: npt.ArrayLike) -> dict[str, Floats]:
+        """For the samples ``k = model.lag ..`` of a record: the series each test's increments
+        are of (``z``, or as :meth:`_read` gives it with the noise floor and the allowance)."""
+        uf, _, e = self._filtered(u, y)
+        sd = np.sqrt(_variance(self.noise, uf, self.lags, self.model, change=self.input_change))
+        z = e / sd
+        bias = self._allowance(uf, sd)
+        return {t.name: self._read(t, z, e, bias) for t in self.calibration.tests}
+
     def _score(self, uf: np.ndarray, yf: np.ndarray, e: np.ndarray) -> np.ndarray:
         assert self.score is not None  # only called when the score test was fitted
         return self.score.filtered_statistics(self.model, uf, yf, e)
