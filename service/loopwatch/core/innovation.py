@@ -262,11 +262,23 @@ class InnovationMonitor:
     def readings(self, u: npt.ArrayLike, y: npt.ArrayLike) -> dict[str, Floats]:
         """For the samples ``k = model.lag ..`` of a record: the series each test's increments
         are of (``z``, or as :meth:`_read` gives it with the noise floor and the allowance)."""
-        uf, _, e = self._filtered(u, y)
-        sd = np.sqrt(_variance(self.noise, uf, self.lags, self.model, change=self.input_change))
+        return self._readings(u, y)[0]
+
+    def _readings(
+        self, u: npt.ArrayLike, y: npt.ArrayLike
+    ) -> tuple[dict[str, Floats], Flags | None, tuple[Floats, Floats, Floats]]:
+        """:meth:`readings`, where the CUSUMs hold (None for nowhere) and ``(u_f, y_f, e)``."""
+        uf, yf, e = self._filtered(u, y)
+        # one variance law serves z and the training-range check
+        var = _variance(self.noise, uf, self.lags, self.model, change=self.input_change)
+        held = self._outside(uf, var) if self.hold_outside else None
+        if held is not None and not held.any():
+            held = None
+        sd = np.sqrt(var, out=var)
         z = e / sd
         bias = self._allowance(uf, sd)
-        return {t.name: self._read(t, z, e, bias) for t in self.calibration.tests}
+        reads = {t.name: self._read(t, z, e, bias) for t in self.calibration.tests}
+        return reads, held, (uf, yf, e)
 
     def _score(self, uf: np.ndarray, yf: np.ndarray, e: np.ndarray) -> np.ndarray:
         assert self.score is not None  # only called when the score test was fitted
@@ -274,18 +286,10 @@ class InnovationMonitor:
 
     def alarms(self, u: npt.ArrayLike, y: npt.ArrayLike) -> dict[str, list[int]]:
         """Sample indices of each test's alarms over a record (a CUSUM restarts after each)."""
-        uf, yf, e = self._filtered(u, y)
-        # one variance law serves z and the training-range check
-        var = _variance(self.noise, uf, self.lags, self.model, change=self.input_change)
+        reads, held, (uf, yf, e) = self._readings(u, y)
         lag = self.model.lag
-        held = self._outside(uf, var) if self.hold_outside else None
-        if held is not None and not held.any():
-            held = None
-        sd = np.sqrt(var, out=var)
-        z = e / sd
-        bias = self._allowance(uf, sd)
         out = {
-            t.name: [k + lag for k in t.alarms(self._read(t, z, e, bias), held=held)]
+            t.name: [k + lag for k in t.alarms(reads[t.name], held=held)]
             for t in self.calibration.tests
         }
         if self.score is not None:
@@ -298,19 +302,12 @@ class InnovationMonitor:
         """Per sample, whether each test is in alarm: a CUSUM while above its threshold (no
         restart), the score test over the block after a rejecting block."""
         n = len(y)
-        uf, yf, e = self._filtered(u, y)
-        # one variance law serves z and the training-range check
-        var = _variance(self.noise, uf, self.lags, self.model, change=self.input_change)
-        held = self._outside(uf, var) if self.hold_outside else None
-        sd = np.sqrt(var)
-        z = e / sd
-        bias = self._allowance(uf, sd)
+        reads, held, (uf, yf, e) = self._readings(u, y)
         lag = self.model.lag
         out = {}
         for t in self.calibration.tests:
             f = np.zeros(n, bool)
-            s = t.increments(self._read(t, z, e, bias))
-            f[lag:] = sequential.cusum_path(self._held(s, held)) > t.h
+            f[lag:] = sequential.cusum_path(self._held(t.increments(reads[t.name]), held)) > t.h
             out[t.name] = f
         if self.score is not None:
             f = np.zeros(n, bool)
