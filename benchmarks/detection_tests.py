@@ -62,6 +62,8 @@ PLANTS = {
     "dc_motor": (lambda seed: plants.dc_motor(seed=seed), {"a": [-0.8930], "b": [0.1067], "nk": 1}),
     "fopdt_regulation": (lambda seed: regulating_fopdt(seed=seed), {"na": 1, "nb": 1, "nk": 6}),
     "sopdt": (lambda seed: plants.sopdt(seed=seed), {"na": 1, "nb": 1, "nk": 4}),
+    # loopwatch-plant's: square-wave set point, white measurement noise only
+    "fopdt": (lambda seed: plants.fopdt(seed=seed), {"na": 1, "nb": 1, "nk": 6}),
 }
 # (label, fault kind, magnitude: None is the plant's default)
 FAULTS = (

@@ -10,8 +10,10 @@
 # loopwatch/loops/area1/**/alarms is every alarm of area 1.
 #
 # These three loops are the ones `loopwatch-plant --loops area1/dcmotor1=dc_motor
-# --loops area1/fic101=fopdt --loops area1/tic7=sopdt` simulates (as in compose.yaml). Level
-# and alarm delays are left at the plant-wide defaults (test.level 1e-4, alarm.on_delay 100).
+# --loops area1/fic101=fopdt --loops area1/tic7=sopdt` simulates (as in compose.yaml). The two
+# loops given by their orders run the default test for an identified model, the CUSUMs on the
+# whitened innovations (test.method cusum, arl0 one false alarm a week); the DC motor, given by
+# the paper's coefficients, runs the paper's window test (level 1e-4, alarm.on_delay 100).
 loops:
   # the paper's DC motor-generator, with its reduced model (13)
   - id: area1/dcmotor1
@@ -28,7 +30,6 @@ loops:
     model: {na: 1, nb: 1, nk: 6}
     undermodelling: {lags: 20}
     training: {samples: 3000}
-    test: {window: 500}
     quality: {liveliness: plant/area1/fic101/samples/alive, stale: 30}
 
   # a temperature loop (second order plus dead time)
@@ -37,5 +38,4 @@ loops:
     model: {na: 1, nb: 1, nk: 4}
     undermodelling: {lags: 20}
     training: {samples: 3000}
-    test: {window: 500}
     quality: {liveliness: plant/area1/tic7/samples/alive}

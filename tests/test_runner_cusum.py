@@ -195,17 +195,37 @@ def test_a_cusum_loop_that_cannot_be_identified_fails_its_training_with_the_reas
 # -- the spec ---------------------------------------------------------------------------------
 
 
-def test_method_defaults_leave_existing_entries_unchanged():
-    s = LoopSpec.model_validate({"model": {"na": 1, "nb": 1}})
-    assert (s.test.method, s.test.arl0, s.alarm.on_delay) == ("window", None, 100)
-    c = LoopSpec.model_validate({"model": {"na": 1, "nb": 1}, "test": {"method": "cusum"}})
-    assert c.alarm.on_delay == 1
-    # a state saved before the fields existed still describes the spec (no retrain on upgrade)
-    old = s.dump()
+def test_the_method_left_out_is_cusum_for_an_identified_model_and_window_for_the_papers_settings():
+    def method(entry):
+        s = LoopSpec.model_validate(entry)
+        return s.test.method, s.alarm.on_delay
+
+    orders = {"model": {"na": 1, "nb": 1}}
+    assert method(orders) == ("cusum", 1)
+    assert method({"model": {"na": "auto", "nb": "auto", "nk": "auto"}}) == ("cusum", 1)
+    # the coefficients, or a setting only the window test reads: the paper's test, as before
+    for window in (
+        {"model": {"a": [-0.893], "b": [0.1067]}},
+        {**orders, "noise_variance": 0.1},
+        {**orders, "alarm": {"on_delay": 50}},
+        {**orders, "alarm": {"mean": True}},
+        {**orders, "test": {"level": 1e-3}},
+        {**orders, "test": {"window": 200}},
+        {**orders, "test": {"calibration": "scaled"}},
+    ):
+        assert method(window) == ("window", window.get("alarm", {}).get("on_delay", 100)), window
+    assert method({**orders, "test": {"method": "window"}}) == ("window", 100)
+    assert method({**orders, "alarm": {"on_delay": 1}}) == ("cusum", 1)
+    # the dump names the method chosen: a spec read back from it is the same
+    s = LoopSpec.model_validate(orders)
+    assert s.dump()["test"]["method"] == "cusum" and s.describes(s.dump())
+    # a state saved when window was every entry's default does not describe the entry now
+    old = LoopSpec.model_validate({**orders, "test": {"method": "window"}}).dump()
     old["test"] = {
         k: v for k, v in old["test"].items() if k not in ("method", "arl0", "outside_training")
     }
-    assert s.describes(old)
+    assert not s.describes(old)
+    assert LoopSpec.model_validate({**orders, "test": {"method": "window"}}).describes(old)
 
 
 @pytest.mark.parametrize(
@@ -217,7 +237,10 @@ def test_method_defaults_leave_existing_entries_unchanged():
         ({"test": {"method": "sprt"}}, "test.method"),
         ({"test": {"method": "cusum"}, "alarm": {"on_delay": 100}}, "alarm.on_delay"),
         ({"test": {"method": "cusum"}, "noise_variance": 0.1}, "noise_variance"),
-        ({"undermodelling": {"input": "change"}}, "undermodelling.input"),
+        (
+            {"test": {"method": "window"}, "undermodelling": {"input": "change"}},
+            "undermodelling.input",
+        ),
         (
             {"test": {"method": "cusum"}, "undermodelling": {"input": "rate"}},
             "undermodelling.input",
@@ -231,7 +254,7 @@ def test_bad_method_settings_are_refused_naming_the_field(bad, field):
 
 
 def test_the_undermodelling_input_is_the_papers_level_for_the_window_test_and_kept_by_the_cusums():
-    window = LoopSpec.model_validate({"model": {"na": 1, "nb": 1}})
+    window = LoopSpec.model_validate({"model": {"na": 1, "nb": 1}, "test": {"method": "window"}})
     assert window.undermodelling.input == "level"
     cusum = LoopSpec.model_validate({"model": {"na": 1, "nb": 1}, "test": {"method": "cusum"}})
     assert cusum.undermodelling.input == "level"

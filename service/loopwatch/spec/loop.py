@@ -141,9 +141,11 @@ class TrainingSpec(_Section):
 class TestSpec(_Section):
     """Which test decides, and its settings.
 
-    ``method`` is ``window`` (the paper's window test (8) and decision (11), the default) or
-    ``cusum`` (four CUSUMs on the whitened innovations of an ARARX model: mean up and down,
-    variance up and down; :mod:`loopwatch.core.innovation`, docs/method.md).
+    ``method`` is ``window`` (the paper's window test (8) and decision (11)) or ``cusum`` (four
+    CUSUMs on the whitened innovations of an ARARX model: mean up and down, variance up and
+    down; :mod:`loopwatch.core.innovation`, docs/method.md). Left out, it is chosen by the
+    entry (:func:`default_method`): ``cusum`` for a model identified from data, ``window``
+    where the entry gives the coefficients or a setting only the window test reads.
 
     For ``window``: ``window`` is N, ``level`` the two-sided level of both the variance and the
     mean test, and ``calibration`` where the thresholds come from: ``chi2`` (the paper's
@@ -163,7 +165,7 @@ class TestSpec(_Section):
 
     __test__ = False  # not a pytest class, despite its name
 
-    method: Literal["window", "cusum"] = "window"
+    method: Literal["window", "cusum"] | None = None  # None: by the spec (LoopSpec)
     window: int = Field(500, ge=1, le=100_000)
     level: float = Field(1e-4, gt=0.0, lt=1.0)
     calibration: Literal["chi2", "scaled"] = "chi2"
@@ -180,6 +182,27 @@ def default_arl0(period: float | None) -> float:
     if period is None or not period > 0 or period != period:
         period = 1.0
     return min(WEEK_S / period, MAX_ARL0)
+
+
+#: the settings only the window test reads: a spec that gives one, and no method, means it
+WINDOW_SETTINGS = {"test": ("window", "level", "calibration"), "alarm": ("mean",)}
+
+
+def default_method(spec: LoopSpec) -> Literal["window", "cusum"]:
+    """``test.method`` where the spec leaves it out: ``cusum`` for a model identified from
+    data, ``window`` (the paper's) where the spec gives the coefficients, the noise variance,
+    an on-delay other than 1 or another setting of the window test only."""
+    window = (
+        not spec.model.identified
+        or spec.noise_variance is not None
+        or spec.alarm.on_delay not in (None, 1)
+        or any(
+            name in getattr(spec, section).model_fields_set
+            for section, names in WINDOW_SETTINGS.items()
+            for name in names
+        )
+    )
+    return "window" if window else "cusum"
 
 
 #: the window test's default on-delay, in samples (docs/method.md)
@@ -327,6 +350,8 @@ class LoopSpec(_Section):
 
     @model_validator(mode="after")
     def _method(self) -> LoopSpec:
+        if self.test.method is None:
+            self.__dict__["test"] = self.test.model_copy(update={"method": default_method(self)})
         cusum = self.test.method == "cusum"
         if cusum and not self.model.identified:
             raise ValueError(
