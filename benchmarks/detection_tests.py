@@ -109,7 +109,12 @@ def alarm_times(method: str, mon: InnovationMonitor, u, y) -> list[int]:
 
 def window_spec(entry: dict) -> LoopSpec:
     return LoopSpec.model_validate(
-        {"model": entry, "undermodelling": {"lags": 20}, "training": {"samples": TRAIN}}
+        {
+            "model": entry,
+            "undermodelling": {"lags": 20},
+            "training": {"samples": TRAIN},
+            "test": {"method": "window"},  # an entry of orders alone now gets the CUSUMs
+        }
     )
 
 
