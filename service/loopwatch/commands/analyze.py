@@ -93,7 +93,7 @@ from loopwatch.commands.inputs import (
     read_samples,
     reason,
 )
-from loopwatch.core.cusum_detector import MEAN_BITS, VARIANCE_BITS, CusumDetector, cusum_arrays
+from loopwatch.core.cusum_detector import MEAN_BITS, VARIANCE_BITS, CusumDetector
 from loopwatch.core.detector import Detector
 from loopwatch.core.estimation import EstimationError
 from loopwatch.spec import LoopSpec
@@ -470,7 +470,7 @@ def replay_cusum(
     ``statistic`` and ``mean_statistic`` the larger variance and mean CUSUM as a fraction of its
     threshold (band: nil to 1), ``alarm`` and ``mean_alarm`` a crossing at the row. Manual rows
     carry the filters on and leave the CUSUMs where they are."""
-    e, var, _, mask, vstat, mstat = cusum_arrays(det.step, u, y, ~manual)
+    e, var, _, mask, vstat, mstat = det.process(u, y, ~manual)
     n = len(e)
     if not det.supported:
         mask = np.zeros(n, np.int64)  # the training cannot support the ARL0: no alarm

@@ -33,7 +33,7 @@ from typing import Any, NoReturn
 import numpy as np
 import numpy.typing as npt
 
-from loopwatch.core import innovation_kernel, sequential
+from loopwatch.core import innovation_batch, innovation_kernel, sequential
 from loopwatch.core.detector import NotFittedError, _as_arrays
 from loopwatch.core.innovation import InnovationMonitor
 from loopwatch.core.noise import ArarxModel
@@ -42,6 +42,9 @@ from loopwatch.spec import LoopSpec
 from loopwatch.spec.loop import MAX_DELAY, default_arl0
 
 STATE_VERSION = 1
+#: a batch at least this long goes through numpy (core.innovation_batch), a shorter one through
+#: the kernel sample by sample: the numpy pass costs about what 150-200 kernel samples do
+BATCH_MIN = 256
 #: the kernel's alarm bits of the variance CUSUMs and of the mean CUSUMs
 VARIANCE_BITS = sum(1 << i for i, (_, kind, _) in enumerate(sequential.TESTS) if kind == "variance")
 MEAN_BITS = sum(1 << i for i, (_, kind, _) in enumerate(sequential.TESTS) if kind == "mean")
@@ -63,6 +66,7 @@ class CusumDetector:
         self.monitor: InnovationMonitor | None = None
         self.training: dict[str, Any] = {}
         self.step: innovation_kernel.InnovationStep = _not_fitted
+        self._make: Any = None  # innovation_kernel.factory(monitor), once fitted
 
     @property
     def fitted(self) -> bool:
@@ -120,7 +124,8 @@ class CusumDetector:
         )
         if spec.test.outside_training == "test":
             mon = replace(mon, hold_outside=False)
-        step = innovation_kernel.build(mon)
+        self._make = innovation_kernel.factory(mon)
+        step = self._make(None)
         for a, b in zip(u.tolist(), y.tolist()):
             step(a, b, False)
         self.monitor, self.step = mon, step
@@ -171,8 +176,21 @@ class CusumDetector:
             mon = InnovationMonitor.from_state(dict(state["monitor"]))
             det.monitor = mon
             det.training = dict(state.get("training", {}))
-            det.step = innovation_kernel.build(mon, dict(state["kernel"]))
+            det._make = innovation_kernel.factory(mon)
+            det.step = det._make(dict(state["kernel"]))
         return det
+
+    def process(self, u: np.ndarray, y: np.ndarray, tested: np.ndarray) -> tuple[np.ndarray, ...]:
+        """:attr:`step` over arrays (:func:`cusum_arrays`'s rows), the kernel left after them: a
+        batch of :data:`BATCH_MIN` samples or more in numpy, to rounding the same numbers."""
+        if self.monitor is not None and len(u) >= BATCH_MIN:
+            state = innovation_kernel.export(self.step)
+            done = innovation_batch.run(self.monitor, state, u, y, tested)
+            if done is not None:
+                rows, state = done
+                self.step = self._make(state)
+                return rows
+        return cusum_arrays(self.step, u, y, tested)
 
 
 def cusum_arrays(

@@ -293,7 +293,18 @@ def _factory(source: str) -> Callable[[InnovationState | None], InnovationStep]:
 def build(monitor: InnovationMonitor, state: InnovationState | None = None) -> InnovationStep:
     """``update(u, y, tested=True)`` for a fitted monitor, from empty histories or from what
     :func:`export` gave (of a kernel of the same monitor)."""
-    return _factory(_source(monitor))(None if state is None else _named_inputs(monitor, state))
+    return factory(monitor)(state)
+
+
+def factory(monitor: InnovationMonitor) -> Callable[[InnovationState | None], InnovationStep]:
+    """:func:`build` for one monitor, its source made once (for a caller that rebuilds its
+    kernel often: after each batch of :mod:`loopwatch.core.innovation_batch`)."""
+    make = _factory(_source(monitor))
+
+    def restored(state: InnovationState | None = None) -> InnovationStep:
+        return make(None if state is None else _named_inputs(monitor, state))
+
+    return restored
 
 
 def _named_inputs(monitor: InnovationMonitor, state: InnovationState) -> InnovationState:

@@ -34,7 +34,7 @@ from typing import Any
 import numpy as np
 
 from loopwatch.core.arrays import Flags, Floats
-from loopwatch.core.cusum_detector import MEAN_BITS, VARIANCE_BITS, CusumDetector, cusum_arrays
+from loopwatch.core.cusum_detector import MEAN_BITS, VARIANCE_BITS, CusumDetector
 from loopwatch.core.detector import Detector, NotFittedError
 from loopwatch.core.innovation_kernel import OUTSIDE_TRAINING
 from loopwatch.core.kernel import Step
@@ -650,7 +650,7 @@ class LoopRunner:
             a.arrays if a.arrays is not None else (np.asarray(a.u, float), np.asarray(a.y, float))
         )
         tested = np.ones(n, bool) if a.tested is None else np.array(a.tested, bool)
-        e, var, z, mask, vstat, mstat = cusum_arrays(det.step, u, y, tested)
+        e, var, z, mask, vstat, mstat = det.process(u, y, tested)
         # outside the training's range the variance law extrapolates: held (not tested), or
         # tested and flagged (test.outside_training)
         out_of_range = (mask & OUTSIDE_TRAINING) != 0
