@@ -2,9 +2,9 @@
 ``update`` gives sample by sample, for many samples at once, and the kernel's state after them.
 
 :func:`run` reads the kernel's cells (:func:`~loopwatch.core.innovation_kernel.export`), the
-histories the filters need, and computes the batch as the whole-record monitor does: the
-equation error and the filters by convolution, the input's lagged energy and change sums
-exactly (as the kernel's own exact sums every L samples), the CUSUMs by their max-plus path
+histories the filters need, and computes the batch in numpy: the equation error and the filters
+term by term in the kernel's order, the input's lagged energy and change sums exactly (as the
+kernel's own exact sums every L samples), the CUSUMs by their max-plus path
 (:func:`~loopwatch.core.sequential.cusum_path`), restarted after each crossing. Its numbers
 equal the kernel's to rounding (the sums in another order): ``tests/test_innovation_batch.py``
 holds it to the kernel sample by sample, and the kernel built from the state it returns goes on
@@ -69,10 +69,7 @@ def run(
         e = e + c * p_all[nd - i : nd - i + n]
         uf = uf + c * u_all[h0 - i : h0 - i + n]
     noise = monitor.noise
-    lags = monitor.lags if noise.alpha > 0.0 else 0
-    hold_change = math.isfinite(monitor.change_max) and monitor.lags > 0
-    window = monitor.lags if lags or hold_change else 0
-    change = monitor.input_change and bool(lags)
+    lags, hold_change, window, change = innovation_kernel.layout(monitor)
     pu = int(state.get("pu", 0))
     new: innovation_kernel.InnovationState = dict(state)
     xx = None

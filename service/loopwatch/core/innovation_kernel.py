@@ -62,16 +62,22 @@ OUTSIDE_TRAINING = 1 << len(sequential.TESTS)
 NAMED_EXTRA = 8
 
 
+def layout(monitor: InnovationMonitor) -> tuple[int, bool, int, bool]:
+    """``(lags, hold_change, window, change)``: the energy's L (0 without undermodelling),
+    whether the CUSUMs hold on the input's change over L samples against its largest in
+    training, the rings' length (one index for both) and whether the energy is of the change."""
+    lags = monitor.lags if monitor.noise.alpha > 0.0 else 0
+    hold_change = math.isfinite(monitor.change_max) and monitor.lags > 0
+    window = monitor.lags if lags or hold_change else 0
+    return lags, hold_change, window, monitor.input_change and bool(lags)
+
+
 def _source(monitor: InnovationMonitor) -> str:
     """The kernel factory's source for a fitted monitor: its coefficients are literals, so
     that the per-sample arithmetic reads no cells but the state."""
     m, arx, noise = monitor.model, monitor.model.arx, monitor.noise
     na, nd, nk, nb = len(arx.a), len(m.d), arx.nk, len(arx.b)
-    lags = monitor.lags if noise.alpha > 0.0 else 0
-    # the input's change over the last L samples, against its largest in training
-    hold_change = math.isfinite(monitor.change_max) and monitor.lags > 0
-    window = monitor.lags if lags or hold_change else 0  # the rings' length (one index)
-    change = monitor.input_change and bool(lags)
+    lags, hold_change, window, change = layout(monitor)
     lam = float(noise.lam)
     nr = nk + nb - 1  # past inputs the process part needs
     ring = nr > nd + NAMED_EXTRA  # a long dead time reads a ring, not named cells
