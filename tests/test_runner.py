@@ -369,6 +369,30 @@ def test_alarm_state_outbox_and_event_ids_survive_a_restart():
     assert again.close().alarms[0]["event_id"] == "a/l1#2"
 
 
+@pytest.mark.parametrize("published", [False, True])
+def test_a_state_whose_entry_changed_clears_its_alarms_and_keeps_its_outbox(published):
+    # the registry changed while the daemon was down, or an upgrade changed a default (an entry
+    # of orders alone became a cusum loop): the old baseline goes, its alarms do not vanish
+    tr = motor(fault="poles", at=TRAIN + 1000)
+    r = trained(tr)
+    (raised,) = r.feed(block(tr, TRAIN, TRAIN + 1500)).alarms
+    if published:
+        r.published([raised["event_id"]])
+    saved = msgpack.unpackb(msgpack.packb(r.to_state()))
+    orders = {"model": {"na": 1, "nb": 1, "nk": 1}, "test": {"method": "cusum"}}
+    for changed in (entry(test={"window": WINDOW, "level": 0.01}), {**entry(), **orders}):
+        again = LoopRunner(parse_entry(changed, "test"), "t", saved)
+        cleared = again.outbox[-1]
+        assert list(again.outbox) == ([] if published else [raised]) + [cleared]
+        assert (cleared["kind"], cleared["test"], cleared["event_id"]) == (
+            "cleared",
+            "variance",
+            "a/l1#2",
+        )
+        assert again.state == "training" and not any(again.alarms.active.values())
+        assert again.alarms.events == 2  # the next event id follows on
+
+
 def test_quality_gate_state_round_trips():
     g = QualityGate(QualitySpec(reorder=2, frozen=5), warmup=3)
     g.admit([1.0, 3.0, 2.0, 4.0], [0.1] * 4, [0.2] * 4)

@@ -134,13 +134,19 @@ class LoopRunner:
         self.closed = False  # handed over to another daemon: input is no longer taken
         self._arrival, self._seen = mono(), 0
         self._commissioning: Commissioning | None = Commissioning()  # None once commissioned
-        alarm_state, gate_state, events, lifecycle, outbox = None, None, 0, None, ()
+        alarm_state, gate_state, events, lifecycle = None, None, 0, None
+        outbox: Iterable[AlarmMessage] = ()
         if saved is not None:
             events = int(saved.get("alarm", {}).get("events", 0))
             if saved.get("version") == STATE_VERSION and spec.describes(saved.get("spec")):
                 self._restore(saved)
                 alarm_state, gate_state = saved.get("alarm"), saved.get("quality")
                 lifecycle, outbox = saved.get("lifecycle"), saved.get("outbox", ())
+            elif saved.get("version") == STATE_VERSION:
+                # the entry changed while the daemon was down (or its defaults, on an upgrade):
+                # the baseline goes, as on a retrain, but what the old one raised is cleared,
+                # not forgotten, and its events not yet published still go out
+                outbox, events = _retired(self.loop, daemon, saved, wall)
         self.alarms = Annunciator(
             self.loop,
             daemon,
@@ -1067,6 +1073,27 @@ class LoopRunner:
                     "alarm_events": self.alarms.events,
                 },
             }
+
+
+def _retired(
+    loop: str, daemon: str, saved: Mapping[str, Any], wall: Callable[[], float]
+) -> tuple[tuple[AlarmMessage, ...], int]:
+    """The outbox and the event count of a saved state whose spec is no longer the loop's:
+    its unpublished events, then a ``cleared`` for each alarm it left active (the tests it
+    had: a change of ``test.method`` changes them)."""
+    alarm = saved.get("alarm") or {}
+    tests = tuple(alarm.get("active") or ()) or TESTS
+    old = Annunciator(
+        loop,
+        daemon,
+        state=alarm,
+        lifecycle=saved.get("lifecycle"),
+        outbox=saved.get("outbox", ()),
+        wall=wall,
+        tests=tests,
+    )
+    old.clear_all(t=(saved.get("last") or {}).get("t"))
+    return old.outbox, old.events
 
 
 def _assessor(spec: LoopSpec) -> Assessor | None:
