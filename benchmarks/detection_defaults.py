@@ -4,7 +4,8 @@ The user of issue 11's first measurement registers the regulating FOPDT
 (:func:`loopwatch.sim.regulation.regulating_fopdt`) with ``model: {na: 1, nb: 1, nk: 5}`` (its
 dead time) and keeps every other registry default, among them ``training.samples`` (3,000). This
 counts the ``raised`` events of that entry with the window test and with the CUSUMs
-(``test.method`` given, nothing else changed), both through the
+(``test.method`` given, nothing else changed; the entry as given, without a method, is
+``default_method``: ``cusum`` since session 12, named in the output), both through the
 :class:`~loopwatch.monitor.runner.LoopRunner` path of ``detection_tests.py``, over fault-free
 test records of ``--samples`` samples (training seed ``1000 + s``, test seed ``2000 + s``, as
 there).
@@ -40,6 +41,7 @@ def main(argv=None) -> int:
         for m in METHODS
     }
     train = specs["window"].training.samples  # the registry's default
+    default = LoopSpec.model_validate({"id": "bench/user", "model": entry}).test.method
     counts: dict[str, list[int]] = {m: [] for m in METHODS}
     failed, not_alarming = [], []
     for seed in range(args.seeds):
@@ -60,6 +62,7 @@ def main(argv=None) -> int:
     total = args.samples * len(counts["window"])
     out = {
         "entry": entry,
+        "default_method": default,
         "training_samples": train,
         "samples": total,
         "raised_per_1e6": {m: sum(c) * 1e6 / total if total else None for m, c in counts.items()},

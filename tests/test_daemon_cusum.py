@@ -144,3 +144,40 @@ def test_analyze_honours_the_cusum_method(tmp_path):
     assert first - FAULT_AT < 200
     assert {r["upper"] for r in got} == {"1.0"} and {r["lower"] for r in got} == {""}
     assert f"first alarm at t={float(tr.t[first])!r}" in report
+
+
+def test_an_entry_of_orders_alone_is_a_cusum_loop_and_its_old_window_alarm_is_cleared(
+    make_daemon, port, client_session, collect
+):
+    """The upgrade of session 12: an entry that gives only the orders ran the window test, the
+    default of its time, and now gets the CUSUMs. Restarted on its saved state it trains again,
+    and the alarm the window test left standing gets its ``cleared`` (the event after it)."""
+    import io
+    import json
+
+    from loopwatch.daemon.logs import EventLog
+
+    loop = "up/m1"
+    entry = (
+        f"loops:\n  - id: {loop}\n    samples: plant/{loop}/samples\n"
+        f"    model: {{na: 1, nb: 1, nk: 1}}\n    training: {{samples: {TRAIN}}}\n"
+    )
+    first = make_daemon(entry + "    test: {method: window}\n")
+    c = client_session(port)
+    alarms = collect(c, wire.alarms_key(loop))
+    wait_routed(client_session(port), wire.alarms_key(loop))
+    publish(c, loop, motor(14, noise_at=FAULT_AT))
+    (raised,) = wait_for(lambda: alarms.messages(kind="raised"), what="the window test's alarm")
+    assert raised["test"] == "variance" and raised["event_id"] == f"{loop}#1"
+    wait_for(lambda: status_of(c, loop)["state"] == "alarm", what="the loop in alarm")
+    first.stop()
+    log = io.StringIO()
+    port2 = free_port()
+    make_daemon(entry, listen=port2, log=EventLog("t1", stream=log))
+    after = status_of(client_session(port2), loop)
+    assert after["state"] == "training" and not any(after["alarms"].values())
+    assert set(after["alarms"]) == set(SEQUENTIAL_TESTS)  # the default is cusum now
+    assert after["counters"]["alarm_events"] == 2
+    sent = [json.loads(line) for line in log.getvalue().splitlines()]
+    cleared = [e for e in sent if e.get("event") == "alarm_cleared" and e.get("loop") == loop]
+    assert [(e["test"], e["event_id"]) for e in cleared] == [("variance", f"{loop}#2")]
