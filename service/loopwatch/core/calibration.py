@@ -179,15 +179,8 @@ def _window_extrema(p: np.ndarray, w: int) -> tuple[np.ndarray, np.ndarray, np.n
 def _scan_block(s: np.ndarray, g: float, h: float, offset: int, out: list[int]) -> float:
     """The CUSUM over ``s`` from ``g``, restarting after each alarm (appended to ``out`` as
     ``offset + index``); returns ``g`` at the end."""
-    start = 0
-    while start < len(s):
-        path = sequential.cusum_path(s[start:], g)
-        hit = path > h
-        if not hit.any():
-            return float(path[-1])
-        k = start + int(hit.argmax())
-        out.append(offset + k)
-        start, g = k + 1, 0.0
+    _, g, crossed = sequential.restarted(s, g, h)
+    out.extend(offset + int(k) for k in crossed)
     return g
 
 

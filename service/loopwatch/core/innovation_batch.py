@@ -80,13 +80,11 @@ def run(
     if lags:
         sq = xx if change else uf * uf
         assert sq is not None
-        hist = _chronological(state["er"], pu)
-        energy = lagged_energy(np.r_[hist, sq], float(noise.lam), lags)[lags:]
-        var = noise.sigma_w2 + noise.alpha * energy
-        last = np.r_[hist, sq][-lags:]
-        new["er"] = last.tolist()
-        new["s"] = float(np.dot(last[::-1], float(noise.lam) ** np.arange(1, lags + 1)))
-        new["h"] = 0.0
+        sq_all = np.r_[_chronological(state["er"], pu), sq]
+        # one sample ahead: the energy the next sample starts from, the kernel's s
+        energy = lagged_energy(sq_all, float(noise.lam), lags, ahead=1)
+        var = noise.sigma_w2 + noise.alpha * energy[lags:-1]
+        new["er"], new["s"], new["h"] = sq_all[-lags:].tolist(), float(energy[-1]), 0.0
     else:
         var = np.full(n, noise.sigma_w2)
     far = np.zeros(n, bool)
@@ -94,13 +92,11 @@ def run(
         far |= var > monitor.variance_max
     if hold_change:
         assert xx is not None
-        hist = _chronological(state["cr"], pu)
-        c_all = np.r_[hist, xx]
-        csum = np.convolve(c_all, np.ones(window))[window : window + n]
+        c_all = np.r_[_chronological(state["cr"], pu), xx]
+        # the sums of the last L changes with this one: the lagged sums one sample on
+        csum = lagged_energy(c_all, 1.0, window, ahead=1)[window + 1 :]
         far |= csum > monitor.change_max
-        new["cr"] = c_all[-window:].tolist()
-        new["c"] = float(np.sum(c_all[-window:]))
-        new["hc"] = 0.0
+        new["cr"], new["c"], new["hc"] = c_all[-window:].tolist(), float(csum[-1]), 0.0
     if window:
         new["pu"] = 0
     sd = np.sqrt(var)
@@ -112,7 +108,7 @@ def run(
     for i, t in enumerate(monitor.calibration.tests):
         s = t.increments(monitor._read(t, z, e, bias))
         s[held] = 0.0
-        path, g, crossed = _restarted(s, float(state[f"g_{i}"]), t.h)
+        path, g, crossed = sequential.restarted(s, float(state[f"g_{i}"]), t.h)
         new[f"g_{i}"] = g
         mask[crossed] |= 1 << i
         np.maximum(stats[t.kind], path * (1.0 / t.h), out=stats[t.kind])
@@ -132,22 +128,3 @@ def run(
 def _chronological(ring: list[float], at: int) -> np.ndarray:
     """A ring whose oldest value is at index ``at``, oldest first."""
     return np.asarray(ring[at:] + ring[:at], float)
-
-
-def _restarted(s: np.ndarray, g: float, h: float) -> tuple[np.ndarray, float, np.ndarray]:
-    """The CUSUM of increments ``s`` from ``g``, restarting at 0 after each crossing of ``h``:
-    its value at each sample before a restart, its value after the last, and the crossings."""
-    path = np.empty(len(s))
-    crossed: list[int] = []
-    start = 0
-    while start < len(s):
-        p = sequential.cusum_path(s[start:], g)
-        over = p > h
-        if not over.any():
-            path[start:] = p
-            return path, float(p[-1]), np.asarray(crossed, np.int64)
-        k = int(over.argmax())
-        path[start : start + k + 1] = p[: k + 1]
-        crossed.append(start + k)
-        start, g = start + k + 1, 0.0
-    return path, 0.0, np.asarray(crossed, np.int64)

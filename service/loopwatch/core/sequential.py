@@ -211,6 +211,26 @@ def cusum_path(s: np.ndarray, g0: float = 0.0) -> np.ndarray:
     return c - np.minimum(np.minimum.accumulate(c), 0.0)
 
 
+def restarted(s: np.ndarray, g: float, h: float) -> tuple[np.ndarray, float, np.ndarray]:
+    """The CUSUM of increments ``s`` from ``g``, restarting at 0 after each crossing of ``h``:
+    its value at each sample before a restart, its value after the last (0 after a crossing
+    there, ``g`` for no increments), and the crossings."""
+    path = np.empty(len(s))
+    crossed: list[int] = []
+    start = 0
+    while start < len(s):
+        p = cusum_path(s[start:], g)
+        over = p > h
+        if not over.any():
+            path[start:] = p
+            return path, float(p[-1]), np.asarray(crossed, np.int64)
+        k = int(over.argmax())
+        path[start : start + k + 1] = p[: k + 1]
+        crossed.append(start + k)
+        start, g = start + k + 1, 0.0
+    return path, g, np.asarray(crossed, np.int64)
+
+
 def alarms(s: np.ndarray, h: float, block: int = 65536) -> list[int]:
     """Indices where a CUSUM of increments ``s`` with threshold ``h`` alarms; it restarts at 0.
 
