@@ -43,21 +43,22 @@ def main(argv=None) -> int:
     train = specs["window"].training.samples  # the registry's default
     default = LoopSpec.model_validate({"id": "bench/user", "model": entry}).test.method
     counts: dict[str, list[int]] = {m: [] for m in METHODS}
-    failed, not_alarming = [], []
+    failed, not_alarming, trained_on = [], [], []
     for seed in range(args.seeds):
-        tr = regulating_fopdt(seed=1000 + seed).run(train)
+        tr = regulating_fopdt(seed=1000 + seed).run(specs["cusum"].training.most())
         try:
             state = runner_trained(specs["cusum"], tr)
         except RuntimeError as exc:  # training_failed: reported, not counted
             failed.append({"seed": seed, "reason": str(exc)})
             continue
+        trained_on.append(int(state["last"]["t"]) + 1)  # samples: extended where refused
         if str(state.get("reason") or "").startswith("not alarming"):
             # counted (as 0 raised, which it is), and listed with its reason
             not_alarming.append({"seed": seed, "reason": state["reason"]})
-        det = Detector(specs["window"]).fit(tr.u, tr.y)
+        det = Detector(specs["window"]).fit(tr.u[:train], tr.y[:train])
         test = regulating_fopdt(seed=2000 + seed).run(args.samples)
         counts["window"].append(len(window_raised(det, test.u, test.y)))
-        counts["cusum"].append(len(runner_raised(specs["cusum"], state, test, train=train)))
+        counts["cusum"].append(len(runner_raised(specs["cusum"], state, test)))
         print(seed, {m: c[-1] for m, c in counts.items()}, file=sys.stderr, flush=True)
     total = args.samples * len(counts["window"])
     out = {
@@ -71,6 +72,7 @@ def main(argv=None) -> int:
         "raised_per_seed": counts,
         "training_failed": failed,
         "cusum_not_alarming": not_alarming,
+        "cusum_trained_on": trained_on,
     }
     print(json.dumps(out, indent=1))
     return 0

@@ -150,25 +150,36 @@ def runner_spec(lags: int, energy_input: str = "level") -> LoopSpec:
 
 
 def runner_trained(spec: LoopSpec, tr) -> dict:
-    """A cusum runner's state after its training on ``tr`` (sample times 0, 1, ...)."""
+    """A cusum runner's state after its training on ``tr`` (sample times 0, 1, ...), fed as the
+    runner asks: a fit its record cannot support trains on (``training.max_samples``), so ``tr``
+    should be that long. Its first ``training.samples`` are the record of a loop that is not
+    extended."""
     r = LoopRunner(spec, "bench")
-    n = len(tr.u)
-    r.feed(SampleBlock(np.arange(n, dtype=float), tr.u.copy(), tr.y.copy(), None, None, True))
-    r.commission(r.train())
+    k = 0
+    while r.state == "training":
+        counters = r.status()["counters"]
+        need = counters["training_needed"] - counters["training_collected"]
+        if k + need > len(tr.u):
+            raise RuntimeError(f"the training record ({len(tr.u)}) is shorter than {k + need}")
+        b = slice(k, k + need)
+        out = r.feed(
+            SampleBlock(np.arange(k, k + need, dtype=float), tr.u[b], tr.y[b], None, None, True)
+        )
+        k += need
+        if out.fit:
+            r.commission(r.train())
     if r.state != "monitoring":
         raise RuntimeError(f"cusum runner did not train: {r.reason}")
     return r.to_state()
 
 
-def runner_events(
-    spec: LoopSpec, state: dict, rec, block: int = 1000, train: int = TRAIN
-) -> list[tuple[int, str]]:
+def runner_events(spec: LoopSpec, state: dict, rec, block: int = 1000) -> list[tuple[int, str]]:
     """``(sample index in rec, test)`` of the ``raised`` events of a runner restored from
     ``state``, in time order. The record is not the training record's continuation (another
     seed): it starts after a gap in time, so that the daemon's warm-up refills the filters (the
     first ``max(lag, L) + 1`` samples are not tested), as a real discontinuity would."""
     r = LoopRunner(spec, "bench", state)
-    t0 = train + GAP  # after the training record's ``train`` samples
+    t0 = state["last"]["t"] + 1 + GAP  # after the training record's last sample
     out = []
     for k in range(0, len(rec.u), block):
         t = t0 + np.arange(k, min(k + block, len(rec.u)), dtype=float)
@@ -197,11 +208,13 @@ def plant_experiment(
     fits, unsupported = [], []
     by_test: dict[str, int] = {}
     for seed in seeds:
-        tr = make(1000 + seed).run(TRAIN)
-        det = Detector(window_spec(entry)).fit(tr.u, tr.y)
+        # the runner may train on (training.max_samples); the others take the first TRAIN
+        tr = make(1000 + seed).run(rspec.training.most())
+        u, y = tr.u[:TRAIN], tr.y[:TRAIN]
+        det = Detector(window_spec(entry)).fit(u, y)
         state = det.to_state()
         t0 = time.perf_counter()
-        mons = monitors(tr.u, tr.y, arl0, lags=lags, input_change=change)
+        mons = monitors(u, y, arl0, lags=lags, input_change=change)
         fits.append((time.perf_counter() - t0) / 3)
         c = mons["combined"]
         if not c.supported:

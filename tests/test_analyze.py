@@ -173,7 +173,9 @@ def test_a_cusum_record_that_does_not_identify_the_gain_says_so_and_raises_nothi
     trace = plants.Trace(t, np.r_[train.u, test.u], np.r_[train.y, test.y], np.r_[train.r, test.r])
     spec = tmp_path / "cusum.yaml"
     spec.write_text(
-        "model: {na: auto, nb: auto, nk: auto}\ntraining: {samples: 5000}\ntest: {method: cusum}\n"
+        "model: {na: auto, nb: auto, nk: auto}\n"
+        "training: {samples: 5000, max_samples: 5000}\n"  # not extended (the next test is)
+        "test: {method: cusum}\n"
     )
     out = tmp_path / "out.csv"
     assert run_analyze(spec, write_csv(tmp_path / "in.csv", trace), out) == 0
@@ -181,6 +183,24 @@ def test_a_cusum_record_that_does_not_identify_the_gain_says_so_and_raises_nothi
     assert "NOT ALARMING: the training record does not identify the process static gain" in err
     _, rows = read_out(out)
     assert not any(r["alarm"] == "1" or r["mean_alarm"] == "1" for r in rows)
+
+
+def test_a_cusum_record_that_does_not_identify_the_gain_trains_on_into_the_file(tmp_path, capsys):
+    # the same loop, recorded on: as in the daemon, its training doubles to 10,000 rows
+    from loopwatch.sim.regulation import regulating_fopdt
+
+    trace = regulating_fopdt(seed=1005).run(16_000)
+    spec = tmp_path / "cusum.yaml"
+    spec.write_text(
+        "model: {na: auto, nb: auto, nk: auto}\ntraining: {samples: 5000}\ntest: {method: cusum}\n"
+    )
+    out = tmp_path / "out.csv"
+    assert run_analyze(spec, write_csv(tmp_path / "in.csv", trace), out) == 0
+    err = capsys.readouterr().err
+    assert "trained on rows 1-10000" in err and "NOT ALARMING" not in err
+    assert "training extended from 5000 to 10000 rows (training.max_samples 40000)" in err
+    _, rows = read_out(out)
+    assert len(rows) == 6000 and float(rows[0]["t"]) == trace.t[10_000]
 
 
 def test_manual_rows_are_left_out_of_training_and_test(motor, tmp_path):

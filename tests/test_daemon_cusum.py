@@ -181,3 +181,43 @@ def test_an_entry_of_orders_alone_is_a_cusum_loop_and_its_old_window_alarm_is_cl
     sent = [json.loads(line) for line in log.getvalue().splitlines()]
     cleared = [e for e in sent if e.get("event") == "alarm_cleared" and e.get("loop") == loop]
     assert [(e["test"], e["event_id"]) for e in cleared] == [("variance", f"{loop}#2")]
+
+
+def test_a_loop_its_training_cannot_identify_trains_on_over_zenoh_and_loses_no_sample(
+    make_daemon, port, client_session, collect
+):
+    """tests/test_runner_cusum.py's record (its first 5,000 samples do not identify the gain):
+    published at full speed, so that samples arrive during each fit; the daemon collects on,
+    fits again, and the stats of every sample come out, then the alarm of a fault."""
+    from loopwatch.sim.regulation import regulating_fopdt
+
+    loop, train = "cu/ext", 5000
+    make_daemon(
+        f"loops:\n  - id: {loop}\n    samples: plant/{loop}/samples\n"
+        f"    model: {{na: auto, nb: auto, nk: auto}}\n    training: {{samples: {train}}}\n"
+    )
+    c = client_session(port)
+    events = collect(c, wire.events_key(loop))
+    stats = collect(c, wire.stats_key(loop))
+    alarms = collect(c, wire.alarms_key(loop))
+    for key in (wire.events_key(loop), wire.stats_key(loop), wire.alarms_key(loop)):
+        wait_routed(client_session(port), key)
+    fopdt = regulating_fopdt(seed=1005)
+    fopdt.schedule(plants.Fault("noise", at=2 * train + 3000, magnitude=2.0))
+    n = 2 * train + 6000
+    publish(c, loop, fopdt.run(n), batch_size=250)
+    wait_for(
+        lambda: sum(len(m["t"]) for m in stats.messages()) == n,
+        timeout=30,
+        what="the stats of every sample",
+    )
+    got = [(m["event"], m["reason"]) for m in events.messages() if m["event"] != "registered"]
+    assert [e for e, _ in got] == ["training_extended", "trained"], got
+    assert got[0][1].startswith(f"training extended to {2 * train} samples: ")
+    st = status_of(c, loop)
+    assert st["params"]["supported"] and st["params"]["training"]["samples"] == 2 * train
+    assert st["counters"]["training_restarts"] == 0
+    t = np.concatenate([np.atleast_1d(m["t"]) for m in stats.messages()])
+    assert np.array_equal(np.sort(t), np.arange(n, dtype=float))  # each sample once
+    raised = wait_for(lambda: alarms.messages(kind="raised"), what="the fault's alarm")
+    assert raised[0]["t"] >= 2 * train + 3000

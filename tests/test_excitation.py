@@ -113,7 +113,7 @@ def test_a_cusum_loop_trained_where_the_set_point_hardly_moved_does_not_alarm_an
             "id": "a/c1",
             "samples": "plant/a/c1",
             "model": {"na": "auto", "nb": "auto", "nk": "auto"},
-            "training": {"samples": 5000},
+            "training": {"samples": 5000, "max_samples": 5000},  # not extended
             "test": {"method": "cusum"},
         },
         "test",
@@ -138,3 +138,49 @@ def test_a_cusum_loop_trained_where_the_set_point_hardly_moved_does_not_alarm_an
     # standard error makes wide, docs/method.md), the tests cross on this record
     bare = replace(r.cusum.monitor, gain=None)
     assert bare.bias_factor == 0.0 and sum(map(len, bare.alarms(test.u, test.y).values())) > 0
+
+
+def test_a_gain_that_holds_agrees_with_its_records_first_half():
+    # the process's own structure: the first half's estimate and the whole record's
+    apart = 0
+    for seed in range(120):
+        u, y = _first_order(3000, seed)
+        half = gain_of(
+            identify_ararx(u[:1500], y[:1500], na=1, nb=1, nk=1, nd=1), u[:1500], y[:1500]
+        )
+        whole = gain_of(identify_ararx(u, y, na=1, nb=1, nk=1, nd=1), u, y).after(half)
+        assert whole.earlier == half.gain and half.identified
+        apart += not whole.settled
+    # three standard errors of independent estimates: the nested pair is closer still
+    assert apart <= 1
+
+
+def test_a_new_users_loop_trains_on_until_its_gain_stops_moving():
+    # the new user's entry (dead time one sample short, docs/method.md): on seed 1023 the
+    # first 3,000 samples give 0.45 +- 24 % for a true 2.0, and 6,000 give 1.39 +- 5.5 %,
+    # which its jackknife alone passed (69 false alarms in 200,000 samples); the 6,000's gain
+    # has moved by 7 standard errors, so the loop trains on
+    spec = parse_entry(
+        {"id": "a/u", "samples": "p/a/u", "model": {"na": 1, "nb": 1, "nk": 5}}, "test"
+    )
+    assert spec.test.method == "cusum" and spec.training.most() == 24_000
+    tr = regulating_fopdt(seed=1023).run(24_000)
+    r = LoopRunner(spec, "t")
+    k, reasons = 0, []
+    while r.state == "training":
+        need = r.status()["counters"]["training_needed"]
+        assert r.feed(_block(float(k), tr.u[k:need], tr.y[k:need])).fit
+        k = need
+        out = r.commission(r.train())
+        reasons.append((k, out.events[-1]["event"], r.reason))
+    assert [(n, e) for n, e, _ in reasons] == [
+        (3000, "training_extended"),
+        (6000, "training_extended"),
+        (12_000, "training_extended"),
+        (24_000, "trained"),
+    ]
+    assert "does not identify the process static gain: 0.4" in reasons[0][2]
+    assert "the process static gain moved from 0.4" in reasons[1][2]
+    assert "moved from 1.3" in reasons[2][2] and "to 2.0" in reasons[2][2]
+    gain = r.status()["params"]["gain"]
+    assert gain["identified"] and gain["gain"] == pytest.approx(2.0, rel=0.02)

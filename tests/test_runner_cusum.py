@@ -162,7 +162,10 @@ def test_a_training_record_that_cannot_support_its_arl0_says_so_instead_of_alarm
     # 10^7: a record the calibration refuses (most records are supported: docs/method.md)
     n = 400
     tr = record(34, n + 3000, fault_at=n + 500)
-    spec = parse_entry(entry(training={"samples": n}, test={"method": "cusum", "arl0": 1e7}), "t")
+    spec = parse_entry(
+        entry(training={"samples": n, "max_samples": n}, test={"method": "cusum", "arl0": 1e7}),
+        "t",
+    )
     r = LoopRunner(spec, "t")
     r.feed(block(tr, 0, n))
     out = r.commission(r.train())
@@ -513,3 +516,74 @@ def test_a_plain_loop_with_white_measurement_noise_holds_its_false_alarm_rate(se
     ]
     # ARL0 604,800 samples: 0.17 expected over 10^5
     assert len(raised) <= 2, raised
+
+
+# -- a training record that does not identify the loop trains on -----------------------------
+
+
+def test_a_loop_its_training_cannot_identify_trains_on_and_then_alarms_on_what_it_learned():
+    # tests/test_excitation.py's record (seed 1005: its set point moved by 0.019 in 5,000
+    # samples), not identified; the loop collects on to 10,000 samples, which identify it
+    spec = parse_entry(entry(), "t")
+    assert spec.training.most() == 8 * TRAIN
+    tr = record(1005, 2 * TRAIN + 500)
+    r = LoopRunner(spec, "t")
+    assert r.feed(block(tr, 0, TRAIN)).fit
+    held = r.feed(block(tr, TRAIN, TRAIN + 300))  # arrives while the fit runs
+    assert held.stats is None and r.state == "fitting"
+    out = r.commission(r.train())
+    assert [e["event"] for e in out.events] == ["training_extended"]
+    assert r.state == "training" and out.persist
+    assert r.reason == out.events[0]["reason"]
+    assert r.reason.startswith(f"training extended to {2 * TRAIN} samples: the training record")
+    # the samples held during the fit are training samples now, and their stats say so
+    assert len(out.backlog) == 1 and out.backlog[0]["state"] == "training"
+    counters = r.status()["counters"]
+    assert (counters["training_collected"], counters["training_needed"]) == (TRAIN + 300, 2 * TRAIN)
+    # a restart in the middle keeps the record, its target and the first fit's gain
+    saved = msgpack.unpackb(msgpack.packb(r.to_state()))
+    r = LoopRunner(spec, "t", saved)
+    assert r.state == "training" and r.status()["counters"]["training_collected"] == TRAIN + 300
+    assert r.feed(block(tr, TRAIN + 300, 2 * TRAIN)).fit
+    out = r.commission(r.train())
+    assert [e["event"] for e in out.events] == ["trained"] and out.events[0]["reason"] is None
+    st = r.status()
+    gain = st["params"]["gain"]
+    assert st["params"]["supported"] and gain["identified"]
+    assert st["params"]["training"]["samples"] == 2 * TRAIN
+    first = saved["training"]["earlier"]
+    assert (gain["earlier"], gain["earlier_standard_error"]) == (
+        first["gain"],
+        first["standard_error"],
+    )
+    assert gain["relative_se"] < first["relative_se"] / 2
+    # it now alarms: on the noise x2 of another record, and not before it
+    test = record(2005, 12_000, fault_at=6000)
+    raised = []
+    for k in range(0, len(test.t), 500):
+        b = block(test, k, k + 500)
+        o = r.feed(SampleBlock(b.t + 2 * TRAIN + 10, b.u, b.y, None, None, True))
+        raised += [e["t"] - 2 * TRAIN - 10 for e in o.alarms if e["kind"] == "raised"]
+    assert raised and min(raised) >= 6000
+
+
+def test_a_training_at_its_longest_settles_for_not_alarming():
+    spec = parse_entry(entry(training={"samples": TRAIN, "max_samples": TRAIN + 1000}), "t")
+    tr = record(1005, TRAIN + 1000)
+    r = LoopRunner(spec, "t")
+    r.feed(block(tr, 0, TRAIN))
+    r.commission(r.train())
+    assert r.state == "training" and r.reason.startswith(f"training extended to {TRAIN + 1000} ")
+    assert r.feed(block(tr, TRAIN, TRAIN + 1000)).fit
+    out = r.commission(r.train())
+    assert [e["event"] for e in out.events] == ["trained"]
+    assert r.state == "monitoring"
+    assert r.reason.startswith("not alarming: the training record does not identify")
+    assert r.status()["params"]["training"]["samples"] == TRAIN + 1000
+
+
+def test_max_samples_below_samples_is_refused_naming_the_field():
+    with pytest.raises(ValidationError, match=r"max_samples \(3000\) must be at least samples"):
+        LoopSpec.model_validate(
+            {"model": {"na": 1, "nb": 1}, "training": {"samples": 4000, "max_samples": 3000}}
+        )

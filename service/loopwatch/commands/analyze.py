@@ -35,7 +35,8 @@ With ``test.method: cusum``
 --------------------------
 The loop is trained as the daemon trains it (:class:`~loopwatch.core.cusum_detector.CusumDetector`:
 structure, ARARX model, calibrated CUSUMs; the ARL0's default from the training rows' median
-sample period) and the same columns mean what the stats do for that method
+sample period; a record that cannot support the loop extended, doubling, up to
+``training.max_samples``, while the rows after it are automatic and one is left to test) and the same columns mean what the stats do for that method
 (``docs/protocol.md``): the innovation and its variance, ``statistic`` and ``mean_statistic``
 the larger variance and mean CUSUM as a fraction of its threshold (``lower`` empty, ``upper``
 1), ``alarm`` and ``mean_alarm`` a crossing at the row.
@@ -454,13 +455,27 @@ def _train_and_test_cusum(spec: LoopSpec, samples: Samples, rows: tuple[int, int
     start, stop = rows
     t = samples.t[start:stop]
     period = float(np.median(np.diff(t))) if len(t) > 1 else None
-    det = CusumDetector(spec)
-    try:
-        det.fit(samples.u[start:stop], samples.y[start:stop], period=period)
-    except (EstimationError, ValueError) as exc:
-        raise InputError(f"{csv_name}: training rows {start + 1}-{stop}: {exc}") from None
+    earlier, most = None, spec.training.most()
+    while True:
+        det = CusumDetector(spec)
+        try:
+            det.fit(samples.u[start:stop], samples.y[start:stop], period=period, earlier=earlier)
+        except (EstimationError, ValueError) as exc:
+            raise InputError(f"{csv_name}: training rows {start + 1}-{stop}: {exc}") from None
+        # a record that does not support the loop trains on, as the daemon's does, while the
+        # file has the automatic rows for it and one more to test
+        longer = start + min(2 * (stop - start), most)
+        if (
+            det.supported
+            or longer <= stop
+            or longer >= len(samples.manual)
+            or samples.manual[stop:longer].any()
+        ):
+            break
+        earlier, stop = (det.monitor.gain if det.monitor is not None else None), longer
     test = slice(stop, None)
-    return det, rows, replay_cusum(det, samples.u[test], samples.y[test], samples.manual[test])
+    fields = replay_cusum(det, samples.u[test], samples.y[test], samples.manual[test])
+    return det, (start, stop), fields
 
 
 def replay_cusum(
@@ -518,6 +533,13 @@ def summary_cusum(
     ]
     if det.spec.model.selected:
         lines.insert(2, structure_line(s))
+    if stop - start > det.spec.training.samples:
+        lines.insert(
+            2,
+            f"  training extended from {det.spec.training.samples} to {stop - start} rows "
+            f"(training.max_samples {det.spec.training.most()}): the shorter record did not "
+            "support the loop",
+        )
     lines.append(first_alarm(samples, stop, first))
     return "\n".join(lines)
 

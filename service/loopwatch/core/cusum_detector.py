@@ -35,6 +35,7 @@ import numpy.typing as npt
 
 from loopwatch.core import innovation_batch, innovation_kernel, sequential
 from loopwatch.core.detector import NotFittedError, _as_arrays
+from loopwatch.core.excitation import Gain
 from loopwatch.core.innovation import InnovationMonitor
 from loopwatch.core.noise import ArarxModel
 from loopwatch.core.structure import select
@@ -89,12 +90,19 @@ class CusumDetector:
         return self.monitor is not None and self.monitor.supported
 
     def fit(
-        self, u: npt.ArrayLike, y: npt.ArrayLike, *, period: float | None = None
+        self,
+        u: npt.ArrayLike,
+        y: npt.ArrayLike,
+        *,
+        period: float | None = None,
+        earlier: Gain | None = None,
     ) -> CusumDetector:
         """Select the structure (the orders given in the spec kept), identify, calibrate.
 
         ``period`` (seconds, the training record's median sample period) sets the default
-        ARL0, one week of samples. The kernel's histories are then filled from the training
+        ARL0, one week of samples. ``earlier``: the gain of a fit on the first part of this
+        record (an extended training), which this one's must agree with
+        (:attr:`Gain.settled`). The kernel's histories are then filled from the training
         record, so that testing starts at the first sample after it.
 
         Raises ValueError with the reason when the record cannot identify the model.
@@ -124,6 +132,8 @@ class CusumDetector:
         )
         if spec.test.outside_training == "test":
             mon = replace(mon, hold_outside=False)
+        if earlier is not None and mon.gain is not None:
+            mon = replace(mon, gain=mon.gain.after(earlier))
         self._make = innovation_kernel.factory(mon)
         step = self._make(None)
         for a, b in zip(u.tolist(), y.tolist()):

@@ -45,7 +45,7 @@ False
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any
 
 import numpy as np
@@ -55,6 +55,9 @@ from loopwatch.core.noise import ArarxModel
 
 #: the largest relative standard error of the gain with which the loop counts as identified
 MAX_GAIN_SE = 0.1
+#: the standard errors by which an extended record's gain may differ from its first part's
+#: (the gain check's own three: a change of 30 % is three standard errors)
+SETTLED = 3.0
 #: the training record's blocks for the jackknife standard error of the gain (the usual ten)
 JACKKNIFE_BLOCKS = 10
 
@@ -70,6 +73,10 @@ class Gain:
     #: ``A(1)`` and its standard error: how far the model is from an integrator
     a1: float
     a1_standard_error: float
+    #: the gain and standard error of the fit before, on the first part of this record (NaN:
+    #: none; a training record that is extended, :meth:`after`)
+    earlier: float = math.nan
+    earlier_se: float = math.nan
 
     @property
     def relative_se(self) -> float:
@@ -77,15 +84,36 @@ class Gain:
         return self.standard_error / abs(self.gain) if self.gain != 0.0 else math.inf
 
     @property
+    def settled(self) -> bool:
+        """Whether the gain agrees with the earlier fit's (if any) within :data:`SETTLED`
+        standard errors of their difference (taken as independent: the longer record's
+        estimate contains the shorter's, so the bound is generous to a model that holds)."""
+        bound = SETTLED * math.hypot(self.standard_error, self.earlier_se)
+        return not math.isfinite(bound) or abs(self.gain - self.earlier) <= bound
+
+    @property
     def identified(self) -> bool:
-        """Whether the record fixes a static gain to :data:`MAX_GAIN_SE` (a NaN does not)."""
-        return self.kind == "static" and self.relative_se <= MAX_GAIN_SE
+        """Whether the record fixes a static gain to :data:`MAX_GAIN_SE` (a NaN does not), one
+        that has :attr:`settled` as the record grew."""
+        return self.kind == "static" and self.relative_se <= MAX_GAIN_SE and self.settled
+
+    def after(self, earlier: Gain) -> Gain:
+        """This gain, fitted on a record whose first part gave ``earlier``."""
+        return replace(self, earlier=earlier.gain, earlier_se=earlier.standard_error)
 
     def reason(self) -> str:
         """Why a loop whose gain is not identified does not alarm ("" when it is)."""
         if self.identified:
             return ""
         retrain = "retrain over a record in which the set point or the load moves"
+        if self.kind == "static" and self.relative_se <= MAX_GAIN_SE:
+            return (
+                f"the process static gain moved from {self.earlier:.4g} +- "
+                f"{self.earlier_se:.2g} to {self.gain:.4g} +- {self.standard_error:.2g} (1 s.e.) "
+                f"as the training record grew, by more than {SETTLED:g} standard errors: the "
+                "model does not hold over the record (a dead time or order the process does "
+                f"not have, or an operating point that moved); {retrain}"
+            )
         if self.kind == "undetermined":
             return (
                 "the training record cannot tell a self-regulating process from an integrating "
@@ -107,6 +135,8 @@ class Gain:
             "relative_se": self.relative_se,
             "a1": self.a1,
             "a1_standard_error": self.a1_standard_error,
+            "earlier": None if math.isnan(self.earlier) else self.earlier,
+            "earlier_standard_error": None if math.isnan(self.earlier_se) else self.earlier_se,
             "identified": self.identified,
         }
 
@@ -118,6 +148,10 @@ class Gain:
             float(d["standard_error"]),
             float(d["a1"]),
             float(d["a1_standard_error"]),
+            math.nan if d.get("earlier") is None else float(d["earlier"]),
+            math.nan
+            if d.get("earlier_standard_error") is None
+            else float(d["earlier_standard_error"]),
         )
 
 

@@ -4,26 +4,30 @@ Training needs contiguous data (the model's lags span samples), so a sample that
 tested (manual, saturated, frozen, after a gap) restarts the collection. Once the training set
 is complete the loop is fitted off the sample path (:func:`train`); what arrives meanwhile is
 kept (:meth:`Commissioning.hold`) and tested as soon as the fit is in, so commissioning loses
-no sample.
+no sample. A ``cusum`` fit that its record cannot support sends the loop back to collecting,
+for a record twice as long (:meth:`Commissioning.extend`, up to ``training.max_samples``).
 
 >>> from loopwatch.monitor.quality import Admitted
->>> c = Commissioning()
->>> c.collect(Admitted([1.0, 2.0, 3.0], [0.1, 0.2, 0.3], [1.0, 1.1, 1.2], [True, False, True], []), 2)
+>>> c = Commissioning(need=2)
+>>> c.collect(Admitted([1.0, 2.0, 3.0], [0.1, 0.2, 0.3], [1.0, 1.1, 1.2], [True, False, True], []))
 (True, None)
->>> c.t, c.complete(2)
+>>> list(c.t), c.complete()
 ([3.0], False)
 """
 
 from __future__ import annotations
 
 import math
+from array import array
 from collections.abc import Mapping, Sequence
+from typing import Any
 
 import numpy as np
 import numpy.typing as npt
 
 from loopwatch.core.cusum_detector import CusumDetector
 from loopwatch.core.detector import Detector
+from loopwatch.core.excitation import Gain
 from loopwatch.monitor.quality import Admitted
 from loopwatch.spec import LoopSpec
 from loopwatch.wire import SampleBlock
@@ -31,37 +35,42 @@ from loopwatch.wire import SampleBlock
 
 class Commissioning:
     """The training set being collected for one loop, and the messages held while it is fitted
-    (a runner has one only while it is commissioned: slots, and none at all afterwards)."""
+    (a runner has one only while it is commissioned: slots, and none at all afterwards).
 
-    __slots__ = ("t", "u", "y", "pending")
+    ``need`` is how many samples the set is to have; the samples are kept as C doubles, since an
+    extended record of a plant's loops is large. ``earlier``: the gain of the last fit, where
+    the record is extended (the next fit's must agree with it).
+    """
 
-    def __init__(self, saved: Mapping[str, Sequence[float]] | None = None):
+    __slots__ = ("t", "u", "y", "need", "earlier", "pending")
+
+    def __init__(self, saved: Mapping[str, Any] | None = None, *, need: int):
         saved = saved or {}
-        self.t: list[float] = list(saved.get("t", ()))
-        self.u: list[float] = list(saved.get("u", ()))
-        self.y: list[float] = list(saved.get("y", ()))
+        self.t, self.u, self.y = (_doubles(saved.get(k, ())) for k in ("t", "u", "y"))
+        self.need: int = int(saved.get("need", need))
+        earlier = saved.get("earlier")
+        self.earlier = None if earlier is None else Gain.from_dict(earlier)
         self.pending: list[SampleBlock | Admitted] = []  # in order of arrival
 
-    def complete(self, need: int) -> bool:
-        return len(self.t) >= need
+    def complete(self) -> bool:
+        return len(self.t) >= self.need
 
-    def collect(self, a: Admitted, need: int) -> tuple[bool, Admitted | None]:
+    def collect(self, a: Admitted) -> tuple[bool, Admitted | None]:
         """Add the admitted samples; returns whether the collection restarted (an untestable
         sample came) and what overflows the training set once it is complete."""
         start, restarted = 0, False
         if a.tested is not None and not all(a.tested):
             # keep only what follows the last untestable sample: training needs contiguous data
             start = len(a.tested) - a.tested[::-1].index(False)
-            self.t.clear()
-            self.u.clear()
-            self.y.clear()
+            for series in (self.t, self.u, self.y):
+                del series[:]
             restarted = True
-        take = min(len(a.t) - start, need - len(self.t))
+        take = min(len(a.t) - start, self.need - len(self.t))
         for into, values in ((self.t, a.t), (self.u, a.u), (self.y, a.y)):
             part = values[start : start + take]
             into.extend(part.tolist() if type(part) is np.ndarray else part)
         rest = start + take
-        if not self.complete(need) or rest >= len(a.t):
+        if not self.complete() or rest >= len(a.t):
             return restarted, None
         # what overflows the training set is tested once the fit is done; the gate passed it
         return restarted, Admitted(
@@ -76,23 +85,64 @@ class Commissioning:
         """Keep what arrives while the fit runs, to test it once the fit is in."""
         self.pending.append(item)
 
-    def to_state(self) -> dict[str, list[float]]:
-        return {"t": list(self.t), "u": list(self.u), "y": list(self.y)}
+    def extend(self, most: int, fitted: CusumDetector) -> list[SampleBlock | Admitted] | None:
+        """Collect on after the fit ``fitted``, for a record twice as long (at most ``most``):
+        returns what was held during the fit, to be collected now, or None where the record is
+        already ``most``."""
+        if len(self.t) >= most:
+            return None
+        self.need = min(2 * len(self.t), most)
+        if fitted.monitor is not None and fitted.monitor.gain is not None:
+            self.earlier = fitted.monitor.gain
+        held, self.pending = self.pending, []
+        return held
+
+    def arrays(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Copies of ``t``, ``u``, ``y``."""
+        return tuple(np.array(s, float) for s in (self.t, self.u, self.y))  # type: ignore[return-value]
+
+    def to_state(self) -> dict[str, Any]:
+        # bytes, not lists: a state is saved every flush, and packing 10^4 floats one by one
+        # costs milliseconds (benchmarks/README.md)
+        return {
+            **{k: np.asarray(v).astype(_WIRE).tobytes() for k, v in zip("tuy", self.arrays())},
+            "need": self.need,
+            "earlier": None if self.earlier is None else self.earlier.as_dict(),
+        }
+
+
+#: the saved training record's doubles: little-endian, whatever the machine
+_WIRE = np.dtype("<f8")
+
+
+def _doubles(saved: bytes | Sequence[float]) -> array[float]:
+    """A saved series (its bytes, or the list a state saved before held) as C doubles."""
+    out: array[float] = array("d")
+    if isinstance(saved, bytes):
+        out.frombytes(np.frombuffer(saved, _WIRE).astype(float).tobytes())
+    else:
+        out.extend(float(x) for x in saved)
+    return out
 
 
 def train(
-    spec: LoopSpec, t: npt.ArrayLike, u: npt.ArrayLike, y: npt.ArrayLike
+    spec: LoopSpec,
+    t: npt.ArrayLike,
+    u: npt.ArrayLike,
+    y: npt.ArrayLike,
+    earlier: Gain | None = None,
 ) -> Detector | CusumDetector | str:
     """Fit the spec's detector (``test.method``) on training data (slow: off the sample path).
     Returns the detector, or the reason it could not be fitted: any failure becomes the loop's
-    reason, never a raise."""
+    reason, never a raise. ``earlier``: the gain of the fit before, on the first part of the
+    record (:meth:`Commissioning.extend`)."""
     times = np.asarray(t, float)
     period = float(np.median(np.diff(times))) if len(times) > 1 else math.nan
     try:
         if spec.test.method == "cusum":
             # the sample period sets the default ARL0 (a week of samples)
             return CusumDetector(spec).fit(
-                np.asarray(u, float), np.asarray(y, float), period=period
+                np.asarray(u, float), np.asarray(y, float), period=period, earlier=earlier
             )
         det = Detector(spec).fit(np.asarray(u, float), np.asarray(y, float))
     except Exception as exc:

@@ -6,7 +6,9 @@ daemon owns the I/O (Zenoh, files, threads); the runner owns the rules:
 * ``training``: good samples are collected until ``training.samples`` have arrived, then the
   runner asks for a fit (``Output.fit``), which the daemon runs off the sample path. Training
   needs contiguous data (the model's lags span samples), so a sample that may not be tested
-  (manual, saturated, frozen, after a gap) restarts the collection.
+  (manual, saturated, frozen, after a gap) restarts the collection. A ``cusum`` fit that its
+  record cannot support (:attr:`CusumDetector.supported`) sends the loop back to training for a
+  record twice as long, up to ``training.max_samples`` (event ``training_extended``).
 * ``fitting``: samples that arrive meanwhile are kept and tested as soon as the fit is done,
   so commissioning loses none.
 * ``monitoring`` and ``alarm``: every sample that the :class:`~loopwatch.monitor.quality.QualityGate`
@@ -133,7 +135,7 @@ class LoopRunner:
         self.stale = False
         self.closed = False  # handed over to another daemon: input is no longer taken
         self._arrival, self._seen = mono(), 0
-        self._commissioning: Commissioning | None = Commissioning()  # None once commissioned
+        self._commissioning: Commissioning | None = Commissioning(need=spec.training.samples)
         alarm_state, gate_state, events, lifecycle = None, None, 0, None
         outbox: Iterable[AlarmMessage] = ()
         if saved is not None:
@@ -214,8 +216,10 @@ class LoopRunner:
             self.state, self.reason = "failed", saved.get("reason")
             self._commissioning = None
         else:
-            self._commissioning = Commissioning(saved.get("training"))
-            if self._commissioning.complete(self.spec.training.samples):
+            self._commissioning = Commissioning(
+                saved.get("training"), need=self.spec.training.samples
+            )
+            if self._commissioning.complete():
                 self.state = "fitting"  # stopped before the fit was in: the daemon fits at once
         for key in self.counters:
             if key in saved.get("counters", {}):
@@ -560,13 +564,12 @@ class LoopRunner:
         }
 
     def _collect(self, out: Output, a: Admitted, batch: bool) -> None:
-        need = self.spec.training.samples
         training = self._training_set()
-        restarted, overflow = training.collect(a, need)
+        restarted, overflow = training.collect(a)
         if restarted:
             self.counters["training_restarts"] += 1
         out.stats = self._untested_stats(a.t, batch)
-        if training.complete(need):
+        if training.complete():
             self.state = "fitting"
             if overflow is not None:
                 training.hold(overflow)
@@ -919,9 +922,10 @@ class LoopRunner:
         """Fit a detector on the collected data, without the lock (slow: call it off the sample
         path). Returns the detector, or the reason it could not be fitted."""
         with self.lock:
-            c = self._commissioning
-            t, u, y = (list(c.t), list(c.u), list(c.y)) if c is not None else ([], [], [])
-        return train(self.spec, t, u, y)
+            c = self._commissioning or Commissioning(need=self.spec.training.samples)
+            t, u, y = c.arrays()
+            earlier = c.earlier
+        return train(self.spec, t, u, y, earlier)
 
     def commission(self, trained: Detector | CusumDetector | str) -> Output:
         """Install what :meth:`train` returned and test the samples that arrived meanwhile.
@@ -932,8 +936,20 @@ class LoopRunner:
             if self.state != "fitting":  # retrained or replaced meanwhile
                 return Output()
             out = Output(persist=True)
-            backlog = self._commissioning.pending if self._commissioning is not None else []
-            self._commissioning = None
+            c = self._training_set()
+            if isinstance(trained, CusumDetector) and not trained.supported:
+                held = c.extend(self.spec.training.most(), trained)
+                if held is not None:
+                    # more of the loop's operation may identify it: train on before settling
+                    why = trained.monitor.reason if trained.monitor is not None else ""
+                    self.state = "training"
+                    self.reason = f"training extended to {c.need} samples: {why}"
+                    out.events.append(
+                        {**self._head(), "event": "training_extended", "reason": self.reason}
+                    )
+                    self._replay(out, held)
+                    return out
+            backlog, self._commissioning = c.pending, None
             if isinstance(trained, str):
                 self.state, self.reason = "failed", trained
                 out.events.append({**self._head(), "event": "training_failed", "reason": trained})
@@ -948,24 +964,36 @@ class LoopRunner:
                 self.gate.gap = 5.0 * trained.training["period"]
             self.gate.warmup = self._warmup()
             out.events.append({**self._head(), "event": "trained", "reason": self.reason})
-            for item in backlog:
-                step = Output()
-                if isinstance(item, Admitted):
-                    admitted, batch = item, True
-                else:
-                    admitted = self.gate.admit(
-                        item.t, item.u, item.y, item.seq, item.mode, item.quality
-                    )
-                    batch = item.batch
-                    self._account(step, admitted)
-                    self._assess_later(admitted, item.mode, item.r)
-                if len(admitted.t):
-                    self._test(step, admitted, batch)
-                    if step.stats is not None:  # _test always sets them
-                        out.backlog.append(step.stats)
-                out.alarms.extend(step.alarms)
-                out.health.extend(step.health)
+            self._replay(out, backlog)
             return out
+
+    def _replay(self, out: Output, held: list[SampleBlock | Admitted]) -> None:
+        """Take in what arrived during a fit, in order: tested, or collected where the training
+        extends (held again if that fills the record once more)."""
+        for item in held:
+            if self.state == "fitting":
+                self._training_set().hold(item)
+                continue
+            step = Output()
+            if isinstance(item, Admitted):
+                admitted, batch = item, True
+            else:
+                admitted = self.gate.admit(
+                    item.t, item.u, item.y, item.seq, item.mode, item.quality
+                )
+                batch = item.batch
+                self._account(step, admitted)
+                self._assess_later(admitted, item.mode, item.r)
+            if len(admitted.t):
+                if self.state == "training":
+                    self._collect(step, admitted, batch)
+                else:
+                    self._test(step, admitted, batch)
+                if step.stats is not None:  # _collect and _test always set them
+                    out.backlog.append(step.stats)
+            out.alarms.extend(step.alarms)
+            out.health.extend(step.health)
+            out.fit = out.fit or step.fit
 
     def retrain(self) -> Output:
         """Drop the baseline and commission again from live data; active alarms are cleared."""
@@ -977,7 +1005,7 @@ class LoopRunner:
                 self.cusum = CusumDetector(self.spec)
             self.state, self.reason = "training", None
             self._baseline_changed()
-            self._commissioning = Commissioning()
+            self._commissioning = Commissioning(need=self.spec.training.samples)
             out.events.append({**self._head(), "event": "retraining", "reason": None})
             return out
 
@@ -1069,7 +1097,9 @@ class LoopRunner:
                     "training_collected": len(self._commissioning.t)
                     if self._commissioning is not None
                     else 0,
-                    "training_needed": self.spec.training.samples,
+                    "training_needed": self._commissioning.need
+                    if self._commissioning is not None
+                    else self.spec.training.samples,
                     "alarm_events": self.alarms.events,
                 },
             }

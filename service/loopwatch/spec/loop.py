@@ -29,6 +29,9 @@ LOOP_ID_PATTERN = r"^[A-Za-z0-9_-]+(/[A-Za-z0-9_-]+)*$"
 _LOOP_ID = re.compile(LOOP_ID_PATTERN)
 #: the bound of the dead-time search of a model whose ``nk`` is ``auto``, in samples
 MAX_DELAY = 60
+#: how many times ``training.samples`` a loop's training may extend to by default (doubling:
+#: three more fits); 8 x 3,000 samples is under 7 hours at 1 s
+EXTEND = 8
 #: the largest ``test.arl0`` (samples): the calibration's bootstrap simulates 0.6 x 4 x ARL0
 #: samples, so a larger target would cost gigabytes at the fit
 MAX_ARL0 = 1e7
@@ -133,9 +136,30 @@ class UndermodellingSpec(_Section):
 
 
 class TrainingSpec(_Section):
-    """How many good samples commission the loop (identification, estimation, calibration)."""
+    """How many good samples commission the loop (identification, estimation, calibration).
+
+    ``max_samples``: a ``cusum`` loop whose training record cannot support its ARL0 or does not
+    identify the process gain trains on: its record doubles, up to this many samples (by default
+    :data:`EXTEND` times ``samples``), before it settles for not alarming. Equal to ``samples``,
+    it never extends.
+    """
 
     samples: int = Field(3000, ge=100, le=10_000_000)
+    max_samples: int | None = Field(None, ge=100, le=10_000_000)
+
+    @model_validator(mode="after")
+    def _at_least_samples(self) -> TrainingSpec:
+        if self.max_samples is not None and self.max_samples < self.samples:
+            raise ValueError(
+                f"max_samples ({self.max_samples}) must be at least samples ({self.samples})"
+            )
+        return self
+
+    def most(self) -> int:
+        """The longest training record: ``max_samples``, or its default."""
+        if self.max_samples is not None:
+            return self.max_samples
+        return max(self.samples, min(EXTEND * self.samples, 10_000_000))
 
 
 class TestSpec(_Section):

@@ -548,7 +548,15 @@ class PlantView:
                         h.alarms[t]["shelved_until"] = None
             self.version += 1
             listeners = list(self._listeners)
-        if event in ("acknowledged", "shelved", "unshelved", "trained", "retraining", "registered"):
+        if event in (
+            "acknowledged",
+            "shelved",
+            "unshelved",
+            "trained",
+            "training_extended",
+            "retraining",
+            "registered",
+        ):
             self._refresh(m["loop"])
         for fn in listeners:
             fn("event", {**m, "received": now})

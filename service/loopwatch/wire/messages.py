@@ -94,7 +94,10 @@ class LoopEvent(_Message):
 
     loop: str
     daemon: str
-    event: str  # registered, replaced, unchanged, rejected, unregistered, trained, training_failed, retraining,
+    event: (
+        str  # registered, replaced, unchanged, rejected, unregistered, trained, training_extended,
+    )
+    #             training_failed, retraining,
     #             oscillating, oscillation_ended, stiction_suspected, stiction_cleared (assessments)
     reason: str | None = None
 
