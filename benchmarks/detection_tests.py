@@ -64,6 +64,8 @@ PLANTS = {
     "sopdt": (lambda seed: plants.sopdt(seed=seed), {"na": 1, "nb": 1, "nk": 4}),
     # loopwatch-plant's: square-wave set point, white measurement noise only
     "fopdt": (lambda seed: plants.fopdt(seed=seed), {"na": 1, "nb": 1, "nk": 6}),
+    # a level: its poles fault is a leak (sim.plants.integrating)
+    "integrating": (lambda seed: plants.integrating(seed=seed), {"na": 1, "nb": 1, "nk": 4}),
 }
 # (label, fault kind, magnitude: None is the plant's default)
 FAULTS = (

@@ -54,14 +54,14 @@ def test_a_gain_resting_on_a_wrong_structure_is_not_identified_by_its_jackknife(
     assert g.gain == pytest.approx(0.72, abs=0.05) and not g.identified
     assert g.relative_se > 2 * MAX_GAIN_SE
     with monkeypatch.context() as mp:  # the delta method alone
-        mp.setattr(excitation, "_jackknife_se", lambda *args: 0.0)
+        mp.setattr(excitation, "_jackknife", lambda *args: 0.0)
         alone = gain_of(m, tr.u, tr.y)
     assert alone.identified and alone.relative_se < MAX_GAIN_SE
     # and on a well-excited record the jackknife agrees with the delta method
     u, y = _first_order(5000, 2)
     m = identify_ararx(u, y, na=1, nb=1, nk=1, nd=1)
     psi = excitation.score_directions(m, u, y)
-    jack = excitation._jackknife_se(m, psi, m.innovations(u, y), psi.T @ psi)
+    jack = excitation._jackknife(m, psi, m.innovations(u, y), psi.T @ psi, 1.0, np.ones(1))
     assert jack == pytest.approx(gain_of(m, u, y).standard_error, rel=0.5)
 
 
@@ -74,18 +74,51 @@ def test_a_record_whose_input_hardly_moves_does_not_identify_the_gain():
     assert gain_of(identify_ararx(*moved, na=1, nb=1, nk=1, nd=1), *moved).identified
 
 
-def test_an_integrating_process_is_told_to_use_the_window_test_not_given_a_gain():
-    # y(k) = y(k-1) + 0.05 u(k-1): A(1) = 0, however well the record is excited
-    rng = np.random.default_rng(3)
-    n = 5000
-    u = np.repeat(rng.normal(size=n // 50 + 1), 50)[:n]
+def _integrating(step_std: float, seed: int = 3, n: int = 5000):
+    """``y(k) = y(k-1) + 0.05 u(k-1)`` (A(1) = 0), open loop, a piecewise constant input."""
+    rng = np.random.default_rng(seed)
+    u = step_std * np.repeat(rng.normal(size=n // 50 + 1), 50)[:n]
     u -= u.mean()
     y = lfilter([0.0, 0.05], [1.0, -1.0], u) + 0.02 * rng.normal(size=n)
-    g = gain_of(identify_ararx(u, y, na=1, nb=1, nk=1, nd=1), u, y)
-    assert g.kind == "undetermined" and not g.identified
+    return u, y
+
+
+def test_an_integrating_process_is_given_its_rate_once_a_longer_record_confirms_it():
+    u, y = _integrating(1.0)
+    half = gain_of(identify_ararx(u[:2500], y[:2500], na=1, nb=1, nk=1, nd=1), u[:2500], y[:2500])
+    assert half.kind == "integrating" and not half.identified
+    assert "reads as an integrating process" in half.reason()
+    assert "a longer record must confirm" in half.reason()
+    g = gain_of(identify_ararx(u, y, na=1, nb=1, nk=1, nd=1), u, y).after(half)
     assert abs(g.a1) <= 2 * g.a1_standard_error < 0.01
-    assert "cannot tell a self-regulating process from an integrating one" in g.reason()
-    assert "test.method window" in g.reason()
+    assert g.kind == "integrating" and g.identified and g.reason() == ""
+    assert g.gain == pytest.approx(0.05, rel=0.05) and g.relative_se < MAX_GAIN_SE
+    assert Gain.from_dict(g.as_dict()) == g
+    # a record that read as integrating and, grown, as self-regulating is not to be trusted
+    turned = replace(g, kind="static")
+    assert not turned.identified and "read as an integrating process" in turned.reason()
+    # where its input hardly moves, no form is told
+    u, y = _integrating(0.002)
+    assert not gain_of(identify_ararx(u, y, na=1, nb=1, nk=1, nd=1), u, y).identified
+    vague = Gain("integrating", 0.05, 0.02, 0.001, 0.01)
+    assert not vague.identified
+    assert "cannot tell a self-regulating process from an integrating one" in vague.reason()
+    assert "its rate as an integrating one, 0.05 +- 40 %" in vague.reason()
+
+
+def test_a_rates_standard_error_is_the_spread_of_its_estimates():
+    rates, errors = [], []
+    for seed in range(120):
+        u, y = _integrating(1.0, seed, 1500)
+        g = gain_of(identify_ararx(u, y, na=1, nb=1, nk=1, nd=1), u, y)
+        assert g.kind == "integrating"
+        rates.append(g.gain)
+        errors.append(g.standard_error)
+    assert np.mean(rates) == pytest.approx(0.05, rel=0.02)
+    # conservative: the measurement noise leaves the equation error a moving average with a
+    # unit root, which the delta method's white-innovation covariance overstates (about 6
+    # times here; the jackknife alone is near the spread), and the larger of the two is kept
+    assert 0.1 < np.std(rates) / np.median(errors) <= 1.0
 
 
 def test_a_gain_survives_the_monitors_state_and_an_old_state_has_none():

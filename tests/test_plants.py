@@ -399,7 +399,7 @@ def test_other_plants_stable_and_tracking(kind):
 def test_make_plant_and_simulate_interfaces():
     with pytest.raises(ValueError, match="nope"):
         make_plant("nope")
-    assert set(PLANTS) == {"dc_motor", "fopdt", "sopdt"}
+    assert set(PLANTS) == {"dc_motor", "fopdt", "sopdt", "integrating"}
     assert all(isinstance(make_plant(k), ClosedLoop) for k in PLANTS)
     loop = sopdt(seed=3)
     loop.schedule(Fault("gain", at=100, magnitude=1.2))

@@ -587,3 +587,28 @@ def test_max_samples_below_samples_is_refused_naming_the_field():
         LoopSpec.model_validate(
             {"model": {"na": 1, "nb": 1}, "training": {"samples": 4000, "max_samples": 3000}}
         )
+
+
+def test_an_integrating_loop_trains_on_to_confirm_it_and_then_alarms():
+    # a level (sim.plants.integrating): A(1) = 0, so no static gain; its rate is read once a
+    # record twice as long confirms the integrator
+    spec = parse_entry(entry(model={"na": 1, "nb": 1, "nk": 4}, training={"samples": 3000}), "t")
+    loop = plants.integrating(seed=5)
+    tr = loop.run(6000)
+    r = LoopRunner(spec, "t")
+    assert r.feed(block(tr, 0, 3000)).fit
+    out = r.commission(r.train())
+    assert [e["event"] for e in out.events] == ["training_extended"]
+    assert "reads as an integrating process" in r.reason and "must confirm" in r.reason
+    assert r.feed(block(tr, 3000, 6000)).fit
+    r.commission(r.train())
+    gain = r.status()["params"]["gain"]
+    assert r.state == "monitoring" and r.reason is None
+    assert gain["kind"] == gain["earlier_kind"] == "integrating" and gain["identified"]
+    assert gain["gain"] == pytest.approx(0.05, rel=0.05)
+    loop.schedule(plants.Fault("noise", at=6000 + 4000, magnitude=2.0))
+    test = loop.run(8000)
+    raised = []
+    for k in range(0, len(test.t), 250):
+        raised += [e["t"] for e in r.feed(block(test, k, k + 250)).alarms if e["kind"] == "raised"]
+    assert raised and min(raised) >= test.t[4000]

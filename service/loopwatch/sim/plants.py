@@ -181,14 +181,16 @@ def simc_pi(
 
     ``Kc = tau / (K (tauc + theta))``, ``Ti = min(tau, 4 (tauc + theta))``,
     ``tauc = theta`` by default, and with a backward-Euler integral
-    ``u(t) = u(t-1) + Kc (1 + dt/Ti) e(t) - Kc e(t-1)``.
+    ``u(t) = u(t-1) + Kc (1 + dt/Ti) e(t) - Kc e(t-1)``. ``tau = inf`` is the integrating
+    process ``K e^{-theta s} / s`` (``K`` its slope per time unit): ``Kc = 1 / (K (tauc +
+    theta))``, ``Ti = 4 (tauc + theta)``.
     """
     if gain == 0 or tau <= 0 or theta < 0 or dt <= 0:
         raise ValueError("SIMC tuning needs K != 0, tau > 0, theta >= 0, dt > 0")
     tauc = theta if tauc is None else float(tauc)
     if tauc + theta <= 0:
         raise ValueError("SIMC tuning needs tauc + theta > 0")
-    kc = tau / (gain * (tauc + theta))
+    kc = (1.0 if math.isinf(tau) else tau) / (gain * (tauc + theta))
     ti = min(tau, 4.0 * (tauc + theta))
     return kc * (1.0 + dt / ti), -kc
 
@@ -602,6 +604,7 @@ def _simc_loop(
     period: int,
     seed: int | None,
     options: dict,
+    faulty_a: list[float] | None = None,
 ) -> ClosedLoop:
     """A process under SIMC PI, the keywords of :data:`SIMC_OPTIONS` checked and defaulted."""
     unknown = set(options) - set(SIMC_OPTIONS)
@@ -610,7 +613,10 @@ def _simc_loop(
     o = {**SIMC_OPTIONS, **options}
     pi = _controller(o["controller"], simc_pi(gain, tau, theta, dt, o["tauc"]))
     reference = o["reference"] if o["reference"] is not None else square_wave(0.0, 1.0, period)
-    valve = 0.02 / abs(gain)
+    # the valve's faults in input units: 2 % of the move that shifts the output by 1 (for an
+    # integrating process, over the closed loop's time tauc + theta)
+    tauc = theta if o["tauc"] is None else float(o["tauc"])
+    valve = 0.02 / abs(gain * (tauc + theta) if math.isinf(tau) else gain)
     return ClosedLoop(
         b,
         a,
@@ -622,6 +628,7 @@ def _simc_loop(
         u_min=o["u_min"],
         u_max=o["u_max"],
         name=name,
+        faulty_a=faulty_a,
         fault_defaults={"stiction": valve, "deadband": valve},
     )
 
@@ -743,10 +750,62 @@ def sopdt(
     )
 
 
+def integrating(
+    seed: int | None = 0,
+    *,
+    rate: float = 0.05,
+    delay: int = 3,
+    dt: float = 1.0,
+    **options: object,
+) -> ClosedLoop:
+    """An integrating process ``K e^{-theta s} / s`` (a level) under SIMC PI.
+
+    Zero-order hold: ``x(t) = x(t-1) + K dt u(t-1-delay)``; the PI is SIMC's for integrating
+    processes (:func:`simc_pi` with ``tau = inf``) with ``theta = delay * dt + dt / 2``.
+    White measurement noise. Its ``poles`` fault (an integrator's pole cannot be scaled) is a
+    leak: the level self-regulates, with a time constant of 10 closed-loop times.
+
+    Parameters
+    ----------
+    rate : float
+        ``K``: the output's slope per unit of input, per time unit.
+    delay : int
+        Dead time in samples, beyond the hold's one sample.
+    dt : float
+        Sample time.
+    **options
+        Those of :data:`SIMC_OPTIONS`; the default reference is a square wave 0/1, period 300.
+
+    Returns
+    -------
+    ClosedLoop
+    """
+    delay = operator.index(delay)
+    if delay < 0 or rate == 0:
+        raise ValueError("integrating needs delay >= 0, rate != 0")
+    theta = delay * dt + dt / 2.0
+    tauc = options.get("tauc")
+    leak = _first_order_zoh(10.0 * ((theta if tauc is None else float(tauc)) + theta), dt)
+    return _simc_loop(
+        "integrating",
+        [0.0] * delay + [rate * dt],
+        [1.0, -1.0],
+        gain=rate,
+        tau=math.inf,
+        theta=theta,
+        dt=dt,
+        period=300,
+        seed=seed,
+        options=options,
+        faulty_a=[1.0, -leak],
+    )
+
+
 PLANTS: dict[str, Callable[..., ClosedLoop]] = {
     "dc_motor": dc_motor,
     "fopdt": fopdt,
     "sopdt": sopdt,
+    "integrating": integrating,
 }
 
 
