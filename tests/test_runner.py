@@ -483,3 +483,25 @@ def test_a_take_over_replays_from_the_copy_to_the_same_stats_and_event_ids(fast)
     holed = LoopRunner(first.spec, "t", saved)
     holed.resumed(float(tr.t[copy_at + 50]))
     assert holed.gate.bridge and not holed.gate.was_tested
+
+
+def test_a_training_state_is_worth_saving_once_its_record_grew_by_a_hundredth():
+    # the state of a loop in training carries its record: saving it every flush would cost
+    # the square of the record's length
+    from loopwatch.monitor.runner import TRAINING_SAVE_SHARE
+
+    def runner(samples: int) -> LoopRunner:
+        entry = {"model": {"a": [-0.9], "b": [0.1]}, "training": {"samples": samples}}
+        return LoopRunner(parse_entry({"id": "a/s", "samples": "p/a/s", **entry}, "t"), "t")
+
+    n, tr = 10_000, plants.dc_motor(seed=3).run(10_000)
+    block = SampleBlock(tr.t.copy(), tr.u.copy(), tr.y.copy(), None, None, True)
+    r = runner(2 * n)
+    assert r.worth_saving(-1) and TRAINING_SAVE_SHARE == 0.01
+    r.feed(block)
+    assert r.state == "training" and r.status()["counters"]["training_collected"] == n
+    assert not r.worth_saving(n - 99) and r.worth_saving(n - 100)
+    done = runner(n)
+    done.feed(block)
+    done.commission(done.train())
+    assert done.state == "monitoring" and done.worth_saving(n - 1)

@@ -544,6 +544,9 @@ def test_a_loop_its_training_cannot_identify_trains_on_and_then_alarms_on_what_i
     saved = msgpack.unpackb(msgpack.packb(r.to_state()))
     r = LoopRunner(spec, "t", saved)
     assert r.state == "training" and r.status()["counters"]["training_collected"] == TRAIN + 300
+    # (an entry changed meanwhile bounds the saved target: here, no extension any more)
+    narrow = parse_entry(entry(training={"samples": TRAIN, "max_samples": TRAIN}), "t")
+    assert LoopRunner(narrow, "t", saved).status()["counters"]["training_needed"] == TRAIN
     assert r.feed(block(tr, TRAIN + 300, 2 * TRAIN)).fit
     out = r.commission(r.train())
     assert [e["event"] for e in out.events] == ["trained"] and out.events[0]["reason"] is None

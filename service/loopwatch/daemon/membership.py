@@ -215,17 +215,23 @@ class Members(Collaborator):
                 if new:
                     self.ctx.log.info("daemon_seen", peer=meta["daemon"], by="state")
             if self.placement.runs(loop):
-                # two holders: views of the membership differed (a partition healing, say).
-                # The one that is not the owner by its own view lets go; the owner then goes on
-                # from whichever of the two states saw more of the input (placement.rejoin).
-                self.ctx.counters["conflicts"] += 1
-                self.ctx.log.warning(
-                    "loop_held_twice",
-                    loop=loop,
-                    other=meta["daemon"],
-                    owner=self.owner(loop),
-                    released=not meta["held"],
-                )
+                if not meta["held"] and not self.present(meta["daemon"]):
+                    # the final state of a daemon that has left, come after the grace (a loaded
+                    # machine): the loop was taken over from its copy before, and nobody else
+                    # holds it; going on from the better of the two is all there is to do
+                    self.ctx.log.info("loop_final_state_late", loop=loop, other=meta["daemon"])
+                else:
+                    # two holders: views of the membership differed (a partition healing, say).
+                    # The one that is not the owner by its own view lets go; the owner then goes
+                    # on from whichever of the two states saw more of the input (placement.rejoin).
+                    self.ctx.counters["conflicts"] += 1
+                    self.ctx.log.warning(
+                        "loop_held_twice",
+                        loop=loop,
+                        other=meta["daemon"],
+                        owner=self.owner(loop),
+                        released=not meta["held"],
+                    )
                 if not meta["held"]:
                     self.placement.rejoin(loop)
             self.placement.trim(loop, meta.get("done_until"))

@@ -115,7 +115,7 @@ class Replication(Collaborator):
         its last save, or (``final``) of every loop, released for its next owner."""
         for h in loops:
             changed = h.runner.counters["samples"] != h.flushed
-            if not (final or changed):
+            if not final and not (changed and h.runner.worth_saving(h.flushed)):
                 continue
             try:
                 if final:  # published for every loop; on disk, the file says it if unchanged

@@ -44,10 +44,13 @@ class Commissioning:
 
     __slots__ = ("t", "u", "y", "need", "earlier", "pending")
 
-    def __init__(self, saved: Mapping[str, Any] | None = None, *, need: int):
+    def __init__(
+        self, saved: Mapping[str, Any] | None = None, *, need: int, most: int | None = None
+    ):
         saved = saved or {}
         self.t, self.u, self.y = (_doubles(saved.get(k, ())) for k in ("t", "u", "y"))
-        self.need: int = int(saved.get("need", need))
+        # a saved target within the entry's bounds (they may have changed since)
+        self.need: int = max(need, min(int(saved.get("need", need)), most or need))
         earlier = saved.get("earlier")
         self.earlier = None if earlier is None else Gain.from_dict(earlier)
         self.pending: list[SampleBlock | Admitted] = []  # in order of arrival

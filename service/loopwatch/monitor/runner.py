@@ -58,6 +58,9 @@ from loopwatch.wire.messages import (
 )
 
 STATE_VERSION = 2
+#: the share of its record by which a training loop's record grows between two saves of its
+#: state (:meth:`LoopRunner.worth_saving`)
+TRAINING_SAVE_SHARE = 0.01
 # shared read-only empty counts: most loops count nothing
 _NONE_YET: Mapping[str, int] = types.MappingProxyType({})
 
@@ -217,7 +220,9 @@ class LoopRunner:
             self._commissioning = None
         else:
             self._commissioning = Commissioning(
-                saved.get("training"), need=self.spec.training.samples
+                saved.get("training"),
+                need=self.spec.training.samples,
+                most=self.spec.training.most(),
             )
             if self._commissioning.complete():
                 self.state = "fitting"  # stopped before the fit was in: the daemon fits at once
@@ -250,6 +255,19 @@ class LoopRunner:
             if self.state in ("training", "fitting") and self._commissioning is not None:
                 state["training"] = self._commissioning.to_state()
             return state
+
+    def worth_saving(self, since: int) -> bool:
+        """Whether the samples received since the count ``since`` (at the state's last save)
+        are worth a save: any, except in training, where the state carries the whole training
+        record. There a save is worth it once the record may have grown by
+        :data:`TRAINING_SAVE_SHARE`. So saving a record of n samples costs about n /
+        TRAINING_SAVE_SHARE over its collection, not n^2 / (samples a flush). A crash then
+        loses at most that share of the record; the loop collects on after it."""
+        c = self._commissioning
+        if c is None or self.state != "training":
+            return True
+        grown: int = self.counters["samples"] - since
+        return grown >= max(1, int(TRAINING_SAVE_SHARE * len(c.t)))
 
     def _fitted_state(self) -> dict[str, Any] | None:
         det: Detector | CusumDetector = self.detector if self.cusum is None else self.cusum
