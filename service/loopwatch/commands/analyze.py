@@ -36,10 +36,11 @@ With ``test.method: cusum``
 The loop is trained as the daemon trains it (:class:`~loopwatch.core.cusum_detector.CusumDetector`:
 structure, ARARX model, calibrated CUSUMs; the ARL0's default from the training rows' median
 sample period; a record that cannot support the loop extended, doubling, up to
-``training.max_samples``, while the rows after it are automatic and one is left to test) and the same columns mean what the stats do for that method
-(``docs/protocol.md``): the innovation and its variance, ``statistic`` and ``mean_statistic``
-the larger variance and mean CUSUM as a fraction of its threshold (``lower`` empty, ``upper``
-1), ``alarm`` and ``mean_alarm`` a crossing at the row.
+``training.max_samples``, while the rows after it are automatic and one is left to test) and
+the same columns mean what the stats do for that method (``docs/protocol.md``): the innovation
+and its variance, ``statistic`` and ``mean_statistic`` the larger variance and mean CUSUM as a
+fraction of its threshold (``lower`` empty, ``upper`` 1), ``alarm`` and ``mean_alarm`` a
+crossing at the row.
 
 Every loop of a registry (``--registry``)
 -----------------------------------------

@@ -17,6 +17,9 @@ if TYPE_CHECKING:
     from loopwatch.daemon.placement import Placement
     from loopwatch.daemon.replication import Replication
 
+#: seconds a daemon whose token went still counts, for the final states it published before
+FINAL_STATES_GRACE = 0.1
+
 
 class Members(Collaborator):
     """:class:`~loopwatch.daemon.ownership.Membership` behind a lock, fed by the daemons' tokens.
@@ -44,6 +47,7 @@ class Members(Collaborator):
         self._twin = False  # a token with this daemon's id, seen before it declared its own
         self._cut = False  # a client that lost its router: the others' leaving is its own
         self._back_until = 0.0  # until when, after the router came back, copies say who is alive
+        self._leaving: dict[str, float] = {}  # daemons whose token went: until when they count
 
     # -- the view ------------------------------------------------------------------------------
 
@@ -72,9 +76,9 @@ class Members(Collaborator):
 
     @property
     def pending(self) -> set[str]:
-        """Daemons present whose shard is still to be learned."""
+        """Daemons present whose shard is still to be learned (not those leaving)."""
         with self._lock:
-            return self._view.pending
+            return self._view.pending - self._leaving.keys()
 
     # -- lifecycle -----------------------------------------------------------------------------
 
@@ -135,13 +139,15 @@ class Members(Collaborator):
                 self._twin = True  # not ours: we have not declared ours yet
             return
         if sample.kind == zenoh.SampleKind.DELETE:
+            # a moment's grace for the final states it published just before it left: until
+            # then it still counts, so that no path takes its loops from older copies
             with self._lock:
-                self._view.left(daemon)
+                self._leaving[daemon] = time.monotonic() + FINAL_STATES_GRACE
             self.ctx.log.info("daemon_left", peer=daemon)
-            # a moment's grace for the final states it published just before it left
-            self.schedule(0.1)
+            self.schedule(FINAL_STATES_GRACE)
         else:
             with self._lock:
+                self._leaving.pop(daemon, None)
                 new = self._view.seen(daemon)
             if new:
                 self.ctx.log.info("daemon_seen", peer=daemon)  # the thread asks its shard
@@ -168,7 +174,11 @@ class Members(Collaborator):
                 self.ctx.log.info("daemon_joined", peer=daemon, shard=info.get("shard"))
                 self.schedule(0.0)  # its token means it is ready for the loops it owns
             with self._lock:
-                due = self._due is not None and time.monotonic() >= self._due
+                now = time.monotonic()
+                for daemon in [d for d, until in self._leaving.items() if now >= until]:
+                    del self._leaving[daemon]
+                    self._view.left(daemon)
+                due = self._due is not None and now >= self._due
             if due and self.cut_off():
                 continue  # kept due: re-placed once the router is back and the tokens are seen
             if due and self.placement is not None and self.placement.claims_open:
@@ -209,6 +219,7 @@ class Members(Collaborator):
                 # of life (no copy of a daemon that died is on its way: the router lost those),
                 # so that nobody takes the loop from it meanwhile
                 with self._lock:
+                    self._leaving.pop(meta["daemon"], None)
                     new = meta["daemon"] not in self._view.present and self._view.seen(
                         meta["daemon"]
                     )
