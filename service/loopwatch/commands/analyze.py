@@ -456,7 +456,7 @@ def _train_and_test_cusum(spec: LoopSpec, samples: Samples, rows: tuple[int, int
     start, stop = rows
     t = samples.t[start:stop]
     period = float(np.median(np.diff(t))) if len(t) > 1 else None
-    earlier, most = None, spec.training.most()
+    earlier = None
     while True:
         det = CusumDetector(spec)
         try:
@@ -465,15 +465,15 @@ def _train_and_test_cusum(spec: LoopSpec, samples: Samples, rows: tuple[int, int
             raise InputError(f"{csv_name}: training rows {start + 1}-{stop}: {exc}") from None
         # a record that does not support the loop trains on, as the daemon's does, while the
         # file has the automatic rows for it and one more to test
-        longer = start + min(2 * (stop - start), most)
+        longer = spec.training.extended(stop - start)
         if (
             det.supported
-            or longer <= stop
-            or longer >= len(samples.manual)
-            or samples.manual[stop:longer].any()
+            or longer is None
+            or start + longer >= len(samples.manual)
+            or samples.manual[stop : start + longer].any()
         ):
             break
-        earlier, stop = (det.monitor.gain if det.monitor is not None else None), longer
+        earlier, stop = (det.monitor.gain if det.monitor is not None else None), start + longer
     test = slice(stop, None)
     fields = replay_cusum(det, samples.u[test], samples.y[test], samples.manual[test])
     return det, (start, stop), fields

@@ -30,6 +30,7 @@ from loopwatch.core.detector import Detector
 from loopwatch.core.excitation import Gain
 from loopwatch.monitor.quality import Admitted
 from loopwatch.spec import LoopSpec
+from loopwatch.spec.loop import TrainingSpec
 from loopwatch.wire import SampleBlock
 
 
@@ -50,7 +51,8 @@ class Commissioning:
         saved = saved or {}
         self.t, self.u, self.y = (_doubles(saved.get(k, ())) for k in ("t", "u", "y"))
         # a saved target within the entry's bounds (they may have changed since)
-        self.need: int = max(need, min(int(saved.get("need", need)), most or need))
+        saved_need = int(saved.get("need", need))
+        self.need: int = max(need, saved_need if most is None else min(saved_need, most))
         earlier = saved.get("earlier")
         self.earlier = None if earlier is None else Gain.from_dict(earlier)
         self.pending: list[SampleBlock | Admitted] = []  # in order of arrival
@@ -88,13 +90,16 @@ class Commissioning:
         """Keep what arrives while the fit runs, to test it once the fit is in."""
         self.pending.append(item)
 
-    def extend(self, most: int, fitted: CusumDetector) -> list[SampleBlock | Admitted] | None:
-        """Collect on after the fit ``fitted``, for a record twice as long (at most ``most``):
-        returns what was held during the fit, to be collected now, or None where the record is
-        already ``most``."""
-        if len(self.t) >= most:
+    def extend(
+        self, training: TrainingSpec, fitted: CusumDetector
+    ) -> list[SampleBlock | Admitted] | None:
+        """Collect on after the fit ``fitted``, for the next record's length
+        (:meth:`TrainingSpec.extended`): returns what was held during the fit, to be collected
+        now, or None where the record is the longest already."""
+        longer = training.extended(len(self.t))
+        if longer is None:
             return None
-        self.need = min(2 * len(self.t), most)
+        self.need = longer
         if fitted.monitor is not None and fitted.monitor.gain is not None:
             self.earlier = fitted.monitor.gain
         held, self.pending = self.pending, []

@@ -956,7 +956,7 @@ class LoopRunner:
             out = Output(persist=True)
             c = self._training_set()
             if isinstance(trained, CusumDetector) and not trained.supported:
-                held = c.extend(self.spec.training.most(), trained)
+                held = c.extend(self.spec.training, trained)
                 if held is not None:
                     # more of the loop's operation may identify it: train on before settling
                     why = trained.monitor.reason if trained.monitor is not None else ""

@@ -187,12 +187,17 @@ def simc_pi(
     """
     if gain == 0 or tau <= 0 or theta < 0 or dt <= 0:
         raise ValueError("SIMC tuning needs K != 0, tau > 0, theta >= 0, dt > 0")
-    tauc = theta if tauc is None else float(tauc)
-    if tauc + theta <= 0:
+    closed = closed_loop_time(theta, tauc)
+    if closed <= 0:
         raise ValueError("SIMC tuning needs tauc + theta > 0")
-    kc = (1.0 if math.isinf(tau) else tau) / (gain * (tauc + theta))
-    ti = min(tau, 4.0 * (tauc + theta))
+    kc = (1.0 if math.isinf(tau) else tau) / (gain * closed)
+    ti = min(tau, 4.0 * closed)
     return kc * (1.0 + dt / ti), -kc
+
+
+def closed_loop_time(theta: float, tauc: float | None = None) -> float:
+    """SIMC's ``tauc + theta`` (``tauc = theta`` by default)."""
+    return (theta if tauc is None else float(tauc)) + theta
 
 
 # --------------------------------------------------------------------------
@@ -615,8 +620,7 @@ def _simc_loop(
     reference = o["reference"] if o["reference"] is not None else square_wave(0.0, 1.0, period)
     # the valve's faults in input units: 2 % of the move that shifts the output by 1 (for an
     # integrating process, over the closed loop's time tauc + theta)
-    tauc = theta if o["tauc"] is None else float(o["tauc"])
-    valve = 0.02 / abs(gain * (tauc + theta) if math.isinf(tau) else gain)
+    valve = 0.02 / abs(gain * closed_loop_time(theta, o["tauc"]) if math.isinf(tau) else gain)
     return ClosedLoop(
         b,
         a,
@@ -784,8 +788,7 @@ def integrating(
     if delay < 0 or rate == 0:
         raise ValueError("integrating needs delay >= 0, rate != 0")
     theta = delay * dt + dt / 2.0
-    tauc = options.get("tauc")
-    leak = _first_order_zoh(10.0 * ((theta if tauc is None else float(tauc)) + theta), dt)
+    leak = _first_order_zoh(10.0 * closed_loop_time(theta, options.get("tauc")), dt)  # type: ignore[arg-type]
     return _simc_loop(
         "integrating",
         [0.0] * delay + [rate * dt],

@@ -161,6 +161,12 @@ class TrainingSpec(_Section):
             return self.max_samples
         return max(self.samples, min(EXTEND * self.samples, 10_000_000))
 
+    def extended(self, n: int) -> int | None:
+        """The next record's length after one of ``n`` samples that could not support the
+        loop: twice as long, at most :meth:`most`; None where it is that long already."""
+        most = self.most()
+        return min(2 * n, most) if n < most else None
+
 
 class TestSpec(_Section):
     """Which test decides, and its settings.
