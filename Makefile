@@ -7,7 +7,12 @@ STAMP := $(VENV)/.installed-stamp
 
 # The browser tests (extra browser-test) drive Debian's chromium: Playwright's own browser
 # download needs the internet, which a plant's machines and CI do not have.
-$(STAMP): pyproject.toml
+# A C compiler and Python's headers build the cusum method's kernel
+# (service/loopwatch/core/_innovation.c) as the package installs: Debian's where they are missing.
+HAS_HEADERS := python3 -c "import os, sysconfig; raise SystemExit(not os.path.exists(os.path.join(sysconfig.get_paths()['include'], 'Python.h')))"
+$(STAMP): pyproject.toml service/loopwatch/core/_innovation.c
+	command -v cc >/dev/null || (apt-get update && DEBIAN_FRONTEND=noninteractive apt-get install -y gcc libc6-dev)
+	$(HAS_HEADERS) || (apt-get update && DEBIAN_FRONTEND=noninteractive apt-get install -y python3-dev)
 	python3 -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip
 	$(PY) -m pip install --quiet -e '.[test,plots,lint,opcua,parquet,web,browser-test]'

@@ -2,7 +2,8 @@
 
 Targets (issue 11):
 
-* ``update(u, y)`` with whitening and the four CUSUMs (``core.innovation_kernel``): at most
+* ``update(u, y)`` with whitening and the four CUSUMs (``core.innovation_kernel``, compiled; the
+  generated Python it replaced timed beside it as ``python_ns_per_sample``): at most
   1.5 us a sample and at most 1.3 x river's ``drift.PageHinkley.update`` timed in the same run
   over the same Python loop (paired, alternating order, median of the per-repeat ratios);
 * the whole-record pass (``InnovationMonitor.alarms``: innovations, CUSUMs and the score test,
@@ -56,25 +57,31 @@ def bench_update(structure, n: int, repeats: int, change: bool) -> dict:
     mon, loop = fitted(1, structure, change)
     test = loop.run(n)
     pairs = list(zip(test.u.tolist(), test.y.tolist()))
-    update = build(mon)
+    update = build(mon, compiled=True)
+    generated = build(mon, compiled=False)  # the reference kernel: what the C one replaced
     ph = pagehinkley()
     if ph is None:
         raise SystemExit("river is not installed: pip install -e '.[bench]'")
     time_loop(update, pairs[:5000], False)
+    time_loop(generated, pairs[:5000], False)
     time_loop(ph, pairs[:5000], True)
-    ours, theirs, paired, empty = [], [], [], []
+    ours, theirs, python, paired, python_paired, empty = [], [], [], [], [], []
     for r in range(repeats):
         if r % 2 == 0:
             a, b = time_loop(update, pairs, False), time_loop(ph, pairs, True)
+            c = time_loop(generated, pairs, False)
         else:
+            c = time_loop(generated, pairs, False)
             b, a = time_loop(ph, pairs, True), time_loop(update, pairs, False)
         ours.append(a)
         theirs.append(b)
+        python.append(c)
         paired.append(a / b)
+        python_paired.append(c / b)
         empty.append(time_empty(pairs))
         log(
             f"update {structure or 'auto'} {r + 1}/{repeats}: ours {a:.0f} ns, "
-            f"PageHinkley {b:.0f} ns"
+            f"generated Python {c:.0f} ns, PageHinkley {b:.0f} ns"
         )
     s = mon.structure
     med, ratio_med = median(ours), median(paired)
@@ -85,6 +92,8 @@ def bench_update(structure, n: int, repeats: int, change: bool) -> dict:
         "pagehinkley_ns_per_sample": median(theirs),
         "ratio_ours_to_pagehinkley": ratio_med,
         "ratio_target": UPDATE_RATIO_TARGET,
+        "python_ns_per_sample": median(python),
+        "python_ratio_to_pagehinkley": median(python_paired),
         "loop_overhead_ns": median(empty),
         "meets_target": med <= UPDATE_TARGET_NS and ratio_med <= UPDATE_RATIO_TARGET,
         "repeats_ns": ours,

@@ -26,6 +26,12 @@ generated Python for the model's orders, so that the arithmetic is plain float o
 local cells; :func:`export` reads the cells into plain data that :func:`build` takes back, so
 that a kernel restored from a file goes on exactly as if it had never stopped.
 
+:func:`build` gives the same kernel compiled (``core/_innovation.c``, built as the package
+installs) unless told otherwise (``compiled=False``, or ``LOOPWATCH_KERNEL=python``): the same
+sums in the same order, so the same numbers bit for bit, and the same cells by the same names,
+so that a state of one restores into the other (``tests/test_innovation_compiled.py``). The
+generated Python is its reference; the C is for speed (``benchmarks/README.md``).
+
 >>> import numpy as np
 >>> from loopwatch.core.innovation import InnovationMonitor
 >>> from loopwatch.sim.regulation import regulating_fopdt
@@ -43,8 +49,9 @@ from __future__ import annotations
 
 import functools
 import math
+import os
 from collections.abc import Callable
-from typing import Any
+from typing import Any, NamedTuple
 
 from loopwatch.core import sequential
 from loopwatch.core.innovation import InnovationMonitor
@@ -70,6 +77,39 @@ def layout(monitor: InnovationMonitor) -> tuple[int, bool, int, bool]:
     hold_change = math.isfinite(monitor.change_max) and monitor.lags > 0
     window = monitor.lags if lags or hold_change else 0
     return lags, hold_change, window, monitor.input_change and bool(lags)
+
+
+class _Term(NamedTuple):
+    """One CUSUM's increment, as both kernels write it: a mean test adds ``read - k0`` (an
+    increase) or subtracts ``read + k0`` (a decrease); a variance test adds ``k0 + k1 read``."""
+
+    read: str  # z, zu, zd (mean); ee, zv, zz (the variance tests' squares)
+    k0: float
+    k1: float
+    inv_h: float
+
+
+def _terms(monitor: InnovationMonitor) -> list[_Term]:
+    """The increments of ``monitor``'s tests, what each reads as
+    :meth:`~loopwatch.core.innovation.InnovationMonitor._read` does: ``e / sigma_e`` on the
+    noise floor; with an allowance, ``z`` less it in a mean test's direction and
+    ``z / sqrt(1 + ab^2)`` squared for the variance increase; else ``z``."""
+    bias = monitor.bias_factor
+    out = []
+    for t in monitor.calibration.tests:
+        if t.kind == "mean":
+            read = ("zu" if t.sign > 0 else "zd") if bias else "z"
+            out.append(_Term(read, 0.5 * t.design, 0.0, 1.0 / t.h))
+        else:
+            r = t.design if t.sign > 0 else 1.0 / t.design
+            square = "ee" if monitor.on_noise_floor(t) else ("zv" if t.sign > 0 and bias else "zz")
+            out.append(_Term(square, -0.5 * math.log(r), 0.5 * (1.0 - 1.0 / r), 1.0 / t.h))
+    return out
+
+
+def _inverse_sd(monitor: InnovationMonitor) -> float:
+    """``1 / sigma_e``, by which a test on the noise floor reads ``e``."""
+    return 1.0 / math.sqrt(monitor.noise.sigma_w2)
 
 
 def _source(monitor: InnovationMonitor) -> str:
@@ -155,18 +195,14 @@ def _source(monitor: InnovationMonitor) -> str:
     bias = monitor.bias_factor
     seen: set[str] = set()
     i16 = "\n                "
-    for i, t in enumerate(tests):
+    for i, (t, term) in enumerate(zip(tests, _terms(monitor))):
         if t.kind == "mean":
-            # g + ((-z) - c) is g - (z + c) exactly: one negation fewer; with an allowance, z
-            # less it in the test's direction (zu, zd), as InnovationMonitor._read
-            read = ("zu" if t.sign > 0 else "zd") if bias else "z"
-            add = f"g_{i} {'+' if t.sign > 0 else '-'}= {read} {'-' if t.sign > 0 else '+'} "
-            add += repr(0.5 * t.design)
+            # g + ((-z) - c) is g - (z + c) exactly: one negation fewer
+            up = t.sign > 0
+            add = f"g_{i} {'+' if up else '-'}= {term.read} {'-' if up else '+'} {term.k0!r}"
         else:
-            r = t.design if t.sign > 0 else 1.0 / t.design
-            square = "ee" if monitor.on_noise_floor(t) else ("zv" if t.sign > 0 and bias else "zz")
-            add = f"g_{i} += {-0.5 * math.log(r)!r} + {0.5 * (1.0 - 1.0 / r)!r} * {square}"
-        v, ratio = stat[t.kind], f"g_{i} * {1.0 / t.h!r}"
+            add = f"g_{i} += {term.k0!r} + {term.k1!r} * {term.read}"
+        v, ratio = stat[t.kind], f"g_{i} * {term.inv_h!r}"
         if t.kind in seen:
             clipped = ""
             keep = [f"r = {ratio}", f"if r > {v}:", f"    {v} = r"]
@@ -206,7 +242,7 @@ def _source(monitor: InnovationMonitor) -> str:
     )
     # the square of e / sigma_e, for a test on the noise floor (as InnovationMonitor._read)
     floor = (
-        f"\n        ee = e * {1.0 / math.sqrt(noise.sigma_w2)!r}\n        ee = ee * ee"
+        f"\n        ee = e * {_inverse_sd(monitor)!r}\n        ee = ee * ee"
         if any(monitor.on_noise_floor(t) for t in tests)
         else ""
     )
@@ -296,21 +332,106 @@ def _factory(source: str) -> Callable[[InnovationState | None], InnovationStep]:
     return factory
 
 
-def build(monitor: InnovationMonitor, state: InnovationState | None = None) -> InnovationStep:
+def build(
+    monitor: InnovationMonitor, state: InnovationState | None = None, compiled: bool | None = None
+) -> InnovationStep:
     """``update(u, y, tested=True)`` for a fitted monitor, from empty histories or from what
-    :func:`export` gave (of a kernel of the same monitor)."""
-    return factory(monitor)(state)
+    :func:`export` gave (of a kernel of the same monitor); ``compiled`` as :func:`factory`."""
+    return factory(monitor, compiled)(state)
 
 
-def factory(monitor: InnovationMonitor) -> Callable[[InnovationState | None], InnovationStep]:
+def factory(
+    monitor: InnovationMonitor, compiled: bool | None = None
+) -> Callable[[InnovationState | None], InnovationStep]:
     """:func:`build` for one monitor, its source made once (for a caller that rebuilds its
-    kernel often: after each batch of :mod:`loopwatch.core.innovation_batch`)."""
+    kernel often: after each batch of :mod:`loopwatch.core.innovation_batch`).
+
+    ``compiled``: True for the C kernel (``loopwatch.core._innovation``, the same numbers and
+    state), False for the generated Python; None (the default) takes the C kernel unless the
+    environment's ``LOOPWATCH_KERNEL`` is ``python``."""
+    if _compiled_wanted(compiled):
+        params = _compiled_params(monitor)
+        kernel = _compiled_type()
+
+        def restored_c(state: InnovationState | None = None) -> InnovationStep:
+            named = None if state is None else _named_inputs(monitor, state)
+            step: InnovationStep = kernel(**params, state=named)
+            return step
+
+        return restored_c
     make = _factory(_source(monitor))
 
     def restored(state: InnovationState | None = None) -> InnovationStep:
         return make(None if state is None else _named_inputs(monitor, state))
 
     return restored
+
+
+#: the environment variable that picks the kernel: ``compiled`` (the default) or ``python``
+KERNEL_ENV = "LOOPWATCH_KERNEL"
+#: what the C kernel's tests read, by :class:`_Term`'s name (its enum's order)
+_READS = {"z": 0, "zu": 1, "zd": 2, "ee": 3, "zv": 4, "zz": 5}
+
+
+def _compiled_type() -> Any:
+    try:
+        from loopwatch.core import _innovation  # type: ignore[attr-defined]
+    except ImportError as exc:  # a source tree run without the package's build
+        raise RuntimeError(
+            "the compiled innovation kernel (loopwatch.core._innovation) is not built: "
+            "reinstall the package (pip install -e .), or set LOOPWATCH_KERNEL=python"
+        ) from exc
+    return _innovation.Kernel
+
+
+def _compiled_wanted(compiled: bool | None) -> bool:
+    if compiled is not None:
+        return compiled
+    choice = os.environ.get(KERNEL_ENV, "compiled")
+    if choice not in ("compiled", "python"):
+        raise ValueError(f"{KERNEL_ENV}={choice!r}: it is 'compiled' (the default) or 'python'")
+    return choice == "compiled"
+
+
+def _compiled_params(monitor: InnovationMonitor) -> dict[str, Any]:
+    """The C kernel's layout and constants: what :func:`_source` writes into its literals."""
+    m, arx, noise = monitor.model, monitor.model.arx, monitor.noise
+    lags, hold_change, window, change = layout(monitor)
+    nd, nr = len(m.d), arx.nk + len(arx.b) - 1
+    ring = nr > nd + NAMED_EXTRA
+    tests = [
+        (t.kind == "mean", t.sign > 0, term.k0, term.k1, _READS[term.read], term.inv_h, t.h)
+        for t, term in zip(monitor.calibration.tests, _terms(monitor))
+    ]
+    floor = any(monitor.on_noise_floor(t) for t in monitor.calibration.tests)
+    return {
+        "a": [float(c) for c in arx.a],
+        "b": [float(c) for c in arx.b],
+        "nk": int(arx.nk),
+        "d": [float(c) for c in m.d],
+        "u0": float(arx.u0),
+        "y0": float(arx.y0),
+        "lag": int(m.lag),
+        "arx_lag": int(arx.lag),
+        "lags": lags,
+        "window": window,
+        "change": change,
+        "hold_change": hold_change,
+        "ring": ring,
+        "named_inputs": nd if ring else max(nd, nr),
+        "lam": float(noise.lam),
+        "lam_l1": float(noise.lam) ** (lags + 1),
+        "sigma_w2": float(noise.sigma_w2),
+        "alpha": float(noise.alpha),
+        "tests": tests,
+        "bias": float(monitor.bias_factor),
+        "floor": floor,
+        "inv_se": _inverse_sd(monitor) if floor else 0.0,
+        "vmax": float(monitor.variance_max),
+        "cmax": float(monitor.change_max),
+        "hold_outside": bool(monitor.hold_outside),
+        "outside": OUTSIDE_TRAINING,
+    }
 
 
 def _named_inputs(monitor: InnovationMonitor, state: InnovationState) -> InnovationState:
@@ -328,6 +449,10 @@ def _named_inputs(monitor: InnovationMonitor, state: InnovationState) -> Innovat
 
 def export(update: InnovationStep) -> InnovationState:
     """The state of a kernel made by :func:`build`: its cells by name, lists copied."""
+    exported = getattr(update, "export", None)
+    if exported is not None:  # the C kernel
+        state: InnovationState = exported()
+        return state
     code = update.__code__
     cells = update.__closure__ or ()
     return {
