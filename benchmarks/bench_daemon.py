@@ -867,10 +867,10 @@ def breakdown(quick: bool, assess: bool = False) -> dict:
         if det is runner.detector:
             process = det.process
         else:  # test.method cusum: its kernel over the arrays, as the runner runs it
-            from loopwatch.core.cusum_detector import cusum_arrays
+            from loopwatch.core.innovation_kernel import run
 
             def process(u, y, step=det.step):
-                return cusum_arrays(step, u, y, np.ones(len(u), bool))
+                return run(step, u, y, np.ones(len(u), bool))
 
         timed(lambda uy: process(*uy), arrays, batched["detector_process"], n)
         timed(lambda o: encode(o.stats), outs, batched["encode_stats"], n)

@@ -1,5 +1,6 @@
 """The compiled innovation kernel is the generated Python's, bit for bit and cell for cell."""
 
+import itertools
 import math
 from dataclasses import replace
 
@@ -143,3 +144,38 @@ def test_the_environment_picks_the_kernel(monkeypatch):
     monkeypatch.setenv(innovation_kernel.KERNEL_ENV, "C")
     with pytest.raises(ValueError, match="LOOPWATCH_KERNEL='C'"):
         build(mon)
+
+
+@pytest.mark.parametrize("compiled", [True, False], ids=["compiled", "generated"])
+def test_a_batch_gives_the_samples_rows_and_leaves_the_same_kernel(compiled):
+    train, u, y, tested = _record(33)
+    mon = InnovationMonitor.fit(train.u, train.y, arl0=5_000, score=False)
+    one = build(mon, compiled=False)
+    ref = np.array([one(a, b, t) for a, b, t in zip(u, y, tested)], float)
+    step = build(mon, compiled=compiled)
+    ua, ya, ta = np.array(u), np.array(y), np.array(tested)
+    rows, i, sizes = [], 0, itertools.cycle([3, 1, 0, 500, 7, 2000])
+    while i < len(u):  # the first batch ends while the histories fill
+        j = i + next(sizes)
+        rows.append(np.column_stack(innovation_kernel.run(step, ua[i:j], ya[i:j], ta[i:j])))
+        i = j
+    got = np.vstack(rows)
+    assert np.array_equal(got, ref, equal_nan=True)  # bit for bit, NaN where filling
+    assert innovation_kernel.run(step, ua[:0], ya[:0], ta[:0])[3].dtype == np.int64
+    assert export(step) == export(one)
+    assert (got[:, 3] != 0).sum() > 10  # crossings and held samples: the rows have teeth
+
+
+def test_a_batch_with_a_non_finite_sample_is_refused_whole():
+    train, u, y, tested = _record(34)
+    mon = InnovationMonitor.fit(train.u, train.y, arl0=5_000, score=False)
+    step = build(mon, compiled=True)
+    innovation_kernel.run(step, np.array(u[:100]), np.array(y[:100]), np.ones(100, bool))
+    before = export(step)
+    bad = np.array(y[100:200])
+    bad[57] = math.inf
+    with pytest.raises(ValueError, match=r"non-finite sample u=.*, y=inf"):
+        innovation_kernel.run(step, np.array(u[100:200]), bad, np.ones(100, bool))
+    assert export(step) == before  # no sample of the refused batch was taken
+    with pytest.raises(ValueError, match="6 n doubles"):
+        step.run(np.zeros(3), np.zeros(3), np.ones(3, bool), np.zeros(17))

@@ -33,7 +33,7 @@ from typing import Any, NoReturn
 import numpy as np
 import numpy.typing as npt
 
-from loopwatch.core import innovation_batch, innovation_kernel, sequential
+from loopwatch.core import innovation_kernel, sequential
 from loopwatch.core.detector import NotFittedError, _as_arrays
 from loopwatch.core.excitation import Gain
 from loopwatch.core.innovation import InnovationMonitor
@@ -43,9 +43,6 @@ from loopwatch.spec import LoopSpec
 from loopwatch.spec.loop import MAX_DELAY, default_arl0
 
 STATE_VERSION = 1
-#: a batch at least this long goes through numpy (core.innovation_batch), a shorter one through
-#: the kernel sample by sample: the numpy pass costs about what 150-200 kernel samples do
-BATCH_MIN = 256
 #: the kernel's alarm bits of the variance CUSUMs and of the mean CUSUMs
 VARIANCE_BITS = sum(1 << i for i, (_, kind, _) in enumerate(sequential.TESTS) if kind == "variance")
 MEAN_BITS = sum(1 << i for i, (_, kind, _) in enumerate(sequential.TESTS) if kind == "mean")
@@ -190,33 +187,7 @@ class CusumDetector:
             det.step = det._make(dict(state["kernel"]))
         return det
 
-    def process(self, u: np.ndarray, y: np.ndarray, tested: np.ndarray) -> tuple[np.ndarray, ...]:
-        """:attr:`step` over arrays (:func:`cusum_arrays`'s rows), the kernel left after them: a
-        batch of :data:`BATCH_MIN` samples or more in numpy, to rounding the same numbers."""
-        if self.monitor is not None and len(u) >= BATCH_MIN:
-            state = innovation_kernel.export(self.step)
-            done = innovation_batch.run(self.monitor, state, u, y, tested)
-            if done is not None:
-                rows, state = done
-                self.step = self._make(state)
-                return rows
-        return cusum_arrays(self.step, u, y, tested)
-
-
-def cusum_arrays(
-    step: innovation_kernel.InnovationStep, u: np.ndarray, y: np.ndarray, tested: np.ndarray
-) -> tuple[np.ndarray, ...]:
-    """``step`` over arrays: innovation, variance, z, alarm mask, variance and mean statistics."""
-    out = [step(a, b, t) for a, b, t in zip(u.tolist(), y.tolist(), tested.tolist())]
-    if not out:
-        return tuple(np.zeros(0) for _ in range(6))
-    # one conversion of the rows (the mask's small integers are exact as floats)
-    rows = np.array(out, float)
-    return (
-        rows[:, 0].copy(),
-        rows[:, 1].copy(),
-        rows[:, 2].copy(),
-        rows[:, 3].astype(np.int64),
-        rows[:, 4].copy(),
-        rows[:, 5].copy(),
-    )
+    def process(self, u: np.ndarray, y: np.ndarray, tested: np.ndarray) -> innovation_kernel.Rows:
+        """:attr:`step` over arrays (:func:`~loopwatch.core.innovation_kernel.run`'s rows), the
+        kernel left after them: the same numbers as sample by sample."""
+        return innovation_kernel.run(self.step, u, y, tested)

@@ -1,4 +1,4 @@
-"""The streaming form of the whitened-innovation monitor: one sample in, O(1), no numpy.
+"""The streaming form of the whitened-innovation monitor: one sample in, O(1).
 
 Per sample, as :class:`loopwatch.core.innovation.InnovationMonitor` does on a whole record:
 
@@ -53,12 +53,16 @@ import os
 from collections.abc import Callable
 from typing import Any, NamedTuple
 
+import numpy as np
+
 from loopwatch.core import sequential
 from loopwatch.core.innovation import InnovationMonitor
 
 #: ``update(u, y, tested=True) -> (innovation, variance, z, alarm, variance_statistic,
 #: mean_statistic)``, ``alarm`` a bit per test that crossed its threshold.
 InnovationStep = Callable[..., tuple[float, float, float, int, float, float]]
+#: ``(innovation, variance, z, alarm mask, variance statistic, mean statistic)`` as arrays
+Rows = tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]
 #: a kernel's state as plain data (its cells by name): what :func:`export` gives
 InnovationState = dict[str, Any]
 #: the alarm mask's bit of a sample held because the input is outside the training's range
@@ -344,7 +348,7 @@ def factory(
     monitor: InnovationMonitor, compiled: bool | None = None
 ) -> Callable[[InnovationState | None], InnovationStep]:
     """:func:`build` for one monitor, its source made once (for a caller that rebuilds its
-    kernel often: after each batch of :mod:`loopwatch.core.innovation_batch`).
+    kernel often).
 
     ``compiled``: True for the C kernel (``loopwatch.core._innovation``, the same numbers and
     state), False for the generated Python; None (the default) takes the C kernel unless the
@@ -445,6 +449,31 @@ def _named_inputs(monitor: InnovationMonitor, state: InnovationState) -> Innovat
     ring, pr = state["uring"], int(state["pr"])
     # the ring holds the input of lag j at (pr - j) mod its length
     return {**state, **{f"u_{j}": float(ring[(pr - j) % len(ring)]) for j in range(1, nr + 1)}}
+
+
+def run(step: InnovationStep, u: np.ndarray, y: np.ndarray, tested: np.ndarray) -> Rows:
+    """``step`` over arrays, each sample as ``step(u, y, tested)`` takes it: innovation,
+    variance, z, alarm mask, variance and mean statistics (the filling's rows NaN, mask 0).
+
+    The C kernel runs the batch in C (the same numbers as sample by sample); a generated one
+    sample by sample. A non-finite sample raises ValueError, the C kernel's before any sample
+    of the batch is taken."""
+    batch = getattr(step, "run", None)
+    n = len(u)
+    if batch is not None:
+        rows = np.empty((6, n))
+        batch(
+            np.ascontiguousarray(u, float),
+            np.ascontiguousarray(y, float),
+            np.ascontiguousarray(tested, bool),
+            rows,
+        )
+        return rows[0], rows[1], rows[2], rows[3].astype(np.int64), rows[4], rows[5]
+    pairs = zip(np.asarray(u, float).tolist(), np.asarray(y, float).tolist())
+    out = [step(a, b, t) for (a, b), t in zip(pairs, np.asarray(tested, bool).tolist())]
+    # one conversion of the rows (the mask's small integers are exact as floats)
+    table = np.array(out, float).reshape(-1, 6).T
+    return table[0], table[1], table[2], table[3].astype(np.int64), table[4], table[5]
 
 
 def export(update: InnovationStep) -> InnovationState:

@@ -22,7 +22,7 @@ from __future__ import annotations
 
 import functools
 import time
-from collections.abc import Callable, Iterable, Iterator, Mapping
+from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
 from typing import Any
 
 import numpy as np
@@ -34,6 +34,8 @@ from loopwatch.wire.messages import AlarmMessage, AlarmTransition
 TESTS = ("variance", "mean")
 #: the tests of ``test.method: cusum``: the CUSUMs of ``core.sequential``, in its (the
 #: kernel's bit) order: mean_up, mean_down, variance_up, variance_down
+#: one test's decisions over a batch: ``(test, rejected, statistic, lower, upper)``
+Decisions = tuple[str, Flags, Floats, float | None, float | None]
 SEQUENTIAL_TESTS = tuple(name for name, _, _ in sequential.TESTS)
 MAX_SHELVE_S = 24 * 3600.0
 
@@ -152,38 +154,37 @@ class AlarmTracker:
         return None
 
     def observe_many(
-        self,
-        test: str,
-        rejected: Flags,
-        tested: Flags,
-        t: Floats,
-        statistic: Floats,
-        *,
-        lower: float | None,
-        upper: float | None,
+        self, decisions: Sequence[Decisions], tested: Flags, t: Floats
     ) -> list[AlarmTransition]:
-        """:meth:`observe` for arrays of decisions; ``tested`` masks the samples that count."""
-        i = self._ix[test]
-        if not self._run[i]:
-            # the common case: every decision that counts agrees with the alarm state (one
-            # operation: no rejection that counts, or, while active, no acceptance that counts)
-            against = np.logical_and(
-                tested, np.logical_not(rejected) if self._active[i] else rejected
-            )
-            if not against.any():
-                return []
+        """:meth:`observe` for arrays of decisions, of several tests at once; ``tested`` masks
+        the samples that count. The tests' transitions come in time order (at one sample, in
+        the order of ``decisions``), numbered so."""
+        busy = []
+        for d in decisions:
+            i = self._ix[d[0]]
+            if not self._run[i]:
+                # the common case: every decision that counts agrees with the alarm state (one
+                # operation: no rejection that counts, or, while active, no acceptance that counts)
+                against = np.logical_and(tested, np.logical_not(d[1]) if self._active[i] else d[1])
+                if not against.any():
+                    continue
+            busy.append(d)
         events: list[AlarmTransition] = []
+        if not busy:
+            return events
         for k in np.flatnonzero(tested):
-            event = self.observe(
-                test,
-                bool(rejected[k]),
-                t=float(t[k]),
-                statistic=float(statistic[k]),
-                lower=lower,
-                upper=upper,
-            )
-            if event is not None:
-                events.append(event)
+            at = float(t[k])
+            for test, rejected, statistic, lower, upper in busy:
+                event = self.observe(
+                    test,
+                    bool(rejected[k]),
+                    t=at,
+                    statistic=float(statistic[k]),
+                    lower=lower,
+                    upper=upper,
+                )
+                if event is not None:
+                    events.append(event)
         return events
 
     def restate(

@@ -41,7 +41,7 @@ from loopwatch.core.detector import Detector, NotFittedError
 from loopwatch.core.innovation_kernel import OUTSIDE_TRAINING
 from loopwatch.core.kernel import Step
 from loopwatch.core.window import Thresholds, band_severity
-from loopwatch.monitor.alarms import SEQUENTIAL_TESTS, TESTS, Annunciator
+from loopwatch.monitor.alarms import SEQUENTIAL_TESTS, TESTS, Annunciator, Decisions
 from loopwatch.monitor.assessor import Assessor, Snapshot
 from loopwatch.monitor.commissioning import Commissioning, train
 from loopwatch.monitor.quality import Admitted, QualityGate, Samples
@@ -614,11 +614,10 @@ class LoopRunner:
         decided = ~np.isnan(stat) if a.tested is None else tested & ~np.isnan(stat)
         self.counters["tested"] += n if a.tested is None else int(tested.sum())
         t = np.asarray(a.t, float)
-        self._decide_array(out, "variance", res.alarm, decided, t, stat, th.lower, th.upper)
+        decisions: list[Decisions] = [("variance", res.alarm, stat, th.lower, th.upper)]
         if self.spec.alarm.mean:
-            self._decide_array(
-                out, "mean", res.mean_alarm, decided, t, mean, th.mean_lower, th.mean_upper
-            )
+            decisions.append(("mean", res.mean_alarm, mean, th.mean_lower, th.mean_upper))
+        self._decide_array(out, decisions, decided, t)
         if decided[-1] or decided.any():
             last = n - 1 if decided[-1] else int(np.flatnonzero(decided)[-1])
             self._note(float(t[last]), float(stat[last]))
@@ -694,10 +693,11 @@ class LoopRunner:
         t = np.asarray(a.t, float)
         if not det.supported:
             mask = np.zeros(n, np.int64)
-        for i, test in enumerate(self.alarms.tests):
-            stat = vstat if test.startswith("variance") else mstat
-            crossed = (mask >> i & 1).astype(bool)
-            self._decide_array(out, test, crossed, decided, t, stat, None, 1.0)
+        decisions: list[Decisions] = [
+            (test, (mask >> i & 1) != 0, vstat if test.startswith("variance") else mstat, None, 1.0)
+            for i, test in enumerate(self.alarms.tests)
+        ]
+        self._decide_array(out, decisions, decided, t)
         if decided.any():
             last = int(np.flatnonzero(decided)[-1])
             self._note(float(t[last]), float(max(vstat[last], mstat[last])))
@@ -783,19 +783,10 @@ class LoopRunner:
             self._transition(out, event)
 
     def _decide_array(
-        self,
-        out: Output,
-        test: str,
-        decisions: Flags,
-        tested: Flags,
-        t: Floats,
-        stat: Floats,
-        lower: float | None,
-        upper: float | None,
+        self, out: Output, decisions: list[Decisions], tested: Flags, t: Floats
     ) -> None:
-        for event in self.alarms.observe_many(
-            test, decisions, tested, t, stat, lower=lower, upper=upper
-        ):
+        """The tests' decisions over a batch: their transitions in time order."""
+        for event in self.alarms.observe_many(decisions, tested, t):
             self._transition(out, event)
 
     def _transition(self, out: Output, event: AlarmTransition) -> None:
