@@ -22,6 +22,7 @@ import time
 from pathlib import Path
 
 import msgpack
+import numpy as np
 import pytest
 import yaml
 
@@ -34,7 +35,15 @@ from prometheus_client.parser import text_string_to_metric_families  # noqa: E40
 from loopwatch import wire  # noqa: E402
 from loopwatch.daemon import Daemon  # noqa: E402
 from loopwatch.sim import plants  # noqa: E402
-from loopwatch.testing import Collector, batch, client_config, free_port, wait_for  # noqa: E402
+from loopwatch.testing import (  # noqa: E402
+    Collector,
+    batch,
+    client_config,
+    free_port,
+    publish,
+    query,
+    wait_for,
+)
 from loopwatch.testing.processes import stop_process as stop  # noqa: E402
 from loopwatch.testing.secure import SECURE_LOOP, SECURE_REGISTRY, SECURE_SAMPLES, SECURE_TOKEN  # noqa: E402
 from loopwatch.testing.waits import WAIT
@@ -472,3 +481,42 @@ def test_the_hmi_server_cannot_acknowledge_and_the_engineering_one_can(site, tmp
         for p in reversed(procs):
             stop(p)
         d.stop()
+
+
+def test_the_loop_page_says_why_a_loop_cannot_alarm(make_daemon, port, client_session, tmp_path):
+    """A loop whose training record cannot identify its model (a constant input): the status's
+    reason is on its page; a loop that monitors shows none."""
+    entry = (
+        "  - id: {id}\n    samples: plant/{id}/samples\n    model: {{na: 1, nb: 1, nk: 1}}\n"
+        "    training: {{samples: 1000}}\n    test: {test}\n"
+    )
+    make_daemon(
+        "loops:\n"
+        + entry.format(id="area9/flat", test="{method: cusum}")
+        + entry.format(id="area9/moving", test="{method: window, window: 100}"),
+        watch_interval=0.1,
+    )
+    c = client_session(port)
+    view = PlantView(client_config(port), refresh=0.5)
+    moving = plants.dc_motor(seed=5).run(1500)
+    flat = plants.Trace(moving.t, np.full(len(moving.t), 0.3), moving.y, moving.r)
+    with serving(create_app(view)) as base:
+        publish(c, "area9/flat", flat)
+        publish(c, "area9/moving", moving)
+
+        def settled():
+            got = {s["loop"]: s for s in query(c, wire.ALL_STATUS)}
+            done = len(got) == 2 and got["area9/moving"]["state"] == "monitoring"
+            return got if done and got["area9/flat"]["state"] == "failed" else None
+
+        reason = wait_for(settled, timeout=WAIT, what="both trainings")["area9/flat"]["reason"]
+        assert "constant" in reason
+        with browser(tmp_path) as context:
+            page = context.new_page()
+            page.goto(f"{base}/loop/area9/flat")
+            page.wait_for_selector("#reason:not([hidden])", timeout=15_000)
+            assert page.locator("#reason").inner_text() == reason
+            assert page.locator("#state .badge").inner_text() == "failed"
+            page.goto(f"{base}/loop/area9/moving")
+            page.wait_for_selector("#state .badge.monitoring", timeout=15_000)
+            assert page.locator("#reason").is_hidden()
