@@ -98,7 +98,8 @@ def samples_key(i: int) -> str:
 
 #: the registry's test entry; ``--method cusum`` replaces it with ``{"method": "cusum"}`` and
 #: the model with the orders of the DC motor's process (12) (cusum identifies its own)
-TEST: dict = {"window": 500, "level": 0.001}
+WINDOW_TEST: dict = {"window": 500, "level": 0.001}
+TEST: dict = WINDOW_TEST
 CUSUM_MODEL = {"na": 2, "nb": 2, "nk": 3}
 
 

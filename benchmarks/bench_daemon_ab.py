@@ -11,6 +11,8 @@ the first config's router. The paired ratios of round-by-round figures are what 
     python benchmarks/bench_daemon_ab.py --config main:.:off --config on:.:on
     python benchmarks/bench_daemon_ab.py --config base:../wt-base:off --config main:.:off \\
         --kinds batched
+    python benchmarks/bench_daemon_ab.py --method cusum --config c:.:off \\
+        --config py:.:off:LOOPWATCH_KERNEL=python
 
 A config is ``LABEL:TREE:ASSESS[:NAME=VALUE...]``: TREE a source tree (its ``service`` goes on
 the daemon's ``PYTHONPATH``), ASSESS ``off``, ``on`` (``assess: {enabled: true}``) or ``ring``
@@ -45,17 +47,24 @@ def ring_entry(samples: str, assess: bool = False, _entry=bd.loop_entry) -> dict
     return entry
 
 
-def start(config: str) -> tuple[str, bd.Bench]:
+#: the environment variables the configs set, cleared before the next config's daemon starts
+_SET = {"LOOPWATCH_RECOVER_TIMEOUT"}
+
+
+def start(config: str, method: str = "window") -> tuple[str, bd.Bench]:
     label, tree, assess, *env = config.split(":")
     if assess not in ("off", "on", "ring"):
         raise SystemExit(f"--config {config}: ASSESS is off, on or ring, not {assess!r}")
     tree = os.path.abspath(tree)
     os.environ["PYTHONPATH"] = f"{tree}/service:{tree}"
-    os.environ.pop("LOOPWATCH_RECOVER_TIMEOUT", None)
+    for name in _SET:  # a config's variables are its own daemon's
+        os.environ.pop(name, None)
     for kv in env:
         name, _, value = kv.partition("=")
         os.environ[name] = value
-    args = argparse.Namespace(assess=assess != "off", method="window", quick=True)
+        _SET.add(name)
+    args = argparse.Namespace(assess=assess != "off", method=method, quick=True)
+    bd.TEST = {"method": "cusum"} if method == "cusum" else bd.WINDOW_TEST
     bench = bd.Bench(args, tempfile.mkdtemp(prefix=f"loopwatch-ab-{label}-"))
     entry = bd.loop_entry
     if assess == "ring":
@@ -79,13 +88,14 @@ def main() -> int:
     p.add_argument("--batches", type=int, default=500, help="batches of 1000 a run")
     p.add_argument("--pause", type=float, default=1.5, help="seconds after each run")
     p.add_argument("--kinds", default="single,batched")
+    p.add_argument("--method", choices=("window", "cusum"), default="window", help="test.method")
     a = p.parse_args()
     kinds = a.kinds.split(",")
     benches: list[tuple[str, bd.Bench]] = []
     rows = []
     try:
         for config in a.config:
-            benches.append(start(config))
+            benches.append(start(config, a.method))
         for r in range(a.rounds):
             k = r % len(benches)
             row: dict = {"round": r, "loadavg": os.getloadavg()[0]}
