@@ -615,3 +615,64 @@ def test_an_integrating_loop_trains_on_to_confirm_it_and_then_alarms():
     for k in range(0, len(test.t), 250):
         raised += [e["t"] for e in r.feed(block(test, k, k + 250)).alarms if e["kind"] == "raised"]
     assert raised and min(raised) >= test.t[4000]
+
+
+def _cut(k: int):
+    """Seed 1005, refused at 5,000 samples and extended to 10,000, with 20 samples in manual
+    from ``k`` (then 80 in automatic): its runner and the output of the manual spell's message."""
+    spec = parse_entry(entry(), "t")
+    tr = record(1005, 3 * TRAIN)
+    r = LoopRunner(spec, "t")
+    r.feed(block(tr, 0, TRAIN))
+    r.commission(r.train())
+    assert r.state == "training" and r.status()["counters"]["training_needed"] == 2 * TRAIN
+    r.feed(block(tr, TRAIN, k))
+    mode = ["manual"] * 20 + [None] * 80
+    return (
+        spec,
+        r,
+        r.feed(SampleBlock(*(x[k : k + 100] for x in (tr.t, tr.u, tr.y)), None, mode, True)),
+    )
+
+
+def test_an_extended_training_cut_by_a_manual_spell_is_fitted_as_it_is_and_not_lost():
+    # the manual spell at 7,000 ends the record: it is fitted as it is (longer than the
+    # refused one), not thrown away
+    spec, r, o = _cut(7000)
+    assert o.fit and r.state == "fitting"
+    # a restart here keeps the record cut where it was
+    saved = msgpack.unpackb(msgpack.packb(r.to_state()))
+    counters = LoopRunner(spec, "t", saved).status()["counters"]
+    assert (counters["training_needed"], counters["training_collected"]) == (7000, 7000)
+    out = r.commission(r.train())
+    assert [e["event"] for e in out.events] == ["trained"]
+    st = r.status()
+    assert st["params"]["training"]["samples"] == 7000 and st["params"]["gain"]["identified"]
+    assert st["counters"]["training_restarts"] == 0
+    # the manual spell and what followed it were held during the fit, and tested after it
+    assert r.counters["untested"]["manual"] == 20 and r.counters["tested"] == 80
+
+
+def test_a_cut_record_that_is_refused_again_starts_anew_after_the_untestable_sample():
+    _, r, o = _cut(TRAIN + 3)  # 3 samples more than the refused fit
+    assert o.fit
+    out = r.commission(r.train())
+    assert [e["event"] for e in out.events] == ["training_extended"]
+    c = r.status()["counters"]
+    # the next record is twice the cut one, and holds the 80 samples after the manual spell
+    assert (c["training_needed"], c["training_collected"]) == (2 * (TRAIN + 3), 80)
+    assert c["training_restarts"] == 1
+
+
+def test_a_record_completed_before_an_untestable_sample_in_its_last_message_is_kept():
+    spec = parse_entry(entry(), "t")
+    tr = record(33, TRAIN + 100)
+    r = LoopRunner(spec, "t")
+    r.feed(block(tr, 0, TRAIN - 10))
+    k, mode = TRAIN - 10, [None] * 50 + ["manual"] * 10 + [None] * 40
+    o = r.feed(
+        SampleBlock(tr.t[k : k + 100], tr.u[k : k + 100], tr.y[k : k + 100], None, mode, True)
+    )
+    assert o.fit and r.counters["training_restarts"] == 0
+    r.commission(r.train())
+    assert r.state == "monitoring" and r.counters["untested"]["manual"] == 10

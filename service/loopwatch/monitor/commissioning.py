@@ -1,7 +1,8 @@
 """Commissioning: the training data of a loop, collected from live samples, and its fit.
 
 Training needs contiguous data (the model's lags span samples), so a sample that may not be
-tested (manual, saturated, frozen, after a gap) restarts the collection. Once the training set
+tested (manual, saturated, frozen, after a gap) restarts the collection, unless an extended
+record is already longer than the one last fitted (:meth:`Commissioning.collect`). Once the training set
 is complete the loop is fitted off the sample path (:func:`train`); what arrives meanwhile is
 kept (:meth:`Commissioning.hold`) and tested as soon as the fit is in, so commissioning loses
 no sample. A ``cusum`` fit that its record cannot support sends the loop back to collecting,
@@ -43,7 +44,7 @@ class Commissioning:
     the record is extended (the next fit's must agree with it).
     """
 
-    __slots__ = ("t", "u", "y", "need", "earlier", "pending")
+    __slots__ = ("t", "u", "y", "need", "earlier", "fitted", "cut", "pending")
 
     def __init__(
         self, saved: Mapping[str, Any] | None = None, *, need: int, most: int | None = None
@@ -55,6 +56,10 @@ class Commissioning:
         self.need: int = max(need, saved_need if most is None else min(saved_need, most))
         earlier = saved.get("earlier")
         self.earlier = None if earlier is None else Gain.from_dict(earlier)
+        #: the length of the record last fitted and refused (0: none yet)
+        self.fitted: int = int(saved.get("fitted", 0))
+        #: whether the record ended at an untestable sample (fitted as it is, then started anew)
+        self.cut: bool = bool(saved.get("cut", False))
         self.pending: list[SampleBlock | Admitted] = []  # in order of arrival
 
     def complete(self) -> bool:
@@ -62,29 +67,37 @@ class Commissioning:
 
     def collect(self, a: Admitted) -> tuple[bool, Admitted | None]:
         """Add the admitted samples; returns whether the collection restarted (an untestable
-        sample came) and what overflows the training set once it is complete."""
+        sample came) and what overflows the training set once it is complete.
+
+        An untestable sample ends the record: it starts again after it, unless the record is
+        an extension already longer than the one last fitted, which is then fitted as it is
+        (:attr:`cut`): hours of a long record are not lost to an operator's minute in manual."""
+        tested = a.tested
+        first = len(a.t) if tested is None or all(tested) else tested.index(False)
         start, restarted = 0, False
-        if a.tested is not None and not all(a.tested):
+        if first < len(a.t) and len(self.t) + first < self.need:
+            if self.fitted and len(self.t) + first > self.fitted:
+                self._take(a, 0, first)
+                self.need, self.cut = len(self.t), True
+                return False, _after(a, first)
+            assert tested is not None
             # keep only what follows the last untestable sample: training needs contiguous data
-            start = len(a.tested) - a.tested[::-1].index(False)
+            start = len(tested) - tested[::-1].index(False)
             for series in (self.t, self.u, self.y):
                 del series[:]
             restarted = True
-        take = min(len(a.t) - start, self.need - len(self.t))
-        for into, values in ((self.t, a.t), (self.u, a.u), (self.y, a.y)):
-            part = values[start : start + take]
-            into.extend(part.tolist() if type(part) is np.ndarray else part)
-        rest = start + take
+        rest = self._take(a, start, min(len(a.t) - start, self.need - len(self.t)))
         if not self.complete() or rest >= len(a.t):
             return restarted, None
         # what overflows the training set is tested once the fit is done; the gate passed it
-        return restarted, Admitted(
-            a.t[rest:],
-            a.u[rest:],
-            a.y[rest:],
-            None if a.tested is None else a.tested[rest:],
-            [i - rest for i in a.resets if i >= rest],
-        )
+        return restarted, _after(a, rest)
+
+    def _take(self, a: Admitted, start: int, n: int) -> int:
+        """Append ``n`` of ``a``'s samples from ``start``; returns the index after them."""
+        for into, values in ((self.t, a.t), (self.u, a.u), (self.y, a.y)):
+            part = values[start : start + n]
+            into.extend(part.tolist() if type(part) is np.ndarray else part)
+        return start + n
 
     def hold(self, item: SampleBlock | Admitted) -> None:
         """Keep what arrives while the fit runs, to test it once the fit is in."""
@@ -99,7 +112,11 @@ class Commissioning:
         longer = training.extended(len(self.t))
         if longer is None:
             return None
-        self.need = longer
+        self.need, self.fitted = longer, len(self.t)
+        if self.cut:  # the record ended at an untestable sample: the next starts after it
+            for series in (self.t, self.u, self.y):
+                del series[:]
+            self.cut = False
         if fitted.monitor is not None and fitted.monitor.gain is not None:
             self.earlier = fitted.monitor.gain
         held, self.pending = self.pending, []
@@ -116,7 +133,20 @@ class Commissioning:
             **{k: np.asarray(v).astype(_WIRE).tobytes() for k, v in zip("tuy", self.arrays())},
             "need": self.need,
             "earlier": None if self.earlier is None else self.earlier.as_dict(),
+            "fitted": self.fitted,
+            "cut": self.cut,
         }
+
+
+def _after(a: Admitted, k: int) -> Admitted:
+    """``a``'s samples from index ``k`` on."""
+    return Admitted(
+        a.t[k:],
+        a.u[k:],
+        a.y[k:],
+        None if a.tested is None else a.tested[k:],
+        [i - k for i in a.resets if i >= k],
+    )
 
 
 #: the saved training record's doubles: little-endian, whatever the machine

@@ -6,7 +6,8 @@ daemon owns the I/O (Zenoh, files, threads); the runner owns the rules:
 * ``training``: good samples are collected until ``training.samples`` have arrived, then the
   runner asks for a fit (``Output.fit``), which the daemon runs off the sample path. Training
   needs contiguous data (the model's lags span samples), so a sample that may not be tested
-  (manual, saturated, frozen, after a gap) restarts the collection. A ``cusum`` fit that its
+  (manual, saturated, frozen, after a gap) restarts the collection (an extended record longer
+  than the last fitted is fitted as it is: :meth:`Commissioning.collect`). A ``cusum`` fit that its
   record cannot support (:attr:`CusumDetector.supported`) sends the loop back to training for a
   record twice as long, up to ``training.max_samples`` (event ``training_extended``).
 * ``fitting``: samples that arrive meanwhile are kept and tested as soon as the fit is done,
