@@ -179,3 +179,28 @@ def test_a_batch_with_a_non_finite_sample_is_refused_whole():
     assert export(step) == before  # no sample of the refused batch was taken
     with pytest.raises(ValueError, match="6 n doubles"):
         step.run(np.zeros(3), np.zeros(3), np.ones(3, bool), np.zeros(17))
+
+
+@pytest.mark.parametrize(
+    "structure",
+    [
+        {"na": 1, "nb": 2, "nk": 9, "nd": 2},  # nk + nb - 1 = nd + 8: the last in named cells
+        {"na": 1, "nb": 2, "nk": 10, "nd": 2},  # one more: the ring
+        {"na": 3, "nb": 3, "nk": 0, "nd": 0},  # no filter, the current input, three of each
+        {"na": 2, "nb": 1, "nk": 60, "nd": 6},  # the dead time's bound, a long filter
+    ],
+    ids=["named-edge", "ring-edge", "nk0-nd0", "nk60-nd6"],
+)
+def test_the_kernels_agree_at_the_layouts_edges(structure):
+    train, u, y, tested = _record(35)
+    mon = InnovationMonitor.fit(
+        train.u, train.y, arl0=5_000, structure=structure, score=False, input_change=True
+    )
+    p = innovation_kernel._compiled_params(mon)
+    nr = structure["nk"] + structure["nb"] - 1
+    assert p["ring"] == (nr > structure["nd"] + innovation_kernel.NAMED_EXTRA)
+    py, c = build(mon, compiled=False), build(mon, compiled=True)
+    rows_py = [py(a, b, t) for a, b, t in zip(u, y, tested)]
+    rows_c = [c(a, b, t) for a, b, t in zip(u, y, tested)]
+    assert all(_same(p, q) for p, q in zip(rows_c, rows_py))
+    assert export(c) == export(py)
