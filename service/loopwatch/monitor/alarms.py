@@ -34,9 +34,9 @@ from loopwatch.wire.messages import AlarmMessage, AlarmTransition
 TESTS = ("variance", "mean")
 #: the tests of ``test.method: cusum``: the CUSUMs of ``core.sequential``, in its (the
 #: kernel's bit) order: mean_up, mean_down, variance_up, variance_down
+SEQUENTIAL_TESTS = tuple(name for name, _, _ in sequential.TESTS)
 #: one test's decisions over a batch: ``(test, rejected, statistic, lower, upper)``
 Decisions = tuple[str, Flags, Floats, float | None, float | None]
-SEQUENTIAL_TESTS = tuple(name for name, _, _ in sequential.TESTS)
 MAX_SHELVE_S = 24 * 3600.0
 
 

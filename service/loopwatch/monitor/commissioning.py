@@ -2,11 +2,12 @@
 
 Training needs contiguous data (the model's lags span samples), so a sample that may not be
 tested (manual, saturated, frozen, after a gap) restarts the collection, unless an extended
-record is already longer than the one last fitted (:meth:`Commissioning.collect`). Once the training set
-is complete the loop is fitted off the sample path (:func:`train`); what arrives meanwhile is
-kept (:meth:`Commissioning.hold`) and tested as soon as the fit is in, so commissioning loses
-no sample. A ``cusum`` fit that its record cannot support sends the loop back to collecting,
-for a record twice as long (:meth:`Commissioning.extend`, up to ``training.max_samples``).
+record is already longer than the one last fitted (:meth:`Commissioning.collect`). Once the
+training set is complete the loop is fitted off the sample path (:func:`train`); what arrives
+meanwhile is kept (:meth:`Commissioning.hold`) and tested as soon as the fit is in, so
+commissioning loses no sample. A ``cusum`` fit that its record cannot support sends the loop
+back to collecting, for a record twice as long (:meth:`Commissioning.extend`, up to
+``training.max_samples``).
 
 >>> from loopwatch.monitor.quality import Admitted
 >>> c = Commissioning(need=2)
