@@ -55,15 +55,9 @@ def episodes(det: Detector, out, on_delay: int, off_delay: int) -> list[int]:
     """Sample indices of the ``raised`` events of the variance test over a processed record."""
     tracker = AlarmTracker("x", on_delay=on_delay, off_delay=off_delay)
     tested = ~np.isnan(out.statistic)
-    events = tracker.observe_many(
-        "variance",
-        out.alarm,
-        tested,
-        np.arange(len(out.alarm)),
-        out.statistic,
-        lower=det.thresholds.lower,
-        upper=det.thresholds.upper,
-    )
+    th = det.thresholds
+    decisions = [("variance", out.alarm, out.statistic, th.lower, th.upper)]
+    events = tracker.observe_many(decisions, tested, np.arange(len(out.alarm)))
     return [int(e["t"]) for e in events if e["kind"] == "raised"]
 
 

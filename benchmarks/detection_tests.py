@@ -127,15 +127,9 @@ def window_raised(det: Detector, u, y) -> list[int]:
         "x", on_delay=s.alarm.on_delay, off_delay=s.alarm.off_delay or s.test.window
     )
     tested = ~np.isnan(out.statistic)
-    events = tracker.observe_many(
-        "variance",
-        out.alarm,
-        tested,
-        np.arange(len(out.alarm)),
-        out.statistic,
-        lower=det.thresholds.lower,
-        upper=det.thresholds.upper,
-    )
+    th = det.thresholds
+    decisions = [("variance", out.alarm, out.statistic, th.lower, th.upper)]
+    events = tracker.observe_many(decisions, tested, np.arange(len(out.alarm)))
     return [int(e["t"]) for e in events if e["kind"] == "raised"]
 
 
