@@ -345,10 +345,17 @@ def test_the_containerfile_builds_a_non_root_loopwatch_image():
     ), "a RUN after USER would run as the user"
     volumes = [json.loads(rest) for word, rest in ins if word == "VOLUME"]
     assert ["/var/lib/loopwatch"] in volumes
-    assert any(
-        word == "RUN" and ("pip install ." in rest or "pip install '.[" in rest)
+    installs = [
+        rest
         for word, rest in ins
-    )
+        if word == "RUN" and ("pip install ." in rest or "pip install '.[" in rest)
+    ]
+    assert installs
+    # the package builds a C extension: a compiler is installed before, and removed after
+    steps = installs[0].split("&&")
+    at = next(i for i, s in enumerate(steps) if "pip install" in s)
+    assert any("apt-get install" in s and "gcc" in s for s in steps[:at])
+    assert any("apt-get purge" in s and "gcc" in s for s in steps[at:])
     # every COPY source exists in the build context, the repository root
     for word, rest in ins:
         if word == "COPY":
