@@ -13,6 +13,7 @@ from pydantic import ValidationError
 from loopwatch import wire
 from loopwatch.core.innovation import InnovationMonitor
 from loopwatch.monitor.alarms import SEQUENTIAL_TESTS
+from loopwatch.monitor.commissioning import Commissioning
 from loopwatch.monitor.runner import LoopRunner
 from loopwatch.sim import plants
 from loopwatch.sim.regulation import regulating_fopdt
@@ -651,6 +652,21 @@ def test_an_extended_training_cut_by_a_manual_spell_is_fitted_as_it_is_and_not_l
     assert st["counters"]["training_restarts"] == 0
     # the manual spell and what followed it were held during the fit, and tested after it
     assert r.counters["untested"]["manual"] == 20 and r.counters["tested"] == 80
+
+
+def test_a_state_saved_before_the_cut_rule_is_cut_as_an_extension():
+    # session 13's states had no `fitted`: an extended one (it has the refused fit's gain) takes
+    # half its target, what the record had at least when it was refused
+    tr = record(1005, TRAIN + 100)
+    r = LoopRunner(parse_entry(entry(), "t"), "t")
+    r.feed(block(tr, 0, TRAIN))
+    r.commission(r.train())
+    r.feed(block(tr, TRAIN, TRAIN + 100))
+    old = msgpack.unpackb(msgpack.packb(r.to_state()))
+    assert old["training"]["earlier"] is not None
+    del old["training"]["fitted"], old["training"]["cut"]
+    assert Commissioning(old["training"], need=TRAIN).fitted == TRAIN
+    assert Commissioning({}, need=TRAIN).fitted == 0
 
 
 def test_a_cut_record_that_is_refused_again_starts_anew_after_the_untestable_sample():

@@ -57,8 +57,10 @@ class Commissioning:
         self.need: int = max(need, saved_need if most is None else min(saved_need, most))
         earlier = saved.get("earlier")
         self.earlier = None if earlier is None else Gain.from_dict(earlier)
-        #: the length of the record last fitted and refused (0: none yet)
-        self.fitted: int = int(saved.get("fitted", 0))
+        #: the length of the record last fitted and refused (0: none yet); a state saved before
+        #: it was kept, but extended (it has the refused fit's gain), was refused at half its
+        #: target or more
+        self.fitted: int = int(saved.get("fitted", saved_need // 2 if earlier is not None else 0))
         #: whether the record ended at an untestable sample (fitted as it is, then started anew)
         self.cut: bool = bool(saved.get("cut", False))
         self.pending: list[SampleBlock | Admitted] = []  # in order of arrival
