@@ -7,8 +7,8 @@
  * state (tests/test_innovation_compiled.py holds them to it). Its cells are the generated
  * kernel's, by the same names: a state exported by one restores into the other.
  *
- * Why C: the generated Python does about 200 bytecodes a sample, at about twice river's
- * PageHinkley; a call into this costs about one attribute lookup's worth (benchmarks/README.md).
+ * Why C: the generated Python's bytecodes per sample are most of a cusum loop's cost, and the
+ * issue's speed target is against river's PageHinkley (benchmarks/README.md, "Session 14").
  */
 #define PY_SSIZE_T_CLEAN
 #include <Python.h>
