@@ -133,8 +133,8 @@ class CusumDetector:
             mon = replace(mon, gain=mon.gain.after(earlier))
         self._make = innovation_kernel.factory(mon)
         step = self._make(None)
-        for a, b in zip(u.tolist(), y.tolist()):
-            step(a, b, False)
+        # the training record primes the histories, untested: one batch through the kernel
+        innovation_kernel.run(step, u, y, np.zeros(len(u), bool))
         self.monitor, self.step = mon, step
         self.training = {
             "samples": int(len(y)),
