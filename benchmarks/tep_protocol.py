@@ -1,0 +1,125 @@
+"""The TEP's single-loop CUSUMs against PCA, both under the PCA reference's own protocol.
+
+Issue 11 compares the loops with PCA's published rates (Russell, Chiang and Braatz 2000,
+Table 4: ``a = 11`` components, thresholds "adjusted to the tenth highest value for the normal
+operating condition of the testing set"), which flag about 1 % of ``d00_te`` by construction,
+where loopwatch's default ARL0 is one false alarm a loop a week. This puts both on that
+protocol, in the same run (docs/method.md, "The TEP under PCA's protocol"):
+
+- **PCA**, fitted here on ``d00`` (autoscaled, 11 components): ``T2`` and ``Q`` per sample.
+- **The CUSUMs**, each pair of ``detection_tests.TEP_LOOPS`` with its whitened-innovation
+  monitor fitted on ``d00`` as ``detection_tests.py`` fits it. The any-loop statistic of a
+  sample is the largest of the loops' four CUSUMs over their own thresholds (no restart), so
+  that at the threshold 1 a sample is flagged exactly where ``InnovationMonitor.flags`` flags
+  it in some loop. Three forms: ``defaults`` (the loops that alarm: every TEP loop is refused
+  by its gain check on 500 samples), ``all_loops`` (every loop, with the hold outside the
+  training's range) and ``all_loops_no_hold``.
+
+Each statistic's threshold is then set to its tenth highest value on ``d00_te``; the rates are
+the fraction of each fault run's samples from the onset (row 160) above it. The defaults' own
+threshold (1) is reported beside it.
+
+    python benchmarks/tep_protocol.py > tep_protocol.json     # about ten seconds
+
+Prints one JSON object on stdout.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import sys
+
+import numpy as np
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+
+from detection_tests import TEP_LOOPS, WEEK_S, _tep  # noqa: E402
+
+from loopwatch.core import sequential  # noqa: E402
+from loopwatch.core.innovation import InnovationMonitor  # noqa: E402
+
+FAULTS = ("d01_te", "d04_te", "d14_te")
+ONSET = 160
+#: Russell et al.'s settings
+COMPONENTS = 11
+RANK = 10  # the tenth highest value of the normal testing run
+
+
+def cusum_ratio(mon: InnovationMonitor, u: np.ndarray, y: np.ndarray, hold: bool) -> np.ndarray:
+    """Per sample, the largest of the monitor's CUSUMs over their thresholds (0 before the
+    model's lag): above 1 exactly where :meth:`InnovationMonitor.flags` flags a test."""
+    reads = mon.readings(u, y)
+    held = mon.outside(u) if hold else np.zeros(len(y) - mon.model.lag, bool)
+    ratio = np.zeros(len(y))
+    for t in mon.calibration.tests:
+        s = np.where(held, 0.0, t.increments(reads[t.name]))
+        ratio[mon.model.lag :] = np.maximum(ratio[mon.model.lag :], sequential.cusum_path(s) / t.h)
+    return ratio
+
+
+def pca(train: np.ndarray, runs: dict[str, np.ndarray]) -> dict[str, dict[str, np.ndarray]]:
+    """``T2`` and ``Q`` of each run under PCA fitted on ``train`` (autoscaled)."""
+    mean, sd = train.mean(0), train.std(0, ddof=1)
+    x = (train - mean) / sd
+    _, sv, vt = np.linalg.svd(x, full_matrices=False)
+    p = vt[:COMPONENTS].T
+    lam = sv[:COMPONENTS] ** 2 / (len(x) - 1)
+    out = {}
+    for name, d in runs.items():
+        xs = (d - mean) / sd
+        t = xs @ p
+        residual = xs - t @ p.T
+        out[name] = {"T2": (t * t / lam).sum(1), "Q": (residual * residual).sum(1)}
+    return out
+
+
+def rates(stat: dict[str, np.ndarray], threshold: float) -> dict[str, float]:
+    return {
+        "d00_te_flagged": float((stat["d00_te"] > threshold).mean()),
+        **{f"{r}_detection": float((stat[r][ONSET:] > threshold).mean()) for r in FAULTS},
+    }
+
+
+def protocol(stat: dict[str, np.ndarray]) -> dict:
+    threshold = float(np.sort(stat["d00_te"])[-RANK])
+    # "above the tenth highest": the nine higher values of the normal run are its flags
+    return {"threshold": threshold, **rates(stat, threshold)}
+
+
+def main() -> int:
+    arl0 = WEEK_S / 180.0
+    train = _tep("d00.dat.gz")
+    runs = {r: _tep(f"{r}.dat.gz") for r in ("d00_te", *FAULTS)}
+    forms = {
+        f: {r: np.zeros(len(d)) for r, d in runs.items()}
+        for f in ("defaults", "all_loops", "all_loops_no_hold")
+    }
+    loops = {}
+    for loop, (k, j) in TEP_LOOPS.items():
+        cu, cy = 40 + k, j - 1
+        mon = InnovationMonitor.fit(
+            train[:, cu], train[:, cy], arl0=arl0, block=50, max_delay=20, score=False
+        )
+        loops[loop] = {"supported": mon.supported, "reason": mon.reason}
+        for r, d in runs.items():
+            for form, hold in (("all_loops", True), ("all_loops_no_hold", False)):
+                ratio = cusum_ratio(mon, d[:, cu], d[:, cy], hold)
+                forms[form][r] = np.maximum(forms[form][r], ratio)
+                if form == "all_loops" and mon.supported:
+                    forms["defaults"][r] = np.maximum(forms["defaults"][r], ratio)
+    out: dict = {"arl0": arl0, "components": COMPONENTS, "rank": RANK, "loops": loops}
+    for form, stat in forms.items():
+        out[f"cusum_{form}"] = {
+            "at_own_thresholds": rates(stat, 1.0),
+            "at_protocol": protocol(stat),
+        }
+    by_stat = pca(train, runs)
+    for s in ("T2", "Q"):
+        out[f"pca_{s}"] = {"at_protocol": protocol({r: by_stat[r][s] for r in runs})}
+    print(json.dumps(out, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
