@@ -2,6 +2,7 @@
 
 import numpy as np
 import pytest
+from scipy.signal import lfilter
 
 from loopwatch.core import calibration as cal
 from loopwatch.core import sequential
@@ -50,6 +51,36 @@ def test_anticorrelated_innovations_keep_the_arl_their_long_run_variance_would_l
     calibrated = cal.calibrate(train, target, seed=0)
     assert calibrated.inflation["mean_up"] == calibrated.inflation["mean_down"] == 1.0
     assert _combined_arl(calibrated.tests, fresh) > 0.7 * target
+
+
+def _slow(n, pole, share, seed):
+    """White innovations plus a slow AR(1) part with ``share`` of their variance: what a load
+    disturbance the noise model does not whiten leaves in them."""
+    rng = np.random.default_rng(seed)
+    x = lfilter([1.0], [1.0, -pole], rng.normal(size=n + 5000))[5000:]
+    return (rng.normal(size=n) + x * np.sqrt(share * (1.0 - pole * pole))) / np.sqrt(1.0 + share)
+
+
+def test_a_slow_part_of_the_innovations_is_measured_over_the_cusums_excursion():
+    # its correlation lasts hundreds of samples: the mean CUSUMs' excursions to their
+    # thresholds sum it over as long, and the ARL held only with the bandwidth that long (with
+    # the default bandwidth of 4 n^(1/3) = 136 samples it was 7,100 here)
+    target = 20_000.0
+    calibrated = cal.calibrate(_slow(40_000, 0.995, 0.1, 1), target, seed=0)
+    assert calibrated.supported
+    bandwidth = calibrated.params["bandwidth"]
+    assert bandwidth["mean_up"] > cal.default_lag(40_000)
+    # the mean tests: the bandwidth covers the excursion to the threshold it gives
+    for t in sequential.design(target, inflation=calibrated.inflation)[:2]:
+        assert bandwidth[t.name] >= t.h / -t.drift
+    assert _combined_arl(calibrated.tests, _slow(1_000_000, 0.995, 0.1, 2)) > 0.7 * target
+
+
+def test_a_record_too_short_for_the_innovations_correlation_cannot_support_its_arl():
+    c = cal.calibrate(_slow(5000, 0.999, 0.05, 1), 2000.0, seed=0)
+    assert not c.supported
+    assert "5000 training samples are too few for the innovations' correlation" in c.reason
+    assert c.params["bandwidth"]["mean_up"] == 250  # n / 20, short of the excursion
 
 
 def test_a_short_record_cannot_support_a_long_arl():

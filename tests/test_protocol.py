@@ -266,18 +266,20 @@ def test_the_cusum_stats_table_documents_what_a_cusum_runner_sends():
             "samples": "plant/p/c",
             "model": {"na": "auto", "nb": "auto", "nk": "auto"},
             "test": {"method": "cusum"},
+            # 3,000 samples hold too few of this seed's variance_up excursions
+            "training": {"samples": 5000},
         },
         "t",
     )
-    tr = plants.dc_motor(seed=5).run(3100)
+    tr = plants.dc_motor(seed=5).run(5100)
     r = LoopRunner(spec, "d")
-    r.feed(wire.SampleBlock(tr.t[:3000], tr.u[:3000], tr.y[:3000], None, None, True))
+    r.feed(wire.SampleBlock(tr.t[:5000], tr.u[:5000], tr.y[:5000], None, None, True))
     r.commission(r.train())
     one = r.feed(
-        wire.SampleBlock([3000.0], [float(tr.u[3000])], [float(tr.y[3000])], None, None, False)
+        wire.SampleBlock([5000.0], [float(tr.u[5000])], [float(tr.y[5000])], None, None, False)
     )
     stats = msgpack.unpackb(wire.encode(one.stats))
     wire.Stats.model_validate(stats)
     assert stats["lower"] is None and stats["upper"] == 1.0 and 0.0 <= stats["statistic"] < 1.0
-    batch = r.feed(wire.SampleBlock(tr.t[3001:], tr.u[3001:], tr.y[3001:], None, None, True))
+    batch = r.feed(wire.SampleBlock(tr.t[5001:], tr.u[5001:], tr.y[5001:], None, None, True))
     wire.Stats.model_validate(msgpack.unpackb(wire.encode(batch.stats)))

@@ -7,8 +7,12 @@ record only:
 
 1. the **long-run variance** of each CUSUM's increments (Bartlett-weighted autocovariances)
    replaces their variance in the diffusion approximation where it is the larger (their ratio
-   is the ``inflation``, at least 1);
-2. a **moving-block bootstrap** of the training innovations (Kuensch 1989) simulates run
+   is the ``inflation``, at least 1). Its bandwidth is at least the CUSUM's excursion to its
+   threshold, ``h / |drift|`` samples (:func:`excursion_inflation`): a slow disturbance that
+   the noise model leaves in the innovations correlates them over hundreds of samples, and the
+   test sums them over that long;
+2. a **moving-block bootstrap** of the training innovations (Kuensch 1989), in blocks as long
+   as that bandwidth, simulates run
    lengths at a threshold whose ARL the simulation can measure (the target divided by
    ``MC_FACTOR``), and the threshold is moved to the target along the approximation's slope
    ``d log ARL / dh = omega``. The simulation stops at ``MC_MAX_ALARMS`` alarms, whose mean
@@ -24,9 +28,9 @@ record cannot support the target.
 >>> z = (e + 0.5 * np.r_[0.0, e[:-1]]) / np.sqrt(1.25)   # still correlated: an MA(1)
 >>> cal = calibrate(z, arl0=20_000, seed=0)
 >>> cal.supported, round(cal.inflation["mean_up"], 1)
-(True, 1.5)
+(True, 1.4)
 >>> [round(t.h, 1) for t in cal.tests]
-[27.2, 26.8, 10.1, 9.5]
+[26.8, 26.0, 10.0, 9.8]
 """
 
 from __future__ import annotations
@@ -52,8 +56,14 @@ MC_MAX_ALARMS = 1000
 SUPPORT_FACTOR = 10.0
 
 
+def default_lag(n: int) -> int:
+    """The Bartlett bandwidth of :func:`long_run_variance` for ``n`` samples."""
+    return max(10, min(n // 20, int(4 * n ** (1 / 3))))
+
+
 def long_run_variance(x: np.ndarray, max_lag: int | None = None) -> float:
-    """``sum_{|j| < m} (1 - |j|/m) c(j)``, the Bartlett estimate of ``n var(mean x)``.
+    """``sum_{|j| < m} (1 - |j|/m) c(j)``, the Bartlett estimate of ``n var(mean x)``: ``1/m``
+    times the variance of a sum of ``m = max_lag`` consecutive samples.
 
     >>> e = np.random.default_rng(0).normal(size=100_000)
     >>> round(long_run_variance(e + np.r_[0.0, e[:-1]]), 1)   # (1 + 1)^2 = 4, to sampling error
@@ -61,12 +71,41 @@ def long_run_variance(x: np.ndarray, max_lag: int | None = None) -> float:
     """
     x = np.asarray(x, float) - np.mean(x)
     n = len(x)
-    m = max_lag if max_lag is not None else max(10, min(n // 20, int(4 * n ** (1 / 3))))
+    m = max_lag if max_lag is not None else default_lag(n)
     m = min(m, n - 1)
     spec = np.fft.rfft(x, 2 * n)
     acov = np.fft.irfft(spec * np.conj(spec))[:m] / n
     w = 1.0 - np.arange(m) / m
     return float(acov[0] + 2.0 * np.sum(w[1:] * acov[1:]))
+
+
+def excursion_inflation(
+    s: np.ndarray, white: sequential.Cusum, share: float
+) -> tuple[float, int, int]:
+    """The inflation of a CUSUM's increments ``s`` (their long-run variance over their variance,
+    at least 1), the bandwidth it is measured at and the excursion it should cover, for a test
+    of ARL ``share``.
+
+    Under no change the statistic reaches its threshold ``h`` most likely in an excursion of
+    about ``h / |drift|`` samples (the optimal path of a Brownian motion with drift), so the
+    variance that sets the run length is that of the increments' sums over that many samples:
+    the Bartlett estimate with that bandwidth. ``h`` depends on the inflation, so the bandwidth
+    grows from :func:`default_lag` until it covers the excursion of the threshold it gives, up
+    to ``n / 20`` samples (a longer one is estimated from too few such sums: an excursion longer
+    than the bandwidth says that the record is too short for the test).
+    """
+    n, var = len(s), float(np.var(s))
+    cap = max(default_lag(n), n // 20)
+    m = default_lag(n)
+    while True:
+        f = max(long_run_variance(s, m) / var, 1.0) if var > 0 else 1.0
+        h = sequential.siegmund_threshold(
+            share, white.drift, white.spread * math.sqrt(f), white.omega / f
+        )
+        need = math.ceil(h / -white.drift)
+        if min(need, cap) <= m:
+            return f, m, need
+        m = min(need, cap)
 
 
 def block_starts(size: int, n: int, block: int, rng: np.random.Generator) -> np.ndarray:
@@ -220,15 +259,17 @@ def calibrate(
     if not np.all(np.isfinite(z)):
         raise ValueError("training innovations are not finite")
     white = sequential.design(arl0, shift=shift, ratio=ratio)
-    inflation = {}
+    share = len(white) * arl0
+    inflation, lags, uncovered = {}, {}, {}
     for t in white:
-        s = t.increments(z)
         # at least 1: a CUSUM held at 0 makes its short excursions with the increments' own
         # variance, which a negative correlation (a long-run variance below it) does not reduce
-        inflation[t.name] = max(long_run_variance(s) / float(np.var(s)), 1.0)
+        inflation[t.name], lags[t.name], need = excursion_inflation(t.increments(z), t, share)
+        if need > lags[t.name]:
+            uncovered[t.name] = need
     tests = sequential.design(arl0, shift=shift, ratio=ratio, inflation=inflation)
-    share = len(tests) * arl0
-    block = block or max(20, int(round(n ** (1 / 3))) * 4)
+    # blocks as long as the longest excursion, so that the bootstrap keeps its correlation
+    block = block or max(20, int(round(n ** (1 / 3))) * 4, *lags.values())
     rng = np.random.default_rng(seed)
     m = int(MC_ALARMS * share / MC_FACTOR)
     starts = block_starts(n, m, min(block, n), rng)
@@ -247,15 +288,20 @@ def calibrate(
         out.append(t.with_threshold(h + max(robust - t.h, 0.0)))
     tests = tuple(out)
     worst = 1.0 / sum(1.0 / _arl_at(t, 1.0 + 2.0 * se) for t in tests)
-    supported = worst >= arl0 / SUPPORT_FACTOR
-    reason = (
-        ""
-        if supported
-        else (
+    reasons = []
+    if worst < arl0 / SUPPORT_FACTOR:
+        reasons.append(
             f"{n} training samples cannot support arl0={arl0:g}: the innovation variance is known to "
             f"+-{100 * se:.1f} % (1 s.e.), and 2 s.e. too low would give an ARL of {worst:.0f} samples"
         )
-    )
+    if uncovered:
+        name, need = max(uncovered.items(), key=lambda item: item[1])
+        reasons.append(
+            f"{n} training samples are too few for the innovations' correlation: the {name} "
+            f"CUSUM's excursions last about {need} samples, and {n} samples measure their "
+            f"variance over {lags[name]} at most"
+        )
+    supported, reason = not reasons, "; ".join(reasons)
     return Calibration(
         tests,
         inflation,
@@ -263,7 +309,7 @@ def calibrate(
         supported,
         reason,
         worst,
-        {"block": block, "bootstrap_samples": m, "variance_se": se},
+        {"block": block, "bootstrap_samples": m, "variance_se": se, "bandwidth": lags},
     )
 
 
