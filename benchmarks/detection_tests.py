@@ -66,6 +66,12 @@ PLANTS = {
     "fopdt": (lambda seed: plants.fopdt(seed=seed), {"na": 1, "nb": 1, "nk": 6}),
     # a level: its poles fault is a leak (sim.plants.integrating)
     "integrating": (lambda seed: plants.integrating(seed=seed), {"na": 1, "nb": 1, "nk": 4}),
+    # the loop in regulation with a slower load (pole 0.99, the default's standard deviation):
+    # docs/method.md, "Slow load disturbances"
+    "slow_load": (
+        lambda seed: regulating_fopdt(seed=seed, load_pole=0.99, load_std=0.032 * 0.0199**0.5),
+        {"na": 1, "nb": 1, "nk": 6},
+    ),
 }
 # (label, fault kind, magnitude: None is the plant's default)
 FAULTS = (
