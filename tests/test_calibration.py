@@ -64,7 +64,7 @@ def _slow(n, pole, share, seed):
 def test_a_slow_part_of_the_innovations_is_measured_over_the_cusums_excursion():
     # its correlation lasts hundreds of samples: the mean CUSUMs' excursions to their
     # thresholds sum it over as long, and the ARL held only with the bandwidth that long (with
-    # the default bandwidth of 4 n^(1/3) = 136 samples it was 7,100 here)
+    # the default bandwidth of 4 n^(1/3) = 136 samples it was about 7,000 here)
     target = 20_000.0
     calibrated = cal.calibrate(_slow(40_000, 0.995, 0.1, 1), target, seed=0)
     assert calibrated.supported

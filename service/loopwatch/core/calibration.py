@@ -12,16 +12,17 @@ record only:
    the noise model leaves in the innovations correlates them over hundreds of samples, and the
    test sums them over that long;
 2. a **moving-block bootstrap** of the training innovations (Kuensch 1989), in blocks as long
-   as that bandwidth, simulates run
-   lengths at a threshold whose ARL the simulation can measure (the target divided by
-   ``MC_FACTOR``), and the threshold is moved to the target along the approximation's slope
-   ``d log ARL / dh = omega``. The simulation stops at ``MC_MAX_ALARMS`` alarms, whose mean
-   spacing is then the ARL: innovations that cross every few dozen samples cost no more.
+   as that bandwidth, simulates run lengths at a threshold whose ARL the simulation can measure
+   (the target divided by ``MC_FACTOR``), and the threshold is moved to the target along the
+   approximation's slope ``d log ARL / dh = omega``. The simulation stops at ``MC_MAX_ALARMS``
+   alarms, whose mean spacing is then the ARL: innovations that cross every few dozen samples
+   cost no more.
 
 A training record too short for the target says so (:attr:`Calibration.supported` False, with
 the reason): the innovation variance that normalises ``z`` is itself estimated, and when an
 error of two of its standard errors would bring the ARL below ``arl0 / SUPPORT_FACTOR`` the
-record cannot support the target.
+record cannot support the target. Nor can a record that holds fewer than 20 of a test's
+excursions (the bandwidth's bound, ``n / 20``).
 
 >>> rng = np.random.default_rng(3)
 >>> e = rng.normal(size=6000)
