@@ -120,10 +120,12 @@ def test_bootstrap_alarms_are_those_of_the_formed_sample(size, block, n, seed):
 
 
 def test_a_bootstrap_that_alarms_often_stops_at_its_count_and_keeps_its_thresholds(monkeypatch):
-    # white innovations with an 8-sigma burst every 300 samples: the variance tests cross
-    # thousands of times in the bootstrap at the reduced threshold
+    # white innovations with a burst of three 8-sigma samples every 300 (one alone cannot
+    # alarm: the increments' cap): the variance tests cross thousands of times in the bootstrap
+    # at the reduced threshold
     z = np.random.default_rng(5).normal(size=5000)
-    z[::300] += 8.0
+    for k in range(3):
+        z[k::300] += 8.0
     z = (z - z.mean()) / z.std()
     capped = cal.calibrate(z, 604_800, seed=0)
     m = capped.params["bootstrap_samples"]

@@ -40,7 +40,11 @@ def _record(seed):
     # a stretch far outside the training's range: the variance law and the change hold
     u = test.u.copy()
     u[4000:4050] += 40.0 * np.std(train.u)
-    return train, u.tolist(), test.y.tolist(), tested.tolist()
+    # spikes of the measurement, up and down: increments at their cap
+    y = test.y.copy()
+    y[[600, 2200]] += 40.0 * np.std(np.diff(train.y))
+    y[[900, 2500]] -= 40.0 * np.std(np.diff(train.y))
+    return train, u.tolist(), y.tolist(), tested.tolist()
 
 
 @pytest.mark.parametrize("hold_outside", [True, False], ids=["hold", "test-outside"])
@@ -65,7 +69,8 @@ def test_the_compiled_kernel_gives_the_generated_kernels_numbers_and_cells(
 
 def test_the_comparison_covers_every_branch_of_the_kernel():
     # the cases above hold the compiled kernel to every path the generated one has: the ring,
-    # the change, the change hold, the noise floor, the allowance, the outside bit, restarts
+    # the change, the change hold, the noise floor, the allowance, the outside bit, restarts, the
+    # increments' cap
     train, u, y, tested = _record(31)
     seen: dict[str, bool] = {}
     masks = 0
@@ -79,6 +84,12 @@ def test_the_comparison_covers_every_branch_of_the_kernel():
                 seen[key] = seen.get(key, False) or bool(p[key])
             seen["bias"] = seen.get("bias", False) or p["bias"] > 0.0
             seen["vmax"] = seen.get("vmax", False) or math.isfinite(p["vmax"])
+            reads = mon.readings(np.asarray(u), np.asarray(y))
+            for t in mon.calibration.tests[:3]:  # the variance decrease's increment is < 0.35
+                raw = replace(t, h=math.inf).increments(reads[t.name])
+                seen[f"cap {t.name}"] = seen.get(f"cap {t.name}", False) or bool(
+                    np.any(raw > t.cap)
+                )
             step = build(mon, compiled=True)
             for a, b, t in zip(u, y, tested):
                 masks |= step(a, b, t)[3]

@@ -3,6 +3,7 @@ cycle, their state persisted exactly, and a training record that cannot support 
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import msgpack
@@ -516,6 +517,26 @@ def test_a_plain_loop_with_white_measurement_noise_holds_its_false_alarm_rate(se
         if e["kind"] == "raised"
     ]
     # ARL0 604,800 samples: 0.17 expected over 10^5
+    assert len(raised) <= 2, raised
+
+
+def test_spikes_of_the_measurement_raise_no_alarm():
+    # 20 isolated one-sample spikes of ten noise standard deviations, as a flaky transmitter
+    # gives: no increment is more than half its test's threshold, so none alarms alone. Without
+    # that cap 19 of them raised variance_up. One still does here: a spike's echo in the next
+    # innovations (through A(q) and D(q)) is a second large increment
+    tr = record(4, TRAIN + 40_000)
+    at = TRAIN + np.arange(1000, 40_000, 2000)
+    y = tr.y.copy()
+    y[at] += 10 * 0.02 * (-1.0) ** np.arange(len(at))
+    spiked = dataclasses.replace(tr, y=y)
+    r = trained(spiked)
+    raised = [
+        e
+        for a in range(TRAIN, len(y), 1000)
+        for e in r.feed(block(spiked, a, a + 1000)).alarms
+        if e["kind"] == "raised"
+    ]
     assert len(raised) <= 2, raised
 
 

@@ -1,5 +1,6 @@
 """CUSUMs and Siegmund's approximation, checked by Monte Carlo on white data."""
 
+import dataclasses
 import math
 
 import numpy as np
@@ -59,12 +60,17 @@ def test_siegmund_thresholds_hold_their_arl_on_white_data(name):
     # a target small enough to count many run lengths: 400 alarms expected per test
     (t,) = [c for c in design(arl0=500.0) if c.name == name]  # each test gets 4 x 500
     z = np.random.default_rng(11).normal(size=800_000)
-    rl = run_lengths(t.increments(z), t.h)
+    # the approximation is of the increments without their cap (a test with no threshold)
+    rl = run_lengths(dataclasses.replace(t, h=math.inf).increments(z), t.h)
     measured = rl.mean()
     # the approximation errs on the safe side for the skewed variance increments (measured
     # up to about 25 % longer); the Monte Carlo standard error of ~400 roughly exponential run
     # lengths is about 5 %
     assert 0.8 * 2000.0 < measured < 1.4 * 2000.0, (name, measured, len(rl))
+    # the cap at half the threshold only lengthens the run lengths: here, where the threshold
+    # is low, the variance increase's by about a fifth
+    capped = run_lengths(t.increments(z), t.h).mean()
+    assert measured <= capped < 2.0 * measured, (name, measured, capped)
 
 
 def test_gaussian_moments_are_wrong_for_the_variance_tests():
@@ -98,3 +104,17 @@ def test_bad_parameters_are_refused():
     with pytest.raises(ValueError, match="inflation"):
         design(1000.0, inflation={"mean_up": -1.0})
     assert math.isinf(siegmund_arl(-5.0, 0.1, 1e4))
+
+
+def test_no_single_sample_alarms_alone():
+    # a spike of the measurement: no increment is more than half the threshold, so from rest
+    # one sample cannot alarm; two reach the threshold (over it or not by rounding), a third
+    # crosses it
+    for t in design(arl0=604_800)[:3]:  # the variance decrease's increment is below 0.35
+        spike = np.zeros(200)
+        spike[100] = 1e3 * t.sign
+        assert alarms(t.increments(spike), t.h) == [], t.name
+    up = next(t for t in design(arl0=604_800) if t.name == "variance_up")
+    burst = np.zeros(200)
+    burst[100:103] = 1e3
+    assert alarms(up.increments(burst), up.h) in ([101], [102])

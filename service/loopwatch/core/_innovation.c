@@ -31,6 +31,7 @@ typedef struct {
     double k1;  /* variance: 0.5 (1 - 1/r) */
     int read;   /* one of the enum */
     double inv_h, h;
+    double cap; /* the largest increment: half the threshold (no sample alarms alone) */
     int first;  /* the first test of its kind: its ratio starts the kind's statistic */
 } Test;
 
@@ -218,12 +219,14 @@ compute(Kernel *k, double u, double y, int tested, double *out)
             const Test *t = &k->tests[i];
             double *g = &k->g[i];
             double *v = &stat[t->mean];
-            if (!t->mean)
-                *g += t->k0 + t->k1 * reads[t->read];
-            else if (t->up)
-                *g += reads[t->read] - t->k0;
-            else
-                *g -= reads[t->read] + t->k0;
+            if (t->mean && !t->up) {
+                double x = reads[t->read] + t->k0;
+                *g -= x > -t->cap ? x : -t->cap;
+            }
+            else {
+                double x = t->mean ? reads[t->read] - t->k0 : t->k0 + t->k1 * reads[t->read];
+                *g += x < t->cap ? x : t->cap;
+            }
             if (*g < 0.0) {
                 *g = 0.0;
                 if (t->first)
@@ -487,8 +490,8 @@ kernel_new(PyTypeObject *type, PyObject *args, PyObject *kwds)
         PyObject *item = PySequence_GetItem(tests, i);
         if (item == NULL)
             goto fail;
-        int ok = PyArg_ParseTuple(item, "ppddidd", &t->mean, &t->up, &t->k0, &t->k1, &t->read,
-                                  &t->inv_h, &t->h);
+        int ok = PyArg_ParseTuple(item, "ppddiddd", &t->mean, &t->up, &t->k0, &t->k1, &t->read,
+                                  &t->inv_h, &t->h, &t->cap);
         Py_DECREF(item);
         if (!ok)
             goto fail;

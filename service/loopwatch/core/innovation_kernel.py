@@ -85,12 +85,14 @@ def layout(monitor: InnovationMonitor) -> tuple[int, bool, int, bool]:
 
 class _Term(NamedTuple):
     """One CUSUM's increment, as both kernels write it: a mean test adds ``read - k0`` (an
-    increase) or subtracts ``read + k0`` (a decrease); a variance test adds ``k0 + k1 read``."""
+    increase) or subtracts ``read + k0`` (a decrease); a variance test adds ``k0 + k1 read``;
+    each at most ``cap`` (:attr:`~loopwatch.core.sequential.Cusum.cap`)."""
 
     read: str  # z, zu, zd (mean); ee, zv, zz (the variance tests' squares)
     k0: float
     k1: float
     inv_h: float
+    cap: float
 
 
 def _terms(monitor: InnovationMonitor) -> list[_Term]:
@@ -103,11 +105,11 @@ def _terms(monitor: InnovationMonitor) -> list[_Term]:
     for t in monitor.calibration.tests:
         if t.kind == "mean":
             read = ("zu" if t.sign > 0 else "zd") if bias else "z"
-            out.append(_Term(read, 0.5 * t.design, 0.0, 1.0 / t.h))
+            out.append(_Term(read, 0.5 * t.design, 0.0, 1.0 / t.h, t.cap))
         else:
             r = t.design if t.sign > 0 else 1.0 / t.design
             square = "ee" if monitor.on_noise_floor(t) else ("zv" if t.sign > 0 and bias else "zz")
-            out.append(_Term(square, -0.5 * math.log(r), 0.5 * (1.0 - 1.0 / r), 1.0 / t.h))
+            out.append(_Term(square, -0.5 * math.log(r), 0.5 * (1.0 - 1.0 / r), 1.0 / t.h, t.cap))
     return out
 
 
@@ -198,14 +200,17 @@ def _source(monitor: InnovationMonitor) -> str:
     # the allowance 2 b(k) = bias_factor |u_f| / sigma(k) of the mean and variance-up tests
     bias = monitor.bias_factor
     seen: set[str] = set()
-    i16 = "\n                "
+    i12, i16 = "\n            ", "\n                "
     for i, (t, term) in enumerate(zip(tests, _terms(monitor))):
-        if t.kind == "mean":
-            # g + ((-z) - c) is g - (z + c) exactly: one negation fewer
-            up = t.sign > 0
-            add = f"g_{i} {'+' if up else '-'}= {term.read} {'-' if up else '+'} {term.k0!r}"
+        if t.kind == "mean" and t.sign < 0:
+            # g + ((-z) - c) is g - (z + c) exactly: one negation fewer (so the increment is
+            # at most cap where z + c is at least -cap)
+            inc, op, bound = f"{term.read} + {term.k0!r}", "-= inc if inc >", -term.cap
+        elif t.kind == "mean":
+            inc, op, bound = f"{term.read} - {term.k0!r}", "+= inc if inc <", term.cap
         else:
-            add = f"g_{i} += {term.k0!r} + {term.k1!r} * {term.read}"
+            inc, op, bound = f"{term.k0!r} + {term.k1!r} * {term.read}", "+= inc if inc <", term.cap
+        add = f"inc = {inc}{i12}g_{i} {op} {bound!r} else {bound!r}"
         v, ratio = stat[t.kind], f"g_{i} * {term.inv_h!r}"
         if t.kind in seen:
             clipped = ""
@@ -404,7 +409,16 @@ def _compiled_params(monitor: InnovationMonitor) -> dict[str, Any]:
     nd, nr = len(m.d), arx.nk + len(arx.b) - 1
     ring = nr > nd + NAMED_EXTRA
     tests = [
-        (t.kind == "mean", t.sign > 0, term.k0, term.k1, _READS[term.read], term.inv_h, t.h)
+        (
+            t.kind == "mean",
+            t.sign > 0,
+            term.k0,
+            term.k1,
+            _READS[term.read],
+            term.inv_h,
+            t.h,
+            term.cap,
+        )
         for t, term in zip(monitor.calibration.tests, _terms(monitor))
     ]
     floor = any(monitor.on_noise_floor(t) for t in monitor.calibration.tests)

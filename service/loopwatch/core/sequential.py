@@ -19,6 +19,11 @@ Three one-sided tests watch the innovations ``z ~ N(0, 1)``:
 The false-alarm rates of the tests add, so a target ARL0 for the loop is split evenly between
 them (:func:`design`).
 
+No increment exceeds half its test's threshold (:data:`MAX_STEP`): from rest a single sample,
+a spike of the measurement, cannot alarm alone. At the thresholds of a week at 1 s (about 13 and 25) it
+binds where ``|z|`` exceeds about 5 (the variance increase) or 13 (the mean): under no change
+once in some 5 million samples, so the thresholds are designed without it.
+
 >>> tests = design(arl0=10_000)
 >>> [t.name for t in tests]
 ['mean_up', 'mean_down', 'variance_up', 'variance_down']
@@ -42,6 +47,8 @@ from loopwatch.core.arrays import Floats
 
 #: Siegmund's overshoot correction for a Gaussian random walk (-zeta(1/2) / sqrt(2 pi) * 2)
 OVERSHOOT = 1.166
+#: the largest increment, as a fraction of the threshold: from rest, no sample alarms alone
+MAX_STEP = 0.5
 
 
 def siegmund_arl(drift: float, spread: float, h: float, omega: float | None = None) -> float:
@@ -102,12 +109,21 @@ class Cusum:
     spread: float  # the (long-run) standard deviation of s
     omega: float  # the adjustment coefficient used for h
 
+    @property
+    def cap(self) -> float:
+        """The largest increment, :data:`MAX_STEP` times the threshold."""
+        return MAX_STEP * self.h
+
     def increments(self, z: Floats) -> Floats:
-        """The log-likelihood-ratio increments ``s(k)`` (up to a positive factor)."""
+        """The log-likelihood-ratio increments ``s(k)`` (up to a positive factor), at most
+        :attr:`cap`."""
         if self.kind == "mean":
-            return self.sign * z - 0.5 * self.design
-        r = self.design if self.sign > 0 else 1.0 / self.design
-        return -0.5 * math.log(r) + 0.5 * (1.0 - 1.0 / r) * z * z
+            s = self.sign * z - 0.5 * self.design
+        else:
+            r = self.design if self.sign > 0 else 1.0 / self.design
+            s = -0.5 * math.log(r) + 0.5 * (1.0 - 1.0 / r) * z * z
+        out: Floats = np.minimum(s, self.cap)
+        return out
 
     def increments_into(self, z: Floats, out: Floats) -> Floats:
         """:meth:`increments` written into ``out`` (the same operations in the same order, so
@@ -115,13 +131,15 @@ class Cusum:
         if self.kind == "mean":
             # z - c, and -c - z = -(z + c) = (-z) - c exactly: one pass each
             if self.sign > 0:
-                return np.subtract(z, 0.5 * self.design, out=out)
-            return np.subtract(-0.5 * self.design, z, out=out)
-        r = self.design if self.sign > 0 else 1.0 / self.design
-        np.multiply(z, 0.5 * (1.0 - 1.0 / r), out=out)
-        out *= z
-        out += -0.5 * math.log(r)
-        return out
+                np.subtract(z, 0.5 * self.design, out=out)
+            else:
+                np.subtract(-0.5 * self.design, z, out=out)
+        else:
+            r = self.design if self.sign > 0 else 1.0 / self.design
+            np.multiply(z, 0.5 * (1.0 - 1.0 / r), out=out)
+            out *= z
+            out += -0.5 * math.log(r)
+        return np.minimum(out, self.cap, out=out)
 
     def alarms(
         self, z: Floats, h: float | None = None, held: np.ndarray | None = None
