@@ -103,6 +103,15 @@ TEST: dict = WINDOW_TEST
 CUSUM_MODEL = {"na": 2, "nb": 2, "nk": 3}
 
 
+def use_method(method: str) -> None:
+    """The registry entries' test method, ``window`` or ``cusum``, and its training length."""
+    global TEST, TRAINING
+    TEST = {"method": "cusum"} if method == "cusum" else WINDOW_TEST
+    # 3,000 samples of this plant hold too few of the cusum variance increase's excursions
+    # (docs/method.md, "Slow load disturbances"): its loops would train on to 6,000
+    TRAINING = 6000 if method == "cusum" else 3000
+
+
 def loop_entry(samples: str, assess: bool = False) -> dict:
     entry = {
         "samples": samples,
@@ -949,9 +958,7 @@ def main(argv=None) -> int:
     if args.raw_router:
         return raw_router_main(args.port)
 
-    if args.method == "cusum":
-        global TEST
-        TEST = {"method": "cusum"}
+    use_method(args.method)
     quick = args.quick
     repeats = args.repeats or (2 if quick else 5)
     m_single = args.messages or (20_000 if quick else 100_000)

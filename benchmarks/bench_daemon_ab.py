@@ -64,7 +64,7 @@ def start(config: str, method: str = "window") -> tuple[str, bd.Bench]:
         os.environ[name] = value
         _SET.add(name)
     args = argparse.Namespace(assess=assess != "off", method=method, quick=True)
-    bd.TEST = {"method": "cusum"} if method == "cusum" else bd.WINDOW_TEST
+    bd.use_method(method)
     bench = bd.Bench(args, tempfile.mkdtemp(prefix=f"loopwatch-ab-{label}-"))
     entry = bd.loop_entry
     if assess == "ring":
