@@ -20,9 +20,9 @@ The false-alarm rates of the tests add, so a target ARL0 for the loop is split e
 them (:func:`design`).
 
 No increment exceeds half its test's threshold (:data:`MAX_STEP`): from rest a single sample,
-a spike of the measurement, cannot alarm alone. At the thresholds of a week at 1 s (about 13 and 25) it
-binds where ``|z|`` exceeds about 5 (the variance increase) or 13 (the mean): under no change
-once in some 5 million samples, so the thresholds are designed without it.
+a spike of the measurement, cannot alarm alone. At the thresholds of a week at 1 s (about 13
+and 25) it binds where ``|z|`` exceeds about 5 (the variance increase) or 13 (the mean): under
+no change once in some 5 million samples, so the thresholds are designed without it.
 
 >>> tests = design(arl0=10_000)
 >>> [t.name for t in tests]
