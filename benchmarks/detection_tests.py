@@ -95,6 +95,22 @@ TEP_LOOPS = {
 }
 
 
+def tep_monitors(train: np.ndarray, arl0: float) -> dict[str, tuple[int, int, InnovationMonitor]]:
+    """Each pair of :data:`TEP_LOOPS`: its input and output columns and its four CUSUMs fitted
+    on ``train`` as the TEP experiments fit them (dead time up to 20, blocks of 50)."""
+    out = {}
+    for loop, (k, j) in TEP_LOOPS.items():
+        cu, cy = 40 + k, j - 1
+        out[loop] = (
+            cu,
+            cy,
+            InnovationMonitor.fit(
+                train[:, cu], train[:, cy], arl0=arl0, block=50, max_delay=20, score=False
+            ),
+        )
+    return out
+
+
 def monitors(u, y, arl0: float, **kw) -> dict[str, InnovationMonitor]:
     """The three new methods, each with its share of the target ARL0 (see the module doc)."""
     n_cusum = 4

@@ -34,7 +34,7 @@ import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
-from detection_tests import TEP_LOOPS, WEEK_S, _tep  # noqa: E402
+from detection_tests import WEEK_S, _tep, tep_monitors  # noqa: E402
 
 from loopwatch.core import sequential  # noqa: E402
 from loopwatch.core.innovation import InnovationMonitor  # noqa: E402
@@ -46,16 +46,21 @@ COMPONENTS = 11
 RANK = 10  # the tenth highest value of the normal testing run
 
 
-def cusum_ratio(mon: InnovationMonitor, u: np.ndarray, y: np.ndarray, hold: bool) -> np.ndarray:
+def cusum_ratios(mon: InnovationMonitor, u: np.ndarray, y: np.ndarray) -> dict[bool, np.ndarray]:
     """Per sample, the largest of the monitor's CUSUMs over their thresholds (0 before the
-    model's lag): above 1 exactly where :meth:`InnovationMonitor.flags` flags a test."""
-    reads = mon.readings(u, y)
-    held = mon.outside(u) if hold else np.zeros(len(y) - mon.model.lag, bool)
-    ratio = np.zeros(len(y))
-    for t in mon.calibration.tests:
-        s = np.where(held, 0.0, t.increments(reads[t.name]))
-        ratio[mon.model.lag :] = np.maximum(ratio[mon.model.lag :], sequential.cusum_path(s) / t.h)
-    return ratio
+    model's lag), with the hold outside the training's range (True) and without (False): above
+    1 exactly where :meth:`InnovationMonitor.flags` flags a test."""
+    reads, outside, lag = mon.readings(u, y), mon.outside(u), mon.model.lag
+    out = {}
+    for hold in (True, False):
+        ratio = np.zeros(len(y))
+        for t in mon.calibration.tests:
+            s = t.increments(reads[t.name])
+            if hold:
+                s = np.where(outside, 0.0, s)
+            ratio[lag:] = np.maximum(ratio[lag:], sequential.cusum_path(s) / t.h)
+        out[hold] = ratio
+    return out
 
 
 def pca(train: np.ndarray, runs: dict[str, np.ndarray]) -> dict[str, dict[str, np.ndarray]]:
@@ -96,18 +101,14 @@ def main() -> int:
         for f in ("defaults", "all_loops", "all_loops_no_hold")
     }
     loops = {}
-    for loop, (k, j) in TEP_LOOPS.items():
-        cu, cy = 40 + k, j - 1
-        mon = InnovationMonitor.fit(
-            train[:, cu], train[:, cy], arl0=arl0, block=50, max_delay=20, score=False
-        )
+    for loop, (cu, cy, mon) in tep_monitors(train, arl0).items():
         loops[loop] = {"supported": mon.supported, "reason": mon.reason}
         for r, d in runs.items():
+            ratio = cusum_ratios(mon, d[:, cu], d[:, cy])
             for form, hold in (("all_loops", True), ("all_loops_no_hold", False)):
-                ratio = cusum_ratio(mon, d[:, cu], d[:, cy], hold)
-                forms[form][r] = np.maximum(forms[form][r], ratio)
-                if form == "all_loops" and mon.supported:
-                    forms["defaults"][r] = np.maximum(forms["defaults"][r], ratio)
+                forms[form][r] = np.maximum(forms[form][r], ratio[hold])
+            if mon.supported:
+                forms["defaults"][r] = np.maximum(forms["defaults"][r], ratio[True])
     out: dict = {"arl0": arl0, "components": COMPONENTS, "rank": RANK, "loops": loops}
     for form, stat in forms.items():
         out[f"cusum_{form}"] = {

@@ -26,9 +26,7 @@ from scipy import stats
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
-from detection_tests import TEP_LOOPS, WEEK_S, _tep  # noqa: E402
-
-from loopwatch.core.innovation import InnovationMonitor  # noqa: E402
+from detection_tests import WEEK_S, _tep, tep_monitors  # noqa: E402
 
 RUNS = ("d00_te", "d01_te", "d04_te", "d14_te")
 ONSET = 160
@@ -38,13 +36,7 @@ MEWMA_LAMBDA = 0.2
 def main() -> int:
     arl0 = WEEK_S / 180.0
     train = _tep("d00.dat.gz")
-    monitors = {}
-    for loop, (k, j) in TEP_LOOPS.items():
-        cu, cy = 40 + k, j - 1
-        mon = InnovationMonitor.fit(
-            train[:, cu], train[:, cy], arl0=arl0, block=50, max_delay=20, score=False
-        )
-        monitors[loop] = (cu, cy, mon)
+    monitors = tep_monitors(train, arl0)
 
     def innovations(d: np.ndarray) -> tuple[np.ndarray, int]:
         """The loops' z side by side, from the first sample every loop has one for."""

@@ -96,8 +96,8 @@ def excursion_inflation(
     than the bandwidth says that the record is too short for the test).
     """
     n, var = len(s), float(np.var(s))
-    cap = max(default_lag(n), n // 20)
     m = default_lag(n)
+    cap = max(m, n // 20)
     while True:
         f = max(long_run_variance(s, m) / var, 1.0) if var > 0 else 1.0
         h = sequential.siegmund_threshold(
