@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 from scipy.signal import lfilter
 
-from loopwatch.core.excitation import MAX_GAIN_SE, Gain, gain_of
+from loopwatch.core.excitation import MAX_GAIN_SE, Gain, external_excitation, gain_of
 from loopwatch.core.innovation import InnovationMonitor
 from loopwatch.core.noise import identify_ararx
 from loopwatch.monitor.runner import LoopRunner
@@ -53,10 +53,15 @@ def test_a_gain_resting_on_a_wrong_structure_is_not_identified_by_its_jackknife(
     g = gain_of(m, tr.u, tr.y)
     assert g.gain == pytest.approx(0.72, abs=0.05) and not g.identified
     assert g.relative_se > 2 * MAX_GAIN_SE
+    no_iv = lambda model, u, y, psi: np.zeros((len(psi[0]),) * 2)  # noqa: E731
     with monkeypatch.context() as mp:  # the delta method alone
         mp.setattr(excitation, "_jackknife", lambda *args: 0.0)
+        mp.setattr(excitation, "_instrumental_covariance", no_iv)
         alone = gain_of(m, tr.u, tr.y)
     assert alone.identified and alone.relative_se < MAX_GAIN_SE
+    with monkeypatch.context() as mp:  # the jackknife alone
+        mp.setattr(excitation, "_instrumental_covariance", no_iv)
+        assert not gain_of(m, tr.u, tr.y).identified
     # and on a well-excited record the jackknife agrees with the delta method
     u, y = _first_order(5000, 2)
     m = identify_ararx(u, y, na=1, nb=1, nk=1, nd=1)
@@ -190,9 +195,11 @@ def test_a_gain_that_holds_agrees_with_its_records_first_half():
 
 def test_a_new_users_loop_trains_on_until_its_gain_stops_moving():
     # the new user's entry (dead time one sample short, docs/method.md): on seed 1023 the
-    # first 3,000 samples give 0.45 +- 24 % for a true 2.0, and 6,000 give 1.39 +- 5.5 %,
-    # which its jackknife alone passed (69 false alarms in 200,000 samples); the 6,000's gain
-    # has moved by 7 standard errors, so the loop trains on
+    # first 3,000 samples give 0.45 for a true 2.0, and 6,000 give 1.39 +- 5.5 % by the delta
+    # method and the jackknife, which passed (69 false alarms in 200,000 samples) until the
+    # training's second fit had to agree with its first; the set-point moves alone fix the
+    # 6,000's gain to 16 % only (the closed-loop instruments), so the loop trains on, and the
+    # 12,000's gain is the process's
     spec = parse_entry(
         {"id": "a/u", "samples": "p/a/u", "model": {"na": 1, "nb": 1, "nk": 5}}, "test"
     )
@@ -209,11 +216,69 @@ def test_a_new_users_loop_trains_on_until_its_gain_stops_moving():
     assert [(n, e) for n, e, _ in reasons] == [
         (3000, "training_extended"),
         (6000, "training_extended"),
-        (12_000, "training_extended"),
-        (24_000, "trained"),
+        (12_000, "trained"),
     ]
-    assert "does not identify the process static gain: 0.4" in reasons[0][2]
-    assert "the process static gain moved from 0.4" in reasons[1][2]
-    assert "moved from 1.3" in reasons[2][2] and "to 2.0" in reasons[2][2]
+    assert "does not identify the process static gain" in reasons[0][2]
+    assert "the loop's feedback does not explain" in reasons[1][2]
+    assert "fixes it to 1.3" in reasons[1][2]
     gain = r.status()["params"]["gain"]
     assert gain["identified"] and gain["gain"] == pytest.approx(2.0, rel=0.02)
+
+
+def test_in_open_loop_the_instruments_standard_error_is_the_delta_methods():
+    # the input is all external: the closed-loop instruments are the noise-free regressors
+    u, y = _first_order(5000, 2)
+    g = gain_of(identify_ararx(u, y, na=1, nb=1, nk=1, nd=1), u, y)
+    x, *_ = external_excitation(u, y)
+    assert np.std(x) > 0.1 * np.std(u)
+    assert g.identified and g.standard_error == pytest.approx(g.external_se, rel=0.3)
+
+
+def test_a_loop_held_at_one_set_point_does_not_take_its_feedback_for_its_gain(monkeypatch):
+    # docs/method.md, "Closed-loop excitation": the benchmark's regulating loop, its set point
+    # never moved in training; the runner trained it on 10,000 samples before the instruments,
+    # with a gain read off the feedback through the noise model far from the process's 2.0,
+    # and the CUSUMs raised 53 alarms in 200,000 samples once the set point moved
+    from loopwatch.core import excitation
+
+    spec = parse_entry(
+        {
+            "id": "a/q",
+            "samples": "plant/a/q",
+            "model": {"na": "auto", "nb": "auto", "nk": "auto"},
+            "training": {"samples": 5000, "max_samples": 40_000},
+            "test": {"method": "cusum"},
+        },
+        "test",
+    )
+    tr = regulating_fopdt(seed=1000, mean_hold=10**8).run(40_000)
+    test = regulating_fopdt(seed=2000).run(40_000)
+    assert np.ptp(tr.r) == 0 and np.ptp(test.r) > 0.3
+
+    def run() -> tuple[LoopRunner, list]:
+        r = LoopRunner(spec, "t")
+        k = 0
+        while r.state == "training":
+            need = r.status()["counters"]["training_needed"]
+            r.feed(_block(float(k), tr.u[k:need], tr.y[k:need]))
+            k = need
+            r.commission(r.train())
+        events = []
+        for j in range(0, len(test.u), 1000):
+            o = r.feed(_block(k + 10.0 + j, test.u[j : j + 1000], test.y[j : j + 1000]))
+            events += o.alarms
+        return r, events
+
+    r, events = run()
+    gain = r.status()["params"]["gain"]
+    assert gain["identified"] is False and gain["external_standard_error"] == float("inf")
+    assert "the loop's feedback explains all of its input" in r.status()["reason"]
+    assert events == []
+    with monkeypatch.context() as mp:  # without the instruments
+        mp.setattr(
+            excitation, "_instrumental_covariance", lambda m, u, y, p: np.zeros((len(p[0]),) * 2)
+        )
+        r, events = run()
+    gain = r.status()["params"]["gain"]
+    assert gain["identified"] is True and not 1.0 < gain["gain"] < 3.0
+    assert len(events) > 3

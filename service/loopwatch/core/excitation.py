@@ -15,7 +15,23 @@ So the standard error is the larger of the delta method's and a block jackknife'
 (:data:`JACKKNIFE_BLOCKS` contiguous blocks, each left out in turn, the estimate without it exact
 at fixed ``D``), which does not assume the structure: a gain that rests on one block's step moves
 when that block is left out.
-The loop is identified when that standard error is at most :data:`MAX_GAIN_SE` of the gain:
+
+In closed loop both can be far off. With the set point held, the input is the controller's
+answer to the output's noise, and least squares reads the gain off that feedback through the
+noise model; a noise model of the wrong shape then biases it. The benchmark's regulating loop
+(a self-regulating process of gain 2) held at one set point for 10,000 samples read as an
+integrating process, its rate claimed to 4 %, confirmed by the record's first half
+(docs/method.md, "Closed-loop excitation"). Only the part of the input that the feedback does
+not explain (set-point moves, manual moves) fixes the gain whatever the noise model is. So the
+standard error is also taken as an instrumental variable's (:func:`external_excitation`;
+Soderstrom and Stoica 1989, ch. 8; Gilson and Van den Hof 2005):
+the instruments are the filtered regressors of the loop's closed-loop response to that part
+alone, the model's ``B / A`` under the controller fitted on the record. They are uncorrelated
+with the noise, so their covariance holds where the noise model does not; where the record has
+no such part (the feedback explains the input to the arithmetic's rounding), the standard error
+is infinite.
+The loop is identified when the largest of the three standard errors is at most
+:data:`MAX_GAIN_SE` of the gain:
 a change of gain by 30 % (the smallest that docs/method.md's benchmark asks a test to catch)
 is then three standard errors of the model's own error, so that a test can tell them apart.
 
@@ -52,9 +68,10 @@ from dataclasses import dataclass, replace
 from typing import Any
 
 import numpy as np
+from scipy.signal import lfilter
 
-from loopwatch.core.local import score_directions
-from loopwatch.core.noise import ArarxModel
+from loopwatch.core.local import filtered_directions, score_directions
+from loopwatch.core.noise import ArarxModel, whiten
 
 #: the largest relative standard error of the gain with which the loop counts as identified
 MAX_GAIN_SE = 0.1
@@ -69,6 +86,12 @@ _READS = {
 }
 #: the training record's blocks for the jackknife standard error of the gain (the usual ten)
 JACKKNIFE_BLOCKS = 10
+#: the orders of the controller fitted by :func:`external_excitation`: room for a PID with a
+#: filtered derivative (order 2) and a filtered measurement
+CONTROLLER_ORDER = 4
+#: the relative size below which the input's external part is rounding error (sqrt of the
+#: machine epsilon, the usual tolerance of a least-squares residual)
+NUMERICALLY_ZERO = float(np.sqrt(np.finfo(float).eps))
 
 
 @dataclass(frozen=True, slots=True)
@@ -89,6 +112,9 @@ class Gain:
     earlier: float = math.nan
     earlier_se: float = math.nan
     earlier_kind: str = ""
+    #: the instrumental variable's standard error (:func:`external_excitation`), part of
+    #: ``standard_error``; NaN where not computed
+    external_se: float = math.nan
 
     @property
     def relative_se(self) -> float:
@@ -134,7 +160,7 @@ class Gain:
         """Why a loop whose gain is not identified does not alarm ("" when it is)."""
         if self.identified:
             return ""
-        retrain = "retrain over a record in which the set point or the load moves"
+        retrain = "retrain over a record in which the set point moves"
         what = "static gain" if self.kind == "static" else "rate as an integrating process"
         if self.earlier_kind and self.earlier_kind != self.kind:
             return (
@@ -155,6 +181,22 @@ class Gain:
                 f"grew, by more than {SETTLED:g} standard errors: the model does not hold over "
                 "the record (a dead time or order the process does not have, or an operating "
                 f"point that moved); {retrain}"
+            )
+        if self.kind != "undetermined" and math.isinf(self.external_se):
+            return (
+                f"the training record does not identify the process {what}: the loop's "
+                "feedback explains all of its input (no set-point or manual move in the "
+                "record), and feedback tells the gain only through the noise model; "
+                f"{retrain}"
+            )
+        if self.kind == "static" and self.external_se >= self.standard_error:
+            return (
+                "the training record does not identify the process static gain: the part of "
+                "the input that the loop's feedback does not explain (set-point moves, manual "
+                f"moves) fixes it to {self.gain:.4g} +- {100 * self.relative_se:.0f} % (1 s.e.; "
+                f"at most {100 * MAX_GAIN_SE:.0f} % is needed); the rest of the input answers "
+                f"the output's own noise, and tells the gain only through the noise model; "
+                f"{retrain}"
             )
         if self.kind == "static":
             return (
@@ -185,6 +227,7 @@ class Gain:
             "earlier": None if math.isnan(self.earlier) else self.earlier,
             "earlier_standard_error": None if math.isnan(self.earlier_se) else self.earlier_se,
             "earlier_kind": self.earlier_kind or None,
+            "external_standard_error": None if math.isnan(self.external_se) else self.external_se,
             "identified": self.identified,
         }
 
@@ -201,6 +244,9 @@ class Gain:
             if d.get("earlier_standard_error") is None
             else float(d["earlier_standard_error"]),
             str(d.get("earlier_kind") or ""),
+            math.nan
+            if d.get("external_standard_error") is None
+            else float(d["external_standard_error"]),
         )
 
 
@@ -220,14 +266,94 @@ def gain_of(model: ArarxModel, u: np.ndarray, y: np.ndarray) -> Gain:
     ones_a = np.r_[np.ones(na), np.zeros(len(arx.b))]
     se_a1 = math.sqrt(max(float(ones_a @ cov @ ones_a), 0.0))
     e = model.innovations(u, y)
+    iv_cov = _instrumental_covariance(model, u, y, psi)
     if abs(a1) > 2.0 * se_a1:
-        return Gain("static", *_ratio(model, psi, e, gram, cov, 1.0, np.ones(na)), a1, se_a1)
-    # neither a steady state nor a drift: as an integrating process A(q) = (1 - q^-1) A'(q),
-    # whose rate is B(1) / A'(1), with A'(1) = -sum_i i a_i
-    weights = -np.arange(1.0, na + 1.0)
-    if float(weights @ np.asarray(arx.a)) <= 0.0:  # no integrator of a stable A'(q)
-        return Gain("undetermined", math.nan, math.inf, a1, se_a1)
-    return Gain("integrating", *_ratio(model, psi, e, gram, cov, 0.0, weights), a1, se_a1)
+        kind, c, weights = "static", 1.0, np.ones(na)
+    else:
+        # neither a steady state nor a drift: as an integrating process A(q) = (1 - q^-1) A'(q),
+        # whose rate is B(1) / A'(1), with A'(1) = -sum_i i a_i
+        kind, c, weights = "integrating", 0.0, -np.arange(1.0, na + 1.0)
+        if float(weights @ np.asarray(arx.a)) <= 0.0:  # no integrator of a stable A'(q)
+            return Gain("undetermined", math.nan, math.inf, a1, se_a1)
+    gain, se, grad = _ratio(model, psi, e, gram, cov, c, weights)
+    external = math.sqrt(max(float(grad @ iv_cov @ grad), 0.0))
+    if not math.isfinite(external):
+        external = math.inf
+    return replace(Gain(kind, gain, max(se, external), a1, se_a1), external_se=external)
+
+
+def external_excitation(u: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The part ``x`` of the input that the loop's feedback does not explain, and the fitted
+    controller ``(1 - F(q)) u = G(q) y + x`` as the polynomial pair ``(1 - F, G)``.
+
+    ``F`` and ``G`` (lags 1..m and 0..m, m = :data:`CONTROLLER_ORDER`, with a constant) are the
+    least-squares fit of ``u(t)`` on its own past and the output's present and past: a linear
+    controller with a fixed set point is such a filter, so ``x`` is what moved its set point or
+    bypassed it. In open loop the fit explains nothing and ``x`` is the input's own innovation.
+
+    >>> rng = np.random.default_rng(3)
+    >>> y = rng.normal(size=2000); r = np.repeat(rng.normal(size=20), 100)
+    >>> u = np.zeros(2000)
+    >>> for k in range(1, 2000):   # a PI controller: its set point's moves are all that is left
+    ...     u[k] = u[k - 1] + 0.5 * (r[k] - y[k] - r[k - 1] + y[k - 1]) + 0.1 * (r[k] - y[k])
+    >>> x, *_ = external_excitation(u, y)
+    >>> bool(np.std(x) < 0.1 * np.std(u))
+    True
+    >>> x, *_ = external_excitation(rng.normal(size=2000), y)   # open loop: all of it
+    >>> round(float(np.std(x)), 1)
+    1.0
+    """
+    m, n = CONTROLLER_ORDER, len(u)
+    cols = [np.ones(n - m)]
+    cols += [u[m - i : n - i] for i in range(1, m + 1)]
+    cols += [y[m - j : n - j] for j in range(m + 1)]
+    reg = np.column_stack(cols)
+    theta, *_ = np.linalg.lstsq(reg, u[m:], rcond=None)
+    x = np.r_[np.zeros(m), u[m:] - reg @ theta]
+    return x, np.r_[1.0, -theta[1 : m + 1]], theta[m + 1 :]
+
+
+def _instrumental_covariance(
+    model: ArarxModel, u: np.ndarray, y: np.ndarray, psi: np.ndarray
+) -> np.ndarray:
+    """The covariance of the basic instrumental-variable estimate of ``theta``,
+    ``sigma_e2 (Z^T Psi)^-1 Z^T Z (Psi^T Z)^-1``, its instruments ``Z`` the filtered regressors
+    of the closed loop's response to :func:`external_excitation` (an infinite one where there
+    is none, or the response overflows)."""
+    arx = model.arx
+    x, one_minus_f, g = external_excitation(u - arx.u0, y - arx.y0)
+    infinite = np.full((len(psi[0]),) * 2, math.inf)
+    # an input that its feedback explains to the arithmetic's rounding has no external part
+    # (what is left is rounding error, which scales with the signals and is no instrument)
+    if np.linalg.norm(x) <= NUMERICALLY_ZERO * np.linalg.norm(u - arx.u0):
+        return infinite
+    a = np.r_[1.0, arx.a]
+    b = np.r_[np.zeros(arx.nk), arx.b]
+    # u = A x / (A (1 - F) - B G), y = B x / (the same)
+    den = _polysub(np.convolve(a, one_minus_f), np.convolve(b, g))
+    # any instruments uncorrelated with the noise are valid: a slightly unstable fitted loop
+    # (an integrating controller's slow mode a hair outside) only weights the record's end
+    with np.errstate(all="ignore"):
+        ux, yx = lfilter(a, den, x), lfilter(b, den, x)
+        z = filtered_directions(model, whiten(model.d, ux), whiten(model.d, yx))
+        if not np.all(np.isfinite(z)) or np.max(np.abs(z)) > 1e100:
+            return infinite
+        scale = np.max(np.abs(z), axis=0)
+    z = z / np.where(scale > 0, scale, 1.0)
+    try:
+        inv = np.linalg.inv(z.T @ psi)
+    except np.linalg.LinAlgError:
+        return infinite
+    cov: np.ndarray = model.sigma2 * inv @ (z.T @ z) @ inv.T
+    return cov
+
+
+def _polysub(p: np.ndarray, q: np.ndarray) -> np.ndarray:
+    """``p - q`` for polynomials in ``q^-1`` (coefficients from lag 0)."""
+    out = np.zeros(max(len(p), len(q)))
+    out[: len(p)] += p
+    out[: len(q)] -= q
+    return out
 
 
 def _ratio(
@@ -238,16 +364,16 @@ def _ratio(
     cov: np.ndarray,
     c: float,
     w: np.ndarray,
-) -> tuple[float, float]:
-    """``B(1) / (c + w . a)`` and its standard error: the larger of the delta method's and the
-    block jackknife's (:func:`_jackknife`)."""
+) -> tuple[float, float, np.ndarray]:
+    """``B(1) / (c + w . a)``, its standard error (the larger of the delta method's and the
+    block jackknife's, :func:`_jackknife`) and its gradient in ``theta``."""
     arx = model.arx
     a, b1 = np.asarray(arx.a, float), float(sum(arx.b))
     den = c + float(w @ a)
     # d(B1/den) = dB1 / den - B1 dden / den^2
     grad = np.r_[-w * b1 / den**2, np.ones(len(arx.b)) / den]
     se = math.sqrt(max(float(grad @ cov @ grad), 0.0))
-    return b1 / den, max(se, _jackknife(model, psi, e, gram, c, w))
+    return b1 / den, max(se, _jackknife(model, psi, e, gram, c, w)), grad
 
 
 def _jackknife(
