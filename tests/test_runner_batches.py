@@ -16,7 +16,9 @@ FIELDS = ("residual", "statistic", "mean_statistic", "alarm", "mean_alarm")
 
 @pytest.mark.parametrize("method", ["cusum", "window"])
 def test_long_and_short_batches_give_the_same_stats_and_the_events_in_time_order(method):
-    loop = regulating_fopdt(seed=9)
+    # a seed whose 5,000 samples train the loop (seed 9's set-point moves fix its gain to 391 %
+    # only, and it trains on: docs/method.md, "Closed-loop excitation")
+    loop = regulating_fopdt(seed=10)
     t = np.arange(25_000, dtype=float)
     loop.schedule(plants.Fault("gain", at=5000 + 6000, magnitude=1.3))
     loop.schedule(plants.Fault("noise", at=5000 + 12_000, magnitude=3.0))

@@ -18,9 +18,12 @@ record only:
    alarms, whose mean spacing is then the ARL: innovations that cross every few dozen samples
    cost no more.
 
-A training record too short for the target says so (:attr:`Calibration.supported` False, with
-the reason): the innovation variance that normalises ``z`` is itself estimated, and when an
-error of two of its standard errors would bring the ARL below ``arl0 / SUPPORT_FACTOR`` the
+Both are estimates from a finite record, and each threshold is raised by what keeps its ARL at
+the target when the innovation variance that normalises ``z`` and the inflation are each one
+standard error larger than their training estimates (:func:`inflation_se`: the Bartlett
+estimate's own error, large at the bandwidths a slow disturbance needs). A training record too
+short for the target says so (:attr:`Calibration.supported` False, with the reason): when an
+error of two standard errors of both would bring the ARL below ``arl0 / SUPPORT_FACTOR`` the
 record cannot support the target. Nor can a record that holds fewer than 20 of a test's
 excursions (the bandwidth's bound, ``n / 20``).
 
@@ -31,7 +34,7 @@ excursions (the bandwidth's bound, ``n / 20``).
 >>> cal.supported, round(cal.inflation["mean_up"], 1)
 (True, 1.4)
 >>> [round(t.h, 1) for t in cal.tests]
-[26.8, 26.0, 10.0, 9.8]
+[30.1, 29.3, 11.3, 10.4]
 """
 
 from __future__ import annotations
@@ -60,6 +63,18 @@ SUPPORT_FACTOR = 10.0
 def default_lag(n: int) -> int:
     """The Bartlett bandwidth of :func:`long_run_variance` for ``n`` samples."""
     return max(10, min(n // 20, int(4 * n ** (1 / 3))))
+
+
+def inflation_se(bandwidth: int, n: int) -> float:
+    """The relative standard error of a Bartlett long-run variance at ``bandwidth`` from ``n``
+    samples, ``sqrt(4 m / 3 n)``: a lag-window spectral estimate at frequency 0 has the variance
+    ``2 (m / n) f(0)^2`` times the window's ``int k^2 = 2 / 3`` (Priestley 1981, sec. 6.2.4;
+    Andrews 1991).
+
+    >>> round(inflation_se(68, 5000), 3), round(inflation_se(250, 5000), 3)
+    (0.135, 0.258)
+    """
+    return math.sqrt(4.0 * bandwidth / (3.0 * n))
 
 
 def long_run_variance(x: np.ndarray, max_lag: int | None = None) -> float:
@@ -251,7 +266,7 @@ def calibrate(
     Each threshold is the largest of: Siegmund's with the long-run variance, the bootstrap's
     (the simulation only ever raises a threshold: with few simulated alarms it cannot lower one
     safely), each then raised by what keeps the ARL at its target when the innovation variance
-    is one standard error larger than its training estimate.
+    and the inflation are each one standard error larger than their training estimates.
     """
     z = np.asarray(z, float)
     n = len(z)
@@ -278,6 +293,8 @@ def calibrate(
     tau = long_run_variance(z * z) / max(float(np.var(z * z)), 1e-12)
     se = math.sqrt(2.0 * max(tau, 1.0) / n)
     out, mc = [], {}
+    # the inflation is estimated too: its error is the Bartlett estimate's at its bandwidth
+    rse = {name: inflation_se(m_, n) for name, m_ in lags.items()}
     for t in tests:
         h1 = sequential.siegmund_threshold(share / MC_FACTOR, t.drift, t.spread, t.omega)
         hits = bootstrap_alarms(t.increments(z), starts, min(block, n), m, h1, limit=MC_MAX_ALARMS)
@@ -285,15 +302,16 @@ def calibrate(
         arl1 = m / max(len(hits), 0.5) if len(hits) < MC_MAX_ALARMS else (hits[-1] + 1) / len(hits)
         mc[t.name] = arl1
         h = max(t.h, h1 + (math.log(share) - math.log(arl1)) / t.omega)
-        robust = sequential.siegmund_threshold(share, *moments_at(t, 1.0 + se))
+        robust = sequential.siegmund_threshold(share, *moments_at(t, 1.0 + se, 1.0 + rse[t.name]))
         out.append(t.with_threshold(h + max(robust - t.h, 0.0)))
     tests = tuple(out)
-    worst = 1.0 / sum(1.0 / _arl_at(t, 1.0 + 2.0 * se) for t in tests)
+    worst = 1.0 / sum(1.0 / _arl_at(t, 1.0 + 2.0 * se, 1.0 + 2.0 * rse[t.name]) for t in tests)
     reasons = []
     if worst < arl0 / SUPPORT_FACTOR:
         reasons.append(
             f"{n} training samples cannot support arl0={arl0:g}: the innovation variance is known to "
-            f"+-{100 * se:.1f} % (1 s.e.), and 2 s.e. too low would give an ARL of {worst:.0f} samples"
+            f"+-{100 * se:.1f} % and the inflation to +-{100 * max(rse.values()):.0f} % (1 s.e.), "
+            f"and 2 s.e. too low would give an ARL of {worst:.0f} samples"
         )
     if uncovered:
         name, need = max(uncovered.items(), key=lambda item: item[1])
@@ -310,13 +328,25 @@ def calibrate(
         supported,
         reason,
         worst,
-        {"block": block, "bootstrap_samples": m, "variance_se": se, "bandwidth": lags},
+        {
+            "block": block,
+            "bootstrap_samples": m,
+            "variance_se": se,
+            "bandwidth": lags,
+            "inflation_se": rse,
+        },
     )
 
 
-def moments_at(t: sequential.Cusum, factor: float) -> tuple[float, float, float]:
+def moments_at(
+    t: sequential.Cusum, factor: float, inflation: float = 1.0
+) -> tuple[float, float, float]:
     """Drift, spread and adjustment coefficient of a test's increments when the innovations'
-    variance is ``factor`` times the one they were normalised by (the inflation kept)."""
+    variance is ``factor`` times the one they were normalised by and their inflation
+    ``inflation`` times the one measured."""
+    if inflation != 1.0:
+        drift, spread, omega = moments_at(t, factor)
+        return drift, spread * math.sqrt(inflation), omega / inflation
     f_corr = (t.spread / sequential.white_moments(t.kind, t.sign, t.design)[1]) ** 2
     if t.kind == "mean":
         return t.drift, t.spread * math.sqrt(factor), t.omega / factor
@@ -336,9 +366,10 @@ def moments_at(t: sequential.Cusum, factor: float) -> tuple[float, float, float]
     return drift, t.spread * factor, omega / f_corr
 
 
-def _arl_at(t: sequential.Cusum, factor: float) -> float:
-    """Siegmund's ARL of a test at its threshold when the innovation variance is ``factor``."""
-    drift, spread, omega = moments_at(t, factor)
+def _arl_at(t: sequential.Cusum, factor: float, inflation: float = 1.0) -> float:
+    """Siegmund's ARL of a test at its threshold when the innovation variance is ``factor`` and
+    the inflation ``inflation`` times the estimates (:func:`moments_at`)."""
+    drift, spread, omega = moments_at(t, factor, inflation)
     if drift >= 0:
         # no negative drift left: the statistic climbs to h at about the drift's pace
         return t.h / max(drift, 1e-12)

@@ -276,9 +276,11 @@ def gain_of(model: ArarxModel, u: np.ndarray, y: np.ndarray) -> Gain:
         if float(weights @ np.asarray(arx.a)) <= 0.0:  # no integrator of a stable A'(q)
             return Gain("undetermined", math.nan, math.inf, a1, se_a1)
     gain, se, grad = _ratio(model, psi, e, gram, cov, c, weights)
-    external = math.sqrt(max(float(grad @ iv_cov @ grad), 0.0))
-    if not math.isfinite(external):
-        external = math.inf
+    external = (
+        math.sqrt(max(float(grad @ iv_cov @ grad), 0.0))
+        if np.all(np.isfinite(iv_cov))
+        else math.inf
+    )
     return replace(Gain(kind, gain, max(se, external), a1, se_a1), external_se=external)
 
 
