@@ -76,6 +76,25 @@ def test_a_slow_part_of_the_innovations_is_measured_over_the_cusums_excursion():
     assert _combined_arl(calibrated.tests, _slow(1_000_000, 0.995, 0.1, 2)) > 0.7 * target
 
 
+def test_the_inflations_own_error_is_in_the_thresholds(monkeypatch):
+    # docs/method.md, "The inflation's own error": twelve training records of the same slow
+    # process, each calibrated; the mean tests' inflation, at the bandwidths of 700-1,000
+    # samples they need, is known to 22-26 %, and without that error in the thresholds 4 of the
+    # 9 supported records' ARLs fell short of the target (0.71-0.91 of it); with it every one
+    # holds
+    target = 20_000.0
+    fresh = _slow(1_000_000, 0.99, 0.1, 999)
+
+    def arls() -> list[float]:
+        cals = [cal.calibrate(_slow(20_000, 0.99, 0.1, 100 + s), target, seed=0) for s in range(12)]
+        return [_combined_arl(c.tests, fresh) / target for c in cals if c.supported]
+
+    held = arls()
+    assert len(held) >= 6 and min(held) > 0.9
+    monkeypatch.setattr(cal, "inflation_se", lambda bandwidth, n: 0.0)
+    assert sum(a < 0.9 for a in arls()) >= 2
+
+
 def test_a_record_too_short_for_the_innovations_correlation_cannot_support_its_arl():
     c = cal.calibrate(_slow(5000, 0.999, 0.05, 1), 2000.0, seed=0)
     assert not c.supported
