@@ -294,7 +294,7 @@ def calibrate(
     se = math.sqrt(2.0 * max(tau, 1.0) / n)
     out, mc = [], {}
     # the inflation is estimated too: its error is the Bartlett estimate's at its bandwidth
-    rse = {name: inflation_se(m_, n) for name, m_ in lags.items()}
+    rse = {name: inflation_se(lag, n) for name, lag in lags.items()}
     for t in tests:
         h1 = sequential.siegmund_threshold(share / MC_FACTOR, t.drift, t.spread, t.omega)
         hits = bootstrap_alarms(t.increments(z), starts, min(block, n), m, h1, limit=MC_MAX_ALARMS)
