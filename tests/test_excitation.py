@@ -3,6 +3,7 @@ that says it cannot tell a change of gain from its own model's error instead of 
 
 from __future__ import annotations
 
+import math
 from dataclasses import replace
 
 import numpy as np
@@ -282,3 +283,14 @@ def test_a_loop_held_at_one_set_point_does_not_take_its_feedback_for_its_gain(mo
     gain = r.status()["params"]["gain"]
     assert gain["identified"] is True and not 1.0 < gain["gain"] < 3.0
     assert len(events) > 3
+
+
+def test_a_model_without_dead_time_has_its_gain_checked_too():
+    # nk = 0 (the registry allows it): the closed loop's response to x then starts at its own
+    # sample, and the instruments are the open loop's regressors
+    rng = np.random.default_rng(5)
+    u = np.repeat(rng.normal(size=101), 50)[:5000]
+    y = lfilter([0.2], [1.0, -0.9], u) + 0.05 * rng.normal(size=5000)
+    g = gain_of(identify_ararx(u, y, na=1, nb=1, nk=0, nd=0), u, y)
+    assert g.identified and g.gain == pytest.approx(2.0, rel=0.05)
+    assert math.isfinite(g.external_se) and g.external_se <= g.standard_error

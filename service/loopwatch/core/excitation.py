@@ -333,12 +333,14 @@ def _instrumental_covariance(
     b = np.r_[np.zeros(arx.nk), arx.b]
     # u = A x / (A (1 - F) - B G), y = B x / (the same)
     den = _polysub(np.convolve(a, one_minus_f), np.convolve(b, g))
+    if den[0] == 0.0:  # nk = 0 and a controller acting on y(t): an algebraic loop
+        return infinite
     # any instruments uncorrelated with the noise are valid: a slightly unstable fitted loop
     # (an integrating controller's slow mode a hair outside) only weights the record's end
     with np.errstate(all="ignore"):
         ux, yx = lfilter(a, den, x), lfilter(b, den, x)
         z = filtered_directions(model, whiten(model.d, ux), whiten(model.d, yx))
-        if not np.all(np.isfinite(z)) or np.max(np.abs(z)) > 1e100:
+        if not np.all(np.isfinite(z)):
             return infinite
         scale = np.max(np.abs(z), axis=0)
     z = z / np.where(scale > 0, scale, 1.0)
