@@ -353,7 +353,12 @@ def test_back_from_a_lost_router_a_daemon_takes_a_dead_holders_loops_only_after_
 
         theirs = wait_for(settled, 30, "the loops split between d1 and d2")
         stop_process(procs["router"])
-        wait_for(lambda: _last(logs["d1"], "router_lost"), 10, "d1 sees its router gone")
+        try:
+            wait_for(lambda: _last(logs["d1"], "router_lost"), 10, "d1 sees its router gone")
+        except AssertionError as exc:
+            # seen once in CI (session 16) and not reproduced: keep d1's own account of it
+            events = [(e["ts"], e["event"]) for e in log_events(logs["d1"])]
+            raise AssertionError(f"{exc}; d1's last events: {events[-12:]}") from None
         procs["d2"].send_signal(signal.SIGKILL)
         procs["d2"].wait(timeout=5)
         procs["router"] = spawn_router(port)
