@@ -28,6 +28,11 @@ def _first_order(n, seed, step_std=1.0, a=0.9, b=0.2, d=(-0.7,)):
     return u, y
 
 
+def _no_instruments(model, u, y, psi):
+    """The gain check as it was before the closed-loop instruments (a zero covariance)."""
+    return np.zeros((len(psi[0]),) * 2)
+
+
 def test_the_gains_standard_error_is_the_spread_of_its_estimates():
     gains, errors = [], []
     for seed in range(120):
@@ -54,14 +59,13 @@ def test_a_gain_resting_on_a_wrong_structure_is_not_identified_by_its_jackknife(
     g = gain_of(m, tr.u, tr.y)
     assert g.gain == pytest.approx(0.72, abs=0.05) and not g.identified
     assert g.relative_se > 2 * MAX_GAIN_SE
-    no_iv = lambda model, u, y, psi: np.zeros((len(psi[0]),) * 2)  # noqa: E731
     with monkeypatch.context() as mp:  # the delta method alone
         mp.setattr(excitation, "_jackknife", lambda *args: 0.0)
-        mp.setattr(excitation, "_instrumental_covariance", no_iv)
+        mp.setattr(excitation, "_instrumental_covariance", _no_instruments)
         alone = gain_of(m, tr.u, tr.y)
     assert alone.identified and alone.relative_se < MAX_GAIN_SE
     with monkeypatch.context() as mp:  # the jackknife alone
-        mp.setattr(excitation, "_instrumental_covariance", no_iv)
+        mp.setattr(excitation, "_instrumental_covariance", _no_instruments)
         assert not gain_of(m, tr.u, tr.y).identified
     # and on a well-excited record the jackknife agrees with the delta method
     u, y = _first_order(5000, 2)
@@ -276,9 +280,7 @@ def test_a_loop_held_at_one_set_point_does_not_take_its_feedback_for_its_gain(mo
     assert "the loop's feedback explains all of its input" in r.status()["reason"]
     assert events == []
     with monkeypatch.context() as mp:  # without the instruments
-        mp.setattr(
-            excitation, "_instrumental_covariance", lambda m, u, y, p: np.zeros((len(p[0]),) * 2)
-        )
+        mp.setattr(excitation, "_instrumental_covariance", _no_instruments)
         r, events = run()
     gain = r.status()["params"]["gain"]
     assert gain["identified"] is True and not 1.0 < gain["gain"] < 3.0

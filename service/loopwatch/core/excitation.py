@@ -68,6 +68,7 @@ from dataclasses import dataclass, replace
 from typing import Any
 
 import numpy as np
+from numpy.polynomial import polynomial as P
 from scipy.signal import lfilter
 
 from loopwatch.core.local import filtered_directions, score_directions
@@ -266,7 +267,6 @@ def gain_of(model: ArarxModel, u: np.ndarray, y: np.ndarray) -> Gain:
     ones_a = np.r_[np.ones(na), np.zeros(len(arx.b))]
     se_a1 = math.sqrt(max(float(ones_a @ cov @ ones_a), 0.0))
     e = model.innovations(u, y)
-    iv_cov = _instrumental_covariance(model, u, y, psi)
     if abs(a1) > 2.0 * se_a1:
         kind, c, weights = "static", 1.0, np.ones(na)
     else:
@@ -276,6 +276,7 @@ def gain_of(model: ArarxModel, u: np.ndarray, y: np.ndarray) -> Gain:
         if float(weights @ np.asarray(arx.a)) <= 0.0:  # no integrator of a stable A'(q)
             return Gain("undetermined", math.nan, math.inf, a1, se_a1)
     gain, se, grad = _ratio(model, psi, e, gram, cov, c, weights)
+    iv_cov = _instrumental_covariance(model, u, y, psi)
     external = (
         math.sqrt(max(float(grad @ iv_cov @ grad), 0.0))
         if np.all(np.isfinite(iv_cov))
@@ -331,8 +332,9 @@ def _instrumental_covariance(
         return infinite
     a = np.r_[1.0, arx.a]
     b = np.r_[np.zeros(arx.nk), arx.b]
-    # u = A x / (A (1 - F) - B G), y = B x / (the same)
-    den = _polysub(np.convolve(a, one_minus_f), np.convolve(b, g))
+    # u = A x / (A (1 - F) - B G), y = B x / (the same); lag polynomials are numpy's ascending
+    # power series in q^-1
+    den = P.polysub(P.polymul(a, one_minus_f), P.polymul(b, g))
     if den[0] == 0.0:  # nk = 0 and a controller acting on y(t): an algebraic loop
         return infinite
     # any instruments uncorrelated with the noise are valid: a slightly unstable fitted loop
@@ -350,14 +352,6 @@ def _instrumental_covariance(
         return infinite
     cov: np.ndarray = model.sigma2 * inv @ (z.T @ z) @ inv.T
     return cov
-
-
-def _polysub(p: np.ndarray, q: np.ndarray) -> np.ndarray:
-    """``p - q`` for polynomials in ``q^-1`` (coefficients from lag 0)."""
-    out = np.zeros(max(len(p), len(q)))
-    out[: len(p)] += p
-    out[: len(q)] -= q
-    return out
 
 
 def _ratio(
