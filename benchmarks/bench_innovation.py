@@ -14,7 +14,9 @@ Targets (issue 11):
 All on the loop in regulation (``sim.regulation.regulating_fopdt``), whose selected structure is
 reported, and the fit also on ``loopwatch-plant``'s FOPDT under its square wave
 (``sim.plants.fopdt``, ``fit_plain_fopdt``), whose poorly whitened innovations make the
-calibration's bootstrap alarm often; ``update`` also on a model with a 40-sample dead time (the kernel's ring path).
+calibration's bootstrap alarm often, and on the loop with a slow load (pole 0.99,
+``fit_slow_load``), whose noise order is long; ``update`` also on a model with a 40-sample dead
+time (the kernel's ring path) and one with a noise order of 40.
 ``--input`` gives the undermodelling term's form (default ``level``, the spec's).
 
     python benchmarks/bench_innovation.py            # ~1 min
@@ -124,7 +126,15 @@ def bench_fit(repeats: int, change: bool, plant: str = "regulating") -> dict:
     from loopwatch.sim.plants import fopdt
     from loopwatch.sim.regulation import regulating_fopdt
 
-    make = regulating_fopdt if plant == "regulating" else fopdt
+    makers = {
+        "regulating": regulating_fopdt,
+        "plain": fopdt,
+        # the load pole 0.99: a noise order of 20-60 (core.noise.select_noise_order)
+        "slow_load": lambda seed: regulating_fopdt(
+            seed=seed, load_pole=0.99, load_std=0.032 * 0.0199**0.5
+        ),
+    }
+    make = makers[plant]
     records = [make(seed=100 + r).run(5000) for r in range(repeats)]
     times = []
     for tr in records:
@@ -165,11 +175,16 @@ def main(argv=None) -> int:
         "update": {
             "auto": bench_update(None, n_up, r_up, change),
             "dead_time_40": bench_update({"na": 1, "nb": 2, "nk": 40, "nd": 4}, n_up, r_up, change),
+            # a slow load's whitening: 40 lags in the innovation and in u_f
+            "noise_order_40": bench_update(
+                {"na": 1, "nb": 1, "nk": 5, "nd": 40}, n_up, r_up, change
+            ),
         },
         "process": bench_process(n_pr, r_pr, change),
         "fit": bench_fit(r_fit, change),
         # loopwatch-plant's FOPDT under a square wave: innovations that cross often
         "fit_plain_fopdt": bench_fit(r_fit, change, "plain"),
+        "fit_slow_load": bench_fit(r_fit, change, "slow_load"),
     }
     result["load_average_end"] = load_average()
     result["seconds"] = time.perf_counter() - started

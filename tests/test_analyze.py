@@ -160,6 +160,25 @@ def test_auto_orders_are_chosen_and_reported(method, tmp_path, capsys):
     assert "structure chosen: na=2 nb=1 nk=6" in err and "best candidates: delay" in err
 
 
+def test_a_raised_or_refused_noise_order_is_explained_in_the_summary():
+    from loopwatch.commands.analyze import structure_line
+    from loopwatch.core.structure import select
+    from loopwatch.sim.regulation import regulating_fopdt
+
+    tr = regulating_fopdt(seed=3, load_pole=0.99, load_std=0.032 * 0.0199**0.5).run(10_000)
+    s = select(tr.u, tr.y)
+    assert s.nd > s.bic_noise_order
+    line = structure_line(s.as_dict())
+    assert f"noise order {s.nd}, raised from BIC's {s.bic_noise_order} until white" in line
+    assert "noise_order_whiteness" in line
+    refused = {**s.as_dict(), "nd": s.bic_noise_order}
+    refused["criteria"] = {**s.criteria, "noise_order_refused": {"order": s.nd, "pole": 0.9971}}
+    line = structure_line(refused)
+    assert (
+        f"(noise order {s.bic_noise_order}; order {s.nd} refused: a noise pole of 0.9971)" in line
+    )
+
+
 def test_a_cusum_record_that_does_not_identify_the_gain_says_so_and_raises_nothing(
     tmp_path, capsys
 ):

@@ -102,6 +102,21 @@ def test_a_record_too_short_for_the_innovations_correlation_cannot_support_its_a
     assert c.params["bandwidth"]["mean_up"] == 250  # n / 20, short of the excursion
 
 
+def test_a_disturbance_slower_than_the_record_is_refused_though_the_innovations_are_white():
+    # a long noise model whitens what 5,000 samples show of a slow load; what a short one
+    # leaves of it says the record is too short for the load
+    z = _ma1(5000, 0.0, 4)
+    slow = _slow(5000, 0.999, 0.05, 1)
+    assert cal.calibrate(z, 2000.0, seed=0).supported
+    c = cal.calibrate(z, 2000.0, seed=0, disturbance=slow)
+    assert not c.supported
+    assert "5000 training samples are too few for the load disturbance" in c.reason
+    assert set(c.params["disturbance_excursion"]) == {"mean_up", "mean_down"}
+    # a disturbance the record holds many times over says nothing against it
+    quick = cal.calibrate(z, 2000.0, seed=0, disturbance=_ma1(5000, 0.3, 5))
+    assert quick.supported and quick.params["disturbance_excursion"] == {}
+
+
 def test_a_short_record_cannot_support_a_long_arl():
     c = cal.calibrate(_ma1(300, 0.3, 3), 1e7, seed=0)
     assert not c.supported

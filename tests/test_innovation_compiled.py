@@ -199,8 +199,9 @@ def test_a_batch_with_a_non_finite_sample_is_refused_whole():
         {"na": 1, "nb": 2, "nk": 10, "nd": 2},  # one more: the ring
         {"na": 3, "nb": 3, "nk": 0, "nd": 0},  # no filter, the current input, three of each
         {"na": 2, "nb": 1, "nk": 60, "nd": 6},  # the dead time's bound, a long filter
+        {"na": 1, "nb": 1, "nk": 5, "nd": 60},  # the noise order's bound: a slow load's
     ],
-    ids=["named-edge", "ring-edge", "nk0-nd0", "nk60-nd6"],
+    ids=["named-edge", "ring-edge", "nk0-nd0", "nk60-nd6", "nk5-nd60"],
 )
 def test_the_kernels_agree_at_the_layouts_edges(structure):
     train, u, y, tested = _record(35)

@@ -4,7 +4,10 @@ import numpy as np
 import pytest
 from scipy.signal import lfilter
 
+from loopwatch.core.calibration import long_run_variance
+from loopwatch.core.innovation import InnovationMonitor
 from loopwatch.core.noise import (
+    MAX_NOISE_POLE,
     ArarxModel,
     fit_ar,
     identify_ararx,
@@ -12,7 +15,9 @@ from loopwatch.core.noise import (
     select_noise_order,
     whiten,
 )
+from loopwatch.core.structure import select
 from loopwatch.core.undermodelling import lagged_energy, weights
+from loopwatch.sim.regulation import regulating_fopdt
 
 
 def _ararx_record(n, d=(-0.8,), seed=0, a=0.9, b=0.2):
@@ -39,10 +44,80 @@ def test_gls_recovers_process_and_noise_where_least_squares_is_biased():
 def test_bic_picks_the_true_ar_order():
     rng = np.random.default_rng(4)
     x = lfilter([1.0], [1.0, -1.2, 0.5], rng.normal(size=20_000))
-    order, bic = select_noise_order(x, 8)
+    order, bic, _, _ = select_noise_order(x, 8)
     assert order == 2 and set(bic) == set(range(9))
     d, s2 = fit_ar(x, 2)
     assert d == pytest.approx([-1.2, 0.5], abs=0.02) and s2 == pytest.approx(1.0, rel=0.03)
+
+
+def _slow_load_equation_error(n, pole, seed):
+    """A regulating loop's equation error: (1 - 0.95 q^-1) (AR(1) load + measurement noise)."""
+    rng = np.random.default_rng(seed)
+    load = lfilter([1.0], [1.0, -pole], 0.032 * np.sqrt(1 - pole**2) * rng.normal(size=n))
+    return lfilter([1.0, -0.95], [1.0], load + 0.02 * rng.normal(size=n))
+
+
+def test_the_noise_order_is_raised_until_a_slow_load_is_white():
+    eps = _slow_load_equation_error(10_000, 0.99, 0)
+    order, bic, ratios, held_out = select_noise_order(eps)
+    short = min(bic, key=bic.__getitem__)
+    assert short <= 10 < order <= 60
+    limit = 1.0 + 2.0 * np.sqrt(4.0 * 497 / (3.0 * 9940))  # bandwidth n / 20 of 9,940 samples
+    assert ratios[short] > 2.0 and ratios[order] <= limit
+    assert all(ratios[p] > limit for p in ratios if p < order)
+    # in a fresh record of the same load the long model's innovations are white at low
+    # frequencies too, BIC's are not
+    fresh = _slow_load_equation_error(100_000, 0.99, 1)
+    lrv = {p: long_run_variance(whiten(fit_ar(eps, p)[0], fresh), 500) for p in (short, order)}
+    var = {p: np.var(whiten(fit_ar(eps, p)[0], fresh)) for p in (short, order)}
+    assert lrv[order] / var[order] < 1.5 < 2.0 < lrv[short] / var[short]
+
+
+def test_a_correlation_the_held_out_part_does_not_show_keeps_bics_order():
+    # the default regulating loop: a few set-point steps' transients correlate the training's
+    # equation error over hundreds of samples, and the last 30 % of the record is white
+    tr = regulating_fopdt(seed=1000).run(5000)
+    s = select(tr.u, tr.y)
+    limit = 1.0 + 2.0 * np.sqrt(4.0 / 60.0)  # two standard errors at a twentieth of the record
+    assert s.criteria["noise_order_whiteness"][str(s.bic_noise_order)] > 2.0 > limit
+    assert s.criteria["noise_order_held_out"] < limit
+    assert s.nd == s.bic_noise_order
+
+
+def test_an_order_at_the_stability_limit_is_not_a_candidate():
+    eps = _slow_load_equation_error(20_000, 0.999, 2)
+    order, bic, ratios, _ = select_noise_order(eps)
+    short = min(bic, key=bic.__getitem__)
+    for p in ratios:
+        if p > short:
+            assert np.max(np.abs(noise_poles(fit_ar(eps, p, start=60)[0]))) < MAX_NOISE_POLE
+    assert order in ratios
+
+
+def _wander(seed, n):
+    return regulating_fopdt(seed=seed, load_pole=0.998, load_std=0.003).run(n)
+
+
+def test_a_load_slower_than_the_record_leaves_the_loop_unsupported_not_whitened_away():
+    # 5,000 samples hold 10 of the load's time constants: the long noise model whitens what
+    # they show, and what BIC's order leaves of the load says that is too little
+    tr = _wander(1090, 5000)
+    mon = InnovationMonitor.fit(tr.u, tr.y, arl0=604_800, score=False)
+    assert mon.structure.nd > 10 >= mon.structure.bic_noise_order
+    assert not mon.supported
+    assert "training samples are too few for the load disturbance" in mon.reason
+    assert mon.calibration.params["disturbance_excursion"]
+
+
+def test_a_raised_noise_order_at_the_stability_limit_falls_back_to_bics_and_says_so():
+    tr = _wander(1092, 10_000)
+    mon = InnovationMonitor.fit(tr.u, tr.y, arl0=604_800, score=False)
+    s = mon.structure
+    refused = s.criteria["noise_order_refused"]
+    assert refused["order"] > s.nd == s.bic_noise_order == len(mon.model.d)
+    assert refused["pole"] >= MAX_NOISE_POLE
+    assert np.max(np.abs(noise_poles(mon.model.d))) < MAX_NOISE_POLE
+    assert not mon.supported and "too few for the innovations' correlation" in mon.reason
 
 
 def test_unstable_noise_filter_is_refused_with_the_reason():

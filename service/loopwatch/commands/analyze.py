@@ -262,11 +262,25 @@ def first_alarm(samples: Samples, stop: int, first: np.ndarray) -> str:
 
 def structure_line(chosen: dict) -> str:
     """The summary's line for orders chosen on the training data: the choice and the best few
-    candidates of each search (its criterion values, lower is better)."""
-    best = {k: sorted(v.items(), key=lambda kv: kv[1])[:3] for k, v in chosen["criteria"].items()}
+    candidates of each search (its criterion values, lower is better), and where the noise
+    order is not BIC's, why (``core.noise.select_noise_order``)."""
+    criteria = dict(chosen["criteria"])
+    refused = criteria.pop("noise_order_refused", None)
+    best = {
+        k: sorted(v.items(), key=lambda kv: kv[1])[:3]
+        for k, v in criteria.items()
+        if isinstance(v, dict)
+    }
+    bic = criteria.get("noise_order_bic")
+    short = int(min(bic, key=bic.__getitem__)) if bic else chosen["nd"]
+    noise = f"noise order {chosen['nd']}"
+    if short != chosen["nd"]:
+        noise += f", raised from BIC's {short} until white at low frequencies"
+    if refused:
+        noise += f"; order {refused['order']} refused: a noise pole of {refused['pole']}"
     return (
         f"  structure chosen: na={chosen['na']} nb={chosen['nb']} "
-        f"nk={chosen['nk']} (noise order {chosen['nd']}); best candidates: "
+        f"nk={chosen['nk']} ({noise}); best candidates: "
         + "; ".join(f"{k} " + ", ".join(f"{c}={v:.1f}" for c, v in b) for k, b in best.items() if b)
     )
 

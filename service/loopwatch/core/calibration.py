@@ -260,8 +260,16 @@ def calibrate(
     ratio: float = 2.0,
     block: int | None = None,
     seed: int = 0,
+    disturbance: np.ndarray | None = None,
 ) -> Calibration:
     """Thresholds for a combined ARL0 of ``arl0`` from normalised training innovations ``z``.
+
+    ``disturbance``: the equation error whitened by a short noise model (BIC's order, where a
+    longer one whitens ``z``), standardised. What is left in it says how slow the disturbance
+    is, and a long noise model's estimate whitens the disturbance only as far as the record
+    shows it: where the mean CUSUMs' excursions on it are longer than ``n / 20`` samples, the
+    record is too short for the disturbance (``docs/method.md``, "Slow loads: the noise
+    order").
 
     Each threshold is the largest of: Siegmund's with the long-run variance, the bootstrap's
     (the simulation only ever raises a threshold: with few simulated alarms it cannot lower one
@@ -283,6 +291,14 @@ def calibrate(
         inflation[t.name], lags[t.name], need = excursion_inflation(t.increments(z), t, share)
         if need > lags[t.name]:
             uncovered[t.name] = need
+    slow = {}
+    if disturbance is not None:
+        shown: Floats = np.asarray(disturbance, float)
+        for t in white:
+            if t.kind == "mean":
+                _, lag, need = excursion_inflation(t.increments(shown), t, share)
+                if need > lag:
+                    slow[t.name] = (need, lag)
     tests = sequential.design(arl0, shift=shift, ratio=ratio, inflation=inflation)
     # blocks as long as the longest excursion, so that the bootstrap keeps its correlation
     block = block or max(20, int(round(n ** (1 / 3))) * 4, *lags.values())
@@ -320,6 +336,14 @@ def calibrate(
             f"CUSUM's excursions last about {need} samples, and {n} samples measure their "
             f"variance over {lags[name]} at most"
         )
+    if slow:
+        name, (need, lag) = max(slow.items(), key=lambda item: item[1][0])
+        reasons.append(
+            f"{len(disturbance) if disturbance is not None else n} training samples are too few "
+            f"for the load disturbance: where a short noise model leaves it, the {name} "
+            f"CUSUM's excursions last about {need} samples, and the record measures their "
+            f"variance over {lag} at most"
+        )
     supported, reason = not reasons, "; ".join(reasons)
     return Calibration(
         tests,
@@ -334,6 +358,7 @@ def calibrate(
             "variance_se": se,
             "bandwidth": lags,
             "inflation_se": rse,
+            "disturbance_excursion": {name: need for name, (need, _) in slow.items()},
         },
     )
 

@@ -26,7 +26,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any
 
 import numpy as np
@@ -39,7 +39,7 @@ from loopwatch.core.estimation import NoiseEstimate, estimate
 from loopwatch.core.excitation import Gain, gain_of
 from loopwatch.core.local import ScoreTest
 from loopwatch.core.model import ArxModel
-from loopwatch.core.noise import ArarxModel, identify_ararx, whiten
+from loopwatch.core.noise import ArarxModel, UnstableNoiseModel, fit_ar, identify_ararx, whiten
 from loopwatch.core.structure import Structure, select
 from loopwatch.core.undermodelling import lagged_energy, lagged_energy_by_pieces
 from loopwatch.spec.loop import MAX_DELAY
@@ -188,7 +188,17 @@ class InnovationMonitor:
                 int(structure["nd"]),
             )
         s = structure or select(u, y, max_delay=max_delay)
-        model = identify_ararx(u, y, na=s.na, nb=s.nb, nk=s.nk, nd=s.nd, u0=u0, y0=y0)
+        try:
+            model = identify_ararx(u, y, na=s.na, nb=s.nb, nk=s.nk, nd=s.nd, u0=u0, y0=y0)
+        except UnstableNoiseModel as exc:
+            # the raised order's GLS fit went to the stability limit: BIC's order, and the
+            # structure says so (the record's slow load is then the calibration's to judge)
+            short = s.bic_noise_order
+            if short is None or short >= s.nd:
+                raise
+            model = identify_ararx(u, y, na=s.na, nb=s.nb, nk=s.nk, nd=short, u0=u0, y0=y0)
+            refused = {"order": s.nd, "pole": round(exc.pole, 4)}
+            s = replace(s, nd=short, criteria={**s.criteria, "noise_order_refused": refused})
         e = model.innovations(u, y)
         uf = whiten(model.d, u - model.arx.u0)
         skip = max(0, lags - model.arx.lag)
@@ -197,7 +207,9 @@ class InnovationMonitor:
         changes = change_energy(uf, lags, model)[skip:]
         z = e[skip:] / np.sqrt(var)
         share = (N_TESTS if score else len(sequential.TESTS)) * arl0
-        calib = cal.calibrate(z, share / len(sequential.TESTS), seed=seed)
+        calib = cal.calibrate(
+            z, share / len(sequential.TESTS), seed=seed, disturbance=_short_whitened(s, model, u, y)
+        )
         test = ScoreTest.fit(model, u, y, block=block, arl0=share) if score else None
         return cls(
             s,
@@ -457,3 +469,18 @@ def _variance(
     np.multiply(var, noise.alpha, out=var)
     var += noise.sigma_w2
     return var
+
+
+def _short_whitened(structure: Structure, model: ArarxModel, u: Floats, y: Floats) -> Floats | None:
+    """The equation error whitened by BIC's noise order, standardised, where the structure
+    raised the order beyond it (:func:`~loopwatch.core.noise.select_noise_order`); else None.
+    The calibration reads from it how slow the disturbance is (``calibrate``'s
+    ``disturbance``)."""
+    short = structure.bic_noise_order
+    if short is None or short >= len(model.d):
+        return None
+    eps = model.arx.residuals(u, y)
+    d, _ = fit_ar(eps, short)
+    e = whiten(d, eps)
+    sd = float(np.std(e))
+    return e / sd if sd > 0 else None

@@ -9,8 +9,8 @@ sec. 16.4-16.5, "cross-validation" with a BIC penalty). The search is greedy, to
 1. the dead time ``nk = 1 .. max_delay`` with ``na = nb = 2`` and a long AR noise model
    (``nd = 4``, so that a coloured equation error does not pull the delay);
 2. ``na = 1 .. 3``, ``nb = 1 .. 3`` at that dead time and the next, ``nd = 4``;
-3. the noise order ``nd`` by BIC on the equation error
-   (:func:`loopwatch.core.noise.select_noise_order`).
+3. the noise order ``nd`` (up to 60) by BIC on the equation error, raised until the
+   innovations are white at low frequencies (:func:`loopwatch.core.noise.select_noise_order`).
 
 A dead time chosen at the bound of the search is refused (the loop's real dead time may be
 longer). All candidates' criterion values are returned, for the status and ``analyze``.
@@ -29,13 +29,14 @@ longer). All candidates' criterion values are returned, for the status and ``ana
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 
-from loopwatch.core.noise import select_noise_order
+from loopwatch.core.noise import MAX_NOISE_ORDER, select_noise_order
 from loopwatch.spec.loop import MAX_DELAY
 
 #: the AR noise order used while the process structure is searched
@@ -49,6 +50,13 @@ class Structure:
     nk: int
     nd: int
     criteria: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def bic_noise_order(self) -> int | None:
+        """BIC's noise order, before the whiteness raised it (None: the structure was given,
+        not selected)."""
+        bic = self.criteria.get("noise_order_bic")
+        return int(min(bic, key=bic.__getitem__)) if bic else None
 
     def as_dict(self) -> dict[str, Any]:
         return {
@@ -211,7 +219,7 @@ def select(
     nk: int | None = None,
     max_delay: int = MAX_DELAY,
     max_order: int = 3,
-    max_noise_order: int = 10,
+    max_noise_order: int = MAX_NOISE_ORDER,
     validation: float = 0.3,
 ) -> Structure:
     """Choose ``na, nb, nk, nd`` on a training record (see the module docstring); an order
@@ -266,7 +274,7 @@ def select(
     na, nb, nk = min(orders, key=orders.__getitem__)
     phi = _columns(ud, yd, na, nb, nk, start)
     theta, *_ = np.linalg.lstsq(phi, yd[start:], rcond=None)
-    nd, bic = select_noise_order(yd[start:] - phi @ theta, max_noise_order)
+    nd, bic, whiteness, held_out = select_noise_order(yd[start:] - phi @ theta, max_noise_order)
     return Structure(
         na,
         nb,
@@ -276,5 +284,7 @@ def select(
             "delay": {str(k): round(v, 2) for k, v in delays.items()},
             "orders": {f"{a},{b},{k}": round(v, 2) for (a, b, k), v in orders.items()},
             "noise_order_bic": {str(k): round(v, 2) for k, v in bic.items()},
+            "noise_order_whiteness": {str(k): round(v, 3) for k, v in whiteness.items()},
+            **({} if math.isnan(held_out) else {"noise_order_held_out": round(held_out, 3)}),
         },
     )
