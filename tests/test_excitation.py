@@ -55,9 +55,12 @@ def test_a_gain_resting_on_a_wrong_structure_is_not_identified_by_its_jackknife(
 
     tr = regulating_fopdt(seed=1037).run(3000)
     s = select(tr.u, tr.y, na=1, nb=1, nk=5)
-    m = identify_ararx(tr.u, tr.y, na=1, nb=1, nk=5, nd=s.nd)
+    # BIC's noise order: the structure raises it to 28 here (a gain of 1.07, refused too)
+    m = identify_ararx(tr.u, tr.y, na=1, nb=1, nk=5, nd=s.bic_noise_order)
     g = gain_of(m, tr.u, tr.y)
     assert g.gain == pytest.approx(0.72, abs=0.05) and not g.identified
+    raised = identify_ararx(tr.u, tr.y, na=1, nb=1, nk=5, nd=s.nd)
+    assert s.nd > s.bic_noise_order and not gain_of(raised, tr.u, tr.y).identified
     assert g.relative_se > 2 * MAX_GAIN_SE
     with monkeypatch.context() as mp:  # the delta method alone
         mp.setattr(excitation, "_jackknife", lambda *args: 0.0)

@@ -291,9 +291,10 @@ def calibrate(
         inflation[t.name], lags[t.name], need = excursion_inflation(t.increments(z), t, share)
         if need > lags[t.name]:
             uncovered[t.name] = need
-    slow = {}
+    slow, shown_n = {}, n
     if disturbance is not None:
         shown: Floats = np.asarray(disturbance, float)
+        shown_n = len(shown)
         for t in white:
             if t.kind == "mean":
                 _, lag, need = excursion_inflation(t.increments(shown), t, share)
@@ -339,8 +340,8 @@ def calibrate(
     if slow:
         name, (need, lag) = max(slow.items(), key=lambda item: item[1][0])
         reasons.append(
-            f"{len(disturbance) if disturbance is not None else n} training samples are too few "
-            f"for the load disturbance: where a short noise model leaves it, the {name} "
+            f"{shown_n} training samples are too few for the load disturbance: where a short "
+            f"noise model leaves it, the {name} "
             f"CUSUM's excursions last about {need} samples, and the record measures their "
             f"variance over {lag} at most"
         )

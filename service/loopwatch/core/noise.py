@@ -158,7 +158,8 @@ def select_noise_order(
     >>> select_noise_order(w, 10)[0]
     0
     """
-    p_max = max(max_order, 0)
+    # at least ten samples a coefficient: a short record's search stops short of the bound
+    p_max = max(0, min(max_order, len(eps) // 10))
     n = len(eps) - p_max
     lagged = _lagged(np.asarray(eps, float), p_max, p_max)
     r = _triangle(lagged)

@@ -179,11 +179,7 @@ class Members(Collaborator):
                     del self._leaving[daemon]
                     self._view.left(daemon)
                 due = self._due is not None and now >= self._due
-            # looked at every pass, not only when a re-placement is due: a router lost just
-            # after a re-placement (its tokens' deletions can come before the session lists no
-            # router) is then seen, and its return starts the grace, when they happen
-            cut = self.cut_off()
-            if due and cut:
+            if due and self.cut_off():
                 continue  # kept due: re-placed once the router is back and the tokens are seen
             if due and self.placement is not None and self.placement.claims_open:
                 with self._lock:
