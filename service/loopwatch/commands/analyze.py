@@ -98,6 +98,7 @@ from loopwatch.commands.inputs import (
 from loopwatch.core.cusum_detector import MEAN_BITS, VARIANCE_BITS, CusumDetector
 from loopwatch.core.detector import Detector
 from loopwatch.core.estimation import EstimationError
+from loopwatch.core.structure import bic_noise_order
 from loopwatch.spec import LoopSpec
 
 FIELDS = (
@@ -271,8 +272,8 @@ def structure_line(chosen: dict) -> str:
         for k, v in criteria.items()
         if isinstance(v, dict)
     }
-    bic = criteria.get("noise_order_bic")
-    short = int(min(bic, key=bic.__getitem__)) if bic else chosen["nd"]
+    short = bic_noise_order(criteria)
+    short = chosen["nd"] if short is None else short
     noise = f"noise order {chosen['nd']}"
     if short != chosen["nd"]:
         noise += f", raised from BIC's {short} until white at low frequencies"

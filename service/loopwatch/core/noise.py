@@ -158,10 +158,11 @@ def select_noise_order(
     >>> select_noise_order(w, 10)[0]
     0
     """
+    eps = np.asarray(eps, float)
     # at least ten samples a coefficient: a short record's search stops short of the bound
     p_max = max(0, min(max_order, len(eps) // 10))
     n = len(eps) - p_max
-    lagged = _lagged(np.asarray(eps, float), p_max, p_max)
+    lagged = _lagged(eps, p_max, p_max)
     r = _triangle(lagged)
     # the residual sum of squares of order p: the last column's squares from row p down
     rss = np.cumsum((r[:, -1] ** 2)[::-1])[::-1]
@@ -181,7 +182,7 @@ def select_noise_order(
         if ratios[p] <= limit:
             return p, bic, ratios, held_out
         if p == best:
-            held_out = _held_out_whiteness(np.asarray(eps, float), best, validation)
+            held_out = _held_out_whiteness(eps, best, validation)
             # the same bound: a twentieth of any length has the same relative error
             if held_out <= limit:
                 return best, bic, ratios, held_out

@@ -55,8 +55,7 @@ class Structure:
     def bic_noise_order(self) -> int | None:
         """BIC's noise order, before the whiteness raised it (None: the structure was given,
         not selected)."""
-        bic = self.criteria.get("noise_order_bic")
-        return int(min(bic, key=bic.__getitem__)) if bic else None
+        return bic_noise_order(self.criteria)
 
     def as_dict(self) -> dict[str, Any]:
         return {
@@ -66,6 +65,12 @@ class Structure:
             "nd": self.nd,
             "criteria": self.criteria,
         }
+
+
+def bic_noise_order(criteria: dict[str, Any]) -> int | None:
+    """BIC's noise order from a structure's ``criteria`` (None: no noise order was selected)."""
+    bic = criteria.get("noise_order_bic")
+    return int(min(bic, key=bic.__getitem__)) if bic else None
 
 
 def _columns(ud: np.ndarray, yd: np.ndarray, na: int, nb: int, nk: int, start: int) -> np.ndarray:
