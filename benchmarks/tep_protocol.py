@@ -17,9 +17,10 @@ protocol, in the same run (docs/method.md, "The TEP under PCA's protocol"):
 
 Each statistic's threshold is then set to its tenth highest value on ``d00_te``; the rates are
 the fraction of each fault run's samples from the onset (row 160) above it. The defaults' own
-threshold (1) is reported beside it.
+threshold (1) is reported beside it, and ``arl0_sweep`` gives every loop without the hold at its
+own thresholds for shorter ARL0s: what a CUSUM's delay costs in false flags.
 
-    python benchmarks/tep_protocol.py > tep_protocol.json     # about ten seconds
+    python benchmarks/tep_protocol.py > tep_protocol.json     # about twenty seconds
 
 Prints one JSON object on stdout.
 """
@@ -44,6 +45,8 @@ ONSET = 160
 #: Russell et al.'s settings
 COMPONENTS = 11
 RANK = 10  # the tenth highest value of the normal testing run
+#: the ARL0s (samples) of the sweep, below the default's 3,360 (a week at 3 minutes)
+SWEEP = (1000, 300, 100, 30)
 
 
 def cusum_ratios(mon: InnovationMonitor, u: np.ndarray, y: np.ndarray) -> dict[bool, np.ndarray]:
@@ -92,10 +95,10 @@ def protocol(stat: dict[str, np.ndarray]) -> dict:
     return {"threshold": threshold, **rates(stat, threshold)}
 
 
-def main() -> int:
-    arl0 = WEEK_S / 180.0
-    train = _tep("d00.dat.gz")
-    runs = {r: _tep(f"{r}.dat.gz") for r in ("d00_te", *FAULTS)}
+def cusum_forms(
+    train: np.ndarray, runs: dict[str, np.ndarray], arl0: float
+) -> tuple[dict[str, dict[str, np.ndarray]], dict]:
+    """The any-loop statistic of each form on each run, with the loops fitted at ``arl0``."""
     forms = {
         f: {r: np.zeros(len(d)) for r, d in runs.items()}
         for f in ("defaults", "all_loops", "all_loops_no_hold")
@@ -109,12 +112,30 @@ def main() -> int:
                 forms[form][r] = np.maximum(forms[form][r], ratio[hold])
             if mon.supported:
                 forms["defaults"][r] = np.maximum(forms["defaults"][r], ratio[True])
-    out: dict = {"arl0": arl0, "components": COMPONENTS, "rank": RANK, "loops": loops}
+    return forms, loops
+
+
+def main() -> int:
+    arl0 = WEEK_S / 180.0
+    train = _tep("d00.dat.gz")
+    runs = {r: _tep(f"{r}.dat.gz") for r in ("d00_te", *FAULTS)}
+    forms, loops = cusum_forms(train, runs, arl0)
+    out: dict = {
+        "arl0": arl0,
+        "components": COMPONENTS,
+        "rank": RANK,
+        "samples_from_onset": len(runs[FAULTS[0]]) - ONSET,
+        "loops": loops,
+    }
     for form, stat in forms.items():
         out[f"cusum_{form}"] = {
             "at_own_thresholds": rates(stat, 1.0),
             "at_protocol": protocol(stat),
         }
+    # a higher false-flag rate for a shorter delay: every loop, no hold, at its own thresholds
+    out["arl0_sweep"] = {
+        f"{a:g}": rates(cusum_forms(train, runs, a)[0]["all_loops_no_hold"], 1.0) for a in SWEEP
+    }
     by_stat = pca(train, runs)
     for s in ("T2", "Q"):
         out[f"pca_{s}"] = {"at_protocol": protocol({r: by_stat[r][s] for r in runs})}

@@ -25,6 +25,9 @@ import pytest
 import zenoh
 
 from loopwatch import wire
+from loopwatch.commands.args import apply_link_timing
+from loopwatch.daemon.logs import EventLog
+from loopwatch.daemon.ownership import assign
 from loopwatch.sim.catalog import registry_entries, registry_yaml
 from loopwatch.testing import StatsLog, client_config, free_port, loop_status, query, wait_for
 from loopwatch.testing.events import alarm_sequence_is_consistent, distinct_events
@@ -383,6 +386,124 @@ def test_back_from_a_lost_router_a_daemon_takes_a_dead_holders_loops_only_after_
     finally:
         for proc in procs.values():
             stop_process(proc)
+
+
+def test_a_client_daemon_whose_router_goes_just_after_a_token_takes_nothing(
+    tmp_path, port, make_daemon
+):
+    """Three client daemons in this process, of a router process, all with a lease of 2 s and a
+    keep-alive every 0.5 s. A lost link deletes the other daemons' tokens a moment before the
+    session stops listing its router, so a client daemon re-places its loops only once its router
+    has stayed listed for ``confirm`` (0.5 s here) after a token went. d3 stops: d1 takes its
+    share of d3's loops that much later. d2 stops; the router freezes (SIGSTOP) as d1 hears of it
+    and is killed 0.25 s later: d1 takes none of d2's loops (it took them 0.1 s after the token
+    before, and then did not see its router go), says ``router_lost``, and takes them once a new
+    router is up (``router_back``), d2 having handed them over as it stopped."""
+    lease, keep_alive = 2.0, 0.5
+
+    def start_router() -> subprocess.Popen:
+        log = tmp_path / f"router-{time.monotonic_ns()}.log"
+        proc = subprocess.Popen(
+            [sys.executable, "-m", "loopwatch.commands.cli", "router", "--listen"]
+            + [f"tcp/127.0.0.1:{port}", "--lease", str(lease), "--keep-alive", str(keep_alive)],
+            stdin=subprocess.DEVNULL,
+            stdout=subprocess.DEVNULL,
+            stderr=open(log, "w"),
+        )
+        wait_for(lambda: proc.poll() is not None or _last(log, "router_started"), 60, "the router")
+        assert proc.poll() is None, log.read_text()
+        return proc
+
+    routers = [start_router()]
+    frozen = threading.Event()
+    try:
+        registry = tmp_path / "registry.yaml"
+        registry.write_text(
+            registry_yaml(registry_entries(DEFS, training_samples=TRAIN, window=100))
+        )
+        logs = {name: tmp_path / f"{name}.log" for name in ("d1", "d2", "d3")}
+        daemons = {}
+        for name, log in logs.items():
+            conf = client_config(port)
+            apply_link_timing(conf, lease=lease, keep_alive=keep_alive, reconnect=0.5)
+            daemons[name] = make_daemon(
+                registry=registry,
+                conf=conf,
+                daemon_id=name,
+                state_dir=tmp_path / f"state-{name}",
+                log=EventLog(name, stream=open(log, "w")),
+            )
+        assert daemons["d1"].members.confirm == keep_alive
+
+        def split() -> dict[str, set[str]] | None:
+            held = {name: _held(log) for name, log in logs.items()}
+            every = sorted(loop for h in held.values() for loop in h)
+            return held if all(held.values()) and every == sorted(LOOPS) else None
+
+        held = wait_for(split, 30, "the loops split among d1, d2 and d3")
+
+        def first(event: str, after: float = 0.0, **fields: str) -> dict | None:
+            return next(
+                (
+                    e
+                    for e in log_events(logs["d1"])
+                    if e["event"] == event
+                    and e["ts"] > after
+                    and all(e.get(k) == v for k, v in fields.items())
+                ),
+                None,
+            )
+
+        def started(since: float) -> dict[str, float]:
+            return {
+                e["loop"]: e["ts"] - since
+                for e in log_events(logs["d1"])
+                if e["event"] == "loop_started" and e["ts"] > since
+            }
+
+        # 1. d3 stops, its router stays: d1 takes its share once the router has stayed listed
+        daemons["d3"].stop()
+        gone = wait_for(lambda: first("daemon_left", peer="d3"), 10, "d1 sees d3 go")["ts"]
+        share = {k for k in held["d3"] if assign(LOOPS, ["d1", "d2"])[k] == "d1"}
+        assert share, held
+        wait_for(lambda: set(started(gone)) >= share, 10, "d3's loops on d1")
+        assert set(started(gone)) == share, (started(gone), share)
+        assert all(keep_alive - 0.05 <= dt <= keep_alive + 1.0 for dt in started(gone).values())
+        mine = _held(logs["d1"])
+
+        # 2. d2 stops; its token's deletion is the router's last word to d1, which lists the
+        # router for 0.25 s more
+        def freeze(sample: zenoh.Sample) -> None:
+            if sample.kind == zenoh.SampleKind.DELETE and not frozen.is_set():
+                routers[0].send_signal(signal.SIGSTOP)
+                frozen.set()
+                threading.Timer(0.25, routers[0].kill).start()
+
+        watch = (
+            daemons["d1"].ctx.session.liveliness().declare_subscriber(wire.daemon_key("d2"), freeze)
+        )
+        try:
+            daemons["d2"].stop()
+            assert frozen.wait(10), "d1 did not hear d2 go"
+            gone = wait_for(lambda: first("daemon_left", peer="d2"), 5, "d1 sees d2 go")["ts"]
+            lost = wait_for(lambda: first("router_lost", after=gone), 5, "d1's router_lost")
+        finally:
+            watch.undeclare()
+        routers[0].wait(timeout=5)
+        time.sleep(keep_alive)  # past the time d1 would have taken them
+        assert started(gone) == {}, started(gone)
+        assert _held(logs["d1"]) == mine
+
+        # 3. a router again: d1, alone now, takes every loop d2 handed over as it stopped
+        routers.append(start_router())
+        back = wait_for(lambda: first("router_back", after=lost["ts"]), 10, "d1 back")["ts"]
+        wait_for(lambda: _held(logs["d1"]) == set(LOOPS), 10, "every loop on d1")
+        assert set(started(back)) == set(LOOPS) - mine, (started(back), mine)
+    finally:
+        if frozen.is_set():
+            routers[0].send_signal(signal.SIGCONT)
+        for router in routers:
+            stop_process(router)
 
 
 def _held(log: Path) -> set[str]:

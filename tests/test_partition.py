@@ -77,8 +77,8 @@ def test_a_silent_partition_is_seen_within_the_lease_on_both_sides(netns, lease)
     assert got["reconnected_s"] <= lease + 0.5 + 1.0, got
 
 
-# -- 2. one daemon cut off from two: both sides run loops (or, if the cut-off client sees its router
-# gone, only the side with the router), and one owner after the heal --------------------------------
+# -- 2. one daemon cut off from two: the side with the router runs its loops, the cut-off client sees
+# its router gone and takes none, and one owner remains after the heal -----------------------------
 
 
 def _daemon(tmp_path: Path, name: str, side, port: int, registry: Path) -> subprocess.Popen:
@@ -207,17 +207,9 @@ def test_a_daemon_cut_off_from_two_gives_its_loops_to_them_then_one_owner_remain
             LEASE_S + 3,
             "a's loops on b1 and b2",
         )
-        # the cut-off daemon takes every loop, as it sees no other daemon (and has no samples);
-        # or, when it sees that its router is gone (zenoh listed the router still, in the silent
-        # cuts measured here), it takes none and says so
-        wait_for(
-            lambda: (
-                _events(tmp_path, "a", "router_lost")
-                or {e["loop"] for e in _events(tmp_path, "a", "loop_started")} >= set(LOOPS)
-            ),
-            LEASE_S + 3,
-            "a running every loop, or a's router_lost",
-        )
+        # the cut-off daemon sees every other daemon go, and its router go a moment later: it
+        # takes none of their loops (it waits a keep-alive interval for its router) and says so
+        wait_for(lambda: _events(tmp_path, "a", "router_lost"), LEASE_S + 3, "a's router_lost")
         # the fault comes during the cut: b1 or b2 raises it on a's loop, and on its own loop
         wait_for(
             lambda: {a["loop"] for _, a in alarms if a["kind"] == "raised"} >= {FAULTY_A, FAULTY_B},
@@ -292,24 +284,21 @@ def test_a_daemon_cut_off_from_two_gives_its_loops_to_them_then_one_owner_remain
                 out[loop][1] = e["ts"]
         return out
 
-    # the other side runs a's loops; a, cut off, takes the others' loops, unless it saw its router
-    # go (then none)
+    # the other side runs a's loops; a, cut off, takes none of the others'
     theirs = {**held("b1"), **held("b2")}
     assert set(theirs) == {loop for loop in LOOPS if OWNER[loop] == "a"}, sorted(theirs)
     taken = held("a")
-    cut_seen = bool(_events(tmp_path, "a", "router_lost"))
-    assert set(taken) == (set() if cut_seen else set(LOOPS) - set(theirs)), sorted(taken)
-    twice = {**theirs, **taken}
-    assert all(end < float("inf") for _, end in twice.values()), twice
-    ended = max(end for _, end in twice.values()) - healed
-    both = {loop: round(end - start, 3) for loop, (start, end) in twice.items()}
+    assert taken == {}, sorted(taken)
+    assert all(end < float("inf") for _, end in theirs.values()), theirs
+    ended = max(end for _, end in theirs.values()) - healed
+    both = {loop: round(end - start, 3) for loop, (start, end) in theirs.items()}
     assert ended <= LEASE_S + 2.0, (ended, both)
     # at the heal the owner of every loop held twice chose between the two states (which one
     # depends on how much of the cut each recovered from the plant's caches)
     rejoined = {
         e["loop"]: e["daemon"] for name in DAEMONS for e in _events(tmp_path, name, "loop_rejoined")
     }
-    assert rejoined == {loop: OWNER[loop] for loop in twice}, rejoined
+    assert rejoined == {loop: OWNER[loop] for loop in theirs}, rejoined
     # no alarm lost, none raised twice under two ids; a re-send keeps its id and says the same
     for loop in (FAULTY_A, FAULTY_B):
         events = distinct_events([a for _, a in alarms if a["loop"] == loop])

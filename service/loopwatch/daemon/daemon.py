@@ -128,12 +128,15 @@ class Daemon:
         self.log = log or EventLog(daemon_id)
         self.ctx = ctx = Context(daemon_id, self.log)
         self.store = store = StateStore(state_dir)
+        # the link lease, in seconds, and its keep-alives (zenoh's defaults: 10 s, 4 a lease)
+        lease = float(_setting(conf, "transport/link/tx/lease", None) or 10_000) / 1000.0
+        keep_alives = int(_setting(conf, "transport/link/tx/keep_alive", None) or 4)
         self.members = Members(
             ctx,
             self.shard,
             client=_setting(conf, "mode", "peer") == "client",
-            # the link lease, in seconds (zenoh's default 10 s)
-            back_grace=float(_setting(conf, "transport/link/tx/lease", None) or 10_000) / 1000.0,
+            lease=lease,
+            keep_alive=lease / keep_alives,
         )
         self.replication = Replication(ctx, store, self.members, wake=self.members.wake)
         self.fitter = Fitter(ctx, publish=lambda h, out: self.publishing.publish(h, out))

@@ -19,6 +19,9 @@ if TYPE_CHECKING:
 
 #: seconds a daemon whose token went still counts, for the final states it published before
 FINAL_STATES_GRACE = 0.1
+#: seconds at most that a client daemon's router must stay listed after a token went before the
+#: loops are re-placed: half the take-over target of 1 s (the keep-alive interval, if shorter)
+CONFIRM_MAX = 0.5
 
 
 class Members(Collaborator):
@@ -28,14 +31,25 @@ class Members(Collaborator):
     """
 
     def __init__(
-        self, ctx: Context, shard: str | None, *, client: bool = False, back_grace: float = 10.0
+        self,
+        ctx: Context,
+        shard: str | None,
+        *,
+        client: bool = False,
+        lease: float = 10.0,
+        keep_alive: float = 2.5,
     ):
         self.ctx = ctx
         self.shard = shard
         self.client = client  # a client daemon's whole network is its router
-        # seconds after the router came back during which no loop is taken from a holder not
-        # seen again yet: a live one reconnects within its lease (its own retries are shorter)
-        self.back_grace = back_grace
+        # the link lease, in seconds. For that long after the router came back no loop is taken
+        # from a holder not seen again yet: a live one reconnects within its lease (its own
+        # retries are shorter)
+        self.lease = lease
+        # a lost link deletes the other daemons' tokens a moment before the session stops listing
+        # the router (milliseconds, more when loaded): for this long after a token went, a client
+        # daemon waits to see whether its router goes too
+        self.confirm = min(keep_alive, CONFIRM_MAX)
         self.placement: Placement | None = None  # set by the daemon: what is re-placed
         self.replication: Replication | None = None  # set by the daemon: copies to apply
         self._view = Membership(ctx.daemon_id, shard)
@@ -48,6 +62,7 @@ class Members(Collaborator):
         self._cut = False  # a client that lost its router: the others' leaving is its own
         self._back_until = 0.0  # until when, after the router came back, copies say who is alive
         self._leaving: dict[str, float] = {}  # daemons whose token went: until when they count
+        self._unconfirmed_until = 0.0  # a client's re-placement waits till then (confirm)
 
     # -- the view ------------------------------------------------------------------------------
 
@@ -141,8 +156,11 @@ class Members(Collaborator):
         if sample.kind == zenoh.SampleKind.DELETE:
             # a moment's grace for the final states it published just before it left: until
             # then it still counts, so that no path takes its loops from older copies
+            now = time.monotonic()
             with self._lock:
-                self._leaving[daemon] = time.monotonic() + FINAL_STATES_GRACE
+                self._leaving[daemon] = now + FINAL_STATES_GRACE
+                if self.client:
+                    self._unconfirmed_until = now + self.confirm
             self.ctx.log.info("daemon_left", peer=daemon)
             self.schedule(FINAL_STATES_GRACE)
         else:
@@ -179,8 +197,13 @@ class Members(Collaborator):
                     del self._leaving[daemon]
                     self._view.left(daemon)
                 due = self._due is not None and now >= self._due
-            if due and self.cut_off():
+                unconfirmed = now < self._unconfirmed_until
+            # every pass, so that a lost router is seen (and its return starts the grace) when it
+            # happens, not only when a re-placement is due
+            if self.cut_off() and due:
                 continue  # kept due: re-placed once the router is back and the tokens are seen
+            if due and unconfirmed:
+                continue  # kept due: the tokens may have gone with this daemon's own link
             if due and self.placement is not None and self.placement.claims_open:
                 with self._lock:
                     self._due = None
@@ -201,8 +224,8 @@ class Members(Collaborator):
                     "router_lost", detail="loops stay as they are until it is back"
                 )
             else:
-                self._back_until = time.monotonic() + self.back_grace
-                self.ctx.log.info("router_back", grace=self.back_grace)
+                self._back_until = time.monotonic() + self.lease
+                self.ctx.log.info("router_back", grace=self.lease)
         return cut
 
     def returning(self) -> bool:
