@@ -6,7 +6,9 @@ The variants are the ones the false-alarm tables of ``docs/method.md`` quote bes
 ``detection_tests.PLANTS``: the loop in regulation with slower loads (``pole0.98`` to
 ``wander``, the pole 0.998), a slow and a fast reverse-acting loop, and the loop with a sticking
 valve (``sticky_S``: stiction of ``S`` in units of the input, jump ``S / 2``) in training and
-test alike, a loop that sticks from the start and is monitored as it is.
+test alike, a loop that sticks from the start and is monitored as it is; and two conditions of
+real loops: an external oscillation in the load (``external_P``, a sinusoid of ``P`` samples,
+amplitude 0.05), and a measurement stored at a coarse resolution (``quantized_Q``).
 
 For seed ``s`` the training record is seed ``1000 + s``, the test record seed ``2000 + s``
 (``--samples`` samples, 200,000 by default), as in ``detection_tests.py``.
@@ -19,18 +21,22 @@ Prints one JSON object on stdout (a line a seed on stderr).
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
+import math
 import os
 import sys
 from collections import Counter
 from typing import Any
+
+import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
 from detection_tests import PLANTS, runner_events, runner_spec, runner_trained  # noqa: E402
 
 from loopwatch.sim import plants  # noqa: E402
-from loopwatch.sim.regulation import regulating_fopdt  # noqa: E402
+from loopwatch.sim.regulation import LoadDisturbedLoop, regulating_fopdt  # noqa: E402
 
 #: regulating_fopdt's keyword arguments of each variant
 REGULATING = {
@@ -60,6 +66,52 @@ REGULATING = {
 }
 #: the sticking valves' stiction, in units of the input (the regulating loop's default is 0.01)
 STICKY = (0.01, 0.02, 0.04, 0.1, 0.2)
+#: the periods (samples) of an external oscillation added to the regulating loop's load
+EXTERNAL = (60, 200)
+EXTERNAL_AMPLITUDE = 0.05  # about the load's own standard deviation (0.032) and more
+#: the resolutions the measurement is stored at (the loop's noise is 0.02)
+QUANTIZED = (0.01, 0.05)
+
+
+class _External(LoadDisturbedLoop):
+    """The loop in regulation with a sinusoid of ``period`` samples added to its load (a
+    neighbouring loop's cycle), its phase from the seed."""
+
+    def __init__(self, seed: int, period: float):
+        base = regulating_fopdt(seed=seed)
+        super().__init__(
+            base.process_b,
+            base.process_a,
+            base.c0,
+            base.c1,
+            reference=base.reference,
+            noise_std=base.noise_std,
+            seed=seed,
+            load_pole=base.load_pole,
+            load_std=base.load_std,
+            load_seed=seed + 9_000_011,
+        )
+        self._omega = 2.0 * math.pi / period
+        self._phase = float(np.random.default_rng(seed + 5_000_003).uniform(0, 2 * math.pi))
+        self._k, self._wave = 0, 0.0
+
+    def step(self) -> tuple[float, float, float, float]:
+        new = EXTERNAL_AMPLITUDE * math.sin(self._omega * self._k + self._phase)
+        self._bias += new - self._wave  # an output offset, as the load is
+        self._k, self._wave = self._k + 1, new
+        return super().step()
+
+
+class _Quantized:
+    """A loop whose measurement is stored at the resolution ``q`` (a historian's or a
+    transmitter's), the controller acting on the measurement itself."""
+
+    def __init__(self, loop, q: float):
+        self.loop, self.q = loop, q
+
+    def run(self, n: int):
+        tr = self.loop.run(n)
+        return dataclasses.replace(tr, y=np.round(tr.y / self.q) * self.q)
 
 
 def plant(kind: str):
@@ -68,6 +120,12 @@ def plant(kind: str):
         return PLANTS[kind][0]
     if kind in REGULATING:
         return lambda seed: regulating_fopdt(seed=seed, **REGULATING[kind])
+    period = _number(kind[9:]) if kind.startswith("external_") else None
+    if period in EXTERNAL:
+        return lambda seed: _External(seed, period)
+    q = _number(kind[10:]) if kind.startswith("quantized_") else None
+    if q in QUANTIZED:
+        return lambda seed: _Quantized(regulating_fopdt(seed=seed), q)
     s = _number(kind[7:]) if kind.startswith("sticky_") else None
     if s in STICKY:
 
@@ -77,7 +135,13 @@ def plant(kind: str):
             return loop
 
         return sticky
-    known = [*PLANTS, *REGULATING, *(f"sticky_{s:g}" for s in STICKY)]
+    known = [
+        *PLANTS,
+        *REGULATING,
+        *(f"sticky_{s:g}" for s in STICKY),
+        *(f"external_{p:g}" for p in EXTERNAL),
+        *(f"quantized_{q:g}" for q in QUANTIZED),
+    ]
     raise SystemExit(f"unknown plant kind {kind!r}; expected one of {', '.join(known)}")
 
 

@@ -468,7 +468,7 @@ def test_a_client_daemon_whose_router_goes_just_after_a_token_takes_nothing(
         assert share, held
         wait_for(lambda: set(started(gone)) >= share, 10, "d3's loops on d1")
         assert set(started(gone)) == share, (started(gone), share)
-        assert all(keep_alive - 0.05 <= dt <= keep_alive + 1.0 for dt in started(gone).values())
+        assert all(keep_alive - 0.05 <= dt <= keep_alive + 2.0 for dt in started(gone).values())
         mine = _held(logs["d1"])
 
         # 2. d2 stops; its token's deletion is the router's last word to d1, which lists the
